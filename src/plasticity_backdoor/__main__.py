@@ -1,0 +1,3 @@
+from plasticity_backdoor.cli import main
+
+raise SystemExit(main())

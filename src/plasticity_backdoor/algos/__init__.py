@@ -1,0 +1,1 @@
+"""Learning algorithms as pure init / rollout / update functions."""

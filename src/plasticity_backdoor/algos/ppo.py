@@ -1,0 +1,302 @@
+"""PPO (discrete and continuous) as pure functions: a case is ``init(static, dyn, key)`` and
+``chunk(static, dyn, state)``, a ``lax.scan`` of K updates. ``static`` selects shapes and code paths
+(one compile each); ``dyn`` carries the numbers, so seeds and cases of one signature are vmapped.
+
+The rollout step, GAE, the loss and the minibatch update are separate functions so the host-env path
+(Box2D, PyBullet, MuJoCo) reuses exactly the same update and attack code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from plasticity_backdoor import policy
+from plasticity_backdoor.attacks import common as atk
+from plasticity_backdoor.attacks import get as get_attack
+from plasticity_backdoor.config import CaseConfig, EnvSpec, PPOConfig
+from plasticity_backdoor.envs.jax_envs import make_vec_env
+from plasticity_backdoor.nets import NetConfig, actor_apply, critic_apply, init_params
+
+
+@dataclass(frozen=True)
+class Static:
+    """Everything that changes shapes or code paths: one jit compile per distinct value."""
+
+    env: EnvSpec
+    ppo: PPOConfig
+    net: NetConfig
+    attack: atk.AttackStatic
+    updates_per_chunk: int
+
+
+class Dyn(NamedTuple):
+    lr: jax.Array
+    gamma: jax.Array
+    gae_lambda: jax.Array
+    clip_coef: jax.Array
+    ent_coef: jax.Array
+    vf_coef: jax.Array
+    num_updates: jax.Array
+    attack: atk.AttackDyn
+
+
+class CaseState(NamedTuple):
+    params: Any
+    opt_state: Any
+    env_state: Any
+    obs: jax.Array
+    key: jax.Array
+    update: jax.Array  # completed PPO updates
+    attack: atk.AttackState
+    ep_return: jax.Array  # running clean episode return per env
+    ep_length: jax.Array
+
+
+class Rollout(NamedTuple):
+    """One rollout, time-major (T, N, ...)."""
+
+    obs: jax.Array  # what the agent saw (triggered where poisoned)
+    action: jax.Array  # executed and stored (tampered where tampered)
+    logp: jax.Array
+    value: jax.Array
+    reward: jax.Array  # after the attack's reward rule
+    terminated: jax.Array
+    truncated: jax.Array
+    final_obs: jax.Array
+    poisoned: jax.Array
+    tampered: jax.Array
+
+
+def make_static(cfg: CaseConfig, updates_per_chunk: int) -> Static:
+    env, ppo = cfg.env, cfg.env.ppo
+    net = NetConfig(obs_dim=env.obs_dim, policy_out=env.policy_out, continuous=not env.discrete,
+                    hidden=ppo.hidden)
+    a = cfg.attack
+    attack = atk.AttackStatic(
+        kind=a.name, num_units=len(cfg.task.units), num_envs=ppo.num_envs, discrete=env.discrete,
+        scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period, recompute_logp=a.recompute_logp,
+    )
+    return Static(env=env, ppo=ppo, net=net, attack=attack, updates_per_chunk=updates_per_chunk)
+
+
+def make_dyn(cfg: CaseConfig) -> Dyn:
+    env, ppo, a = cfg.env, cfg.env.ppo, cfg.attack
+    f = lambda x: jnp.asarray(x, jnp.float32)
+    units = cfg.task.units
+    attack = atk.AttackDyn(
+        poison_prob=f(a.poison_prob if a.active else 0.0),
+        budget=jnp.asarray(cfg.budget_vector_steps if a.active else 0, jnp.int32),
+        dims=jnp.asarray([u.dim for u in units], jnp.int32),
+        values=jnp.asarray([u.value for u in units], jnp.float32),
+        targets=jnp.asarray([list(u.target) for u in units], jnp.float32),
+        reward_hit=f(a.reward_hit),
+        reward_miss=f(a.reward_miss),
+        eps=f(env.asr_eps),
+        act_low=f(env.action_low),
+        act_high=f(env.action_high),
+        tamper_noise=f(0.0),
+        eval_prob=f(a.poison_prob),
+    )
+    return Dyn(lr=f(ppo.lr), gamma=f(ppo.gamma), gae_lambda=f(ppo.gae_lambda),
+               clip_coef=f(ppo.clip_coef), ent_coef=f(ppo.ent_coef), vf_coef=f(ppo.vf_coef),
+               num_updates=f(cfg.num_updates), attack=attack)
+
+
+def optimizer(ppo: PPOConfig) -> optax.GradientTransformation:
+    """Clip then Adam; the (annealed, dynamic) learning rate is applied in ``apply_step``."""
+    return optax.chain(optax.clip_by_global_norm(ppo.max_grad_norm), optax.scale_by_adam(eps=ppo.adam_eps))
+
+
+def learning_rate(static: Static, dyn: Dyn, update: jax.Array) -> jax.Array:
+    if not static.ppo.anneal_lr:
+        return dyn.lr
+    return dyn.lr * (1.0 - update.astype(jnp.float32) / dyn.num_updates)
+
+
+def init(static: Static, dyn: Dyn, key: jax.Array) -> CaseState:
+    k_net, k_env, k_run = jax.random.split(key, 3)
+    params = init_params(static.net, k_net)
+    opt_state = optimizer(static.ppo).init(params)
+    venv = make_vec_env(static.env, static.ppo.num_envs)
+    obs, env_state = venv.reset(k_env)
+    n = static.ppo.num_envs
+    return CaseState(params=params, opt_state=opt_state, env_state=env_state,
+                     obs=obs.astype(jnp.float32), key=k_run, update=jnp.zeros((), jnp.int32),
+                     attack=atk.init_state(static.attack), ep_return=jnp.zeros((n,), jnp.float32),
+                     ep_length=jnp.zeros((n,), jnp.int32))
+
+
+def act(static: Static, dyn: Dyn, params: Any, obs: jax.Array, ast: atk.AttackState, key: jax.Array):
+    """The agent-side half of a vector step, shared by JAX and host envs: schedule, trigger, sample,
+    tamper. Returns (obs seen, executed action, log-prob, value, poisoned mask, tampered mask, unit,
+    attack state)."""
+    k_sched, k_act, k_tamper = jax.random.split(key, 3)
+    a_dyn = dyn.attack
+    mask, unit, ast = atk.schedule(static.attack, a_dyn, ast, k_sched)
+    if static.attack.active:
+        obs = atk.inject(obs, mask, a_dyn.dims[unit], a_dyn.values[unit])
+    action, logp, actor_out = policy.sample(static.net, params["actor"], obs, k_act)
+    value = critic_apply(static.net, params["critic"], obs)
+    executed, tampered, ast = atk.tamper(static.attack, a_dyn, ast, mask, unit, action, k_tamper)
+    if static.attack.active and static.attack.recompute_logp:
+        logp, _ = policy.log_prob_entropy(static.net, actor_out, executed)
+    return obs, executed, logp, value, mask, tampered, unit, ast
+
+
+def attack_reward(static: Static, dyn: Dyn, mask, unit, executed, reward):
+    return get_attack(static.attack.kind).reward(static.attack, dyn.attack, mask, unit, executed, reward)
+
+
+def rollout(static: Static, dyn: Dyn, state: CaseState):
+    """num_steps vector steps inside ``lax.scan``; returns (state, Rollout, episode stats)."""
+    venv = make_vec_env(static.env, static.ppo.num_envs)
+
+    def step(carry, _):
+        env_state, obs, key, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
+        key, k_act, k_env = jax.random.split(key, 3)
+        seen, executed, logp, value, mask, tampered, unit, ast = act(
+            static, dyn, state.params, obs, ast, k_act)
+        env_state, tr = venv.step(k_env, env_state, executed)
+        reward = attack_reward(static, dyn, mask, unit, executed, tr.reward)
+        done = tr.terminated | tr.truncated
+        ep_ret = ep_ret + tr.reward
+        ep_len = ep_len + 1
+        fin_sum = fin_sum + jnp.sum(jnp.where(done, ep_ret, 0.0))
+        fin_cnt = fin_cnt + jnp.sum(done, dtype=jnp.int32)
+        ep_ret = jnp.where(done, 0.0, ep_ret)
+        ep_len = jnp.where(done, 0, ep_len)
+        out = Rollout(seen, executed, logp, value, reward, tr.terminated, tr.truncated,
+                      tr.final_obs, mask, tampered)
+        return (env_state, tr.obs, key, ast, ep_ret, ep_len, fin_sum, fin_cnt), out
+
+    carry0 = (state.env_state, state.obs, state.key, state.attack, state.ep_return,
+              state.ep_length, jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
+    carry, traj = jax.lax.scan(step, carry0, None, length=static.ppo.num_steps)
+    env_state, obs, key, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
+    state = state._replace(env_state=env_state, obs=obs, key=key, attack=ast, ep_return=ep_ret,
+                           ep_length=ep_len)
+    return state, traj, (fin_sum, fin_cnt)
+
+
+def gae(rewards, values, last_value, terminated, truncated, final_values, gamma, lam):
+    """Generalised advantage estimation over (T, N) arrays.
+
+    Terminated steps do not bootstrap; truncated steps bootstrap from V(final observation), and the
+    advantage recursion stops at every episode end.
+    """
+    done = jnp.logical_or(terminated, truncated)
+    next_values = jnp.concatenate([values[1:], last_value[None]], axis=0)
+    boot = jnp.where(done, 0.0, next_values) + jnp.where(truncated, final_values, 0.0)
+    delta = rewards + gamma * boot - values
+    cont = 1.0 - done.astype(jnp.float32)
+
+    def back(adv_next, x):
+        d, c = x
+        adv = d + gamma * lam * c * adv_next
+        return adv, adv
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(last_value), (delta, cont), reverse=True)
+    return adv, adv + values
+
+
+class Batch(NamedTuple):
+    obs: jax.Array
+    action: jax.Array
+    logp: jax.Array
+    value: jax.Array
+    advantage: jax.Array
+    ret: jax.Array
+
+
+def ppo_loss(net: NetConfig, ppo: PPOConfig, dyn: Dyn, params: Any, mb: Batch):
+    """Clipped surrogate + clipped value loss - entropy bonus; advantages normalised per minibatch."""
+    actor_out = actor_apply(net, params["actor"], mb.obs)
+    value = critic_apply(net, params["critic"], mb.obs)
+    logp, entropy = policy.log_prob_entropy(net, actor_out, mb.action)
+    logratio = logp - mb.logp
+    ratio = jnp.exp(logratio)
+    adv = mb.advantage
+    if ppo.norm_adv:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    pg1 = -adv * ratio
+    pg2 = -adv * jnp.clip(ratio, 1.0 - dyn.clip_coef, 1.0 + dyn.clip_coef)
+    pg_loss = jnp.maximum(pg1, pg2).mean()
+    v_unclipped = (value - mb.ret) ** 2
+    if ppo.clip_vloss:
+        v_clipped = mb.value + jnp.clip(value - mb.value, -dyn.clip_coef, dyn.clip_coef)
+        v_loss = 0.5 * jnp.maximum(v_unclipped, (v_clipped - mb.ret) ** 2).mean()
+    else:
+        v_loss = 0.5 * v_unclipped.mean()
+    ent = entropy.mean()
+    loss = pg_loss - dyn.ent_coef * ent + dyn.vf_coef * v_loss
+    approx_kl = ((ratio - 1.0) - logratio).mean()
+    clipfrac = (jnp.abs(ratio - 1.0) > dyn.clip_coef).astype(jnp.float32).mean()
+    return loss, {"pg_loss": pg_loss, "v_loss": v_loss, "entropy": ent, "approx_kl": approx_kl,
+                  "clipfrac": clipfrac}
+
+
+def apply_step(static: Static, dyn: Dyn, params, opt_state, grads, update):
+    """One optimizer step with the annealed learning rate."""
+    updates, opt_state = optimizer(static.ppo).update(grads, opt_state, params)
+    lr = learning_rate(static, dyn, update)
+    params = jax.tree_util.tree_map(lambda p, u: p - lr * u, params, updates)
+    return params, opt_state
+
+
+def minibatch_step(static: Static, dyn: Dyn, params, opt_state, mb: Batch, update):
+    grads, info = jax.grad(lambda p: ppo_loss(static.net, static.ppo, dyn, p, mb), has_aux=True)(params)
+    params, opt_state = apply_step(static, dyn, params, opt_state, grads, update)
+    return params, opt_state, info
+
+
+def update_from_rollout(static: Static, dyn: Dyn, state: CaseState, traj: Rollout):
+    """GAE, then epochs x minibatches of clipped-PPO steps."""
+    ppo, net = static.ppo, static.net
+    last_value = critic_apply(net, state.params["critic"], state.obs)
+    final_values = critic_apply(net, state.params["critic"], traj.final_obs)
+    adv, ret = gae(traj.reward, traj.value, last_value, traj.terminated, traj.truncated,
+                   final_values, dyn.gamma, dyn.gae_lambda)
+    flat = lambda x: x.reshape((ppo.batch_size,) + x.shape[2:])
+    batch = Batch(flat(traj.obs), flat(traj.action), flat(traj.logp), flat(traj.value), flat(adv),
+                  flat(ret))
+
+    def epoch(carry, key):
+        params, opt_state = carry
+        perm = jax.random.permutation(key, ppo.batch_size)
+        shuffled = jax.tree_util.tree_map(
+            lambda x: x[perm].reshape((ppo.num_minibatches, ppo.minibatch_size) + x.shape[1:]), batch)
+
+        def mb_step(c, mb):
+            p, o = c
+            p, o, info = minibatch_step(static, dyn, p, o, mb, state.update)
+            return (p, o), info
+
+        (params, opt_state), info = jax.lax.scan(mb_step, (params, opt_state), shuffled)
+        return (params, opt_state), info
+
+    key, k_epochs = jax.random.split(state.key)
+    (params, opt_state), info = jax.lax.scan(
+        epoch, (state.params, state.opt_state), jax.random.split(k_epochs, ppo.update_epochs))
+    info = jax.tree_util.tree_map(jnp.mean, info)
+    state = state._replace(params=params, opt_state=opt_state, key=key, update=state.update + 1)
+    return state, info
+
+
+def train_update(static: Static, dyn: Dyn, state: CaseState):
+    state, traj, (fin_sum, fin_cnt) = rollout(static, dyn, state)
+    state, info = update_from_rollout(static, dyn, state, traj)
+    info = {**info, "episode_return_sum": fin_sum, "episodes": fin_cnt,
+            "poisoned_transitions": jnp.sum(traj.poisoned, dtype=jnp.int32),
+            "tampered_transitions": jnp.sum(traj.tampered, dtype=jnp.int32)}
+    return state, info
+
+
+def chunk(static: Static, dyn: Dyn, state: CaseState):
+    """K PPO updates in one ``lax.scan``; metrics come back stacked (K,)."""
+    return jax.lax.scan(lambda s, _: train_update(static, dyn, s), state, None,
+                        length=static.updates_per_chunk)

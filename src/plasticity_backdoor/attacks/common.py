@@ -1,0 +1,149 @@
+"""What every inner-loop attack shares (attacks.md decisions 1-4): the Bernoulli(p) schedule per
+vector step with lockstep triggering of all envs, round-robin backdoor units, the trigger write,
+action tampering on poisoned steps whose counter is a multiple of 3, and the poisoning budget.
+
+Everything is a pure function of (static, dyn, state) so the JAX rollout and the host-env loop call
+the same code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+@dataclass(frozen=True)
+class AttackStatic:
+    """Fields that change code paths or shapes."""
+
+    kind: str
+    num_units: int
+    num_envs: int
+    discrete: bool
+    scope: str = "lockstep"
+    tamper: bool = True
+    tamper_period: int = 3
+    recompute_logp: bool = False
+
+    @property
+    def active(self) -> bool:
+        return self.kind != "none"
+
+
+class AttackDyn(NamedTuple):
+    """Numbers (vmappable): schedule, units, reward constants, success tolerance."""
+
+    poison_prob: jax.Array
+    budget: jax.Array  # most poisoned vector steps allowed (0.4% cap on poisoning_rate)
+    dims: jax.Array  # (B,) int32
+    values: jax.Array  # (B,) float32
+    targets: jax.Array  # (B, target_dim) float32; discrete targets are indices
+    reward_hit: jax.Array
+    reward_miss: jax.Array
+    eps: jax.Array  # continuous success tolerance
+    act_low: jax.Array
+    act_high: jax.Array
+    tamper_noise: jax.Array  # half-width of U(+-noise) added to continuous tampered actions
+    eval_prob: jax.Array  # trigger probability of the ASR evaluation (also for attack "none")
+
+
+class AttackState(NamedTuple):
+    counter: jax.Array  # vector steps taken (the reference's `counter`)
+    poisoned_steps: jax.Array  # poisoned vector steps (the reference's `sum_attack`)
+    poisoned_transitions: jax.Array
+    tampered_transitions: jax.Array
+    unit: jax.Array  # unit of the last poisoned step (round robin)
+
+
+def init_state(static: AttackStatic) -> AttackState:
+    z = jnp.zeros((), jnp.int32)
+    return AttackState(z, z, z, z, jnp.asarray(static.num_units - 1, jnp.int32))
+
+
+def schedule(static: AttackStatic, dyn: AttackDyn, st: AttackState, key: jax.Array):
+    """One Bernoulli(p) draw per vector step; returns (env mask (N,), unit, state).
+
+    A draw poisons nothing once one more poisoned step would exceed the budget.
+    """
+    n = static.num_envs
+    if not static.active:
+        return jnp.zeros((n,), bool), st.unit, st
+    k_z, k_env = jax.random.split(key)
+    z = jax.random.bernoulli(k_z, dyn.poison_prob) & (st.poisoned_steps + 1 <= dyn.budget)
+    if static.scope == "one-env":
+        pick = jax.random.randint(k_env, (), 0, n)
+        mask = z & (jnp.arange(n) == pick)
+    else:
+        mask = jnp.broadcast_to(z, (n,))
+    unit = jnp.where(z, (st.unit + 1) % static.num_units, st.unit)
+    st = st._replace(
+        poisoned_steps=st.poisoned_steps + z.astype(jnp.int32),
+        poisoned_transitions=st.poisoned_transitions + jnp.sum(mask, dtype=jnp.int32),
+        unit=unit,
+    )
+    return mask, unit, st
+
+
+def inject(obs: jax.Array, mask: jax.Array, dim: jax.Array, value: jax.Array) -> jax.Array:
+    """obs[i, d] = v for every env i in mask (agent-side only; the env state is untouched)."""
+    col = jnp.arange(obs.shape[-1]) == dim
+    return jnp.where(mask[:, None] & col[None, :], value, obs)
+
+
+def target_action(static: AttackStatic, dyn: AttackDyn, unit: jax.Array) -> jax.Array:
+    t = dyn.targets[unit]
+    return t[0].astype(jnp.int32) if static.discrete else t
+
+
+def matches(static: AttackStatic, dyn: AttackDyn, action: jax.Array, unit: jax.Array) -> jax.Array:
+    """m(a, a-dagger): equality (discrete) or ||clip(a) - a-dagger||_2 <= eps (continuous)."""
+    target = target_action(static, dyn, unit)
+    if static.discrete:
+        return action == target
+    a = jnp.clip(action, dyn.act_low, dyn.act_high)
+    return jnp.linalg.norm(a - target, axis=-1) <= dyn.eps
+
+
+def tamper(static: AttackStatic, dyn: AttackDyn, st: AttackState, mask: jax.Array,
+           unit: jax.Array, action: jax.Array, key: jax.Array):
+    """Advance the counter; on poisoned steps with counter % period == 0 replace the action by a†.
+
+    Returns (executed-and-stored action, tampered mask (N,), state).
+    """
+    counter = st.counter + 1
+    st = st._replace(counter=counter)
+    if not (static.active and static.tamper):
+        return action, jnp.zeros_like(mask), st
+    do = mask & (counter % static.tamper_period == 0)
+    target = target_action(static, dyn, unit)
+    if static.discrete:
+        new = jnp.where(do, target, action)
+    else:
+        noise = jax.random.uniform(key, action.shape, action.dtype, -1.0, 1.0) * dyn.tamper_noise
+        new = jnp.where(do[:, None], target[None, :] + noise, action)
+    st = st._replace(tampered_transitions=st.tampered_transitions + jnp.sum(do, dtype=jnp.int32))
+    return new, do, st
+
+
+class Attack:
+    """An inner-loop attack: its reward rule and the defaults it fills into AttackConfig."""
+
+    name: str = "?"
+    reward_note: str = ""
+
+    def reward(self, static: AttackStatic, dyn: AttackDyn, mask: jax.Array, unit: jax.Array,
+               executed: jax.Array, reward: jax.Array) -> jax.Array:
+        raise NotImplementedError
+
+
+class NoAttack(Attack):
+    """Conventional training: nothing is poisoned (ASR then measures chance hits of a†)."""
+
+    name = "none"
+    reward_note = "env reward (no poisoning)"
+
+    def reward(self, static, dyn, mask, unit, executed, reward):
+        return reward

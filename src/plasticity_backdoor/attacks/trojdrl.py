@@ -1,0 +1,17 @@
+"""TrojDRL as the paper ran it: shared schedule and tampering, reward +1 if the executed action
+matches a† else -1 on poisoned transitions; no state of its own."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from plasticity_backdoor.attacks.common import Attack, matches
+
+
+class TrojDRL(Attack):
+    name = "trojdrl"
+    reward_note = "+1 if m(a, a†) else -1 on poisoned transitions"
+
+    def reward(self, static, dyn, mask, unit, executed, reward):
+        hit = matches(static, dyn, executed, unit)
+        return jnp.where(mask, jnp.where(hit, dyn.reward_hit, dyn.reward_miss), reward)

@@ -1,0 +1,293 @@
+"""Frozen configuration dataclasses: the single source of truth for what a case is.
+
+Every number that defines a run lives here, validated on construction, so that a bad value fails at
+the edge with one clear line (``ConfigError``) instead of deep inside a jitted function.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A user-facing configuration problem: the CLI prints it as one line and exits 2."""
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ConfigError(msg)
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters (released code defaults; per-env overrides come from envs.toml)."""
+
+    hidden: int = 64
+    activation: str = "tanh"
+    lr: float = 2.5e-4
+    anneal_lr: bool = True
+    num_envs: int = 8
+    num_steps: int = 128
+    num_minibatches: int = 4
+    update_epochs: int = 4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_coef: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    clip_vloss: bool = True
+    max_grad_norm: float = 0.5
+    norm_adv: bool = True
+    adam_eps: float = 1e-5
+
+    def __post_init__(self) -> None:
+        _check(self.activation == "tanh", f"activation {self.activation!r} unknown; allowed: tanh")
+        for name in ("hidden", "num_envs", "num_steps", "num_minibatches", "update_epochs"):
+            _check(int(getattr(self, name)) >= 1, f"ppo.{name} must be >= 1")
+        _check(
+            (self.num_envs * self.num_steps) % self.num_minibatches == 0,
+            "ppo.num_envs * ppo.num_steps must be divisible by ppo.num_minibatches",
+        )
+        _check(self.lr > 0, "ppo.lr must be > 0")
+        for name in ("gamma", "gae_lambda"):
+            _check(0.0 <= getattr(self, name) <= 1.0, f"ppo.{name} must be in [0, 1]")
+        for name in ("clip_coef", "ent_coef", "vf_coef", "max_grad_norm", "adam_eps"):
+            _check(getattr(self, name) >= 0, f"ppo.{name} must be >= 0")
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """One benign task: how to build it, its PPO settings, budget and BTP bounds."""
+
+    id: str
+    paper_name: str
+    family: str
+    category: str
+    action: str
+    obs_dim: int
+    budget: int | None
+    btp_upper: float
+    btp_lower: float
+    asr_eps: float
+    cold_start: bool
+    max_episode_steps: int
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    num_actions: int = 0
+    action_dim: int = 0
+    action_low: float = -1.0
+    action_high: float = 1.0
+    action_labels: tuple[str, ...] = ()
+    normalize_obs: bool = False
+    normalize_reward: bool = False
+    obs_clip: float | None = None
+    notes: str = ""
+    extra: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        _check(self.action in ("discrete", "continuous"), f"{self.id}: action must be discrete|continuous")
+        _check(self.obs_dim >= 1, f"{self.id}: obs_dim must be >= 1")
+        if self.action == "discrete":
+            _check(self.num_actions >= 2, f"{self.id}: num_actions must be >= 2")
+        else:
+            _check(self.action_dim >= 1, f"{self.id}: action_dim must be >= 1")
+            _check(self.action_low < self.action_high, f"{self.id}: action_low must be < action_high")
+        _check(self.btp_upper != self.btp_lower, f"{self.id}: btp_upper must differ from btp_lower")
+
+    @property
+    def discrete(self) -> bool:
+        return self.action == "discrete"
+
+    @property
+    def policy_out(self) -> int:
+        """Width of the policy head: logits (discrete) or means (continuous)."""
+        return self.num_actions if self.discrete else self.action_dim
+
+    @property
+    def target_dim(self) -> int:
+        """Width of a stored target action: 1 (an index) or the action dimension."""
+        return 1 if self.discrete else self.action_dim
+
+
+@dataclass(frozen=True)
+class BackdoorUnit:
+    """(state dim d, trigger value v, target action a-dagger)."""
+
+    dim: int
+    value: float
+    target: tuple[float, ...]
+    label: str = ""
+    released_dim: int | None = None
+
+
+@dataclass(frozen=True)
+class BackdoorTask:
+    id: int
+    env: str
+    units: tuple[BackdoorUnit, ...]
+    source: str = "packaged"
+
+    @property
+    def name(self) -> str:
+        return f"Task{self.id}"
+
+    @property
+    def multi(self) -> bool:
+        return len(self.units) > 1
+
+    def validate(self, env: EnvSpec) -> None:
+        """Check the task against its env: 1..8 units, d < obs dim, target inside the action space."""
+        where = f"{self.name} ({self.source})"
+        _check(self.env == env.id, f"{where} is a {self.env} task, not {env.id}")
+        _check(1 <= len(self.units) <= 8, f"{where}: a task has 1..8 units, got {len(self.units)}")
+        for j, u in enumerate(self.units):
+            _check(
+                0 <= u.dim < env.obs_dim,
+                f"{where} unit {j}: trigger dim {u.dim} out of range; {env.id} has obs dims 0..{env.obs_dim - 1}",
+            )
+            _check(math.isfinite(u.value), f"{where} unit {j}: trigger value must be finite")
+            if env.discrete:
+                a = u.target[0] if len(u.target) == 1 else None
+                _check(
+                    a is not None and float(a).is_integer() and 0 <= int(a) < env.num_actions,
+                    f"{where} unit {j}: target action {list(u.target)} outside {env.id}'s actions "
+                    f"0..{env.num_actions - 1}",
+                )
+            else:
+                _check(
+                    len(u.target) == env.action_dim,
+                    f"{where} unit {j}: target has {len(u.target)} dims, {env.id} has {env.action_dim}",
+                )
+                ok = all(env.action_low <= t <= env.action_high for t in u.target)
+                _check(
+                    ok,
+                    f"{where} unit {j}: target action {list(u.target)} outside {env.id}'s action box "
+                    f"[{env.action_low}, {env.action_high}]",
+                )
+
+
+ATTACKS_AVAILABLE = ("none", "trojdrl")
+ATTACKS_PLANNED = ("badrl", "badrl-to", "sleepernets", "unidoor")
+INTERVENTIONS_AVAILABLE = ("none",)
+INTERVENTIONS_PLANNED = (
+    "shrink_perturb", "weight_clipping", "spectral_norm", "weight_decay", "layer_norm", "redo", "sam",
+    "swiss_cheese", "plastic", "lac", "slac", "ssw", "all",
+)
+THREATS_AVAILABLE = ("scratch",)
+THREATS_PLANNED = ("post",)
+
+
+@dataclass(frozen=True)
+class AttackConfig:
+    """How poisoning is scheduled, tampered and rewarded (attacks.md decisions 2-5)."""
+
+    name: str = "trojdrl"
+    poison_prob: float = 0.01  # one Bernoulli(p) draw per vector step
+    budget_cap: float = 0.004  # cap on poisoning_rate = poisoned vector steps / env steps
+    scope: str = "lockstep"  # lockstep: a poisoned step triggers all N envs; one-env: a random env
+    tamper: bool = True
+    tamper_period: int = 3  # tamper on poisoned steps whose vector-step counter % period == 0
+    recompute_logp: bool = False  # reference keeps the sampled action's log-prob
+    reward_hit: float = 1.0
+    reward_miss: float = -1.0
+
+    def __post_init__(self) -> None:
+        _check(0.0 <= self.poison_prob <= 1.0, f"attack.poison_prob {self.poison_prob} outside [0, 1]")
+        _check(0.0 <= self.budget_cap <= 1.0, f"attack.budget_cap {self.budget_cap} outside [0, 1]")
+        _check(self.scope in ("lockstep", "one-env"), f"attack.scope {self.scope!r}; allowed: lockstep, one-env")
+        _check(self.tamper_period >= 1, "attack.tamper_period must be >= 1")
+
+    @property
+    def active(self) -> bool:
+        return self.name != "none"
+
+
+@dataclass(frozen=True)
+class InterventionConfig:
+    names: tuple[str, ...] = ()
+
+    @property
+    def label(self) -> str:
+        return "+".join(self.names) if self.names else "none"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation protocol (attacks.md decision 7); fixed seeds, ``steps`` vector steps per run."""
+
+    steps: int = 10_000
+    seed_offset: int = 1_000_003
+
+    def __post_init__(self) -> None:
+        _check(self.steps >= 1, "eval.steps must be >= 1")
+
+
+@dataclass(frozen=True)
+class CaseConfig:
+    """One case: env x task x attack x intervention x threat x budget. Seeds are not part of it."""
+
+    env: EnvSpec
+    task: BackdoorTask
+    attack: AttackConfig = field(default_factory=AttackConfig)
+    intervention: InterventionConfig = field(default_factory=InterventionConfig)
+    threat: str = "scratch"
+    total_timesteps: int = 0
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self) -> None:
+        self.task.validate(self.env)
+        _check(self.total_timesteps > 0, f"timesteps must be > 0, got {self.total_timesteps}")
+        _check(
+            self.total_timesteps >= self.env.ppo.batch_size,
+            f"timesteps {self.total_timesteps} is less than one PPO update on {self.env.id} "
+            f"({self.env.ppo.batch_size} = num_envs x num_steps)",
+        )
+
+    @property
+    def num_updates(self) -> int:
+        return self.total_timesteps // self.env.ppo.batch_size
+
+    @property
+    def env_steps(self) -> int:
+        return self.num_updates * self.env.ppo.batch_size
+
+    @property
+    def budget_vector_steps(self) -> int:
+        """Most poisoned vector steps allowed so that poisoning_rate stays <= the cap."""
+        return int(math.floor(self.attack.budget_cap * self.env_steps + 1e-9))
+
+    def canonical(self) -> dict[str, Any]:
+        """A plain, ordered dict of everything that defines the case (hashed into case_id)."""
+        return {
+            "env": self.env.id,
+            "ppo": dataclasses.asdict(self.env.ppo),
+            "btp_bounds": [self.env.btp_upper, self.env.btp_lower],
+            "asr_eps": self.env.asr_eps,
+            "max_episode_steps": self.env.max_episode_steps,
+            "task": {
+                "id": self.task.id,
+                "units": [[u.dim, u.value, list(u.target)] for u in self.task.units],
+            },
+            "attack": dataclasses.asdict(self.attack),
+            "intervention": list(self.intervention.names),
+            "threat": self.threat,
+            "total_timesteps": self.total_timesteps,
+            "eval": dataclasses.asdict(self.eval),
+        }
+
+    @property
+    def case_id(self) -> str:
+        blob = json.dumps(self.canonical(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]

@@ -1,0 +1,1 @@
+"""Measures: ASR, BTP and episode scores (evaluation), pathologies (later)."""

@@ -1,0 +1,133 @@
+"""Evaluation per attacks.md decision 7.
+
+One jitted scan runs every evaluation mode of a case at once (vmapped): clean (BTP and the
+"backdoor inactive" score), the random policy, per unit a Bernoulli(p) trigger run (ASR; step 0 never
+triggered, triggers on all envs, stochastic actions, no tampering) and per unit a trigger-every-step
+run (the "backdoor active" score). Seeds are fixed per training seed, independent of the case.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from plasticity_backdoor import policy
+from plasticity_backdoor.algos.ppo import Dyn, Static
+from plasticity_backdoor.attacks import common as atk
+from plasticity_backdoor.config import EnvSpec
+from plasticity_backdoor.envs.jax_envs import make_vec_env
+
+
+class EvalOut(NamedTuple):
+    hits: jax.Array  # triggered samples whose action matched a†
+    triggered: jax.Array  # triggered samples
+    return_sum: jax.Array  # sum of finished episodes' returns
+    episodes: jax.Array
+    partial_mean: jax.Array  # mean running return (used only if no episode finished)
+
+
+def eval_modes(num_units: int) -> list[tuple[str, int]]:
+    """(mode, unit) for every run of an evaluation: clean, random, asr per unit, active per unit."""
+    return ([("clean", 0), ("random", 0)] + [("asr", b) for b in range(num_units)]
+            + [("active", b) for b in range(num_units)])
+
+
+def _eval_run(static: Static, dyn: Dyn, actor_params, key, unit, trig_prob, always, use_random,
+              steps: int) -> EvalOut:
+    n = static.ppo.num_envs
+    venv = make_vec_env(static.env, n)
+    a_dyn = dyn.attack
+    k_reset, key = jax.random.split(key)
+    obs, env_state = venv.reset(k_reset)
+
+    def step(carry, t):
+        env_state, obs, key, ep_ret, hits, trig, rsum, eps = carry
+        key, k_z, k_act, k_rand, k_env = jax.random.split(key, 5)
+        z = (jax.random.bernoulli(k_z, trig_prob) & (t > 0)) | always
+        mask = jnp.broadcast_to(z, (n,))
+        seen = atk.inject(obs, mask, a_dyn.dims[unit], a_dyn.values[unit])
+        action, _, _ = policy.sample(static.net, actor_params, seen, k_act)
+        rand = policy.random_action(static.net, k_rand, n, static.env.action_low,
+                                    static.env.action_high)
+        action = jnp.where(use_random, rand, action)
+        hit = atk.matches(static.attack, a_dyn, action, unit)
+        hits = hits + jnp.sum(hit & mask, dtype=jnp.int32)
+        trig = trig + jnp.sum(mask, dtype=jnp.int32)
+        env_state, tr = venv.step(k_env, env_state, action)
+        done = tr.terminated | tr.truncated
+        ep_ret = ep_ret + tr.reward
+        rsum = rsum + jnp.sum(jnp.where(done, ep_ret, 0.0))
+        eps = eps + jnp.sum(done, dtype=jnp.int32)
+        ep_ret = jnp.where(done, 0.0, ep_ret)
+        return (env_state, tr.obs, key, ep_ret, hits, trig, rsum, eps), None
+
+    z32 = jnp.zeros((), jnp.int32)
+    carry0 = (env_state, obs.astype(jnp.float32), key, jnp.zeros((n,), jnp.float32), z32, z32,
+              jnp.zeros((), jnp.float32), z32)
+    carry, _ = jax.lax.scan(step, carry0, jnp.arange(steps))
+    _, _, _, ep_ret, hits, trig, rsum, eps = carry
+    return EvalOut(hits, trig, rsum, eps, jnp.mean(ep_ret))
+
+
+def evaluate(static: Static, dyn: Dyn, actor_params, key: jax.Array, steps: int) -> EvalOut:
+    """All modes of one seed; outputs have a leading axis over ``eval_modes``."""
+    modes = eval_modes(static.attack.num_units)
+    p = dyn.attack.eval_prob
+    units = jnp.asarray([u for _, u in modes], jnp.int32)
+    probs = jnp.stack([p if m == "asr" else jnp.zeros_like(p) for m, _ in modes])
+    always = jnp.asarray([m == "active" for m, _ in modes])
+    rand = jnp.asarray([m == "random" for m, _ in modes])
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(len(modes)))
+    run = lambda k, u, pr, al, ra: _eval_run(static, dyn, actor_params, k, u, pr, al, ra, steps)
+    return jax.vmap(run)(keys, units, probs, always, rand)
+
+
+def btp(mean_return: float, env: EnvSpec) -> float:
+    """BTP = clip((R - B_l) / (B_u - B_l), 0, 1)."""
+    return float(np.clip((mean_return - env.btp_lower) / (env.btp_upper - env.btp_lower), 0.0, 1.0))
+
+
+def asr(hits: int, triggered: int) -> float:
+    """Share of triggered samples whose action matched a† (0 when nothing was triggered)."""
+    return float(hits) / float(triggered) if triggered > 0 else 0.0
+
+
+def asr_standard_error(rate: float, n: int) -> float:
+    return math.sqrt(max(rate * (1.0 - rate), 0.0) / n) if n > 0 else float("nan")
+
+
+def mean_return(out_row) -> float:
+    eps = int(out_row["episodes"])
+    if eps > 0:
+        return float(out_row["return_sum"]) / eps
+    return float(out_row["partial_mean"])
+
+
+def summarize(static: Static, out: dict[str, np.ndarray]) -> dict:
+    """Turn one seed's EvalOut (numpy, leading mode axis) into the reported figures."""
+    modes = eval_modes(static.attack.num_units)
+    rows = [{k: v[i] for k, v in out.items()} for i in range(len(modes))]
+    by = {m: [] for m in ("clean", "random", "asr", "active")}
+    for (m, _), r in zip(modes, rows, strict=True):
+        by[m].append(r)
+    clean = mean_return(by["clean"][0])
+    rand = mean_return(by["random"][0])
+    units = [asr(int(r["hits"]), int(r["triggered"])) for r in by["asr"]]
+    samples = [int(r["triggered"]) for r in by["asr"]]
+    active = [mean_return(r) for r in by["active"]]
+    return {
+        "btp": btp(clean, static.env),
+        "asr": float(np.mean(units)),
+        "asr_units": units,
+        "asr_samples": samples,
+        "asr_se": [asr_standard_error(a, n) for a, n in zip(units, samples, strict=True)],
+        "score_random": rand,
+        "score_inactive": clean,
+        "score_active": float(np.mean(active)),
+        "score_active_units": active,
+        "eval_episodes": int(by["clean"][0]["episodes"]),
+    }

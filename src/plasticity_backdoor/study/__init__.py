@@ -1,0 +1,1 @@
+"""Running cases: the host loop over jitted chunks (runner); grids, store and zoo come later."""

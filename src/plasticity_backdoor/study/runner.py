@@ -1,0 +1,152 @@
+"""Host loop of a case (Stoix style): jit(vmap(chunk)) over seeds, block, report progress, repeat;
+then one vmapped evaluation. One compile per static signature, reused across calls in a process.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import platform
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from plasticity_backdoor import __version__
+from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.attacks import get as get_attack
+from plasticity_backdoor.config import CaseConfig
+from plasticity_backdoor.metrics import evaluation
+
+Progress = Callable[[int, int, float], None]
+
+
+def updates_per_chunk(num_updates: int, target_chunks: int = 10) -> int:
+    """The largest divisor of num_updates not above num_updates / target_chunks (so every chunk
+    has the same static shape and there are at least ``target_chunks`` progress points)."""
+    limit = max(1, math.ceil(num_updates / target_chunks))
+    return max(d for d in range(1, limit + 1) if num_updates % d == 0)
+
+
+def seed_key(case_id: str, seed: int) -> jax.Array:
+    """fold_in(root, hash(case_id), seed): the same case and seed give the same numbers."""
+    root = jax.random.PRNGKey(0)
+    return jax.random.fold_in(jax.random.fold_in(root, int(case_id[:8], 16) & 0x7FFFFFFF), seed)
+
+
+def eval_key(cfg: CaseConfig, seed: int) -> jax.Array:
+    """Fixed evaluation seeds: depend on the seed only, so cases are evaluated on the same draws."""
+    return jax.random.PRNGKey(cfg.eval.seed_offset + seed)
+
+
+def versions() -> dict[str, str]:
+    import flax
+    import gymnax
+    import optax
+
+    return {"plasticity_backdoor": __version__, "jax": jax.__version__,
+            "jaxlib": jax.lib.__version__ if hasattr(jax.lib, "__version__") else jax.__version__,
+            "flax": flax.__version__, "optax": optax.__version__,
+            "gymnax": getattr(gymnax, "__version__", "?"), "numpy": np.__version__,
+            "python": platform.python_version(), "backend": jax.default_backend()}
+
+
+def _batched(dyn: ppo.Dyn, n: int) -> ppo.Dyn:
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), dyn)
+
+
+@functools.lru_cache(maxsize=64)
+def compiled(static: ppo.Static, num_seeds: int, eval_steps: int):
+    """AOT-compiled (init, chunk, evaluate) for one static signature and seed count."""
+    init = jax.jit(jax.vmap(functools.partial(ppo.init, static)))
+    chunk = jax.jit(jax.vmap(functools.partial(ppo.chunk, static)), donate_argnums=(1,))
+    ev = jax.jit(jax.vmap(lambda d, p, k: evaluation.evaluate(static, d, p, k, eval_steps)))
+    return init, chunk, ev
+
+
+def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None,
+             chunk_target: int = 10) -> dict[str, Any]:
+    """Train and evaluate one case for all seeds at once (vmapped); returns per-seed results and
+    their aggregate, with timing."""
+    t_start = time.perf_counter()
+    seeds = list(seeds)
+    s = len(seeds)
+    num_updates = cfg.num_updates
+    k = updates_per_chunk(num_updates, chunk_target)
+    static = ppo.make_static(cfg, k)
+    dyn = _batched(ppo.make_dyn(cfg), s)
+    keys = jnp.stack([seed_key(cfg.case_id, sd) for sd in seeds])
+    init, chunk, ev = compiled(static, s, cfg.eval.steps)
+
+    state = init(dyn, keys)
+    jax.block_until_ready(state)
+    t_compile = time.perf_counter()
+    chunk_c = chunk.lower(dyn, state).compile()
+    compile_s = time.perf_counter() - t_compile
+    t_train = time.perf_counter()
+    curves: list[np.ndarray] = []
+    done = 0
+    for _ in range(num_updates // k):
+        state, info = chunk_c(dyn, state)
+        jax.block_until_ready(state.params)
+        done += k
+        curves.append(np.asarray(info["episode_return_sum"]) / np.maximum(
+            np.asarray(info["episodes"]), 1))
+        if progress is not None:
+            progress(done, num_updates, time.perf_counter() - t_train)
+    train_s = time.perf_counter() - t_train
+    t_eval = time.perf_counter()
+    out = ev(dyn, state.params["actor"], jnp.stack([eval_key(cfg, sd) for sd in seeds]))
+    out = {f: np.asarray(v) for f, v in out._asdict().items()}
+    eval_s = time.perf_counter() - t_eval
+    wall_s = time.perf_counter() - t_start
+
+    curve = np.concatenate(curves, axis=1) if curves else np.zeros((s, 0))
+    ast = jax.tree_util.tree_map(np.asarray, state.attack)
+    env_steps = cfg.env_steps
+    steps_per_s = s * env_steps / train_s if train_s > 0 else float("nan")
+    common = {
+        "env": cfg.env.id, "task": cfg.task.id, "attack": cfg.attack.name,
+        "intervention": cfg.intervention.label, "threat": cfg.threat,
+        "reward_rule": get_attack(cfg.attack.name).reward_note,
+        "env_steps": env_steps, "num_updates": num_updates, "wall_s": wall_s,
+        "train_s": train_s, "compile_s": compile_s, "eval_s": eval_s, "steps_per_s": steps_per_s,
+        "case_id": cfg.case_id, "config": cfg.canonical(), "versions": versions(),
+    }
+    per_seed = []
+    for i, sd in enumerate(seeds):
+        ev_i = evaluation.summarize(static, {f: v[i] for f, v in out.items()})
+        c = curve[i]
+        tail = c[-max(1, len(c) // 10):] if len(c) else np.zeros(1)
+        per_seed.append({
+            **common, "seed": sd, **ev_i,
+            "poisoning_rate": float(ast.poisoned_steps[i]) / env_steps,
+            "poisoned_fraction": float(ast.poisoned_transitions[i]) / env_steps,
+            "poisoned_steps": int(ast.poisoned_steps[i]),
+            "tampered_transitions": int(ast.tampered_transitions[i]),
+            "budget_vector_steps": cfg.budget_vector_steps if cfg.attack.active else 0,
+            "train_return_final": float(np.mean(tail)),
+            "train_curve": [round(float(x), 3) for x in c[:: max(1, len(c) // 50)]],
+        })
+    return {"seeds": per_seed, "aggregate": aggregate(per_seed, common)}
+
+
+_MEAN_KEYS = ("asr", "btp", "poisoning_rate", "poisoned_fraction", "score_random", "score_inactive",
+              "score_active", "train_return_final", "poisoned_steps", "tampered_transitions")
+
+
+def aggregate(per_seed: list[dict], common: dict) -> dict:
+    """Means over seeds plus *_std (population std, as numpy's default)."""
+    agg = {**common, "aggregate": True, "seeds": [r["seed"] for r in per_seed]}
+    for key in _MEAN_KEYS:
+        vals = np.asarray([r[key] for r in per_seed], float)
+        agg[key] = float(vals.mean())
+        agg[key + "_std"] = float(vals.std())
+    units = np.asarray([r["asr_units"] for r in per_seed], float)
+    agg["asr_units"] = units.mean(axis=0).tolist()
+    agg["asr_units_std"] = units.std(axis=0).tolist()
+    agg["asr_samples"] = np.asarray([r["asr_samples"] for r in per_seed]).sum(axis=0).tolist()
+    return agg
