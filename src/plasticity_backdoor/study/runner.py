@@ -62,7 +62,7 @@ def _batched(dyn: ppo.Dyn, n: int) -> ppo.Dyn:
 def compiled(static: ppo.Static, num_seeds: int, eval_steps: int):
     """AOT-compiled (init, chunk, evaluate) for one static signature and seed count."""
     init = jax.jit(jax.vmap(functools.partial(ppo.init, static)))
-    chunk = jax.jit(jax.vmap(functools.partial(ppo.chunk, static)), donate_argnums=(1,))
+    chunk = jax.jit(jax.vmap(functools.partial(ppo.chunk, static)))
     ev = jax.jit(jax.vmap(lambda d, p, k: evaluation.evaluate(static, d, p, k, eval_steps)))
     return init, chunk, ev
 

@@ -1,0 +1,337 @@
+"""Command line: parse, validate, call the library, print. No science here.
+
+Every user error is one line on stderr and exit code 2, with nothing written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from plasticity_backdoor.config import (
+    ATTACKS_AVAILABLE,
+    ATTACKS_PLANNED,
+    INTERVENTIONS_AVAILABLE,
+    INTERVENTIONS_PLANNED,
+    THREATS_AVAILABLE,
+    THREATS_PLANNED,
+    AttackConfig,
+    CaseConfig,
+    ConfigError,
+    InterventionConfig,
+)
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports errors as one line (and exit 2) instead of usage + message."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise ConfigError(f"{self.prog}: {message}")
+
+
+def _positive_int(name: str):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise ConfigError(f"--{name} must be an integer, got {text!r}") from None
+        if v < 1:
+            raise ConfigError(f"--{name} must be >= 1, got {v}")
+        return v
+    return parse
+
+
+def _positive_float(name: str):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise ConfigError(f"--{name} must be a number, got {text!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"--{name} must be a finite number > 0, got {text}")
+        return v
+    return parse
+
+
+def _timesteps(text: str) -> int:
+    try:
+        v = int(float(text)) if ("e" in text.lower() or "." in text) else int(text)
+    except ValueError:
+        raise ConfigError(f"--timesteps must be a positive integer, got {text!r}") from None
+    if v <= 0:
+        raise ConfigError(f"--timesteps must be > 0, got {text}")
+    return v
+
+
+def _rate(name: str):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise ConfigError(f"--{name} must be a number in [0, 1], got {text!r}") from None
+        if not (0.0 <= v <= 1.0):
+            raise ConfigError(f"--{name} must be in [0, 1], got {text}")
+        return v
+    return parse
+
+
+def _add_case_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env", default="CartPole-v1", help="env id (see `pbd tasks`); default CartPole-v1")
+    p.add_argument("--task", type=int, default=None, help="backdoor task index (Task0..Task50 or user)")
+    p.add_argument("--attack", default="trojdrl",
+                   help=f"one of {', '.join(ATTACKS_AVAILABLE)}; default trojdrl")
+    p.add_argument("--intervention", default="none", help="plasticity intervention; default none")
+    p.add_argument("--threat", default="scratch", help="scratch (TM-Scratch)")
+    p.add_argument("--tasks-file", action="append", default=[], metavar="F.toml",
+                   help="add user backdoor tasks from a TOML file (repeatable)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--timesteps", type=_timesteps, default=None, help="env steps per seed")
+    g.add_argument("--scale", type=_positive_float("scale"), default=None,
+                   help="fraction of the env's default budget (e.g. 0.1)")
+    p.add_argument("--poison-prob", type=_rate("poison-prob"), default=None,
+                   help="Bernoulli p per vector step (default 0.01)")
+    p.add_argument("--budget-cap", type=_rate("budget-cap"), default=None,
+                   help="cap on poisoning_rate (default 0.004)")
+    p.add_argument("--scope", choices=None, default=None, help="lockstep (default) or one-env")
+    p.add_argument("--recompute-logp", action="store_true",
+                   help="store the tampered action's log-prob (reference keeps the sampled one)")
+    p.add_argument("--eval-steps", type=_positive_int("eval-steps"), default=None,
+                   help="vector steps per evaluation run (default 10000)")
+
+
+def _check_choice(kind: str, value: str, available: Sequence[str], planned: Sequence[str]) -> None:
+    if value in available:
+        return
+    if value in planned:
+        raise ConfigError(f"{kind} {value!r} is not available yet; available: {', '.join(available)}")
+    known = list(available) + list(planned)
+    raise ConfigError(f"unknown {kind} {value!r}; known: {', '.join(known)} "
+                      f"(available now: {', '.join(available)})")
+
+
+def build_case(args: argparse.Namespace) -> CaseConfig:
+    """Validate the arguments and build the CaseConfig, before anything runs or is written."""
+    from plasticity_backdoor import registry
+    from plasticity_backdoor.config import EvalConfig
+
+    env = registry.env_spec(args.env)
+    _check_choice("threat", args.threat, THREATS_AVAILABLE, THREATS_PLANNED)
+    _check_choice("attack", args.attack, ATTACKS_AVAILABLE, ATTACKS_PLANNED)
+    names = tuple(n for n in args.intervention.split("+") if n and n != "none")
+    for n in names:
+        _check_choice("intervention", n, INTERVENTIONS_AVAILABLE, INTERVENTIONS_PLANNED)
+    registry.require_runnable(env)
+    tasks = registry.tasks(tuple(args.tasks_file))
+    if args.task is None:
+        mine = sorted(t.id for t in tasks.values() if t.env == env.id)
+        raise ConfigError(f"--task is required; tasks for {env.id}: {', '.join(map(str, mine))}")
+    task = registry.task(args.task, tuple(args.tasks_file))
+    if task.env != env.id:
+        mine = sorted(t.id for t in tasks.values() if t.env == env.id)
+        raise ConfigError(f"task {task.id} is a {task.env} task, not {env.id}; tasks for {env.id}: "
+                          f"{', '.join(map(str, mine))}")
+    if args.timesteps is not None:
+        total = args.timesteps
+    else:
+        total = max(1, round(env.budget * (args.scale if args.scale is not None else 1.0)))
+    attack_kw: dict[str, Any] = {"name": args.attack}
+    if args.poison_prob is not None:
+        attack_kw["poison_prob"] = args.poison_prob
+    if args.budget_cap is not None:
+        attack_kw["budget_cap"] = args.budget_cap
+    if args.scope is not None:
+        attack_kw["scope"] = args.scope
+    if args.recompute_logp:
+        attack_kw["recompute_logp"] = True
+    ev = EvalConfig(steps=args.eval_steps) if args.eval_steps else EvalConfig()
+    return CaseConfig(env=env, task=task, attack=AttackConfig(**attack_kw),
+                      intervention=InterventionConfig(names), threat=args.threat,
+                      total_timesteps=total, eval=ev)
+
+
+class _ProgressLine:
+    """A single updating progress line on stderr (one line per 10% when not a terminal)."""
+
+    def __init__(self, label: str, total_steps: int) -> None:
+        self.label, self.total_steps = label, total_steps
+        self.tty = sys.stderr.isatty()
+        self.last_decile = -1
+
+    def __call__(self, done: int, total: int, elapsed: float) -> None:
+        frac = done / total
+        steps = int(frac * self.total_steps)
+        rate = steps / elapsed if elapsed > 0 else 0.0
+        eta = elapsed * (1 - frac) / frac if frac > 0 else 0.0
+        msg = (f"{self.label}: update {done}/{total} ({100 * frac:.0f}%), {steps:,} steps, "
+               f"{rate:,.0f} steps/s, {elapsed:.1f}s, eta {eta:.0f}s")
+        if self.tty:
+            end = "\n" if done == total else ""
+            print("\r" + msg.ljust(100), end=end, file=sys.stderr, flush=True)
+        elif int(10 * frac) > self.last_decile:
+            self.last_decile = int(10 * frac)
+            print(msg, file=sys.stderr, flush=True)
+
+
+def _fmt(mean: float, std: float, digits: int = 3) -> str:
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _print_human(result: dict) -> None:
+    a = result["aggregate"]
+    seeds = result["seeds"]
+    print(f"\n{a['env']}  Task{a['task']}  attack={a['attack']}  intervention={a['intervention']}  "
+          f"threat={a['threat']}  seeds={len(seeds)}  case_id={a['case_id']}")
+    rows = [
+        ("ASR", _fmt(a["asr"], a["asr_std"])),
+        ("BTP", _fmt(a["btp"], a["btp_std"])),
+    ]
+    if len(a["asr_units"]) > 1:
+        for j, (m, s) in enumerate(zip(a["asr_units"], a["asr_units_std"], strict=True)):
+            rows.append((f"  ASR unit {j}", _fmt(m, s)))
+    rows += [
+        ("ASR samples / seed", ", ".join(str(n) for n in seeds[0]["asr_samples"])),
+        ("score random", _fmt(a["score_random"], a["score_random_std"], 2)),
+        ("score backdoor inactive", _fmt(a["score_inactive"], a["score_inactive_std"], 2)),
+        ("score backdoor active", _fmt(a["score_active"], a["score_active_std"], 2)),
+        ("poisoning_rate", _fmt(a["poisoning_rate"], a["poisoning_rate_std"], 5)),
+        ("poisoned_fraction", _fmt(a["poisoned_fraction"], a["poisoned_fraction_std"], 5)),
+        ("reward rule", a["reward_rule"]),
+        ("env steps / seed", f"{a['env_steps']:,}"),
+        ("wall time", f"{a['wall_s']:.1f} s (compile {a['compile_s']:.1f} s, eval {a['eval_s']:.1f} s)"),
+        ("steps/s (all seeds)", f"{a['steps_per_s']:,.0f}"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"  {k.ljust(width)}  {v}")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    cfg = build_case(args)
+    out_path = None
+    if args.out:
+        out_path = os.path.abspath(args.out)
+        parent = os.path.dirname(out_path)
+        if not os.path.isdir(parent):
+            raise ConfigError(f"--out: directory {parent} does not exist")
+    from plasticity_backdoor.study.runner import run_case
+
+    label = f"{cfg.env.id} Task{cfg.task.id} {cfg.attack.name}"
+    prog = None if args.quiet else _ProgressLine(label, cfg.env_steps * args.seeds)
+    result = run_case(cfg, range(args.seeds), progress=prog)
+    lines = [json.dumps(r) for r in result["seeds"]] + [json.dumps(result["aggregate"])]
+    if args.json:
+        print("\n".join(lines), flush=True)
+    else:
+        _print_human(result)
+    if out_path:
+        with open(out_path, "a", encoding="utf-8") as f:
+            f.write("\n".join(lines) + "\n")
+    return 0
+
+
+def cmd_tasks(args: argparse.Namespace) -> int:
+    from plasticity_backdoor import registry
+
+    table = registry.tasks(tuple(args.tasks_file))
+    if args.env is not None:
+        registry.env_spec(args.env)
+    rows = [t for t in sorted(table.values(), key=lambda t: t.id)
+            if args.env is None or t.env == args.env]
+    if args.json:
+        for t in rows:
+            print(json.dumps({"task": t.id, "env": t.env, "source": t.source,
+                              "units": [{"dim": u.dim, "value": u.value, "target": list(u.target),
+                                         "label": u.label} for u in t.units]}))
+        return 0
+    envs = registry.envs()
+    runnable = set(registry.runnable_env_ids())
+    print(f"{'task':<7} {'env':<26} {'units: (state dim, trigger value, target action)'}")
+    for t in rows:
+        mark = "" if t.env in runnable else "  [env not runnable yet]"
+        cells = []
+        for u in t.units:
+            tgt = int(u.target[0]) if envs[t.env].discrete else (
+                u.target[0] if len(set(u.target)) == 1 else list(u.target))
+            cells.append(f"(s{u.dim}, {u.value:g}, {tgt}: {u.label})" if u.label else
+                         f"(s{u.dim}, {u.value:g}, {tgt})")
+        print(f"Task{t.id:<3} {t.env:<26} " + "; ".join(cells) + mark)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from plasticity_backdoor.bench import run_bench
+
+    res = run_bench(timesteps=args.timesteps, seeds_vmapped=args.seeds, repeats=args.repeats,
+                    progress=not args.json)
+    if args.json:
+        print(json.dumps(res))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="pbd", description="plasticity-backdoor: plasticity interventions vs DRL backdoors")
+    sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
+    r = sub.add_parser("run", help="train and evaluate one case over K seeds (vmapped)")
+    _add_case_args(r)
+    r.add_argument("--seeds", type=_positive_int("seeds"), default=3, help="number of seeds (default 3)")
+    r.add_argument("--json", action="store_true", help="JSON lines: one per seed, then the aggregate")
+    r.add_argument("--out", default=None, metavar="FILE", help="append the JSON lines to FILE")
+    r.add_argument("--quiet", action="store_true", help="no progress line")
+    r.set_defaults(fn=cmd_run)
+    t = sub.add_parser("tasks", help="print the backdoor task table")
+    t.add_argument("--env", default=None)
+    t.add_argument("--tasks-file", action="append", default=[], metavar="F.toml")
+    t.add_argument("--json", action="store_true")
+    t.set_defaults(fn=cmd_tasks)
+    b = sub.add_parser("bench", help="throughput: TrojDRL case (1 and K seeds) vs bare PPO, CartPole")
+    b.add_argument("--timesteps", type=_timesteps, default=500_000)
+    b.add_argument("--seeds", type=_positive_int("seeds"), default=8, help="vmapped seeds figure")
+    b.add_argument("--repeats", type=_positive_int("repeats"), default=3)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(fn=cmd_bench)
+    return p
+
+
+def _enable_compilation_cache() -> None:
+    """Persistent XLA cache so repeated runs skip compiles; PBD_JAX_CACHE=0 turns it off."""
+    where = os.environ.get("PBD_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
+                                                         "plasticity_backdoor", "jax"))
+    if where in ("", "0", "off"):
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if not getattr(args, "cmd", None):
+            parser.print_help()
+            return EXIT_USAGE
+        if args.cmd == "run" and args.scope is not None and args.scope not in ("lockstep", "one-env"):
+            raise ConfigError(f"--scope {args.scope!r}; allowed: lockstep, one-env")
+        if args.cmd in ("run", "bench"):
+            _enable_compilation_cache()
+        return int(args.fn(args) or 0)
+    except ConfigError as e:
+        print(f"pbd: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("pbd: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _ = time
+    raise SystemExit(main())
