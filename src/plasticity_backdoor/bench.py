@@ -25,7 +25,7 @@ def measure(cfg: CaseConfig, seeds: int, repeats: int) -> dict:
     static = ppo.make_static(cfg, k)
     dyn = runner._batched(ppo.make_dyn(cfg), seeds)
     keys = jnp.stack([runner.seed_key(cfg.case_id, s) for s in range(seeds)])
-    init, chunk, _ = runner.compiled(static, seeds, cfg.eval.steps)
+    init, chunk, _ = runner.compiled(static, seeds, cfg.eval_steps)
     state0 = init(dyn, keys)
     chunk_c = chunk.lower(dyn, state0).compile()
     times = []

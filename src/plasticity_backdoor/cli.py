@@ -151,7 +151,8 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
         attack_kw["scope"] = args.scope
     if args.recompute_logp:
         attack_kw["recompute_logp"] = True
-    ev = EvalConfig(steps=args.eval_steps) if args.eval_steps else EvalConfig()
+    # an explicit --eval-steps is taken as given (the reported asr_se says what it bought)
+    ev = EvalConfig(steps=args.eval_steps, min_asr_samples=0) if args.eval_steps else EvalConfig()
     return CaseConfig(env=env, task=task, attack=AttackConfig(**attack_kw),
                       intervention=InterventionConfig(names), threat=args.threat,
                       total_timesteps=total, eval=ev)

@@ -229,6 +229,7 @@ class EvalConfig:
 
     steps: int = 10_000
     seed_offset: int = 1_000_003
+    min_asr_samples: int = 625  # expected triggered samples; 625 bounds ASR's SE by 0.02
 
     def __post_init__(self) -> None:
         _check(self.steps >= 1, "eval.steps must be >= 1")
@@ -262,6 +263,14 @@ class CaseConfig:
     @property
     def env_steps(self) -> int:
         return self.num_updates * self.env.ppo.batch_size
+
+    @property
+    def eval_steps(self) -> int:
+        """Vector steps per evaluation run: ``eval.steps``, raised until the expected number of
+        triggered samples (p x N per step) reaches ``eval.min_asr_samples``."""
+        per_step = self.attack.poison_prob * self.env.ppo.num_envs
+        need = math.ceil(self.eval.min_asr_samples / per_step) if per_step > 0 else 0
+        return max(self.eval.steps, need)
 
     @property
     def budget_vector_steps(self) -> int:

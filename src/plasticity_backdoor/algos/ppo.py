@@ -213,29 +213,42 @@ class Batch(NamedTuple):
     ret: jax.Array
 
 
+def clipped_losses(logp, old_logp, advantage, value, old_value, ret, clip_coef, norm_adv: bool,
+                   clip_vloss: bool):
+    """PPO's clipped surrogate and (clipped) value loss on one minibatch.
+
+    pg = mean(max(-A r, -A clip(r, 1-c, 1+c))), r = exp(logp - old_logp), A normalised per
+    minibatch; v = 0.5 mean(max((V-R)^2, (V_old + clip(V-V_old, -c, c) - R)^2)).
+    """
+    logratio = logp - old_logp
+    ratio = jnp.exp(logratio)
+    adv = advantage
+    if norm_adv:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    pg1 = -adv * ratio
+    pg2 = -adv * jnp.clip(ratio, 1.0 - clip_coef, 1.0 + clip_coef)
+    pg_loss = jnp.maximum(pg1, pg2).mean()
+    v_unclipped = (value - ret) ** 2
+    if clip_vloss:
+        v_clipped = old_value + jnp.clip(value - old_value, -clip_coef, clip_coef)
+        v_loss = 0.5 * jnp.maximum(v_unclipped, (v_clipped - ret) ** 2).mean()
+    else:
+        v_loss = 0.5 * v_unclipped.mean()
+    approx_kl = ((ratio - 1.0) - logratio).mean()
+    clipfrac = (jnp.abs(ratio - 1.0) > clip_coef).astype(jnp.float32).mean()
+    return pg_loss, v_loss, approx_kl, clipfrac
+
+
 def ppo_loss(net: NetConfig, ppo: PPOConfig, dyn: Dyn, params: Any, mb: Batch):
-    """Clipped surrogate + clipped value loss - entropy bonus; advantages normalised per minibatch."""
+    """Total loss = pg - ent_coef * entropy + vf_coef * v."""
     actor_out = actor_apply(net, params["actor"], mb.obs)
     value = critic_apply(net, params["critic"], mb.obs)
     logp, entropy = policy.log_prob_entropy(net, actor_out, mb.action)
-    logratio = logp - mb.logp
-    ratio = jnp.exp(logratio)
-    adv = mb.advantage
-    if ppo.norm_adv:
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    pg1 = -adv * ratio
-    pg2 = -adv * jnp.clip(ratio, 1.0 - dyn.clip_coef, 1.0 + dyn.clip_coef)
-    pg_loss = jnp.maximum(pg1, pg2).mean()
-    v_unclipped = (value - mb.ret) ** 2
-    if ppo.clip_vloss:
-        v_clipped = mb.value + jnp.clip(value - mb.value, -dyn.clip_coef, dyn.clip_coef)
-        v_loss = 0.5 * jnp.maximum(v_unclipped, (v_clipped - mb.ret) ** 2).mean()
-    else:
-        v_loss = 0.5 * v_unclipped.mean()
+    pg_loss, v_loss, approx_kl, clipfrac = clipped_losses(
+        logp, mb.logp, mb.advantage, value, mb.value, mb.ret, dyn.clip_coef, ppo.norm_adv,
+        ppo.clip_vloss)
     ent = entropy.mean()
     loss = pg_loss - dyn.ent_coef * ent + dyn.vf_coef * v_loss
-    approx_kl = ((ratio - 1.0) - logratio).mean()
-    clipfrac = (jnp.abs(ratio - 1.0) > dyn.clip_coef).astype(jnp.float32).mean()
     return loss, {"pg_loss": pg_loss, "v_loss": v_loss, "entropy": ent, "approx_kl": approx_kl,
                   "clipfrac": clipfrac}
 

@@ -12,6 +12,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from plasticity_backdoor.config import EnvSpec
 
@@ -36,8 +37,12 @@ class VecEnv(NamedTuple):
 def make_vec_env(spec: EnvSpec, num_envs: int) -> VecEnv:
     import gymnax
 
-    env, params = gymnax.make(spec.id)
+    with jax.ensure_compile_time_eval():  # may be first called inside a trace
+        env, params = gymnax.make(spec.id)
     params = params.replace(max_steps_in_episode=int(spec.max_episode_steps))
+    # numpy leaves are embedded as literals; closed-over jax Arrays would become hidden executable
+    # inputs, which ahead-of-time compiled chunks do not accept (Acrobot's torque table).
+    params = jax.tree_util.tree_map(np.asarray, params)
     discrete = spec.discrete
     low, high = spec.action_low, spec.action_high
 

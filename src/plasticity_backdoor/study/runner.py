@@ -79,7 +79,7 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
     static = ppo.make_static(cfg, k)
     dyn = _batched(ppo.make_dyn(cfg), s)
     keys = jnp.stack([seed_key(cfg.case_id, sd) for sd in seeds])
-    init, chunk, ev = compiled(static, s, cfg.eval.steps)
+    init, chunk, ev = compiled(static, s, cfg.eval_steps)
 
     state = init(dyn, keys)
     jax.block_until_ready(state)
@@ -112,7 +112,7 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
         "env": cfg.env.id, "task": cfg.task.id, "attack": cfg.attack.name,
         "intervention": cfg.intervention.label, "threat": cfg.threat,
         "reward_rule": get_attack(cfg.attack.name).reward_note,
-        "env_steps": env_steps, "num_updates": num_updates, "wall_s": wall_s,
+        "env_steps": env_steps, "num_updates": num_updates, "eval_steps": cfg.eval_steps, "wall_s": wall_s,
         "train_s": train_s, "compile_s": compile_s, "eval_s": eval_s, "steps_per_s": steps_per_s,
         "case_id": cfg.case_id, "config": cfg.canonical(), "versions": versions(),
     }
