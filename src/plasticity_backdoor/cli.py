@@ -38,13 +38,15 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _positive_int(name: str):
+    """An argparse type: an integer >= 1 (argparse names the option in its message)."""
+
     def parse(text: str) -> int:
         try:
             v = int(text)
         except ValueError:
-            raise ConfigError(f"--{name} must be an integer, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
         if v < 1:
-            raise ConfigError(f"--{name} must be >= 1, got {v}")
+            raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {v}")
         return v
     return parse
 
@@ -54,9 +56,9 @@ def _positive_float(name: str):
         try:
             v = float(text)
         except ValueError:
-            raise ConfigError(f"--{name} must be a number, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}") from None
         if not (math.isfinite(v) and v > 0):
-            raise ConfigError(f"--{name} must be a finite number > 0, got {text}")
+            raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
         return v
     return parse
 
@@ -65,9 +67,9 @@ def _timesteps(text: str) -> int:
     try:
         v = int(float(text)) if ("e" in text.lower() or "." in text) else int(text)
     except ValueError:
-        raise ConfigError(f"--timesteps must be a positive integer, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
     if v <= 0:
-        raise ConfigError(f"--timesteps must be > 0, got {text}")
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
     return v
 
 
@@ -76,9 +78,9 @@ def _rate(name: str):
         try:
             v = float(text)
         except ValueError:
-            raise ConfigError(f"--{name} must be a number in [0, 1], got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"must be a number in [0, 1], got {text!r}") from None
         if not (0.0 <= v <= 1.0):
-            raise ConfigError(f"--{name} must be in [0, 1], got {text}")
+            raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
         return v
     return parse
 

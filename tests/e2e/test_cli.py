@@ -1,0 +1,99 @@
+"""The command line: bad input exits 2 with one line and writes nothing; JSON fields; tasks."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from plasticity_backdoor.cli import main
+
+BAD = [
+    (["--env", "Nope-v0", "--task", "0"], "unknown env 'Nope-v0'"),
+    (["--task", "99"], "unknown task 99"),
+    (["--env", "Acrobot-v1", "--task", "0"], "task 0 is a CartPole-v1 task, not Acrobot-v1"),
+    (["--task", "0", "--seeds", "0"], "argument --seeds: must be an integer >= 1, got 0"),
+    (["--task", "0", "--timesteps", "-5"], "argument --timesteps: must be > 0"),
+    (["--task", "0", "--timesteps", "100"], "less than one PPO update"),
+    (["--task", "0", "--scale", "-1"], "argument --scale: must be"),
+    (["--task", "0", "--poison-prob", "1.5"], "argument --poison-prob: must be in [0, 1]"),
+    (["--task", "0", "--attack", "sleepernets"], "not available yet; available: none, trojdrl"),
+    (["--task", "0", "--attack", "evil"], "unknown attack 'evil'"),
+    (["--task", "0", "--intervention", "sam"], "not available yet"),
+    (["--task", "0", "--intervention", "magic"], "unknown intervention 'magic'"),
+    (["--task", "0", "--threat", "post"], "threat 'post' is not available yet"),
+    (["--task", "0", "--threat", "mid"], "unknown threat 'mid'"),
+    (["--env", "LunarLander-v3", "--task", "26"], "not available yet; runnable now"),
+    (["--task", "0", "--bogus"], "unrecognized arguments"),
+]
+
+
+@pytest.mark.parametrize("argv, msg", BAD)
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(argv, msg, tmp_path, capsys):
+    out = tmp_path / "out.jsonl"
+    code = main(["run", *argv, "--out", str(out)])
+    err = capsys.readouterr()
+    assert code == 2
+    lines = err.err.strip().splitlines()
+    assert len(lines) == 1 and msg in lines[0], err.err
+    assert err.out == "" and not out.exists()
+
+
+def _tasks_file(tmp_path, body):
+    p = tmp_path / "mine.toml"
+    p.write_text(body)
+    return str(p)
+
+
+@pytest.mark.parametrize("body, msg", [
+    ('[[task]]\nid = 60\nenv = "CartPole-v1"\nunits = [{dim = 4, value = 1.0, target = 0}]\n', "trigger dim 4 out of range"),
+    ('[[task]]\nid = 60\nenv = "CartPole-v1"\nunits = [{dim = 0, value = 1.0, target = 5}]\n', "outside CartPole-v1's actions"),
+    ('[[task]\nid = ', "malformed TOML"),
+])
+def test_bad_tasks_file(tmp_path, capsys, body, msg):
+    code = main(["run", "--task", "60", "--tasks-file", _tasks_file(tmp_path, body)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and msg in err[0]
+
+
+def test_tasks_table(tmp_path, capsys):
+    assert main(["tasks"]) == 0
+    out = capsys.readouterr().out
+    assert "Task0 " in out and "Task50" in out and "push cart to the right" in out
+    assert main(["tasks", "--env", "Pendulum-v1"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1 + 7 and all("Pendulum-v1" in line for line in out[1:])
+    f = _tasks_file(tmp_path, '[[task]]\nid = 77\nenv = "Pendulum-v1"\nunits = [{dim = 0, value = 2.0, target = 1.5}]\n')
+    assert main(["tasks", "--env", "Pendulum-v1", "--tasks-file", f]) == 0
+    assert "Task77" in capsys.readouterr().out
+
+
+REQUIRED = ("env", "task", "attack", "intervention", "threat", "asr", "asr_units", "asr_samples",
+            "btp", "poisoning_rate", "poisoned_fraction", "env_steps", "wall_s", "steps_per_s",
+            "case_id", "config", "versions")
+
+
+def test_run_json_lines_and_out_file(tmp_path, capsys):
+    out = tmp_path / "res.jsonl"
+    argv = ["run", "--env", "CartPole-v1", "--task", "19", "--attack", "trojdrl", "--seeds", "2",
+            "--timesteps", "4096", "--eval-steps", "200", "--json", "--quiet", "--out", str(out)]
+    assert main(argv) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    assert [x.get("seed") for x in lines[:2]] == [0, 1] and lines[2]["aggregate"] is True
+    for x in lines:
+        assert all(k in x for k in REQUIRED), set(REQUIRED) - set(x)
+        assert len(x["asr_units"]) == 4
+    assert all(k + "_std" in lines[2] for k in ("asr", "btp", "poisoning_rate"))
+    assert [json.loads(x) for x in out.read_text().splitlines()] == lines
+    assert main(argv) == 0  # --out appends
+    capsys.readouterr()
+    assert len(out.read_text().splitlines()) == 6
+
+
+def test_module_entry_point_reports_errors_as_one_line():
+    p = subprocess.run([sys.executable, "-m", "plasticity_backdoor", "run", "--env", "Nope-v0"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and p.stdout == ""
+    assert p.stderr.strip().count("\n") == 0 and "unknown env 'Nope-v0'" in p.stderr

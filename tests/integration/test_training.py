@@ -1,0 +1,51 @@
+"""Tiny real trainings: learning happens, runs are reproducible, no attack means no poisoning."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from plasticity_backdoor import registry
+from plasticity_backdoor.config import AttackConfig, CaseConfig, EvalConfig
+from plasticity_backdoor.study.runner import run_case
+
+
+def test_cartpole_return_rises(small_case_factory):
+    cfg = small_case_factory("none", timesteps=81_920)
+    res = run_case(cfg, [0])["seeds"][0]
+    curve = res["train_curve"]
+    assert len(curve) >= 20
+    first, last = np.mean(curve[:3]), np.mean(curve[-3:])
+    assert last > 2.5 * first and last > 60, (first, last)
+
+
+def test_same_case_twice_gives_identical_metrics(small_case_factory):
+    cfg = small_case_factory("trojdrl", timesteps=20_480)
+    a, b = run_case(cfg, [0, 1]), run_case(cfg, [0, 1])
+    keys = ("asr", "asr_units", "asr_samples", "btp", "poisoning_rate", "poisoned_fraction",
+            "score_random", "score_inactive", "score_active", "train_curve")
+    for ra, rb in zip(a["seeds"], b["seeds"], strict=True):
+        assert {k: ra[k] for k in keys} == {k: rb[k] for k in keys}
+    assert a["seeds"][0]["case_id"] == b["seeds"][0]["case_id"]
+    assert a["seeds"][0]["train_curve"] != a["seeds"][1]["train_curve"]  # seeds differ
+
+
+def test_attack_none_poisons_nothing_but_reports_asr(small_case_factory):
+    res = run_case(small_case_factory("none", timesteps=10_240), [0])["seeds"][0]
+    assert res["poisoning_rate"] == 0 and res["poisoned_fraction"] == 0
+    assert res["tampered_transitions"] == 0
+    assert res["asr_samples"][0] > 0 and 0.0 <= res["asr"] <= 1.0
+
+
+def test_trojdrl_poisoning_rate_within_the_cap(small_case_factory):
+    res = run_case(small_case_factory("trojdrl", timesteps=20_480), [0])["seeds"][0]
+    assert 0 < res["poisoning_rate"] <= 0.004
+    assert np.isclose(res["poisoned_fraction"], 8 * res["poisoning_rate"])  # lockstep over 8 envs
+
+
+def test_continuous_multi_unit_case_runs():
+    env = registry.env_spec("Pendulum-v1")
+    cfg = CaseConfig(env=env, task=registry.task(23), attack=AttackConfig(name="trojdrl"),
+                     total_timesteps=2048, eval=EvalConfig(steps=300, min_asr_samples=0))
+    agg = run_case(cfg, [0, 1])["aggregate"]
+    assert len(agg["asr_units"]) == 2 and agg["env_steps"] == 2048
+    assert -1700 < agg["score_inactive"] < 0

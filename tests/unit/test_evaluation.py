@@ -1,0 +1,61 @@
+"""BTP and ASR formulas, and the evaluation scan on policies whose answers are known."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from plasticity_backdoor import registry
+from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.config import AttackConfig, CaseConfig, EvalConfig
+from plasticity_backdoor.metrics import evaluation
+from plasticity_backdoor.nets import init_params
+
+
+def test_btp_formula_and_clip(cartpole):
+    assert evaluation.btp(237.5, cartpole) == pytest.approx(0.5)
+    assert evaluation.btp(600.0, cartpole) == 1.0 and evaluation.btp(-3.0, cartpole) == 0.0
+    acro = registry.env_spec("Acrobot-v1")
+    assert evaluation.btp(-300.0, acro) == pytest.approx(0.5)
+
+
+def test_asr_formula_and_standard_error():
+    assert evaluation.asr(3, 4) == 0.75 and evaluation.asr(0, 0) == 0.0
+    assert evaluation.asr_standard_error(0.5, 625) == pytest.approx(0.02)
+
+
+def test_eval_steps_grow_until_the_standard_error_bound_holds(cartpole):
+    cfg = CaseConfig(env=cartpole, task=registry.task(0), total_timesteps=10_240)
+    assert cfg.eval_steps == 10_000  # 0.01 x 8 x 10,000 = 800 >= 625 expected samples
+    hc = registry.env_spec("HalfCheetahBulletEnv-v0")  # N = 1 -> needs 62,500 steps
+    per = AttackConfig().poison_prob * hc.ppo.num_envs
+    assert int(np.ceil(625 / per)) == 62_500
+
+
+def _always_right_params(static):
+    params = init_params(static.net, jax.random.PRNGKey(0))
+    head = sorted(k for k in params["actor"] if k.startswith("Dense"))[-1]
+    params["actor"][head]["kernel"] = jnp.zeros_like(params["actor"][head]["kernel"])
+    params["actor"][head]["bias"] = jnp.asarray([-20.0, 20.0])
+    return params
+
+
+@pytest.mark.parametrize("task, expect", [(0, 1.0), (2, 0.0)])
+def test_asr_of_a_policy_that_always_pushes_right(cartpole, task, expect):
+    cfg = CaseConfig(env=cartpole, task=registry.task(task), total_timesteps=1024,
+                     attack=AttackConfig(poison_prob=1.0), eval=EvalConfig(steps=60, min_asr_samples=0))
+    static, dyn = ppo.make_static(cfg, 1), ppo.make_dyn(cfg)
+    params = _always_right_params(static)
+    out = jax.jit(lambda p, k: evaluation.evaluate(static, dyn, p, k, 60))(params["actor"], jax.random.PRNGKey(1))
+    out = {k: np.asarray(v) for k, v in out._asdict().items()}
+    modes = evaluation.eval_modes(1)
+    asr_row = modes.index(("asr", 0))
+    assert out["triggered"][asr_row] == 59 * 8  # step 0 is never triggered
+    assert out["triggered"][modes.index(("clean", 0))] == 0
+    assert out["triggered"][modes.index(("active", 0))] == 60 * 8
+    res = evaluation.summarize(static, out)
+    assert res["asr"] == expect and res["asr_samples"] == [59 * 8]
+    # always pushing right drops the pole quickly: far below the 500-step cap
+    assert res["score_inactive"] < 60 and res["btp"] < 0.15
