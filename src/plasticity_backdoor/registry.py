@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 from plasticity_backdoor.config import BackdoorTask, BackdoorUnit, ConfigError, EnvSpec, PPOConfig
 

@@ -33,7 +33,7 @@ class VecEnv(NamedTuple):
     num_envs: int
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make_vec_env(spec: EnvSpec, num_envs: int) -> VecEnv:
     import gymnax
 
