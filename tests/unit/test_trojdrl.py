@@ -72,8 +72,10 @@ def test_schedule_round_robin_and_budget():
     s, d = _static(units=2), _dyn(p=1.0, budget=3)
     st = atk.init_state(s)
     units, masks = [], []
+    draws = atk.draw(s, d, jax.random.PRNGKey(0), 5)
+    assert bool(draws.z.all())  # p = 1
     for i in range(5):
-        mask, unit, st = atk.schedule(s, d, st, jax.random.PRNGKey(i))
+        mask, unit, st = atk.schedule(s, d, st, draws.z[i], draws.pick[i])
         units.append(int(unit))
         masks.append(bool(mask.all()))
     assert masks == [True, True, True, False, False]  # the budget stops poisoning
@@ -84,10 +86,11 @@ def test_schedule_round_robin_and_budget():
 def test_schedule_rate_and_one_env_scope():
     s, d = _static(units=1, scope="one-env"), _dyn(p=0.25, budget=10**6, targets=((1.0,),))
     st = atk.init_state(s)
-    fn = jax.jit(lambda st, k: atk.schedule(s, d, st, k))
+    fn = jax.jit(lambda st, z, pick: atk.schedule(s, d, st, z, pick))
+    draws = atk.draw(s, d, jax.random.PRNGKey(0), 2000)
     hits = 0
     for i in range(2000):
-        mask, _, st = fn(st, jax.random.PRNGKey(i))
+        mask, _, st = fn(st, draws.z[i], draws.pick[i])
         assert int(mask.sum()) in (0, 1)
         hits += int(mask.sum())
     assert abs(hits / 2000 - 0.25) < 0.04 and int(st.poisoned_transitions) == hits

@@ -131,15 +131,17 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> CaseState:
                      ep_length=jnp.zeros((n,), jnp.int32))
 
 
-def act(static: Static, dyn: Dyn, params: Any, obs: jax.Array, ast: atk.AttackState, key: jax.Array):
-    """The agent-side half of a vector step, shared by JAX and host envs: schedule, trigger, sample,
-    tamper. Returns (obs seen, executed action, log-prob, value, poisoned mask, tampered mask, unit,
-    attack state)."""
-    k_sched, k_act, k_tamper = jax.random.split(key, 3)
+def act(static: Static, dyn: Dyn, params: Any, obs: jax.Array, ast: atk.AttackState, key: jax.Array,
+        z: jax.Array, pick: jax.Array):
+    """The agent-side half of a vector step, shared by JAX and host envs: schedule (from the step's
+    draw), trigger, sample, tamper. Returns (obs seen, executed action, log-prob, value, poisoned
+    mask, tampered mask, unit, attack state)."""
     a_dyn = dyn.attack
-    mask, unit, ast = atk.schedule(static.attack, a_dyn, ast, k_sched)
+    mask, unit, ast = atk.schedule(static.attack, a_dyn, ast, z, pick)
     if static.attack.active:
         obs = atk.inject(obs, mask, a_dyn.dims[unit], a_dyn.values[unit])
+    noisy = static.attack.active and static.attack.tamper and not static.env.discrete
+    k_act, k_tamper = jax.random.split(key) if noisy else (key, key)
     action, logp, actor_out = policy.sample(static.net, params["actor"], obs, k_act)
     value = critic_apply(static.net, params["critic"], obs)
     executed, tampered, ast = atk.tamper(static.attack, a_dyn, ast, mask, unit, action, k_tamper)
@@ -149,19 +151,27 @@ def act(static: Static, dyn: Dyn, params: Any, obs: jax.Array, ast: atk.AttackSt
 
 
 def attack_reward(static: Static, dyn: Dyn, mask, unit, executed, reward):
-    return get_attack(static.attack.kind).reward(static.attack, dyn.attack, mask, unit, executed, reward)
+    attack = get_attack(static.attack.kind)
+    return attack.reward(static.attack, dyn.attack, mask, unit, executed, reward)
 
 
 def rollout(static: Static, dyn: Dyn, state: CaseState):
-    """num_steps vector steps inside ``lax.scan``; returns (state, Rollout, episode stats)."""
-    venv = make_vec_env(static.env, static.ppo.num_envs)
+    """num_steps vector steps inside ``lax.scan``; returns (state, Rollout, episode stats).
 
-    def step(carry, _):
-        env_state, obs, key, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
-        key, k_act, k_env = jax.random.split(key, 3)
+    Keys and the schedule's draws for all steps are made up front (vectorised), not per step.
+    """
+    venv = make_vec_env(static.env, static.ppo.num_envs)
+    t = static.ppo.num_steps
+    keys = jax.random.split(state.key, 2 * t + 2)
+    draws = atk.draw(static.attack, dyn.attack, keys[1], t)
+    step_keys = keys[2:].reshape((t, 2) + keys.shape[1:])
+
+    def step(carry, xs):
+        env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
+        k, z, pick = xs
         seen, executed, logp, value, mask, tampered, unit, ast = act(
-            static, dyn, state.params, obs, ast, k_act)
-        env_state, tr = venv.step(k_env, env_state, executed)
+            static, dyn, state.params, obs, ast, k[0], z, pick)
+        env_state, tr = venv.step(k[1], env_state, executed)
         reward = attack_reward(static, dyn, mask, unit, executed, tr.reward)
         done = tr.terminated | tr.truncated
         ep_ret = ep_ret + tr.reward
@@ -172,13 +182,13 @@ def rollout(static: Static, dyn: Dyn, state: CaseState):
         ep_len = jnp.where(done, 0, ep_len)
         out = Rollout(seen, executed, logp, value, reward, tr.terminated, tr.truncated,
                       tr.final_obs, mask, tampered)
-        return (env_state, tr.obs, key, ast, ep_ret, ep_len, fin_sum, fin_cnt), out
+        return (env_state, tr.obs, ast, ep_ret, ep_len, fin_sum, fin_cnt), out
 
-    carry0 = (state.env_state, state.obs, state.key, state.attack, state.ep_return,
-              state.ep_length, jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
-    carry, traj = jax.lax.scan(step, carry0, None, length=static.ppo.num_steps)
-    env_state, obs, key, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
-    state = state._replace(env_state=env_state, obs=obs, key=key, attack=ast, ep_return=ep_ret,
+    carry0 = (state.env_state, state.obs, state.attack, state.ep_return, state.ep_length,
+              jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
+    carry, traj = jax.lax.scan(step, carry0, (step_keys, draws.z, draws.pick))
+    env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
+    state = state._replace(env_state=env_state, obs=obs, key=keys[0], attack=ast, ep_return=ep_ret,
                            ep_length=ep_len)
     return state, traj, (fin_sum, fin_cnt)
 

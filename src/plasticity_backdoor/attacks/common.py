@@ -63,18 +63,35 @@ def init_state(static: AttackStatic) -> AttackState:
     return AttackState(z, z, z, z, jnp.asarray(static.num_units - 1, jnp.int32))
 
 
-def schedule(static: AttackStatic, dyn: AttackDyn, st: AttackState, key: jax.Array):
-    """One Bernoulli(p) draw per vector step; returns (env mask (N,), unit, state).
+class Draws(NamedTuple):
+    """The schedule's random draws for a whole rollout, drawn at once (vectorised) before the scan."""
 
-    A draw poisons nothing once one more poisoned step would exceed the budget.
+    z: jax.Array  # (T,) bool: Bernoulli(p) per vector step
+    pick: jax.Array  # (T,) int32: the env poisoned under scope "one-env"
+
+
+def draw(static: AttackStatic, dyn: AttackDyn, key: jax.Array, steps: int) -> Draws:
+    if not static.active:
+        return Draws(jnp.zeros((steps,), bool), jnp.zeros((steps,), jnp.int32))
+    k_z, k_env = jax.random.split(key)
+    z = jax.random.bernoulli(k_z, dyn.poison_prob, (steps,))
+    if static.scope == "one-env":
+        pick = jax.random.randint(k_env, (steps,), 0, static.num_envs, jnp.int32)
+    else:
+        pick = jnp.zeros((steps,), jnp.int32)
+    return Draws(z, pick)
+
+
+def schedule(static: AttackStatic, dyn: AttackDyn, st: AttackState, z: jax.Array, pick: jax.Array):
+    """Decide one vector step from its draw; returns (env mask (N,), unit, state).
+
+    A draw poisons nothing once one more poisoned step would exceed the budget; units take turns.
     """
     n = static.num_envs
     if not static.active:
         return jnp.zeros((n,), bool), st.unit, st
-    k_z, k_env = jax.random.split(key)
-    z = jax.random.bernoulli(k_z, dyn.poison_prob) & (st.poisoned_steps + 1 <= dyn.budget)
+    z = z & (st.poisoned_steps + 1 <= dyn.budget)
     if static.scope == "one-env":
-        pick = jax.random.randint(k_env, (), 0, n)
         mask = z & (jnp.arange(n) == pick)
     else:
         mask = jnp.broadcast_to(z, (n,))
