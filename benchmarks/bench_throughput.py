@@ -14,7 +14,7 @@ from plasticity_backdoor.bench import run_bench
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()
-    ap.add_argument("--timesteps", type=int, default=500_000)
+    ap.add_argument("--timesteps", type=int, default=300_000)
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args()

@@ -41,7 +41,7 @@ def measure(cfg: CaseConfig, seeds: int, repeats: int) -> dict:
     return {"steps_per_s": seeds * cfg.env_steps / med, "seconds": med, "seeds": seeds}
 
 
-def run_bench(timesteps: int = 500_000, seeds_vmapped: int = 8, repeats: int = 3,
+def run_bench(timesteps: int = 300_000, seeds_vmapped: int = 8, repeats: int = 3,
               progress: bool = True) -> dict:
     env = registry.env_spec("CartPole-v1")
     task = registry.task(0)
@@ -51,7 +51,7 @@ def run_bench(timesteps: int = 500_000, seeds_vmapped: int = 8, repeats: int = 3
     for name, cfg, s in (("case", troj, 1), ("bare", bare, 1), ("case_vmapped", troj, seeds_vmapped)):
         if progress:
             print(f"bench {name}: {s} seed(s) x {cfg.env_steps:,} steps ...", file=sys.stderr, flush=True)
-        out[name] = measure(cfg, s, repeats)
+        out[name] = measure(cfg, s, repeats if s == 1 else 1)  # K seeds: one (long) timed run
     res = {
         "env": env.id, "task": 0, "env_steps": troj.env_steps, "repeats": repeats,
         "case_steps_per_s": out["case"]["steps_per_s"],

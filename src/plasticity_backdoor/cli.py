@@ -295,7 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--json", action="store_true")
     t.set_defaults(fn=cmd_tasks)
     b = sub.add_parser("bench", help="throughput: TrojDRL case (1 and K seeds) vs bare PPO, CartPole")
-    b.add_argument("--timesteps", type=_timesteps, default=500_000)
+    b.add_argument("--timesteps", type=_timesteps, default=300_000)
     b.add_argument("--seeds", type=_positive_int("seeds"), default=8, help="vmapped seeds figure")
     b.add_argument("--repeats", type=_positive_int("repeats"), default=3)
     b.add_argument("--json", action="store_true")
