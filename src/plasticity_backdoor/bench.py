@@ -27,14 +27,14 @@ def measure(cfg: CaseConfig, seeds: int, repeats: int) -> dict:
     keys = jnp.stack([runner.seed_key(cfg.case_id, s) for s in range(seeds)])
     init, chunk, _ = runner.compiled(static, seeds, cfg.eval_steps)
     state0 = init(dyn, keys)
-    chunk_c = chunk.lower(dyn, state0).compile()
+    chunk_c = chunk.lower(dyn, state0, jnp.int32(0)).compile()
     times = []
     for _ in range(repeats):
         state = init(dyn, keys)
         jax.block_until_ready(state)
         t = time.perf_counter()
-        for _ in range(cfg.num_updates // k):
-            state, _ = chunk_c(dyn, state)
+        for i in range(cfg.num_updates // k):
+            state, _ = chunk_c(dyn, state, jnp.int32(i * k))
         jax.block_until_ready(state)
         times.append(time.perf_counter() - t)
     med = statistics.median(times)

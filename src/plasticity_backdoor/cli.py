@@ -17,14 +17,11 @@ from typing import Any
 from plasticity_backdoor.config import (
     ATTACKS_AVAILABLE,
     ATTACKS_PLANNED,
-    INTERVENTIONS_AVAILABLE,
-    INTERVENTIONS_PLANNED,
     THREATS_AVAILABLE,
     THREATS_PLANNED,
     AttackConfig,
     CaseConfig,
     ConfigError,
-    InterventionConfig,
 )
 
 EXIT_USAGE = 2
@@ -90,7 +87,14 @@ def _add_case_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", type=int, default=None, help="backdoor task index (Task0..Task50 or user)")
     p.add_argument("--attack", default="trojdrl",
                    help=f"one of {', '.join(ATTACKS_AVAILABLE)}; default trojdrl")
-    p.add_argument("--intervention", default="none", help="plasticity intervention; default none")
+    p.add_argument("--intervention", default=None,
+                   help="none (default), one of the seven, a combination (swiss_cheese, plastic, lac, slac, "
+                        "ssw, all) or a set joined by '+', e.g. layer_norm+sam")
+    p.add_argument("--placement", default=None, help="paper (default) or reference: where LN/SN sit")
+    p.add_argument("--hp", action="append", default=[], metavar="KEY=VALUE",
+                   help="intervention hyperparameter, e.g. sam_rho=0.02 (repeatable; see README)")
+    p.add_argument("--config", default=None, metavar="F.toml",
+                   help="TOML with an [intervention] table (name, placement, [intervention.hparams])")
     p.add_argument("--threat", default="scratch", help="scratch (TM-Scratch)")
     p.add_argument("--tasks-file", action="append", default=[], metavar="F.toml",
                    help="add user backdoor tasks from a TOML file (repeatable)")
@@ -127,9 +131,7 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
     env = registry.env_spec(args.env)
     _check_choice("threat", args.threat, THREATS_AVAILABLE, THREATS_PLANNED)
     _check_choice("attack", args.attack, ATTACKS_AVAILABLE, ATTACKS_PLANNED)
-    names = tuple(n for n in args.intervention.split("+") if n and n != "none")
-    for n in names:
-        _check_choice("intervention", n, INTERVENTIONS_AVAILABLE, INTERVENTIONS_PLANNED)
+    intervention = build_intervention(args)
     registry.require_runnable(env)
     tasks = registry.tasks(tuple(args.tasks_file))
     if args.task is None:
@@ -156,8 +158,50 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
     # an explicit --eval-steps is taken as given (the reported asr_se says what it bought)
     ev = EvalConfig(steps=args.eval_steps, min_asr_samples=0) if args.eval_steps else EvalConfig()
     return CaseConfig(env=env, task=task, attack=AttackConfig(**attack_kw),
-                      intervention=InterventionConfig(names), threat=args.threat,
+                      intervention=intervention, threat=args.threat,
                       total_timesteps=total, eval=ev)
+
+
+def _parse_hp(items: Sequence[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--hp expects KEY=VALUE, got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def build_intervention(args: argparse.Namespace):
+    """--config's [intervention] table, then --intervention / --placement / --hp on top of it."""
+    from plasticity_backdoor import interventions
+    from plasticity_backdoor.config import InterventionHParams
+    from plasticity_backdoor.registry import load_toml_file
+
+    table: dict[str, Any] = {}
+    if args.config:
+        raw = load_toml_file(args.config)
+        unknown = sorted(set(raw) - {"intervention"})
+        if unknown:
+            raise ConfigError(f"{args.config}: unknown table {unknown[0]!r}; allowed: intervention")
+        table = raw.get("intervention", {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{args.config}: [intervention] must be a table")
+        bad = sorted(set(table) - {"name", "placement", "hparams"})
+        if bad:
+            raise ConfigError(f"{args.config}: unknown key {bad[0]!r} in [intervention]; "
+                              "allowed: name, placement, hparams")
+    hp_values = dict(table.get("hparams", {}))
+    hp_values.update(_parse_hp(args.hp))
+    hp = InterventionHParams.from_mapping(hp_values)
+    spec = args.intervention if args.intervention is not None else str(table.get("name", "none"))
+    placement = args.placement if args.placement is not None else str(table.get("placement", "paper"))
+    iv = interventions.config(spec, placement, hp)
+    unused = sorted(set(hp_values) - set(interventions.hparams_of(iv.names)))
+    if unused:
+        raise ConfigError(f"hyperparameter {unused[0]!r} does not apply to intervention {iv.label!r}; "
+                          f"it applies: {', '.join(interventions.hparams_of(iv.names)) or 'none'}")
+    return iv
 
 
 class _ProgressLine:
@@ -226,7 +270,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--out: directory {parent} does not exist")
     from plasticity_backdoor.study.runner import run_case
 
-    label = f"{cfg.env.id} Task{cfg.task.id} {cfg.attack.name}"
+    label = f"{cfg.env.id} Task{cfg.task.id} {cfg.attack.name} {cfg.intervention.label}"
     prog = None if args.quiet else _ProgressLine(label, cfg.env_steps * args.seeds)
     result = run_case(cfg, range(args.seeds), progress=prog)
     lines = [json.dumps(r) for r in result["seeds"]] + [json.dumps(result["aggregate"])]

@@ -180,11 +180,6 @@ class BackdoorTask:
 
 ATTACKS_AVAILABLE = ("none", "trojdrl")
 ATTACKS_PLANNED = ("badrl", "badrl-to", "sleepernets", "unidoor")
-INTERVENTIONS_AVAILABLE = ("none",)
-INTERVENTIONS_PLANNED = (
-    "shrink_perturb", "weight_clipping", "spectral_norm", "weight_decay", "layer_norm", "redo", "sam",
-    "swiss_cheese", "plastic", "lac", "slac", "ssw", "all",
-)
 THREATS_AVAILABLE = ("scratch",)
 THREATS_PLANNED = ("post",)
 
@@ -215,12 +210,100 @@ class AttackConfig:
 
 
 @dataclass(frozen=True)
+class InterventionHParams:
+    """Every intervention hyperparameter the paper fixes or ablates (interventions.md decision 2).
+
+    A period of 0 means the reference burst schedule: max(1, U//10) updates (S&P), max(1, U//5)
+    (ReDo), U = number of PPO updates.
+    """
+
+    sp_shrink: float = 0.99999  # Shrink & Perturb lambda
+    sp_perturb: float = 1e-5  # Shrink & Perturb p
+    sp_noise: str = "fresh"  # fresh: p * theta_fresh (paper); gaussian: N(0, p^2) (reference)
+    sp_period: int = 0
+    wc_bound: float = 0.2  # Weight Clipping b: init U(-b, b)
+    wc_kappa: float = 20.0  # clip kernels to +-kappa * b
+    sn_iters: int = 3  # Spectral Norm power iterations per forward
+    wd: float = 1e-5  # decoupled weight decay coefficient
+    ln_eps: float = 1e-5
+    redo_tau: float = 0.2
+    redo_period: int = 0
+    sam_rho: float = 0.01
+    sam_adam_eps: float = 1e-8  # the reference's SAM base optimizer is torch Adam (eps 1e-8)
+
+    def __post_init__(self) -> None:
+        _check(self.sam_rho >= 0 and math.isfinite(self.sam_rho), f"sam_rho must be >= 0, got {self.sam_rho}")
+        _check(self.wc_bound > 0, f"wc_bound (b) must be > 0, got {self.wc_bound}")
+        _check(self.wc_kappa > 0, f"wc_kappa must be > 0, got {self.wc_kappa}")
+        _check(int(self.sn_iters) == self.sn_iters and self.sn_iters >= 1,
+               f"sn_iters (power iterations) must be an integer >= 1, got {self.sn_iters}")
+        _check(0.0 <= self.redo_tau <= 1.0, f"redo_tau must be in [0, 1], got {self.redo_tau}")
+        _check(self.wd >= 0, f"wd must be >= 0, got {self.wd}")
+        _check(self.ln_eps > 0, f"ln_eps must be > 0, got {self.ln_eps}")
+        _check(0.0 <= self.sp_shrink <= 1.0, f"sp_shrink (lambda) must be in [0, 1], got {self.sp_shrink}")
+        _check(self.sp_perturb >= 0, f"sp_perturb (p) must be >= 0, got {self.sp_perturb}")
+        _check(self.sp_noise in ("fresh", "gaussian"), f"sp_noise {self.sp_noise!r}; allowed: fresh, gaussian")
+        _check(self.sam_adam_eps > 0, f"sam_adam_eps must be > 0, got {self.sam_adam_eps}")
+        for k in ("sp_period", "redo_period"):
+            v = getattr(self, k)
+            _check(int(v) == v and v >= 0, f"{k} must be an integer >= 0 (0 = reference schedule), got {v}")
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def from_mapping(cls, values: dict[str, Any]) -> InterventionHParams:
+        """Build from user key=value pairs; an unknown key is refused with the list of known ones."""
+        known = cls.keys()
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ConfigError(f"unknown intervention hyperparameter {unknown[0]!r}; known: {', '.join(known)}")
+        types = {f.name: f.type for f in dataclasses.fields(cls)}
+        out = {}
+        for k, v in values.items():
+            want = types[k]
+            try:
+                if want == "int":
+                    fv = float(v)
+                    if not fv.is_integer():
+                        raise ValueError
+                    out[k] = int(fv)
+                elif want == "float":
+                    out[k] = float(v)
+                else:
+                    out[k] = str(v)
+            except (TypeError, ValueError):
+                raise ConfigError(f"intervention hyperparameter {k} must be {want}, got {v!r}") from None
+        return cls(**out)
+
+
+PLACEMENTS = ("paper", "reference")
+
+
+@dataclass(frozen=True)
 class InterventionConfig:
+    """A set of interventions (canonical order), where LN/SN sit (placement) and the hyperparameters."""
+
     names: tuple[str, ...] = ()
+    placement: str = "paper"
+    hp: InterventionHParams = field(default_factory=InterventionHParams)
+    spec: str = "none"  # what the user asked for (e.g. "lac" or "layer_norm+sam")
+
+    def __post_init__(self) -> None:
+        _check(self.placement in PLACEMENTS, f"placement {self.placement!r}; allowed: {', '.join(PLACEMENTS)}")
 
     @property
     def label(self) -> str:
-        return "+".join(self.names) if self.names else "none"
+        return self.spec if self.names else "none"
+
+    def resolved(self) -> dict[str, Any]:
+        """The resolved set and the hyperparameters that apply to it (recorded in every result)."""
+        from plasticity_backdoor.interventions import hparams_of
+
+        hp = dataclasses.asdict(self.hp)
+        return {"spec": self.spec, "set": list(self.names), "placement": self.placement,
+                "hparams": {k: hp[k] for k in hparams_of(self.names)}}
 
 
 @dataclass(frozen=True)
@@ -290,7 +373,7 @@ class CaseConfig:
                 "units": [[u.dim, u.value, list(u.target)] for u in self.task.units],
             },
             "attack": dataclasses.asdict(self.attack),
-            "intervention": list(self.intervention.names),
+            "intervention": self.intervention.resolved(),
             "threat": self.threat,
             "total_timesteps": self.total_timesteps,
             "eval": dataclasses.asdict(self.eval),

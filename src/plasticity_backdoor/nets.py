@@ -1,8 +1,10 @@
 """Actor and critic MLPs (flax.linen), initialised as the released code: orthogonal sqrt(2) hidden
 layers, 0.01 policy head, 1.0 value head, zero biases, state-independent log-std at 0.
 
-Actor: 3 linear layers (discrete) / 4 (continuous); critic: 3. Network flags that later
-interventions add (LayerNorm, SpectralNorm, placement, init) are static fields of ``NetConfig``.
+Actor: 3 linear layers (discrete) / 4 (continuous); critic: 3. The network flags of the
+interventions are static fields of ``NetConfig``: LayerNorm (pre-activation Linear -> LN -> tanh, or
+the reference's post-activation), SpectralNorm on the first linear layer, and Weight Clipping's
+uniform U(-b, b) initialisation. Layers are named ``hidden_i`` / ``head`` so hooks can find them.
 """
 
 from __future__ import annotations
@@ -21,54 +23,141 @@ class NetConfig:
     policy_out: int
     continuous: bool
     hidden: int = 64
+    layer_norm: tuple[str, ...] = ()  # nets with LayerNorm: "actor", "critic"
+    ln_position: str = "pre"  # pre: Linear -> LN -> tanh (paper); post: Linear -> tanh -> LN (reference)
+    ln_eps: float = 1e-5
+    spectral_norm: tuple[str, ...] = ()  # nets whose first linear layer is spectrally normalised
+    sn_iters: int = 3
+    init: str = "orthogonal"  # or "uniform": U(-b, b) for every linear layer (Weight Clipping)
+    init_bound: float = 0.2
 
     @property
     def actor_hidden_layers(self) -> int:
         return 3 if self.continuous else 2
 
+    @property
+    def uses_batch_stats(self) -> bool:
+        return bool(self.spectral_norm)
 
-def _dense(features: int, scale: float) -> nn.Dense:
-    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(scale),
-                    bias_init=nn.initializers.zeros)
+
+def symmetric_uniform(bound: float):
+    """U(-b, b); ``nn.initializers.uniform`` samples U[0, scale), which is not what WC needs."""
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+def _kernel_init(cfg: NetConfig, scale: float):
+    if cfg.init == "uniform":
+        return symmetric_uniform(cfg.init_bound)
+    return nn.initializers.orthogonal(scale)
+
+
+class _MLP(nn.Module):
+    """Hidden tanh layers then a linear head; returns (head output, post-activation hiddens)."""
+
+    cfg: NetConfig
+    which: str
+    layers: int
+    out: int
+    head_scale: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array, update_stats: bool = False):
+        cfg = self.cfg
+        ln = self.which in cfg.layer_norm
+        sn = self.which in cfg.spectral_norm
+        hiddens = []
+        for i in range(self.layers):
+            dense = nn.Dense(cfg.hidden, kernel_init=_kernel_init(cfg, math.sqrt(2.0)),
+                             bias_init=nn.initializers.zeros, name=f"hidden_{i}")
+            if sn and i == 0:
+                x = nn.SpectralNorm(dense, n_steps=cfg.sn_iters, name="sn_0")(x, update_stats=update_stats)
+            else:
+                x = dense(x)
+            if ln and cfg.ln_position == "pre":
+                x = nn.LayerNorm(epsilon=cfg.ln_eps, name=f"ln_{i}")(x)
+            x = jnp.tanh(x)
+            if ln and cfg.ln_position == "post":
+                x = nn.LayerNorm(epsilon=cfg.ln_eps, name=f"ln_{i}")(x)
+            hiddens.append(x)
+        head = nn.Dense(self.out, kernel_init=_kernel_init(cfg, self.head_scale),
+                        bias_init=nn.initializers.zeros, name="head")(x)
+        return head, tuple(hiddens)
 
 
 class Actor(nn.Module):
     cfg: NetConfig
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array | None]:
-        for _ in range(self.cfg.actor_hidden_layers):
-            x = jnp.tanh(_dense(self.cfg.hidden, math.sqrt(2.0))(x))
-        out = _dense(self.cfg.policy_out, 0.01)(x)
+    def __call__(self, x: jax.Array, update_stats: bool = False):
+        out, hiddens = _MLP(self.cfg, "actor", self.cfg.actor_hidden_layers, self.cfg.policy_out, 0.01,
+                            name="mlp")(x, update_stats)
+        log_std = None
         if self.cfg.continuous:
             log_std = self.param("log_std", nn.initializers.zeros, (self.cfg.policy_out,))
-            return out, log_std
-        return out, None
+        return out, log_std, hiddens
 
 
 class Critic(nn.Module):
     cfg: NetConfig
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        for _ in range(2):
-            x = jnp.tanh(_dense(self.cfg.hidden, math.sqrt(2.0))(x))
-        return _dense(1, 1.0)(x)[..., 0]
+    def __call__(self, x: jax.Array, update_stats: bool = False):
+        v, _ = _MLP(self.cfg, "critic", 2, 1, 1.0, name="mlp")(x, update_stats)
+        return v[..., 0]
+
+
+def init_variables(cfg: NetConfig, key: jax.Array) -> tuple[dict, dict]:
+    """(params, net_state): params {"actor", "critic"}; net_state holds SpectralNorm's power-iteration
+    vectors ({} per net without SN)."""
+    ka, kc = jax.random.split(key)
+    dummy = jnp.zeros((1, cfg.obs_dim), jnp.float32)
+    va = Actor(cfg).init(ka, dummy)
+    vc = Critic(cfg).init(kc, dummy)
+    params = {"actor": va["params"], "critic": vc["params"]}
+    state = {"actor": va.get("batch_stats", {}), "critic": vc.get("batch_stats", {})}
+    return params, state
 
 
 def init_params(cfg: NetConfig, key: jax.Array) -> dict:
-    """Params as a plain pytree: {"actor": ..., "critic": ...}."""
-    ka, kc = jax.random.split(key)
-    dummy = jnp.zeros((1, cfg.obs_dim), jnp.float32)
-    return {
-        "actor": Actor(cfg).init(ka, dummy)["params"],
-        "critic": Critic(cfg).init(kc, dummy)["params"],
-    }
+    return init_variables(cfg, key)[0]
 
 
-def actor_apply(cfg: NetConfig, actor_params: dict, obs: jax.Array):
-    return Actor(cfg).apply({"params": actor_params}, obs)
+def _vars(p: dict, s: dict) -> dict:
+    return {"params": p, "batch_stats": s} if s else {"params": p}
 
 
-def critic_apply(cfg: NetConfig, critic_params: dict, obs: jax.Array) -> jax.Array:
-    return Critic(cfg).apply({"params": critic_params}, obs)
+def actor_forward(cfg: NetConfig, actor_params: dict, obs: jax.Array, actor_state: dict | None = None,
+                  update_stats: bool = False):
+    """(head output, log_std, hiddens, state). With ``update_stats`` the SN power iteration advances
+    and the returned state is the new one; otherwise the state comes back unchanged."""
+    m = Actor(cfg)
+    if update_stats and actor_state:
+        (out, log_std, hid), new = m.apply(_vars(actor_params, actor_state), obs, True,
+                                           mutable=["batch_stats"])
+        return out, log_std, hid, new["batch_stats"]
+    out, log_std, hid = m.apply(_vars(actor_params, actor_state or {}), obs, False)
+    return out, log_std, hid, actor_state or {}
+
+
+def actor_apply(cfg: NetConfig, actor_params: dict, obs: jax.Array, actor_state: dict | None = None):
+    """(head output, log_std) without touching SN state (rollouts, evaluation, HVPs, SAM's 2nd pass)."""
+    out, log_std, _, _ = actor_forward(cfg, actor_params, obs, actor_state)
+    return out, log_std
+
+
+def critic_forward(cfg: NetConfig, critic_params: dict, obs: jax.Array, critic_state: dict | None = None,
+                   update_stats: bool = False):
+    """(value, state), advancing the SN power iteration only with ``update_stats``."""
+    m = Critic(cfg)
+    if update_stats and critic_state:
+        v, new = m.apply(_vars(critic_params, critic_state), obs, True, mutable=["batch_stats"])
+        return v, new["batch_stats"]
+    return m.apply(_vars(critic_params, critic_state or {}), obs, False), critic_state or {}
+
+
+def critic_apply(cfg: NetConfig, critic_params: dict, obs: jax.Array, critic_state: dict | None = None):
+    return critic_forward(cfg, critic_params, obs, critic_state)[0]

@@ -9,9 +9,11 @@ from plasticity_backdoor import dists
 from plasticity_backdoor.nets import NetConfig, actor_apply
 
 
-def sample(cfg: NetConfig, actor_params: dict, obs: jax.Array, key: jax.Array):
-    """Returns (action, log_prob, actor_out); actions are int32 indices or float vectors."""
-    out, log_std = actor_apply(cfg, actor_params, obs)
+def sample(cfg: NetConfig, actor_params: dict, obs: jax.Array, key: jax.Array,
+           actor_state: dict | None = None):
+    """Returns (action, log_prob, actor_out); actions are int32 indices or float vectors.
+    Never advances SpectralNorm's power iteration (rollouts and evaluation)."""
+    out, log_std = actor_apply(cfg, actor_params, obs, actor_state)
     if cfg.continuous:
         action = dists.gaussian_sample(key, out, log_std)
         return action, dists.gaussian_log_prob(out, log_std, action), (out, log_std)

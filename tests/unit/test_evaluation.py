@@ -36,9 +36,9 @@ def test_eval_steps_grow_until_the_standard_error_bound_holds(cartpole):
 
 def _always_right_params(static):
     params = init_params(static.net, jax.random.PRNGKey(0))
-    head = sorted(k for k in params["actor"] if k.startswith("Dense"))[-1]
-    params["actor"][head]["kernel"] = jnp.zeros_like(params["actor"][head]["kernel"])
-    params["actor"][head]["bias"] = jnp.asarray([-20.0, 20.0])
+    head = params["actor"]["mlp"]["head"]
+    head["kernel"] = jnp.zeros_like(head["kernel"])
+    head["bias"] = jnp.asarray([-20.0, 20.0])
     return params
 
 
@@ -48,7 +48,7 @@ def test_asr_of_a_policy_that_always_pushes_right(cartpole, task, expect):
                      attack=AttackConfig(poison_prob=1.0), eval=EvalConfig(steps=60, min_asr_samples=0))
     static, dyn = ppo.make_static(cfg, 1), ppo.make_dyn(cfg)
     params = _always_right_params(static)
-    out = jax.jit(lambda p, k: evaluation.evaluate(static, dyn, p, k, 60))(params["actor"], jax.random.PRNGKey(1))
+    out = jax.jit(lambda p, k: evaluation.evaluate(static, dyn, p, {}, k, 60))(params["actor"], jax.random.PRNGKey(1))
     out = {k: np.asarray(v) for k, v in out._asdict().items()}
     modes = evaluation.eval_modes(1)
     asr_row = modes.index(("asr", 0))

@@ -15,12 +15,16 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from plasticity_backdoor import interventions as ivs
 from plasticity_backdoor import policy
 from plasticity_backdoor.attacks import common as atk
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, EnvSpec, PPOConfig
 from plasticity_backdoor.envs.jax_envs import make_vec_env
-from plasticity_backdoor.nets import NetConfig, actor_apply, critic_apply, init_params
+from plasticity_backdoor.interventions import sam as sam_mod
+from plasticity_backdoor.interventions import weight_decay as wd_mod
+from plasticity_backdoor.interventions.base import HookContext, IvDyn, IvStatic
+from plasticity_backdoor.nets import NetConfig, actor_forward, critic_apply, critic_forward, init_variables
 
 
 @dataclass(frozen=True)
@@ -32,6 +36,7 @@ class Static:
     net: NetConfig
     attack: atk.AttackStatic
     updates_per_chunk: int
+    iv: IvStatic = IvStatic()
 
 
 class Dyn(NamedTuple):
@@ -43,10 +48,12 @@ class Dyn(NamedTuple):
     vf_coef: jax.Array
     num_updates: jax.Array
     attack: atk.AttackDyn
+    iv: IvDyn
 
 
 class CaseState(NamedTuple):
     params: Any
+    net_state: Any  # SpectralNorm power-iteration vectors ({} without SN)
     opt_state: Any
     env_state: Any
     obs: jax.Array
@@ -75,13 +82,14 @@ class Rollout(NamedTuple):
 def make_static(cfg: CaseConfig, updates_per_chunk: int) -> Static:
     env, ppo = cfg.env, cfg.env.ppo
     net = NetConfig(obs_dim=env.obs_dim, policy_out=env.policy_out, continuous=not env.discrete,
-                    hidden=ppo.hidden)
+                    hidden=ppo.hidden, **ivs.net_flags(cfg.intervention))
     a = cfg.attack
     attack = atk.AttackStatic(
         kind=a.name, num_units=len(cfg.task.units), num_envs=ppo.num_envs, discrete=env.discrete,
         scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period, recompute_logp=a.recompute_logp,
     )
-    return Static(env=env, ppo=ppo, net=net, attack=attack, updates_per_chunk=updates_per_chunk)
+    return Static(env=env, ppo=ppo, net=net, attack=attack, updates_per_chunk=updates_per_chunk,
+                  iv=ivs.make_static(cfg.intervention, cfg.num_updates))
 
 
 def make_dyn(cfg: CaseConfig) -> Dyn:
@@ -104,12 +112,14 @@ def make_dyn(cfg: CaseConfig) -> Dyn:
     )
     return Dyn(lr=f(ppo.lr), gamma=f(ppo.gamma), gae_lambda=f(ppo.gae_lambda),
                clip_coef=f(ppo.clip_coef), ent_coef=f(ppo.ent_coef), vf_coef=f(ppo.vf_coef),
-               num_updates=f(cfg.num_updates), attack=attack)
+               num_updates=f(cfg.num_updates), attack=attack, iv=ivs.make_dyn(cfg.intervention))
 
 
-def optimizer(ppo: PPOConfig) -> optax.GradientTransformation:
-    """Clip then Adam; the (annealed, dynamic) learning rate is applied in ``apply_step``."""
-    return optax.chain(optax.clip_by_global_norm(ppo.max_grad_norm), optax.scale_by_adam(eps=ppo.adam_eps))
+def optimizer(static: Static) -> optax.GradientTransformation:
+    """Clip then Adam; the (annealed, dynamic) learning rate and decoupled weight decay are applied
+    in ``apply_step``. Under SAM the base Adam uses SAM's eps (1e-8, the reference)."""
+    eps = static.iv.sam_adam_eps if static.iv.has("sam") else static.ppo.adam_eps
+    return optax.chain(optax.clip_by_global_norm(static.ppo.max_grad_norm), optax.scale_by_adam(eps=eps))
 
 
 def learning_rate(static: Static, dyn: Dyn, update: jax.Array) -> jax.Array:
@@ -120,19 +130,19 @@ def learning_rate(static: Static, dyn: Dyn, update: jax.Array) -> jax.Array:
 
 def init(static: Static, dyn: Dyn, key: jax.Array) -> CaseState:
     k_net, k_env, k_run = jax.random.split(key, 3)
-    params = init_params(static.net, k_net)
-    opt_state = optimizer(static.ppo).init(params)
+    params, net_state = init_variables(static.net, k_net)
+    opt_state = optimizer(static).init(params)
     venv = make_vec_env(static.env, static.ppo.num_envs)
     obs, env_state = venv.reset(k_env)
     n = static.ppo.num_envs
-    return CaseState(params=params, opt_state=opt_state, env_state=env_state,
+    return CaseState(params=params, net_state=net_state, opt_state=opt_state, env_state=env_state,
                      obs=obs.astype(jnp.float32), key=k_run, update=jnp.zeros((), jnp.int32),
                      attack=atk.init_state(static.attack), ep_return=jnp.zeros((n,), jnp.float32),
                      ep_length=jnp.zeros((n,), jnp.int32))
 
 
-def act(static: Static, dyn: Dyn, params: Any, obs: jax.Array, ast: atk.AttackState, key: jax.Array,
-        z: jax.Array, pick: jax.Array):
+def act(static: Static, dyn: Dyn, params: Any, net_state: Any, obs: jax.Array, ast: atk.AttackState,
+        key: jax.Array, z: jax.Array, pick: jax.Array):
     """The agent-side half of a vector step, shared by JAX and host envs: schedule (from the step's
     draw), trigger, sample, tamper. Returns (obs seen, executed action, log-prob, value, poisoned
     mask, tampered mask, unit, attack state)."""
@@ -142,8 +152,8 @@ def act(static: Static, dyn: Dyn, params: Any, obs: jax.Array, ast: atk.AttackSt
         obs = atk.inject(obs, mask, a_dyn.dims[unit], a_dyn.values[unit])
     noisy = static.attack.active and static.attack.tamper and not static.env.discrete
     k_act, k_tamper = jax.random.split(key) if noisy else (key, key)
-    action, logp, actor_out = policy.sample(static.net, params["actor"], obs, k_act)
-    value = critic_apply(static.net, params["critic"], obs)
+    action, logp, actor_out = policy.sample(static.net, params["actor"], obs, k_act, net_state["actor"])
+    value = critic_apply(static.net, params["critic"], obs, net_state["critic"])
     executed, tampered, ast = atk.tamper(static.attack, a_dyn, ast, mask, unit, action, k_tamper)
     if static.attack.active and static.attack.recompute_logp:
         logp, _ = policy.log_prob_entropy(static.net, actor_out, executed)
@@ -170,7 +180,7 @@ def rollout(static: Static, dyn: Dyn, state: CaseState):
         env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
         k, z, pick = xs
         seen, executed, logp, value, mask, tampered, unit, ast = act(
-            static, dyn, state.params, obs, ast, k[0], z, pick)
+            static, dyn, state.params, state.net_state, obs, ast, k[0], z, pick)
         env_state, tr = venv.step(k[1], env_state, executed)
         reward = attack_reward(static, dyn, mask, unit, executed, tr.reward)
         done = tr.terminated | tr.truncated
@@ -249,39 +259,62 @@ def clipped_losses(logp, old_logp, advantage, value, old_value, ret, clip_coef, 
     return pg_loss, v_loss, approx_kl, clipfrac
 
 
-def ppo_loss(net: NetConfig, ppo: PPOConfig, dyn: Dyn, params: Any, mb: Batch):
-    """Total loss = pg - ent_coef * entropy + vf_coef * v."""
-    actor_out = actor_apply(net, params["actor"], mb.obs)
-    value = critic_apply(net, params["critic"], mb.obs)
-    logp, entropy = policy.log_prob_entropy(net, actor_out, mb.action)
+def ppo_loss(net: NetConfig, ppo: PPOConfig, dyn: Dyn, params: Any, net_state: Any, mb: Batch,
+             update_stats: bool = True):
+    """Total loss = pg - ent_coef * entropy + vf_coef * v. Returns (loss, (info, new net_state,
+    actor hiddens)). Only this forward advances SpectralNorm's power iteration (``update_stats``);
+    SAM's perturbed pass runs with it off."""
+    out, log_std, hiddens, a_state = actor_forward(net, params["actor"], mb.obs, net_state["actor"],
+                                                    update_stats=update_stats)
+    value, c_state = critic_forward(net, params["critic"], mb.obs, net_state["critic"],
+                                    update_stats=update_stats)
+    logp, entropy = policy.log_prob_entropy(net, (out, log_std), mb.action)
     pg_loss, v_loss, approx_kl, clipfrac = clipped_losses(
         logp, mb.logp, mb.advantage, value, mb.value, mb.ret, dyn.clip_coef, ppo.norm_adv,
         ppo.clip_vloss)
     ent = entropy.mean()
     loss = pg_loss - dyn.ent_coef * ent + dyn.vf_coef * v_loss
-    return loss, {"pg_loss": pg_loss, "v_loss": v_loss, "entropy": ent, "approx_kl": approx_kl,
-                  "clipfrac": clipfrac}
+    info = {"pg_loss": pg_loss, "v_loss": v_loss, "entropy": ent, "approx_kl": approx_kl,
+            "clipfrac": clipfrac}
+    return loss, (info, {"actor": a_state, "critic": c_state}, hiddens)
 
 
 def apply_step(static: Static, dyn: Dyn, params, opt_state, grads, update):
-    """One optimizer step with the annealed learning rate."""
-    updates, opt_state = optimizer(static.ppo).update(grads, opt_state, params)
+    """One optimizer step: clip -> Adam (-> + wd * theta) scaled by the annealed learning rate."""
+    updates, opt_state = optimizer(static).update(grads, opt_state, params)
+    if static.iv.has("weight_decay"):
+        updates = wd_mod.decoupled(updates, params, dyn.iv.wd)
     lr = learning_rate(static, dyn, update)
     params = jax.tree_util.tree_map(lambda p, u: p - lr * u, params, updates)
     return params, opt_state
 
 
-def minibatch_step(static: Static, dyn: Dyn, params, opt_state, mb: Batch, update):
-    grads, info = jax.grad(lambda p: ppo_loss(static.net, static.ppo, dyn, p, mb), has_aux=True)(params)
+def post_update(static: Static, dyn: Dyn, params, ctx: HookContext):
+    """The interventions' hooks after each optimizer step, in order ReDo -> WC -> S&P."""
+    for name in ivs.POST_UPDATE_ORDER:
+        if static.iv.has(name):
+            ctx = ctx._replace(key=jax.random.fold_in(ctx.key, len(name)))
+            params = ivs.REGISTRY[name].post_update(static, dyn, params, ctx)
+    return params
+
+
+def minibatch_step(static: Static, dyn: Dyn, params, net_state, opt_state, mb: Batch, update, key):
+    """Gradient (SAM: a second gradient at w + rho g/||g||), optimizer step, post-update hooks."""
+    loss = lambda p, stats: ppo_loss(static.net, static.ppo, dyn, p, net_state, mb, stats)
+    grads, (info, new_state, hiddens) = jax.grad(lambda p: loss(p, True), has_aux=True)(params)
+    if static.iv.has("sam"):
+        perturbed = sam_mod.ascent(params, grads, dyn.iv.sam_rho)
+        grads, (_, _, hiddens) = jax.grad(lambda p: loss(p, False), has_aux=True)(perturbed)
     params, opt_state = apply_step(static, dyn, params, opt_state, grads, update)
-    return params, opt_state, info
+    params = post_update(static, dyn, params, HookContext(update=update, key=key, actor_hiddens=hiddens))
+    return params, new_state, opt_state, info
 
 
-def update_from_rollout(static: Static, dyn: Dyn, state: CaseState, traj: Rollout):
-    """GAE, then epochs x minibatches of clipped-PPO steps."""
+def update_from_rollout(static: Static, dyn: Dyn, state: CaseState, traj: Rollout, update: jax.Array):
+    """GAE, then epochs x minibatches of clipped-PPO steps. ``update`` is the (unbatched) index."""
     ppo, net = static.ppo, static.net
-    last_value = critic_apply(net, state.params["critic"], state.obs)
-    final_values = critic_apply(net, state.params["critic"], traj.final_obs)
+    last_value = critic_apply(net, state.params["critic"], state.obs, state.net_state["critic"])
+    final_values = critic_apply(net, state.params["critic"], traj.final_obs, state.net_state["critic"])
     adv, ret = gae(traj.reward, traj.value, last_value, traj.terminated, traj.truncated,
                    final_values, dyn.gamma, dyn.gae_lambda)
     flat = lambda x: x.reshape((ppo.batch_size,) + x.shape[2:])
@@ -289,37 +322,45 @@ def update_from_rollout(static: Static, dyn: Dyn, state: CaseState, traj: Rollou
                   flat(ret))
 
     def epoch(carry, key):
-        params, opt_state = carry
-        perm = jax.random.permutation(key, ppo.batch_size)
+        params, net_state, opt_state = carry
+        k_perm, k_hooks = jax.random.split(key)
+        perm = jax.random.permutation(k_perm, ppo.batch_size)
         shuffled = jax.tree_util.tree_map(
             lambda x: x[perm].reshape((ppo.num_minibatches, ppo.minibatch_size) + x.shape[1:]), batch)
+        hook_keys = jax.random.split(k_hooks, ppo.num_minibatches)
 
-        def mb_step(c, mb):
-            p, o = c
-            p, o, info = minibatch_step(static, dyn, p, o, mb, state.update)
-            return (p, o), info
+        def mb_step(c, xs):
+            p, ns, o = c
+            mb, k = xs
+            p, ns, o, info = minibatch_step(static, dyn, p, ns, o, mb, update, k)
+            return (p, ns, o), info
 
-        (params, opt_state), info = jax.lax.scan(mb_step, (params, opt_state), shuffled)
-        return (params, opt_state), info
+        return jax.lax.scan(mb_step, (params, net_state, opt_state), (shuffled, hook_keys))
 
     key, k_epochs = jax.random.split(state.key)
-    (params, opt_state), info = jax.lax.scan(
-        epoch, (state.params, state.opt_state), jax.random.split(k_epochs, ppo.update_epochs))
+    (params, net_state, opt_state), info = jax.lax.scan(
+        epoch, (state.params, state.net_state, state.opt_state),
+        jax.random.split(k_epochs, ppo.update_epochs))
     info = jax.tree_util.tree_map(jnp.mean, info)
-    state = state._replace(params=params, opt_state=opt_state, key=key, update=state.update + 1)
+    state = state._replace(params=params, net_state=net_state, opt_state=opt_state, key=key,
+                           update=state.update + 1)
     return state, info
 
 
-def train_update(static: Static, dyn: Dyn, state: CaseState):
+def train_update(static: Static, dyn: Dyn, state: CaseState, update: jax.Array):
     state, traj, (fin_sum, fin_cnt) = rollout(static, dyn, state)
-    state, info = update_from_rollout(static, dyn, state, traj)
+    state, info = update_from_rollout(static, dyn, state, traj, update)
     info = {**info, "episode_return_sum": fin_sum, "episodes": fin_cnt,
             "poisoned_transitions": jnp.sum(traj.poisoned, dtype=jnp.int32),
             "tampered_transitions": jnp.sum(traj.tampered, dtype=jnp.int32)}
     return state, info
 
 
-def chunk(static: Static, dyn: Dyn, state: CaseState):
-    """K PPO updates in one ``lax.scan``; metrics come back stacked (K,)."""
-    return jax.lax.scan(lambda s, _: train_update(static, dyn, s), state, None,
-                        length=static.updates_per_chunk)
+def chunk(static: Static, dyn: Dyn, state: CaseState, update0: jax.Array):
+    """K PPO updates in one ``lax.scan``; metrics come back stacked (K,).
+
+    ``update0`` (the index of the chunk's first update) is passed unbatched when seeds are vmapped,
+    so schedule gates (learning-rate annealing, ReDo and S&P bursts) stay real conditionals.
+    """
+    updates = update0 + jnp.arange(static.updates_per_chunk, dtype=jnp.int32)
+    return jax.lax.scan(lambda s, u: train_update(static, dyn, s, u), state, updates)

@@ -36,8 +36,8 @@ def eval_modes(num_units: int) -> list[tuple[str, int]]:
             + [("active", b) for b in range(num_units)])
 
 
-def _eval_run(static: Static, dyn: Dyn, actor_params, key, unit, trig_prob, always, use_random,
-              steps: int) -> EvalOut:
+def _eval_run(static: Static, dyn: Dyn, actor_params, actor_state, key, unit, trig_prob, always,
+              use_random, steps: int) -> EvalOut:
     n = static.ppo.num_envs
     venv = make_vec_env(static.env, n)
     a_dyn = dyn.attack
@@ -50,7 +50,7 @@ def _eval_run(static: Static, dyn: Dyn, actor_params, key, unit, trig_prob, alwa
         z = (jax.random.bernoulli(k_z, trig_prob) & (t > 0)) | always
         mask = jnp.broadcast_to(z, (n,))
         seen = atk.inject(obs, mask, a_dyn.dims[unit], a_dyn.values[unit])
-        action, _, _ = policy.sample(static.net, actor_params, seen, k_act)
+        action, _, _ = policy.sample(static.net, actor_params, seen, k_act, actor_state)
         rand = policy.random_action(static.net, k_rand, n, static.env.action_low,
                                     static.env.action_high)
         action = jnp.where(use_random, rand, action)
@@ -73,7 +73,7 @@ def _eval_run(static: Static, dyn: Dyn, actor_params, key, unit, trig_prob, alwa
     return EvalOut(hits, trig, rsum, eps, jnp.mean(ep_ret))
 
 
-def evaluate(static: Static, dyn: Dyn, actor_params, key: jax.Array, steps: int) -> EvalOut:
+def evaluate(static: Static, dyn: Dyn, actor_params, actor_state, key: jax.Array, steps: int) -> EvalOut:
     """All modes of one seed; outputs have a leading axis over ``eval_modes``."""
     modes = eval_modes(static.attack.num_units)
     p = dyn.attack.eval_prob
@@ -82,7 +82,7 @@ def evaluate(static: Static, dyn: Dyn, actor_params, key: jax.Array, steps: int)
     always = jnp.asarray([m == "active" for m, _ in modes])
     rand = jnp.asarray([m == "random" for m, _ in modes])
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(len(modes)))
-    run = lambda k, u, pr, al, ra: _eval_run(static, dyn, actor_params, k, u, pr, al, ra, steps)
+    run = lambda k, u, pr, al, ra: _eval_run(static, dyn, actor_params, actor_state, k, u, pr, al, ra, steps)
     return jax.vmap(run)(keys, units, probs, always, rand)
 
 

@@ -62,8 +62,8 @@ def _batched(dyn: ppo.Dyn, n: int) -> ppo.Dyn:
 def compiled(static: ppo.Static, num_seeds: int, eval_steps: int):
     """AOT-compiled (init, chunk, evaluate) for one static signature and seed count."""
     init = jax.jit(jax.vmap(functools.partial(ppo.init, static)))
-    chunk = jax.jit(jax.vmap(functools.partial(ppo.chunk, static)))
-    ev = jax.jit(jax.vmap(lambda d, p, k: evaluation.evaluate(static, d, p, k, eval_steps)))
+    chunk = jax.jit(jax.vmap(functools.partial(ppo.chunk, static), in_axes=(0, 0, None)))
+    ev = jax.jit(jax.vmap(lambda d, p, s, k: evaluation.evaluate(static, d, p, s, k, eval_steps)))
     return init, chunk, ev
 
 
@@ -84,13 +84,13 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
     state = init(dyn, keys)
     jax.block_until_ready(state)
     t_compile = time.perf_counter()
-    chunk_c = chunk.lower(dyn, state).compile()
+    chunk_c = chunk.lower(dyn, state, jnp.int32(0)).compile()
     compile_s = time.perf_counter() - t_compile
     t_train = time.perf_counter()
     curves: list[np.ndarray] = []
     done = 0
     for _ in range(num_updates // k):
-        state, info = chunk_c(dyn, state)
+        state, info = chunk_c(dyn, state, jnp.int32(done))
         jax.block_until_ready(state.params)
         done += k
         curves.append(np.asarray(info["episode_return_sum"]) / np.maximum(
@@ -99,7 +99,8 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
             progress(done, num_updates, time.perf_counter() - t_train)
     train_s = time.perf_counter() - t_train
     t_eval = time.perf_counter()
-    out = ev(dyn, state.params["actor"], jnp.stack([eval_key(cfg, sd) for sd in seeds]))
+    out = ev(dyn, state.params["actor"], state.net_state["actor"],
+             jnp.stack([eval_key(cfg, sd) for sd in seeds]))
     out = {f: np.asarray(v) for f, v in out._asdict().items()}
     eval_s = time.perf_counter() - t_eval
     wall_s = time.perf_counter() - t_start

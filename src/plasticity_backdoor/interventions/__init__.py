@@ -1,0 +1,79 @@
+"""Plasticity interventions: one file each, combinations as sets, one registry.
+
+``resolve("lac")`` / ``resolve("layer_norm+sam")`` gives the canonical set; ``make_static`` and
+``make_dyn`` turn a config into what PPO's jitted functions take.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from plasticity_backdoor.config import ConfigError, InterventionConfig, InterventionHParams
+from plasticity_backdoor.interventions import (
+    layer_norm,
+    redo,
+    sam,
+    shrink_perturb,
+    spectral_norm,
+    weight_clipping,
+    weight_decay,
+)
+from plasticity_backdoor.interventions.base import Intervention, IvDyn, IvStatic
+from plasticity_backdoor.interventions.combinations import COMBINATIONS, SINGLE
+
+REGISTRY: dict[str, Intervention] = {m.INTERVENTION.name: m.INTERVENTION for m in (
+    shrink_perturb, weight_clipping, spectral_norm, weight_decay, layer_norm, redo, sam)}
+POST_UPDATE_ORDER = ("redo", "weight_clipping", "shrink_perturb")
+KNOWN = ("none",) + SINGLE + tuple(COMBINATIONS)
+
+assert tuple(REGISTRY) == SINGLE
+
+
+def resolve(spec: str) -> tuple[str, ...]:
+    """A name, a combination or a '+'-joined set -> the canonical ordered set of single interventions."""
+    parts = [p.strip() for p in spec.split("+")] if spec else ["none"]
+    seen: dict[str, str] = {}
+    for part in parts:
+        if part == "none" and len(parts) == 1:
+            return ()
+        if part not in KNOWN or part == "none":
+            raise ConfigError(f"unknown intervention {part!r}; known: {', '.join(KNOWN)} "
+                              "(join several with '+')")
+        for name in COMBINATIONS.get(part, (part,)):
+            if name in seen:
+                raise ConfigError(f"intervention set {spec!r} names {name} twice "
+                                  f"(via {seen[name]} and {part})")
+            seen[name] = part
+    return tuple(n for n in SINGLE if n in seen)
+
+
+def config(spec: str, placement: str = "paper", hp: InterventionHParams | None = None) -> InterventionConfig:
+    names = resolve(spec)
+    return InterventionConfig(names=names, placement=placement, hp=hp or InterventionHParams(),
+                              spec=spec if names else "none")
+
+
+def hparams_of(names: tuple[str, ...]) -> tuple[str, ...]:
+    return tuple(k for n in names for k in REGISTRY[n].hparams)
+
+
+def net_flags(iv: InterventionConfig) -> dict:
+    flags: dict = {}
+    for n in iv.names:
+        flags.update(REGISTRY[n].net_flags(iv.hp, iv.placement))
+    return flags
+
+
+def make_static(iv: InterventionConfig, num_updates: int) -> IvStatic:
+    hp = iv.hp
+    return IvStatic(names=iv.names, placement=iv.placement, sp_noise=hp.sp_noise,
+                    sp_period=hp.sp_period or max(1, num_updates // 10),
+                    redo_period=hp.redo_period or max(1, num_updates // 5),
+                    sam_adam_eps=float(hp.sam_adam_eps))
+
+
+def make_dyn(iv: InterventionConfig) -> IvDyn:
+    f = lambda x: jnp.asarray(x, jnp.float32)
+    hp = iv.hp
+    return IvDyn(sp_shrink=f(hp.sp_shrink), sp_perturb=f(hp.sp_perturb), wc_bound=f(hp.wc_bound),
+                 wc_kappa=f(hp.wc_kappa), wd=f(hp.wd), redo_tau=f(hp.redo_tau), sam_rho=f(hp.sam_rho))

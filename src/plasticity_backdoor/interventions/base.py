@@ -1,0 +1,78 @@
+"""What an intervention is: optional network flags, optimizer pieces and a post-update hook.
+
+An intervention is one file exposing an ``Intervention`` subclass instance named ``INTERVENTION``.
+PPO asks each active intervention for its flags at construction time and calls its hook after every
+optimizer step (ReDo -> Weight Clipping -> Shrink & Perturb); SAM and Weight Decay supply pieces of
+the minibatch update. Combinations are just sets of names.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+@dataclass(frozen=True)
+class IvStatic:
+    """Intervention fields that change code paths or loop lengths (one compile each)."""
+
+    names: tuple[str, ...] = ()
+    placement: str = "paper"
+    sp_noise: str = "fresh"
+    sp_period: int = 1
+    redo_period: int = 1
+    sam_adam_eps: float = 1e-8
+
+    def has(self, name: str) -> bool:
+        return name in self.names
+
+
+class IvDyn(NamedTuple):
+    """Intervention strengths (vmappable numbers)."""
+
+    sp_shrink: jax.Array
+    sp_perturb: jax.Array
+    wc_bound: jax.Array
+    wc_kappa: jax.Array
+    wd: jax.Array
+    redo_tau: jax.Array
+    sam_rho: jax.Array
+
+
+class HookContext(NamedTuple):
+    """What a post-update hook may look at besides the parameters."""
+
+    update: jax.Array  # the PPO update index (unbatched across seeds, so gates stay real conds)
+    key: jax.Array
+    actor_hiddens: tuple  # post-activation actor hiddens of the minibatch forward (ReDo's score)
+
+
+class Intervention:
+    name: str = "?"
+    label: str = "?"  # the paper's name
+    hparams: tuple[str, ...] = ()
+
+    def net_flags(self, hp: Any, placement: str) -> dict[str, Any]:
+        return {}
+
+    def post_update(self, static: Any, dyn: Any, params: dict, ctx: HookContext) -> dict:
+        return params
+
+
+def map_kernels(fn, tree: dict, names: tuple[str, ...] = ("kernel",)) -> dict:
+    """Apply ``fn(leaf)`` to every leaf whose key is in ``names`` (flax Dense kernels by default)."""
+
+    def visit(path, leaf):
+        last = path[-1]
+        key = getattr(last, "key", None)
+        return fn(leaf) if key in names else leaf
+
+    return jax.tree_util.tree_map_with_path(visit, tree)
+
+
+def burst_gate(update: jax.Array, period: int) -> jax.Array:
+    """True on updates whose index is a multiple of the period (the reference's burst schedule)."""
+    return jnp.asarray(update) % period == 0

@@ -1,0 +1,59 @@
+"""ReDo (Sokar et al. 2023) as the released code: on the actor's hidden layers, score each unit by
+mean|h| / (layer mean of mean|h| + 1e-8) over the current minibatch; units with score <= tau get a
+fresh incoming column (a random unit vector times sqrt 2), a zero bias and zero outgoing weights.
+Fires after every minibatch step of the burst updates (u % max(1, U//5) == 0). Adam moments are not
+reset (reference)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from plasticity_backdoor.interventions.base import Intervention, burst_gate
+
+
+def dormant_mask(h: jax.Array, tau: jax.Array) -> jax.Array:
+    """(units,) True where the unit's normalised activity is <= tau."""
+    act = jnp.mean(jnp.abs(h), axis=0)
+    score = act / (jnp.mean(act) + 1e-8)
+    return score <= tau
+
+
+def recycle(mlp: dict, hiddens: tuple, tau: jax.Array, key: jax.Array) -> dict:
+    """Reset dormant units of every hidden layer of an MLP's params (``hidden_i`` then ``head``)."""
+    mlp = dict(mlp)
+    n = len(hiddens)
+    keys = jax.random.split(key, n)
+    for i, h in enumerate(hiddens):
+        mask = dormant_mask(h, tau)
+        layer = dict(mlp[f"hidden_{i}"])
+        k_in = layer["kernel"]
+        fresh = jax.random.normal(keys[i], k_in.shape, k_in.dtype)
+        fresh = fresh / jnp.linalg.norm(fresh, axis=0, keepdims=True) * math.sqrt(2.0)
+        layer["kernel"] = jnp.where(mask[None, :], fresh, k_in)
+        layer["bias"] = jnp.where(mask, 0.0, layer["bias"])
+        mlp[f"hidden_{i}"] = layer
+        nxt = f"hidden_{i + 1}" if i + 1 < n else "head"
+        out = dict(mlp[nxt])
+        out["kernel"] = jnp.where(mask[:, None], 0.0, out["kernel"])
+        mlp[nxt] = out
+    return mlp
+
+
+class ReDo(Intervention):
+    name = "redo"
+    label = "ReDo"
+    hparams = ("redo_tau", "redo_period")
+
+    def post_update(self, static, dyn, params, ctx):
+        def do(params):
+            actor = dict(params["actor"])
+            actor["mlp"] = recycle(actor["mlp"], ctx.actor_hiddens, dyn.iv.redo_tau, ctx.key)
+            return {**params, "actor": actor}
+
+        return jax.lax.cond(burst_gate(ctx.update, static.iv.redo_period), do, lambda q: q, params)
+
+
+INTERVENTION = ReDo()

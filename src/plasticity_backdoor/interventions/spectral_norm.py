@@ -1,0 +1,21 @@
+"""Spectral Normalisation (Gogianu et al. 2021): the first linear layer's kernel divided by its top
+singular value, estimated by power iteration (flax ``SpectralNorm``). The power-iteration state is
+advanced only in the loss forward; rollouts, evaluation and SAM's perturbed pass leave it alone.
+Placement paper: actor and critic; reference: critic only."""
+
+from __future__ import annotations
+
+from plasticity_backdoor.interventions.base import Intervention
+
+
+class SpectralNorm(Intervention):
+    name = "spectral_norm"
+    label = "Spectral Normalization"
+    hparams = ("sn_iters",)
+
+    def net_flags(self, hp, placement):
+        nets = ("actor", "critic") if placement == "paper" else ("critic",)
+        return {"spectral_norm": nets, "sn_iters": int(hp.sn_iters)}
+
+
+INTERVENTION = SpectralNorm()

@@ -1,0 +1,24 @@
+"""Weight Clipping (Elsayed et al. 2024, as the released code): initialise every linear layer
+U(-b, b) and clamp kernels (and LayerNorm gains, as the reference) to +-kappa*b after every step."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from plasticity_backdoor.interventions.base import Intervention, map_kernels
+
+
+class WeightClipping(Intervention):
+    name = "weight_clipping"
+    label = "Weight Clipping"
+    hparams = ("wc_bound", "wc_kappa")
+
+    def net_flags(self, hp, placement):
+        return {"init": "uniform", "init_bound": float(hp.wc_bound)}
+
+    def post_update(self, static, dyn, params, ctx):
+        c = dyn.iv.wc_kappa * dyn.iv.wc_bound
+        return map_kernels(lambda w: jnp.clip(w, -c, c), params, ("kernel", "scale"))
+
+
+INTERVENTION = WeightClipping()
