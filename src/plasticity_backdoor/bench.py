@@ -42,9 +42,11 @@ def measure(cfg: CaseConfig, seeds: int, repeats: int) -> dict:
 
 
 def run_bench(timesteps: int = 300_000, seeds_vmapped: int = 8, repeats: int = 3,
-              progress: bool = True) -> dict:
+              progress: bool = True, intervention: str | None = None) -> dict:
     env = registry.env_spec("CartPole-v1")
     task = registry.task(0)
+    if intervention is not None:
+        return _bench_intervention(env, task, intervention, timesteps, repeats, progress)
     troj = CaseConfig(env=env, task=task, attack=AttackConfig(name="trojdrl"), total_timesteps=timesteps)
     bare = CaseConfig(env=env, task=task, attack=AttackConfig(name="none"), total_timesteps=timesteps)
     out = {}
@@ -68,4 +70,29 @@ def run_bench(timesteps: int = 300_000, seeds_vmapped: int = 8, repeats: int = 3
         print(f"ratio case / bare         : {res['ratio']:>12.3f}")
         print(f"TrojDRL, {seeds_vmapped} seeds vmapped  : {res['vmapped_steps_per_s']:>12,.0f} env steps/s "
               f"({res['vmapped_speedup']:.2f}x one seed)")
+    return res
+
+
+def _bench_intervention(env, task, spec: str, timesteps: int, repeats: int, progress: bool) -> dict:
+    """The TrojDRL case with intervention ``spec`` vs with none, same process, 1 seed."""
+    from plasticity_backdoor import interventions
+
+    iv = interventions.config(spec)
+    base = CaseConfig(env=env, task=task, attack=AttackConfig(name="trojdrl"), total_timesteps=timesteps)
+    case = CaseConfig(env=env, task=task, attack=AttackConfig(name="trojdrl"), intervention=iv,
+                      total_timesteps=timesteps)
+    out = {}
+    for name, cfg in (("none", base), (iv.label, case)):
+        if progress:
+            print(f"bench {name}: 1 seed x {cfg.env_steps:,} steps ...", file=sys.stderr, flush=True)
+        out[name] = measure(cfg, 1, repeats)
+    none_sps, sps = out["none"]["steps_per_s"], out[iv.label]["steps_per_s"]
+    res = {"env": env.id, "task": task.id, "env_steps": base.env_steps, "repeats": repeats,
+           "intervention": iv.label, "set": list(iv.names), "none_steps_per_s": none_sps,
+           "intervention_steps_per_s": sps, "time_ratio": none_sps / sps,
+           "backend": jax.default_backend()}
+    if progress:
+        print(f"TrojDRL, intervention none : {none_sps:>12,.0f} env steps/s")
+        print(f"TrojDRL, {iv.label:<17} : {sps:>12,.0f} env steps/s")
+        print(f"time ratio {iv.label} / none : {res['time_ratio']:.3f}x")
     return res

@@ -316,8 +316,12 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from plasticity_backdoor.bench import run_bench
 
+    if args.intervention is not None:
+        from plasticity_backdoor import interventions
+
+        interventions.resolve(args.intervention)  # validate before any work
     res = run_bench(timesteps=args.timesteps, seeds_vmapped=args.seeds, repeats=args.repeats,
-                    progress=not args.json)
+                    progress=not args.json, intervention=args.intervention)
     if args.json:
         print(json.dumps(res))
     return 0
@@ -342,6 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--timesteps", type=_timesteps, default=300_000)
     b.add_argument("--seeds", type=_positive_int("seeds"), default=8, help="vmapped seeds figure")
     b.add_argument("--repeats", type=_positive_int("repeats"), default=3)
+    b.add_argument("--intervention", default=None,
+                   help="instead: the TrojDRL case with this intervention vs none (time ratio)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(fn=cmd_bench)
     return p

@@ -25,6 +25,14 @@ BAD = [
     (["--task", "0", "--threat", "post"], "threat 'post' is not available yet"),
     (["--task", "0", "--threat", "mid"], "unknown threat 'mid'"),
     (["--env", "LunarLander-v3", "--task", "26"], "not available yet; runnable now"),
+    (["--task", "0", "--intervention", "lac+layer_norm"], "names layer_norm twice"),
+    (["--task", "0", "--intervention", "sam", "--hp", "rho=0.1"], "unknown intervention hyperparameter 'rho'; known:"),
+    (["--task", "0", "--intervention", "sam", "--hp", "sam_rho=-1"], "sam_rho must be >= 0"),
+    (["--task", "0", "--intervention", "weight_clipping", "--hp", "wc_bound=0"], "wc_bound (b) must be > 0"),
+    (["--task", "0", "--intervention", "spectral_norm", "--hp", "sn_iters=0"], "power iterations"),
+    (["--task", "0", "--intervention", "redo", "--hp", "redo_tau=2"], "redo_tau must be in [0, 1]"),
+    (["--task", "0", "--intervention", "sam", "--hp", "wc_bound=0.3"], "does not apply to intervention 'sam'"),
+    (["--task", "0", "--intervention", "sam", "--placement", "middle"], "placement 'middle'; allowed: paper, reference"),
     (["--task", "0", "--bogus"], "unrecognized arguments"),
 ]
 
@@ -55,6 +63,31 @@ def test_bad_tasks_file(tmp_path, capsys, body, msg):
     code = main(["run", "--task", "60", "--tasks-file", _tasks_file(tmp_path, body)])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and msg in err[0]
+
+
+def test_intervention_config_file(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[intervention]\nname = 'sam'\n[intervention.hparams]\nsam_rho = -0.5\n")
+    assert main(["run", "--task", "0", "--config", str(bad)]) == 2
+    assert "sam_rho must be >= 0" in capsys.readouterr().err
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[intervention\n")
+    assert main(["run", "--task", "0", "--config", str(broken)]) == 2
+    assert "malformed TOML" in capsys.readouterr().err
+
+
+def test_run_records_the_resolved_intervention(tmp_path, capsys):
+    cfg = tmp_path / "iv.toml"
+    cfg.write_text("[intervention]\nname = 'slac'\nplacement = 'reference'\n[intervention.hparams]\n"
+                   "sam_rho = 0.02\n")
+    argv = ["run", "--task", "0", "--seeds", "1", "--timesteps", "2048", "--eval-steps", "50", "--json",
+            "--quiet", "--config", str(cfg), "--hp", "wc_bound=0.3"]
+    assert main(argv) == 0
+    agg = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    iv = agg["config"]["intervention"]
+    assert agg["intervention"] == "slac" and iv["set"] == ["weight_clipping", "layer_norm", "sam"]
+    assert iv["placement"] == "reference" and iv["hparams"]["sam_rho"] == 0.02
+    assert iv["hparams"]["wc_bound"] == 0.3 and iv["hparams"]["wc_kappa"] == 20.0 and "wd" not in iv["hparams"]
 
 
 def test_tasks_table(tmp_path, capsys):

@@ -19,7 +19,7 @@ class SAM(Intervention):
 
 def ascent(params: dict, grads: dict, rho: jax.Array) -> dict:
     """w + rho * g / (||g|| + 1e-12): finite at g = 0 (optax.contrib's normalize is not)."""
-    scale = rho / (optax.global_norm(grads) + 1e-12)
+    scale = rho / (optax.tree.norm(grads) + 1e-12)
     return jax.tree_util.tree_map(lambda p, g: p + scale * g, params, grads)
 
 

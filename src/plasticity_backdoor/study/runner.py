@@ -116,6 +116,8 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
         "env_steps": env_steps, "num_updates": num_updates, "eval_steps": cfg.eval_steps, "wall_s": wall_s,
         "train_s": train_s, "compile_s": compile_s, "eval_s": eval_s, "steps_per_s": steps_per_s,
         "case_id": cfg.case_id, "config": cfg.canonical(), "versions": versions(),
+        "intervention_set": list(cfg.intervention.names), "placement": cfg.intervention.placement,
+        "intervention_schedule": {"sp_period": static.iv.sp_period, "redo_period": static.iv.redo_period},
     }
     per_seed = []
     for i, sd in enumerate(seeds):
