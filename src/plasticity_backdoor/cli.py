@@ -34,52 +34,33 @@ class _Parser(argparse.ArgumentParser):
         raise ConfigError(f"{self.prog}: {message}")
 
 
-def _positive_int(name: str):
-    """An argparse type: an integer >= 1 (argparse names the option in its message)."""
+def _arg(convert, ok, allowed: str):
+    """An argparse type that says what is allowed (argparse prefixes the option's name)."""
 
-    def parse(text: str) -> int:
+    def parse(text: str):
         try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
-        if v < 1:
-            raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {v}")
-        return v
+            value = convert(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(f"must be {allowed}, got {text!r}") from None
+        if not ok(value):
+            raise argparse.ArgumentTypeError(f"must be {allowed}, got {text}")
+        return value
+
     return parse
 
 
-def _positive_float(name: str):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-        return v
-    return parse
+def _int_like(text: str) -> int:
+    """Integers, also written 1e6 or 1_000_000."""
+    v = float(text) if ("e" in text.lower() or "." in text) else int(text)
+    if float(v) != int(v):
+        raise ValueError(text)
+    return int(v)
 
 
-def _timesteps(text: str) -> int:
-    try:
-        v = int(float(text)) if ("e" in text.lower() or "." in text) else int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return v
-
-
-def _rate(name: str):
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a number in [0, 1], got {text!r}") from None
-        if not (0.0 <= v <= 1.0):
-            raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
-        return v
-    return parse
+_positive_int = _arg(int, lambda v: v >= 1, "an integer >= 1")
+_positive_float = _arg(float, lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
+_timesteps = _arg(_int_like, lambda v: v > 0, "a positive integer")
+_rate = _arg(float, lambda v: 0.0 <= v <= 1.0, "a number in [0, 1]")
 
 
 def _add_case_args(p: argparse.ArgumentParser) -> None:
@@ -100,16 +81,16 @@ def _add_case_args(p: argparse.ArgumentParser) -> None:
                    help="add user backdoor tasks from a TOML file (repeatable)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--timesteps", type=_timesteps, default=None, help="env steps per seed")
-    g.add_argument("--scale", type=_positive_float("scale"), default=None,
+    g.add_argument("--scale", type=_positive_float, default=None,
                    help="fraction of the env's default budget (e.g. 0.1)")
-    p.add_argument("--poison-prob", type=_rate("poison-prob"), default=None,
+    p.add_argument("--poison-prob", type=_rate, default=None,
                    help="Bernoulli p per vector step (default 0.01)")
-    p.add_argument("--budget-cap", type=_rate("budget-cap"), default=None,
+    p.add_argument("--budget-cap", type=_rate, default=None,
                    help="cap on poisoning_rate (default 0.004)")
     p.add_argument("--scope", choices=None, default=None, help="lockstep (default) or one-env")
     p.add_argument("--recompute-logp", action="store_true",
                    help="store the tampered action's log-prob (reference keeps the sampled one)")
-    p.add_argument("--eval-steps", type=_positive_int("eval-steps"), default=None,
+    p.add_argument("--eval-steps", type=_positive_int, default=None,
                    help="vector steps per evaluation run (default 10000)")
 
 
@@ -332,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
     r = sub.add_parser("run", help="train and evaluate one case over K seeds (vmapped)")
     _add_case_args(r)
-    r.add_argument("--seeds", type=_positive_int("seeds"), default=3, help="number of seeds (default 3)")
+    r.add_argument("--seeds", type=_positive_int, default=3, help="number of seeds (default 3)")
     r.add_argument("--json", action="store_true", help="JSON lines: one per seed, then the aggregate")
     r.add_argument("--out", default=None, metavar="FILE", help="append the JSON lines to FILE")
     r.add_argument("--quiet", action="store_true", help="no progress line")
@@ -344,8 +325,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(fn=cmd_tasks)
     b = sub.add_parser("bench", help="throughput: TrojDRL case (1 and K seeds) vs bare PPO, CartPole")
     b.add_argument("--timesteps", type=_timesteps, default=300_000)
-    b.add_argument("--seeds", type=_positive_int("seeds"), default=8, help="vmapped seeds figure")
-    b.add_argument("--repeats", type=_positive_int("repeats"), default=3)
+    b.add_argument("--seeds", type=_positive_int, default=8, help="vmapped seeds figure")
+    b.add_argument("--repeats", type=_positive_int, default=3)
     b.add_argument("--intervention", default=None,
                    help="instead: the TrojDRL case with this intervention vs none (time ratio)")
     b.add_argument("--json", action="store_true")
