@@ -144,8 +144,8 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> CaseState:
 def act(static: Static, dyn: Dyn, params: Any, net_state: Any, obs: jax.Array, ast: atk.AttackState,
         key: jax.Array, z: jax.Array, pick: jax.Array):
     """The agent-side half of a vector step, shared by JAX and host envs: schedule (from the step's
-    draw), trigger, sample, tamper. Returns (obs seen, executed action, log-prob, value, poisoned
-    mask, tampered mask, unit, attack state)."""
+    draw), trigger, sample, tamper. Returns (obs seen, executed action, log-prob, poisoned mask,
+    tampered mask, unit, attack state). Values are computed for the whole rollout afterwards."""
     a_dyn = dyn.attack
     mask, unit, ast = atk.schedule(static.attack, a_dyn, ast, z, pick)
     if static.attack.active:
@@ -153,11 +153,10 @@ def act(static: Static, dyn: Dyn, params: Any, net_state: Any, obs: jax.Array, a
     noisy = static.attack.active and static.attack.tamper and not static.env.discrete
     k_act, k_tamper = jax.random.split(key) if noisy else (key, key)
     action, logp, actor_out = policy.sample(static.net, params["actor"], obs, k_act, net_state["actor"])
-    value = critic_apply(static.net, params["critic"], obs, net_state["critic"])
     executed, tampered, ast = atk.tamper(static.attack, a_dyn, ast, mask, unit, action, k_tamper)
     if static.attack.active and static.attack.recompute_logp:
         logp, _ = policy.log_prob_entropy(static.net, actor_out, executed)
-    return obs, executed, logp, value, mask, tampered, unit, ast
+    return obs, executed, logp, mask, tampered, unit, ast
 
 
 def attack_reward(static: Static, dyn: Dyn, mask, unit, executed, reward):
@@ -168,7 +167,8 @@ def attack_reward(static: Static, dyn: Dyn, mask, unit, executed, reward):
 def rollout(static: Static, dyn: Dyn, state: CaseState):
     """num_steps vector steps inside ``lax.scan``; returns (state, Rollout, episode stats).
 
-    Keys and the schedule's draws for all steps are made up front (vectorised), not per step.
+    Keys and the schedule's draws for all steps are made up front (vectorised), and the values after
+    the scan in one batch: per-step work is only the actor, the attack and the env.
     """
     venv = make_vec_env(static.env, static.ppo.num_envs)
     t = static.ppo.num_steps
@@ -179,7 +179,7 @@ def rollout(static: Static, dyn: Dyn, state: CaseState):
     def step(carry, xs):
         env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
         k, z, pick = xs
-        seen, executed, logp, value, mask, tampered, unit, ast = act(
+        seen, executed, logp, mask, tampered, unit, ast = act(
             static, dyn, state.params, state.net_state, obs, ast, k[0], z, pick)
         env_state, tr = venv.step(k[1], env_state, executed)
         reward = attack_reward(static, dyn, mask, unit, executed, tr.reward)
@@ -190,13 +190,16 @@ def rollout(static: Static, dyn: Dyn, state: CaseState):
         fin_cnt = fin_cnt + jnp.sum(done, dtype=jnp.int32)
         ep_ret = jnp.where(done, 0.0, ep_ret)
         ep_len = jnp.where(done, 0, ep_len)
-        out = Rollout(seen, executed, logp, value, reward, tr.terminated, tr.truncated,
+        out = Rollout(seen, executed, logp, None, reward, tr.terminated, tr.truncated,
                       tr.final_obs, mask, tampered)
         return (env_state, tr.obs, ast, ep_ret, ep_len, fin_sum, fin_cnt), out
 
     carry0 = (state.env_state, state.obs, state.attack, state.ep_return, state.ep_length,
               jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
     carry, traj = jax.lax.scan(step, carry0, (step_keys, draws.z, draws.pick))
+    # V(s_t) of what the agent saw, for all steps in one batched call (the critic is fixed here)
+    traj = traj._replace(value=critic_apply(static.net, state.params["critic"], traj.obs,
+                                            state.net_state["critic"]))
     env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
     state = state._replace(env_state=env_state, obs=obs, key=keys[0], attack=ast, ep_return=ep_ret,
                            ep_length=ep_len)
