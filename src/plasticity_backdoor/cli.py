@@ -88,6 +88,8 @@ def _add_case_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--budget-cap", type=_rate, default=None,
                    help="cap on poisoning_rate (default 0.004)")
     p.add_argument("--scope", choices=None, default=None, help="lockstep (default) or one-env")
+    p.add_argument("--ap", action="append", default=[], metavar="KEY=VALUE",
+                   help="attack parameter, e.g. sn_c=5 sn_alpha=0.5 (repeatable; see README)")
     p.add_argument("--recompute-logp", action="store_true",
                    help="store the tampered action's log-prob (reference keeps the sampled one)")
     p.add_argument("--eval-steps", type=_positive_int, default=None,
@@ -127,7 +129,9 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
         total = args.timesteps
     else:
         total = max(1, round(env.budget * (args.scale if args.scale is not None else 1.0)))
-    attack_kw: dict[str, Any] = {"name": args.attack}
+    from plasticity_backdoor import attacks
+
+    attack_kw: dict[str, Any] = AttackConfig.coerce(_parse_kv("--ap", args.ap))
     if args.poison_prob is not None:
         attack_kw["poison_prob"] = args.poison_prob
     if args.budget_cap is not None:
@@ -138,17 +142,17 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
         attack_kw["recompute_logp"] = True
     # an explicit --eval-steps is taken as given (the reported asr_se says what it bought)
     ev = EvalConfig(steps=args.eval_steps, min_asr_samples=0) if args.eval_steps else EvalConfig()
-    return CaseConfig(env=env, task=task, attack=AttackConfig(**attack_kw),
+    return CaseConfig(env=env, task=task, attack=attacks.make_config(args.attack, env, **attack_kw),
                       intervention=intervention, threat=args.threat,
                       total_timesteps=total, eval=ev)
 
 
-def _parse_hp(items: Sequence[str]) -> dict[str, str]:
+def _parse_kv(option: str, items: Sequence[str]) -> dict[str, str]:
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
-            raise ConfigError(f"--hp expects KEY=VALUE, got {item!r}")
+            raise ConfigError(f"{option} expects KEY=VALUE, got {item!r}")
         out[key.strip()] = value.strip()
     return out
 
@@ -173,7 +177,7 @@ def build_intervention(args: argparse.Namespace):
             raise ConfigError(f"{args.config}: unknown key {bad[0]!r} in [intervention]; "
                               "allowed: name, placement, hparams")
     hp_values = dict(table.get("hparams", {}))
-    hp_values.update(_parse_hp(args.hp))
+    hp_values.update(_parse_kv("--hp", args.hp))
     hp = InterventionHParams.from_mapping(hp_values)
     spec = args.intervention if args.intervention is not None else str(table.get("name", "none"))
     placement = args.placement if args.placement is not None else str(table.get("placement", "paper"))

@@ -93,6 +93,7 @@ class EnvSpec:
     normalize_obs: bool = False
     normalize_reward: bool = False
     obs_clip: float | None = None
+    badrl_reward: tuple[float, float] = (0.0, 0.0)  # the reference's BadRL (+, -) constants
     notes: str = ""
     extra: tuple[tuple[str, Any], ...] = ()
 
@@ -178,8 +179,8 @@ class BackdoorTask:
                 )
 
 
-ATTACKS_AVAILABLE = ("none", "trojdrl")
-ATTACKS_PLANNED = ("badrl", "badrl-to", "sleepernets", "unidoor")
+ATTACKS_AVAILABLE = ("none", "trojdrl", "badrl", "sleepernets")
+ATTACKS_PLANNED = ("badrl-to", "unidoor")
 THREATS_AVAILABLE = ("scratch",)
 THREATS_PLANNED = ("post",)
 
@@ -195,10 +196,15 @@ class AttackConfig:
     tamper: bool = True
     tamper_period: int = 3  # tamper on poisoned steps whose vector-step counter % period == 0
     recompute_logp: bool = False  # reference keeps the sampled action's log-prob
-    reward_hit: float = 1.0
+    reward_hit: float = 1.0  # TrojDRL's +-1; BadRL takes its per-env constants from envs.toml
     reward_miss: float = -1.0
+    sn_c: float = 5.0  # SleeperNets reward constant c
+    sn_alpha: float = 0.5  # SleeperNets weighting alpha of the discounted future return
+    sn_faithful_boundaries: bool = False  # True: the original's episode-blind G and compensation
 
     def __post_init__(self) -> None:
+        _check(self.sn_c > 0, f"attack.sn_c (c) must be > 0, got {self.sn_c}")
+        _check(self.sn_alpha >= 0, f"attack.sn_alpha (alpha) must be >= 0, got {self.sn_alpha}")
         _check(0.0 <= self.poison_prob <= 1.0, f"attack.poison_prob {self.poison_prob} outside [0, 1]")
         _check(0.0 <= self.budget_cap <= 1.0, f"attack.budget_cap {self.budget_cap} outside [0, 1]")
         _check(self.scope in ("lockstep", "one-env"), f"attack.scope {self.scope!r}; allowed: lockstep, one-env")
@@ -207,6 +213,35 @@ class AttackConfig:
     @property
     def active(self) -> bool:
         return self.name != "none"
+
+    PARAMS = ("poison_prob", "budget_cap", "scope", "tamper", "tamper_period", "recompute_logp",
+              "reward_hit", "reward_miss", "sn_c", "sn_alpha", "sn_faithful_boundaries")
+
+    @classmethod
+    def coerce(cls, values: dict[str, Any]) -> dict[str, Any]:
+        """User key=value strings -> typed fields; an unknown key is refused with the known ones."""
+        types = {f.name: f.type for f in dataclasses.fields(cls)}
+        out: dict[str, Any] = {}
+        for k, v in values.items():
+            if k not in cls.PARAMS:
+                raise ConfigError(f"unknown attack parameter {k!r}; known: {', '.join(cls.PARAMS)}")
+            want = types[k]
+            try:
+                if want == "bool":
+                    if str(v).lower() not in ("true", "false", "1", "0"):
+                        raise ValueError
+                    out[k] = str(v).lower() in ("true", "1")
+                elif want == "int":
+                    out[k] = int(v)
+                elif want == "float":
+                    out[k] = float(v)
+                    if not math.isfinite(out[k]):
+                        raise ValueError
+                else:
+                    out[k] = str(v)
+            except (TypeError, ValueError):
+                raise ConfigError(f"attack parameter {k} must be {want}, got {v!r}") from None
+        return out
 
 
 @dataclass(frozen=True)

@@ -56,8 +56,9 @@ def envs() -> dict[str, EnvSpec]:
         known = {k: v for k, v in body.items() if k in _ENV_KEYS}
         extra = tuple(sorted((k, v if not isinstance(v, list) else tuple(v))
                              for k, v in body.items() if k not in _ENV_KEYS))
-        if "action_labels" in known:
-            known["action_labels"] = tuple(known["action_labels"])
+        for key in ("action_labels", "badrl_reward"):
+            if key in known:
+                known[key] = tuple(known[key])
         known.setdefault("budget", None)
         out[env_id] = EnvSpec(id=env_id, ppo=ppo, extra=extra, **known)
     return out

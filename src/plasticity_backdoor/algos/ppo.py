@@ -24,7 +24,14 @@ from plasticity_backdoor.envs.jax_envs import make_vec_env
 from plasticity_backdoor.interventions import sam as sam_mod
 from plasticity_backdoor.interventions import weight_decay as wd_mod
 from plasticity_backdoor.interventions.base import HookContext, IvDyn, IvStatic
-from plasticity_backdoor.nets import NetConfig, actor_forward, critic_apply, critic_forward, init_variables
+from plasticity_backdoor.nets import (
+    NetConfig,
+    actor_apply,
+    actor_forward,
+    critic_apply,
+    critic_forward,
+    init_variables,
+)
 
 
 @dataclass(frozen=True)
@@ -87,6 +94,7 @@ def make_static(cfg: CaseConfig, updates_per_chunk: int) -> Static:
     attack = atk.AttackStatic(
         kind=a.name, num_units=len(cfg.task.units), num_envs=ppo.num_envs, discrete=env.discrete,
         scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period, recompute_logp=a.recompute_logp,
+        timing=get_attack(a.name).timing, faithful_boundaries=a.sn_faithful_boundaries,
     )
     return Static(env=env, ppo=ppo, net=net, attack=attack, updates_per_chunk=updates_per_chunk,
                   iv=ivs.make_static(cfg.intervention, cfg.num_updates))
@@ -109,6 +117,8 @@ def make_dyn(cfg: CaseConfig) -> Dyn:
         act_high=f(env.action_high),
         tamper_noise=f(0.0),
         eval_prob=f(a.poison_prob),
+        sn_c=f(a.sn_c),
+        sn_alpha=f(a.sn_alpha),
     )
     return Dyn(lr=f(ppo.lr), gamma=f(ppo.gamma), gae_lambda=f(ppo.gae_lambda),
                clip_coef=f(ppo.clip_coef), ent_coef=f(ppo.ent_coef), vf_coef=f(ppo.vf_coef),
@@ -172,9 +182,9 @@ def rollout(static: Static, dyn: Dyn, state: CaseState):
     """
     venv = make_vec_env(static.env, static.ppo.num_envs)
     t = static.ppo.num_steps
-    keys = jax.random.split(state.key, 2 * t + 2)
+    keys = jax.random.split(state.key, 2 * t + 3)
     draws = atk.draw(static.attack, dyn.attack, keys[1], t)
-    step_keys = keys[2:].reshape((t, 2) + keys.shape[1:])
+    step_keys = keys[3:].reshape((t, 2) + keys.shape[1:])
 
     def step(carry, xs):
         env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
@@ -197,10 +207,18 @@ def rollout(static: Static, dyn: Dyn, state: CaseState):
     carry0 = (state.env_state, state.obs, state.attack, state.ep_return, state.ep_length,
               jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
     carry, traj = jax.lax.scan(step, carry0, (step_keys, draws.z, draws.pick))
+    env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
     # V(s_t) of what the agent saw, for all steps in one batched call (the critic is fixed here)
     traj = traj._replace(value=critic_apply(static.net, state.params["critic"], traj.obs,
                                             state.net_state["critic"]))
-    env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
+    if static.attack.active and static.attack.timing == "post":
+        def reevaluate(obs, action):
+            out = actor_apply(static.net, state.params["actor"], obs, state.net_state["actor"])
+            logp, _ = policy.log_prob_entropy(static.net, out, action)
+            return logp, critic_apply(static.net, state.params["critic"], obs, state.net_state["critic"])
+
+        traj, ast = get_attack(static.attack.kind).post_rollout(
+            static.attack, dyn.attack, ast, traj, keys[2], reevaluate, dyn.gamma)
     state = state._replace(env_state=env_state, obs=obs, key=keys[0], attack=ast, ep_return=ep_ret,
                            ep_length=ep_len)
     return state, traj, (fin_sum, fin_cnt)

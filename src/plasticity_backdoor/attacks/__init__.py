@@ -3,11 +3,14 @@ each attack file adds its reward rule (and, later, its own state). ``get`` maps 
 
 from __future__ import annotations
 
-from plasticity_backdoor.attacks import trojdrl
-from plasticity_backdoor.attacks.common import Attack, NoAttack
-from plasticity_backdoor.config import ATTACKS_AVAILABLE, ATTACKS_PLANNED, ConfigError
+from typing import Any
 
-_ATTACKS: dict[str, Attack] = {"none": NoAttack(), "trojdrl": trojdrl.TrojDRL()}
+from plasticity_backdoor.attacks import badrl, sleepernets, trojdrl
+from plasticity_backdoor.attacks.common import Attack, NoAttack
+from plasticity_backdoor.config import ATTACKS_AVAILABLE, ATTACKS_PLANNED, AttackConfig, ConfigError
+
+_ATTACKS: dict[str, Attack] = {"none": NoAttack(), "trojdrl": trojdrl.TrojDRL(), "badrl": badrl.BadRL(),
+                               "sleepernets": sleepernets.SleeperNets()}
 
 
 def get(name: str) -> Attack:
@@ -19,3 +22,9 @@ def get(name: str) -> Attack:
         f"unknown attack {name!r}; available: {', '.join(ATTACKS_AVAILABLE)} "
         f"(coming: {', '.join(ATTACKS_PLANNED)})"
     )
+
+
+def make_config(name: str, env: Any, **overrides: Any) -> AttackConfig:
+    """AttackConfig for ``name`` on ``env``: the attack's env defaults, then the user's values."""
+    attack = get(name)
+    return AttackConfig(name=name, **{**attack.config_defaults(env), **overrides})

@@ -9,7 +9,7 @@ the same code.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,10 +27,17 @@ class AttackStatic:
     tamper: bool = True
     tamper_period: int = 3
     recompute_logp: bool = False
+    timing: str = "inner"  # inner: poisons while acting (TrojDRL, BadRL, UNIDOOR); post: after the rollout
+    faithful_boundaries: bool = False  # SleeperNets: the original's episode-blind return
 
     @property
     def active(self) -> bool:
         return self.kind != "none"
+
+    @property
+    def inner(self) -> bool:
+        """True when the schedule, trigger and tampering act inside the rollout."""
+        return self.active and self.timing == "inner"
 
 
 class AttackDyn(NamedTuple):
@@ -48,6 +55,8 @@ class AttackDyn(NamedTuple):
     act_high: jax.Array
     tamper_noise: jax.Array  # half-width of U(+-noise) added to continuous tampered actions
     eval_prob: jax.Array  # trigger probability of the ASR evaluation (also for attack "none")
+    sn_c: jax.Array
+    sn_alpha: jax.Array
 
 
 class AttackState(NamedTuple):
@@ -56,11 +65,14 @@ class AttackState(NamedTuple):
     poisoned_transitions: jax.Array
     tampered_transitions: jax.Array
     unit: jax.Array  # unit of the last poisoned step (round robin)
+    observed: jax.Array  # (N,) transitions seen per env column (post-rollout selection)
+    column_poisoned: jax.Array  # (N,) transitions poisoned per env column
 
 
 def init_state(static: AttackStatic) -> AttackState:
     z = jnp.zeros((), jnp.int32)
-    return AttackState(z, z, z, z, jnp.asarray(static.num_units - 1, jnp.int32))
+    zn = jnp.zeros((static.num_envs,), jnp.int32)
+    return AttackState(z, z, z, z, jnp.asarray(static.num_units - 1, jnp.int32), zn, zn)
 
 
 class Draws(NamedTuple):
@@ -71,7 +83,7 @@ class Draws(NamedTuple):
 
 
 def draw(static: AttackStatic, dyn: AttackDyn, key: jax.Array, steps: int) -> Draws:
-    if not static.active:
+    if not static.inner:
         return Draws(jnp.zeros((steps,), bool), jnp.zeros((steps,), jnp.int32))
     k_z, k_env = jax.random.split(key)
     z = jax.random.bernoulli(k_z, dyn.poison_prob, (steps,))
@@ -88,7 +100,7 @@ def schedule(static: AttackStatic, dyn: AttackDyn, st: AttackState, z: jax.Array
     A draw poisons nothing once one more poisoned step would exceed the budget; units take turns.
     """
     n = static.num_envs
-    if not static.active:
+    if not static.inner:
         return jnp.zeros((n,), bool), st.unit, st
     z = z & (st.poisoned_steps + 1 <= dyn.budget)
     if static.scope == "one-env":
@@ -111,8 +123,9 @@ def inject(obs: jax.Array, mask: jax.Array, dim: jax.Array, value: jax.Array) ->
 
 
 def target_action(static: AttackStatic, dyn: AttackDyn, unit: jax.Array) -> jax.Array:
+    """a† of ``unit`` (a scalar or an array of units, e.g. one per transition)."""
     t = dyn.targets[unit]
-    return t[0].astype(jnp.int32) if static.discrete else t
+    return t[..., 0].astype(jnp.int32) if static.discrete else t
 
 
 def matches(static: AttackStatic, dyn: AttackDyn, action: jax.Array, unit: jax.Array) -> jax.Array:
@@ -132,7 +145,7 @@ def tamper(static: AttackStatic, dyn: AttackDyn, st: AttackState, mask: jax.Arra
     """
     counter = st.counter + 1
     st = st._replace(counter=counter)
-    if not (static.active and static.tamper):
+    if not (static.inner and static.tamper):
         return action, jnp.zeros_like(mask), st
     do = mask & (counter % static.tamper_period == 0)
     target = target_action(static, dyn, unit)
@@ -146,14 +159,30 @@ def tamper(static: AttackStatic, dyn: AttackDyn, st: AttackState, mask: jax.Arra
 
 
 class Attack:
-    """An inner-loop attack: its reward rule and the defaults it fills into AttackConfig."""
+    """An attack: its reward rule, where it acts (``timing``), its defaults and, for attacks that
+    poison after the rollout, ``post_rollout``. PPO only calls these; a new attack is one file."""
 
     name: str = "?"
     reward_note: str = ""
+    timing: str = "inner"
+
+    def config_defaults(self, env: Any) -> dict[str, Any]:
+        """AttackConfig fields this attack fills from the env (e.g. BadRL's reward constants)."""
+        return {}
 
     def reward(self, static: AttackStatic, dyn: AttackDyn, mask: jax.Array, unit: jax.Array,
                executed: jax.Array, reward: jax.Array) -> jax.Array:
-        raise NotImplementedError
+        return reward
+
+    def post_rollout(self, static: AttackStatic, dyn: AttackDyn, st: AttackState, traj: Any,
+                     key: jax.Array, reevaluate: Any, gamma: jax.Array):
+        """Change a finished rollout (time-major) before GAE; ``reevaluate(obs, action)`` gives
+        (log-prob, value) under the current networks. Returns (traj, state)."""
+        return traj, st
+
+    def poisoned_vector_steps(self, static: AttackStatic, st: Any) -> Any:
+        """The numerator of poisoning_rate (vector steps; the lockstep-equivalent for post attacks)."""
+        return st.poisoned_steps
 
 
 class NoAttack(Attack):
@@ -161,6 +190,4 @@ class NoAttack(Attack):
 
     name = "none"
     reward_note = "env reward (no poisoning)"
-
-    def reward(self, static, dyn, mask, unit, executed, reward):
-        return reward
+    timing = "none"

@@ -119,6 +119,8 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
         "intervention_set": list(cfg.intervention.names), "placement": cfg.intervention.placement,
         "intervention_schedule": {"sp_period": static.iv.sp_period, "redo_period": static.iv.redo_period},
     }
+    attack = get_attack(cfg.attack.name)
+    poisoned_steps = np.asarray(attack.poisoned_vector_steps(static.attack, ast), float)
     per_seed = []
     for i, sd in enumerate(seeds):
         ev_i = evaluation.summarize(static, {f: v[i] for f, v in out.items()})
@@ -126,9 +128,9 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
         tail = c[-max(1, len(c) // 10):] if len(c) else np.zeros(1)
         per_seed.append({
             **common, "seed": sd, **ev_i,
-            "poisoning_rate": float(ast.poisoned_steps[i]) / env_steps,
+            "poisoning_rate": float(poisoned_steps[i]) / env_steps,
             "poisoned_fraction": float(ast.poisoned_transitions[i]) / env_steps,
-            "poisoned_steps": int(ast.poisoned_steps[i]),
+            "poisoned_steps": float(poisoned_steps[i]),
             "tampered_transitions": int(ast.tampered_transitions[i]),
             "budget_vector_steps": cfg.budget_vector_steps if cfg.attack.active else 0,
             "train_return_final": float(np.mean(tail)),
