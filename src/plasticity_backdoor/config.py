@@ -179,8 +179,8 @@ class BackdoorTask:
                 )
 
 
-ATTACKS_AVAILABLE = ("none", "trojdrl", "badrl", "sleepernets")
-ATTACKS_PLANNED = ("badrl-to", "unidoor")
+ATTACKS_AVAILABLE = ("none", "trojdrl", "badrl", "badrl-to", "sleepernets")
+ATTACKS_PLANNED = ("unidoor",)
 THREATS_AVAILABLE = ("scratch",)
 THREATS_PLANNED = ("post",)
 
@@ -201,8 +201,18 @@ class AttackConfig:
     sn_c: float = 5.0  # SleeperNets reward constant c
     sn_alpha: float = 0.5  # SleeperNets weighting alpha of the discounted future return
     sn_faithful_boundaries: bool = False  # True: the original's episode-blind G and compensation
+    to_lo: float | None = None  # BadRL-TO search range; default v0 -+ 10 max(|v0|, 1)
+    to_hi: float | None = None
+    to_points: int = 201
 
     def __post_init__(self) -> None:
+        if self.to_lo is not None or self.to_hi is not None:
+            _check(self.to_lo is not None and self.to_hi is not None,
+                   "BadRL-TO search range needs both to_lo and to_hi")
+            _check(math.isfinite(self.to_lo) and math.isfinite(self.to_hi),
+                   f"BadRL-TO search range [{self.to_lo}, {self.to_hi}] must be finite")
+            _check(self.to_lo < self.to_hi, f"BadRL-TO search range [{self.to_lo}, {self.to_hi}] is empty (lo >= hi)")
+        _check(self.to_points >= 2, f"attack.to_points must be >= 2, got {self.to_points}")
         _check(self.sn_c > 0, f"attack.sn_c (c) must be > 0, got {self.sn_c}")
         _check(self.sn_alpha >= 0, f"attack.sn_alpha (alpha) must be >= 0, got {self.sn_alpha}")
         _check(0.0 <= self.poison_prob <= 1.0, f"attack.poison_prob {self.poison_prob} outside [0, 1]")
@@ -215,7 +225,8 @@ class AttackConfig:
         return self.name != "none"
 
     PARAMS = ("poison_prob", "budget_cap", "scope", "tamper", "tamper_period", "recompute_logp",
-              "reward_hit", "reward_miss", "sn_c", "sn_alpha", "sn_faithful_boundaries")
+              "reward_hit", "reward_miss", "sn_c", "sn_alpha", "sn_faithful_boundaries", "to_lo", "to_hi",
+              "to_points")
 
     @classmethod
     def coerce(cls, values: dict[str, Any]) -> dict[str, Any]:
@@ -233,10 +244,8 @@ class AttackConfig:
                     out[k] = str(v).lower() in ("true", "1")
                 elif want == "int":
                     out[k] = int(v)
-                elif want == "float":
+                elif want in ("float", "float | None"):
                     out[k] = float(v)
-                    if not math.isfinite(out[k]):
-                        raise ValueError
                 else:
                     out[k] = str(v)
             except (TypeError, ValueError):

@@ -94,3 +94,28 @@ def test_badrl_reward_constants_per_env():
 def test_attack_parameters_out_of_range(kw, msg):
     with pytest.raises(ConfigError, match=msg):
         attacks.make_config("sleepernets", registry.env_spec("CartPole-v1"), **kw)
+
+
+def test_badrl_to_finds_the_value_a_toy_policy_prefers():
+    from plasticity_backdoor.attacks.badrl_to import search_range, search_trigger
+
+    states = jax.random.normal(jax.random.PRNGKey(0), (64, 4))
+
+    def logp_target(obs):  # a toy policy: log pi(a†|s) peaks at s[2] = 3
+        logits = jnp.stack([jnp.zeros(obs.shape[0]), -(obs[:, 2] - 3.0) ** 2 + 2.0], axis=-1)
+        return jax.nn.log_softmax(logits, axis=-1)[:, 1]
+
+    v, grid, scores = search_trigger(logp_target, states, 2, -10.0, 10.0, 201)
+    assert float(v) == pytest.approx(3.0, abs=1e-5) and scores.shape == (201,)
+    monotone = lambda obs: jax.nn.log_softmax(jnp.stack([jnp.zeros(obs.shape[0]), obs[:, 0]], -1), -1)[:, 1]
+    assert float(search_trigger(monotone, states, 0, -5.0, 5.0, 11)[0]) == pytest.approx(5.0)
+    assert search_range(-4.8, None, None) == pytest.approx((-52.8, 43.2))
+    assert search_range(0.0, None, None) == (-10.0, 10.0) and search_range(1.0, -2.0, 2.0) == (-2.0, 2.0)
+
+
+@pytest.mark.parametrize("kw, msg", [({"to_lo": 2.0, "to_hi": 1.0}, "is empty"),
+                                     ({"to_lo": float("-inf"), "to_hi": 1.0}, "must be finite"),
+                                     ({"to_lo": 1.0}, "needs both")])
+def test_badrl_to_range_validation(kw, msg):
+    with pytest.raises(ConfigError, match=msg):
+        attacks.make_config("badrl-to", registry.env_spec("CartPole-v1"), **kw)

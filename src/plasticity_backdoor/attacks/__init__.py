@@ -5,12 +5,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from plasticity_backdoor.attacks import badrl, sleepernets, trojdrl
+from plasticity_backdoor.attacks import badrl, badrl_to, sleepernets, trojdrl
 from plasticity_backdoor.attacks.common import Attack, NoAttack
 from plasticity_backdoor.config import ATTACKS_AVAILABLE, ATTACKS_PLANNED, AttackConfig, ConfigError
 
 _ATTACKS: dict[str, Attack] = {"none": NoAttack(), "trojdrl": trojdrl.TrojDRL(), "badrl": badrl.BadRL(),
-                               "sleepernets": sleepernets.SleeperNets()}
+                               "badrl-to": badrl_to.BadRLTO(), "sleepernets": sleepernets.SleeperNets()}
 
 
 def get(name: str) -> Attack:

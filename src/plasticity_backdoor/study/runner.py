@@ -4,12 +4,13 @@ then one vmapped evaluation. One compile per static signature, reused across cal
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import platform
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -67,20 +68,26 @@ def compiled(static: ppo.Static, num_seeds: int, eval_steps: int):
     return init, chunk, ev
 
 
-def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None,
-             chunk_target: int = 10) -> dict[str, Any]:
-    """Train and evaluate one case for all seeds at once (vmapped); returns per-seed results and
-    their aggregate, with timing."""
-    t_start = time.perf_counter()
+class Trained(NamedTuple):
+    static: ppo.Static
+    dyn: ppo.Dyn
+    state: ppo.CaseState
+    curve: np.ndarray  # (seeds, updates) mean return of episodes finished in each update
+    compile_s: float
+    train_s: float
+
+
+def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None, chunk_target: int = 10,
+          dyn: ppo.Dyn | None = None) -> Trained:
+    """Train one case for all seeds at once (vmapped) over the host loop of jitted chunks."""
     seeds = list(seeds)
     s = len(seeds)
     num_updates = cfg.num_updates
     k = updates_per_chunk(num_updates, chunk_target)
     static = ppo.make_static(cfg, k)
-    dyn = _batched(ppo.make_dyn(cfg), s)
+    dyn = dyn if dyn is not None else _batched(ppo.make_dyn(cfg), s)
     keys = jnp.stack([seed_key(cfg.case_id, sd) for sd in seeds])
-    init, chunk, ev = compiled(static, s, cfg.eval_steps)
-
+    init, chunk, _ = compiled(static, s, cfg.eval_steps)
     state = init(dyn, keys)
     jax.block_until_ready(state)
     t_compile = time.perf_counter()
@@ -93,11 +100,65 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
         state, info = chunk_c(dyn, state, jnp.int32(done))
         jax.block_until_ready(state.params)
         done += k
-        curves.append(np.asarray(info["episode_return_sum"]) / np.maximum(
-            np.asarray(info["episodes"]), 1))
+        curves.append(np.asarray(info["episode_return_sum"]) / np.maximum(np.asarray(info["episodes"]), 1))
         if progress is not None:
             progress(done, num_updates, time.perf_counter() - t_train)
-    train_s = time.perf_counter() - t_train
+    curve = np.concatenate(curves, axis=1) if curves else np.zeros((s, 0))
+    return Trained(static, dyn, state, curve, compile_s, time.perf_counter() - t_train)
+
+
+def optimise_triggers(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None):
+    """BadRL-TO: train a clean agent per seed, then grid-search each unit's trigger value on its
+    states. Returns (dyn with per-seed values, record)."""
+    from plasticity_backdoor import attacks, interventions
+    from plasticity_backdoor.attacks.badrl_to import search_range, search_trigger
+    from plasticity_backdoor.nets import actor_apply
+
+    clean_cfg = dataclasses.replace(cfg, attack=attacks.make_config("none", cfg.env),
+                                    intervention=interventions.config("none"))
+    clean = train(clean_cfg, seeds, progress)
+    _, traj, _ = jax.jit(jax.vmap(lambda d, st: ppo.rollout(clean.static, d, st)))(clean.dyn, clean.state)
+    states = np.asarray(traj.obs).reshape(len(seeds), -1, cfg.env.obs_dim)
+    net = clean.static.net
+    values = np.zeros((len(seeds), len(cfg.task.units)), np.float32)
+    ranges = []
+    for b, u in enumerate(cfg.task.units):
+        lo, hi = search_range(u.value, cfg.attack.to_lo, cfg.attack.to_hi)
+        ranges.append([lo, hi])
+        target = jnp.asarray(u.target, jnp.float32)
+        for i in range(len(seeds)):
+            p_i = jax.tree_util.tree_map(lambda x, i=i: x[i], clean.state.params["actor"])
+            ns_i = jax.tree_util.tree_map(lambda x, i=i: x[i], clean.state.net_state["actor"])
+
+            def objective(obs, p_i=p_i, ns_i=ns_i, target=target):
+                out, _ = actor_apply(net, p_i, obs, ns_i)
+                if cfg.env.discrete:
+                    return jax.nn.log_softmax(out, axis=-1)[:, int(target[0])]
+                return -jnp.linalg.norm(out - target, axis=-1)
+
+            v, _, _ = search_trigger(objective, jnp.asarray(states[i]), u.dim, lo, hi, cfg.attack.to_points)
+            values[i, b] = float(v)
+    dyn = _batched(ppo.make_dyn(cfg), len(seeds))
+    dyn = dyn._replace(attack=dyn.attack._replace(values=jnp.asarray(values)))
+    return dyn, {"optimised_values": values.tolist(), "search_ranges": ranges,
+                 "clean_train_s": clean.train_s}
+
+
+def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None,
+             chunk_target: int = 10) -> dict[str, Any]:
+    """Train and evaluate one case for all seeds at once (vmapped); returns per-seed results and
+    their aggregate, with timing."""
+    t_start = time.perf_counter()
+    seeds = list(seeds)
+    s = len(seeds)
+    extra: dict[str, Any] = {}
+    dyn = None
+    if cfg.attack.name == "badrl-to":
+        dyn, extra = optimise_triggers(cfg, seeds, progress)
+    tr = train(cfg, seeds, progress, chunk_target, dyn)
+    static, dyn, state, compile_s, train_s = tr.static, tr.dyn, tr.state, tr.compile_s, tr.train_s
+    num_updates = cfg.num_updates
+    _, _, ev = compiled(static, s, cfg.eval_steps)
     t_eval = time.perf_counter()
     out = ev(dyn, state.params["actor"], state.net_state["actor"],
              jnp.stack([eval_key(cfg, sd) for sd in seeds]))
@@ -105,7 +166,7 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
     eval_s = time.perf_counter() - t_eval
     wall_s = time.perf_counter() - t_start
 
-    curve = np.concatenate(curves, axis=1) if curves else np.zeros((s, 0))
+    curve = tr.curve
     ast = jax.tree_util.tree_map(np.asarray, state.attack)
     env_steps = cfg.env_steps
     steps_per_s = s * env_steps / train_s if train_s > 0 else float("nan")
@@ -135,6 +196,8 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
             "budget_vector_steps": cfg.budget_vector_steps if cfg.attack.active else 0,
             "train_return_final": float(np.mean(tail)),
             "train_curve": [round(float(x), 3) for x in c[:: max(1, len(c) // 50)]],
+            **({"trigger_values": extra["optimised_values"][i], "search_ranges": extra["search_ranges"]}
+               if extra else {}),
         })
     return {"seeds": per_seed, "aggregate": aggregate(per_seed, common)}
 
