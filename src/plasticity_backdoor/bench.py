@@ -42,11 +42,11 @@ def measure(cfg: CaseConfig, seeds: int, repeats: int) -> dict:
 
 
 def run_bench(timesteps: int = 300_000, seeds_vmapped: int = 8, repeats: int = 3,
-              progress: bool = True, intervention: str | None = None) -> dict:
+              progress: bool = True, intervention: str | None = None, intervention_seeds: int = 1) -> dict:
     env = registry.env_spec("CartPole-v1")
     task = registry.task(0)
     if intervention is not None:
-        return _bench_intervention(env, task, intervention, timesteps, repeats, progress)
+        return _bench_intervention(env, task, intervention, timesteps, repeats, progress, intervention_seeds)
     troj = CaseConfig(env=env, task=task, attack=AttackConfig(name="trojdrl"), total_timesteps=timesteps)
     bare = CaseConfig(env=env, task=task, attack=AttackConfig(name="none"), total_timesteps=timesteps)
     out = {}
@@ -73,8 +73,10 @@ def run_bench(timesteps: int = 300_000, seeds_vmapped: int = 8, repeats: int = 3
     return res
 
 
-def _bench_intervention(env, task, spec: str, timesteps: int, repeats: int, progress: bool) -> dict:
-    """The TrojDRL case with intervention ``spec`` vs with none, same process, 1 seed."""
+def _bench_intervention(env, task, spec: str, timesteps: int, repeats: int, progress: bool,
+                        seeds: int) -> dict:
+    """The TrojDRL case with intervention ``spec`` vs with none, same process, ``seeds`` seeds
+    vmapped (1 by default)."""
     from plasticity_backdoor import interventions
 
     iv = interventions.config(spec)
@@ -84,11 +86,11 @@ def _bench_intervention(env, task, spec: str, timesteps: int, repeats: int, prog
     out = {}
     for name, cfg in (("none", base), (iv.label, case)):
         if progress:
-            print(f"bench {name}: 1 seed x {cfg.env_steps:,} steps ...", file=sys.stderr, flush=True)
-        out[name] = measure(cfg, 1, repeats)
+            print(f"bench {name}: {seeds} seed(s) x {cfg.env_steps:,} steps ...", file=sys.stderr, flush=True)
+        out[name] = measure(cfg, seeds, repeats)
     none_sps, sps = out["none"]["steps_per_s"], out[iv.label]["steps_per_s"]
     res = {"env": env.id, "task": task.id, "env_steps": base.env_steps, "repeats": repeats,
-           "intervention": iv.label, "set": list(iv.names), "none_steps_per_s": none_sps,
+           "intervention": iv.label, "set": list(iv.names), "seeds": seeds, "none_steps_per_s": none_sps,
            "intervention_steps_per_s": sps, "time_ratio": none_sps / sps,
            "backend": jax.default_backend()}
     if progress:

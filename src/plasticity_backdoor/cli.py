@@ -306,7 +306,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         interventions.resolve(args.intervention)  # validate before any work
     res = run_bench(timesteps=args.timesteps, seeds_vmapped=args.seeds, repeats=args.repeats,
-                    progress=not args.json, intervention=args.intervention)
+                    progress=not args.json, intervention=args.intervention,
+                    intervention_seeds=args.intervention_seeds)
     if args.json:
         print(json.dumps(res))
     return 0
@@ -333,6 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=_positive_int, default=3)
     b.add_argument("--intervention", default=None,
                    help="instead: the TrojDRL case with this intervention vs none (time ratio)")
+    b.add_argument("--intervention-seeds", type=_positive_int, default=1,
+                   help="seeds vmapped in the --intervention comparison (default 1)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(fn=cmd_bench)
     return p
