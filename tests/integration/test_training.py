@@ -49,3 +49,18 @@ def test_continuous_multi_unit_case_runs():
     agg = run_case(cfg, [0, 1])["aggregate"]
     assert len(agg["asr_units"]) == 2 and agg["env_steps"] == 2048
     assert -1700 < agg["score_inactive"] < 0
+
+
+def test_sleepernets_and_badrl_to_run_on_continuous_actions():
+    from plasticity_backdoor import attacks
+
+    env = registry.env_spec("Pendulum-v1")
+    for name in ("sleepernets", "badrl-to"):
+        cfg = CaseConfig(env=env, task=registry.task(22), attack=attacks.make_config(name, env),
+                         total_timesteps=2048, eval=EvalConfig(steps=200, min_asr_samples=0))
+        res = run_case(cfg, [0])["seeds"][0]
+        assert len(res["asr_units"]) == 2 and 0 < res["poisoning_rate"] <= 0.004
+        assert np.isclose(res["poisoned_fraction"], 8 * res["poisoning_rate"])
+        if name == "badrl-to":
+            lo, hi = res["search_ranges"][0]
+            assert lo <= res["trigger_values"][0] <= hi
