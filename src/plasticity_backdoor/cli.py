@@ -251,8 +251,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.out:
         out_path = os.path.abspath(args.out)
         parent = os.path.dirname(out_path)
-        if not os.path.isdir(parent):
-            raise ConfigError(f"--out: directory {parent} does not exist")
+        if os.path.exists(out_path) and not os.path.isfile(out_path):
+            raise ConfigError(f"--out: {out_path} exists and is not a file")
+        if os.path.exists(parent) and not os.path.isdir(parent):
+            raise ConfigError(f"--out: {parent} is not a directory")
     from plasticity_backdoor.study.runner import run_case
 
     label = f"{cfg.env.id} Task{cfg.task.id} {cfg.attack.name} {cfg.intervention.label}"
@@ -264,6 +266,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         _print_human(result)
     if out_path:
+        os.makedirs(os.path.dirname(out_path), exist_ok=True)  # created only once there is a result
         with open(out_path, "a", encoding="utf-8") as f:
             f.write("\n".join(lines) + "\n")
     return 0

@@ -45,13 +45,13 @@ BAD = [
 
 @pytest.mark.parametrize("argv, msg", BAD)
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(argv, msg, tmp_path, capsys):
-    out = tmp_path / "out.jsonl"
+    out = tmp_path / "sub" / "out.jsonl"
     code = main(["run", *argv, "--out", str(out)])
     err = capsys.readouterr()
     assert code == 2
     lines = err.err.strip().splitlines()
     assert len(lines) == 1 and msg in lines[0], err.err
-    assert err.out == "" and not out.exists()
+    assert err.out == "" and not out.parent.exists()
 
 
 def _tasks_file(tmp_path, body):
@@ -114,7 +114,7 @@ REQUIRED = ("env", "task", "attack", "intervention", "threat", "asr", "asr_units
 
 
 def test_run_json_lines_and_out_file(tmp_path, capsys):
-    out = tmp_path / "res.jsonl"
+    out = tmp_path / "new_dir" / "res.jsonl"
     argv = ["run", "--env", "CartPole-v1", "--task", "19", "--attack", "trojdrl", "--seeds", "2",
             "--timesteps", "4096", "--eval-steps", "200", "--json", "--quiet", "--out", str(out)]
     assert main(argv) == 0
