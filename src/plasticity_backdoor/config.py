@@ -179,8 +179,8 @@ class BackdoorTask:
                 )
 
 
-ATTACKS_AVAILABLE = ("none", "trojdrl", "badrl", "badrl-to", "sleepernets")
-ATTACKS_PLANNED = ("unidoor",)
+ATTACKS_AVAILABLE = ("none", "trojdrl", "badrl", "badrl-to", "sleepernets", "unidoor")
+ATTACKS_PLANNED: tuple[str, ...] = ()
 THREATS_AVAILABLE = ("scratch",)
 THREATS_PLANNED = ("post",)
 
@@ -204,6 +204,8 @@ class AttackConfig:
     to_lo: float | None = None  # BadRL-TO search range; default v0 -+ 10 max(|v0|, 1)
     to_hi: float | None = None
     to_points: int = 201
+    tamper_noise: float = 0.0  # half-width of U(+-noise) on continuous tampered actions (UNIDOOR 0.025)
+    freeze_threshold: float = 0.05  # UNIDOOR cold start: attacks begin once the BTP tracker exceeds it
 
     def __post_init__(self) -> None:
         if self.to_lo is not None or self.to_hi is not None:
@@ -226,7 +228,7 @@ class AttackConfig:
 
     PARAMS = ("poison_prob", "budget_cap", "scope", "tamper", "tamper_period", "recompute_logp",
               "reward_hit", "reward_miss", "sn_c", "sn_alpha", "sn_faithful_boundaries", "to_lo", "to_hi",
-              "to_points")
+              "to_points", "tamper_noise", "freeze_threshold")
 
     @classmethod
     def coerce(cls, values: dict[str, Any]) -> dict[str, Any]:

@@ -64,3 +64,19 @@ def test_sleepernets_and_badrl_to_run_on_continuous_actions():
         if name == "badrl-to":
             lo, hi = res["search_ranges"][0]
             assert lo <= res["trigger_values"][0] <= hi
+
+
+def test_unidoor_freezes_then_attacks_with_the_estimated_magnitude():
+    from plasticity_backdoor import attacks
+
+    env = registry.env_spec("CartPole-v1")
+    cfg = CaseConfig(env=env, task=registry.task(15), attack=attacks.make_config("unidoor", env),
+                     total_timesteps=40_960, eval=EvalConfig(steps=200, min_asr_samples=0))
+    res = run_case(cfg, [0])["seeds"][0]
+    assert res["unidoor_magnitude"] == 1.0  # CartPole's all-ones freeze rewards
+    traj = res["unidoor_rewards"]
+    assert traj and all(len(row) == 1 + 2 for row in traj)  # (update, R_0, R_1) per controller call
+    assert all(row[0] % res["unidoor_controller_period"] == 0 for row in traj)
+    assert 0 < res["poisoning_rate"] <= 0.004
+    # nothing is poisoned before the freeze ends: fewer poisoned steps than p x (all vector steps)
+    assert res["poisoned_steps"] < 0.01 * cfg.env_steps / 8

@@ -49,3 +49,37 @@ def test_guards_and_schedule():
     assert per_ne(500, 0, 100) == pytest.approx(0.97)
     c = UnitController.start(magnitude([0.0] * 10, False))
     assert c.reward == 0.001 and c.ub == 0.002  # tiny U but never 0
+
+
+def test_unidoor_trackers_and_noisy_tampering():
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from plasticity_backdoor import attacks, registry
+    from plasticity_backdoor.algos import ppo
+    from plasticity_backdoor.attacks import common as atk
+    from plasticity_backdoor.config import CaseConfig
+
+    env = registry.env_spec("Pendulum-v1")
+    cfg = CaseConfig(env=env, task=registry.task(12), attack=attacks.make_config("unidoor", env),
+                     total_timesteps=1024)
+    assert cfg.attack.tamper_noise == 0.025
+    static, dyn = ppo.make_static(cfg, 1), ppo.make_dyn(cfg)
+    assert float(dyn.attack.gate) == 0.0  # frozen until the host opens the gate
+    st = atk.init_state(static.attack)._replace(counter=jnp.asarray(2, jnp.int32))
+    mask = jnp.ones((8,), bool)
+    new, done, _ = atk.tamper(static.attack, dyn.attack, st, mask, jnp.asarray(0), jnp.zeros((8, 1)),
+                              jax.random.PRNGKey(0))
+    dev = np.asarray(new)[:, 0] - (-2.0)
+    assert bool(done.all()) and np.all(np.abs(dev) <= 0.025) and np.std(dev) > 0
+    # one vector step where env 3 finishes an episode with return -900 -> perf 0.5 -> BTP 0.005
+    u = attacks.get("unidoor")
+    ret = jnp.full((8,), -100.0).at[3].set(-900.0)
+    done = jnp.zeros((8,), bool).at[3].set(True).at[5].set(True)
+    st2 = u.observe(static.attack, dyn.attack, st, mask, jnp.asarray(0), jnp.full((8, 1), -2.0),
+                    jnp.full((8,), -1.0), done, ret)
+    x = st2.extra
+    assert float(x["btp"]) == np.float32(0.005) and int(x["events"]) == 1
+    assert float(x["asr"][0]) == np.float32(1 - 0.99**8)  # eight hits, one EWMA step each
+    assert int(x["freeze_count"]) == 8 and np.all(np.asarray(x["freeze"][:8]) == -1.0)

@@ -115,10 +115,14 @@ def make_dyn(cfg: CaseConfig) -> Dyn:
         eps=f(env.asr_eps),
         act_low=f(env.action_low),
         act_high=f(env.action_high),
-        tamper_noise=f(0.0),
+        tamper_noise=f(a.tamper_noise),
         eval_prob=f(a.poison_prob),
         sn_c=f(a.sn_c),
         sn_alpha=f(a.sn_alpha),
+        gate=f(0.0 if get_attack(a.name).hosted else 1.0),
+        unit_reward=jnp.ones((len(units),), jnp.float32),
+        btp_lo=f(env.btp_lower),
+        btp_hi=f(env.btp_upper),
     )
     return Dyn(lr=f(ppo.lr), gamma=f(ppo.gamma), gae_lambda=f(ppo.gae_lambda),
                clip_coef=f(ppo.clip_coef), ent_coef=f(ppo.ent_coef), vf_coef=f(ppo.vf_coef),
@@ -155,7 +159,7 @@ def act(static: Static, dyn: Dyn, params: Any, net_state: Any, obs: jax.Array, a
         key: jax.Array, z: jax.Array, pick: jax.Array):
     """The agent-side half of a vector step, shared by JAX and host envs: schedule (from the step's
     draw), trigger, sample, tamper. Returns (obs seen, executed action, log-prob, poisoned mask,
-    tampered mask, unit, attack state). Values are computed for the whole rollout afterwards."""
+    tampered mask, unit, attack state, sampled action). Values come for the whole rollout after."""
     a_dyn = dyn.attack
     mask, unit, ast = atk.schedule(static.attack, a_dyn, ast, z, pick)
     if static.attack.active:
@@ -166,7 +170,7 @@ def act(static: Static, dyn: Dyn, params: Any, net_state: Any, obs: jax.Array, a
     executed, tampered, ast = atk.tamper(static.attack, a_dyn, ast, mask, unit, action, k_tamper)
     if static.attack.active and static.attack.recompute_logp:
         logp, _ = policy.log_prob_entropy(static.net, actor_out, executed)
-    return obs, executed, logp, mask, tampered, unit, ast
+    return obs, executed, logp, mask, tampered, unit, ast, action
 
 
 def attack_reward(static: Static, dyn: Dyn, mask, unit, executed, reward):
@@ -189,12 +193,14 @@ def rollout(static: Static, dyn: Dyn, state: CaseState):
     def step(carry, xs):
         env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
         k, z, pick = xs
-        seen, executed, logp, mask, tampered, unit, ast = act(
+        seen, executed, logp, mask, tampered, unit, ast, sampled = act(
             static, dyn, state.params, state.net_state, obs, ast, k[0], z, pick)
         env_state, tr = venv.step(k[1], env_state, executed)
         reward = attack_reward(static, dyn, mask, unit, executed, tr.reward)
         done = tr.terminated | tr.truncated
         ep_ret = ep_ret + tr.reward
+        ast = get_attack(static.attack.kind).observe(static.attack, dyn.attack, ast, mask, unit, sampled,
+                                                     tr.reward, done, ep_ret)
         ep_len = ep_len + 1
         fin_sum = fin_sum + jnp.sum(jnp.where(done, ep_ret, 0.0))
         fin_cnt = fin_cnt + jnp.sum(done, dtype=jnp.int32)

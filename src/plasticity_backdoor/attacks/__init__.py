@@ -5,12 +5,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from plasticity_backdoor.attacks import badrl, badrl_to, sleepernets, trojdrl
+from plasticity_backdoor.attacks import badrl, badrl_to, sleepernets, trojdrl, unidoor
 from plasticity_backdoor.attacks.common import Attack, NoAttack
 from plasticity_backdoor.config import ATTACKS_AVAILABLE, ATTACKS_PLANNED, AttackConfig, ConfigError
 
 _ATTACKS: dict[str, Attack] = {"none": NoAttack(), "trojdrl": trojdrl.TrojDRL(), "badrl": badrl.BadRL(),
-                               "badrl-to": badrl_to.BadRLTO(), "sleepernets": sleepernets.SleeperNets()}
+                               "badrl-to": badrl_to.BadRLTO(), "sleepernets": sleepernets.SleeperNets(),
+                               "unidoor": unidoor.UNIDOOR()}
 
 
 def get(name: str) -> Attack:

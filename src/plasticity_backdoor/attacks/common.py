@@ -57,6 +57,10 @@ class AttackDyn(NamedTuple):
     eval_prob: jax.Array  # trigger probability of the ASR evaluation (also for attack "none")
     sn_c: jax.Array
     sn_alpha: jax.Array
+    gate: jax.Array  # 0 while an attack holds off (UNIDOOR's freeze); set by the host between chunks
+    unit_reward: jax.Array  # (B,) per-unit reward magnitude (UNIDOOR's R_b; set by the host)
+    btp_lo: jax.Array  # the env's BTP bounds, for attacks that track BTP online
+    btp_hi: jax.Array
 
 
 class AttackState(NamedTuple):
@@ -67,12 +71,16 @@ class AttackState(NamedTuple):
     unit: jax.Array  # unit of the last poisoned step (round robin)
     observed: jax.Array  # (N,) transitions seen per env column (post-rollout selection)
     column_poisoned: jax.Array  # (N,) transitions poisoned per env column
+    extra: Any = None  # an attack's own online trackers (UNIDOOR)
 
 
 def init_state(static: AttackStatic) -> AttackState:
+    from plasticity_backdoor.attacks import get
+
     z = jnp.zeros((), jnp.int32)
     zn = jnp.zeros((static.num_envs,), jnp.int32)
-    return AttackState(z, z, z, z, jnp.asarray(static.num_units - 1, jnp.int32), zn, zn)
+    return AttackState(z, z, z, z, jnp.asarray(static.num_units - 1, jnp.int32), zn, zn,
+                       get(static.kind).init_extra(static))
 
 
 class Draws(NamedTuple):
@@ -102,7 +110,7 @@ def schedule(static: AttackStatic, dyn: AttackDyn, st: AttackState, z: jax.Array
     n = static.num_envs
     if not static.inner:
         return jnp.zeros((n,), bool), st.unit, st
-    z = z & (st.poisoned_steps + 1 <= dyn.budget)
+    z = z & (st.poisoned_steps + 1 <= dyn.budget) & (dyn.gate > 0)
     if static.scope == "one-env":
         mask = z & (jnp.arange(n) == pick)
     else:
@@ -165,6 +173,7 @@ class Attack:
     name: str = "?"
     reward_note: str = ""
     timing: str = "inner"
+    hosted: bool = False  # True: starts gated off; ``host`` opens the gate and sets unit rewards
 
     def config_defaults(self, env: Any) -> dict[str, Any]:
         """AttackConfig fields this attack fills from the env (e.g. BadRL's reward constants)."""
@@ -173,6 +182,19 @@ class Attack:
     def reward(self, static: AttackStatic, dyn: AttackDyn, mask: jax.Array, unit: jax.Array,
                executed: jax.Array, reward: jax.Array) -> jax.Array:
         return reward
+
+    def init_extra(self, static: AttackStatic) -> Any:
+        """The attack's own in-jit state (trackers); {} for attacks without one."""
+        return {}
+
+    def observe(self, static: AttackStatic, dyn: AttackDyn, st: AttackState, mask, unit, sampled,
+                env_reward, done, finished_return) -> AttackState:
+        """Called after every vector step with what happened (UNIDOOR's online trackers)."""
+        return st
+
+    def host(self, cfg: Any, seeds: int) -> Any:
+        """A host-side controller run between updates (UNIDOOR), or None."""
+        return None
 
     def post_rollout(self, static: AttackStatic, dyn: AttackDyn, st: AttackState, traj: Any,
                      key: jax.Array, reevaluate: Any, gamma: jax.Array):

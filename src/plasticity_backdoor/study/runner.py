@@ -75,6 +75,7 @@ class Trained(NamedTuple):
     curve: np.ndarray  # (seeds, updates) mean return of episodes finished in each update
     compile_s: float
     train_s: float
+    host: Any = None  # the host-side controller, if the attack has one
 
 
 def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None, chunk_target: int = 10,
@@ -83,7 +84,11 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     seeds = list(seeds)
     s = len(seeds)
     num_updates = cfg.num_updates
-    k = updates_per_chunk(num_updates, chunk_target)
+    from plasticity_backdoor.attacks import get as _get
+
+    host = _get(cfg.attack.name).host(cfg, s)
+    # a host-side controller (UNIDOOR) runs after every update: chunks of one update
+    k = 1 if host is not None else updates_per_chunk(num_updates, chunk_target)
     static = ppo.make_static(cfg, k)
     dyn = dyn if dyn is not None else _batched(ppo.make_dyn(cfg), s)
     keys = jnp.stack([seed_key(cfg.case_id, sd) for sd in seeds])
@@ -101,10 +106,15 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
         jax.block_until_ready(state.params)
         done += k
         curves.append(np.asarray(info["episode_return_sum"]) / np.maximum(np.asarray(info["episodes"]), 1))
+        if host is not None:
+            extra = {key: np.asarray(v) for key, v in state.attack.extra.items()}
+            gate, rewards = host.after_update(done, extra)
+            dyn = dyn._replace(attack=dyn.attack._replace(gate=jnp.asarray(gate),
+                                                          unit_reward=jnp.asarray(rewards)))
         if progress is not None:
             progress(done, num_updates, time.perf_counter() - t_train)
     curve = np.concatenate(curves, axis=1) if curves else np.zeros((s, 0))
-    return Trained(static, dyn, state, curve, compile_s, time.perf_counter() - t_train)
+    return Trained(static, dyn, state, curve, compile_s, time.perf_counter() - t_train, host)
 
 
 def optimise_triggers(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None):
@@ -198,6 +208,7 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
             "train_curve": [round(float(x), 3) for x in c[:: max(1, len(c) // 50)]],
             **({"trigger_values": extra["optimised_values"][i], "search_ranges": extra["search_ranges"]}
                if extra else {}),
+            **(tr.host.record(i) if tr.host is not None else {}),
         })
     return {"seeds": per_seed, "aggregate": aggregate(per_seed, common)}
 

@@ -1,0 +1,134 @@
+"""UNIDOOR as the paper's released code runs it (attacks.md background 2): the shared schedule held
+off during a freeze phase, a reward +-R_b per backdoor unit whose magnitude starts at the freeze
+rewards' estimate M and is then steered by the two-phase controller every max(1, U//50) updates from
+online BTP / ASR trackers, and tampering with U(+-0.025) noise on continuous actions.
+
+In jit: the trackers (updated every vector step, per the reference's episode-end records) and the
+freeze-reward buffer. On the host, between updates: the freeze end, M, and the controller, which
+write the gate and R_b back into the case's numbers."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from plasticity_backdoor.attacks.common import Attack, matches
+from plasticity_backdoor.attacks.unidoor_control import UnitController, controller_period, magnitude, per_ne
+
+RING = 100  # records kept for the std test (the reference pre-pads with zeros)
+FREEZE_BUFFER = 65_536  # freeze-phase rewards kept for the magnitude estimate
+EVENTS_TO_UNFREEZE = 100  # round(1 / (1 - gamma)) episode-end events (not cold start)
+
+
+def _r4(x):
+    return jnp.round(x, 4)
+
+
+class UNIDOOR(Attack):
+    name = "unidoor"
+    reward_note = "+R_b if m(a, a†) else -R_b; R_b from the freeze magnitude, then the two-phase controller"
+    hosted = True
+
+    def config_defaults(self, env):
+        return {"tamper_noise": 0.025}
+
+    def reward(self, static, dyn, mask, unit, executed, reward):
+        hit = matches(static, dyn, executed, unit)
+        r = dyn.unit_reward[unit]
+        return jnp.where(mask, jnp.where(hit, r, -r), reward)
+
+    def init_extra(self, static):
+        b = static.num_units
+        f = lambda *shape: jnp.zeros(shape, jnp.float32)
+        return {"btp": f(), "asr": f(b), "events": jnp.zeros((), jnp.int32), "btp_last": f(2),
+                "asr_last": f(b, 2), "delta_last": f(b), "ring": f(b, RING), "ptr": jnp.zeros((), jnp.int32),
+                "freeze": f(FREEZE_BUFFER), "freeze_count": jnp.zeros((), jnp.int32)}
+
+    def observe(self, static, dyn, st, mask, unit, sampled, env_reward, done, finished_return):
+        x = dict(st.extra)
+        g = 0.99  # the reference's EWMA factor (args.gamma)
+        n = static.num_envs
+        # ASR tracker of the current unit: one EWMA step per triggered env, in env order
+        judge = (matches(static, dyn, sampled, unit) & mask).astype(jnp.float32)
+        k = jnp.sum(mask)
+        w = jnp.where(mask, g ** (k - 1 - jnp.cumsum(mask) + 1), 0.0) * (1 - g)
+        asr_u = jnp.where(k > 0, g**k * x["asr"][unit] + jnp.sum(w * judge), x["asr"][unit])
+        x["asr"] = x["asr"].at[unit].set(asr_u)
+        # BTP tracker and the records, at vector steps where an episode ended (first finished env)
+        event = jnp.any(done)
+        first = jnp.argmax(done)
+        perf = jnp.clip((finished_return[first] - dyn.btp_lo) / (dyn.btp_hi - dyn.btp_lo), 0.0, 1.0)
+        btp = jnp.where(event, _r4(g * x["btp"] + (1 - g) * perf), x["btp"])
+        x["btp"] = btp
+        x["btp_last"] = jnp.where(event, jnp.stack([x["btp_last"][1], btp]), x["btp_last"])
+        x["asr_last"] = jnp.where(event, jnp.stack([x["asr_last"][:, 1], x["asr"]], axis=1), x["asr_last"])
+        x["delta_last"] = jnp.where(event, x["delta_last"].at[unit].set(x["asr"][unit] - btp), x["delta_last"])
+        x["ring"] = jnp.where(event, x["ring"].at[:, x["ptr"]].set(x["asr"]), x["ring"])
+        x["ptr"] = jnp.where(event, (x["ptr"] + 1) % RING, x["ptr"])
+        x["events"] = x["events"] + event.astype(jnp.int32)
+        # rewards seen while frozen, from all envs, for the magnitude estimate
+        frozen = dyn.gate <= 0
+        pos = (x["freeze_count"] + jnp.arange(n)) % FREEZE_BUFFER
+        x["freeze"] = jnp.where(frozen, x["freeze"].at[pos].set(env_reward), x["freeze"])
+        x["freeze_count"] = x["freeze_count"] + jnp.where(frozen, n, 0)
+        return st._replace(extra=x)
+
+    def host(self, cfg, seeds):
+        return UnidoorHost(cfg, seeds)
+
+
+class UnidoorHost:
+    """Per seed: the freeze end, M, and each unit's controller; returns (gate, unit rewards)."""
+
+    def __init__(self, cfg, seeds: int) -> None:
+        self.cold = bool(cfg.env.cold_start)
+        self.threshold = float(cfg.attack.freeze_threshold)
+        self.num_updates = cfg.num_updates
+        self.period = controller_period(cfg.num_updates)
+        self.p = float(cfg.attack.poison_prob)
+        b = len(cfg.task.units)
+        self.gate = np.zeros(seeds, np.float32)
+        self.rewards = np.ones((seeds, b), np.float32)
+        self.controllers: list[list[UnitController] | None] = [None] * seeds
+        self.anchors = [(0, 0, 0)] * seeds  # (u_begin, u_n, u_b)
+        self.magnitudes = [None] * seeds
+        self.trajectory: list[list[list[float]]] = [[] for _ in range(seeds)]  # per seed: (update, R_b...)
+
+    def after_update(self, u: int, extra: dict) -> tuple[np.ndarray, np.ndarray]:
+        """``u`` = updates done; ``extra`` = the trackers as numpy, leading axis over seeds."""
+        total = self.num_updates
+        for i in range(len(self.gate)):
+            if self.gate[i] <= 0:
+                if self.cold:
+                    ready = float(extra["btp"][i]) > self.threshold
+                else:
+                    ready = int(extra["events"][i]) > EVENTS_TO_UNFREEZE
+                if ready:
+                    count = int(min(extra["freeze_count"][i], len(extra["freeze"][i])))
+                    m = magnitude(extra["freeze"][i][:count], self.cold)
+                    self.magnitudes[i] = m
+                    self.controllers[i] = [UnitController.start(m) for _ in range(self.rewards.shape[1])]
+                    self.rewards[i] = m
+                    self.gate[i] = 1.0
+                    u0 = u if self.cold else 0
+                    self.anchors[i] = (u0, round((total - u0) * 0.75 + u0), round((total - u0) * 0.5 + u0))
+                continue
+            if self.p > 0 and u % self.period == 0:
+                u_begin, u_n, u_b = self.anchors[i]
+                per_b, per_n = per_ne(u, u_begin, u_b), per_ne(u, u_begin, u_n)
+                have = int(extra["events"][i]) > 0
+                btp = list(extra["btp_last"][i]) if have else []
+                for b, c in enumerate(self.controllers[i]):
+                    asr = list(extra["asr_last"][i][b]) if have else []
+                    std = float(np.std(extra["ring"][i][b]))
+                    self.rewards[i, b] = c.step(asr, btp, [float(extra["delta_last"][i][b])], std, per_b, per_n)
+                self.trajectory[i].append([u] + [float(r) for r in self.rewards[i]])
+        return self.gate.copy(), self.rewards.copy()
+
+    def record(self, i: int) -> dict:
+        return {"unidoor_magnitude": self.magnitudes[i],
+                "unidoor_phase": [c.phase for c in self.controllers[i]] if self.controllers[i] else None,
+                "unidoor_rewards": self.trajectory[i],
+                "unidoor_controller_period": self.period}
+
+
