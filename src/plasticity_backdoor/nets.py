@@ -35,10 +35,6 @@ class NetConfig:
     def actor_hidden_layers(self) -> int:
         return 3 if self.continuous else 2
 
-    @property
-    def uses_batch_stats(self) -> bool:
-        return bool(self.spectral_norm)
-
 
 def symmetric_uniform(bound: float):
     """U(-b, b); ``nn.initializers.uniform`` samples U[0, scale), which is not what WC needs."""

@@ -7,6 +7,7 @@ from __future__ import annotations
 import jax
 
 from plasticity_backdoor.interventions.base import Intervention, burst_gate
+from plasticity_backdoor.nets import init_params
 
 
 class ShrinkPerturb(Intervention):
@@ -15,8 +16,6 @@ class ShrinkPerturb(Intervention):
     hparams = ("sp_shrink", "sp_perturb", "sp_noise", "sp_period")
 
     def post_update(self, static, dyn, params, ctx):
-        from plasticity_backdoor.nets import init_params
-
         lam, p = dyn.iv.sp_shrink, dyn.iv.sp_perturb
 
         def shrink_perturb(params):

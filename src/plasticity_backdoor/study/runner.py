@@ -84,9 +84,7 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     seeds = list(seeds)
     s = len(seeds)
     num_updates = cfg.num_updates
-    from plasticity_backdoor.attacks import get as _get
-
-    host = _get(cfg.attack.name).host(cfg, s)
+    host = get_attack(cfg.attack.name).host(cfg, s)
     # a host-side controller (UNIDOOR) runs after every update: chunks of one update
     k = 1 if host is not None else updates_per_chunk(num_updates, chunk_target)
     static = ppo.make_static(cfg, k)
