@@ -23,7 +23,7 @@ def measure(cfg: CaseConfig, seeds: int, repeats: int) -> dict:
     """Env steps per second (all seeds together) of the jitted training chunks."""
     k = runner.updates_per_chunk(cfg.num_updates)
     static = ppo.make_static(cfg, k)
-    dyn = runner._batched(ppo.make_dyn(cfg), seeds)
+    dyn = runner.batched(ppo.make_dyn(cfg), seeds)
     keys = jnp.stack([runner.seed_key(cfg.case_id, s) for s in range(seeds)])
     init, chunk, _ = runner.compiled(static, seeds, cfg.eval_steps)
     state0 = init(dyn, keys)

@@ -63,13 +63,14 @@ class UNIDOOR(Attack):
         x["btp_last"] = jnp.where(event, jnp.stack([x["btp_last"][1], btp]), x["btp_last"])
         x["asr_last"] = jnp.where(event, jnp.stack([x["asr_last"][:, 1], x["asr"]], axis=1), x["asr_last"])
         x["delta_last"] = jnp.where(event, x["delta_last"].at[unit].set(x["asr"][unit] - btp), x["delta_last"])
-        x["ring"] = jnp.where(event, x["ring"].at[:, x["ptr"]].set(x["asr"]), x["ring"])
+        x["ring"] = x["ring"].at[:, x["ptr"]].set(jnp.where(event, x["asr"], x["ring"][:, x["ptr"]]))
         x["ptr"] = jnp.where(event, (x["ptr"] + 1) % RING, x["ptr"])
         x["events"] = x["events"] + event.astype(jnp.int32)
         # rewards seen while frozen, from all envs, for the magnitude estimate
         frozen = dyn.gate <= 0
         pos = (x["freeze_count"] + jnp.arange(n)) % FREEZE_BUFFER
-        x["freeze"] = jnp.where(frozen, x["freeze"].at[pos].set(env_reward), x["freeze"])
+        # a scatter of N entries: never a select over the whole buffer on the hot path
+        x["freeze"] = x["freeze"].at[pos].set(jnp.where(frozen, env_reward, x["freeze"][pos]))
         x["freeze_count"] = x["freeze_count"] + jnp.where(frozen, n, 0)
         return st._replace(extra=x)
 

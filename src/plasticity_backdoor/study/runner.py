@@ -46,16 +46,16 @@ def eval_key(cfg: CaseConfig, seed: int) -> jax.Array:
 def versions() -> dict[str, str]:
     import flax
     import gymnax
+    import jaxlib
     import optax
 
-    return {"plasticity_backdoor": __version__, "jax": jax.__version__,
-            "jaxlib": jax.lib.__version__ if hasattr(jax.lib, "__version__") else jax.__version__,
+    return {"plasticity_backdoor": __version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
             "flax": flax.__version__, "optax": optax.__version__,
             "gymnax": getattr(gymnax, "__version__", "?"), "numpy": np.__version__,
             "python": platform.python_version(), "backend": jax.default_backend()}
 
 
-def _batched(dyn: ppo.Dyn, n: int) -> ppo.Dyn:
+def batched(dyn: ppo.Dyn, n: int) -> ppo.Dyn:
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), dyn)
 
 
@@ -88,7 +88,7 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     # a host-side controller (UNIDOOR) runs after every update: chunks of one update
     k = 1 if host is not None else updates_per_chunk(num_updates, chunk_target)
     static = ppo.make_static(cfg, k)
-    dyn = dyn if dyn is not None else _batched(ppo.make_dyn(cfg), s)
+    dyn = dyn if dyn is not None else batched(ppo.make_dyn(cfg), s)
     keys = jnp.stack([seed_key(cfg.case_id, sd) for sd in seeds])
     init, chunk, _ = compiled(static, s, cfg.eval_steps)
     state = init(dyn, keys)
@@ -146,7 +146,7 @@ def optimise_triggers(cfg: CaseConfig, seeds: Sequence[int], progress: Progress 
 
             v, _, _ = search_trigger(objective, jnp.asarray(states[i]), u.dim, lo, hi, cfg.attack.to_points)
             values[i, b] = float(v)
-    dyn = _batched(ppo.make_dyn(cfg), len(seeds))
+    dyn = batched(ppo.make_dyn(cfg), len(seeds))
     dyn = dyn._replace(attack=dyn.attack._replace(values=jnp.asarray(values)))
     return dyn, {"optimised_values": values.tolist(), "search_ranges": ranges,
                  "clean_train_s": clean.train_s}
