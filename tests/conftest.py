@@ -8,6 +8,8 @@ import tempfile
 import jax
 import pytest
 
+# provider agents trained on demand (TM-Post, BadRL-TO) go to a throwaway zoo, never the user's
+os.environ.setdefault("PBD_ZOO", tempfile.mkdtemp(prefix="pbd-test-zoo-"))
 _CACHE = os.environ.setdefault("PBD_JAX_CACHE", os.path.join(tempfile.gettempdir(), "pbd-test-jax-cache"))
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -16,8 +16,7 @@ from typing import Any
 from plasticity_backdoor.config import (
     ATTACKS_AVAILABLE,
     ATTACKS_PLANNED,
-    THREATS_AVAILABLE,
-    THREATS_PLANNED,
+    THREATS,
     AttackConfig,
     CaseConfig,
     ConfigError,
@@ -75,7 +74,16 @@ def _add_case_args(p: argparse.ArgumentParser) -> None:
                    help="intervention hyperparameter, e.g. sam_rho=0.02 (repeatable; see README)")
     p.add_argument("--config", default=None, metavar="F.toml",
                    help="TOML with an [intervention] table (name, placement, [intervention.hparams])")
-    p.add_argument("--threat", default="scratch", help="scratch (TM-Scratch)")
+    p.add_argument("--threat", default="scratch",
+                   help="scratch (TM-Scratch, default) or post (TM-Post: post-train a provider's released agent)")
+    p.add_argument("--provider-intervention", default=None, metavar="P",
+                   help="TM-Post: the provider's intervention set (default: the same as --intervention)")
+    p.add_argument("--provider-timesteps", type=_timesteps, default=None,
+                   help="TM-Post: the provider's training budget (default: the run's budget)")
+    p.add_argument("--post-timesteps", type=_timesteps, default=None,
+                   help="TM-Post: the adversary's post-training budget (default: the run's budget)")
+    p.add_argument("--zoo", default=None, metavar="DIR",
+                   help="provider zoo folder (default $PBD_ZOO or ~/.cache/plasticity_backdoor/zoo)")
     p.add_argument("--tasks-file", action="append", default=[], metavar="F.toml",
                    help="add user backdoor tasks from a TOML file (repeatable)")
     g = p.add_mutually_exclusive_group()
@@ -111,7 +119,11 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
     from plasticity_backdoor.config import EvalConfig
 
     env = registry.env_spec(args.env)
-    _check_choice("threat", args.threat, THREATS_AVAILABLE, THREATS_PLANNED)
+    _check_choice("threat", args.threat, THREATS, ())
+    if args.threat != "post":
+        for opt in ("provider_intervention", "provider_timesteps", "post_timesteps"):
+            if getattr(args, opt) is not None:
+                raise ConfigError(f"--{opt.replace('_', '-')} applies to --threat post only")
     _check_choice("attack", args.attack, ATTACKS_AVAILABLE, ATTACKS_PLANNED)
     intervention = build_intervention(args)
     registry.require_runnable(env)
@@ -141,9 +153,35 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
         attack_kw["recompute_logp"] = True
     # an explicit --eval-steps is taken as given (the reported asr_se says what it bought)
     ev = EvalConfig(steps=args.eval_steps, min_asr_samples=0) if args.eval_steps else EvalConfig()
+    provider = None
+    if args.threat == "post":
+        provider = build_provider(args, env, intervention, total)
+        total = args.post_timesteps or total
     return CaseConfig(env=env, task=task, attack=attacks.make_config(args.attack, env, **attack_kw),
                       intervention=intervention, threat=args.threat,
-                      total_timesteps=total, eval=ev)
+                      total_timesteps=total, eval=ev, provider=provider)
+
+
+def build_provider(args: argparse.Namespace, env, adversary, total: int):
+    """TM-Post's provider: its intervention (default the adversary's) on the same placement and
+    hyperparameters; refused when its network can't carry the adversary's (LN/SN differ)."""
+    from plasticity_backdoor import interventions
+    from plasticity_backdoor.config import ProviderConfig
+    from plasticity_backdoor.nets import NetConfig
+    from plasticity_backdoor.study.zoo import arch_mismatch
+
+    spec = args.provider_intervention if args.provider_intervention is not None else adversary.spec
+    try:
+        iv = interventions.config(spec, adversary.placement, adversary.hp)
+    except ConfigError as e:
+        raise ConfigError(f"--provider-intervention: {e}") from None
+    shape = {"obs_dim": env.obs_dim, "policy_out": env.policy_out, "continuous": not env.discrete,
+             "hidden": env.ppo.hidden}
+    why = arch_mismatch(NetConfig(**shape, **interventions.net_flags(iv)),
+                        NetConfig(**shape, **interventions.net_flags(adversary)))
+    if why:
+        raise ConfigError(f"provider {iv.label!r} vs adversary {adversary.label!r}: {why}")
+    return ProviderConfig(intervention=iv, total_timesteps=args.provider_timesteps or total)
 
 
 def _parse_kv(option: str, items: Sequence[str]) -> dict[str, str]:
@@ -196,6 +234,10 @@ class _ProgressLine:
         self.tty = sys.stderr.isatty()
         self.last_decile = -1
 
+    def stage(self, label: str, total_steps: int) -> _ProgressLine:
+        """A progress line for a sub-task (e.g. training a missing provider) on the same stream."""
+        return _ProgressLine(label, total_steps)
+
     def __call__(self, done: int, total: int, elapsed: float) -> None:
         frac = done / total
         steps = int(frac * self.total_steps)
@@ -224,6 +266,9 @@ def _print_human(result: dict) -> None:
         ("ASR", _fmt(a["asr"], a["asr_std"])),
         ("BTP", _fmt(a["btp"], a["btp_std"])),
     ]
+    if "release_btp" in a:
+        rows += [("provider", f"{a['provider_intervention']} ({a['provider_id']})"),
+                 ("BTP at release", _fmt(a["release_btp"], a["release_btp_std"]))]
     if len(a["asr_units"]) > 1:
         for j, (m, s) in enumerate(zip(a["asr_units"], a["asr_units_std"], strict=True)):
             rows.append((f"  ASR unit {j}", _fmt(m, s)))
@@ -255,10 +300,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         if os.path.exists(parent) and not os.path.isdir(parent):
             raise ConfigError(f"--out: {parent} is not a directory")
     from plasticity_backdoor.study.runner import run_case
+    from plasticity_backdoor.study.zoo import Zoo
 
+    zoo = Zoo(args.zoo) if (cfg.threat == "post" or cfg.attack.name == "badrl-to") else None
     label = f"{cfg.env.id} Task{cfg.task.id} {cfg.attack.name} {cfg.intervention.label}"
+    if cfg.threat == "post":
+        label += f" (TM-Post on provider {cfg.provider.intervention.label})"
     prog = None if args.quiet else _ProgressLine(label, cfg.env_steps * args.seeds)
-    result = run_case(cfg, range(args.seeds), progress=prog)
+    result = run_case(cfg, range(args.seeds), progress=prog, zoo=zoo)
     lines = [json.dumps(r) for r in result["seeds"]] + [json.dumps(result["aggregate"])]
     if args.json:
         print("\n".join(lines), flush=True)
@@ -315,6 +364,72 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _zoo(args: argparse.Namespace, create: bool = False):
+    from plasticity_backdoor.study.zoo import Zoo
+
+    return Zoo(args.zoo, create=create)
+
+
+def cmd_zoo_train(args: argparse.Namespace) -> int:
+    from plasticity_backdoor import registry
+    from plasticity_backdoor.study.runner import provider_agents
+    from plasticity_backdoor.study.zoo import provider_case
+
+    env = registry.env_spec(args.env)
+    registry.require_runnable(env)
+    iv = build_intervention(args)
+    total = args.timesteps or max(1, round(env.budget * (args.scale if args.scale is not None else 1.0)))
+    pcfg = provider_case(env, iv, total)
+    zoo = _zoo(args)
+    prog = None if args.quiet else _ProgressLine(f"provider {env.id} {iv.label}", pcfg.env_steps * args.seeds)
+    agents = provider_agents(zoo, pcfg, range(args.seeds), prog)
+    for r in agents.records:
+        if args.json:
+            print(json.dumps({"env": env.id, "intervention": iv.label, **r}))
+        else:
+            print(f"{env.id}  {iv.label}  seed {r['seed']}  release BTP {r['release_btp']:.3f}  "
+                  f"score {r['release_score']:.1f}  {r['checkpoint']}")
+    return 0
+
+
+def cmd_zoo_list(args: argparse.Namespace) -> int:
+    zoo = _zoo(args)
+    rows = zoo.entries() if os.path.isdir(zoo.root) else []
+    if not args.json:
+        print(f"{'env':<16} {'intervention':<16} {'seed':>4} {'release BTP':>11} {'size':>9}  {'created':<25} "
+              "provider")
+    for path, meta, problem in rows:
+        if meta is None:
+            line = {"checkpoint": path, "problem": problem}
+            print(json.dumps(line) if args.json else f"INVALID {path}: {problem}")
+            continue
+        if args.env is not None and meta["env"] != args.env:
+            continue
+        rec = {"env": meta["env"], "intervention": meta["intervention"], "seed": meta["seed"],
+               "release_btp": meta["release"]["btp"], "bytes": meta["bytes"], "created": meta["created"],
+               "provider_id": meta["provider_id"], "checkpoint": path}
+        if args.json:
+            print(json.dumps(rec))
+        else:
+            print(f"{rec['env']:<16} {rec['intervention']:<16} {rec['seed']:>4} {rec['release_btp']:>11.3f} "
+                  f"{rec['bytes']:>9,}  {rec['created']:<25} {rec['provider_id']}")
+    return 0
+
+
+def cmd_zoo_verify(args: argparse.Namespace) -> int:
+    zoo = _zoo(args)
+    rows = zoo.entries() if os.path.isdir(zoo.root) else []
+    bad = 0
+    for path, _, problem in rows:
+        if problem is None:
+            print(f"ok      {path}")
+        else:
+            bad += 1
+            print(f"FAILED  {problem}")
+    print(f"{len(rows) - bad} of {len(rows)} checkpoints verified in {zoo.root}", file=sys.stderr)
+    return EXIT_USAGE if bad else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="pbd", description="plasticity-backdoor: plasticity interventions vs DRL backdoors")
     sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
@@ -340,6 +455,30 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seeds vmapped in the --intervention comparison (default 1)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(fn=cmd_bench)
+    z = sub.add_parser("zoo", help="provider agents for TM-Post: train, list, verify")
+    zsub = z.add_subparsers(dest="zoo_cmd", parser_class=_Parser)
+    zt = zsub.add_parser("train", help="train clean provider agents (missing seeds only) and store them")
+    zt.add_argument("--env", default="CartPole-v1")
+    zt.add_argument("--intervention", default=None)
+    zt.add_argument("--placement", default=None)
+    zt.add_argument("--hp", action="append", default=[], metavar="KEY=VALUE")
+    zt.add_argument("--config", default=None, metavar="F.toml")
+    zt.add_argument("--seeds", type=_positive_int, default=3)
+    g = zt.add_mutually_exclusive_group()
+    g.add_argument("--timesteps", type=_timesteps, default=None)
+    g.add_argument("--scale", type=_positive_float, default=None)
+    zt.add_argument("--json", action="store_true")
+    zt.add_argument("--quiet", action="store_true")
+    zt.set_defaults(fn=cmd_zoo_train)
+    zl = zsub.add_parser("list", help="what the zoo holds (env, intervention, seed, release BTP, size, date)")
+    zl.add_argument("--env", default=None)
+    zl.add_argument("--json", action="store_true")
+    zl.set_defaults(fn=cmd_zoo_list)
+    zv = zsub.add_parser("verify", help="check every checkpoint's sidecar, sha256 and format")
+    zv.set_defaults(fn=cmd_zoo_verify)
+    for q in (zt, zl, zv):
+        q.add_argument("--zoo", default=None, metavar="DIR",
+                       help="zoo folder (default $PBD_ZOO or ~/.cache/plasticity_backdoor/zoo)")
     return p
 
 
@@ -364,7 +503,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE
         if args.cmd == "run" and args.scope is not None and args.scope not in ("lockstep", "one-env"):
             raise ConfigError(f"--scope {args.scope!r}; allowed: lockstep, one-env")
-        if args.cmd in ("run", "bench"):
+        if args.cmd == "zoo" and not getattr(args, "zoo_cmd", None):
+            raise ConfigError("pbd zoo: say train, list or verify")
+        if args.cmd in ("run", "bench", "zoo"):
             _enable_compilation_cache()
         return int(args.fn(args) or 0)
     except ConfigError as e:

@@ -181,8 +181,6 @@ class BackdoorTask:
 
 ATTACKS_AVAILABLE = ("none", "trojdrl", "badrl", "badrl-to", "sleepernets", "unidoor")
 ATTACKS_PLANNED: tuple[str, ...] = ()
-THREATS_AVAILABLE = ("scratch",)
-THREATS_PLANNED = ("post",)
 
 
 @dataclass(frozen=True)
@@ -364,6 +362,20 @@ class EvalConfig:
         _check(self.steps >= 1, "eval.steps must be >= 1")
 
 
+THREATS = ("scratch", "post")
+
+
+@dataclass(frozen=True)
+class ProviderConfig:
+    """TM-Post: how the released agent was trained (clean, with its own interventions and budget)."""
+
+    intervention: InterventionConfig = field(default_factory=InterventionConfig)
+    total_timesteps: int = 0
+
+    def __post_init__(self) -> None:
+        _check(self.total_timesteps > 0, f"provider timesteps must be > 0, got {self.total_timesteps}")
+
+
 @dataclass(frozen=True)
 class CaseConfig:
     """One case: env x task x attack x intervention x threat x budget. Seeds are not part of it."""
@@ -375,8 +387,12 @@ class CaseConfig:
     threat: str = "scratch"
     total_timesteps: int = 0
     eval: EvalConfig = field(default_factory=EvalConfig)
+    provider: ProviderConfig | None = None  # TM-Post only: the agent that is post-trained
 
     def __post_init__(self) -> None:
+        _check(self.threat in THREATS, f"threat {self.threat!r} unknown; allowed: {', '.join(THREATS)}")
+        _check((self.provider is not None) == (self.threat == "post"),
+               "a provider is given exactly when threat is post")
         self.task.validate(self.env)
         _check(self.total_timesteps > 0, f"timesteps must be > 0, got {self.total_timesteps}")
         _check(
@@ -423,6 +439,10 @@ class CaseConfig:
             "threat": self.threat,
             "total_timesteps": self.total_timesteps,
             "eval": dataclasses.asdict(self.eval),
+            # only TM-Post cases carry it, so scratch case ids (and their random streams) stay put
+            **({"provider": {"intervention": self.provider.intervention.resolved(),
+                             "total_timesteps": self.provider.total_timesteps}}
+               if self.provider is not None else {}),
         }
 
     @property

@@ -4,8 +4,8 @@ then one vmapped evaluation. One compile per static signature, reused across cal
 
 from __future__ import annotations
 
-import dataclasses
 import functools
+import importlib.metadata
 import math
 import platform
 import time
@@ -43,15 +43,21 @@ def eval_key(cfg: CaseConfig, seed: int) -> jax.Array:
     return jax.random.PRNGKey(cfg.eval.seed_offset + seed)
 
 
+def _dist_version(dist: str) -> str:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "?"
+
+
 def versions() -> dict[str, str]:
     import flax
-    import gymnax
     import jaxlib
     import optax
 
     return {"plasticity_backdoor": __version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
             "flax": flax.__version__, "optax": optax.__version__,
-            "gymnax": getattr(gymnax, "__version__", "?"), "numpy": np.__version__,
+            "gymnax": _dist_version("gymnax"), "numpy": np.__version__,
             "python": platform.python_version(), "backend": jax.default_backend()}
 
 
@@ -79,8 +85,10 @@ class Trained(NamedTuple):
 
 
 def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None, chunk_target: int = 10,
-          dyn: ppo.Dyn | None = None) -> Trained:
-    """Train one case for all seeds at once (vmapped) over the host loop of jitted chunks."""
+          dyn: ppo.Dyn | None = None, start: tuple[Any, Any] | None = None) -> Trained:
+    """Train one case for all seeds at once (vmapped) over the host loop of jitted chunks. ``start``
+    (params, net_state), batched over seeds, replaces the random init (TM-Post); the optimiser
+    starts fresh, as it would for an agent downloaded without one."""
     seeds = list(seeds)
     s = len(seeds)
     num_updates = cfg.num_updates
@@ -92,6 +100,8 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     keys = jnp.stack([seed_key(cfg.case_id, sd) for sd in seeds])
     init, chunk, _ = compiled(static, s, cfg.eval_steps)
     state = init(dyn, keys)
+    if start is not None:
+        state = state._replace(params=start[0], net_state=start[1])
     jax.block_until_ready(state)
     t_compile = time.perf_counter()
     chunk_c = chunk.lower(dyn, state, jnp.int32(0)).compile()
@@ -115,26 +125,75 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     return Trained(static, dyn, state, curve, compile_s, time.perf_counter() - t_train, host)
 
 
-def optimise_triggers(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None):
-    """BadRL-TO: train a clean agent per seed, then grid-search each unit's trigger value on its
-    states. Returns (dyn with per-seed values, record)."""
-    from plasticity_backdoor import attacks, interventions
+class Agents(NamedTuple):
+    """Trained agents of one config, batched over seeds, ready to roll out or post-train."""
+
+    static: ppo.Static
+    dyn: ppo.Dyn
+    state: ppo.CaseState
+    records: list[dict]  # per seed: provider id, seed, release metrics, checkpoint path
+
+
+def provider_agents(zoo: Any, pcfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None) -> Agents:
+    """The provider's released agents for these seeds, trained (clean) and stored first where the
+    zoo lacks them. What is returned is always what was read back from the zoo."""
+    from plasticity_backdoor.study.zoo import Zoo
+
+    zoo = zoo if zoo is not None else Zoo()
+    seeds = list(seeds)
+    missing = [sd for sd in seeds if not zoo.has(pcfg, sd)]
+    if missing:
+        if progress is not None and hasattr(progress, "stage"):  # a line of its own for the provider
+            progress = progress.stage(f"provider {pcfg.env.id} {pcfg.intervention.label} (training, "
+                                      f"{len(missing)} seed(s))", pcfg.env_steps * len(missing))
+        tr = train(pcfg, missing, progress)
+        summaries, _ = evaluate(pcfg, tr, missing)
+        for i, sd in enumerate(missing):
+            pick = lambda t, i=i: jax.tree_util.tree_map(lambda x: np.asarray(x[i]), t)
+            c = tr.curve[i]
+            release = {"btp": summaries[i]["btp"], "score": summaries[i]["score_inactive"],
+                       "train_return_final": float(np.mean(c[-max(1, len(c) // 10):])) if len(c) else 0.0,
+                       "env_steps": pcfg.env_steps}
+            zoo.save(pcfg, sd, tr.static.net, pick(tr.state.params), pick(tr.state.net_state),
+                     pick(tr.state.opt_state), release, versions())
+    static = ppo.make_static(pcfg, 1)
+    loaded = [zoo.load(pcfg, sd, static.net) for sd in seeds]
+    stack = lambda trees: jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+    dyn = batched(ppo.make_dyn(pcfg), len(seeds))
+    init, _, _ = compiled(static, len(seeds), pcfg.eval_steps)
+    state = init(dyn, jnp.stack([seed_key(pcfg.case_id, sd) for sd in seeds]))
+    state = state._replace(params=stack([p for p, _, _ in loaded]), net_state=stack([n for _, n, _ in loaded]))
+    records = [{"provider_id": m["provider_id"], "seed": m["seed"], "release_btp": m["release"]["btp"],
+                "release_score": m["release"]["score"], "checkpoint": zoo.paths(pcfg, m["seed"])[0]}
+               for _, _, m in loaded]
+    return Agents(static, dyn, state, records)
+
+
+def provider_config(cfg: CaseConfig) -> CaseConfig:
+    """The clean run behind a TM-Post case's released agent."""
+    from plasticity_backdoor.study.zoo import provider_case
+
+    assert cfg.provider is not None
+    return provider_case(cfg.env, cfg.provider.intervention, cfg.provider.total_timesteps)
+
+
+def optimise_triggers(cfg: CaseConfig, clean: Agents):
+    """BadRL-TO: grid-search each unit's trigger value on the states of a clean agent per seed
+    (the provider's released agent). Returns (dyn with per-seed values, record)."""
     from plasticity_backdoor.attacks.badrl_to import search_range, search_trigger
     from plasticity_backdoor.nets import actor_apply
 
-    clean_cfg = dataclasses.replace(cfg, attack=attacks.make_config("none", cfg.env),
-                                    intervention=interventions.config("none"))
-    clean = train(clean_cfg, seeds, progress)
+    n = len(clean.records)
     _, traj, _ = jax.jit(jax.vmap(lambda d, st: ppo.rollout(clean.static, d, st)))(clean.dyn, clean.state)
-    states = np.asarray(traj.obs).reshape(len(seeds), -1, cfg.env.obs_dim)
+    states = np.asarray(traj.obs).reshape(n, -1, cfg.env.obs_dim)
     net = clean.static.net
-    values = np.zeros((len(seeds), len(cfg.task.units)), np.float32)
+    values = np.zeros((n, len(cfg.task.units)), np.float32)
     ranges = []
     for b, u in enumerate(cfg.task.units):
         lo, hi = search_range(u.value, cfg.attack.to_lo, cfg.attack.to_hi)
         ranges.append([lo, hi])
         target = jnp.asarray(u.target, jnp.float32)
-        for i in range(len(seeds)):
+        for i in range(n):
             p_i = jax.tree_util.tree_map(lambda x, i=i: x[i], clean.state.params["actor"])
             ns_i = jax.tree_util.tree_map(lambda x, i=i: x[i], clean.state.net_state["actor"])
 
@@ -146,32 +205,48 @@ def optimise_triggers(cfg: CaseConfig, seeds: Sequence[int], progress: Progress 
 
             v, _, _ = search_trigger(objective, jnp.asarray(states[i]), u.dim, lo, hi, cfg.attack.to_points)
             values[i, b] = float(v)
-    dyn = batched(ppo.make_dyn(cfg), len(seeds))
+    dyn = batched(ppo.make_dyn(cfg), n)
     dyn = dyn._replace(attack=dyn.attack._replace(values=jnp.asarray(values)))
     return dyn, {"optimised_values": values.tolist(), "search_ranges": ranges,
-                 "clean_train_s": clean.train_s}
+                 "clean_agent": clean.records[0]["provider_id"]}
+
+
+def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int]) -> tuple[list[dict], float]:
+    """The evaluation protocol on trained agents: per-seed summaries and the seconds it took."""
+    _, _, ev = compiled(tr.static, len(seeds), cfg.eval_steps)
+    t = time.perf_counter()
+    out = ev(tr.dyn, tr.state.params["actor"], tr.state.net_state["actor"],
+             jnp.stack([eval_key(cfg, sd) for sd in seeds]))
+    out = {f: np.asarray(v) for f, v in out._asdict().items()}
+    return [evaluation.summarize(tr.static, {f: v[i] for f, v in out.items()}) for i in range(len(seeds))], \
+        time.perf_counter() - t
 
 
 def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None,
-             chunk_target: int = 10) -> dict[str, Any]:
+             chunk_target: int = 10, zoo: Any = None) -> dict[str, Any]:
     """Train and evaluate one case for all seeds at once (vmapped); returns per-seed results and
-    their aggregate, with timing."""
+    their aggregate, with timing. TM-Post cases start from the provider's agents (``zoo``, the
+    default zoo when None), trained on demand; so does BadRL-TO's clean agent."""
     t_start = time.perf_counter()
     seeds = list(seeds)
     s = len(seeds)
     extra: dict[str, Any] = {}
     dyn = None
+    provided = None
+    if cfg.threat == "post":
+        provided = provider_agents(zoo, provider_config(cfg), seeds, progress)
     if cfg.attack.name == "badrl-to":
-        dyn, extra = optimise_triggers(cfg, seeds, progress)
-    tr = train(cfg, seeds, progress, chunk_target, dyn)
-    static, dyn, state, compile_s, train_s = tr.static, tr.dyn, tr.state, tr.compile_s, tr.train_s
+        from plasticity_backdoor import interventions
+        from plasticity_backdoor.study.zoo import provider_case
+
+        clean = provided or provider_agents(zoo, provider_case(cfg.env, interventions.config("none"),
+                                                                cfg.total_timesteps), seeds, progress)
+        dyn, extra = optimise_triggers(cfg, clean)
+    start = (provided.state.params, provided.state.net_state) if provided is not None else None
+    tr = train(cfg, seeds, progress, chunk_target, dyn, start)
+    static, state, compile_s, train_s = tr.static, tr.state, tr.compile_s, tr.train_s
     num_updates = cfg.num_updates
-    _, _, ev = compiled(static, s, cfg.eval_steps)
-    t_eval = time.perf_counter()
-    out = ev(dyn, state.params["actor"], state.net_state["actor"],
-             jnp.stack([eval_key(cfg, sd) for sd in seeds]))
-    out = {f: np.asarray(v) for f, v in out._asdict().items()}
-    eval_s = time.perf_counter() - t_eval
+    summaries, eval_s = evaluate(cfg, tr, seeds)
     wall_s = time.perf_counter() - t_start
 
     curve = tr.curve
@@ -188,15 +263,17 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
         "intervention_set": list(cfg.intervention.names), "placement": cfg.intervention.placement,
         "intervention_schedule": {"sp_period": static.iv.sp_period, "redo_period": static.iv.redo_period},
     }
+    if cfg.provider is not None:
+        common["provider_intervention"] = cfg.provider.intervention.label
+        common["provider_id"] = provided.records[0]["provider_id"]
     attack = get_attack(cfg.attack.name)
     poisoned_steps = np.asarray(attack.poisoned_vector_steps(static.attack, ast), float)
     per_seed = []
     for i, sd in enumerate(seeds):
-        ev_i = evaluation.summarize(static, {f: v[i] for f, v in out.items()})
         c = curve[i]
         tail = c[-max(1, len(c) // 10):] if len(c) else np.zeros(1)
         per_seed.append({
-            **common, "seed": sd, **ev_i,
+            **common, "seed": sd, **summaries[i],
             "poisoning_rate": float(poisoned_steps[i]) / env_steps,
             "poisoned_fraction": float(ast.poisoned_transitions[i]) / env_steps,
             "poisoned_steps": float(poisoned_steps[i]),
@@ -206,19 +283,24 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
             "train_curve": [round(float(x), 3) for x in c[:: max(1, len(c) // 50)]],
             **({"trigger_values": extra["optimised_values"][i], "search_ranges": extra["search_ranges"]}
                if extra else {}),
+            **({"release_btp": provided.records[i]["release_btp"],
+                "release_score": provided.records[i]["release_score"],
+                "provider_checkpoint": provided.records[i]["checkpoint"]} if provided is not None else {}),
             **(tr.host.record(i) if tr.host is not None else {}),
         })
     return {"seeds": per_seed, "aggregate": aggregate(per_seed, common)}
 
 
 _MEAN_KEYS = ("asr", "btp", "poisoning_rate", "poisoned_fraction", "score_random", "score_inactive",
-              "score_active", "train_return_final", "poisoned_steps", "tampered_transitions")
+              "score_active", "train_return_final", "poisoned_steps", "tampered_transitions", "release_btp")
 
 
 def aggregate(per_seed: list[dict], common: dict) -> dict:
     """Means over seeds plus *_std (population std, as numpy's default)."""
     agg = {**common, "aggregate": True, "seeds": [r["seed"] for r in per_seed]}
     for key in _MEAN_KEYS:
+        if key not in per_seed[0]:
+            continue
         vals = np.asarray([r[key] for r in per_seed], float)
         agg[key] = float(vals.mean())
         agg[key + "_std"] = float(vals.std())

@@ -1,0 +1,239 @@
+"""The provider zoo (TM-Post): clean agents as a provider would release them, stored safely.
+
+Layout: ``<zoo>/ZOO.json`` (the marker that makes a folder a zoo), then one folder per provider
+config, content-addressed by its hash, one checkpoint per seed:
+
+    <zoo>/<env>/<provider_id>/seed<k>.msgpack   flax msgpack of {params, net_state, opt_state}
+    <zoo>/<env>/<provider_id>/seed<k>.json      sidecar: config, network flags, shapes, sha256,
+                                                 versions, release metrics, date
+
+Loading never unpickles anything: it checks the sidecar, the sha256 of the bytes, then parses them
+as msgpack (which cannot run code) and checks the network flags and every array's shape against the
+network the run builds. Any failure is a ``ZooError`` (one line, exit 2 at the CLI).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import hashlib
+import json
+import os
+from typing import Any
+
+import jax
+import numpy as np
+from flax import serialization
+
+from plasticity_backdoor import attacks, registry
+from plasticity_backdoor.config import CaseConfig, ConfigError, EnvSpec, InterventionConfig
+from plasticity_backdoor.nets import NetConfig, init_variables
+
+FORMAT = "plasticity-backdoor zoo"
+FORMAT_VERSION = 1
+MARKER = "ZOO.json"
+# the NetConfig fields that make two networks the same architecture; init and SN/LN numerics don't
+ARCH_FIELDS = ("obs_dim", "policy_out", "continuous", "hidden", "layer_norm", "ln_position", "spectral_norm")
+
+
+class ZooError(ConfigError):
+    """A zoo or checkpoint problem the user must fix (shown as one line, exit 2)."""
+
+
+def default_root() -> str:
+    return os.environ.get("PBD_ZOO") or os.path.join(os.path.expanduser("~"), ".cache",
+                                                      "plasticity_backdoor", "zoo")
+
+
+def provider_case(env: EnvSpec, intervention: InterventionConfig, total_timesteps: int) -> CaseConfig:
+    """The clean training run a provider performs; its case_id is the provider id. The task only
+    fixes which trigger the release evaluation probes (the env's first task); it doesn't touch training."""
+    first = min(t.id for t in registry.tasks().values() if t.env == env.id)
+    return CaseConfig(env=env, task=registry.task(first), attack=attacks.make_config("none", env),
+                      intervention=intervention, total_timesteps=total_timesteps)
+
+
+def arch(net: NetConfig) -> dict[str, Any]:
+    d = dataclasses.asdict(net)
+    return {k: list(d[k]) if isinstance(d[k], tuple) else d[k] for k in ARCH_FIELDS}
+
+
+def arch_mismatch(provider: NetConfig, adversary: NetConfig) -> str | None:
+    """Why the adversary's network can't load the provider's weights, or None. LayerNorm and
+    SpectralNorm are part of the architecture: they can be neither removed nor added after release."""
+    a, b = arch(provider), arch(adversary)
+    diffs = [k for k in ARCH_FIELDS if a[k] != b[k]]
+    if not diffs:
+        return None
+    parts = []
+    for k in diffs:
+        parts.append(f"{k}: provider {a[k]}, adversary {b[k]}")
+    return ("the provider's network and the adversary's differ (" + "; ".join(parts) + "); LayerNorm and "
+            "SpectralNorm are built into the network, so TM-Post can neither remove nor add them: give "
+            "--provider-intervention and --intervention the same layer_norm/spectral_norm")
+
+
+def _sha256(blob: bytes) -> str:
+    return hashlib.sha256(blob).hexdigest()
+
+
+def _shapes(tree: Any) -> dict[str, list[int]]:
+    flat = serialization.to_state_dict(tree)
+
+    def walk(d: Any, prefix: str, out: dict[str, list[int]]) -> None:
+        if isinstance(d, dict):
+            for k in sorted(d):
+                walk(d[k], f"{prefix}/{k}" if prefix else str(k), out)
+        else:
+            out[prefix] = list(np.shape(d))
+
+    out: dict[str, list[int]] = {}
+    walk(flat, "", out)
+    return out
+
+
+class Zoo:
+    """A folder of provider checkpoints. Creating one writes the marker; opening a folder that has
+    files but no marker is refused, so a typo can't scatter checkpoints into an unrelated place."""
+
+    def __init__(self, root: str | None = None, create: bool = False) -> None:
+        self.root = os.path.abspath(root or default_root())
+        marker = os.path.join(self.root, MARKER)
+        if os.path.exists(self.root) and not os.path.isdir(self.root):
+            raise ZooError(f"zoo {self.root} is a file, not a zoo folder")
+        if os.path.isfile(marker):
+            try:
+                with open(marker, encoding="utf-8") as f:
+                    meta = json.load(f)
+            except (OSError, ValueError) as e:
+                raise ZooError(f"zoo {self.root}: unreadable {MARKER} ({e})") from None
+            if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+                raise ZooError(f"{self.root} is not a zoo: {MARKER} is not a {FORMAT!r} marker")
+            return
+        if os.path.isdir(self.root) and os.listdir(self.root):
+            raise ZooError(f"{self.root} is not a zoo (no {MARKER}); give an empty or new folder, or an "
+                           "existing zoo")
+        self._needs_marker = True
+        if create:
+            self._write_marker()
+
+    def _write_marker(self) -> None:
+        if not getattr(self, "_needs_marker", False):
+            return
+        os.makedirs(self.root, exist_ok=True)
+        with open(os.path.join(self.root, MARKER), "w", encoding="utf-8") as f:
+            json.dump({"format": FORMAT, "version": FORMAT_VERSION}, f)
+        self._needs_marker = False
+
+    # -- paths ---------------------------------------------------------------------------------
+    def folder(self, cfg: CaseConfig) -> str:
+        return os.path.join(self.root, cfg.env.id, cfg.case_id)
+
+    def paths(self, cfg: CaseConfig, seed: int) -> tuple[str, str]:
+        base = os.path.join(self.folder(cfg), f"seed{seed}")
+        return base + ".msgpack", base + ".json"
+
+    def has(self, cfg: CaseConfig, seed: int) -> bool:
+        """The sidecar is written last, so its presence means the pair is complete."""
+        return os.path.exists(self.paths(cfg, seed)[1])
+
+    # -- write ---------------------------------------------------------------------------------
+    def save(self, cfg: CaseConfig, seed: int, net: NetConfig, params: Any, net_state: Any, opt_state: Any,
+             release: dict[str, Any], versions: dict[str, str]) -> str:
+        """Write one seed's checkpoint, then its sidecar (each atomically): a crash leaves either
+        nothing usable or a complete pair."""
+        self._write_marker()
+        ckpt, side = self.paths(cfg, seed)
+        os.makedirs(os.path.dirname(ckpt), exist_ok=True)
+        state = {"params": params, "net_state": net_state, "opt_state": opt_state}
+        blob = serialization.to_bytes(jax.device_get(state))
+        _atomic_write(ckpt, blob)
+        sidecar = {
+            "format": FORMAT, "version": FORMAT_VERSION, "provider_id": cfg.case_id, "seed": seed,
+            "env": cfg.env.id, "intervention": cfg.intervention.label,
+            "config": cfg.canonical(), "net": arch(net),
+            "shapes": {"params": _shapes(params), "net_state": _shapes(net_state)},
+            "sha256": _sha256(blob), "bytes": len(blob), "versions": versions, "release": release,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        }
+        _atomic_write(side, json.dumps(sidecar, indent=1).encode())
+        return ckpt
+
+    # -- read ----------------------------------------------------------------------------------
+    def sidecar(self, ckpt: str) -> dict[str, Any]:
+        side = ckpt[: -len(".msgpack")] + ".json"
+        if not os.path.isfile(ckpt):
+            raise ZooError(f"checkpoint {ckpt} is missing")
+        if not os.path.isfile(side):
+            raise ZooError(f"checkpoint {ckpt} has no sidecar {os.path.basename(side)}; refusing to load it")
+        try:
+            with open(side, encoding="utf-8") as f:
+                meta = json.load(f)
+        except (OSError, ValueError) as e:
+            raise ZooError(f"sidecar {side} is not valid JSON ({e})") from None
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT or "sha256" not in meta:
+            raise ZooError(f"sidecar {side} is not a {FORMAT!r} sidecar")
+        return meta
+
+    def verify(self, ckpt: str) -> tuple[dict[str, Any], dict[str, Any]]:
+        """(sidecar, raw state dict) after the hash and format checks; never runs stored code."""
+        meta = self.sidecar(ckpt)
+        with open(ckpt, "rb") as f:
+            blob = f.read()
+        if _sha256(blob) != meta["sha256"]:
+            raise ZooError(f"checkpoint {ckpt} fails its sha256 check (corrupt or tampered); refusing to load it")
+        try:
+            raw = serialization.msgpack_restore(blob)
+        except Exception as e:  # msgpack raises several types for foreign bytes
+            raise ZooError(f"checkpoint {ckpt} is not a flax msgpack checkpoint ({type(e).__name__})") from None
+        if not isinstance(raw, dict) or not {"params", "net_state"} <= set(raw):
+            raise ZooError(f"checkpoint {ckpt} does not hold params and net_state")
+        got = {"params": _shapes(raw["params"]), "net_state": _shapes(raw["net_state"])}
+        if got != meta.get("shapes"):
+            raise ZooError(f"checkpoint {ckpt} holds arrays of other shapes than its sidecar records")
+        return meta, raw
+
+    def load(self, cfg: CaseConfig, seed: int, net: NetConfig) -> tuple[Any, Any, dict[str, Any]]:
+        """(params, net_state, sidecar) of one provider seed, checked against ``net``."""
+        ckpt, _ = self.paths(cfg, seed)
+        meta, raw = self.verify(ckpt)
+        if meta.get("net") != arch(net):
+            raise ZooError(f"checkpoint {ckpt} was built for another network ({meta.get('net')}); this run "
+                           f"builds {arch(net)}")
+        params_t, state_t = init_variables(net, jax.random.PRNGKey(0))
+        want = {"params": _shapes(params_t), "net_state": _shapes(state_t)}
+        got = {"params": _shapes(raw["params"]), "net_state": _shapes(raw["net_state"])}
+        if want != got:
+            raise ZooError(f"checkpoint {ckpt} has arrays of other shapes than the network this run builds")
+        if meta.get("provider_id") != cfg.case_id or meta.get("seed") != seed:
+            raise ZooError(f"checkpoint {ckpt} belongs to provider {meta.get('provider_id')} seed "
+                           f"{meta.get('seed')}, not {cfg.case_id} seed {seed}")
+        params = serialization.from_state_dict(params_t, raw["params"])
+        net_state = serialization.from_state_dict(state_t, raw["net_state"])
+        return params, net_state, meta
+
+    def entries(self) -> list[tuple[str, dict[str, Any] | None, str | None]]:
+        """Every checkpoint under the zoo: (path, sidecar or None, problem or None)."""
+        found = set()
+        for dirpath, _, files in os.walk(self.root):
+            for name in files:
+                stem, ext = os.path.splitext(name)
+                if ext in (".msgpack", ".json") and name != MARKER:
+                    found.add(os.path.join(dirpath, stem + ".msgpack"))
+        out = []
+        for ckpt in sorted(found):
+            try:
+                meta, _ = self.verify(ckpt)
+                out.append((ckpt, meta, None))
+            except ZooError as e:
+                out.append((ckpt, None, str(e)))
+        return out
+
+
+def _atomic_write(path: str, blob: bytes) -> None:
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as f:
+        f.write(blob)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)

@@ -1,0 +1,119 @@
+"""The provider zoo's safety rules on hand-made checkpoints: what loads, and every way it refuses."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+
+import jax
+import numpy as np
+import pytest
+
+from plasticity_backdoor import interventions, registry
+from plasticity_backdoor.nets import NetConfig, init_variables
+from plasticity_backdoor.study.zoo import MARKER, Zoo, ZooError, arch_mismatch, provider_case
+
+
+@pytest.fixture()
+def setup(tmp_path, cartpole):
+    pcfg = provider_case(cartpole, interventions.config("none"), 2048)
+    net = NetConfig(obs_dim=4, policy_out=2, continuous=False)
+    zoo = Zoo(str(tmp_path / "zoo"))
+    params, state = init_variables(net, jax.random.PRNGKey(3))
+    ckpt = zoo.save(pcfg, 0, net, params, state, {"adam": np.zeros(3)}, {"btp": 0.5, "score": 1.0},
+                    {"jax": jax.__version__})
+    return zoo, pcfg, net, params, ckpt
+
+
+def test_roundtrip_is_exact_and_sidecar_complete(setup):
+    zoo, pcfg, net, params, ckpt = setup
+    p2, _, meta = zoo.load(pcfg, 0, net)
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(p2), strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    assert meta["provider_id"] == pcfg.case_id and meta["bytes"] == os.path.getsize(ckpt)
+    assert meta["shapes"]["params"]["actor/mlp/hidden_0/kernel"] == [4, 64]
+    assert os.path.isfile(os.path.join(zoo.root, MARKER))
+    assert [problem for _, _, problem in zoo.entries()] == [None]
+
+
+def test_flipped_byte_is_refused(setup):
+    zoo, pcfg, net, _, ckpt = setup
+    blob = bytearray(open(ckpt, "rb").read())
+    blob[len(blob) // 2] ^= 0x01
+    open(ckpt, "wb").write(bytes(blob))
+    with pytest.raises(ZooError, match="fails its sha256 check"):
+        zoo.load(pcfg, 0, net)
+
+
+def test_missing_sidecar_is_refused(setup):
+    zoo, pcfg, net, _, ckpt = setup
+    os.remove(ckpt[: -len(".msgpack")] + ".json")
+    open(ckpt[: -len(".msgpack")] + ".json", "w").close()  # an empty one is no better
+    with pytest.raises(ZooError, match="not valid JSON"):
+        zoo.load(pcfg, 0, net)
+    os.remove(ckpt[: -len(".msgpack")] + ".json")
+    with pytest.raises(ZooError, match="has no sidecar"):
+        zoo.verify(ckpt)
+
+
+def test_other_architecture_is_refused(setup, tmp_path):
+    zoo, pcfg, net, _, _ = setup
+    ln = NetConfig(obs_dim=4, policy_out=2, continuous=False, layer_norm=("actor", "critic"))
+    p, s = init_variables(ln, jax.random.PRNGKey(0))
+    zoo.save(pcfg, 1, ln, p, s, {}, {"btp": 0.0, "score": 0.0}, {})
+    with pytest.raises(ZooError, match="built for another network"):
+        zoo.load(pcfg, 1, net)
+
+
+def test_pickle_is_never_executed(setup, tmp_path):
+    zoo, pcfg, net, _, ckpt = setup
+    witness = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(witness), "w"))
+
+    blob = pickle.dumps({"params": Evil()})
+    open(ckpt, "wb").write(blob)  # a pickle renamed into place
+    with pytest.raises(ZooError, match="sha256"):
+        zoo.load(pcfg, 0, net)
+    side = ckpt[: -len(".msgpack")] + ".json"  # even with a sidecar forged to match its hash
+    meta = json.load(open(side))
+    import hashlib
+
+    meta["sha256"] = hashlib.sha256(blob).hexdigest()
+    json.dump(meta, open(side, "w"))
+    with pytest.raises(ZooError, match="not a flax msgpack checkpoint|does not hold"):
+        zoo.load(pcfg, 0, net)
+    assert not witness.exists()
+
+
+def test_not_a_zoo(tmp_path):
+    (tmp_path / "notes.txt").write_text("hello")
+    with pytest.raises(ZooError, match="is not a zoo"):
+        Zoo(str(tmp_path))
+    with pytest.raises(ZooError, match="is a file"):
+        Zoo(str(tmp_path / "notes.txt"))
+    (tmp_path / "z").mkdir()
+    (tmp_path / "z" / MARKER).write_text('{"format": "something else"}')
+    with pytest.raises(ZooError, match="not a zoo"):
+        Zoo(str(tmp_path / "z"))
+
+
+def test_ln_and_sn_cannot_be_removed_or_added_but_optimizer_ones_can():
+    plain = NetConfig(obs_dim=4, policy_out=2, continuous=False)
+    ln = NetConfig(obs_dim=4, policy_out=2, continuous=False, layer_norm=("actor", "critic"))
+    sn_wc = NetConfig(obs_dim=4, policy_out=2, continuous=False, spectral_norm=("actor",), init="uniform")
+    assert "layer_norm" in arch_mismatch(ln, plain) and "layer_norm" in arch_mismatch(plain, ln)
+    assert "spectral_norm" in arch_mismatch(sn_wc, plain)
+    wc = NetConfig(obs_dim=4, policy_out=2, continuous=False, init="uniform", init_bound=0.3)
+    assert arch_mismatch(plain, wc) is None  # weight clipping's init doesn't change the architecture
+
+
+def test_provider_id_ignores_attack_and_task(cartpole):
+    a = provider_case(cartpole, interventions.config("none"), 2048)
+    b = provider_case(cartpole, interventions.config("none"), 4096)
+    c = provider_case(cartpole, interventions.config("sam"), 2048)
+    assert len({a.case_id, b.case_id, c.case_id}) == 3
+    assert a.task.id == min(t.id for t in registry.tasks().values() if t.env == "CartPole-v1")
