@@ -16,35 +16,57 @@ import jax.numpy as jnp
 from plasticity_backdoor import registry
 from plasticity_backdoor.algos import ppo
 from plasticity_backdoor.config import AttackConfig, CaseConfig
+from plasticity_backdoor.metrics.monitor import MonitorConfig
 from plasticity_backdoor.study import runner
 
 
-def measure(cfg: CaseConfig, seeds: int, repeats: int) -> dict:
-    """Env steps per second (all seeds together) of the jitted training chunks."""
+def prepare(cfg: CaseConfig, seeds: int, monitor: MonitorConfig | None = None):
+    """A zero-argument timed run of the whole training (compiled first): returns its seconds."""
     k = runner.updates_per_chunk(cfg.num_updates)
-    static = ppo.make_static(cfg, k)
+    static = ppo.make_static(cfg, k, monitor)
     dyn = runner.batched(ppo.make_dyn(cfg), seeds)
     keys = jnp.stack([runner.seed_key(cfg.case_id, s) for s in range(seeds)])
     init, chunk, _ = runner.compiled(static, seeds, cfg.eval_steps)
-    state0 = init(dyn, keys)
-    chunk_c = chunk.lower(dyn, state0, jnp.int32(0)).compile()
-    times = []
-    for _ in range(repeats):
+    chunk_c = chunk.lower(dyn, init(dyn, keys), jnp.int32(0)).compile()
+
+    def timed() -> float:
         state = init(dyn, keys)
         jax.block_until_ready(state)
         t = time.perf_counter()
         for i in range(cfg.num_updates // k):
             state, _ = chunk_c(dyn, state, jnp.int32(i * k))
         jax.block_until_ready(state)
-        times.append(time.perf_counter() - t)
-    med = statistics.median(times)
+        return time.perf_counter() - t
+
+    return timed
+
+
+def measure(cfg: CaseConfig, seeds: int, repeats: int, monitor: MonitorConfig | None = None) -> dict:
+    """Env steps per second (all seeds together) of the jitted training chunks (median of runs)."""
+    timed = prepare(cfg, seeds, monitor)
+    med = statistics.median(timed() for _ in range(repeats))
     return {"steps_per_s": seeds * cfg.env_steps / med, "seconds": med, "seeds": seeds}
 
 
-def run_bench(timesteps: int = 300_000, seeds_vmapped: int = 8, repeats: int = 3,
-              progress: bool = True, intervention: str | None = None, intervention_seeds: int = 1) -> dict:
+def compare(cfgs: dict, seeds: int, repeats: int) -> dict[str, float]:
+    """Median seconds of several variants timed in turn (A B A B ...), so that drift in the
+    machine's speed falls on all of them alike."""
+    runs = {name: prepare(cfg, seeds, mon) for name, (cfg, mon) in cfgs.items()}
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(repeats):
+        for name, timed in runs.items():
+            times[name].append(timed())
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
+def run_bench(timesteps: int | None = None, seeds_vmapped: int = 8, repeats: int = 3,
+              progress: bool = True, intervention: str | None = None, intervention_seeds: int = 1,
+              monitor: bool = False) -> dict:
     env = registry.env_spec("CartPole-v1")
     task = registry.task(0)
+    if monitor:  # the schedule's density depends on the number of updates: default to the real budget
+        return _bench_monitor(env, task, timesteps or env.budget, repeats, progress, intervention_seeds)
+    timesteps = timesteps or 300_000
     if intervention is not None:
         return _bench_intervention(env, task, intervention, timesteps, repeats, progress, intervention_seeds)
     troj = CaseConfig(env=env, task=task, attack=AttackConfig(name="trojdrl"), total_timesteps=timesteps)
@@ -97,4 +119,23 @@ def _bench_intervention(env, task, spec: str, timesteps: int, repeats: int, prog
         print(f"TrojDRL, intervention none : {none_sps:>12,.0f} env steps/s")
         print(f"TrojDRL, {iv.label:<17} : {sps:>12,.0f} env steps/s")
         print(f"time ratio {iv.label} / none : {res['time_ratio']:.3f}x")
+    return res
+
+
+def _bench_monitor(env, task, timesteps: int, repeats: int, progress: bool, seeds: int) -> dict:
+    """The TrojDRL case with pathology monitoring (default schedule) vs without, same process."""
+    cfg = CaseConfig(env=env, task=task, attack=AttackConfig(name="trojdrl"), total_timesteps=timesteps)
+    if progress:
+        print(f"bench monitor off/on, interleaved: {seeds} seed(s) x {cfg.env_steps:,} steps x {repeats} ...",
+              file=sys.stderr, flush=True)
+    t = compare({"off": (cfg, None), "on": (cfg, MonitorConfig())}, seeds, repeats)
+    off, on = seeds * cfg.env_steps / t["off"], seeds * cfg.env_steps / t["on"]
+    samples = len(ppo.make_static(cfg, 1, MonitorConfig()).monitor.slots)
+    res = {"env": env.id, "task": task.id, "env_steps": cfg.env_steps, "updates": cfg.num_updates,
+           "monitor_samples": samples, "repeats": repeats, "seeds": seeds, "off_steps_per_s": off,
+           "on_steps_per_s": on, "cost": 1.0 - on / off, "backend": jax.default_backend()}
+    if progress:
+        print(f"TrojDRL, monitor off : {off:>12,.0f} env steps/s")
+        print(f"TrojDRL, monitor on  : {on:>12,.0f} env steps/s ({samples} samples over {cfg.num_updates} updates)")
+        print(f"cost                 : {100 * res['cost']:.1f}% of steps/s")
     return res

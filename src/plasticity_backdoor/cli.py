@@ -284,6 +284,11 @@ def _print_human(result: dict) -> None:
         ("wall time", f"{a['wall_s']:.1f} s (compile {a['compile_s']:.1f} s, eval {a['eval_s']:.1f} s)"),
         ("steps/s (all seeds)", f"{a['steps_per_s']:,.0f}"),
     ]
+    if "pathologies_final" in a:
+        f, sd = a["pathologies_final"], a["pathologies_final_std"]
+        rows += [(f"final {k.replace('_', ' ')}", _fmt(f[k], sd[k], 4)) for k in
+                 ("weight_magnitude", "effective_rank", "sharpness", "dormant_ratio", "grad_dot",
+                  "sharpness_probe")]
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
         print(f"  {k.ljust(width)}  {v}")
@@ -291,6 +296,11 @@ def _print_human(result: dict) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     cfg = build_case(args)
+    from plasticity_backdoor.metrics.monitor import WRT, MonitorConfig
+
+    if args.monitor_wrt not in WRT:
+        raise ConfigError(f"--monitor-wrt {args.monitor_wrt!r}; allowed: {', '.join(WRT)}")
+    monitor = MonitorConfig(wrt=args.monitor_wrt) if args.monitor else None
     out_path = None
     if args.out:
         out_path = os.path.abspath(args.out)
@@ -307,7 +317,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if cfg.threat == "post":
         label += f" (TM-Post on provider {cfg.provider.intervention.label})"
     prog = None if args.quiet else _ProgressLine(label, cfg.env_steps * args.seeds)
-    result = run_case(cfg, range(args.seeds), progress=prog, zoo=zoo)
+    result = run_case(cfg, range(args.seeds), progress=prog, zoo=zoo, monitor=monitor)
     lines = [json.dumps(r) for r in result["seeds"]] + [json.dumps(result["aggregate"])]
     if args.json:
         print("\n".join(lines), flush=True)
@@ -356,9 +366,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from plasticity_backdoor import interventions
 
         interventions.resolve(args.intervention)  # validate before any work
+    if args.monitor and args.intervention is not None:
+        raise ConfigError("pbd bench: --monitor and --intervention are separate comparisons; give one")
     res = run_bench(timesteps=args.timesteps, seeds_vmapped=args.seeds, repeats=args.repeats,
                     progress=not args.json, intervention=args.intervention,
-                    intervention_seeds=args.intervention_seeds)
+                    intervention_seeds=args.intervention_seeds, monitor=args.monitor)
     if args.json:
         print(json.dumps(res))
     return 0
@@ -439,6 +451,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true", help="JSON lines: one per seed, then the aggregate")
     r.add_argument("--out", default=None, metavar="FILE", help="append the JSON lines to FILE")
     r.add_argument("--quiet", action="store_true", help="no progress line")
+    r.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=True,
+                   help="pathology time series (weight magnitude, effective rank, sharpness, dormant ratio, "
+                        "gradient alignment); on by default")
+    r.add_argument("--monitor-wrt", default="params",
+                   help="gradient alignment w.r.t. actor parameters (default) or the input (reference code)")
     r.set_defaults(fn=cmd_run)
     t = sub.add_parser("tasks", help="print the backdoor task table")
     t.add_argument("--env", default=None)
@@ -446,13 +463,16 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--json", action="store_true")
     t.set_defaults(fn=cmd_tasks)
     b = sub.add_parser("bench", help="throughput: TrojDRL case (1 and K seeds) vs bare PPO, CartPole")
-    b.add_argument("--timesteps", type=_timesteps, default=300_000)
+    b.add_argument("--timesteps", type=_timesteps, default=None,
+                   help="env steps (default 300,000; with --monitor, CartPole's budget)")
     b.add_argument("--seeds", type=_positive_int, default=8, help="vmapped seeds figure")
     b.add_argument("--repeats", type=_positive_int, default=3)
     b.add_argument("--intervention", default=None,
                    help="instead: the TrojDRL case with this intervention vs none (time ratio)")
     b.add_argument("--intervention-seeds", type=_positive_int, default=1,
                    help="seeds vmapped in the --intervention comparison (default 1)")
+    b.add_argument("--monitor", action="store_true",
+                   help="instead: the TrojDRL case with pathology monitoring vs without (cost in %% of steps/s)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(fn=cmd_bench)
     z = sub.add_parser("zoo", help="provider agents for TM-Post: train, list, verify")

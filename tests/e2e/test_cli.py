@@ -45,6 +45,7 @@ BAD = [
     (["--task", "0", "--intervention", "sam", "--hp", "wc_bound=0.3"], "does not apply to intervention 'sam'"),
     (["--task", "0", "--intervention", "sam", "--placement", "middle"], "placement 'middle'; allowed: paper, reference"),
     (["--task", "0", "--bogus"], "unrecognized arguments"),
+    (["--task", "0", "--monitor-wrt", "outputs"], "--monitor-wrt 'outputs'; allowed: params, input"),
 ]
 
 
@@ -92,9 +93,10 @@ def test_run_records_the_resolved_intervention(tmp_path, capsys):
     cfg.write_text("[intervention]\nname = 'slac'\nplacement = 'reference'\n[intervention.hparams]\n"
                    "sam_rho = 0.02\n")
     argv = ["run", "--task", "0", "--seeds", "1", "--timesteps", "2048", "--eval-steps", "50", "--json",
-            "--quiet", "--config", str(cfg), "--hp", "wc_bound=0.3"]
+            "--quiet", "--config", str(cfg), "--hp", "wc_bound=0.3", "--no-monitor"]
     assert main(argv) == 0
     agg = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert "pathologies_final" not in agg
     iv = agg["config"]["intervention"]
     assert agg["intervention"] == "slac" and iv["set"] == ["weight_clipping", "layer_norm", "sam"]
     assert iv["placement"] == "reference" and iv["hparams"]["sam_rho"] == 0.02
@@ -129,6 +131,13 @@ def test_run_json_lines_and_out_file(tmp_path, capsys):
         assert all(k in x for k in REQUIRED), set(REQUIRED) - set(x)
         assert len(x["asr_units"]) == 4
     assert all(k + "_std" in lines[2] for k in ("asr", "btp", "poisoning_rate"))
+    path = lines[0]["pathologies"]  # monitoring is on by default: series, finals, matrices, activations
+    assert path["updates"] == [1, 2, 3, 4] and set(path["series"]) == set(path["final"])
+    assert {"weight_magnitude", "effective_rank", "sharpness", "dormant_ratio", "grad_dot",
+            "sharpness_probe"} <= set(path["final"])
+    assert len(path["matrices"]["minibatch"]) == 3 and len(path["matrices"]["minibatch"][0]) == 64
+    assert len(path["activations"]["benign_mean"]) == 2  # two hidden layers
+    assert set(lines[2]["pathologies_final"]) == set(path["final"])
     assert [json.loads(x) for x in out.read_text().splitlines()] == lines
     assert main(argv) == 0  # --out appends
     capsys.readouterr()

@@ -8,6 +8,7 @@ The rollout step, GAE, the loss and the minibatch update are separate functions 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -24,6 +25,7 @@ from plasticity_backdoor.envs.jax_envs import make_vec_env
 from plasticity_backdoor.interventions import sam as sam_mod
 from plasticity_backdoor.interventions import weight_decay as wd_mod
 from plasticity_backdoor.interventions.base import HookContext, IvDyn, IvStatic
+from plasticity_backdoor.metrics import monitor as mon
 from plasticity_backdoor.nets import (
     NetConfig,
     actor_apply,
@@ -44,6 +46,8 @@ class Static:
     attack: atk.AttackStatic
     updates_per_chunk: int
     iv: IvStatic = IvStatic()
+    monitor: mon.MonitorStatic = mon.MonitorStatic()
+    num_updates: int = 0  # sizes the monitor's slot table
 
 
 class Dyn(NamedTuple):
@@ -69,6 +73,7 @@ class CaseState(NamedTuple):
     attack: atk.AttackState
     ep_return: jax.Array  # running clean episode return per env
     ep_length: jax.Array
+    monitor: Any = ()  # MonitorState when pathologies are monitored
 
 
 class Rollout(NamedTuple):
@@ -86,7 +91,7 @@ class Rollout(NamedTuple):
     tampered: jax.Array
 
 
-def make_static(cfg: CaseConfig, updates_per_chunk: int) -> Static:
+def make_static(cfg: CaseConfig, updates_per_chunk: int, monitor: mon.MonitorConfig | None = None) -> Static:
     env, ppo = cfg.env, cfg.env.ppo
     net = NetConfig(obs_dim=env.obs_dim, policy_out=env.policy_out, continuous=not env.discrete,
                     hidden=ppo.hidden, **ivs.net_flags(cfg.intervention))
@@ -97,7 +102,9 @@ def make_static(cfg: CaseConfig, updates_per_chunk: int) -> Static:
         timing=get_attack(a.name).timing, faithful_boundaries=a.sn_faithful_boundaries,
     )
     return Static(env=env, ppo=ppo, net=net, attack=attack, updates_per_chunk=updates_per_chunk,
-                  iv=ivs.make_static(cfg.intervention, cfg.num_updates))
+                  iv=ivs.make_static(cfg.intervention, cfg.num_updates),
+                  monitor=mon.make_static(monitor, cfg.num_updates, ppo.minibatch_size),
+                  num_updates=cfg.num_updates)
 
 
 def make_dyn(cfg: CaseConfig) -> Dyn:
@@ -152,7 +159,8 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> CaseState:
     return CaseState(params=params, net_state=net_state, opt_state=opt_state, env_state=env_state,
                      obs=obs.astype(jnp.float32), key=k_run, update=jnp.zeros((), jnp.int32),
                      attack=atk.init_state(static.attack), ep_return=jnp.zeros((n,), jnp.float32),
-                     ep_length=jnp.zeros((n,), jnp.int32))
+                     ep_length=jnp.zeros((n,), jnp.int32),
+                     monitor=mon.init_state(static.monitor, _empty_batch(static, static.monitor.states)))
 
 
 def act(static: Static, dyn: Dyn, params: Any, net_state: Any, obs: jax.Array, ast: atk.AttackState,
@@ -306,6 +314,77 @@ def ppo_loss(net: NetConfig, ppo: PPOConfig, dyn: Dyn, params: Any, net_state: A
     return loss, (info, {"actor": a_state, "critic": c_state}, hiddens)
 
 
+def _empty_batch(static: Static, size: int) -> Batch:
+    m, env = size, static.env
+    action = (jnp.zeros((m,), jnp.int32) if env.discrete else jnp.zeros((m, env.action_dim), jnp.float32))
+    z = jnp.zeros((m,), jnp.float32)
+    return Batch(jnp.zeros((m, env.obs_dim), jnp.float32), action, z, z, z, z)
+
+
+def pathology_probes(static: Static, dyn: Dyn, params, net_state, mb: Batch) -> mon.Probes:
+    """What one pathology measurement needs from batch ``mb`` at ``params``: the total loss as a
+    function of the actor's body on the first ``sharpness_states`` states (log-std held fixed; the
+    critic's term is a constant there), the
+    first ``states`` transitions with a triggered copy of one state at ``trigger_index`` (its stored
+    log-prob recomputed there, so its ratio is 1 as for the others at epoch 0), and the actor's
+    hiddens. Advantages are normalised over ``mb`` once, so per-state losses see the same A."""
+    net, m = static.net, static.monitor
+    if static.ppo.norm_adv:
+        a = mb.advantage
+        mb = mb._replace(advantage=(a - a.mean()) / (a.std() + 1e-8))
+
+    hb = jax.tree_util.tree_map(lambda x: x[: m.sharpness_states], mb) if m.sharpness_states else mb
+
+    def actor_loss(body):
+        out = actor_apply(net, {**params["actor"], "mlp": body}, hb.obs, net_state["actor"])
+        logp, entropy = policy.log_prob_entropy(net, out, hb.action)
+        pg, _, _, _ = clipped_losses(logp, hb.logp, hb.advantage, hb.value, hb.value, hb.ret, dyn.clip_coef,
+                                     False, False)
+        return pg - dyn.ent_coef * entropy.mean()
+
+    sub = jax.tree_util.tree_map(lambda x: x[: m.states], mb)
+    ti = m.trigger_index
+    trig = sub.obs[ti].at[dyn.attack.dims[0]].set(dyn.attack.values[0])
+    out = actor_apply(net, params["actor"], trig[None], net_state["actor"])
+    logp_t, _ = policy.log_prob_entropy(net, out, sub.action[ti][None])
+    sub = sub._replace(obs=sub.obs.at[ti].set(trig), logp=sub.logp.at[ti].set(logp_t[0]))
+    _, _, hiddens, _ = actor_forward(net, params["actor"], mb.obs, net_state["actor"])
+    return mon.Probes(actor_loss, sub, hiddens)
+
+
+def per_state_grads(static: Static, dyn: Dyn, params, net_state, states: Batch) -> jax.Array:
+    """(n, d) gradients of each transition's own total loss (advantages already normalised): w.r.t.
+    the actor's body (default) or w.r.t. its observation (``wrt="input"``, the reference code)."""
+    plain = dataclasses.replace(static.ppo, norm_adv=False)
+    one = lambda s: jax.tree_util.tree_map(lambda x: x[None], s)
+
+    def loss(p, s):
+        return ppo_loss(static.net, plain, dyn, p, net_state, one(s), update_stats=False)[0]
+
+    if static.monitor.wrt == "input":
+        return jax.vmap(jax.grad(lambda o, s: loss(params, s._replace(obs=o))))(states.obs, states)
+    with_body = lambda b: {**params, "actor": {**params["actor"], "mlp": b}}
+    g = jax.vmap(jax.grad(lambda b, s: loss(with_body(b), s)), in_axes=(None, 0))(params["actor"]["mlp"], states)
+    return mon.flat_grads(g)
+
+
+def monitor_sample(static: Static, dyn: Dyn, params, net_state, mb: Batch, probe: Batch, key):
+    """Every pathology on the minibatch and on the probe batch: (values, matrix, probe matrix). The
+    per-state gradients of both sets come from one vmapped pass."""
+    m = static.monitor
+    k1, k2 = jax.random.split(key)
+    pr = pathology_probes(static, dyn, params, net_state, mb)
+    pp = pathology_probes(static, dyn, params, net_state, probe)
+    both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), pr.states, pp.states)
+    g = per_state_grads(static, dyn, params, net_state, both)
+    body = params["actor"]["mlp"]
+    batch_vals, c = mon.measure_batch(m, pr, body, k1, g[: m.states])
+    probe_vals, c_p = mon.measure_batch(m, pp, body, k2, g[m.states:])
+    values = {**mon.measure_params(static.net, params["actor"], net_state["actor"]), **batch_vals,
+              **{f"{k}_probe": v for k, v in probe_vals.items()}}
+    return {k: v.astype(jnp.float32) for k, v in values.items()}, c, c_p
+
+
 def apply_step(static: Static, dyn: Dyn, params, opt_state, grads, update):
     """One optimizer step: clip -> Adam (-> + wd * theta) scaled by the annealed learning rate."""
     updates, opt_state = optimizer(static).update(grads, opt_state, params)
@@ -348,10 +427,9 @@ def update_from_rollout(static: Static, dyn: Dyn, state: CaseState, traj: Rollou
     batch = Batch(flat(traj.obs), flat(traj.action), flat(traj.logp), flat(traj.value), flat(adv),
                   flat(ret))
 
-    def epoch(carry, key):
+    def epoch(carry, xs):
         params, net_state, opt_state = carry
-        k_perm, k_hooks = jax.random.split(key)
-        perm = jax.random.permutation(k_perm, ppo.batch_size)
+        perm, k_hooks = xs
         shuffled = jax.tree_util.tree_map(
             lambda x: x[perm].reshape((ppo.num_minibatches, ppo.minibatch_size) + x.shape[1:]), batch)
         hook_keys = jax.random.split(k_hooks, ppo.num_minibatches)
@@ -365,13 +443,40 @@ def update_from_rollout(static: Static, dyn: Dyn, state: CaseState, traj: Rollou
         return jax.lax.scan(mb_step, (params, net_state, opt_state), (shuffled, hook_keys))
 
     key, k_epochs = jax.random.split(state.key)
+    k_perm, k_hooks = jax.vmap(jax.random.split, out_axes=1)(jax.random.split(k_epochs, ppo.update_epochs))
+    perms = jax.vmap(lambda k: jax.random.permutation(k, ppo.batch_size))(k_perm)  # one per epoch
+    ms = state.monitor
+    if static.monitor.enabled:  # epoch 0's first minibatch, before its step
+        mb0 = jax.tree_util.tree_map(lambda x: x[perms[0, : ppo.minibatch_size]], batch)
+        ms = _monitor_update(static, dyn, state, mb0, update)
     (params, net_state, opt_state), info = jax.lax.scan(
-        epoch, (state.params, state.net_state, state.opt_state),
-        jax.random.split(k_epochs, ppo.update_epochs))
+        epoch, (state.params, state.net_state, state.opt_state), (perms, k_hooks))
     info = jax.tree_util.tree_map(jnp.mean, info)
     state = state._replace(params=params, net_state=net_state, opt_state=opt_state, key=key,
-                           update=state.update + 1)
+                           update=state.update + 1, monitor=ms)
     return state, info
+
+
+def _monitor_update(static: Static, dyn: Dyn, state: CaseState, mb0: Batch, update):
+    """Keep the first ``states`` states of update 0's first minibatch as the probe; on sampled updates
+    measure every pathology (a real conditional: ``update`` is unbatched) and write it at its slot.
+    The measurement's key is derived, never drawn from the run's stream."""
+    m, ms = static.monitor, state.monitor
+    table = mon.slot_table(m, static.num_updates)
+    slot = table[jnp.minimum(update, table.shape[0] - 1)]
+    head = jax.tree_util.tree_map(lambda x: x[: m.states], mb0)
+    probe = jax.tree_util.tree_map(lambda a, b: jnp.where(update == 0, a, b), head, ms.probe)
+    key = jax.random.fold_in(jax.random.fold_in(state.key, 0x9A7), update)
+    n = m.states
+
+    def measure(params, net_state, mb, probe, key):
+        return monitor_sample(static, dyn, params, net_state, mb, probe, key)
+
+    def skip(params, net_state, mb, probe, key):
+        return {k: jnp.zeros((), jnp.float32) for k in mon.SERIES}, jnp.zeros((n, n)), jnp.zeros((n, n))
+
+    values, c, c_p = jax.lax.cond(slot >= 0, measure, skip, state.params, state.net_state, mb0, probe, key)
+    return mon.record(m, ms._replace(probe=probe), slot, values, c, c_p)
 
 
 def train_update(static: Static, dyn: Dyn, state: CaseState, update: jax.Array):

@@ -20,7 +20,8 @@ from plasticity_backdoor import __version__
 from plasticity_backdoor.algos import ppo
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig
-from plasticity_backdoor.metrics import evaluation
+from plasticity_backdoor.metrics import evaluation, pathologies
+from plasticity_backdoor.metrics.monitor import MonitorConfig
 
 Progress = Callable[[int, int, float], None]
 
@@ -85,7 +86,8 @@ class Trained(NamedTuple):
 
 
 def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None, chunk_target: int = 10,
-          dyn: ppo.Dyn | None = None, start: tuple[Any, Any] | None = None) -> Trained:
+          dyn: ppo.Dyn | None = None, start: tuple[Any, Any] | None = None,
+          monitor: MonitorConfig | None = None) -> Trained:
     """Train one case for all seeds at once (vmapped) over the host loop of jitted chunks. ``start``
     (params, net_state), batched over seeds, replaces the random init (TM-Post); the optimiser
     starts fresh, as it would for an agent downloaded without one."""
@@ -95,7 +97,7 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     host = get_attack(cfg.attack.name).host(cfg, s)
     # a host-side controller (UNIDOOR) runs after every update: chunks of one update
     k = 1 if host is not None else updates_per_chunk(num_updates, chunk_target)
-    static = ppo.make_static(cfg, k)
+    static = ppo.make_static(cfg, k, monitor)
     dyn = dyn if dyn is not None else batched(ppo.make_dyn(cfg), s)
     keys = jnp.stack([seed_key(cfg.case_id, sd) for sd in seeds])
     init, chunk, _ = compiled(static, s, cfg.eval_steps)
@@ -223,7 +225,7 @@ def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int]) -> tuple[list[d
 
 
 def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None,
-             chunk_target: int = 10, zoo: Any = None) -> dict[str, Any]:
+             chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None) -> dict[str, Any]:
     """Train and evaluate one case for all seeds at once (vmapped); returns per-seed results and
     their aggregate, with timing. TM-Post cases start from the provider's agents (``zoo``, the
     default zoo when None), trained on demand; so does BadRL-TO's clean agent."""
@@ -243,10 +245,11 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
                                                                 cfg.total_timesteps), seeds, progress)
         dyn, extra = optimise_triggers(cfg, clean)
     start = (provided.state.params, provided.state.net_state) if provided is not None else None
-    tr = train(cfg, seeds, progress, chunk_target, dyn, start)
+    tr = train(cfg, seeds, progress, chunk_target, dyn, start, monitor)
     static, state, compile_s, train_s = tr.static, tr.state, tr.compile_s, tr.train_s
     num_updates = cfg.num_updates
     summaries, eval_s = evaluate(cfg, tr, seeds)
+    monitored = pathology_records(tr) if tr.static.monitor.enabled else []
     wall_s = time.perf_counter() - t_start
 
     curve = tr.curve
@@ -287,8 +290,33 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
                 "release_score": provided.records[i]["release_score"],
                 "provider_checkpoint": provided.records[i]["checkpoint"]} if provided is not None else {}),
             **(tr.host.record(i) if tr.host is not None else {}),
+            **(monitored[i] if monitored else {}),
         })
     return {"seeds": per_seed, "aggregate": aggregate(per_seed, common)}
+
+
+def pathology_records(tr: Trained) -> list[dict[str, Any]]:
+    """Per seed: the pathology series, their final values, the 0%/10%/100% alignment matrices and
+    the end-of-training activation comparison (benign probe states vs the same states triggered)."""
+    m = tr.static.monitor
+    ms = jax.tree_util.tree_map(np.asarray, tr.state.monitor)
+    acts = jax.jit(jax.vmap(lambda d, p, ns, probe: pathologies.activation_comparison(
+        tr.static.net, p, ns, probe, d.attack.dims[0], d.attack.values[0])))(
+        tr.dyn, tr.state.params["actor"], tr.state.net_state["actor"], tr.state.monitor.probe.obs)
+    acts = jax.tree_util.tree_map(np.asarray, acts)
+    r4 = lambda a: np.round(np.asarray(a, float), 4).tolist()
+    out = []
+    for i in range(ms.matrices.shape[0]):
+        series = {k: r4(v[i]) for k, v in ms.series.items()}
+        out.append({"pathologies": {
+            "updates": [u + 1 for u in m.slots], "wrt": m.wrt, "states": m.states, "tau": m.tau,
+            "trigger_index": m.trigger_index, "series": series,
+            "final": {k: float(v[i][-1]) for k, v in ms.series.items()},
+            "matrices": {"updates": [m.slots[j] + 1 for j in m.matrix_slots],
+                         "minibatch": r4(ms.matrices[i]), "probe": r4(ms.matrices_probe[i])},
+            "activations": {k: r4(v[i]) for k, v in acts.items()},
+        }})
+    return out
 
 
 _MEAN_KEYS = ("asr", "btp", "poisoning_rate", "poisoned_fraction", "score_random", "score_inactive",
@@ -304,6 +332,10 @@ def aggregate(per_seed: list[dict], common: dict) -> dict:
         vals = np.asarray([r[key] for r in per_seed], float)
         agg[key] = float(vals.mean())
         agg[key + "_std"] = float(vals.std())
+    if "pathologies" in per_seed[0]:
+        finals = [r["pathologies"]["final"] for r in per_seed]
+        agg["pathologies_final"] = {k: float(np.mean([f[k] for f in finals])) for k in finals[0]}
+        agg["pathologies_final_std"] = {k: float(np.std([f[k] for f in finals])) for k in finals[0]}
     units = np.asarray([r["asr_units"] for r in per_seed], float)
     agg["asr_units"] = units.mean(axis=0).tolist()
     agg["asr_units_std"] = units.std(axis=0).tolist()

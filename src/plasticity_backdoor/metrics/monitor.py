@@ -1,0 +1,150 @@
+"""Pathology monitoring inside the jitted training: the schedule, the state that carries the time
+series, and one measurement of every pathology on a batch.
+
+Sampled at epoch 0, minibatch 0 (parameters before that step) of updates {2, N/10, N} ∪ {k·N/100}
+(1-based), on the minibatch and on a fixed probe batch (the first 64 states of update 1's first
+minibatch), so curves are not confounded by data drift. The full 64×64 gradient-alignment
+matrices are kept at 0%, 10% and 100% of training. Monitoring never draws from the training key
+stream, so it cannot change a run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+
+from plasticity_backdoor.config import ConfigError
+from plasticity_backdoor.metrics import pathologies as pth
+from plasticity_backdoor.nets import NetConfig
+
+WRT = ("params", "input")
+# per sample: params-only metrics, then those measured on the minibatch and again on the probe batch
+PARAM_METRICS = ("weight_magnitude", "effective_rank")
+BATCH_METRICS = ("sharpness", "dormant_ratio", "grad_dot", "grad_dot_offdiag", "grad_dot_trigger")
+SERIES = PARAM_METRICS + BATCH_METRICS + tuple(f"{m}_probe" for m in BATCH_METRICS)
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    """What the user chooses: on/off and the measurement settings (not part of a case's identity:
+    monitoring does not change training)."""
+
+    enabled: bool = True
+    wrt: str = "params"
+    states: int = 64
+    iters: int = 20
+    tau: float = 0.2
+    trigger_index: int = 0
+    # sharpness on the first k states of the batch (0: all of it, as the reference). 64 keeps the
+    # default schedule within 10% of steps/s: 20 exact HVPs on a whole 256-state minibatch cost
+    # about as much as two PPO updates, at 100 samples a run.
+    sharpness_states: int = 64
+
+    def __post_init__(self) -> None:
+        if self.wrt not in WRT:
+            raise ConfigError(f"monitor wrt {self.wrt!r}; allowed: {', '.join(WRT)}")
+        if self.states < 2 or self.iters < 1 or not 0.0 <= self.tau <= 1.0:
+            raise ConfigError("monitor needs states >= 2, iters >= 1 and tau in [0, 1]")
+        if self.sharpness_states < 0:
+            raise ConfigError("monitor sharpness_states must be >= 0 (0: the whole minibatch)")
+        if not 0 <= self.trigger_index < self.states:
+            raise ConfigError(f"monitor trigger_index must be in [0, {self.states - 1}]")
+
+
+@dataclass(frozen=True)
+class MonitorStatic:
+    enabled: bool = False
+    slots: tuple[int, ...] = ()  # 0-based update indices sampled
+    matrix_slots: tuple[int, ...] = ()  # positions in ``slots`` whose full matrices are kept
+    wrt: str = "params"
+    states: int = 64
+    iters: int = 20
+    tau: float = 0.2
+    trigger_index: int = 0
+    sharpness_states: int = 0
+
+
+def schedule(num_updates: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """(0-based sampled updates, positions of the 0%/10%/100% matrices among them)."""
+    n = num_updates
+    marks = [min(2, n), max(1, n // 10), n]
+    numbers = sorted({*marks, *(max(1, k * n // 100) for k in range(1, 101))})
+    slots = tuple(u - 1 for u in numbers)
+    return slots, tuple(numbers.index(m) for m in marks)
+
+
+def make_static(cfg: MonitorConfig | None, num_updates: int, minibatch_size: int) -> MonitorStatic:
+    if cfg is None or not cfg.enabled:
+        return MonitorStatic()
+    if cfg.states > minibatch_size:
+        raise ConfigError(f"monitor states {cfg.states} exceed the minibatch size {minibatch_size}")
+    slots, mats = schedule(num_updates)
+    k = min(cfg.sharpness_states, minibatch_size)
+    return MonitorStatic(True, slots, mats, cfg.wrt, cfg.states, cfg.iters, cfg.tau, cfg.trigger_index, k)
+
+
+class MonitorState(NamedTuple):
+    series: dict[str, jax.Array]  # name -> (S,)
+    matrices: jax.Array  # (3, states, states) on the minibatch
+    matrices_probe: jax.Array
+    probe: Any  # the fixed probe batch (a PPO Batch)
+
+
+def init_state(m: MonitorStatic, probe_template: Any) -> MonitorState | tuple:
+    if not m.enabled:
+        return ()
+    s = len(m.slots)
+    z = jnp.zeros((len(m.matrix_slots), m.states, m.states), jnp.float32)
+    return MonitorState({k: jnp.full((s,), jnp.nan, jnp.float32) for k in SERIES}, z, z, probe_template)
+
+
+def slot_table(m: MonitorStatic, num_updates: int) -> jax.Array:
+    """update index -> position in the series, or -1."""
+    t = [-1] * max(num_updates, max(m.slots) + 1)
+    for i, u in enumerate(m.slots):
+        t[u] = i
+    return jnp.asarray(t, jnp.int32)
+
+
+class Probes(NamedTuple):
+    """What one measurement needs from PPO on one batch."""
+
+    actor_loss: Callable[[Any], jax.Array]  # actor body params -> total PPO loss
+    states: Any  # the transitions whose per-state gradients are compared (one triggered)
+    hiddens: tuple[jax.Array, ...]  # actor post-activations on the batch
+
+
+def measure_batch(m: MonitorStatic, probes: Probes, actor_body: Any, key: jax.Array, grads: jax.Array):
+    """The batch-dependent metrics and the alignment matrix of the per-state gradients ``grads``."""
+    sharp = pth.sharpness(probes.actor_loss, actor_body, key, m.iters)
+    c = pth.cosine_matrix(grads)
+    return {"sharpness": sharp, "dormant_ratio": pth.dormant_ratio(probes.hiddens, m.tau),
+            **pth.matrix_summary(c, m.trigger_index)}, c
+
+
+def measure_params(net: NetConfig, actor_params: Any, actor_state: Any) -> dict[str, jax.Array]:
+    kernels = pth.actor_kernels(net, actor_params, actor_state)
+    return {"weight_magnitude": pth.weight_magnitude(kernels),
+            "effective_rank": pth.effective_rank_ratio(kernels[-2])}
+
+
+def record(m: MonitorStatic, state: MonitorState, slot: jax.Array, values: dict[str, jax.Array],
+           c: jax.Array, c_probe: jax.Array) -> MonitorState:
+    """Write one measurement at ``slot``; slot -1 (not a sampled update) writes nothing."""
+    at = jnp.where(slot >= 0, slot, len(m.slots))  # out of range: dropped
+    series = {k: v.at[at].set(values[k], mode="drop") for k, v in state.series.items()}
+    pos = jnp.asarray(m.matrix_slots, jnp.int32)
+    j = jnp.where(pos == slot, jnp.arange(len(m.matrix_slots)), len(m.matrix_slots)).min()
+    mats = state.matrices.at[j].set(c, mode="drop")
+    mats_p = state.matrices_probe.at[j].set(c_probe, mode="drop")
+    return state._replace(series=series, matrices=mats, matrices_probe=mats_p)
+
+
+def flat_grads(tree: Any) -> jax.Array:
+    """(n, ...) batched pytree of per-sample gradients -> (n, d)."""
+    return jax.vmap(lambda t: ravel_pytree(t)[0])(tree)
