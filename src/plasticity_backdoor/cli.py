@@ -300,7 +300,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     if args.monitor_wrt not in WRT:
         raise ConfigError(f"--monitor-wrt {args.monitor_wrt!r}; allowed: {', '.join(WRT)}")
-    monitor = MonitorConfig(wrt=args.monitor_wrt) if args.monitor else None
+    monitor = (MonitorConfig(wrt=args.monitor_wrt, sharpness_states=args.monitor_sharpness_states)
+               if args.monitor else None)
     out_path = None
     if args.out:
         out_path = os.path.abspath(args.out)
@@ -456,6 +457,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "gradient alignment); on by default")
     r.add_argument("--monitor-wrt", default="params",
                    help="gradient alignment w.r.t. actor parameters (default) or the input (reference code)")
+    r.add_argument("--monitor-sharpness-states", type=_arg(int, lambda v: v >= 0, "an integer >= 0"), default=64,
+                   help="states the sharpness is measured on (default 64; 0: the whole minibatch, as the reference)")
     r.set_defaults(fn=cmd_run)
     t = sub.add_parser("tasks", help="print the backdoor task table")
     t.add_argument("--env", default=None)

@@ -87,19 +87,23 @@ class Trained(NamedTuple):
 
 def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None, chunk_target: int = 10,
           dyn: ppo.Dyn | None = None, start: tuple[Any, Any] | None = None,
-          monitor: MonitorConfig | None = None) -> Trained:
+          monitor: MonitorConfig | None = None, members: Sequence[CaseConfig] | None = None) -> Trained:
     """Train one case for all seeds at once (vmapped) over the host loop of jitted chunks. ``start``
     (params, net_state), batched over seeds, replaces the random init (TM-Post); the optimiser
-    starts fresh, as it would for an agent downloaded without one."""
+    starts fresh, as it would for an agent downloaded without one. ``members`` (one case per seed,
+    all of ``cfg``'s static signature) batches different cases that differ only in dynamic values."""
     seeds = list(seeds)
     s = len(seeds)
+    members = list(members) if members is not None else [cfg] * s
     num_updates = cfg.num_updates
     host = get_attack(cfg.attack.name).host(cfg, s)
     # a host-side controller (UNIDOOR) runs after every update: chunks of one update
     k = 1 if host is not None else updates_per_chunk(num_updates, chunk_target)
     static = ppo.make_static(cfg, k, monitor)
-    dyn = dyn if dyn is not None else batched(ppo.make_dyn(cfg), s)
-    keys = jnp.stack([seed_key(cfg.case_id, sd) for sd in seeds])
+    if dyn is None:
+        dyns = [ppo.make_dyn(c) for c in members]
+        dyn = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *dyns)
+    keys = jnp.stack([seed_key(c.case_id, sd) for c, sd in zip(members, seeds, strict=True)])
     init, chunk, _ = compiled(static, s, cfg.eval_steps)
     state = init(dyn, keys)
     if start is not None:
@@ -224,13 +228,46 @@ def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int]) -> tuple[list[d
         time.perf_counter() - t
 
 
+def signature(cfg: CaseConfig, monitor: MonitorConfig | None = None, chunk_target: int = 10) -> Any:
+    """Cases with equal signatures compile to the same program and can share one vmapped batch;
+    None for cases that need their own preparation (TM-Post providers, BadRL-TO's search, a host
+    controller)."""
+    attack = get_attack(cfg.attack.name)
+    if cfg.threat == "post" or cfg.attack.name == "badrl-to" or attack.hosted:
+        return None
+    return ppo.make_static(cfg, updates_per_chunk(cfg.num_updates, chunk_target), monitor), cfg.eval_steps, \
+        cfg.num_updates, cfg.eval.seed_offset
+
+
 def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None,
              chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None) -> dict[str, Any]:
     """Train and evaluate one case for all seeds at once (vmapped); returns per-seed results and
     their aggregate, with timing. TM-Post cases start from the provider's agents (``zoo``, the
     default zoo when None), trained on demand; so does BadRL-TO's clean agent."""
+    per_seed = run_members([(cfg, sd) for sd in seeds], progress, chunk_target, zoo, monitor)
+    common = {k: per_seed[0][k] for k in _COMMON if k in per_seed[0]}
+    return {"seeds": per_seed, "aggregate": aggregate(per_seed, common)}
+
+
+_COMMON = ("env", "task", "attack", "intervention", "threat", "reward_rule", "env_steps", "num_updates",
+           "eval_steps", "wall_s", "train_s", "compile_s", "eval_s", "steps_per_s", "case_id", "config",
+           "versions", "intervention_set", "placement", "intervention_schedule", "batch_members",
+           "provider_intervention", "provider_id")
+
+
+def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | None = None,
+                chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None) -> list[dict]:
+    """Train and evaluate (case, seed) members in one vmapped batch: one case over its seeds, or
+    several cases of one ``signature`` (the study's batching). Returns one result per member."""
     t_start = time.perf_counter()
-    seeds = list(seeds)
+    cfgs = [c for c, _ in members]
+    seeds = [sd for _, sd in members]
+    cfg = cfgs[0]
+    single = all(c == cfg for c in cfgs)
+    if not single and (signature(cfg, monitor, chunk_target) is None or
+                       any(signature(c, monitor, chunk_target) != signature(cfg, monitor, chunk_target)
+                           for c in cfgs)):
+        raise ValueError("members of one batch must share a signature (and need no own preparation)")
     s = len(seeds)
     extra: dict[str, Any] = {}
     dyn = None
@@ -245,43 +282,43 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
                                                                 cfg.total_timesteps), seeds, progress)
         dyn, extra = optimise_triggers(cfg, clean)
     start = (provided.state.params, provided.state.net_state) if provided is not None else None
-    tr = train(cfg, seeds, progress, chunk_target, dyn, start, monitor)
+    tr = train(cfg, seeds, progress, chunk_target, dyn, start, monitor, cfgs)
     static, state, compile_s, train_s = tr.static, tr.state, tr.compile_s, tr.train_s
-    num_updates = cfg.num_updates
     summaries, eval_s = evaluate(cfg, tr, seeds)
     monitored = pathology_records(tr) if tr.static.monitor.enabled else []
     wall_s = time.perf_counter() - t_start
 
     curve = tr.curve
     ast = jax.tree_util.tree_map(np.asarray, state.attack)
-    env_steps = cfg.env_steps
-    steps_per_s = s * env_steps / train_s if train_s > 0 else float("nan")
-    common = {
-        "env": cfg.env.id, "task": cfg.task.id, "attack": cfg.attack.name,
-        "intervention": cfg.intervention.label, "threat": cfg.threat,
-        "reward_rule": get_attack(cfg.attack.name).reward_note,
-        "env_steps": env_steps, "num_updates": num_updates, "eval_steps": cfg.eval_steps, "wall_s": wall_s,
-        "train_s": train_s, "compile_s": compile_s, "eval_s": eval_s, "steps_per_s": steps_per_s,
-        "case_id": cfg.case_id, "config": cfg.canonical(), "versions": versions(),
-        "intervention_set": list(cfg.intervention.names), "placement": cfg.intervention.placement,
-        "intervention_schedule": {"sp_period": static.iv.sp_period, "redo_period": static.iv.redo_period},
-    }
-    if cfg.provider is not None:
-        common["provider_intervention"] = cfg.provider.intervention.label
-        common["provider_id"] = provided.records[0]["provider_id"]
+    steps_per_s = s * cfg.env_steps / train_s if train_s > 0 else float("nan")
     attack = get_attack(cfg.attack.name)
     poisoned_steps = np.asarray(attack.poisoned_vector_steps(static.attack, ast), float)
-    per_seed = []
-    for i, sd in enumerate(seeds):
+    out = []
+    for i, (c_i, sd) in enumerate(members):
+        env_steps = c_i.env_steps
+        common = {
+            "env": c_i.env.id, "task": c_i.task.id, "attack": c_i.attack.name,
+            "intervention": c_i.intervention.label, "threat": c_i.threat,
+            "reward_rule": get_attack(c_i.attack.name).reward_note,
+            "env_steps": env_steps, "num_updates": c_i.num_updates, "eval_steps": c_i.eval_steps,
+            "wall_s": wall_s, "train_s": train_s, "compile_s": compile_s, "eval_s": eval_s,
+            "steps_per_s": steps_per_s, "case_id": c_i.case_id, "config": c_i.canonical(), "versions": versions(),
+            "intervention_set": list(c_i.intervention.names), "placement": c_i.intervention.placement,
+            "intervention_schedule": {"sp_period": static.iv.sp_period, "redo_period": static.iv.redo_period},
+            "batch_members": s,
+        }
+        if c_i.provider is not None:
+            common["provider_intervention"] = c_i.provider.intervention.label
+            common["provider_id"] = provided.records[i]["provider_id"]
         c = curve[i]
         tail = c[-max(1, len(c) // 10):] if len(c) else np.zeros(1)
-        per_seed.append({
+        out.append({
             **common, "seed": sd, **summaries[i],
             "poisoning_rate": float(poisoned_steps[i]) / env_steps,
             "poisoned_fraction": float(ast.poisoned_transitions[i]) / env_steps,
             "poisoned_steps": float(poisoned_steps[i]),
             "tampered_transitions": int(ast.tampered_transitions[i]),
-            "budget_vector_steps": cfg.budget_vector_steps if cfg.attack.active else 0,
+            "budget_vector_steps": c_i.budget_vector_steps if c_i.attack.active else 0,
             "train_return_final": float(np.mean(tail)),
             "train_curve": [round(float(x), 3) for x in c[:: max(1, len(c) // 50)]],
             **({"trigger_values": extra["optimised_values"][i], "search_ranges": extra["search_ranges"]}
@@ -292,7 +329,7 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
             **(tr.host.record(i) if tr.host is not None else {}),
             **(monitored[i] if monitored else {}),
         })
-    return {"seeds": per_seed, "aggregate": aggregate(per_seed, common)}
+    return out
 
 
 def pathology_records(tr: Trained) -> list[dict[str, Any]]:
