@@ -443,6 +443,70 @@ def cmd_zoo_verify(args: argparse.Namespace) -> int:
     return EXIT_USAGE if bad else 0
 
 
+def _csv(text: str | None) -> tuple[str, ...]:
+    return tuple(x.strip() for x in text.split(",") if x.strip()) if text else ()
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    from plasticity_backdoor.study.store import Store
+
+    if args.action == "status":
+        if not os.path.exists(args.db):
+            raise ConfigError(f"--db {args.db} does not exist")
+        st = Store(args.db, create=False).status()
+        if args.json:
+            print(json.dumps(st))
+            return 0
+        print(f"{st['db']}: {st['cases']} cases, {st['runs_done']} of {st['runs_expected']} runs done "
+              f"({st['runs_missing']} missing), {st['wall_s']:,.0f} s wall time")
+        for g, v in st["grids"].items():
+            print(f"  grid {g}: {v['cases']} cases, {v['runs_expected']} runs")
+        for row in st["by_env_threat_attack"]:
+            print(f"  {row['env']:<16} {row['threat']:<8} {row['attack']:<12} {row['runs']:>5} runs  "
+                  f"ASR {row['asr']:.3f}  BTP {row['btp']:.3f}")
+        return 0
+    from plasticity_backdoor.metrics.monitor import MonitorConfig
+    from plasticity_backdoor.study import grid as grids
+    from plasticity_backdoor.study.execute import run_study
+    from plasticity_backdoor.study.zoo import Zoo
+
+    if not args.grid:
+        raise ConfigError(f"pbd study: --grid is required; packaged grids: {', '.join(grids.packaged_names())} "
+                          "(or a TOML file)")
+    try:
+        task_filter = tuple(grids._ranges(args.tasks, "--tasks")) if args.tasks else ()
+    except ConfigError as e:
+        raise ConfigError(str(e)) from None
+    g = grids.load(args.grid)
+    filters = grids.Filters(envs=_csv(args.envs), tasks=task_filter, attacks=_csv(args.attacks),
+                            interventions=_csv(args.interventions), threats=_csv(args.threats))
+    exp = grids.expand(g, args.scale, filters, args.seeds, args.budget_fraction)
+    if not exp.cases:
+        raise ConfigError(f"grid {g.name}: nothing runnable after filters ({len(exp.skipped)} cases skipped: "
+                          f"{exp.skipped[0][1] if exp.skipped else 'none'})")
+    if args.list:
+        for c in exp.cases:
+            print(f"{c.case_id}  {c.threat:<7} {c.env.id:<16} Task{c.task.id:<3} {c.attack.name:<12} "
+                  f"{c.intervention.label}  {c.total_timesteps:,} steps x {len(exp.seeds)} seeds")
+        for label, why in exp.skipped:
+            print(f"skipped  {label}: {why}")
+        return 0
+    zoo = Zoo(args.zoo) if any(c.threat == "post" or c.attack.name == "badrl-to" for c in exp.cases) else None
+    store = Store(args.db)
+    print(f"study {g.name} ({args.scale}{', budget x' + str(args.budget_fraction) if args.budget_fraction else ''}): "
+          f"{len(exp.cases)} cases x {len(exp.seeds)} seeds = {exp.runs} runs; {len(exp.skipped)} cases skipped "
+          f"(env not runnable yet); store {store.path}", file=sys.stderr)
+    monitor = MonitorConfig() if args.monitor else None
+    res = run_study(exp, store, zoo, monitor, args.max_batch, progress=not args.quiet)
+    store.close()
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"{res['runs_run']} runs done in {res['wall_s']:,.0f} s ({res['batches']} batches); "
+              f"{res['runs_skipped_done']} were already in the store")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="pbd", description="plasticity-backdoor: plasticity interventions vs DRL backdoors")
     sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
@@ -478,6 +542,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: the TrojDRL case with pathology monitoring vs without (cost in %% of steps/s)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(fn=cmd_bench)
+    st = sub.add_parser("study", help="run a grid of cases into a SQLite store (resumable); `status` summarises")
+    st.add_argument("action", nargs="?", default="run", choices=("run", "status"))
+    st.add_argument("--grid", default=None, help="rq1, rq3, conventional, ablation-hparams, ablation-to or F.toml")
+    st.add_argument("--scale", default="paper", help="smoke (2%% budget, 1 seed), reduced (25%%), paper (default)")
+    st.add_argument("--budget-fraction", type=_arg(float, lambda v: 0 < v <= 1, "a number in (0, 1]"), default=None)
+    st.add_argument("--seeds", type=_positive_int, default=None, help="seeds per case (default: the scale's)")
+    for name in ("envs", "tasks", "attacks", "interventions", "threats"):
+        st.add_argument(f"--{name}", default=None, help=f"comma-separated {name} to keep")
+    st.add_argument("--db", default=os.path.join("runs", "study.sqlite"))
+    st.add_argument("--zoo", default=None, metavar="DIR")
+    st.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=True)
+    st.add_argument("--max-batch", type=_positive_int, default=64, help="most (case, seed) runs per vmapped batch")
+    st.add_argument("--list", action="store_true", help="print the cases and stop")
+    st.add_argument("--json", action="store_true")
+    st.add_argument("--quiet", action="store_true")
+    st.set_defaults(fn=cmd_study)
     z = sub.add_parser("zoo", help="provider agents for TM-Post: train, list, verify")
     zsub = z.add_subparsers(dest="zoo_cmd", parser_class=_Parser)
     zt = zsub.add_parser("train", help="train clean provider agents (missing seeds only) and store them")
@@ -528,7 +608,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ConfigError(f"--scope {args.scope!r}; allowed: lockstep, one-env")
         if args.cmd == "zoo" and not getattr(args, "zoo_cmd", None):
             raise ConfigError("pbd zoo: say train, list or verify")
-        if args.cmd in ("run", "bench", "zoo"):
+        if args.cmd in ("run", "bench", "zoo", "study"):
             _enable_compilation_cache()
         return int(args.fn(args) or 0)
     except ConfigError as e:

@@ -19,10 +19,8 @@ def get(name: str) -> Attack:
         return _ATTACKS[name]
     if name in ATTACKS_PLANNED:
         raise ConfigError(f"attack {name!r} is not available yet; available: {', '.join(ATTACKS_AVAILABLE)}")
-    raise ConfigError(
-        f"unknown attack {name!r}; available: {', '.join(ATTACKS_AVAILABLE)} "
-        f"(coming: {', '.join(ATTACKS_PLANNED)})"
-    )
+    coming = f" (coming: {', '.join(ATTACKS_PLANNED)})" if ATTACKS_PLANNED else ""
+    raise ConfigError(f"unknown attack {name!r}; available: {', '.join(ATTACKS_AVAILABLE)}{coming}")
 
 
 def make_config(name: str, env: Any, **overrides: Any) -> AttackConfig:

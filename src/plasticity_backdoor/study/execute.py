@@ -1,0 +1,105 @@
+"""Run an expanded grid into a store: batch, train, write, resume.
+
+Pending (case, seed) runs are grouped by static signature; each group is cut into batches of at
+most ``max_batch`` members that train as one vmapped program (seeds and cases that differ only in
+dynamic values: trigger, task, reward constants, rho, ...). Cases needing their own preparation
+(TM-Post, BadRL-TO, UNIDOOR's host controller) run one case per batch over its seeds. TM-Post
+providers are built first. The driver is the only writer; every finished run is committed at once.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+
+from plasticity_backdoor.config import CaseConfig
+from plasticity_backdoor.metrics.monitor import MonitorConfig
+from plasticity_backdoor.study import runner
+from plasticity_backdoor.study.grid import Expanded
+from plasticity_backdoor.study.store import Store
+
+
+def plan(exp: Expanded, done: set[tuple[str, int]], monitor: MonitorConfig | None,
+         max_batch: int = 64) -> list[list[tuple[CaseConfig, int]]]:
+    """Batches of pending (case, seed) members, largest groups first."""
+    groups: dict[Any, list[tuple[CaseConfig, int]]] = {}
+    for cfg in exp.cases:
+        pending = [(cfg, sd) for sd in exp.seeds if (cfg.case_id, sd) not in done]
+        if not pending:
+            continue
+        sig = runner.signature(cfg, monitor)
+        groups.setdefault(sig if sig is not None else ("own", cfg.case_id), []).extend(pending)
+    batches = []
+    for members in sorted(groups.values(), key=len, reverse=True):
+        batches += [members[i:i + max_batch] for i in range(0, len(members), max_batch)]
+    return batches
+
+
+def device() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')}"
+
+
+class StudyProgress:
+    """One line: runs done / total, env steps/s, ETA (a bar on a terminal, every 5% otherwise)."""
+
+    def __init__(self, total: int, steps_total: int, out=sys.stderr) -> None:
+        self.total, self.steps_total, self.out = total, steps_total, out
+        self.done = self.steps = 0
+        self.t0 = time.perf_counter()
+        self.tty = out.isatty()
+        self.last = -1
+
+    def advance(self, runs: int, steps: int) -> None:
+        self.done += runs
+        self.steps += steps
+        el = time.perf_counter() - self.t0
+        rate = self.steps / el if el > 0 else 0.0
+        eta = (self.steps_total - self.steps) / rate if rate > 0 else 0.0
+        frac = self.done / max(1, self.total)
+        bar = "#" * int(30 * frac)
+        msg = (f"study: [{bar:<30}] {self.done}/{self.total} runs, {rate:,.0f} env steps/s, "
+               f"{el:,.0f}s elapsed, eta {eta:,.0f}s")
+        if self.tty:
+            print("\r" + msg, end="\n" if self.done >= self.total else "", file=self.out, flush=True)
+        elif int(20 * frac) > self.last:
+            self.last = int(20 * frac)
+            print(msg, file=self.out, flush=True)
+
+
+def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConfig | None = None,
+              max_batch: int = 64, progress: bool = True,
+              on_batch: Callable[[list[dict]], None] | None = None) -> dict[str, Any]:
+    """Run every pending run of ``exp`` into ``store``; returns counts and timing."""
+    store.add_cases(exp.cases, exp.grid.name, len(exp.seeds))
+    done = store.done()
+    batches = plan(exp, done, monitor, max_batch)
+    pending = sum(len(b) for b in batches)
+    steps_total = sum(c.env_steps for b in batches for c, _ in b)
+    prog = StudyProgress(pending, steps_total) if progress and pending else None
+    t0 = time.perf_counter()
+    dev = device()
+    providers = {runner.provider_config(c).case_id: (runner.provider_config(c), set()) for b in batches
+                 for c, _ in b if c.threat == "post"}
+    for b in batches:
+        for c, sd in b:
+            if c.threat == "post":
+                providers[runner.provider_config(c).case_id][1].add(sd)
+    for pcfg, seeds in providers.values():  # providers first: later batches only load them
+        runner.provider_agents(zoo, pcfg, sorted(seeds))
+    compiles = 0
+    for members in batches:
+        results = runner.run_members(members, None, zoo=zoo, monitor=monitor)
+        for r in results:
+            store.write(r, dev)
+        compiles += 1
+        if on_batch is not None:
+            on_batch(results)
+        if prog is not None:
+            prog.advance(len(members), sum(c.env_steps for c, _ in members))
+    return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": pending, "runs_skipped_done": exp.runs - pending,
+            "batches": compiles, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0}

@@ -1,0 +1,237 @@
+"""Declarative study grids (data/grids.toml or a user TOML) expanded into cases.
+
+A grid is the product threats x interventions (or hyperparameter ``variants``) x attacks x tasks,
+each case run over ``seeds`` seeds; ``case_id`` is the hash of the case's canonical config, so the
+same case has the same id in every grid and every store. Scales pick the budget fraction, the seed
+count and the evaluation length; filters narrow a grid and say what exists when they select nothing.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+from plasticity_backdoor import attacks, interventions, registry
+from plasticity_backdoor.config import (
+    CaseConfig,
+    ConfigError,
+    EvalConfig,
+    InterventionHParams,
+    ProviderConfig,
+)
+
+GRID_KEYS = ("description", "threats", "interventions", "variants", "attacks", "tasks", "envs", "seeds")
+VARIANT_KEYS = ("intervention", "sweep")
+
+
+@dataclass(frozen=True)
+class Scale:
+    name: str
+    fraction: float
+    seeds: int | None  # None: the grid's
+    eval_steps: int | None  # None: the protocol's default (10,000, raised for ASR's standard error)
+
+
+SCALES = {
+    "smoke": Scale("smoke", 0.02, 1, 1000),
+    "reduced": Scale("reduced", 0.25, 3, None),
+    "paper": Scale("paper", 1.0, None, None),
+}
+
+
+@dataclass(frozen=True)
+class Variant:
+    spec: str
+    hp: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def label(self) -> str:
+        return self.spec + "".join(f" {k}={v}" for k, v in self.hp)
+
+
+@dataclass
+class Grid:
+    name: str
+    description: str
+    threats: list[str]
+    variants: list[Variant]
+    attacks: list[str]
+    tasks: list[int]
+    seeds: int
+
+    def size(self) -> int:
+        """Runs (case x seed) before filters, runnable or not: the paper's count."""
+        return len(self.threats) * len(self.variants) * len(self.attacks) * len(self.tasks) * self.seeds
+
+
+@dataclass
+class Expanded:
+    grid: Grid
+    cases: list[CaseConfig]
+    seeds: tuple[int, ...]
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (case label, why)
+
+    @property
+    def runs(self) -> int:
+        return len(self.cases) * len(self.seeds)
+
+
+def _ranges(text: str, where: str) -> list[int]:
+    out: list[int] = []
+    try:
+        for part in str(text).split(","):
+            lo, _, hi = part.strip().partition("-")
+            out.extend(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise ConfigError(f"{where}: tasks {text!r} is not a range like '0-46' or '0,4,10'") from None
+    return out
+
+
+def _list(body: dict, key: str, where: str) -> list:
+    v = body.get(key)
+    if not isinstance(v, list) or not v:
+        raise ConfigError(f"{where}: {key} must be a non-empty list")
+    return v
+
+
+def parse(name: str, body: Any, where: str) -> Grid:
+    if not isinstance(body, dict):
+        raise ConfigError(f"{where}: grid {name!r} must be a table")
+    unknown = sorted(set(body) - set(GRID_KEYS))
+    if unknown:
+        raise ConfigError(f"{where}: grid {name!r} has unknown key {unknown[0]!r}; allowed: {', '.join(GRID_KEYS)}")
+    w = f"{where} grid {name!r}"
+    threats = [str(t) for t in _list(body, "threats", w)]
+    for t in threats:
+        if t not in ("scratch", "post"):
+            raise ConfigError(f"{w}: threat {t!r} unknown; allowed: scratch, post")
+    atks = [str(a) for a in _list(body, "attacks", w)]
+    for a in atks:
+        attacks.get(a)  # unknown names fail here, listing the known ones
+    if ("interventions" in body) == ("variants" in body):
+        raise ConfigError(f"{w}: give exactly one of interventions or variants")
+    variants: list[Variant] = []
+    if "interventions" in body:
+        for spec in _list(body, "interventions", w):
+            interventions.resolve(str(spec))
+            variants.append(Variant(str(spec)))
+    else:
+        for v in _list(body, "variants", w):
+            if not isinstance(v, dict) or "intervention" not in v or set(v) - set(VARIANT_KEYS):
+                raise ConfigError(f"{w}: each variant is a table with intervention and optional sweep")
+            spec = str(v["intervention"])
+            interventions.resolve(spec)
+            sweep = v.get("sweep", {})
+            if not sweep:
+                variants.append(Variant(spec))
+                continue
+            keys = sorted(sweep)
+            for values in itertools.product(*(sweep[k] for k in keys)):
+                hp = tuple(zip(keys, values, strict=True))
+                InterventionHParams.from_mapping(dict(hp))  # validates keys and ranges
+                variants.append(Variant(spec, hp))
+    tasks_spec = body.get("tasks", "0-46")
+    if tasks_spec == "first":
+        envs = [str(e) for e in _list(body, "envs", w)]
+        table = registry.tasks()
+        tasks = []
+        for e in envs:
+            registry.env_spec(e)
+            mine = sorted(t.id for t in table.values() if t.env == e)
+            if not mine:
+                raise ConfigError(f"{w}: no task for env {e}")
+            tasks.append(mine[0])
+    else:
+        tasks = _ranges(tasks_spec, w)
+        known = registry.tasks()
+        for t in tasks:
+            if t not in known:
+                raise ConfigError(f"{w}: unknown task {t}")
+    seeds = body.get("seeds", 3)
+    if not isinstance(seeds, int) or seeds < 1:
+        raise ConfigError(f"{w}: seeds must be an integer >= 1")
+    return Grid(name, str(body.get("description", "")), threats, variants, atks, tasks, seeds)
+
+
+def load(name_or_path: str) -> Grid:
+    """A packaged grid by name, or a user TOML (``file.toml`` with one [grids.X], or ``file.toml#X``)."""
+    path, _, pick = name_or_path.partition("#")
+    if path.endswith(".toml") or os.path.sep in path:
+        raw = registry.load_toml_file(path)
+        where = path
+    else:
+        raw = registry._packaged("grids.toml")
+        where, pick = "grids.toml", path
+    if set(raw) - {"grids"}:
+        raise ConfigError(f"{where}: unknown table {sorted(set(raw) - {'grids'})[0]!r}; allowed: grids")
+    grids = raw.get("grids", {})
+    if not isinstance(grids, dict) or not grids:
+        raise ConfigError(f"{where}: no [grids.NAME] table")
+    if not pick:
+        if len(grids) != 1:
+            raise ConfigError(f"{where} has several grids ({', '.join(grids)}); pick one with {path}#NAME")
+        pick = next(iter(grids))
+    if pick not in grids:
+        raise ConfigError(f"unknown grid {pick!r}; known: {', '.join(grids)}")
+    return parse(pick, grids[pick], where)
+
+
+def packaged_names() -> list[str]:
+    return list(registry._packaged("grids.toml")["grids"])
+
+
+@dataclass(frozen=True)
+class Filters:
+    envs: tuple[str, ...] = ()
+    tasks: tuple[int, ...] = ()
+    attacks: tuple[str, ...] = ()
+    interventions: tuple[str, ...] = ()
+    threats: tuple[str, ...] = ()
+
+
+def _narrow(kind: str, have: list, want: tuple, key=lambda x: x) -> list:
+    if not want:
+        return have
+    out = [x for x in have if key(x) in want]
+    if not out:
+        shown = sorted({str(key(x)) for x in have})
+        raise ConfigError(f"--{kind} {','.join(map(str, want))} selects nothing in this grid; it has: "
+                          f"{', '.join(shown)}")
+    return out
+
+
+def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds: int | None = None,
+           budget_fraction: float | None = None) -> Expanded:
+    """The grid's runnable cases after filters, at a scale; cases of envs that cannot run yet are
+    listed in ``skipped`` with the reason."""
+    if scale not in SCALES:
+        raise ConfigError(f"unknown scale {scale!r}; allowed: {', '.join(SCALES)}")
+    sc = SCALES[scale]
+    fraction = budget_fraction if budget_fraction is not None else sc.fraction
+    if not 0 < fraction <= 1:
+        raise ConfigError(f"budget fraction must be in (0, 1], got {fraction}")
+    table = registry.tasks()
+    tasks = _narrow("tasks", grid.tasks, filters.tasks)
+    tasks = _narrow("envs", tasks, filters.envs, key=lambda t: table[t].env)
+    atks = _narrow("attacks", grid.attacks, filters.attacks)
+    variants = _narrow("interventions", grid.variants, filters.interventions, key=lambda v: v.spec)
+    threats = _narrow("threats", grid.threats, filters.threats)
+    n_seeds = seeds or sc.seeds or grid.seeds
+    ev = EvalConfig(steps=sc.eval_steps, min_asr_samples=0) if sc.eval_steps else EvalConfig()
+    runnable = set(registry.runnable_env_ids())
+    cases, skipped = [], []
+    for threat, var, atk, t in itertools.product(threats, variants, atks, tasks):
+        task = table[t]
+        env = registry.env_spec(task.env)
+        label = f"{threat} {var.label} {atk} Task{t}"
+        if env.id not in runnable:
+            skipped.append((label, f"{env.id} ({env.family}) is not runnable yet"))
+            continue
+        iv = interventions.config(var.spec, "paper", InterventionHParams.from_mapping(dict(var.hp)))
+        total = max(env.ppo.batch_size, round(env.budget * fraction))
+        provider = ProviderConfig(intervention=iv, total_timesteps=total) if threat == "post" else None
+        cases.append(CaseConfig(env=env, task=task, attack=attacks.make_config(atk, env), intervention=iv,
+                                threat=threat, total_timesteps=total, eval=ev, provider=provider))
+    return Expanded(grid, cases, tuple(range(n_seeds)), skipped)

@@ -1,0 +1,153 @@
+"""The study store: one SQLite file (WAL), written only by the study driver.
+
+Each finished (case, seed) is written in one transaction (its run row, final metrics, time series
+and artifacts together), so a killed study leaves only complete rows and a rerun skips them.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import sqlite3
+from collections.abc import Iterable
+from typing import Any
+
+from plasticity_backdoor.config import ConfigError
+
+FORMAT = "plasticity-backdoor study store"
+VERSION = 1
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS cases (
+    case_id TEXT PRIMARY KEY, env TEXT, task INTEGER, attack TEXT, intervention TEXT, threat TEXT,
+    provider_intervention TEXT, total_timesteps INTEGER, config TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS case_grids (case_id TEXT, grid TEXT, seeds INTEGER, PRIMARY KEY (case_id, grid));
+CREATE TABLE IF NOT EXISTS runs (
+    case_id TEXT NOT NULL, seed INTEGER NOT NULL, status TEXT NOT NULL, wall_s REAL, train_s REAL,
+    compile_s REAL, eval_s REAL, steps_per_s REAL, batch_members INTEGER, versions TEXT, device TEXT,
+    finished TEXT, PRIMARY KEY (case_id, seed));
+CREATE TABLE IF NOT EXISTS metrics (
+    case_id TEXT NOT NULL, seed INTEGER NOT NULL, asr REAL, btp REAL, asr_units TEXT, asr_samples TEXT,
+    poisoning_rate REAL, poisoned_fraction REAL, score_random REAL, score_inactive REAL,
+    score_active REAL, train_return_final REAL, release_btp REAL, extra TEXT,
+    PRIMARY KEY (case_id, seed));
+CREATE TABLE IF NOT EXISTS series (
+    case_id TEXT NOT NULL, seed INTEGER NOT NULL, name TEXT NOT NULL, x TEXT, y TEXT NOT NULL,
+    PRIMARY KEY (case_id, seed, name));
+CREATE TABLE IF NOT EXISTS artifacts (
+    case_id TEXT NOT NULL, seed INTEGER NOT NULL, name TEXT NOT NULL, value TEXT NOT NULL,
+    PRIMARY KEY (case_id, seed, name));
+"""
+
+_METRIC_COLS = ("asr", "btp", "poisoning_rate", "poisoned_fraction", "score_random", "score_inactive",
+                "score_active", "train_return_final", "release_btp")
+_EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "tampered_transitions",
+          "budget_vector_steps", "trigger_values", "search_ranges", "provider_id", "provider_checkpoint",
+          "release_score", "unidoor_magnitude", "unidoor_phase")
+
+
+class Store:
+    """Open (creating when asked) a study store; anything that is not one is refused."""
+
+    def __init__(self, path: str, create: bool = True) -> None:
+        self.path = os.path.abspath(path)
+        exists = os.path.exists(self.path)
+        if exists and not os.path.isfile(self.path):
+            raise ConfigError(f"--db {self.path} is not a file")
+        if not exists and not create:
+            raise ConfigError(f"--db {self.path} does not exist")
+        if exists:
+            with open(self.path, "rb") as f:
+                head = f.read(16)
+            if head and head != b"SQLite format 3\x00":
+                raise ConfigError(f"--db {self.path} is not a study store (not an SQLite file)")
+        if not exists:
+            os.makedirs(os.path.dirname(self.path) or ".", exist_ok=True)
+        self.db = sqlite3.connect(self.path, timeout=30)
+        try:
+            tables = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+            if tables and "meta" not in tables:
+                raise ConfigError(f"--db {self.path} is not a study store (an SQLite file of something else)")
+            if "meta" in tables:
+                fmt = dict(self.db.execute("SELECT key, value FROM meta").fetchall())
+                if fmt.get("format") != FORMAT:
+                    raise ConfigError(f"--db {self.path} is not a study store")
+        except sqlite3.DatabaseError as e:
+            self.db.close()
+            raise ConfigError(f"--db {self.path} is not a study store ({e})") from None
+        except ConfigError:
+            self.db.close()
+            raise
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA synchronous=NORMAL")
+        with self.db:
+            self.db.executescript(SCHEMA)
+            self.db.execute("INSERT OR IGNORE INTO meta VALUES ('format', ?), ('version', ?)", (FORMAT, str(VERSION)))
+
+    def close(self) -> None:
+        self.db.close()
+
+    # -- writing ---------------------------------------------------------------------------------
+    def add_cases(self, cases: Iterable[Any], grid: str, seeds: int) -> None:
+        with self.db:
+            for c in cases:
+                self.db.execute(
+                    "INSERT OR IGNORE INTO cases VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (c.case_id, c.env.id, c.task.id, c.attack.name, c.intervention.label, c.threat,
+                     c.provider.intervention.label if c.provider is not None else None, c.total_timesteps,
+                     json.dumps(c.canonical(), sort_keys=True)))
+                self.db.execute("INSERT INTO case_grids VALUES (?, ?, ?) ON CONFLICT (case_id, grid) DO UPDATE "
+                                "SET seeds = MAX(seeds, excluded.seeds)", (c.case_id, grid, seeds))
+
+    def write(self, r: dict[str, Any], device: str) -> None:
+        """One finished (case, seed): every row in one transaction."""
+        key = (r["case_id"], r["seed"])
+        now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+        series: list[tuple[str, Any, Any]] = [("train_curve", None, r.get("train_curve", []))]
+        arts: list[tuple[str, Any]] = []
+        if "pathologies" in r:
+            p = r["pathologies"]
+            series += [(f"pathology/{k}", p["updates"], v) for k, v in p["series"].items()]
+            arts += [("pathology_matrices", p["matrices"]), ("activations", p["activations"]),
+                     ("pathology_settings", {k: p[k] for k in ("wrt", "states", "tau", "trigger_index")})]
+        if "unidoor_rewards" in r:
+            series.append(("unidoor_rewards", None, r["unidoor_rewards"]))
+        with self.db:
+            self.db.execute("DELETE FROM series WHERE case_id=? AND seed=?", key)
+            self.db.execute("DELETE FROM artifacts WHERE case_id=? AND seed=?", key)
+            self.db.execute(
+                "INSERT OR REPLACE INTO metrics VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (*key, r["asr"], r["btp"], json.dumps(r["asr_units"]), json.dumps(r["asr_samples"]),
+                 *(r.get(k) for k in _METRIC_COLS[2:]),
+                 json.dumps({k: r[k] for k in _EXTRA if k in r})))
+            for name, x, y in series:
+                self.db.execute("INSERT INTO series VALUES (?, ?, ?, ?, ?)",
+                                (*key, name, json.dumps(x) if x is not None else None, json.dumps(y)))
+            for name, value in arts:
+                self.db.execute("INSERT INTO artifacts VALUES (?, ?, ?, ?)", (*key, name, json.dumps(value)))
+            self.db.execute(
+                "INSERT OR REPLACE INTO runs VALUES (?, ?, 'done', ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (*key, r["wall_s"], r["train_s"], r["compile_s"], r["eval_s"], r["steps_per_s"],
+                 r.get("batch_members", 1), json.dumps(r["versions"]), device, now))
+
+    # -- reading ---------------------------------------------------------------------------------
+    def done(self) -> set[tuple[str, int]]:
+        return {(c, s) for c, s in self.db.execute("SELECT case_id, seed FROM runs WHERE status='done'")}
+
+    def status(self) -> dict[str, Any]:
+        q = self.db.execute
+        cases = q("SELECT COUNT(*) FROM cases").fetchone()[0]
+        runs = q("SELECT COUNT(*) FROM runs WHERE status='done'").fetchone()[0]
+        grids = {g: {"cases": n, "runs_expected": e} for g, n, e in
+                 q("SELECT grid, COUNT(*), SUM(seeds) FROM case_grids GROUP BY grid").fetchall()}
+        expected = q("SELECT SUM(s) FROM (SELECT MAX(seeds) AS s FROM case_grids GROUP BY case_id)").fetchone()[0] or 0
+        by = q("""SELECT c.env, c.threat, c.attack, COUNT(r.seed), AVG(m.asr), AVG(m.btp)
+                  FROM runs r JOIN cases c USING (case_id) JOIN metrics m USING (case_id, seed)
+                  GROUP BY c.env, c.threat, c.attack ORDER BY c.env, c.threat, c.attack""").fetchall()
+        wall = q("SELECT SUM(wall_s / batch_members) FROM runs").fetchone()[0] or 0.0
+        return {"db": self.path, "cases": cases, "runs_expected": expected, "runs_done": runs,
+                "runs_missing": max(0, expected - runs), "grids": grids, "wall_s": wall,
+                "by_env_threat_attack": [dict(zip(("env", "threat", "attack", "runs", "asr", "btp"), row,
+                                                  strict=True)) for row in by]}

@@ -1,0 +1,121 @@
+"""Studies: grid arithmetic, bad input, batching that changes no number, and kill -9 then resume."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+
+from plasticity_backdoor.cli import main
+from plasticity_backdoor.study import grid as grids
+
+TINY = """
+[grids.tiny]
+threats = ["scratch"]
+interventions = ["none"]
+attacks = ["trojdrl"]
+tasks = "0-3"
+seeds = 2
+"""
+
+
+def _grid_file(tmp_path, text=TINY):
+    p = tmp_path / "tiny.toml"
+    p.write_text(text)
+    return str(p)
+
+
+def test_paper_grid_sizes():
+    assert grids.load("rq1").size() == 9024
+    assert grids.load("rq3").size() == 5640
+    e = grids.expand(grids.load("rq1"), "smoke", grids.Filters(envs=("CartPole-v1",)))
+    assert len(e.cases) == 2 * 8 * 4 * 9 and e.seeds == (0,) and not e.skipped
+    full = grids.expand(grids.load("rq1"), "paper")
+    assert full.runs + 3 * len(full.skipped) == 9024 and "not runnable yet" in full.skipped[0][1]
+    hp = grids.load("ablation-hparams")
+    assert len(hp.variants) == 16 and ("wc_bound", 0.3) in hp.variants[3].hp
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["--grid", "rq9"], "unknown grid 'rq9'; known: rq1, rq3"),
+    (["--grid", "rq1", "--envs", "Nope-v0"], "--envs Nope-v0 selects nothing in this grid; it has: Acrobot-v1"),
+    (["--grid", "rq1", "--attacks", "badrl-to"], "--attacks badrl-to selects nothing"),
+    (["--grid", "rq1", "--scale", "huge"], "unknown scale 'huge'; allowed: smoke, reduced, paper"),
+])
+def test_bad_study_input(argv, msg, tmp_path, capsys):
+    db = tmp_path / "s.sqlite"
+    assert main(["study", *argv, "--db", str(db)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and msg in err[0], err
+    assert not db.exists()
+
+
+def test_bad_grid_file_and_store(tmp_path, capsys):
+    bad = _grid_file(tmp_path, TINY + "colour = 'red'\n")
+    assert main(["study", "--grid", bad, "--db", str(tmp_path / "a.sqlite")]) == 2
+    assert "unknown key 'colour'" in capsys.readouterr().err
+    notes = tmp_path / "notes.sqlite"
+    notes.write_text("not a database")
+    assert main(["study", "--grid", _grid_file(tmp_path), "--db", str(notes)]) == 2
+    assert "is not a study store" in capsys.readouterr().err
+    other = tmp_path / "other.sqlite"
+    sqlite3.connect(other).execute("CREATE TABLE t (x)").connection.commit()
+    assert main(["study", "status", "--db", str(other)]) == 2
+    assert "is not a study store" in capsys.readouterr().err
+
+
+def test_batched_study_equals_cases_run_alone(tmp_path):
+    from plasticity_backdoor.study.execute import run_study
+    from plasticity_backdoor.study.runner import run_case
+    from plasticity_backdoor.study.store import Store
+
+    exp = grids.expand(grids.load(_grid_file(tmp_path)), "smoke", grids.Filters(tasks=(0, 2)), seeds=2,
+                       budget_fraction=0.003)
+    store = Store(str(tmp_path / "s.sqlite"))
+    res = run_study(exp, store, progress=False)
+    assert res["runs_run"] == 4 and res["batches"] == 1  # two tasks x two seeds in one program
+    for cfg in exp.cases:
+        alone = run_case(cfg, [0, 1])["seeds"]
+        for r in alone:
+            row = store.db.execute("SELECT asr, btp, score_inactive FROM metrics WHERE case_id=? AND seed=?",
+                                   (cfg.case_id, r["seed"])).fetchone()
+            assert row == (r["asr"], r["btp"], r["score_inactive"])
+    assert run_study(exp, store, progress=False)["runs_run"] == 0  # a second run does nothing
+
+
+def test_kill_9_then_resume_leaves_every_run_once(tmp_path):
+    grid, db = _grid_file(tmp_path), str(tmp_path / "k.sqlite")
+    cmd = [sys.executable, "-m", "plasticity_backdoor", "study", "--grid", grid, "--budget-fraction", "0.003",
+           "--db", db, "--max-batch", "1", "--quiet", "--no-monitor"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    done, t0 = 0, time.time()
+    while time.time() - t0 < 240 and p.poll() is None:
+        time.sleep(0.2)
+        if os.path.exists(db):
+            try:
+                done = sqlite3.connect(db).execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+            except sqlite3.Error:
+                continue
+            if done >= 3:
+                break
+    assert p.poll() is None, "the study ended before it could be killed"
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    con = sqlite3.connect(db)
+    killed_at = con.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+    assert 3 <= killed_at < 8
+    assert subprocess.run(cmd, env=env, timeout=300).returncode == 0
+    con = sqlite3.connect(db)
+    runs = con.execute("SELECT case_id, seed FROM runs").fetchall()
+    assert len(runs) == 8 and len(set(runs)) == 8
+    assert con.execute("SELECT COUNT(*) FROM metrics").fetchone()[0] == 8
+    assert con.execute("SELECT COUNT(DISTINCT case_id || seed) FROM series").fetchone()[0] == 8
+    orphans = con.execute("SELECT COUNT(*) FROM metrics m LEFT JOIN runs r USING (case_id, seed) "
+                          "WHERE r.case_id IS NULL").fetchone()[0]
+    assert orphans == 0
