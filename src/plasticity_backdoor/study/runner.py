@@ -147,7 +147,7 @@ def provider_agents(zoo: Any, pcfg: CaseConfig, seeds: Sequence[int], progress: 
 
     zoo = zoo if zoo is not None else Zoo()
     seeds = list(seeds)
-    missing = [sd for sd in seeds if not zoo.has(pcfg, sd)]
+    missing = sorted({sd for sd in seeds if not zoo.has(pcfg, sd)})  # members may repeat a seed
     if missing:
         if progress is not None and hasattr(progress, "stage"):  # a line of its own for the provider
             progress = progress.stage(f"provider {pcfg.env.id} {pcfg.intervention.label} (training, "
@@ -229,14 +229,16 @@ def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int]) -> tuple[list[d
 
 
 def signature(cfg: CaseConfig, monitor: MonitorConfig | None = None, chunk_target: int = 10) -> Any:
-    """Cases with equal signatures compile to the same program and can share one vmapped batch;
-    None for cases that need their own preparation (TM-Post providers, BadRL-TO's search, a host
-    controller)."""
-    attack = get_attack(cfg.attack.name)
-    if cfg.threat == "post" or cfg.attack.name == "badrl-to" or attack.hosted:
+    """Cases with equal signatures compile to the same program and can share one vmapped batch:
+    same static config, budget and evaluation, and for TM-Post the same provider, for a host
+    controller (UNIDOOR) the same attack settings. None for BadRL-TO, whose trigger search is per case."""
+    if cfg.attack.name == "badrl-to":
         return None
-    return ppo.make_static(cfg, updates_per_chunk(cfg.num_updates, chunk_target), monitor), cfg.eval_steps, \
-        cfg.num_updates, cfg.eval.seed_offset
+    attack = get_attack(cfg.attack.name)
+    k = 1 if attack.hosted else updates_per_chunk(cfg.num_updates, chunk_target)
+    return (ppo.make_static(cfg, k, monitor), cfg.eval_steps, cfg.num_updates, cfg.eval.seed_offset,
+            provider_config(cfg).case_id if cfg.threat == "post" else None,
+            (cfg.attack, cfg.env.cold_start) if attack.hosted else None)
 
 
 def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None,
