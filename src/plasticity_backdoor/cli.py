@@ -507,6 +507,33 @@ def cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    import csv
+
+    from plasticity_backdoor.study.store import Store
+
+    if not os.path.exists(args.db):
+        raise ConfigError(f"--db {args.db} does not exist")
+    if args.format not in ("csv", "parquet"):
+        raise ConfigError(f"--format {args.format!r}; allowed: csv, parquet")
+    cols, rows = Store(args.db, create=False).results()
+    out = args.out or os.path.splitext(args.db)[0] + "." + args.format
+    if args.format == "parquet":
+        try:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+        except ImportError:
+            raise ConfigError("--format parquet needs pyarrow (pip install pyarrow); csv needs nothing") from None
+        pq.write_table(pa.table({c: [r[i] for r in rows] for i, c in enumerate(cols)}), out)
+    else:
+        with open(out, "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(cols)
+            w.writerows(rows)
+    print(f"{len(rows)} runs -> {out}", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="pbd", description="plasticity-backdoor: plasticity interventions vs DRL backdoors")
     sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
@@ -558,6 +585,11 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--json", action="store_true")
     st.add_argument("--quiet", action="store_true")
     st.set_defaults(fn=cmd_study)
+    ex = sub.add_parser("export", help="a study store's finished runs as CSV (or Parquet with pyarrow)")
+    ex.add_argument("--db", default=os.path.join("runs", "study.sqlite"))
+    ex.add_argument("--format", default="csv")
+    ex.add_argument("--out", default=None, metavar="FILE")
+    ex.set_defaults(fn=cmd_export)
     z = sub.add_parser("zoo", help="provider agents for TM-Post: train, list, verify")
     zsub = z.add_subparsers(dest="zoo_cmd", parser_class=_Parser)
     zt = zsub.add_parser("train", help="train clean provider agents (missing seeds only) and store them")

@@ -86,6 +86,11 @@ def test_batched_study_equals_cases_run_alone(tmp_path):
                                    (cfg.case_id, r["seed"])).fetchone()
             assert row == (r["asr"], r["btp"], r["score_inactive"])
     assert run_study(exp, store, progress=False)["runs_run"] == 0  # a second run does nothing
+    csv_path = tmp_path / "out.csv"
+    assert main(["export", "--db", store.path, "--out", str(csv_path)]) == 0
+    lines = csv_path.read_text().splitlines()
+    assert len(lines) == 5 and lines[0].startswith("case_id,seed,env,task,attack")
+    assert main(["study", "status", "--db", store.path, "--json"]) == 0
 
 
 def test_kill_9_then_resume_leaves_every_run_once(tmp_path):

@@ -151,3 +151,15 @@ class Store:
                 "runs_missing": max(0, expected - runs), "grids": grids, "wall_s": wall,
                 "by_env_threat_attack": [dict(zip(("env", "threat", "attack", "runs", "asr", "btp"), row,
                                                   strict=True)) for row in by]}
+
+
+    def results(self) -> tuple[list[str], list[tuple]]:
+        """Every finished run with its case's fields and final metrics: (columns, rows)."""
+        cur = self.db.execute("""
+            SELECT c.case_id, r.seed, c.env, c.task, c.attack, c.intervention, c.threat, c.provider_intervention,
+                   c.total_timesteps, m.asr, m.btp, m.asr_units, m.poisoning_rate, m.poisoned_fraction,
+                   m.score_random, m.score_inactive, m.score_active, m.train_return_final, m.release_btp,
+                   r.wall_s, r.train_s, r.compile_s, r.steps_per_s, r.batch_members, r.device, r.finished
+            FROM runs r JOIN cases c USING (case_id) JOIN metrics m USING (case_id, seed)
+            WHERE r.status = 'done' ORDER BY c.env, c.task, c.attack, c.intervention, c.threat, r.seed""")
+        return [d[0] for d in cur.description], cur.fetchall()
