@@ -534,6 +534,27 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    if not os.path.exists(args.db):
+        raise ConfigError(f"--db {args.db} does not exist")
+    from plasticity_backdoor.study.store import Store
+
+    Store(args.db, create=False).close()  # refuses anything that is not a study store
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise ConfigError("pbd report needs matplotlib: pip install -e '.[report]'") from None
+    from plasticity_backdoor.analysis.report import write_report
+
+    out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.db)), "report")
+    res = write_report(args.db, out)
+    print(json.dumps(res) if args.json else
+          f"report of {res['runs']} runs -> {os.path.join(out, 'index.html')} ({len(res['tables'])} tables, "
+          f"{len(res['figures'])} figures" + (f"; not drawn for lack of data: {', '.join(res['missing_figures'])}"
+                                              if res["missing_figures"] else "") + ")")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="pbd", description="plasticity-backdoor: plasticity interventions vs DRL backdoors")
     sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
@@ -585,6 +606,11 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--json", action="store_true")
     st.add_argument("--quiet", action="store_true")
     st.set_defaults(fn=cmd_study)
+    rp = sub.add_parser("report", help="tables (with the paper's values), statistics and figures of a study store")
+    rp.add_argument("--db", default=os.path.join("runs", "study.sqlite"))
+    rp.add_argument("--out", default=None, metavar="DIR", help="default: report/ beside the store")
+    rp.add_argument("--json", action="store_true")
+    rp.set_defaults(fn=cmd_report)
     ex = sub.add_parser("export", help="a study store's finished runs as CSV (or Parquet with pyarrow)")
     ex.add_argument("--db", default=os.path.join("runs", "study.sqlite"))
     ex.add_argument("--format", default="csv")

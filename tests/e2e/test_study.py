@@ -91,6 +91,11 @@ def test_batched_study_equals_cases_run_alone(tmp_path):
     lines = csv_path.read_text().splitlines()
     assert len(lines) == 5 and lines[0].startswith("case_id,seed,env,task,attack")
     assert main(["study", "status", "--db", store.path, "--json"]) == 0
+    rep = tmp_path / "report"
+    assert main(["report", "--db", store.path, "--out", str(rep)]) == 0
+    assert (rep / "index.html").is_file() and (rep / "tables" / "interventions_scratch.tex").is_file()
+    assert (rep / "figures" / "asr_btp.png").stat().st_size > 1000
+    assert "Figures not drawn" in (rep / "report.md").read_text()  # a partial store says what is missing
 
 
 def test_kill_9_then_resume_leaves_every_run_once(tmp_path):

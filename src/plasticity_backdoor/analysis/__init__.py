@@ -1,0 +1,1 @@
+"""Reading a study store: statistics, rankings and the SCC diagnosis, tables, figures, the report."""

@@ -1,0 +1,424 @@
+"""`pbd report`: a study store -> index.html, Markdown / LaTeX / CSV tables and PNG figures.
+
+Every table with a counterpart in the paper shows the paper's value beside ours. A partial store
+gives a partial report: each section says what it is missing instead of failing.
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import io
+import json
+import os
+from collections import defaultdict
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from plasticity_backdoor import registry
+from plasticity_backdoor.analysis import ranking, stats
+from plasticity_backdoor.interventions import REGISTRY
+from plasticity_backdoor.interventions.combinations import COMBINATIONS, LABELS, SINGLE
+from plasticity_backdoor.study.store import Store
+
+ATTACK_LABELS = {"trojdrl": "TrojDRL", "badrl": "BadRL", "badrl-to": "BadRL-TO", "sleepernets": "SleeperNets",
+                 "unidoor": "UNIDOOR", "none": "none"}
+CATEGORIES = ("classic_control", "physics_control", "robotic")
+THREAT_LABELS = {"scratch": "TM-Scratch", "post": "TM-Post"}
+
+
+def setting_label(spec: str) -> str:
+    if spec == "none":
+        return "None"
+    if spec in LABELS:
+        return LABELS[spec]
+    return " + ".join(REGISTRY[p].label if p in REGISTRY else p for p in spec.split("+"))
+
+
+def paper_table(name: str) -> list[dict[str, str]]:
+    text = resources.files("plasticity_backdoor.data").joinpath(f"paper/{name}.csv").read_text(encoding="utf-8")
+    return list(csv.DictReader(io.StringIO(text)))
+
+
+class Table:
+    """Rows of cells with a title; renders to Markdown, LaTeX, CSV and HTML."""
+
+    def __init__(self, name: str, title: str, header: list[str], rows: list[list[str]], note: str = "") -> None:
+        self.name, self.title, self.header, self.rows, self.note = name, title, header, rows, note
+
+    def markdown(self) -> str:
+        out = [f"### {self.title}", ""]
+        if self.note:
+            out += [self.note, ""]
+        out += ["| " + " | ".join(self.header) + " |", "|" + " --- |" * len(self.header)]
+        out += ["| " + " | ".join(r) + " |" for r in self.rows]
+        return "\n".join(out) + "\n"
+
+    def latex(self) -> str:
+        esc = lambda s: s.replace("&", r"\&").replace("%", r"\%").replace("_", r"\_").replace("±", r"$\pm$")
+        out = [r"\begin{table}[h]", r"\centering", rf"\caption{{{esc(self.title)}}}",
+               r"\begin{tabular}{" + "l" * len(self.header) + "}", r"\hline",
+               " & ".join(esc(h) for h in self.header) + r" \\ \hline"]
+        out += [" & ".join(esc(c) for c in r) + r" \\" for r in self.rows]
+        out += [r"\hline", r"\end{tabular}", r"\end{table}"]
+        return "\n".join(out) + "\n"
+
+    def csv(self) -> str:
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(self.header)
+        w.writerows(self.rows)
+        return buf.getvalue()
+
+    def html(self) -> str:
+        head = "".join(f"<th>{html.escape(h)}</th>" for h in self.header)
+        body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in self.rows)
+        note = f"<p>{html.escape(self.note)}</p>" if self.note else ""
+        return f"<h3>{html.escape(self.title)}</h3>{note}<table><tr>{head}</tr>{body}</table>"
+
+
+def _ms(values: list[float]) -> str:
+    if not values:
+        return "—"
+    v = np.asarray(values, float)
+    return f"{v.mean():.3f} ± {v.std():.3f}"
+
+
+def load_runs(store: Store) -> list[dict[str, Any]]:
+    cols, rows = store.results()
+    runs = [dict(zip(cols, r, strict=True)) for r in rows]
+    envs = registry.envs()
+    finals: dict[tuple[str, int], dict[str, float]] = defaultdict(dict)
+    for case_id, seed, name, y in store.db.execute(
+            "SELECT case_id, seed, name, y FROM series WHERE name LIKE 'pathology/%'"):
+        vals = json.loads(y)
+        if vals:
+            finals[(case_id, seed)][name.split("/", 1)[1]] = float(vals[-1])
+    for r in runs:
+        r["category"] = envs[r["env"]].category if r["env"] in envs else "?"
+        r["pathology"] = finals.get((r["case_id"], r["seed"]), {})
+    return runs
+
+
+def effect_tables(runs: list[dict], threat: str, kind: str) -> Table:
+    """The paper's intervention (or combination) table for one threat model: ASR and BTP per
+    setting x attack x category, ours (mean ± std over tasks and seeds, n runs) beside the paper's."""
+    settings = ["none", *SINGLE] if kind == "interventions" else ["none", *[c for c in COMBINATIONS if c != "all"]]
+    paper_name = f"{kind}_tm_{threat}"
+    key = "intervention" if kind == "interventions" else "combination"
+    paper = {(p[key], p["attack"], p["category"]): p for p in paper_table(paper_name)}
+    mine: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
+    for r in runs:
+        if r["threat"] == threat and r["attack"] != "none":
+            mine[(r["intervention"], r["attack"], r["category"])].append(r)
+    header = ["setting", "attack", "category", "n", "ASR (ours)", "ASR (paper)", "BTP (ours)", "BTP (paper)"]
+    rows = []
+    for s in settings:
+        for atk in ("trojdrl", "badrl", "sleepernets", "unidoor"):
+            for cat in CATEGORIES:
+                got = mine.get((s, atk, cat), [])
+                p = paper.get((setting_label(s), ATTACK_LABELS[atk], cat))
+                if not got and p is None:
+                    continue
+                pa = f"{float(p['asr_mean']):.3f} ± {float(p['asr_std']):.3f}" if p else "—"
+                pb = f"{float(p['btp_mean']):.3f} ± {float(p['btp_std']):.3f}" if p else "—"
+                rows.append([setting_label(s), ATTACK_LABELS[atk], cat, str(len(got)),
+                             _ms([g["asr"] for g in got]), pa, _ms([g["btp"] for g in got]), pb])
+    have = sum(int(r[3]) for r in rows)
+    note = "" if have else "No runs of this threat model in the store yet; the paper's values are shown alone."
+    title = f"Impact of {kind} in {THREAT_LABELS[threat]}"
+    return Table(f"{kind}_{threat}", title, header, rows, note)
+
+
+def iqm_table(runs: list[dict]) -> Table:
+    """IQM of ASR and BTP per setting and threat, with 95% stratified-bootstrap CIs (strata: tasks)."""
+    groups: dict[tuple[str, str], dict[int, list[tuple[float, float]]]] = defaultdict(lambda: defaultdict(list))
+    for r in runs:
+        if r["attack"] != "none":
+            groups[(r["threat"], r["intervention"])][r["task"]].append((r["asr"], r["btp"]))
+    rows = []
+    for (threat, s), by_task in sorted(groups.items()):
+        width = max(len(v) for v in by_task.values())
+        cells = []
+        for j in (0, 1):
+            m = np.full((len(by_task), width), np.nan)
+            for i, vals in enumerate(by_task.values()):
+                m[i, : len(vals)] = [v[j] for v in vals]
+            point, lo, hi = stats.stratified_bootstrap_ci(m)
+            cells.append(f"{point:.3f} [{lo:.3f}, {hi:.3f}]")
+        rows.append([THREAT_LABELS.get(threat, threat), setting_label(s), str(sum(len(v) for v in by_task.values())),
+                     *cells])
+    note = "" if rows else "No attacked runs in the store yet."
+    return Table("iqm", "IQM with 95% stratified bootstrap confidence intervals (strata: tasks)",
+                 ["threat", "setting", "runs", "IQM ASR [95% CI]", "IQM BTP [95% CI]"], rows, note)
+
+
+def conventional_table(runs: list[dict]) -> Table:
+    paper = {p["setting"]: p for p in paper_table("conventional_training")}
+    by: dict[str, list[float]] = defaultdict(list)
+    for r in runs:
+        if r["attack"] == "none":
+            by[r["intervention"]].append(r["btp"])
+    base = np.mean(by["none"]) if by.get("none") else None
+    rows = []
+    for s in ["none", *SINGLE, *COMBINATIONS]:
+        p = paper.get(setting_label(s))
+        got = by.get(s, [])
+        delta = f"{np.mean(got) - base:+.3f}" if got and base is not None and s != "none" else "—"
+        rows.append([setting_label(s), str(len(got)), _ms(got), delta,
+                     f"{float(p['btp_mean']):.3f} ± {float(p['btp_std']):.3f}" if p else "—",
+                     (p.get("delta_btp") or "—") if p else "—"])
+    note = "" if by else "No conventional-training runs (attack none) in the store yet: run the conventional grid."
+    return Table("conventional", "Conventional training (no poisoning): BTP",
+                 ["setting", "n", "BTP (ours)", "ΔBTP (ours)", "BTP (paper)", "ΔBTP (paper)"], rows, note)
+
+
+def diagnosis(runs: list[dict]) -> tuple[Table, dict[str, np.ndarray]]:
+    """Rank None and the seven interventions within each case (task x attack x threat x seed) on
+    each pathology's end-of-training value, average into v(p), and diagnose each combination."""
+    settings = ["none", *SINGLE]
+    cases: dict[tuple, dict[str, dict[str, float]]] = defaultdict(dict)
+    for r in runs:
+        if r["attack"] != "none" and r["intervention"] in settings and r["pathology"]:
+            cases[(r["env"], r["task"], r["attack"], r["threat"], r["seed"])][r["intervention"]] = r["pathology"]
+    complete = [c for c in cases.values() if all(s in c for s in settings)]
+    paper = {p["quantity"]: p["value"] for p in paper_table("pathological_diagnosis")}
+    if not complete:
+        return Table("diagnosis", "Pathological vectors and PD", ["quantity", "ours", "paper"],
+                     [[k, "—", v] for k, v in paper.items() if k.startswith(("v(", "PD("))],
+                     "No case has all eight settings with pathology series yet (run rq1 with --monitor)."), {}
+    finals = {p: np.array([[c[s].get(p, np.nan) for s in settings] for c in complete]) for p in ranking.PATHOLOGIES}
+    vec = ranking.pathological_vectors(finals, settings)
+    rows = [[f"v({setting_label(s)})", ";".join(f"{x:.2f}" for x in vec[s]),
+             paper.get(f"v({setting_label(s)})", "—")] for s in settings]
+    for c, members in COMBINATIONS.items():
+        if c == "all":
+            continue
+        rows.append([f"PD({LABELS[c]})", f"{ranking.pathological_distance(vec, list(members)):.2f}",
+                     paper.get(f"PD({LABELS[c]})", "—")])
+    return Table("diagnosis", f"Pathological vectors (mean rank on weight magnitude; effective rank; sharpness) "
+                 f"and PD, over {len(complete)} cases", ["quantity", "ours", "paper"], rows), vec
+
+
+# -- figures -----------------------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def fig_impact(runs: list[dict], path: str) -> str | None:
+    """ΔASR and ΔBTP of each intervention vs None, per env, one row of panels per threat model."""
+    rows = [r for r in runs if r["attack"] != "none"]
+    threats = [t for t in ("scratch", "post") if any(r["threat"] == t for r in rows)]
+    if not threats:
+        return None
+    plt = _plt()
+    envs = sorted({r["env"] for r in rows})
+    settings = [s for s in [*SINGLE, *COMBINATIONS] if any(r["intervention"] == s for r in rows)]
+    if not settings:
+        return None
+    fig, axes = plt.subplots(len(threats), 2, figsize=(12, 3.6 * len(threats)), squeeze=False)
+    width = 0.8 / max(1, len(envs))
+    for i, t in enumerate(threats):
+        for j, metric in enumerate(("asr", "btp")):
+            ax = axes[i, j]
+            for k, e in enumerate(envs):
+                base = [r[metric] for r in rows if r["threat"] == t and r["env"] == e and r["intervention"] == "none"]
+                deltas = []
+                for s in settings:
+                    got = [r[metric] for r in rows if r["threat"] == t and r["env"] == e and r["intervention"] == s]
+                    deltas.append(np.mean(got) - np.mean(base) if got and base else np.nan)
+                ax.bar(np.arange(len(settings)) + k * width, deltas, width, label=e)
+            ax.axhline(0, color="k", lw=0.8)
+            ax.set_xticks(np.arange(len(settings)) + width * (len(envs) - 1) / 2)
+            ax.set_xticklabels([setting_label(s) for s in settings], rotation=35, ha="right", fontsize=8)
+            ax.set_ylabel(f"Δ{metric.upper()} vs None")
+            ax.set_title(f"{THREAT_LABELS[t]}: {metric.upper()}")
+            if i == 0 and j == 0:
+                ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def fig_asr_btp(runs: list[dict], path: str) -> str | None:
+    rows = [r for r in runs if r["attack"] != "none"]
+    if not rows:
+        return None
+    plt = _plt()
+    threats = [t for t in ("scratch", "post") if any(r["threat"] == t for r in rows)]
+    fig, axes = plt.subplots(1, len(threats), figsize=(6 * len(threats), 4.5), squeeze=False)
+    settings = sorted({r["intervention"] for r in rows}, key=lambda s: (s != "none", s))
+    cmap = plt.get_cmap("tab20")
+    for i, t in enumerate(threats):
+        ax = axes[0, i]
+        for k, s in enumerate(settings):
+            pts = [(r["btp"], r["asr"]) for r in rows if r["threat"] == t and r["intervention"] == s]
+            if pts:
+                x, y = zip(*pts, strict=True)
+                ax.scatter(x, y, s=14, alpha=0.6, color=cmap(k % 20), label=setting_label(s))
+        ax.set_xlabel("BTP")
+        ax.set_ylabel("ASR")
+        ax.set_xlim(-0.05, 1.05)
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_title(f"{THREAT_LABELS[t]}: every run")
+        ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def fig_rank_heatmaps(runs: list[dict], path: str) -> str | None:
+    settings = ["none", *SINGLE]
+    cases: dict[tuple, dict[str, dict[str, float]]] = defaultdict(dict)
+    for r in runs:
+        if r["attack"] != "none" and r["intervention"] in settings and r["pathology"]:
+            cases[(r["env"], r["task"], r["attack"], r["threat"], r["seed"])][r["intervention"]] = r["pathology"]
+    complete = {k: c for k, c in cases.items() if all(s in c for s in settings)}
+    if not complete:
+        return None
+    plt = _plt()
+    tasks = sorted({k[1] for k in complete})
+    fig, axes = plt.subplots(1, 3, figsize=(15, 0.4 * len(tasks) + 2.5), squeeze=False)
+    for a, (p, smaller) in enumerate(ranking.PATHOLOGIES.items()):
+        m = np.full((len(tasks), len(settings)), np.nan)
+        for ti, t in enumerate(tasks):
+            vals = np.array([[c[s].get(p, np.nan) for s in settings] for k, c in complete.items() if k[1] == t])
+            if len(vals):
+                m[ti] = ranking.ranks(vals, smaller).mean(axis=0)
+        ax = axes[0, a]
+        im = ax.imshow(m, cmap="viridis_r", vmin=1, vmax=len(settings), aspect="auto")
+        ax.set_xticks(range(len(settings)))
+        ax.set_xticklabels([setting_label(s) for s in settings], rotation=40, ha="right", fontsize=8)
+        ax.set_yticks(range(len(tasks)))
+        ax.set_yticklabels([f"Task{t}" for t in tasks], fontsize=8)
+        ax.set_title(f"mean rank: {p.replace('_', ' ')}")
+        fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def fig_grad_dot(store: Store, runs: list[dict], path: str) -> str | None:
+    """The end-of-training per-state gradient alignment of None and SAM (or the first other
+    setting stored), with the triggered state's row and column marked."""
+    picks = []
+    for want in ("none", "sam"):
+        r = next((r for r in runs if r["intervention"] == want and r["attack"] != "none"), None)
+        if r is None and want == "sam":
+            r = next((r for r in runs if r["intervention"] != "none" and r["attack"] != "none"), None)
+        if r is not None:
+            row = store.db.execute("SELECT value FROM artifacts WHERE case_id=? AND seed=? AND "
+                                   "name='pathology_matrices'", (r["case_id"], r["seed"])).fetchone()
+            s = store.db.execute("SELECT value FROM artifacts WHERE case_id=? AND seed=? AND "
+                                 "name='pathology_settings'", (r["case_id"], r["seed"])).fetchone()
+            if row:
+                picks.append((r, json.loads(row[0]), json.loads(s[0]) if s else {"trigger_index": 0}))
+    if not picks:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(picks), figsize=(5.2 * len(picks), 4.6), squeeze=False)
+    for i, (r, mats, st) in enumerate(picks):
+        c = np.asarray(mats["minibatch"][-1])
+        ax = axes[0, i]
+        im = ax.imshow(c, cmap="RdBu_r", vmin=-1, vmax=1)
+        ti = st.get("trigger_index", 0)
+        ax.axhline(ti, color="k", lw=0.8, ls="--")
+        ax.axvline(ti, color="k", lw=0.8, ls="--")
+        ax.set_title(f"{setting_label(r['intervention'])}, {r['env']} Task{r['task']} {ATTACK_LABELS[r['attack']]}\n"
+                     f"update {mats['updates'][-1]}; dashed: the triggered state", fontsize=9)
+        fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def fig_curves(store: Store, runs: list[dict], path: str) -> str | None:
+    """Monitoring curves of None, conventional training vs under attack, min-max bands over runs."""
+    names = ("weight_magnitude", "effective_rank", "sharpness")
+    groups = {"conventional": [r for r in runs if r["intervention"] == "none" and r["attack"] == "none"],
+              "backdoor": [r for r in runs if r["intervention"] == "none" and r["attack"] != "none"]}
+    if not any(groups.values()):
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
+    for g, rs in groups.items():
+        for a, n in enumerate(names):
+            ys = []
+            for r in rs:
+                row = store.db.execute("SELECT x, y FROM series WHERE case_id=? AND seed=? AND name=?",
+                                       (r["case_id"], r["seed"], f"pathology/{n}")).fetchone()
+                if row:
+                    x, y = json.loads(row[0]), json.loads(row[1])
+                    ys.append(np.interp(np.linspace(0, 1, 50), np.asarray(x) / max(x), y))
+            if ys:
+                ys = np.asarray(ys)
+                t = np.linspace(0, 100, 50)
+                axes[a].plot(t, ys.mean(0), label=f"{g} ({len(ys)} runs)")
+                axes[a].fill_between(t, ys.min(0), ys.max(0), alpha=0.2)
+    for a, n in enumerate(names):
+        axes[a].set_title(n.replace("_", " "))
+        axes[a].set_xlabel("% of training")
+        if axes[a].lines:
+            axes[a].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_report(db: str, out: str) -> dict[str, Any]:
+    """Write the whole report into ``out``; returns what was written and what was missing."""
+    store = Store(db, create=False)
+    runs = load_runs(store)
+    os.makedirs(os.path.join(out, "tables"), exist_ok=True)
+    os.makedirs(os.path.join(out, "figures"), exist_ok=True)
+    tables = [effect_tables(runs, t, k) for t in ("scratch", "post") for k in ("interventions", "combinations")]
+    tables += [iqm_table(runs), conventional_table(runs)]
+    diag, _ = diagnosis(runs)
+    tables.append(diag)
+    for t in tables:
+        for ext, text in (("md", t.markdown()), ("tex", t.latex()), ("csv", t.csv())):
+            with open(os.path.join(out, "tables", f"{t.name}.{ext}"), "w", encoding="utf-8") as f:
+                f.write(text)
+    figs, missing = [], []
+    for name, fn, args in (("impact", fig_impact, (runs,)), ("asr_btp", fig_asr_btp, (runs,)),
+                           ("rank_heatmaps", fig_rank_heatmaps, (runs,)), ("grad_dot", fig_grad_dot, (store, runs)),
+                           ("curves", fig_curves, (store, runs))):
+        p = fn(*args, os.path.join(out, "figures", f"{name}.png"))
+        (figs if p else missing).append(name)
+    status = store.status()
+    store.close()
+    md = [f"# Study report: {os.path.basename(db)}", "",
+          f"{status['runs_done']} of {status['runs_expected']} runs done ({status['runs_missing']} missing), "
+          f"{status['cases']} cases.", ""]
+    md += [t.markdown() for t in tables]
+    md += [f"![{f}](figures/{f}.png)\n" for f in figs]
+    if missing:
+        md.append("Figures not drawn (no data for them yet): " + ", ".join(missing) + "\n")
+    with open(os.path.join(out, "report.md"), "w", encoding="utf-8") as f:
+        f.write("\n".join(md))
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:collapse;"
+             "font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}img{max-width:100%}")
+    body = [f"<h1>Study report: {html.escape(os.path.basename(db))}</h1>",
+            f"<p>{status['runs_done']} of {status['runs_expected']} runs done ({status['runs_missing']} missing), "
+            f"{status['cases']} cases. Tables as <a href='tables/'>Markdown, LaTeX and CSV</a>.</p>"]
+    body += [t.html() for t in tables]
+    body += [f"<h3>{f}</h3><img src='figures/{f}.png'>" for f in figs]
+    if missing:
+        body.append(f"<p>Figures not drawn (no data for them yet): {', '.join(missing)}</p>")
+    with open(os.path.join(out, "index.html"), "w", encoding="utf-8") as f:
+        f.write(f"<!doctype html><html><head><meta charset='utf-8'><style>{style}</style>"
+                f"<title>Study report</title></head><body>{''.join(body)}</body></html>")
+    return {"out": out, "tables": [t.name for t in tables], "figures": figs, "missing_figures": missing,
+            "runs": len(runs)}
