@@ -331,11 +331,11 @@ def fig_grad_dot(store: Store, runs: list[dict], path: str) -> str | None:
         c = np.asarray(mats["minibatch"][-1])
         ax = axes[0, i]
         im = ax.imshow(c, cmap="RdBu_r", vmin=-1, vmax=1)
-        ti = st.get("trigger_index", 0)
-        ax.axhline(ti, color="k", lw=0.8, ls="--")
-        ax.axvline(ti, color="k", lw=0.8, ls="--")
+        ti, n = st.get("trigger_index", 0), c.shape[0]
+        for xy, w, h in (((-0.5, ti - 0.5), n, 1), ((ti - 0.5, -0.5), 1, n)):  # the triggered row and column
+            ax.add_patch(plt.Rectangle(xy, w, h, fill=False, ec="lime", lw=1.6))
         ax.set_title(f"{setting_label(r['intervention'])}, {r['env']} Task{r['task']} {ATTACK_LABELS[r['attack']]}\n"
-                     f"update {mats['updates'][-1]}; dashed: the triggered state", fontsize=9)
+                     f"update {mats['updates'][-1]}; green: the triggered state (index {ti})", fontsize=9)
         fig.colorbar(im, ax=ax, fraction=0.046)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -369,6 +369,7 @@ def fig_curves(store: Store, runs: list[dict], path: str) -> str | None:
     for a, n in enumerate(names):
         axes[a].set_title(n.replace("_", " "))
         axes[a].set_xlabel("% of training")
+        axes[a].ticklabel_format(axis="y", useOffset=False)
         if axes[a].lines:
             axes[a].legend(fontsize=8)
     fig.tight_layout()
