@@ -470,6 +470,13 @@ def cmd_study(args: argparse.Namespace) -> int:
     from plasticity_backdoor.study.execute import run_study
     from plasticity_backdoor.study.zoo import Zoo
 
+    if args.executor not in ("local", "ray"):
+        raise ConfigError(f"--executor {args.executor!r}; allowed: local, ray")
+    if args.executor == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ConfigError("--executor ray needs ray: pip install -e '.[ray]'") from None
     if not args.grid:
         raise ConfigError(f"pbd study: --grid is required; packaged grids: {', '.join(grids.packaged_names())} "
                           "(or a TOML file)")
@@ -497,7 +504,8 @@ def cmd_study(args: argparse.Namespace) -> int:
           f"{len(exp.cases)} cases x {len(exp.seeds)} seeds = {exp.runs} runs; {len(exp.skipped)} cases skipped "
           f"(env not runnable yet); store {store.path}", file=sys.stderr)
     monitor = MonitorConfig() if args.monitor else None
-    res = run_study(exp, store, zoo, monitor, args.max_batch, progress=not args.quiet)
+    res = run_study(exp, store, zoo, monitor, args.max_batch, progress=not args.quiet, executor=args.executor,
+                    address=args.address)
     store.close()
     if args.json:
         print(json.dumps(res))
@@ -602,6 +610,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--zoo", default=None, metavar="DIR")
     st.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=True)
     st.add_argument("--max-batch", type=_positive_int, default=64, help="most (case, seed) runs per vmapped batch")
+    st.add_argument("--executor", default="local", help="local (default) or ray")
+    st.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
     st.add_argument("--list", action="store_true", help="print the cases and stop")
     st.add_argument("--json", action="store_true")
     st.add_argument("--quiet", action="store_true")
@@ -644,15 +654,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _enable_compilation_cache() -> None:
-    """Persistent XLA cache so repeated runs skip compiles; PBD_JAX_CACHE=0 turns it off."""
-    where = os.environ.get("PBD_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
-                                                         "plasticity_backdoor", "jax"))
-    if where in ("", "0", "off"):
-        return
-    import jax
+    from plasticity_backdoor.study.runner import enable_compilation_cache
 
-    jax.config.update("jax_compilation_cache_dir", where)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    enable_compilation_cache()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

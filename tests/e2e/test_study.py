@@ -129,3 +129,15 @@ def test_kill_9_then_resume_leaves_every_run_once(tmp_path):
     orphans = con.execute("SELECT COUNT(*) FROM metrics m LEFT JOIN runs r USING (case_id, seed) "
                           "WHERE r.case_id IS NULL").fetchone()[0]
     assert orphans == 0
+
+
+def test_ray_executor_gives_the_local_metrics(tmp_path):
+    pytest.importorskip("ray")
+    grid = _grid_file(tmp_path, TINY.replace('tasks = "0-3"', 'tasks = "0-1"').replace("seeds = 2", "seeds = 1"))
+    common = ["study", "--grid", grid, "--budget-fraction", "0.003", "--no-monitor", "--quiet"]
+    assert main([*common, "--db", str(tmp_path / "local.sqlite")]) == 0
+    assert main([*common, "--db", str(tmp_path / "ray.sqlite"), "--executor", "ray", "--max-batch", "1"]) == 0
+    q = "SELECT case_id, seed, asr, btp, score_inactive, asr_units FROM metrics ORDER BY case_id, seed"
+    local = sqlite3.connect(tmp_path / "local.sqlite").execute(q).fetchall()
+    ray_rows = sqlite3.connect(tmp_path / "ray.sqlite").execute(q).fetchall()
+    assert len(local) == 2 and local == ray_rows

@@ -2,13 +2,14 @@
 
 Pending (case, seed) runs are grouped by static signature; each group is cut into batches of at
 most ``max_batch`` members that train as one vmapped program (seeds and cases that differ only in
-dynamic values: trigger, task, reward constants, rho, ...). Cases needing their own preparation
-(TM-Post, BadRL-TO, UNIDOOR's host controller) run one case per batch over its seeds. TM-Post
-providers are built first. The driver is the only writer; every finished run is committed at once.
+dynamic values: trigger, task, reward constants, rho, ...); BadRL-TO runs one case per batch.
+TM-Post providers are built first. Batches run in this process or as Ray tasks; either way the
+driver is the only writer and every finished run is committed at once.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -71,10 +72,44 @@ class StudyProgress:
             print(msg, file=self.out, flush=True)
 
 
+def _ray_batches(batches: list, zoo_root: str, monitor: MonitorConfig | None, address: str | None, done):
+    """Run the batches as Ray tasks (a local cluster when ``address`` is None); ``done(members,
+    results)`` is called on the driver as each finishes, so the driver stays the only writer."""
+    import ray
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+
+    cache = os.environ.get("PBD_JAX_CACHE")
+
+    @ray.remote
+    def work(members, zoo_root, monitor):
+        from plasticity_backdoor.study import runner as r
+        from plasticity_backdoor.study.zoo import Zoo
+
+        if cache is not None:
+            os.environ["PBD_JAX_CACHE"] = cache
+        r.enable_compilation_cache()
+        return r.run_members(members, None, zoo=Zoo(zoo_root), monitor=monitor)
+
+    try:
+        pending = {work.remote(b, zoo_root, monitor): b for b in batches}
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                done(pending.pop(ref), ray.get(ref))
+    finally:
+        if started:
+            ray.shutdown()
+
+
 def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConfig | None = None,
               max_batch: int = 64, progress: bool = True,
-              on_batch: Callable[[list[dict]], None] | None = None) -> dict[str, Any]:
-    """Run every pending run of ``exp`` into ``store``; returns counts and timing."""
+              on_batch: Callable[[list[dict]], None] | None = None, executor: str = "local",
+              address: str | None = None) -> dict[str, Any]:
+    """Run every pending run of ``exp`` into ``store`` (locally or as Ray tasks); returns counts
+    and timing."""
     store.add_cases(exp.cases, exp.grid.name, len(exp.seeds))
     done = store.done()
     batches = plan(exp, done, monitor, max_batch)
@@ -91,15 +126,24 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
                 providers[runner.provider_config(c).case_id][1].add(sd)
     for pcfg, seeds in providers.values():  # providers first: later batches only load them
         runner.provider_agents(zoo, pcfg, sorted(seeds))
-    compiles = 0
-    for members in batches:
-        results = runner.run_members(members, None, zoo=zoo, monitor=monitor)
+    count = [0]
+
+    def finished(members, results):
         for r in results:
             store.write(r, dev)
-        compiles += 1
+        count[0] += 1
         if on_batch is not None:
             on_batch(results)
         if prog is not None:
             prog.advance(len(members), sum(c.env_steps for c, _ in members))
+
+    if executor == "ray":
+        from plasticity_backdoor.study.zoo import Zoo
+
+        _ray_batches(batches, (zoo or Zoo()).root, monitor, address, finished)
+    else:
+        for members in batches:
+            finished(members, runner.run_members(members, None, zoo=zoo, monitor=monitor))
+    compiles = count[0]
     return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": pending, "runs_skipped_done": exp.runs - pending,
             "batches": compiles, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0}

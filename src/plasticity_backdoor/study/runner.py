@@ -26,6 +26,18 @@ from plasticity_backdoor.metrics.monitor import MonitorConfig
 Progress = Callable[[int, int, float], None]
 
 
+def enable_compilation_cache() -> None:
+    """Persistent XLA cache so repeated runs skip compiles; PBD_JAX_CACHE=0 turns it off."""
+    import os
+
+    where = os.environ.get("PBD_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
+                                                         "plasticity_backdoor", "jax"))
+    if where in ("", "0", "off"):
+        return
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def updates_per_chunk(num_updates: int, target_chunks: int = 10) -> int:
     """The largest divisor of num_updates not above num_updates / target_chunks (so every chunk
     has the same static shape and there are at least ``target_chunks`` progress points)."""
