@@ -91,6 +91,7 @@ def _ray_batches(batches: list, zoo_root: str, monitor: MonitorConfig | None, ad
         if cache is not None:
             os.environ["PBD_JAX_CACHE"] = cache
         r.enable_compilation_cache()
+        r.release_compiled()  # workers are reused: keep one batch's programs at a time
         return r.run_members(members, None, zoo=Zoo(zoo_root), monitor=monitor)
 
     try:
@@ -142,7 +143,12 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
 
         _ray_batches(batches, (zoo or Zoo()).root, monitor, address, finished)
     else:
+        last = None
         for members in batches:
+            sig = runner.signature(members[0][0], monitor)
+            if sig is None or sig != last:  # a new program: let the previous ones go
+                runner.release_compiled()
+            last = sig
             finished(members, runner.run_members(members, None, zoo=zoo, monitor=monitor))
     compiles = count[0]
     return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": pending, "runs_skipped_done": exp.runs - pending,

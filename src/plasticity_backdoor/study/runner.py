@@ -38,6 +38,14 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def release_compiled() -> None:
+    """Drop every compiled program. A long study compiles hundreds of signatures in one process;
+    each keeps ~1,700 memory mappings alive, and the kernel's 65,530-mapping limit then makes LLVM
+    fail ("Unable to allocate section memory") long before memory runs out."""
+    compiled.cache_clear()
+    jax.clear_caches()
+
+
 def updates_per_chunk(num_updates: int, target_chunks: int = 10) -> int:
     """The largest divisor of num_updates not above num_updates / target_chunks (so every chunk
     has the same static shape and there are at least ``target_chunks`` progress points)."""
