@@ -119,20 +119,19 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
     prog = StudyProgress(pending, steps_total) if progress and pending else None
     t0 = time.perf_counter()
     dev = device()
-    providers = {runner.provider_config(c).case_id: (runner.provider_config(c), set()) for b in batches
-                 for c, _ in b if c.threat == "post"}
-    for b in batches:
-        for c, sd in b:
-            if c.threat == "post":
-                providers[runner.provider_config(c).case_id][1].add(sd)
+    providers: dict[str, tuple[CaseConfig, set[int]]] = {}
+    for c, sd in (m for b in batches for m in b if m[0].threat == "post"):
+        pcfg = runner.provider_config(c)
+        providers.setdefault(pcfg.case_id, (pcfg, set()))[1].add(sd)
     for pcfg, seeds in providers.values():  # providers first: later batches only load them
         runner.provider_agents(zoo, pcfg, sorted(seeds))
-    count = [0]
+    written = 0
 
     def finished(members, results):
+        nonlocal written
         for r in results:
             store.write(r, dev)
-        count[0] += 1
+        written += 1
         if on_batch is not None:
             on_batch(results)
         if prog is not None:
@@ -150,6 +149,6 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
                 runner.release_compiled()
             last = sig
             finished(members, runner.run_members(members, None, zoo=zoo, monitor=monitor))
-    compiles = count[0]
+    compiles = written
     return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": pending, "runs_skipped_done": exp.runs - pending,
             "batches": compiles, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0}
