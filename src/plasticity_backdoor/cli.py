@@ -480,10 +480,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     if not args.grid:
         raise ConfigError(f"pbd study: --grid is required; packaged grids: {', '.join(grids.packaged_names())} "
                           "(or a TOML file)")
-    try:
-        task_filter = tuple(grids._ranges(args.tasks, "--tasks")) if args.tasks else ()
-    except ConfigError as e:
-        raise ConfigError(str(e)) from None
+    task_filter = tuple(grids.task_ranges(args.tasks, "--tasks")) if args.tasks else ()
     g = grids.load(args.grid)
     filters = grids.Filters(envs=_csv(args.envs), tasks=task_filter, attacks=_csv(args.attacks),
                             interventions=_csv(args.interventions), threats=_csv(args.threats))

@@ -35,7 +35,7 @@ def load_toml_file(path: str | Path) -> dict[str, Any]:
     return load_toml_text(text, str(p))
 
 
-def _packaged(name: str) -> dict[str, Any]:
+def packaged(name: str) -> dict[str, Any]:
     text = resources.files("plasticity_backdoor.data").joinpath(name).read_text(encoding="utf-8")
     return load_toml_text(text, f"packaged {name}")
 
@@ -43,7 +43,7 @@ def _packaged(name: str) -> dict[str, Any]:
 @functools.lru_cache(maxsize=1)
 def envs() -> dict[str, EnvSpec]:
     """Every env of envs.toml, runnable or not, keyed by its id."""
-    raw = _packaged("envs.toml")
+    raw = packaged("envs.toml")
     defaults = raw["ppo_defaults"]
     out: dict[str, EnvSpec] = {}
     for env_id, body in raw["envs"].items():
@@ -132,7 +132,7 @@ def _parse_tasks(raw: dict[str, Any], source: str) -> list[BackdoorTask]:
 
 @functools.lru_cache(maxsize=1)
 def _packaged_tasks() -> dict[int, BackdoorTask]:
-    return {t.id: t for t in _parse_tasks(_packaged("tasks.toml"), "tasks.toml")}
+    return {t.id: t for t in _parse_tasks(packaged("tasks.toml"), "tasks.toml")}
 
 
 def tasks(extra_files: tuple[str, ...] = ()) -> dict[int, BackdoorTask]:

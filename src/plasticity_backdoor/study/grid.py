@@ -78,7 +78,7 @@ class Expanded:
         return len(self.cases) * len(self.seeds)
 
 
-def _ranges(text: str, where: str) -> list[int]:
+def task_ranges(text: str, where: str) -> list[int]:
     out: list[int] = []
     try:
         for part in str(text).split(","):
@@ -144,7 +144,7 @@ def parse(name: str, body: Any, where: str) -> Grid:
                 raise ConfigError(f"{w}: no task for env {e}")
             tasks.append(mine[0])
     else:
-        tasks = _ranges(tasks_spec, w)
+        tasks = task_ranges(tasks_spec, w)
         known = registry.tasks()
         for t in tasks:
             if t not in known:
@@ -162,7 +162,7 @@ def load(name_or_path: str) -> Grid:
         raw = registry.load_toml_file(path)
         where = path
     else:
-        raw = registry._packaged("grids.toml")
+        raw = registry.packaged("grids.toml")
         where, pick = "grids.toml", path
     if set(raw) - {"grids"}:
         raise ConfigError(f"{where}: unknown table {sorted(set(raw) - {'grids'})[0]!r}; allowed: grids")
@@ -179,7 +179,7 @@ def load(name_or_path: str) -> Grid:
 
 
 def packaged_names() -> list[str]:
-    return list(registry._packaged("grids.toml")["grids"])
+    return list(registry.packaged("grids.toml")["grids"])
 
 
 @dataclass(frozen=True)
