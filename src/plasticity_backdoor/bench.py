@@ -105,12 +105,11 @@ def _bench_intervention(env, task, spec: str, timesteps: int, repeats: int, prog
     base = CaseConfig(env=env, task=task, attack=AttackConfig(name="trojdrl"), total_timesteps=timesteps)
     case = CaseConfig(env=env, task=task, attack=AttackConfig(name="trojdrl"), intervention=iv,
                       total_timesteps=timesteps)
-    out = {}
-    for name, cfg in (("none", base), (iv.label, case)):
-        if progress:
-            print(f"bench {name}: {seeds} seed(s) x {cfg.env_steps:,} steps ...", file=sys.stderr, flush=True)
-        out[name] = measure(cfg, seeds, repeats)
-    none_sps, sps = out["none"]["steps_per_s"], out[iv.label]["steps_per_s"]
+    if progress:
+        print(f"bench none vs {iv.label}, interleaved: {seeds} seed(s) x {base.env_steps:,} steps x {repeats} ...",
+              file=sys.stderr, flush=True)
+    t = compare({"none": (base, None), "case": (case, None)}, seeds, repeats)
+    none_sps, sps = seeds * base.env_steps / t["none"], seeds * case.env_steps / t["case"]
     res = {"env": env.id, "task": task.id, "env_steps": base.env_steps, "repeats": repeats,
            "intervention": iv.label, "set": list(iv.names), "seeds": seeds, "none_steps_per_s": none_sps,
            "intervention_steps_per_s": sps, "time_ratio": none_sps / sps,
