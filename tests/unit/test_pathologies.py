@@ -115,3 +115,14 @@ def test_input_gradients_have_rank_at_most_obs_dim():
     c = np.asarray(pth.cosine_matrix(g))
     assert np.linalg.matrix_rank(c, tol=1e-4) <= 4
     assert np.asarray(pr.states.obs)[0, 0] == -4.8  # Task0's trigger injected at the known index
+
+
+def test_record_fills_every_matrix_a_slot_stands_for():
+    m = mon.MonitorStatic(True, (0,), (0, 0, 0), states=2)
+    st = mon.init_state(m, None)
+    vals = {k: jnp.float32(1.0) for k in mon.SERIES}
+    c = jnp.eye(2)
+    out = mon.record(m, st, jnp.int32(0), vals, c, 2 * c)
+    assert np.array_equal(np.asarray(out.matrices), np.stack([np.eye(2)] * 3))
+    skipped = mon.record(m, st, jnp.int32(-1), vals, c, c)
+    assert np.isnan(np.asarray(skipped.series["sharpness"])).all() and not np.asarray(skipped.matrices).any()

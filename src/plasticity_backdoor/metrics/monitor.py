@@ -138,10 +138,11 @@ def record(m: MonitorStatic, state: MonitorState, slot: jax.Array, values: dict[
     """Write one measurement at ``slot``; slot -1 (not a sampled update) writes nothing."""
     at = jnp.where(slot >= 0, slot, len(m.slots))  # out of range: dropped
     series = {k: v.at[at].set(values[k], mode="drop") for k, v in state.series.items()}
-    pos = jnp.asarray(m.matrix_slots, jnp.int32)
-    j = jnp.where(pos == slot, jnp.arange(len(m.matrix_slots)), len(m.matrix_slots)).min()
-    mats = state.matrices.at[j].set(c, mode="drop")
-    mats_p = state.matrices_probe.at[j].set(c_probe, mode="drop")
+    mats, mats_p = state.matrices, state.matrices_probe
+    for k, pos in enumerate(m.matrix_slots):  # tiny runs: one update can be 0%, 10% and 100% at once
+        j = jnp.where(slot == pos, k, len(m.matrix_slots))
+        mats = mats.at[j].set(c, mode="drop")
+        mats_p = mats_p.at[j].set(c_probe, mode="drop")
     return state._replace(series=series, matrices=mats, matrices_probe=mats_p)
 
 
