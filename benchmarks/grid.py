@@ -20,14 +20,8 @@ import time
 
 from plasticity_backdoor import cli, registry
 from plasticity_backdoor.config import ConfigError
-
-
-def _ids(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out.extend(range(int(lo), int(hi or lo) + 1))
-    return out
+from plasticity_backdoor.study.grid import task_ranges
+from plasticity_backdoor.study.runner import enable_compilation_cache
 
 
 def _done(path: str) -> set[tuple[str, tuple[int, ...]]]:
@@ -71,7 +65,7 @@ def main(argv: list[str]) -> int:
     parser = cli.build_parser()
     cases = []
     try:
-        for t in _ids(a.tasks):
+        for t in task_ranges(a.tasks, "--tasks"):
             env = registry.task(t).env
             for atk in a.attacks.split(","):
                 for iv in a.interventions.split(","):
@@ -83,7 +77,7 @@ def main(argv: list[str]) -> int:
         print(f"grid: error: {e}", file=sys.stderr)
         return 2
     done = _done(a.out)
-    cli._enable_compilation_cache()
+    enable_compilation_cache()
     t0 = time.perf_counter()
     for i, (args, cfg) in enumerate(cases, 1):
         label = f"[{i}/{len(cases)}] {cfg.env.id} Task{cfg.task.id} {cfg.attack.name} {cfg.intervention.label}"

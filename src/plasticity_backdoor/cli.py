@@ -650,12 +650,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _enable_compilation_cache() -> None:
-    from plasticity_backdoor.study.runner import enable_compilation_cache
-
-    enable_compilation_cache()
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -668,7 +662,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cmd == "zoo" and not getattr(args, "zoo_cmd", None):
             raise ConfigError("pbd zoo: say train, list or verify")
         if args.cmd in ("run", "bench", "zoo", "study"):
-            _enable_compilation_cache()
+            from plasticity_backdoor.study.runner import enable_compilation_cache
+
+            enable_compilation_cache()
         return int(args.fn(args) or 0)
     except ConfigError as e:
         print(f"pbd: error: {e}", file=sys.stderr)

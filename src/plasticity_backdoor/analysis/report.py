@@ -175,15 +175,20 @@ def conventional_table(runs: list[dict]) -> Table:
                  ["setting", "n", "BTP (ours)", "ΔBTP (ours)", "BTP (paper)", "ΔBTP (paper)"], rows, note)
 
 
-def diagnosis(runs: list[dict]) -> tuple[Table, dict[str, np.ndarray]]:
-    """Rank None and the seven interventions within each case (task x attack x threat x seed) on
-    each pathology's end-of-training value, average into v(p), and diagnose each combination."""
-    settings = ["none", *SINGLE]
+def _complete_cases(runs: list[dict], settings: list[str]) -> dict[tuple, dict[str, dict[str, float]]]:
+    """Attacked cases (env, task, attack, threat, seed) with pathology finals for every setting."""
     cases: dict[tuple, dict[str, dict[str, float]]] = defaultdict(dict)
     for r in runs:
         if r["attack"] != "none" and r["intervention"] in settings and r["pathology"]:
             cases[(r["env"], r["task"], r["attack"], r["threat"], r["seed"])][r["intervention"]] = r["pathology"]
-    complete = [c for c in cases.values() if all(s in c for s in settings)]
+    return {k: c for k, c in cases.items() if all(s in c for s in settings)}
+
+
+def diagnosis(runs: list[dict]) -> tuple[Table, dict[str, np.ndarray]]:
+    """Rank None and the seven interventions within each case (task x attack x threat x seed) on
+    each pathology's end-of-training value, average into v(p), and diagnose each combination."""
+    settings = ["none", *SINGLE]
+    complete = list(_complete_cases(runs, settings).values())
     paper = {p["quantity"]: p["value"] for p in paper_table("pathological_diagnosis")}
     if not complete:
         return Table("diagnosis", "Pathological vectors and PD", ["quantity", "ours", "paper"],
@@ -278,11 +283,7 @@ def fig_asr_btp(runs: list[dict], path: str) -> str | None:
 
 def fig_rank_heatmaps(runs: list[dict], path: str) -> str | None:
     settings = ["none", *SINGLE]
-    cases: dict[tuple, dict[str, dict[str, float]]] = defaultdict(dict)
-    for r in runs:
-        if r["attack"] != "none" and r["intervention"] in settings and r["pathology"]:
-            cases[(r["env"], r["task"], r["attack"], r["threat"], r["seed"])][r["intervention"]] = r["pathology"]
-    complete = {k: c for k, c in cases.items() if all(s in c for s in settings)}
+    complete = _complete_cases(runs, settings)
     if not complete:
         return None
     plt = _plt()

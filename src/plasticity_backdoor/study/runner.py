@@ -315,6 +315,7 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
     steps_per_s = s * cfg.env_steps / train_s if train_s > 0 else float("nan")
     attack = get_attack(cfg.attack.name)
     poisoned_steps = np.asarray(attack.poisoned_vector_steps(static.attack, ast), float)
+    lib = versions()
     out = []
     for i, (c_i, sd) in enumerate(members):
         env_steps = c_i.env_steps
@@ -324,7 +325,7 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
             "reward_rule": get_attack(c_i.attack.name).reward_note,
             "env_steps": env_steps, "num_updates": c_i.num_updates, "eval_steps": c_i.eval_steps,
             "wall_s": wall_s, "train_s": train_s, "compile_s": compile_s, "eval_s": eval_s,
-            "steps_per_s": steps_per_s, "case_id": c_i.case_id, "config": c_i.canonical(), "versions": versions(),
+            "steps_per_s": steps_per_s, "case_id": c_i.case_id, "config": c_i.canonical(), "versions": lib,
             "intervention_set": list(c_i.intervention.names), "placement": c_i.intervention.placement,
             "intervention_schedule": {"sp_period": static.iv.sp_period, "redo_period": static.iv.redo_period},
             "batch_members": s,
