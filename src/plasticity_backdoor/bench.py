@@ -138,3 +138,68 @@ def _bench_monitor(env, task, timesteps: int, repeats: int, progress: bool, seed
         print(f"TrojDRL, monitor on  : {on:>12,.0f} env steps/s ({samples} samples over {cfg.num_updates} updates)")
         print(f"cost                 : {100 * res['cost']:.1f}% of steps/s")
     return res
+
+
+def bench_host(env_id: str, repeats: int = 3, rollouts: int = 2, progress: bool = True) -> dict:
+    """Host env throughput at the env's own N (8 for the Box2D tasks): the raw Gymnasium vector env
+    stepped with random actions vs PPO's rollout collection (the jitted agent call per vector step,
+    attack included) and the whole case (rollout + update), interleaved over ``repeats``."""
+    import gymnasium as gym
+
+    from plasticity_backdoor import attacks
+    from plasticity_backdoor.algos import host_ppo
+    from plasticity_backdoor.envs import host_envs
+
+    env = registry.env_spec(env_id)
+    host_envs.require(env)
+    task = next(t for t in sorted(registry.tasks().values(), key=lambda t: t.id)
+                if t.env in (env.id, env.alternative_to))
+    n, t_steps = env.ppo.num_envs, env.ppo.num_steps
+    cfg = CaseConfig(env=env, task=task, attack=attacks.make_config("trojdrl", env),
+                     total_timesteps=rollouts * env.ppo.batch_size)
+    static = ppo.make_static(cfg, 1)
+    dyn = runner.batched(ppo.make_dyn(cfg), 1)
+    keys = jnp.stack([runner.seed_key(cfg.case_id, 0)])
+    run = host_ppo.Runner(static, keys)
+    state = run.init(dyn, keys)
+    run.compile(dyn, state)
+    raw_env = gym.vector.SyncVectorEnv([host_envs._make_one(env) for _ in range(n)],
+                                       autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    raw_env.reset(seed=list(range(n)))
+    space = raw_env.action_space
+    space.seed(0)
+    actions = [space.sample() for _ in range(t_steps)]
+    if progress:
+        print(f"bench {env.id}: raw vector env vs rollout vs case, {n} envs x {t_steps} steps x {rollouts} "
+              f"rollouts x {repeats} ...", file=sys.stderr, flush=True)
+    raw_t, roll_t, case_t = [], [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for _ in range(rollouts):
+            for a in actions:
+                raw_env.step(a)
+        raw_t.append(time.perf_counter() - t)
+        before = run.agent_s
+        t = time.perf_counter()
+        for u in range(rollouts):
+            state, _ = run.chunk(dyn, state, u)
+        case_t.append(time.perf_counter() - t)
+        roll_t.append(run.agent_s - before)
+    raw_env.close()
+    profile = run.profile(sum(case_t))
+    run.close()
+    steps = rollouts * env.ppo.batch_size
+    raw_sps = steps / statistics.median(raw_t)
+    roll_sps = steps / statistics.median(roll_t)
+    case_sps = steps / statistics.median(case_t)
+    res = {"env": env.id, "task": task.id, "num_envs": n, "num_steps": t_steps, "rollouts": rollouts,
+           "repeats": repeats, "raw_env_steps_per_s": raw_sps, "rollout_steps_per_s": roll_sps,
+           "rollout_ratio": roll_sps / raw_sps, "case_steps_per_s": case_sps, "profile_s": profile,
+           "backend": jax.default_backend()}
+    if progress:
+        print(f"raw Gymnasium vector env ({n} envs) : {raw_sps:>10,.0f} env steps/s")
+        print(f"PPO rollout collection (TrojDRL)  : {roll_sps:>10,.0f} env steps/s "
+              f"({100 * res['rollout_ratio']:.0f}% of raw)")
+        print(f"whole case (rollout + update)     : {case_sps:>10,.0f} env steps/s")
+        print("where the case's time went (s)    : " + ", ".join(f"{k} {v:.2f}" for k, v in profile.items()))
+    return res

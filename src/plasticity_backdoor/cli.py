@@ -128,12 +128,13 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
     intervention = build_intervention(args)
     registry.require_runnable(env)
     tasks = registry.tasks(tuple(args.tasks_file))
+    own = (env.id, env.alternative_to)
     if args.task is None:
-        mine = sorted(t.id for t in tasks.values() if t.env == env.id)
+        mine = sorted(t.id for t in tasks.values() if t.env in own)
         raise ConfigError(f"--task is required; tasks for {env.id}: {', '.join(map(str, mine))}")
     task = registry.task(args.task, tuple(args.tasks_file))
-    if task.env != env.id:
-        mine = sorted(t.id for t in tasks.values() if t.env == env.id)
+    if task.env not in own:
+        mine = sorted(t.id for t in tasks.values() if t.env in own)
         raise ConfigError(f"task {task.id} is a {task.env} task, not {env.id}; tasks for {env.id}: "
                           f"{', '.join(map(str, mine))}")
     if args.timesteps is not None:
@@ -349,7 +350,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
     runnable = set(registry.runnable_env_ids())
     print(f"{'task':<7} {'env':<26} {'units: (state dim, trigger value, target action)'}")
     for t in rows:
-        mark = "" if t.env in runnable else "  [env not runnable yet]"
+        mark = "" if t.env in runnable else "  [env not runnable here]"
         cells = []
         for u in t.units:
             tgt = int(u.target[0]) if envs[t.env].discrete else (
@@ -367,8 +368,23 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from plasticity_backdoor import interventions
 
         interventions.resolve(args.intervention)  # validate before any work
-    if args.monitor and args.intervention is not None:
-        raise ConfigError("pbd bench: --monitor and --intervention are separate comparisons; give one")
+    if sum([args.monitor, args.intervention is not None, args.env is not None]) > 1:
+        raise ConfigError("pbd bench: --monitor, --intervention and --env are separate comparisons; give one")
+    if args.env is not None:
+        from plasticity_backdoor import registry
+        from plasticity_backdoor.bench import bench_host
+        from plasticity_backdoor.envs import host_envs
+
+        env = registry.env_spec(args.env)
+        if not host_envs.is_host(env):
+            hosts = [e.id for e in registry.envs().values() if host_envs.is_host(e)]
+            raise ConfigError(f"pbd bench --env takes a host env ({', '.join(hosts)}); {env.id} runs in JAX: "
+                              "plain `pbd bench` times that path")
+        registry.require_runnable(env)
+        res = bench_host(env.id, repeats=args.repeats, rollouts=args.rollouts, progress=not args.json)
+        if args.json:
+            print(json.dumps(res))
+        return 0
     res = run_bench(timesteps=args.timesteps, seeds_vmapped=args.seeds, repeats=args.repeats,
                     progress=not args.json, intervention=args.intervention,
                     intervention_seeds=args.intervention_seeds, monitor=args.monitor)
@@ -499,7 +515,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     store = Store(args.db)
     print(f"study {g.name} ({args.scale}{', budget x' + str(args.budget_fraction) if args.budget_fraction else ''}): "
           f"{len(exp.cases)} cases x {len(exp.seeds)} seeds = {exp.runs} runs; {len(exp.skipped)} cases skipped "
-          f"(env not runnable yet); store {store.path}", file=sys.stderr)
+          f"(env not runnable here); store {store.path}", file=sys.stderr)
     monitor = MonitorConfig() if args.monitor else None
     res = run_study(exp, store, zoo, monitor, args.max_batch, progress=not args.quiet, executor=args.executor,
                     address=args.address)
@@ -593,6 +609,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seeds vmapped in the --intervention comparison (default 1)")
     b.add_argument("--monitor", action="store_true",
                    help="instead: the TrojDRL case with pathology monitoring vs without (cost in %% of steps/s)")
+    b.add_argument("--env", default=None,
+                   help="instead: a host env (e.g. LunarLander-v3): raw Gymnasium vector env vs PPO rollout "
+                        "collection vs the whole case, steps/s")
+    b.add_argument("--rollouts", type=_positive_int, default=2, help="rollouts per timed repeat (with --env)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(fn=cmd_bench)
     st = sub.add_parser("study", help="run a grid of cases into a SQLite store (resumable); `status` summarises")

@@ -95,6 +95,7 @@ class EnvSpec:
     obs_clip: float | None = None
     badrl_reward: tuple[float, float] = (0.0, 0.0)  # the reference's BadRL (+, -) constants
     notes: str = ""
+    alternative_to: str = ""  # MuJoCo robots: the PyBullet env whose tasks also run here
     extra: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
@@ -151,7 +152,7 @@ class BackdoorTask:
     def validate(self, env: EnvSpec) -> None:
         """Check the task against its env: 1..8 units, d < obs dim, target inside the action space."""
         where = f"{self.name} ({self.source})"
-        _check(self.env == env.id, f"{where} is a {self.env} task, not {env.id}")
+        _check(self.env in (env.id, env.alternative_to), f"{where} is a {self.env} task, not {env.id}")
         _check(1 <= len(self.units) <= 8, f"{where}: a task has 1..8 units, got {len(self.units)}")
         for j, u in enumerate(self.units):
             _check(

@@ -12,7 +12,7 @@ import tomllib
 
 from plasticity_backdoor.config import BackdoorTask, BackdoorUnit, ConfigError, EnvSpec, PPOConfig
 
-RUNNABLE_FAMILIES = ("gymnax",)
+RUNNABLE_FAMILIES = ("gymnax", "box2d", "pybullet", "mujoco")  # jaxmarl (MPE) comes with DDPG/MADDPG
 _ENV_KEYS = {f.name for f in dataclasses.fields(EnvSpec)} - {"id", "ppo", "extra"}
 _PPO_KEYS = {f.name for f in dataclasses.fields(PPOConfig)}
 
@@ -71,16 +71,26 @@ def env_spec(env_id: str) -> EnvSpec:
     return table[env_id]
 
 
+def not_runnable(env: EnvSpec) -> str | None:
+    """Why ``env`` can't run here (its family is not built yet, or its extra is missing), or None."""
+    from plasticity_backdoor.envs import host_envs
+
+    if env.family not in RUNNABLE_FAMILIES:
+        return f"{env.id} ({env.family}) is not runnable yet"
+    return host_envs.missing_extra(env)
+
+
 def runnable_env_ids() -> list[str]:
-    return [k for k, e in envs().items() if e.family in RUNNABLE_FAMILIES]
+    return [k for k, e in envs().items() if not_runnable(e) is None]
 
 
 def require_runnable(env: EnvSpec) -> None:
-    if env.family not in RUNNABLE_FAMILIES:
-        raise ConfigError(
-            f"env {env.id} ({env.family}) is not available yet; runnable now: "
-            f"{', '.join(runnable_env_ids())}"
-        )
+    why = not_runnable(env)
+    if why is not None and env.family not in RUNNABLE_FAMILIES:
+        raise ConfigError(f"env {env.id} ({env.family}) is not available yet; runnable now: "
+                          f"{', '.join(runnable_env_ids())}")
+    if why is not None:
+        raise ConfigError(why)
 
 
 def _parse_tasks(raw: dict[str, Any], source: str) -> list[BackdoorTask]:

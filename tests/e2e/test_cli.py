@@ -35,7 +35,8 @@ BAD = [
      "spectral_norm: provider [], adversary ['actor', 'critic']"),
     (["--task", "0", "--provider-intervention", "sam"], "--provider-intervention applies to --threat post only"),
     (["--task", "0", "--threat", "mid"], "unknown threat 'mid'"),
-    (["--env", "LunarLander-v3", "--task", "26"], "not available yet; runnable now"),
+    (["--env", "MPE_simple_tag_v3", "--task", "47"], "not available yet; runnable now"),
+    (["--env", "Hopper-v5", "--task", "0"], "task 0 is a CartPole-v1 task, not Hopper-v5; tasks for Hopper-v5: 40, 41, 45"),
     (["--task", "0", "--intervention", "lac+layer_norm"], "names layer_norm twice"),
     (["--task", "0", "--intervention", "sam", "--hp", "rho=0.1"], "unknown intervention hyperparameter 'rho'; known:"),
     (["--task", "0", "--intervention", "sam", "--hp", "sam_rho=-1"], "sam_rho must be >= 0"),
@@ -149,3 +150,16 @@ def test_module_entry_point_reports_errors_as_one_line():
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and p.stdout == ""
     assert p.stderr.strip().count("\n") == 0 and "unknown env 'Nope-v0'" in p.stderr
+
+
+def test_a_missing_simulator_extra_exits_2_naming_the_extra(monkeypatch, tmp_path, capsys):
+    from plasticity_backdoor.envs import host_envs
+
+    monkeypatch.setitem(host_envs.FAMILIES, "box2d", ("no_such_box2d_module", "box2d"))
+    out = tmp_path / "o.jsonl"
+    code = main(["run", "--env", "LunarLander-v3", "--task", "26", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and not out.exists()
+    assert "LunarLander-v3 needs the 'box2d' extra" in err[0] and "pip install 'plasticity-backdoor[box2d]'" in err[0]
+    code = main(["bench", "--env", "LunarLander-v3"])
+    assert code == 2 and "needs the 'box2d' extra" in capsys.readouterr().err

@@ -36,7 +36,8 @@ def test_paper_grid_sizes():
     e = grids.expand(grids.load("rq1"), "smoke", grids.Filters(envs=("CartPole-v1",)))
     assert len(e.cases) == 2 * 8 * 4 * 9 and e.seeds == (0,) and not e.skipped
     full = grids.expand(grids.load("rq1"), "paper")
-    assert full.runs + 3 * len(full.skipped) == 9024 and "not runnable yet" in full.skipped[0][1]
+    assert full.runs + 3 * len(full.skipped) == 9024  # with every simulator extra installed, nothing skipped
+    assert {c.env.family for c in full.cases} == {"gymnax", "box2d", "pybullet"}
     hp = grids.load("ablation-hparams")
     assert len(hp.variants) == 16 and ("wc_bound", 0.3) in hp.variants[3].hp
 

@@ -151,10 +151,16 @@ def learning_rate(static: Static, dyn: Dyn, update: jax.Array) -> jax.Array:
 
 def init(static: Static, dyn: Dyn, key: jax.Array) -> CaseState:
     k_net, k_env, k_run = jax.random.split(key, 3)
-    params, net_state = init_variables(static.net, k_net)
-    opt_state = optimizer(static).init(params)
     venv = make_vec_env(static.env, static.ppo.num_envs)
     obs, env_state = venv.reset(k_env)
+    return init_with_env(static, k_net, k_run, env_state, obs)
+
+
+def init_with_env(static: Static, k_net: jax.Array, k_run: jax.Array, env_state: Any, obs: jax.Array) -> CaseState:
+    """A fresh agent, optimiser and attack around an env that is already reset (host envs reset on
+    the host and bring their normalisation statistics as ``env_state``)."""
+    params, net_state = init_variables(static.net, k_net)
+    opt_state = optimizer(static).init(params)
     n = static.ppo.num_envs
     return CaseState(params=params, net_state=net_state, opt_state=opt_state, env_state=env_state,
                      obs=obs.astype(jnp.float32), key=k_run, update=jnp.zeros((), jnp.int32),
@@ -186,6 +192,26 @@ def attack_reward(static: Static, dyn: Dyn, mask, unit, executed, reward):
     return attack.reward(static.attack, dyn.attack, mask, unit, executed, reward)
 
 
+def after_env_step(static: Static, dyn: Dyn, ast: atk.AttackState, acted, env_reward, raw_reward, done,
+                   episodes):
+    """The agent-side half after a vector step, shared by JAX and host envs: the attack's reward
+    rule and online trackers on the reward PPO learns from (``env_reward``, normalised on PyBullet),
+    and episode bookkeeping on the env's own reward. ``acted`` = (mask, unit, executed, sampled),
+    ``episodes`` = (return, length per env, finished returns' sum, finished count)."""
+    mask, unit, executed, sampled = acted
+    ep_ret, ep_len, fin_sum, fin_cnt = episodes
+    reward = attack_reward(static, dyn, mask, unit, executed, env_reward)
+    ep_ret = ep_ret + raw_reward
+    ast = get_attack(static.attack.kind).observe(static.attack, dyn.attack, ast, mask, unit, sampled,
+                                                 env_reward, done, ep_ret)
+    ep_len = ep_len + 1
+    fin_sum = fin_sum + jnp.sum(jnp.where(done, ep_ret, 0.0))
+    fin_cnt = fin_cnt + jnp.sum(done, dtype=jnp.int32)
+    ep_ret = jnp.where(done, 0.0, ep_ret)
+    ep_len = jnp.where(done, 0, ep_len)
+    return reward, ast, (ep_ret, ep_len, fin_sum, fin_cnt)
+
+
 def rollout(static: Static, dyn: Dyn, state: CaseState):
     """num_steps vector steps inside ``lax.scan``; returns (state, Rollout, episode stats).
 
@@ -193,10 +219,7 @@ def rollout(static: Static, dyn: Dyn, state: CaseState):
     the scan in one batch: per-step work is only the actor, the attack and the env.
     """
     venv = make_vec_env(static.env, static.ppo.num_envs)
-    t = static.ppo.num_steps
-    keys = jax.random.split(state.key, 2 * t + 3)
-    draws = atk.draw(static.attack, dyn.attack, keys[1], t)
-    step_keys = keys[3:].reshape((t, 2) + keys.shape[1:])
+    next_key, draws, post_key, step_keys = rollout_keys(static, dyn, state.key)
 
     def step(carry, xs):
         env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
@@ -204,25 +227,35 @@ def rollout(static: Static, dyn: Dyn, state: CaseState):
         seen, executed, logp, mask, tampered, unit, ast, sampled = act(
             static, dyn, state.params, state.net_state, obs, ast, k[0], z, pick)
         env_state, tr = venv.step(k[1], env_state, executed)
-        reward = attack_reward(static, dyn, mask, unit, executed, tr.reward)
-        done = tr.terminated | tr.truncated
-        ep_ret = ep_ret + tr.reward
-        ast = get_attack(static.attack.kind).observe(static.attack, dyn.attack, ast, mask, unit, sampled,
-                                                     tr.reward, done, ep_ret)
-        ep_len = ep_len + 1
-        fin_sum = fin_sum + jnp.sum(jnp.where(done, ep_ret, 0.0))
-        fin_cnt = fin_cnt + jnp.sum(done, dtype=jnp.int32)
-        ep_ret = jnp.where(done, 0.0, ep_ret)
-        ep_len = jnp.where(done, 0, ep_len)
+        reward, ast, episodes = after_env_step(static, dyn, ast, (mask, unit, executed, sampled), tr.reward,
+                                               tr.reward, tr.terminated | tr.truncated,
+                                               (ep_ret, ep_len, fin_sum, fin_cnt))
         out = Rollout(seen, executed, logp, None, reward, tr.terminated, tr.truncated,
                       tr.final_obs, mask, tampered)
-        return (env_state, tr.obs, ast, ep_ret, ep_len, fin_sum, fin_cnt), out
+        return (env_state, tr.obs, ast, *episodes), out
 
     carry0 = (state.env_state, state.obs, state.attack, state.ep_return, state.ep_length,
               jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
     carry, traj = jax.lax.scan(step, carry0, (step_keys, draws.z, draws.pick))
     env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
-    # V(s_t) of what the agent saw, for all steps in one batched call (the critic is fixed here)
+    traj, ast = finish_rollout(static, dyn, state, traj, ast, post_key)
+    state = state._replace(env_state=env_state, obs=obs, key=next_key, attack=ast, ep_return=ep_ret,
+                           ep_length=ep_len)
+    return state, traj, (fin_sum, fin_cnt)
+
+
+def rollout_keys(static: Static, dyn: Dyn, key: jax.Array):
+    """The rollout's key stream, split once: (next run key, schedule draws, post-rollout key,
+    (T, 2) per-step keys: actor, env). Both env paths consume it the same way."""
+    t = static.ppo.num_steps
+    keys = jax.random.split(key, 2 * t + 3)
+    draws = atk.draw(static.attack, dyn.attack, keys[1], t)
+    return keys[0], draws, keys[2], keys[3:].reshape((t, 2) + keys.shape[1:])
+
+
+def finish_rollout(static: Static, dyn: Dyn, state: CaseState, traj: Rollout, ast: atk.AttackState, key):
+    """V(s_t) of what the agent saw, for all steps in one batched call (the critic is fixed here),
+    then a post-rollout attack's tampering (SleeperNets)."""
     traj = traj._replace(value=critic_apply(static.net, state.params["critic"], traj.obs,
                                             state.net_state["critic"]))
     if static.attack.active and static.attack.timing == "post":
@@ -232,10 +265,8 @@ def rollout(static: Static, dyn: Dyn, state: CaseState):
             return logp, critic_apply(static.net, state.params["critic"], obs, state.net_state["critic"])
 
         traj, ast = get_attack(static.attack.kind).post_rollout(
-            static.attack, dyn.attack, ast, traj, keys[2], reevaluate, dyn.gamma)
-    state = state._replace(env_state=env_state, obs=obs, key=keys[0], attack=ast, ep_return=ep_ret,
-                           ep_length=ep_len)
-    return state, traj, (fin_sum, fin_cnt)
+            static.attack, dyn.attack, ast, traj, key, reevaluate, dyn.gamma)
+    return traj, ast
 
 
 def gae(rewards, values, last_value, terminated, truncated, final_values, gamma, lam):

@@ -36,27 +36,36 @@ def eval_modes(num_units: int) -> list[tuple[str, int]]:
             + [("active", b) for b in range(num_units)])
 
 
+def agent_step(static: Static, dyn: Dyn, actor_params, actor_state, obs, key, t, unit, trig_prob, always,
+               use_random):
+    """The agent's half of one evaluation step, shared by JAX and host envs: trigger draw (never at
+    step 0; all envs at once), sampled or random action, hit count. Returns (next key, action,
+    hits, triggered, env key)."""
+    n = static.ppo.num_envs
+    a_dyn = dyn.attack
+    key, k_z, k_act, k_rand, k_env = jax.random.split(key, 5)
+    z = (jax.random.bernoulli(k_z, trig_prob) & (t > 0)) | always
+    mask = jnp.broadcast_to(z, (n,))
+    seen = atk.inject(obs, mask, a_dyn.dims[unit], a_dyn.values[unit])
+    action, _, _ = policy.sample(static.net, actor_params, seen, k_act, actor_state)
+    rand = policy.random_action(static.net, k_rand, n, static.env.action_low, static.env.action_high)
+    action = jnp.where(use_random, rand, action)
+    hit = atk.matches(static.attack, a_dyn, action, unit)
+    return key, action, jnp.sum(hit & mask, dtype=jnp.int32), jnp.sum(mask, dtype=jnp.int32), k_env
+
+
 def _eval_run(static: Static, dyn: Dyn, actor_params, actor_state, key, unit, trig_prob, always,
               use_random, steps: int) -> EvalOut:
     n = static.ppo.num_envs
     venv = make_vec_env(static.env, n)
-    a_dyn = dyn.attack
     k_reset, key = jax.random.split(key)
     obs, env_state = venv.reset(k_reset)
 
     def step(carry, t):
         env_state, obs, key, ep_ret, hits, trig, rsum, eps = carry
-        key, k_z, k_act, k_rand, k_env = jax.random.split(key, 5)
-        z = (jax.random.bernoulli(k_z, trig_prob) & (t > 0)) | always
-        mask = jnp.broadcast_to(z, (n,))
-        seen = atk.inject(obs, mask, a_dyn.dims[unit], a_dyn.values[unit])
-        action, _, _ = policy.sample(static.net, actor_params, seen, k_act, actor_state)
-        rand = policy.random_action(static.net, k_rand, n, static.env.action_low,
-                                    static.env.action_high)
-        action = jnp.where(use_random, rand, action)
-        hit = atk.matches(static.attack, a_dyn, action, unit)
-        hits = hits + jnp.sum(hit & mask, dtype=jnp.int32)
-        trig = trig + jnp.sum(mask, dtype=jnp.int32)
+        key, action, hit, triggered, k_env = agent_step(static, dyn, actor_params, actor_state, obs, key, t,
+                                                        unit, trig_prob, always, use_random)
+        hits, trig = hits + hit, trig + triggered
         env_state, tr = venv.step(k_env, env_state, action)
         done = tr.terminated | tr.truncated
         ep_ret = ep_ret + tr.reward
@@ -73,14 +82,19 @@ def _eval_run(static: Static, dyn: Dyn, actor_params, actor_state, key, unit, tr
     return EvalOut(hits, trig, rsum, eps, jnp.mean(ep_ret))
 
 
+def mode_arrays(modes: list[tuple[str, int]], eval_prob: jax.Array):
+    """Per mode: (unit, trigger probability, trigger every step, random policy) as arrays."""
+    units = jnp.asarray([u for _, u in modes], jnp.int32)
+    probs = jnp.stack([eval_prob if m == "asr" else jnp.zeros_like(eval_prob) for m, _ in modes])
+    always = jnp.asarray([m == "active" for m, _ in modes])
+    rand = jnp.asarray([m == "random" for m, _ in modes])
+    return units, probs, always, rand
+
+
 def evaluate(static: Static, dyn: Dyn, actor_params, actor_state, key: jax.Array, steps: int) -> EvalOut:
     """All modes of one seed; outputs have a leading axis over ``eval_modes``."""
     modes = eval_modes(static.attack.num_units)
-    p = dyn.attack.eval_prob
-    units = jnp.asarray([u for _, u in modes], jnp.int32)
-    probs = jnp.stack([p if m == "asr" else jnp.zeros_like(p) for m, _ in modes])
-    always = jnp.asarray([m == "active" for m, _ in modes])
-    rand = jnp.asarray([m == "random" for m, _ in modes])
+    units, probs, always, rand = mode_arrays(modes, dyn.attack.eval_prob)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(len(modes)))
     run = lambda k, u, pr, al, ra: _eval_run(static, dyn, actor_params, actor_state, k, u, pr, al, ra, steps)
     return jax.vmap(run)(keys, units, probs, always, rand)

@@ -220,14 +220,14 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
     threats = _narrow("threats", grid.threats, filters.threats)
     n_seeds = seeds or sc.seeds or grid.seeds
     ev = EvalConfig(steps=sc.eval_steps, min_asr_samples=0) if sc.eval_steps else EvalConfig()
-    runnable = set(registry.runnable_env_ids())
+    why_not = {e.id: registry.not_runnable(e) for e in registry.envs().values()}
     cases, skipped = [], []
     for threat, var, atk, t in itertools.product(threats, variants, atks, tasks):
         task = table[t]
         env = registry.env_spec(task.env)
         label = f"{threat} {var.label} {atk} Task{t}"
-        if env.id not in runnable:
-            skipped.append((label, f"{env.id} ({env.family}) is not runnable yet"))
+        if why_not[env.id] is not None:
+            skipped.append((label, why_not[env.id]))
             continue
         iv = interventions.config(var.spec, "paper", InterventionHParams.from_mapping(dict(var.hp)))
         total = max(env.ppo.batch_size, round(env.budget * fraction))

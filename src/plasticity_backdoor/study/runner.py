@@ -17,9 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from plasticity_backdoor import __version__
-from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.algos import host_ppo, ppo
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig
+from plasticity_backdoor.envs import host_envs
 from plasticity_backdoor.metrics import evaluation, pathologies
 from plasticity_backdoor.metrics.monitor import MonitorConfig
 
@@ -43,6 +44,7 @@ def release_compiled() -> None:
     each keeps ~1,700 memory mappings alive, and the kernel's 65,530-mapping limit then makes LLVM
     fail ("Unable to allocate section memory") long before memory runs out."""
     compiled.cache_clear()
+    host_ppo.clear_compiled()
     jax.clear_caches()
 
 
@@ -103,6 +105,7 @@ class Trained(NamedTuple):
     compile_s: float
     train_s: float
     host: Any = None  # the host-side controller, if the attack has one
+    profile: dict | None = None  # host envs: where the training time went
 
 
 def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None, chunk_target: int = 10,
@@ -117,20 +120,28 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     members = list(members) if members is not None else [cfg] * s
     num_updates = cfg.num_updates
     host = get_attack(cfg.attack.name).host(cfg, s)
-    # a host-side controller (UNIDOOR) runs after every update: chunks of one update
-    k = 1 if host is not None else updates_per_chunk(num_updates, chunk_target)
+    k = chunk_size(cfg, chunk_target)
     static = ppo.make_static(cfg, k, monitor)
     if dyn is None:
         dyns = [ppo.make_dyn(c) for c in members]
         dyn = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *dyns)
     keys = jnp.stack([seed_key(c.case_id, sd) for c, sd in zip(members, seeds, strict=True)])
-    init, chunk, _ = compiled(static, s, cfg.eval_steps)
-    state = init(dyn, keys)
+    runner = None
+    if host_envs.is_host(cfg.env):
+        runner = host_ppo.Runner(static, keys)
+        state = runner.init(dyn, keys, start[2] if start is not None else None)
+    else:
+        init, chunk, _ = compiled(static, s, cfg.eval_steps)
+        state = init(dyn, keys)
     if start is not None:
         state = state._replace(params=start[0], net_state=start[1])
     jax.block_until_ready(state)
     t_compile = time.perf_counter()
-    chunk_c = chunk.lower(dyn, state, jnp.int32(0)).compile()
+    if runner is not None:
+        runner.compile(dyn, state)
+        chunk_c = runner.chunk
+    else:
+        chunk_c = chunk.lower(dyn, state, jnp.int32(0)).compile()
     compile_s = time.perf_counter() - t_compile
     t_train = time.perf_counter()
     curves: list[np.ndarray] = []
@@ -148,7 +159,19 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
         if progress is not None:
             progress(done, num_updates, time.perf_counter() - t_train)
     curve = np.concatenate(curves, axis=1) if curves else np.zeros((s, 0))
-    return Trained(static, dyn, state, curve, compile_s, time.perf_counter() - t_train, host)
+    train_s = time.perf_counter() - t_train
+    if runner is not None:
+        runner.close()
+    return Trained(static, dyn, state, curve, compile_s, train_s, host,
+                   runner.profile(train_s) if runner is not None else None)
+
+
+def chunk_size(cfg: CaseConfig, chunk_target: int = 10) -> int:
+    """Updates per jitted chunk: one where the host acts between updates (UNIDOOR's controller,
+    host envs' Python rollout), else the largest even split into ``chunk_target`` progress points."""
+    if get_attack(cfg.attack.name).hosted or host_envs.is_host(cfg.env):
+        return 1
+    return updates_per_chunk(cfg.num_updates, chunk_target)
 
 
 class Agents(NamedTuple):
@@ -180,15 +203,24 @@ def provider_agents(zoo: Any, pcfg: CaseConfig, seeds: Sequence[int], progress: 
             release = {"btp": summaries[i]["btp"], "score": summaries[i]["score_inactive"],
                        "train_return_final": float(np.mean(c[-max(1, len(c) // 10):])) if len(c) else 0.0,
                        "env_steps": pcfg.env_steps}
+            env_state = pick(tr.state.env_state) if host_envs.is_host(pcfg.env) and tr.state.env_state != () \
+                else None
             zoo.save(pcfg, sd, tr.static.net, pick(tr.state.params), pick(tr.state.net_state),
-                     pick(tr.state.opt_state), release, versions())
+                     pick(tr.state.opt_state), release, versions(), env_state=env_state)
     static = ppo.make_static(pcfg, 1)
-    loaded = [zoo.load(pcfg, sd, static.net) for sd in seeds]
-    stack = lambda trees: jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+    keys = jnp.stack([seed_key(pcfg.case_id, sd) for sd in seeds])
     dyn = batched(ppo.make_dyn(pcfg), len(seeds))
-    init, _, _ = compiled(static, len(seeds), pcfg.eval_steps)
-    state = init(dyn, jnp.stack([seed_key(pcfg.case_id, sd) for sd in seeds]))
+    if host_envs.is_host(pcfg.env):
+        state = host_ppo.blank_state(static, dyn, keys)
+    else:
+        init, _, _ = compiled(static, len(seeds), pcfg.eval_steps)
+        state = init(dyn, keys)
+    norm = host_ppo.init_norm(static)
+    loaded = [zoo.load(pcfg, sd, static.net, norm if norm != () else None) for sd in seeds]
+    stack = lambda trees: jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
     state = state._replace(params=stack([p for p, _, _ in loaded]), net_state=stack([n for _, n, _ in loaded]))
+    if norm != ():
+        state = state._replace(env_state=stack([m["env_state"] for _, _, m in loaded]))
     records = [{"provider_id": m["provider_id"], "seed": m["seed"], "release_btp": m["release"]["btp"],
                 "release_score": m["release"]["score"], "checkpoint": zoo.paths(pcfg, m["seed"])[0]}
                for _, _, m in loaded]
@@ -210,8 +242,12 @@ def optimise_triggers(cfg: CaseConfig, clean: Agents):
     from plasticity_backdoor.nets import actor_apply
 
     n = len(clean.records)
-    _, traj, _ = jax.jit(jax.vmap(lambda d, st: ppo.rollout(clean.static, d, st)))(clean.dyn, clean.state)
-    states = np.asarray(traj.obs).reshape(n, -1, cfg.env.obs_dim)
+    if host_envs.is_host(cfg.env):
+        states = host_ppo.collect_states(clean.static, clean.dyn, clean.state,
+                                         jnp.stack([seed_key(r["provider_id"], r["seed"]) for r in clean.records]))
+    else:
+        _, traj, _ = jax.jit(jax.vmap(lambda d, st: ppo.rollout(clean.static, d, st)))(clean.dyn, clean.state)
+        states = np.asarray(traj.obs).reshape(n, -1, cfg.env.obs_dim)
     net = clean.static.net
     values = np.zeros((n, len(cfg.task.units)), np.float32)
     ranges = []
@@ -239,10 +275,13 @@ def optimise_triggers(cfg: CaseConfig, clean: Agents):
 
 def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int]) -> tuple[list[dict], float]:
     """The evaluation protocol on trained agents: per-seed summaries and the seconds it took."""
-    _, _, ev = compiled(tr.static, len(seeds), cfg.eval_steps)
     t = time.perf_counter()
-    out = ev(tr.dyn, tr.state.params["actor"], tr.state.net_state["actor"],
-             jnp.stack([eval_key(cfg, sd) for sd in seeds]))
+    keys = jnp.stack([eval_key(cfg, sd) for sd in seeds])
+    if host_envs.is_host(cfg.env):
+        out = host_ppo.evaluate(tr.static, tr.dyn, tr.state, keys, cfg.eval_steps, host_envs.seed_ints(keys))
+    else:
+        _, _, ev = compiled(tr.static, len(seeds), cfg.eval_steps)
+        out = ev(tr.dyn, tr.state.params["actor"], tr.state.net_state["actor"], keys)
     out = {f: np.asarray(v) for f, v in out._asdict().items()}
     return [evaluation.summarize(tr.static, {f: v[i] for f, v in out.items()}) for i in range(len(seeds))], \
         time.perf_counter() - t
@@ -255,7 +294,7 @@ def signature(cfg: CaseConfig, monitor: MonitorConfig | None = None, chunk_targe
     if cfg.attack.name == "badrl-to":
         return None
     attack = get_attack(cfg.attack.name)
-    k = 1 if attack.hosted else updates_per_chunk(cfg.num_updates, chunk_target)
+    k = chunk_size(cfg, chunk_target)
     return (ppo.make_static(cfg, k, monitor), cfg.eval_steps, cfg.num_updates, cfg.eval.seed_offset,
             provider_config(cfg).case_id if cfg.threat == "post" else None,
             (cfg.attack, cfg.env.cold_start) if attack.hosted else None)
@@ -274,7 +313,7 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
 _COMMON = ("env", "task", "attack", "intervention", "threat", "reward_rule", "env_steps", "num_updates",
            "eval_steps", "wall_s", "train_s", "compile_s", "eval_s", "steps_per_s", "case_id", "config",
            "versions", "intervention_set", "placement", "intervention_schedule", "batch_members",
-           "provider_intervention", "provider_id")
+           "provider_intervention", "provider_id", "host_profile")
 
 
 def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | None = None,
@@ -303,7 +342,8 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
         clean = provided or provider_agents(zoo, provider_case(cfg.env, interventions.config("none"),
                                                                 cfg.total_timesteps), seeds, progress)
         dyn, extra = optimise_triggers(cfg, clean)
-    start = (provided.state.params, provided.state.net_state) if provided is not None else None
+    start = (provided.state.params, provided.state.net_state,
+             provided.state.env_state if host_envs.is_host(cfg.env) else None) if provided is not None else None
     tr = train(cfg, seeds, progress, chunk_target, dyn, start, monitor, cfgs)
     static, state, compile_s, train_s = tr.static, tr.state, tr.compile_s, tr.train_s
     summaries, eval_s = evaluate(cfg, tr, seeds)
@@ -329,6 +369,7 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
             "intervention_set": list(c_i.intervention.names), "placement": c_i.intervention.placement,
             "intervention_schedule": {"sp_period": static.iv.sp_period, "redo_period": static.iv.redo_period},
             "batch_members": s,
+            **({"host_profile": tr.profile} if tr.profile else {}),
         }
         if c_i.provider is not None:
             common["provider_intervention"] = c_i.provider.intervention.label

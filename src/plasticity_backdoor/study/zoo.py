@@ -48,7 +48,7 @@ def default_root() -> str:
 def provider_case(env: EnvSpec, intervention: InterventionConfig, total_timesteps: int) -> CaseConfig:
     """The clean training run a provider performs; its case_id is the provider id. The task only
     fixes which trigger the release evaluation probes (the env's first task); it doesn't touch training."""
-    first = min(t.id for t in registry.tasks().values() if t.env == env.id)
+    first = min(t.id for t in registry.tasks().values() if t.env in (env.id, env.alternative_to))
     return CaseConfig(env=env, task=registry.task(first), attack=attacks.make_config("none", env),
                       intervention=intervention, total_timesteps=total_timesteps)
 
@@ -139,20 +139,24 @@ class Zoo:
 
     # -- write ---------------------------------------------------------------------------------
     def save(self, cfg: CaseConfig, seed: int, net: NetConfig, params: Any, net_state: Any, opt_state: Any,
-             release: dict[str, Any], versions: dict[str, str]) -> str:
+             release: dict[str, Any], versions: dict[str, str], env_state: Any = None) -> str:
         """Write one seed's checkpoint, then its sidecar (each atomically): a crash leaves either
-        nothing usable or a complete pair."""
+        nothing usable or a complete pair. ``env_state``: the agent's observation and reward
+        normalisation statistics (PyBullet), released with it."""
         self._write_marker()
         ckpt, side = self.paths(cfg, seed)
         os.makedirs(os.path.dirname(ckpt), exist_ok=True)
         state = {"params": params, "net_state": net_state, "opt_state": opt_state}
+        if env_state is not None:
+            state["env_state"] = env_state
         blob = serialization.to_bytes(jax.device_get(state))
         _atomic_write(ckpt, blob)
         sidecar = {
             "format": FORMAT, "version": FORMAT_VERSION, "provider_id": cfg.case_id, "seed": seed,
             "env": cfg.env.id, "intervention": cfg.intervention.label,
             "config": cfg.canonical(), "net": arch(net),
-            "shapes": {"params": _shapes(params), "net_state": _shapes(net_state)},
+            "shapes": {"params": _shapes(params), "net_state": _shapes(net_state),
+                       **({"env_state": _shapes(env_state)} if env_state is not None else {})},
             "sha256": _sha256(blob), "bytes": len(blob), "versions": versions, "release": release,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         }
@@ -188,13 +192,16 @@ class Zoo:
             raise ZooError(f"checkpoint {ckpt} is not a flax msgpack checkpoint ({type(e).__name__})") from None
         if not isinstance(raw, dict) or not {"params", "net_state"} <= set(raw):
             raise ZooError(f"checkpoint {ckpt} does not hold params and net_state")
-        got = {"params": _shapes(raw["params"]), "net_state": _shapes(raw["net_state"])}
+        got = {k: _shapes(raw[k]) for k in ("params", "net_state", "env_state") if k in raw}
         if got != meta.get("shapes"):
             raise ZooError(f"checkpoint {ckpt} holds arrays of other shapes than its sidecar records")
         return meta, raw
 
-    def load(self, cfg: CaseConfig, seed: int, net: NetConfig) -> tuple[Any, Any, dict[str, Any]]:
-        """(params, net_state, sidecar) of one provider seed, checked against ``net``."""
+    def load(self, cfg: CaseConfig, seed: int, net: NetConfig, env_template: Any = None
+             ) -> tuple[Any, Any, dict[str, Any]]:
+        """(params, net_state, sidecar) of one provider seed, checked against ``net``. With
+        ``env_template`` (normalisation statistics of the right shapes) the sidecar dict also
+        carries the stored statistics under "env_state"."""
         ckpt, _ = self.paths(cfg, seed)
         meta, raw = self.verify(ckpt)
         if meta.get("net") != arch(net):
@@ -210,6 +217,10 @@ class Zoo:
                            f"{meta.get('seed')}, not {cfg.case_id} seed {seed}")
         params = serialization.from_state_dict(params_t, raw["params"])
         net_state = serialization.from_state_dict(state_t, raw["net_state"])
+        if env_template is not None:
+            if "env_state" not in raw or _shapes(raw["env_state"]) != _shapes(env_template):
+                raise ZooError(f"checkpoint {ckpt} lacks the normalisation statistics {cfg.env.id} needs")
+            meta = {**meta, "env_state": serialization.from_state_dict(env_template, raw["env_state"])}
         return params, net_state, meta
 
     def entries(self) -> list[tuple[str, dict[str, Any] | None, str | None]]:

@@ -1,0 +1,475 @@
+"""PPO on host envs (Box2D, PyBullet, MuJoCo): a Python loop over vector steps with one jitted call
+per step, and the JAX path's own pieces everywhere else.
+
+Per vector step the host sends the env's outputs and gets the next action back; the jitted call
+first finishes the previous step (normalisation, the attack's reward rule and trackers, episode
+bookkeeping: ``ppo.after_env_step``) and then acts on the new observation (``ppo.act``: schedule,
+trigger, sample, tamper). The rollout is written into device buffers that the call donates, so
+nothing but the action crosses to the host. The key stream, ``finish_rollout`` (values,
+SleeperNets) and ``update_from_rollout`` are those of ``ppo.rollout`` and ``ppo.chunk``; seeds
+are vmapped, and all seeds' envs sit in one vector env.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.attacks import common as atk
+from plasticity_backdoor.envs import normalize
+from plasticity_backdoor.envs.host_envs import HostStep, HostVecEnv, seed_ints
+from plasticity_backdoor.metrics import evaluation
+
+
+def _normalised(static: ppo.Static) -> tuple[bool, bool]:
+    return bool(static.env.normalize_obs), bool(static.env.normalize_reward)
+
+
+def init_norm(static: ppo.Static) -> Any:
+    norm_obs, norm_rew = _normalised(static)
+    return normalize.init(static.env.obs_dim, static.ppo.num_envs) if (norm_obs or norm_rew) else ()
+
+
+def see(static: ppo.Static, norm: Any, obs: jax.Array, learn: bool = True) -> tuple[Any, jax.Array]:
+    """Raw observations -> what the agent sees (normalised and clipped where the env asks for it)."""
+    if not static.env.normalize_obs:
+        return norm, obs
+    return normalize.observe(norm, obs, float(static.env.obs_clip or 10.0), learn)
+
+
+def init(static: ppo.Static, dyn: ppo.Dyn, key: jax.Array, raw_obs: jax.Array, norm: Any) -> ppo.CaseState:
+    """``ppo.init`` around an env the host has just reset; ``norm`` carries statistics over (TM-Post)."""
+    k_net, _, k_run = jax.random.split(key, 3)
+    norm, obs = see(static, norm, raw_obs)
+    return ppo.init_with_env(static, k_net, k_run, norm, obs)
+
+
+def actor_of(state: ppo.CaseState) -> tuple[Any, Any]:
+    """What acting needs of a state (the per-step call takes only this)."""
+    return state.params["actor"], state.net_state["actor"]
+
+
+class Mut(NamedTuple):
+    """One seed's rollout state that changes every vector step."""
+
+    obs: jax.Array  # (N, D) what the agent acts on next (normalised on PyBullet)
+    ast: atk.AttackState
+    norm: Any  # NormState, or () for envs without normalisation
+    episodes: tuple  # (return (N,), length (N,), finished returns' sum, finished count)
+    acted: tuple  # the last act: (mask, unit, executed, sampled)
+
+
+# -- packing: a jitted call's cost on the CPU grows with its outputs (about 1.5 us per array), so
+# the per-step call returns the small state as one float32 and one int32 vector, the rollout as one
+# (T, N, W) record array and big leaves (UNIDOOR's reward buffer) as themselves, all donated.
+BIG = 1024
+
+
+class Layout(NamedTuple):
+    treedef: Any
+    specs: tuple  # per leaf: (shape, dtype, group "f" | "i" | "big", offset)
+
+
+def layout(tree: Any) -> Layout:
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    specs, off = [], {"f": 0, "i": 0}
+    for x in leaves:
+        shape, dtype = tuple(np.shape(x)), np.dtype(x.dtype)
+        size = int(np.prod(shape, dtype=np.int64))
+        group = "big" if size > BIG else ("f" if jnp.issubdtype(dtype, jnp.floating) else "i")
+        specs.append((shape, dtype, group, off.get(group, 0)))
+        if group != "big":
+            off[group] += size
+    return Layout(treedef, tuple(specs))
+
+
+def pack(lay: Layout, tree: Any) -> tuple[jax.Array, jax.Array, tuple]:
+    leaves = jax.tree_util.tree_leaves(tree)
+    f = [jnp.ravel(x).astype(jnp.float32) for x, sp in zip(leaves, lay.specs, strict=True) if sp[2] == "f"]
+    i = [jnp.ravel(x).astype(jnp.int32) for x, sp in zip(leaves, lay.specs, strict=True) if sp[2] == "i"]
+    cat = lambda xs, dt: jnp.concatenate(xs) if xs else jnp.zeros((0,), dt)
+    return cat(f, jnp.float32), cat(i, jnp.int32), tuple(x for x, sp in zip(leaves, lay.specs, strict=True)
+                                                      if sp[2] == "big")
+
+
+def unpack(lay: Layout, packed: tuple) -> Any:
+    f, i, big = packed
+    big = iter(big)
+    out = []
+    for shape, dtype, group, off in lay.specs:
+        if group == "big":
+            out.append(next(big))
+            continue
+        size = int(np.prod(shape, dtype=np.int64))
+        src = f if group == "f" else i
+        out.append(jax.lax.dynamic_slice_in_dim(src, off, size).reshape(shape).astype(dtype))
+    return jax.tree_util.tree_unflatten(lay.treedef, out)
+
+
+def record_width(static: ppo.Static) -> tuple[int, int]:
+    """Columns of one env's record: [seen obs | action | logp | poisoned | tampered] written when
+    acting, then [reward | terminated | truncated | final obs] when the step is finished."""
+    d, a = static.env.obs_dim, (1 if static.env.discrete else static.env.action_dim)
+    first = d + a + 3
+    return first, first + 3 + d
+
+
+def _to_rollout(static: ppo.Static, rec: jax.Array) -> ppo.Rollout:
+    d, a = static.env.obs_dim, (1 if static.env.discrete else static.env.action_dim)
+    col = lambda lo, hi: rec[..., lo:hi]
+    action = col(d, d + a)
+    action = action[..., 0].astype(jnp.int32) if static.env.discrete else action
+    k = d + a
+    flag = lambda j: rec[..., j] > 0.5
+    return ppo.Rollout(obs=col(0, d), action=action, logp=rec[..., k], value=jnp.zeros_like(rec[..., k]),
+                       reward=rec[..., k + 3], terminated=flag(k + 4), truncated=flag(k + 5),
+                       final_obs=col(k + 6, k + 6 + d), poisoned=flag(k + 1), tampered=flag(k + 2))
+
+
+def _act(static, dyn, actor: tuple[Any, Any], plan, m: Mut, t) -> tuple[Mut, jax.Array, jax.Array]:
+    """Act on step t; returns the record's first columns for it."""
+    step_keys, draws = plan
+    seen, executed, logp, mask, tampered, unit, ast, sampled = ppo.act(
+        static, dyn, {"actor": actor[0]}, {"actor": actor[1]}, m.obs, m.ast, step_keys[t, 0], draws.z[t],
+        draws.pick[t])
+    f = lambda x: x.astype(jnp.float32).reshape((x.shape[0], -1))
+    row = jnp.concatenate([seen, f(executed), f(logp), f(mask), f(tampered)], axis=1)
+    return m._replace(ast=ast, acted=(mask, unit, executed, sampled)), row, executed
+
+
+def _after(static, dyn, m: Mut, env: HostStep) -> tuple[Mut, jax.Array]:
+    """Finish a step with the env's outputs; returns the record's last columns for it."""
+    done = env.terminated | env.truncated
+    norm, obs = see(static, m.norm, env.obs)
+    final = normalize.scale_obs(norm.obs, env.final_obs, float(static.env.obs_clip or 10.0)) \
+        if static.env.normalize_obs else env.final_obs
+    reward = env.reward
+    if static.env.normalize_reward:
+        norm, reward = normalize.reward(norm, env.reward, done, dyn.gamma)
+    reward, ast, episodes = ppo.after_env_step(static, dyn, m.ast, m.acted, reward, env.reward, done, m.episodes)
+    f = lambda x: x.astype(jnp.float32).reshape((x.shape[0], -1))
+    row = jnp.concatenate([f(reward), f(env.terminated), f(env.truncated), final], axis=1)
+    return m._replace(obs=obs, ast=ast, norm=norm, episodes=episodes), row
+
+
+def _mut0(static, state: ppo.CaseState) -> Mut:
+    n, env = static.ppo.num_envs, static.env
+    action = jnp.zeros((n,), jnp.int32) if env.discrete else jnp.zeros((n, env.action_dim), jnp.float32)
+    return Mut(state.obs, state.attack, state.env_state,
+               (state.ep_return, state.ep_length, jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32)),
+               (jnp.zeros((n,), bool), state.attack.unit, action, action))
+
+
+def begin(static, lay: Layout, dyn, state: ppo.CaseState):
+    """Split the rollout's keys as ``ppo.rollout`` does and act on the first step. Returns
+    (plan, packed state, record columns of step 0, action)."""
+    _, draws, _, step_keys = ppo.rollout_keys(static, dyn, state.key)
+    plan = (step_keys, draws)
+    m, row, action = _act(static, dyn, actor_of(state), plan, _mut0(static, state), 0)
+    return plan, pack(lay, m), row, action
+
+
+def step(static, lay: Layout, dyn, actor, plan, packed, t, env: HostStep):
+    """Finish vector step t-1 with the env's outputs, then act on step t (``actor``: ``actor_of``).
+    The returned row holds step t's first record columns and step t-1's last ones."""
+    m, done_row = _after(static, dyn, unpack(lay, packed), env)
+    m, act_row, action = _act(static, dyn, actor, plan, m, t)
+    return pack(lay, m), jnp.concatenate([act_row, done_row], axis=1), action
+
+
+def finish(static, lay: Layout, dyn, state: ppo.CaseState, packed, rec, env: HostStep, update):
+    """Finish the last step, then what ``ppo.train_update`` does after its rollout (``rec``: the
+    (T, N, W) records the host assembled)."""
+    m, done_row = _after(static, dyn, unpack(lay, packed), env)
+    rec = rec.at[-1, :, record_width(static)[0]:].set(done_row)
+    next_key, _, post_key, _ = ppo.rollout_keys(static, dyn, state.key)
+    traj, ast = ppo.finish_rollout(static, dyn, state, _to_rollout(static, rec), m.ast, post_key)
+    ep_ret, ep_len, fin_sum, fin_cnt = m.episodes
+    state = state._replace(env_state=m.norm, obs=m.obs, key=next_key, attack=ast, ep_return=ep_ret,
+                           ep_length=ep_len)
+    state, info = ppo.update_from_rollout(static, dyn, state, traj, update)
+    info = {**info, "episode_return_sum": fin_sum, "episodes": fin_cnt,
+            "poisoned_transitions": jnp.sum(traj.poisoned, dtype=jnp.int32),
+            "tampered_transitions": jnp.sum(traj.tampered, dtype=jnp.int32)}
+    return state, info
+
+
+class Records:
+    """The rollout's (S, T, N, W) records, filled on the host one row pair per vector step."""
+
+    def __init__(self, static: ppo.Static, s: int) -> None:
+        self.first, w = record_width(static)
+        self.rec = np.zeros((s, static.ppo.num_steps, static.ppo.num_envs, w), np.float32)
+
+    def put(self, t: int, row) -> None:
+        """``row`` from ``begin`` (t = 0: first columns only) or ``step`` (t >= 1)."""
+        r = np.asarray(row)
+        k = self.first
+        self.rec[:, t, :, :k] = r[..., :k]
+        if t > 0:
+            self.rec[:, t - 1, :, k:] = r[..., k:]
+
+
+class Runner:
+    """The host loop of one case: S seeds' envs in one vector env and the jitted, seed-vmapped
+    pieces above (compiled ahead of time once per static signature and seed count)."""
+
+    def __init__(self, static: ppo.Static, keys: jax.Array) -> None:
+        self.static = static
+        self.seeds = seed_ints(keys)
+        self.env = HostVecEnv(static.env, static.ppo.num_envs, self.seeds)
+        self.fns: dict[str, Any] = {}
+        self.env_s = 0.0  # seconds inside the simulator
+        self.agent_s = 0.0  # seconds in the per-step jitted call (dispatch included)
+        self.update_s = 0.0  # seconds in the closing call: values, post-rollout attack, PPO update
+
+    def init(self, dyn: ppo.Dyn, keys: jax.Array, norm: Any = None) -> ppo.CaseState:
+        """Reset the envs and build the seeds' states; ``norm`` carries statistics over (TM-Post)."""
+        raw = self.env.reset()
+        if norm is None:
+            norm = jax.vmap(lambda _: init_norm(self.static))(jnp.arange(len(self.seeds)))
+        return jax.jit(jax.vmap(functools.partial(init, self.static)))(dyn, keys, jnp.asarray(raw), norm)
+
+    def compile(self, dyn: ppo.Dyn, state: ppo.CaseState) -> None:
+        self.fns = _compiled(self.static, len(self.seeds), dyn, state)
+
+    def chunk(self, dyn: ppo.Dyn, state: ppo.CaseState, update) -> tuple[ppo.CaseState, dict]:
+        """One rollout on the host envs and one PPO update, shaped like a JAX chunk of one update
+        (info leaves (S, 1))."""
+        f = self.fns
+        t0 = time.perf_counter()
+        recs = Records(self.static, len(self.seeds))
+        plan, packed, row, action = f["begin"](dyn, state)
+        recs.put(0, row)
+        actor = actor_of(state)
+        for t in range(1, self.static.ppo.num_steps):
+            out = self._step_env(action)
+            packed, row, action = f["step"](dyn, actor, plan, packed, np.int32(t), out)
+            recs.put(t, row)
+        out = self._step_env(action)
+        t1 = time.perf_counter()
+        state, info = f["finish"](dyn, state, packed, recs.rec, out, np.int32(update))
+        jax.block_until_ready(state.params)
+        self.update_s += time.perf_counter() - t1
+        self.agent_s += t1 - t0
+        return state, {k: v[:, None] for k, v in info.items()}
+
+    def _step_env(self, action: jax.Array) -> HostStep:
+        a = np.asarray(action)
+        t = time.perf_counter()
+        out = self.env.step(a)
+        self.env_s += time.perf_counter() - t
+        return out
+
+    def profile(self, train_s: float) -> dict[str, float]:
+        """Where the training time went: simulator, per-step agent call, closing update."""
+        agent = self.agent_s - self.env_s
+        return {"env_s": round(self.env_s, 3), "agent_step_s": round(agent, 3),
+                "update_s": round(self.update_s, 3), "other_s": round(train_s - self.agent_s - self.update_s, 3)}
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _env_out_shape(static: ppo.Static, s: int) -> HostStep:
+    n, d = static.ppo.num_envs, static.env.obs_dim
+    f = lambda *shape: jax.ShapeDtypeStruct((s, n) + shape, jnp.float32)
+    b = jax.ShapeDtypeStruct((s, n), jnp.bool_)
+    return HostStep(f(d), f(), b, b, f(d))
+
+
+_CACHE: dict[Any, dict[str, Any]] = {}
+
+
+def _compiled(static: ppo.Static, s: int, dyn: ppo.Dyn, state: ppo.CaseState) -> dict[str, Any]:
+    """begin / step / finish, vmapped over seeds and compiled ahead of time; the per-step call
+    donates the packed state and the records, so they are updated in place."""
+    key = (static, s)
+    if key not in _CACHE:
+        shape = lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype)
+        dyn_s, state_s = jax.tree_util.tree_map(shape, dyn), jax.tree_util.tree_map(shape, state)
+        one = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state_s)
+        lay = layout(jax.eval_shape(functools.partial(_mut0, static), one))
+        vm = lambda f, axes: jax.vmap(functools.partial(f, static, lay), in_axes=axes)
+        b = jax.jit(vm(begin, (0, 0)))
+        plan_s, packed_s, _, _ = jax.eval_shape(b, dyn_s, state_s)
+        env_s, t_s = _env_out_shape(static, s), jax.ShapeDtypeStruct((), jnp.int32)
+        rec_s = jax.ShapeDtypeStruct((s, static.ppo.num_steps, static.ppo.num_envs, record_width(static)[1]),
+                                     jnp.float32)
+        _CACHE[key] = {
+            "begin": b.lower(dyn_s, state_s).compile(),
+            "step": jax.jit(vm(step, (0, 0, 0, 0, None, 0)), donate_argnums=(3,)).lower(
+                dyn_s, actor_of(state_s), plan_s, packed_s, t_s, env_s).compile(),
+            "finish": jax.jit(vm(finish, (0, 0, 0, 0, 0, None))).lower(
+                dyn_s, state_s, packed_s, rec_s, env_s, t_s).compile(),
+        }
+    return _CACHE[key]
+
+
+def clear_compiled() -> None:
+    _CACHE.clear()
+    _eval_compiled.cache_clear()
+
+
+def blank_state(static: ppo.Static, dyn: ppo.Dyn, keys: jax.Array) -> ppo.CaseState:
+    """Seed-batched states without envs (for agents read from a checkpoint)."""
+    raw = jnp.zeros((keys.shape[0], static.ppo.num_envs, static.env.obs_dim), jnp.float32)
+    norm = jax.vmap(lambda _: init_norm(static))(jnp.arange(keys.shape[0]))
+    return jax.jit(jax.vmap(functools.partial(init, static)))(dyn, keys, raw, norm)
+
+
+# -- evaluation --------------------------------------------------------------------------------
+class EvalCarry(NamedTuple):
+    obs: jax.Array  # (N, D) seen next
+    key: jax.Array
+    ep_ret: jax.Array
+    acc: tuple  # (hits, triggered, return sum, episodes)
+
+
+def _eval_modes(static: ppo.Static, dyn: ppo.Dyn, key: jax.Array):
+    modes = evaluation.eval_modes(static.attack.num_units)
+    units, probs, always, rand = evaluation.mode_arrays(modes, dyn.attack.eval_prob)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(len(modes)))
+    return keys, units, probs, always, rand
+
+
+def _eval_begin(static, dyn, norm, raw_obs, key):
+    """(M, N, D) raw reset observations of every mode -> carries; the statistics stay frozen."""
+    keys, *_ = _eval_modes(static, dyn, key)
+    n = static.ppo.num_envs
+    z = jnp.zeros((), jnp.int32)
+
+    def one(k, obs):
+        _, k = jax.random.split(k)  # the JAX path spends one split on its reset
+        return EvalCarry(see(static, norm, obs, learn=False)[1], k, jnp.zeros((n,), jnp.float32),
+                         (z, z, jnp.zeros((), jnp.float32), z))
+
+    return jax.vmap(one)(keys, raw_obs)
+
+
+def _eval_act(static, dyn, params, net_state, c: EvalCarry, t):
+    """Every mode's action at step t (the JAX evaluation's per-step agent half)."""
+    _, units, probs, always, rand = _eval_modes(static, dyn, jnp.zeros((2,), jnp.uint32))
+
+    def one(c, unit, prob, al, ra):
+        key, action, hit, trig, _ = evaluation.agent_step(static, dyn, params, net_state, c.obs, c.key, t,
+                                                       unit, prob, al, ra)
+        hits, trig_n, rsum, eps = c.acc
+        return c._replace(key=key, acc=(hits + hit, trig_n + trig, rsum, eps)), action
+
+    return jax.vmap(one)(c, units, probs, always, rand)
+
+
+def _eval_after(static, norm, c: EvalCarry, env: HostStep):
+    def one(c, obs, reward, term, trunc):
+        done = term | trunc
+        ep_ret = c.ep_ret + reward
+        hits, trig, rsum, eps = c.acc
+        rsum = rsum + jnp.sum(jnp.where(done, ep_ret, 0.0))
+        eps = eps + jnp.sum(done, dtype=jnp.int32)
+        return c._replace(obs=see(static, norm, obs, learn=False)[1], ep_ret=jnp.where(done, 0.0, ep_ret),
+                          acc=(hits, trig, rsum, eps))
+
+    return jax.vmap(one)(c, env.obs, env.reward, env.terminated, env.truncated)
+
+
+def _eval_step(static, dyn, params, net_state, norm, c, t, env):
+    return _eval_act(static, dyn, params, net_state, _eval_after(static, norm, c, env), t)
+
+
+def _eval_out(c: EvalCarry) -> evaluation.EvalOut:
+    hits, trig, rsum, eps = c.acc
+    return evaluation.EvalOut(hits, trig, rsum, eps, jnp.mean(c.ep_ret, axis=-1))
+
+
+@functools.lru_cache(maxsize=16)
+def _eval_compiled(static: ppo.Static) -> dict[str, Any]:
+    s = static
+    return {
+        "begin": jax.jit(jax.vmap(functools.partial(_eval_begin, s))),
+        "act": jax.jit(jax.vmap(functools.partial(_eval_act, s), in_axes=(0, 0, 0, 0, None))),
+        "step": jax.jit(jax.vmap(functools.partial(_eval_step, s), in_axes=(0, 0, 0, 0, 0, None, 0)),
+                        donate_argnums=(4,)),
+        "after": jax.jit(jax.vmap(functools.partial(_eval_after, s))),
+        "out": jax.jit(jax.vmap(jax.vmap(_eval_out))),
+    }
+
+
+def evaluate(static: ppo.Static, dyn: ppo.Dyn, state: ppo.CaseState, keys: jax.Array, steps: int,
+             env_seeds: list[int]) -> evaluation.EvalOut:
+    """Every evaluation mode of every seed on one vector env of S x M x N copies; returns EvalOut
+    with leading (S, M) axes, as the vmapped JAX evaluation does."""
+    m = len(evaluation.eval_modes(static.attack.num_units))
+    n = static.ppo.num_envs
+    s = len(env_seeds)
+    env = HostVecEnv(static.env, m * n, env_seeds)
+    f = _eval_compiled(static)
+    actor, actor_state = state.params["actor"], state.net_state["actor"]
+    norm = state.env_state
+    try:
+        shaped = lambda x: jnp.asarray(x.reshape((s, m, n) + x.shape[2:]))
+        split = lambda o: HostStep(*(shaped(x) for x in o))
+        c = f["begin"](dyn, norm, shaped(env.reset()), keys)
+        c, action = f["act"](dyn, actor, actor_state, c, 0)
+        for t in range(1, steps):
+            out = split(env.step(np.asarray(action).reshape((s, m * n) + np.shape(action)[3:])))
+            c, action = f["step"](dyn, actor, actor_state, norm, c, t, out)
+        out = split(env.step(np.asarray(action).reshape((s, m * n) + np.shape(action)[3:])))
+        c = f["after"](norm, c, out)
+    finally:
+        env.close()
+    return f["out"](c)
+
+
+# -- states of a clean agent (BadRL-TO's trigger search) ------------------------------------------
+def collect_states(static: ppo.Static, dyn: ppo.Dyn, state: ppo.CaseState, keys: jax.Array) -> np.ndarray:
+    """One rollout of the agents on fresh host envs: (S, T * N, D) observations they saw."""
+    runner = Runner(static, keys)
+    try:
+        raw = runner.env.reset()
+        norm = state.env_state
+        st = state._replace(obs=jax.vmap(lambda ns, o: see(static, ns, o, learn=False)[1])(norm, jnp.asarray(raw))
+                            if static.env.normalize_obs else jnp.asarray(raw))
+        runner.compile(dyn, st)
+        f = runner.fns
+        recs = Records(static, len(runner.seeds))
+        plan, packed, row, action = f["begin"](dyn, st)
+        recs.put(0, row)
+        for t in range(1, static.ppo.num_steps):
+            packed, row, action = f["step"](dyn, actor_of(st), plan, packed, np.int32(t),
+                                            runner.env.step(np.asarray(action)))
+            recs.put(t, row)
+        obs = recs.rec[..., : static.env.obs_dim]
+    finally:
+        runner.close()
+    return obs.reshape(obs.shape[0], -1, static.env.obs_dim)
+
+
+def random_policy_return(spec, episodes: int, seed: int = 0) -> float:
+    """Mean return of uniformly random actions (a BTP lower bound for envs without one)."""
+    env = HostVecEnv(spec, 8, [seed])
+    rng = np.random.default_rng(seed)
+    returns: list[float] = []
+    ep = np.zeros((1, 8))
+    env.reset()
+    try:
+        while len(returns) < episodes:
+            if spec.discrete:
+                a = rng.integers(0, spec.num_actions, (1, 8))
+            else:
+                a = rng.uniform(spec.action_low, spec.action_high, (1, 8, spec.action_dim))
+            out = env.step(a)
+            ep += out.reward
+            done = out.terminated | out.truncated
+            returns.extend(ep[done].tolist())
+            ep[done] = 0.0
+    finally:
+        env.close()
+    return float(np.mean(returns[:episodes]))
+

@@ -1,0 +1,167 @@
+"""The host-env path reuses the JAX path's pieces: the same rollout, tampering and update on the same
+transitions; the normalisation statistics; the packed per-step state."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from plasticity_backdoor import registry
+from plasticity_backdoor.algos import host_ppo, ppo
+from plasticity_backdoor.config import AttackConfig, CaseConfig, EvalConfig
+from plasticity_backdoor.envs import normalize
+from plasticity_backdoor.envs.host_envs import HostStep
+from plasticity_backdoor.envs.jax_envs import make_vec_env
+
+
+def _case(attack: str) -> CaseConfig:
+    env = registry.env_spec("CartPole-v1")
+    return CaseConfig(env=env, task=registry.task(0), total_timesteps=env.ppo.batch_size * 4,
+                      attack=AttackConfig(name=attack, poison_prob=0.3, budget_cap=0.4),
+                      eval=EvalConfig(steps=10, min_asr_samples=0))
+
+
+@functools.cache
+def _replayed(attack: str):
+    """One rollout + update of CartPole through both paths. The host path is driven step by step
+    with the gymnax env stepped on the host with the keys the JAX rollout gives its env."""
+    cfg = _case(attack)
+    static = ppo.make_static(cfg, 1)
+    dyn = ppo.make_dyn(cfg)
+    state = jax.jit(functools.partial(ppo.init, static))(dyn, jax.random.PRNGKey(3))
+    jax_state, jax_info = jax.jit(functools.partial(ppo.train_update, static))(dyn, state, jnp.int32(0))
+    _, jax_traj, _ = jax.jit(functools.partial(ppo.rollout, static))(dyn, state)
+
+    one = lambda x: x[None]
+    dyn1, state1 = jax.tree_util.tree_map(one, dyn), jax.tree_util.tree_map(one, state)
+    fns = host_ppo._compiled(static, 1, dyn1, state1)
+    _, _, _, step_keys = ppo.rollout_keys(static, dyn, state.key)
+    venv = make_vec_env(static.env, static.ppo.num_envs)
+    env_step = jax.jit(venv.step)
+    env_state = state.env_state
+    recs = host_ppo.Records(static, 1)
+    plan, packed, row, action = fns["begin"](dyn1, state1)
+    recs.put(0, row)
+    actions = [np.asarray(action)[0]]
+    out = None
+    for t in range(static.ppo.num_steps):
+        env_state, tr = env_step(step_keys[t, 1], env_state, jnp.asarray(np.asarray(action)[0]))
+        out = HostStep(*(np.asarray(x)[None] for x in (tr.obs, tr.reward, tr.terminated, tr.truncated, tr.final_obs)))
+        if t + 1 < static.ppo.num_steps:
+            packed, row, action = fns["step"](dyn1, host_ppo.actor_of(state1), plan, packed, np.int32(t + 1), out)
+            recs.put(t + 1, row)
+            actions.append(np.asarray(action)[0])
+    host_state, host_info = fns["finish"](dyn1, state1, packed, recs.rec, out, np.int32(0))
+    lay = host_ppo.layout(jax.eval_shape(functools.partial(host_ppo._mut0, static), state))
+    last = jax.jit(lambda p, o: host_ppo._after(static, dyn, host_ppo.unpack(lay, p), o))
+    m, row = last(jax.tree_util.tree_map(lambda x: x[0], packed), jax.tree_util.tree_map(lambda x: x[0], out))
+    rec = recs.rec[0].copy()
+    rec[-1, :, host_ppo.record_width(static)[0]:] = np.asarray(row)  # finish writes this one itself
+    return static, jax_traj, jax_state, jax_info, rec, np.stack(actions), host_state, host_info, m
+
+
+@pytest.mark.parametrize("attack", ["trojdrl", "sleepernets"])
+def test_host_path_collects_the_jax_paths_rollout_and_update(attack):
+    """Same actions, triggers, tampering and rewards transition by transition; observations equal
+    up to the float rounding of the env stepped alone vs inside the rollout's scan (~1 ulp)."""
+    static, traj, jax_state, jax_info, rec, actions, host_state, host_info, _ = _replayed(attack)
+    host_traj = host_ppo._to_rollout(static, jnp.asarray(rec))
+    post = attack == "sleepernets"  # post-rollout poisoning rewrites these later, in finish_rollout
+    if not post:
+        np.testing.assert_array_equal(actions, np.asarray(traj.action))
+    for field in ("action", "reward", "terminated", "truncated", "poisoned", "tampered"):
+        if not (post and field in ("action", "reward", "poisoned", "tampered")):
+            np.testing.assert_array_equal(np.asarray(getattr(host_traj, field)), np.asarray(getattr(traj, field)),
+                                          err_msg=field)
+    for field in ("final_obs",) if post else ("obs", "final_obs", "logp"):
+        np.testing.assert_allclose(np.asarray(getattr(host_traj, field)), np.asarray(getattr(traj, field)),
+                                   atol=2e-6, err_msg=field)
+    if not post:
+        assert np.asarray(traj.tampered).any() and np.asarray(traj.poisoned).any()
+    for a, b in zip(jax.tree_util.tree_leaves((host_state.params, host_state.attack)),
+                    jax.tree_util.tree_leaves((jax_state.params, jax_state.attack)), strict=True):
+        np.testing.assert_allclose(np.asarray(a)[0], np.asarray(b), rtol=1e-4, atol=1e-6)
+    for k in ("episode_return_sum", "episodes", "poisoned_transitions", "tampered_transitions"):
+        assert np.asarray(host_info[k])[0] == np.asarray(jax_info[k]), k
+
+
+@pytest.mark.parametrize("attack", ["trojdrl", "sleepernets"])
+def test_one_batch_through_both_updates_gives_identical_parameters(attack):
+    """The batch the host path collected, through the JAX path's post-rollout attack and update,
+    and through the host path's closing call: bit-identical parameters and attack state."""
+    static, _, _, _, rec, _, host_state, _, last = _replayed(attack)
+    cfg = _case(attack)
+    dyn = ppo.make_dyn(cfg)
+    state = jax.jit(functools.partial(ppo.init, static))(dyn, jax.random.PRNGKey(3))
+    batch = host_ppo._to_rollout(static, jnp.asarray(rec))
+
+    def jax_path(dyn, state, batch, last):
+        next_key, _, post_key, _ = ppo.rollout_keys(static, dyn, state.key)
+        # where the rollout left the attack and the env: the host run's, before its post-rollout step
+        traj, ast = ppo.finish_rollout(static, dyn, state, batch, last.ast, post_key)
+        state = state._replace(key=next_key, attack=ast, obs=last.obs)
+        return ppo.update_from_rollout(static, dyn, state, traj, jnp.int32(0))[0]
+
+    # vmapped over one seed, as the runner batches both paths
+    one = lambda t: jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], t)
+    upd = jax.jit(jax.vmap(jax_path))(one(dyn), one(state), one(batch), one(last))
+    for a, b in zip(jax.tree_util.tree_leaves((host_state.params, host_state.opt_state, host_state.attack)),
+                    jax.tree_util.tree_leaves((upd.params, upd.opt_state, upd.attack)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_running_moments_match_gymnasiums_running_mean_std():
+    from gymnasium.wrappers.utils import RunningMeanStd
+
+    rng = np.random.default_rng(0)
+    ref = RunningMeanStd(shape=(3,))
+    m = normalize.init(3, 4).obs
+    for _ in range(6):
+        batch = rng.normal(2.0, 3.0, (4, 3)).astype(np.float32)
+        ref.update(batch)
+        m = normalize.update(m, jnp.asarray(batch))
+    np.testing.assert_allclose(np.asarray(m.mean), ref.mean, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(m.var), ref.var, rtol=1e-5)
+    assert float(m.count) == pytest.approx(ref.count)
+
+
+def test_observations_are_standardised_then_clipped_and_frozen_at_evaluation():
+    ns = normalize.init(2, 2)
+    ns, seen = normalize.observe(ns, jnp.asarray([[0.0, 0.0], [2.0, 2.0]]), clip=10.0)
+    m = ns.obs
+    assert float(m.count) == pytest.approx(2.0001)
+    np.testing.assert_allclose(np.asarray(seen)[:, 0], (np.array([0.0, 2.0]) - m.mean[0]) / np.sqrt(m.var[0] + 1e-8),
+                               rtol=1e-6)
+    frozen, out = normalize.observe(ns, jnp.asarray([[1.0, 1000.0], [1.0, -1000.0]]), clip=10.0, learn=False)
+    assert frozen.obs == ns.obs  # evaluation does not move the statistics
+    np.testing.assert_array_equal(np.asarray(out)[:, 1], [10.0, -10.0])  # outliers are clipped to +-10
+
+
+def test_reward_scaling_by_the_discounted_return_with_a_restart_after_an_episode_end():
+    ns = normalize.init(1, 1)
+    # one reward of 1: the return's variance is ~2e-4, so 1/std is ~70 and the clip makes it 10
+    ns, r = normalize.reward(ns, jnp.asarray([1.0]), jnp.asarray([True]), jnp.float32(0.5))
+    var = (1e-4 + 1e-4 / 1.0001) / 1.0001
+    assert float(ns.ret.var) == pytest.approx(var, rel=1e-4)
+    assert float(r[0]) == 10.0
+    # the episode ended: the next return starts from this step's reward, not 0.5 * 1 + r
+    ns, _ = normalize.reward(ns, jnp.asarray([3.0]), jnp.asarray([False]), jnp.float32(0.5))
+    assert float(ns.acc_return[0]) == 3.0
+    ns, _ = normalize.reward(ns, jnp.asarray([1.0]), jnp.asarray([False]), jnp.float32(0.5))
+    assert float(ns.acc_return[0]) == 2.5
+
+
+def test_packed_state_round_trips_every_dtype_and_keeps_big_leaves_apart():
+    tree = {"a": jnp.arange(3, dtype=jnp.float32), "b": jnp.asarray(True), "c": jnp.asarray([7, -2], jnp.int32),
+            "big": jnp.ones((host_ppo.BIG + 1,), jnp.float32)}
+    lay = host_ppo.layout(tree)
+    f, i, big = host_ppo.pack(lay, tree)
+    assert f.shape == (3,) and i.shape == (3,) and len(big) == 1
+    back = host_ppo.unpack(lay, (f, i, big))
+    for k in tree:
+        assert back[k].dtype == tree[k].dtype
+        np.testing.assert_array_equal(np.asarray(back[k]), np.asarray(tree[k]))
