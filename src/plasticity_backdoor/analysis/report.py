@@ -281,6 +281,124 @@ def fig_asr_btp(runs: list[dict], path: str) -> str | None:
     return path
 
 
+def density(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """A 2-D Gaussian kernel density on grid x grid (Scott's bandwidth, floored so that a cluster
+    of equal points still draws), vectorised over points and grid."""
+    pts = np.stack([x, y], axis=1)
+    bw = np.maximum(np.std(pts, axis=0) * len(pts) ** (-1.0 / 6.0), 0.04)
+    gx, gy = np.meshgrid(grid, grid)
+    dx = (gx[..., None] - pts[:, 0]) / bw[0]
+    dy = (gy[..., None] - pts[:, 1]) / bw[1]
+    return np.exp(-0.5 * (dx**2 + dy**2)).sum(-1) / (2 * np.pi * bw[0] * bw[1] * len(pts))
+
+
+def fig_asr_btp_contours(runs: list[dict], path: str) -> str | None:
+    """Where runs land in the (BTP, ASR) plane: density contours per setting and threat model over
+    every attack and task, the runs as dots, the None setting's mode marked in every panel."""
+    rows = [r for r in runs if r["attack"] != "none"]
+    threats = [t for t in ("scratch", "post") if any(r["threat"] == t for r in rows)]
+    settings = [s for s in ["none", *SINGLE, *COMBINATIONS] if any(r["intervention"] == s for r in rows)]
+    settings += sorted({r["intervention"] for r in rows} - set(settings))
+    if not threats or not settings:
+        return None
+    plt = _plt()
+    cols = min(4, len(settings))
+    nrow = -(-len(settings) // cols)
+    fig, axes = plt.subplots(len(threats) * nrow, cols, figsize=(3.2 * cols, 3.0 * len(threats) * nrow),
+                             squeeze=False, sharex=True, sharey=True)
+    grid = np.linspace(-0.05, 1.05, 56)
+    for ti, t in enumerate(threats):
+        base = [(r["btp"], r["asr"]) for r in rows if r["threat"] == t and r["intervention"] == "none"]
+        mode = None
+        if len(base) >= 2:
+            bx, by = np.asarray(base).T
+            d = density(bx, by, grid)
+            iy, ix = np.unravel_index(np.argmax(d), d.shape)
+            mode = (grid[ix], grid[iy])
+        for k, s in enumerate(settings):
+            ax = axes[ti * nrow + k // cols, k % cols]
+            pts = np.asarray([(r["btp"], r["asr"]) for r in rows if r["threat"] == t and r["intervention"] == s])
+            if len(pts) >= 2:
+                d = density(pts[:, 0], pts[:, 1], grid)
+                if d.max() > 0:  # the lowest band left white, so empty space reads as empty
+                    ax.contourf(grid, grid, d, levels=np.linspace(0.06 * d.max(), d.max(), 8), cmap="Blues")
+            if len(pts):
+                ax.scatter(pts[:, 0], pts[:, 1], s=6, color="k", alpha=0.5)
+            if mode is not None:
+                ax.plot(*mode, marker="x", color="crimson", ms=8, mew=2)
+            ax.set_title(f"{THREAT_LABELS[t]}: {setting_label(s)} ({len(pts)} runs)", fontsize=9)
+            ax.set_xlim(-0.05, 1.05)
+            ax.set_ylim(-0.05, 1.05)
+        for k in range(len(settings), nrow * cols):
+            axes[ti * nrow + k // cols, k % cols].axis("off")
+    for ax in axes[-1]:
+        ax.set_xlabel("BTP")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("ASR")
+    fig.suptitle("ASR-BTP density per setting (x: the None setting's densest point)", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _series(store: Store, r: dict, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+    row = store.db.execute("SELECT x, y FROM series WHERE case_id=? AND seed=? AND name=?",
+                           (r["case_id"], r["seed"], f"pathology/{name}")).fetchone()
+    if not row:
+        return None
+    return np.asarray(json.loads(row[0]), float), np.asarray(json.loads(row[1]), float)
+
+
+def fig_sam_sharpness(store: Store, runs: list[dict], path: str) -> str | None:
+    """SAM's sharpness compression: the loss landscape's top Hessian eigenvalue over training with
+    None vs SAM under attack (median, interquartile band: power iteration can return a negative
+    top eigenvalue, which a mean would drag around), and the final sharpness of every setting."""
+    attacked = [r for r in runs if r["attack"] != "none"]
+    curves: dict[str, list[np.ndarray]] = {}
+    finals: dict[str, list[float]] = {}
+    t = np.linspace(0, 100, 50)
+    for r in attacked:
+        got = _series(store, r, "sharpness")
+        if got is None:
+            continue
+        x, y = got
+        finals.setdefault(r["intervention"], []).append(float(y[-1]))
+        if r["intervention"] in ("none", "sam"):
+            curves.setdefault(r["intervention"], []).append(np.interp(t / 100, x / max(x.max(), 1), y))
+    if not finals:
+        return None
+    plt = _plt()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(13, 4.2), gridspec_kw={"width_ratios": [1, 1.4]})
+    for s, color in (("none", "tab:gray"), ("sam", "tab:red")):
+        if s in curves:
+            ys = np.asarray(curves[s])
+            a.plot(t, np.median(ys, 0), color=color, label=f"{setting_label(s)} ({len(ys)} runs)")
+            a.fill_between(t, *np.percentile(ys, [25, 75], axis=0), color=color, alpha=0.2)
+    a.set_yscale("symlog", linthresh=1e-2)
+    a.set_xlabel("% of training")
+    a.set_ylabel("sharpness (top Hessian eigenvalue)")
+    a.set_title("under attack: None vs SAM (median, 25-75% band)")
+    if a.lines:
+        a.legend(fontsize=8)
+    order = [s for s in ["none", *SINGLE, *COMBINATIONS] if s in finals] + sorted(set(finals) - {"none", *SINGLE,
+                                                                                                  *COMBINATIONS})
+    b.boxplot([finals[s] for s in order], showfliers=True)
+    b.set_xticks(range(1, len(order) + 1))
+    b.set_xticklabels([setting_label(s) for s in order], rotation=35, ha="right", fontsize=8)
+    b.set_yscale("symlog", linthresh=1e-2)
+    b.set_ylabel("final sharpness")
+    title = "final sharpness per setting, every attacked run"
+    if "none" in finals and "sam" in finals:
+        ratio = np.median(finals["none"]) / max(np.median(finals["sam"]), 1e-12)
+        title += f"\nmedian None / median SAM = {ratio:.2f}x"
+    b.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def fig_rank_heatmaps(runs: list[dict], path: str) -> str | None:
     settings = ["none", *SINGLE]
     complete = _complete_cases(runs, settings)
@@ -357,11 +475,10 @@ def fig_curves(store: Store, runs: list[dict], path: str) -> str | None:
         for a, n in enumerate(names):
             ys = []
             for r in rs:
-                row = store.db.execute("SELECT x, y FROM series WHERE case_id=? AND seed=? AND name=?",
-                                       (r["case_id"], r["seed"], f"pathology/{n}")).fetchone()
-                if row:
-                    x, y = json.loads(row[0]), json.loads(row[1])
-                    ys.append(np.interp(np.linspace(0, 1, 50), np.asarray(x) / max(x), y))
+                got = _series(store, r, n)
+                if got is not None:
+                    x, y = got
+                    ys.append(np.interp(np.linspace(0, 1, 50), x / max(x), y))
             if ys:
                 ys = np.asarray(ys)
                 t = np.linspace(0, 100, 50)
@@ -395,8 +512,9 @@ def write_report(db: str, out: str) -> dict[str, Any]:
                 f.write(text)
     figs, missing = [], []
     for name, fn, args in (("impact", fig_impact, (runs,)), ("asr_btp", fig_asr_btp, (runs,)),
+                           ("asr_btp_contours", fig_asr_btp_contours, (runs,)),
                            ("rank_heatmaps", fig_rank_heatmaps, (runs,)), ("grad_dot", fig_grad_dot, (store, runs)),
-                           ("curves", fig_curves, (store, runs))):
+                           ("curves", fig_curves, (store, runs)), ("sam_sharpness", fig_sam_sharpness, (store, runs))):
         p = fn(*args, os.path.join(out, "figures", f"{name}.png"))
         (figs if p else missing).append(name)
     status = store.status()
