@@ -163,8 +163,8 @@ def bench_host(env_id: str, repeats: int = 3, rollouts: int = 2, progress: bool 
     run = host_ppo.Runner(static, keys)
     state = run.init(dyn, keys)
     run.compile(dyn, state)
-    raw_env = gym.vector.SyncVectorEnv([host_envs._make_one(env) for _ in range(n)],
-                                       autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    raw_env = gym.vector.SyncVectorEnv([host_envs._make_one(env.id, env.family, env.max_episode_steps)
+                                        for _ in range(n)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     raw_env.reset(seed=list(range(n)))
     space = raw_env.action_space
     space.seed(0)
@@ -179,12 +179,12 @@ def bench_host(env_id: str, repeats: int = 3, rollouts: int = 2, progress: bool 
             for a in actions:
                 raw_env.step(a)
         raw_t.append(time.perf_counter() - t)
-        before = run.agent_s
+        before = run.clock.get("rollout_s", 0.0)
         t = time.perf_counter()
         for u in range(rollouts):
             state, _ = run.chunk(dyn, state, u)
         case_t.append(time.perf_counter() - t)
-        roll_t.append(run.agent_s - before)
+        roll_t.append(run.clock["rollout_s"] - before)
     raw_env.close()
     profile = run.profile(sum(case_t))
     run.close()

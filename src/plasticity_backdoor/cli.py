@@ -670,6 +670,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _runs_host_envs(args: argparse.Namespace) -> bool:
+    """Whether the command steps Gymnasium simulators (it then runs XLA inline; see inline_dispatch)."""
+    from plasticity_backdoor import registry
+    from plasticity_backdoor.envs import host_envs
+
+    names = [getattr(args, "env", None), *_csv(getattr(args, "envs", None))]
+    table = registry.envs()
+    return any(n in table and host_envs.is_host(table[n]) for n in names if n)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -685,6 +695,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from plasticity_backdoor.study.runner import enable_compilation_cache
 
             enable_compilation_cache()
+            if _runs_host_envs(args):
+                from plasticity_backdoor.envs.host_envs import inline_dispatch
+
+                inline_dispatch()
         return int(args.fn(args) or 0)
     except ConfigError as e:
         print(f"pbd: error: {e}", file=sys.stderr)

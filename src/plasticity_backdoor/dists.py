@@ -11,7 +11,12 @@ _LOG_2PI = math.log(2.0 * math.pi)
 
 
 def categorical_sample(key: jax.Array, logits: jax.Array) -> jax.Array:
-    return jax.random.categorical(key, logits, axis=-1).astype(jnp.int32)
+    """What ``jax.random.categorical`` draws (the Gumbel-max trick on the same bits)."""
+    return categorical_from_noise(logits, jax.random.gumbel(key, logits.shape, logits.dtype))
+
+
+def categorical_from_noise(logits: jax.Array, gumbel: jax.Array) -> jax.Array:
+    return jnp.argmax(gumbel + logits, axis=-1).astype(jnp.int32)
 
 
 def categorical_log_prob(logits: jax.Array, action: jax.Array) -> jax.Array:

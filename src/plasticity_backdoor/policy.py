@@ -21,6 +21,24 @@ def sample(cfg: NetConfig, actor_params: dict, obs: jax.Array, key: jax.Array,
     return action, dists.categorical_log_prob(out, action), (out, log_std)
 
 
+def noise(cfg: NetConfig, key: jax.Array, n: int) -> jax.Array:
+    """The random numbers one ``sample`` of n actions consumes (Gumbel or standard normal), so a
+    loop that must be short per step can draw them for many steps at once."""
+    if cfg.continuous:
+        return jax.random.normal(key, (n, cfg.policy_out), jnp.float32)
+    return jax.random.gumbel(key, (n, cfg.policy_out), jnp.float32)
+
+
+def sample_from(cfg: NetConfig, actor_params: dict, obs: jax.Array, eps: jax.Array, actor_state: dict | None = None):
+    """``sample`` with its random numbers given (``noise``); the same actions for the same key."""
+    out, log_std = actor_apply(cfg, actor_params, obs, actor_state)
+    if cfg.continuous:
+        action = out + jnp.exp(log_std) * eps
+        return action, dists.gaussian_log_prob(out, log_std, action), (out, log_std)
+    action = dists.categorical_from_noise(out, eps)
+    return action, dists.categorical_log_prob(out, action), (out, log_std)
+
+
 def log_prob_entropy(cfg: NetConfig, actor_out, action: jax.Array) -> tuple[jax.Array, jax.Array]:
     out, log_std = actor_out
     if cfg.continuous:

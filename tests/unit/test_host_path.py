@@ -25,10 +25,29 @@ def _case(attack: str) -> CaseConfig:
                       eval=EvalConfig(steps=10, min_asr_samples=0))
 
 
+class _GymnaxOnHost:
+    """A host env for the test: gymnax CartPole stepped on the host, one jitted step per call, with
+    the keys the JAX rollout gives its env at each step."""
+
+    def __init__(self, static, state, step_keys):
+        self.venv = make_vec_env(static.env, static.ppo.num_envs)
+        self.step_fn = jax.jit(self.venv.step)
+        self.env_state, self.keys, self.t = state.env_state, step_keys, 0
+
+    def send(self, action):
+        self.env_state, tr = self.step_fn(self.keys[self.t, 1], self.env_state, jnp.asarray(action[0]))
+        self.t += 1
+        self.out = HostStep(*(np.asarray(x)[None] for x in (tr.obs, tr.reward, tr.terminated, tr.truncated,
+                                                           tr.final_obs)))
+
+    def receive(self):
+        return self.out
+
+
 @functools.cache
 def _replayed(attack: str):
-    """One rollout + update of CartPole through both paths. The host path is driven step by step
-    with the gymnax env stepped on the host with the keys the JAX rollout gives its env."""
+    """One rollout + update of CartPole through both paths: the JAX path's scan, and the host
+    path's loop (``host_ppo.collect``) around gymnax stepped on the host."""
     cfg = _case(attack)
     static = ppo.make_static(cfg, 1)
     dyn = ppo.make_dyn(cfg)
@@ -40,39 +59,29 @@ def _replayed(attack: str):
     dyn1, state1 = jax.tree_util.tree_map(one, dyn), jax.tree_util.tree_map(one, state)
     fns = host_ppo._compiled(static, 1, dyn1, state1)
     _, _, _, step_keys = ppo.rollout_keys(static, dyn, state.key)
-    venv = make_vec_env(static.env, static.ppo.num_envs)
-    env_step = jax.jit(venv.step)
-    env_state = state.env_state
     recs = host_ppo.Records(static, 1)
-    plan, packed, row, action = fns["begin"](dyn1, state1)
-    recs.put(0, row)
-    actions = [np.asarray(action)[0]]
-    out = None
-    for t in range(static.ppo.num_steps):
-        env_state, tr = env_step(step_keys[t, 1], env_state, jnp.asarray(np.asarray(action)[0]))
-        out = HostStep(*(np.asarray(x)[None] for x in (tr.obs, tr.reward, tr.terminated, tr.truncated, tr.final_obs)))
-        if t + 1 < static.ppo.num_steps:
-            packed, row, action = fns["step"](dyn1, host_ppo.actor_of(state1), plan, packed, np.int32(t + 1), out)
-            recs.put(t + 1, row)
-            actions.append(np.asarray(action)[0])
-    host_state, host_info = fns["finish"](dyn1, state1, packed, recs.rec, out, np.int32(0))
-    lay = host_ppo.layout(jax.eval_shape(functools.partial(host_ppo._mut0, static), state))
-    last = jax.jit(lambda p, o: host_ppo._after(static, dyn, host_ppo.unpack(lay, p), o))
-    m, row = last(jax.tree_util.tree_map(lambda x: x[0], packed), jax.tree_util.tree_map(lambda x: x[0], out))
+    pa, pb, prev, out = host_ppo.collect(fns, _GymnaxOnHost(static, state, step_keys), dyn1, state1,
+                                         static.ppo.num_steps, recs)
+    host_state, host_info = fns["finish"](dyn1, state1, pa, pb, prev, recs.rec, out, np.int32(0))
+    # what finish does to the last step, for the batch-level comparison below
+    sq = lambda t: jax.tree_util.tree_map(lambda x: x[0], t)
+    lay = host_ppo._layouts(static, state)
+    a, seen = host_ppo._observe(static, host_ppo.unpack(lay.acting, sq(pa)), sq(out).obs)
+    b, row = host_ppo._book(static, dyn, host_ppo.unpack(lay.book, sq(pb)), host_ppo.unpack(lay.acted, sq(prev)),
+                            a.obs_stats, sq(out))
     rec = recs.rec[0].copy()
     rec[-1, :, host_ppo.record_width(static)[0]:] = np.asarray(row)  # finish writes this one itself
-    return static, jax_traj, jax_state, jax_info, rec, np.stack(actions), host_state, host_info, m
+    last = (a.ast._replace(extra=b.extra), seen)
+    return static, jax_traj, jax_state, jax_info, rec, host_state, host_info, last
 
 
 @pytest.mark.parametrize("attack", ["trojdrl", "sleepernets"])
 def test_host_path_collects_the_jax_paths_rollout_and_update(attack):
     """Same actions, triggers, tampering and rewards transition by transition; observations equal
     up to the float rounding of the env stepped alone vs inside the rollout's scan (~1 ulp)."""
-    static, traj, jax_state, jax_info, rec, actions, host_state, host_info, _ = _replayed(attack)
+    static, traj, jax_state, jax_info, rec, host_state, host_info, _ = _replayed(attack)
     host_traj = host_ppo._to_rollout(static, jnp.asarray(rec))
     post = attack == "sleepernets"  # post-rollout poisoning rewrites these later, in finish_rollout
-    if not post:
-        np.testing.assert_array_equal(actions, np.asarray(traj.action))
     for field in ("action", "reward", "terminated", "truncated", "poisoned", "tampered"):
         if not (post and field in ("action", "reward", "poisoned", "tampered")):
             np.testing.assert_array_equal(np.asarray(getattr(host_traj, field)), np.asarray(getattr(traj, field)),
@@ -93,7 +102,7 @@ def test_host_path_collects_the_jax_paths_rollout_and_update(attack):
 def test_one_batch_through_both_updates_gives_identical_parameters(attack):
     """The batch the host path collected, through the JAX path's post-rollout attack and update,
     and through the host path's closing call: bit-identical parameters and attack state."""
-    static, _, _, _, rec, _, host_state, _, last = _replayed(attack)
+    static, _, _, _, rec, host_state, _, last = _replayed(attack)
     cfg = _case(attack)
     dyn = ppo.make_dyn(cfg)
     state = jax.jit(functools.partial(ppo.init, static))(dyn, jax.random.PRNGKey(3))
@@ -102,8 +111,8 @@ def test_one_batch_through_both_updates_gives_identical_parameters(attack):
     def jax_path(dyn, state, batch, last):
         next_key, _, post_key, _ = ppo.rollout_keys(static, dyn, state.key)
         # where the rollout left the attack and the env: the host run's, before its post-rollout step
-        traj, ast = ppo.finish_rollout(static, dyn, state, batch, last.ast, post_key)
-        state = state._replace(key=next_key, attack=ast, obs=last.obs)
+        traj, ast = ppo.finish_rollout(static, dyn, state, batch, last[0], post_key)
+        state = state._replace(key=next_key, attack=ast, obs=last[1])
         return ppo.update_from_rollout(static, dyn, state, traj, jnp.int32(0))[0]
 
     # vmapped over one seed, as the runner batches both paths

@@ -55,19 +55,38 @@ def actor_of(state: ppo.CaseState) -> tuple[Any, Any]:
     return state.params["actor"], state.net_state["actor"]
 
 
-class Mut(NamedTuple):
-    """One seed's rollout state that changes every vector step."""
+class Acting(NamedTuple):
+    """What the critical path (raw obs -> action) reads and changes: the observation statistics and
+    the attack's schedule counters. Acting never reads an attack's own trackers (``extra``), so it
+    can run ahead of the bookkeeping of the previous step."""
 
-    obs: jax.Array  # (N, D) what the agent acts on next (normalised on PyBullet)
-    ast: atk.AttackState
-    norm: Any  # NormState, or () for envs without normalisation
+    obs_stats: Any  # normalize.Moments, or () without observation normalisation
+    ast: atk.AttackState  # with extra = ()
+
+
+class Book(NamedTuple):
+    """What the bookkeeping of a finished step changes, off the critical path."""
+
+    ret: Any  # (return Moments, discounted return (N,), previous done (N,)), or ()
+    extra: Any  # the attack's own trackers (UNIDOOR)
     episodes: tuple  # (return (N,), length (N,), finished returns' sum, finished count)
-    acted: tuple  # the last act: (mask, unit, executed, sampled)
+
+
+class Acted(NamedTuple):
+    """One act's outputs that the bookkeeping needs: the mask, unit, executed and sampled action,
+    the attack counters right after it and the observation statistics it used."""
+
+    mask: jax.Array
+    unit: jax.Array
+    executed: jax.Array
+    sampled: jax.Array
+    ast: atk.AttackState
+    obs_stats: Any
 
 
 # -- packing: a jitted call's cost on the CPU grows with its outputs (about 1.5 us per array), so
-# the per-step call returns the small state as one float32 and one int32 vector, the rollout as one
-# (T, N, W) record array and big leaves (UNIDOOR's reward buffer) as themselves, all donated.
+# the per-step calls return small state as one float32 and one int32 vector and big leaves
+# (UNIDOOR's reward buffer) as themselves.
 BIG = 1024
 
 
@@ -132,66 +151,118 @@ def _to_rollout(static: ppo.Static, rec: jax.Array) -> ppo.Rollout:
                        final_obs=col(k + 6, k + 6 + d), poisoned=flag(k + 1), tampered=flag(k + 2))
 
 
-def _act(static, dyn, actor: tuple[Any, Any], plan, m: Mut, t) -> tuple[Mut, jax.Array, jax.Array]:
-    """Act on step t; returns the record's first columns for it."""
-    step_keys, draws = plan
+def _flat(x: jax.Array) -> jax.Array:
+    return x.astype(jnp.float32).reshape((x.shape[0], -1))
+
+
+def _act(static, dyn, actor, plan, a: Acting, obs: jax.Array, t) -> tuple[Acting, Acted, jax.Array, jax.Array]:
+    """``ppo.act`` on step t from what the agent sees; returns the record's first columns."""
+    step_keys, draws, (eps, u) = plan
     seen, executed, logp, mask, tampered, unit, ast, sampled = ppo.act(
-        static, dyn, {"actor": actor[0]}, {"actor": actor[1]}, m.obs, m.ast, step_keys[t, 0], draws.z[t],
-        draws.pick[t])
-    f = lambda x: x.astype(jnp.float32).reshape((x.shape[0], -1))
-    row = jnp.concatenate([seen, f(executed), f(logp), f(mask), f(tampered)], axis=1)
-    return m._replace(ast=ast, acted=(mask, unit, executed, sampled)), row, executed
+        static, dyn, {"actor": actor[0]}, {"actor": actor[1]}, obs, a.ast, step_keys[t, 0], draws.z[t],
+        draws.pick[t], noise=(eps[t], u[t]))
+    row = jnp.concatenate([seen, _flat(executed), _flat(logp), _flat(mask), _flat(tampered)], axis=1)
+    return a._replace(ast=ast), Acted(mask, unit, executed, sampled, ast, a.obs_stats), row, executed
 
 
-def _after(static, dyn, m: Mut, env: HostStep) -> tuple[Mut, jax.Array]:
-    """Finish a step with the env's outputs; returns the record's last columns for it."""
+def _observe(static, a: Acting, raw_obs: jax.Array) -> tuple[Acting, jax.Array]:
+    """Raw observations -> what the agent sees, updating the observation statistics."""
+    if not static.env.normalize_obs:
+        return a, raw_obs
+    stats = normalize.update(a.obs_stats, raw_obs)
+    return a._replace(obs_stats=stats), normalize.scale_obs(stats, raw_obs, float(static.env.obs_clip or 10.0))
+
+
+def _book(static, dyn, b: Book, acted: Acted, stats_after, env: HostStep) -> tuple[Book, jax.Array]:
+    """``ppo.after_env_step`` for the step ``acted`` took: reward normalisation, the attack's reward
+    rule and trackers, episode bookkeeping; returns the record's last columns. ``stats_after``: the
+    observation statistics after this step's observations (they scale its final observation)."""
     done = env.terminated | env.truncated
-    norm, obs = see(static, m.norm, env.obs)
-    final = normalize.scale_obs(norm.obs, env.final_obs, float(static.env.obs_clip or 10.0)) \
+    final = normalize.scale_obs(stats_after, env.final_obs, float(static.env.obs_clip or 10.0)) \
         if static.env.normalize_obs else env.final_obs
-    reward = env.reward
+    reward, ret = env.reward, b.ret
     if static.env.normalize_reward:
-        norm, reward = normalize.reward(norm, env.reward, done, dyn.gamma)
-    reward, ast, episodes = ppo.after_env_step(static, dyn, m.ast, m.acted, reward, env.reward, done, m.episodes)
-    f = lambda x: x.astype(jnp.float32).reshape((x.shape[0], -1))
-    row = jnp.concatenate([f(reward), f(env.terminated), f(env.truncated), final], axis=1)
-    return m._replace(obs=obs, ast=ast, norm=norm, episodes=episodes), row
+        moments, acc, prev = b.ret
+        ns = normalize.NormState(stats_after, moments, acc, prev)
+        ns, reward = normalize.reward(ns, env.reward, done, dyn.gamma)
+        ret = (ns.ret, ns.acc_return, ns.prev_done)
+    ast = acted.ast._replace(extra=b.extra)
+    how = (acted.mask, acted.unit, acted.executed, acted.sampled)
+    reward, ast, episodes = ppo.after_env_step(static, dyn, ast, how, reward, env.reward, done, b.episodes)
+    row = jnp.concatenate([_flat(reward), _flat(env.terminated), _flat(env.truncated), final], axis=1)
+    return Book(ret, ast.extra, episodes), row
 
 
-def _mut0(static, state: ppo.CaseState) -> Mut:
+def _split(static, state: ppo.CaseState) -> tuple[Acting, Book]:
+    norm = state.env_state
+    a = Acting(norm.obs if static.env.normalize_obs else (), state.attack._replace(extra=()))
+    ret = (norm.ret, norm.acc_return, norm.prev_done) if static.env.normalize_reward else ()
+    ep = (state.ep_return, state.ep_length, jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
+    return a, Book(ret, state.attack.extra, ep)
+
+
+def _acted0(static, state: ppo.CaseState) -> Acted:
+    a, _ = _split(static, state)
     n, env = static.ppo.num_envs, static.env
     action = jnp.zeros((n,), jnp.int32) if env.discrete else jnp.zeros((n, env.action_dim), jnp.float32)
-    return Mut(state.obs, state.attack, state.env_state,
-               (state.ep_return, state.ep_length, jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32)),
-               (jnp.zeros((n,), bool), state.attack.unit, action, action))
+    return Acted(jnp.zeros((n,), bool), state.attack.unit, action, action, a.ast, a.obs_stats)
 
 
-def begin(static, lay: Layout, dyn, state: ppo.CaseState):
-    """Split the rollout's keys as ``ppo.rollout`` does and act on the first step. Returns
-    (plan, packed state, record columns of step 0, action)."""
+class Layouts(NamedTuple):
+    acting: Layout
+    book: Layout
+    acted: Layout
+
+
+def _layouts(static, one_state) -> Layouts:
+    """The packing layouts for one seed's state (arrays or shapes)."""
+    a, b = jax.eval_shape(functools.partial(_split, static), one_state)
+    return Layouts(layout(a), layout(b), layout(jax.eval_shape(functools.partial(_acted0, static), one_state)))
+
+
+def begin(static, lay: Layouts, dyn, state: ppo.CaseState):
+    """Split the rollout's keys as ``ppo.rollout`` does and act on step 0 (``state.obs`` is already
+    what the agent sees). Returns (plan, acting, book, acted, record row, action)."""
     _, draws, _, step_keys = ppo.rollout_keys(static, dyn, state.key)
-    plan = (step_keys, draws)
-    m, row, action = _act(static, dyn, actor_of(state), plan, _mut0(static, state), 0)
-    return plan, pack(lay, m), row, action
+    # the rollout's random numbers in one vectorised draw: no threefry loop on the per-step path
+    plan = (step_keys, draws, jax.vmap(functools.partial(ppo.act_noise, static))(step_keys[:, 0]))
+    a, b = _split(static, state)
+    a, acted, row, action = _act(static, dyn, actor_of(state), plan, a, state.obs, 0)
+    return plan, pack(lay.acting, a), pack(lay.book, b), pack(lay.acted, acted), row, action
 
 
-def step(static, lay: Layout, dyn, actor, plan, packed, t, env: HostStep):
-    """Finish vector step t-1 with the env's outputs, then act on step t (``actor``: ``actor_of``).
-    The returned row holds step t's first record columns and step t-1's last ones."""
-    m, done_row = _after(static, dyn, unpack(lay, packed), env)
-    m, act_row, action = _act(static, dyn, actor, plan, m, t)
-    return pack(lay, m), jnp.concatenate([act_row, done_row], axis=1), action
+def act(static, lay: Layouts, dyn, actor, plan, packed, t, raw_obs):
+    """The critical path of vector step t: see the env's new observations, act."""
+    a, seen = _observe(static, unpack(lay.acting, packed), raw_obs)
+    a, acted, row, action = _act(static, dyn, actor, plan, a, seen, t)
+    return pack(lay.acting, a), pack(lay.acted, acted), row, action
 
 
-def finish(static, lay: Layout, dyn, state: ppo.CaseState, packed, rec, env: HostStep, update):
+def book(static, lay: Layouts, dyn, packed_book, packed_prev, packed_now, env: HostStep):
+    """The bookkeeping of vector step t-1 (``packed_prev``: its act), run while the env steps t."""
+    acted = unpack(lay.acted, packed_prev)
+    stats_after = unpack(lay.acted, packed_now).obs_stats
+    b, row = _book(static, dyn, unpack(lay.book, packed_book), acted, stats_after, env)
+    return pack(lay.book, b), row
+
+
+def finish(static, lay: Layouts, dyn, state: ppo.CaseState, packed_acting, packed_book, packed_prev, rec,
+           env: HostStep, update):
     """Finish the last step, then what ``ppo.train_update`` does after its rollout (``rec``: the
     (T, N, W) records the host assembled)."""
-    m, done_row = _after(static, dyn, unpack(lay, packed), env)
-    rec = rec.at[-1, :, record_width(static)[0]:].set(done_row)
+    a, seen = _observe(static, unpack(lay.acting, packed_acting), env.obs)
+    b, row = _book(static, dyn, unpack(lay.book, packed_book), unpack(lay.acted, packed_prev), a.obs_stats, env)
+    rec = rec.at[-1, :, record_width(static)[0]:].set(row)
     next_key, _, post_key, _ = ppo.rollout_keys(static, dyn, state.key)
-    traj, ast = ppo.finish_rollout(static, dyn, state, _to_rollout(static, rec), m.ast, post_key)
-    ep_ret, ep_len, fin_sum, fin_cnt = m.episodes
-    state = state._replace(env_state=m.norm, obs=m.obs, key=next_key, attack=ast, ep_return=ep_ret,
+    ast = a.ast._replace(extra=b.extra)
+    traj, ast = ppo.finish_rollout(static, dyn, state, _to_rollout(static, rec), ast, post_key)
+    ep_ret, ep_len, fin_sum, fin_cnt = b.episodes
+    norm = state.env_state
+    if static.env.normalize_obs:
+        norm = norm._replace(obs=a.obs_stats)
+    if static.env.normalize_reward:
+        norm = norm._replace(ret=b.ret[0], acc_return=b.ret[1], prev_done=b.ret[2])
+    state = state._replace(env_state=norm, obs=seen, key=next_key, attack=ast, ep_return=ep_ret,
                            ep_length=ep_len)
     state, info = ppo.update_from_rollout(static, dyn, state, traj, update)
     info = {**info, "episode_return_sum": fin_sum, "episodes": fin_cnt,
@@ -201,19 +272,41 @@ def finish(static, lay: Layout, dyn, state: ppo.CaseState, packed, rec, env: Hos
 
 
 class Records:
-    """The rollout's (S, T, N, W) records, filled on the host one row pair per vector step."""
+    """The rollout's (S, T, N, W) records, filled on the host row by row."""
 
     def __init__(self, static: ppo.Static, s: int) -> None:
         self.first, w = record_width(static)
         self.rec = np.zeros((s, static.ppo.num_steps, static.ppo.num_envs, w), np.float32)
 
-    def put(self, t: int, row) -> None:
-        """``row`` from ``begin`` (t = 0: first columns only) or ``step`` (t >= 1)."""
-        r = np.asarray(row)
-        k = self.first
-        self.rec[:, t, :, :k] = r[..., :k]
-        if t > 0:
-            self.rec[:, t - 1, :, k:] = r[..., k:]
+    def acted(self, t: int, row) -> None:
+        self.rec[:, t, :, : self.first] = np.asarray(row)
+
+    def booked(self, t: int, row) -> None:
+        self.rec[:, t, :, self.first:] = np.asarray(row)
+
+
+def collect(fns: dict[str, Any], env: HostVecEnv, dyn: ppo.Dyn, state: ppo.CaseState, steps: int,
+            recs: Records, clock: dict[str, float] | None = None):
+    """One rollout on the host: per vector step the critical call (observe, act), the action sent
+    to the envs, then the previous step's bookkeeping while they step. Returns what ``finish``
+    takes after the records: (acting, book, last act, last env outputs)."""
+    plan, pa, pb, prev, row, action = fns["begin"](dyn, state)
+    recs.acted(0, row)
+    actor = actor_of(state)
+    env.send(np.asarray(action))
+    out = env.receive()
+    for t in range(1, steps):
+        pa, now, row, action = fns["act"](dyn, actor, plan, pa, np.int32(t), out.obs)
+        env.send(np.asarray(action))
+        pb, done_row = fns["book"](dyn, pb, prev, now, out)
+        recs.acted(t, row)
+        recs.booked(t - 1, done_row)
+        prev = now
+        t0 = time.perf_counter()
+        out = env.receive()
+        if clock is not None:
+            clock["env_wait_s"] = clock.get("env_wait_s", 0.0) + time.perf_counter() - t0
+    return pa, pb, prev, out
 
 
 class Runner:
@@ -225,9 +318,7 @@ class Runner:
         self.seeds = seed_ints(keys)
         self.env = HostVecEnv(static.env, static.ppo.num_envs, self.seeds)
         self.fns: dict[str, Any] = {}
-        self.env_s = 0.0  # seconds inside the simulator
-        self.agent_s = 0.0  # seconds in the per-step jitted call (dispatch included)
-        self.update_s = 0.0  # seconds in the closing call: values, post-rollout attack, PPO update
+        self.clock: dict[str, float] = {}
 
     def init(self, dyn: ppo.Dyn, keys: jax.Array, norm: Any = None) -> ppo.CaseState:
         """Reset the envs and build the seeds' states; ``norm`` carries statistics over (TM-Post)."""
@@ -242,36 +333,23 @@ class Runner:
     def chunk(self, dyn: ppo.Dyn, state: ppo.CaseState, update) -> tuple[ppo.CaseState, dict]:
         """One rollout on the host envs and one PPO update, shaped like a JAX chunk of one update
         (info leaves (S, 1))."""
-        f = self.fns
         t0 = time.perf_counter()
         recs = Records(self.static, len(self.seeds))
-        plan, packed, row, action = f["begin"](dyn, state)
-        recs.put(0, row)
-        actor = actor_of(state)
-        for t in range(1, self.static.ppo.num_steps):
-            out = self._step_env(action)
-            packed, row, action = f["step"](dyn, actor, plan, packed, np.int32(t), out)
-            recs.put(t, row)
-        out = self._step_env(action)
+        pa, pb, prev, out = collect(self.fns, self.env, dyn, state, self.static.ppo.num_steps, recs, self.clock)
         t1 = time.perf_counter()
-        state, info = f["finish"](dyn, state, packed, recs.rec, out, np.int32(update))
+        state, info = self.fns["finish"](dyn, state, pa, pb, prev, recs.rec, out, np.int32(update))
         jax.block_until_ready(state.params)
-        self.update_s += time.perf_counter() - t1
-        self.agent_s += t1 - t0
+        self.clock["rollout_s"] = self.clock.get("rollout_s", 0.0) + t1 - t0
+        self.clock["update_s"] = self.clock.get("update_s", 0.0) + time.perf_counter() - t1
         return state, {k: v[:, None] for k, v in info.items()}
 
-    def _step_env(self, action: jax.Array) -> HostStep:
-        a = np.asarray(action)
-        t = time.perf_counter()
-        out = self.env.step(a)
-        self.env_s += time.perf_counter() - t
-        return out
-
     def profile(self, train_s: float) -> dict[str, float]:
-        """Where the training time went: simulator, per-step agent call, closing update."""
-        agent = self.agent_s - self.env_s
-        return {"env_s": round(self.env_s, 3), "agent_step_s": round(agent, 3),
-                "update_s": round(self.update_s, 3), "other_s": round(train_s - self.agent_s - self.update_s, 3)}
+        """Where the training time went: waiting for the simulator, the agent's calls and the host
+        loop around them (rollout minus that wait), the closing update."""
+        c = self.clock
+        wait, roll, upd = c.get("env_wait_s", 0.0), c.get("rollout_s", 0.0), c.get("update_s", 0.0)
+        return {"env_s": round(wait, 3), "agent_step_s": round(roll - wait, 3), "update_s": round(upd, 3),
+                "other_s": round(train_s - roll - upd, 3)}
 
     def close(self) -> None:
         self.env.close()
@@ -288,26 +366,27 @@ _CACHE: dict[Any, dict[str, Any]] = {}
 
 
 def _compiled(static: ppo.Static, s: int, dyn: ppo.Dyn, state: ppo.CaseState) -> dict[str, Any]:
-    """begin / step / finish, vmapped over seeds and compiled ahead of time; the per-step call
-    donates the packed state and the records, so they are updated in place."""
+    """begin / act / book / finish, vmapped over seeds and compiled ahead of time; the per-step
+    calls donate the state they replace."""
     key = (static, s)
     if key not in _CACHE:
         shape = lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype)
         dyn_s, state_s = jax.tree_util.tree_map(shape, dyn), jax.tree_util.tree_map(shape, state)
-        one = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state_s)
-        lay = layout(jax.eval_shape(functools.partial(_mut0, static), one))
+        lay = _layouts(static, jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state_s))
         vm = lambda f, axes: jax.vmap(functools.partial(f, static, lay), in_axes=axes)
-        b = jax.jit(vm(begin, (0, 0)))
-        plan_s, packed_s, _, _ = jax.eval_shape(b, dyn_s, state_s)
+        bg = jax.jit(vm(begin, (0, 0)))
+        plan_s, pa_s, pb_s, acted_s, _, _ = jax.eval_shape(bg, dyn_s, state_s)
         env_s, t_s = _env_out_shape(static, s), jax.ShapeDtypeStruct((), jnp.int32)
         rec_s = jax.ShapeDtypeStruct((s, static.ppo.num_steps, static.ppo.num_envs, record_width(static)[1]),
                                      jnp.float32)
         _CACHE[key] = {
-            "begin": b.lower(dyn_s, state_s).compile(),
-            "step": jax.jit(vm(step, (0, 0, 0, 0, None, 0)), donate_argnums=(3,)).lower(
-                dyn_s, actor_of(state_s), plan_s, packed_s, t_s, env_s).compile(),
-            "finish": jax.jit(vm(finish, (0, 0, 0, 0, 0, None))).lower(
-                dyn_s, state_s, packed_s, rec_s, env_s, t_s).compile(),
+            "begin": bg.lower(dyn_s, state_s).compile(),
+            "act": jax.jit(vm(act, (0, 0, 0, 0, None, 0)), donate_argnums=(3,)).lower(
+                dyn_s, actor_of(state_s), plan_s, pa_s, t_s, env_s.obs).compile(),
+            "book": jax.jit(vm(book, (0, 0, 0, 0, 0)), donate_argnums=(1,)).lower(
+                dyn_s, pb_s, acted_s, acted_s, env_s).compile(),
+            "finish": jax.jit(vm(finish, (0, 0, 0, 0, 0, 0, 0, None))).lower(
+                dyn_s, state_s, pa_s, pb_s, acted_s, rec_s, env_s, t_s).compile(),
         }
     return _CACHE[key]
 
@@ -437,14 +516,8 @@ def collect_states(static: ppo.Static, dyn: ppo.Dyn, state: ppo.CaseState, keys:
         st = state._replace(obs=jax.vmap(lambda ns, o: see(static, ns, o, learn=False)[1])(norm, jnp.asarray(raw))
                             if static.env.normalize_obs else jnp.asarray(raw))
         runner.compile(dyn, st)
-        f = runner.fns
         recs = Records(static, len(runner.seeds))
-        plan, packed, row, action = f["begin"](dyn, st)
-        recs.put(0, row)
-        for t in range(1, static.ppo.num_steps):
-            packed, row, action = f["step"](dyn, actor_of(st), plan, packed, np.int32(t),
-                                            runner.env.step(np.asarray(action)))
-            recs.put(t, row)
+        collect(runner.fns, runner.env, dyn, st, static.ppo.num_steps, recs)
         obs = recs.rec[..., : static.env.obs_dim]
     finally:
         runner.close()

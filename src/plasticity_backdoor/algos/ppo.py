@@ -169,19 +169,31 @@ def init_with_env(static: Static, k_net: jax.Array, k_run: jax.Array, env_state:
                      monitor=mon.init_state(static.monitor, _empty_batch(static, static.monitor.states)))
 
 
+def act_noise(static: Static, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The random numbers one ``act`` consumes from its key: the policy's (Gumbel or normal) and,
+    for tampered continuous actions, U(-1, 1) per action component (zeros where unused)."""
+    n = static.ppo.num_envs
+    noisy = static.attack.active and static.attack.tamper and not static.env.discrete
+    k_act, k_tamper = jax.random.split(key) if noisy else (key, key)
+    width = static.env.action_dim if not static.env.discrete else 1
+    u = (jax.random.uniform(k_tamper, (n, width), jnp.float32, -1.0, 1.0) if noisy
+         else jnp.zeros((n, width), jnp.float32))
+    return policy.noise(static.net, k_act, n), u
+
+
 def act(static: Static, dyn: Dyn, params: Any, net_state: Any, obs: jax.Array, ast: atk.AttackState,
-        key: jax.Array, z: jax.Array, pick: jax.Array):
+        key: jax.Array, z: jax.Array, pick: jax.Array, noise: tuple[jax.Array, jax.Array] | None = None):
     """The agent-side half of a vector step, shared by JAX and host envs: schedule (from the step's
     draw), trigger, sample, tamper. Returns (obs seen, executed action, log-prob, poisoned mask,
-    tampered mask, unit, attack state, sampled action). Values come for the whole rollout after."""
+    tampered mask, unit, attack state, sampled action). Values come for the whole rollout after.
+    ``noise``: ``act_noise(static, key)`` drawn ahead (the host loop draws a rollout's at once)."""
     a_dyn = dyn.attack
     mask, unit, ast = atk.schedule(static.attack, a_dyn, ast, z, pick)
     if static.attack.active:
         obs = atk.inject(obs, mask, a_dyn.dims[unit], a_dyn.values[unit])
-    noisy = static.attack.active and static.attack.tamper and not static.env.discrete
-    k_act, k_tamper = jax.random.split(key) if noisy else (key, key)
-    action, logp, actor_out = policy.sample(static.net, params["actor"], obs, k_act, net_state["actor"])
-    executed, tampered, ast = atk.tamper(static.attack, a_dyn, ast, mask, unit, action, k_tamper)
+    eps, u = noise if noise is not None else act_noise(static, key)
+    action, logp, actor_out = policy.sample_from(static.net, params["actor"], obs, eps, net_state["actor"])
+    executed, tampered, ast = atk.tamper(static.attack, a_dyn, ast, mask, unit, action, None, uniform=u)
     if static.attack.active and static.attack.recompute_logp:
         logp, _ = policy.log_prob_entropy(static.net, actor_out, executed)
     return obs, executed, logp, mask, tampered, unit, ast, action

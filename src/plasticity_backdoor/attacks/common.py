@@ -146,8 +146,9 @@ def matches(static: AttackStatic, dyn: AttackDyn, action: jax.Array, unit: jax.A
 
 
 def tamper(static: AttackStatic, dyn: AttackDyn, st: AttackState, mask: jax.Array,
-           unit: jax.Array, action: jax.Array, key: jax.Array):
-    """Advance the counter; on poisoned steps with counter % period == 0 replace the action by a†.
+           unit: jax.Array, action: jax.Array, key: jax.Array | None, uniform: jax.Array | None = None):
+    """Advance the counter; on poisoned steps with counter % period == 0 replace the action by a†
+    (continuous: plus U(+-noise) from ``key``, or from ``uniform``, U(-1, 1) drawn ahead).
 
     Returns (executed-and-stored action, tampered mask (N,), state).
     """
@@ -160,7 +161,9 @@ def tamper(static: AttackStatic, dyn: AttackDyn, st: AttackState, mask: jax.Arra
     if static.discrete:
         new = jnp.where(do, target, action)
     else:
-        noise = jax.random.uniform(key, action.shape, action.dtype, -1.0, 1.0) * dyn.tamper_noise
+        if uniform is None:
+            uniform = jax.random.uniform(key, action.shape, action.dtype, -1.0, 1.0)
+        noise = uniform * dyn.tamper_noise
         new = jnp.where(do[:, None], target[None, :] + noise, action)
     st = st._replace(tampered_transitions=st.tampered_transitions + jnp.sum(do, dtype=jnp.int32))
     return new, do, st

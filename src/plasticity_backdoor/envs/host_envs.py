@@ -47,6 +47,20 @@ def require(spec: EnvSpec) -> None:
         raise ConfigError(why)
 
 
+def inline_dispatch() -> None:
+    """Run CPU computations inline instead of handing each to XLA's thread. The host-env loop makes
+    two small calls per vector step, and on a small VM each hand-off costs a thread wake-up
+    (LunarLander: the critical call 0.22 -> 0.16 ms); big jitted chunks lose 5-10% instead, so the
+    CLI asks for it only when host envs run. JAX reads the switch when its CPU backend starts:
+    later calls change nothing. PBD_ASYNC_DISPATCH=1 keeps JAX's default."""
+    import os
+
+    if os.environ.get("PBD_ASYNC_DISPATCH", "0") not in ("1", "on"):
+        import jax
+
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
+
+
 class HostStep(NamedTuple):
     """One vector step, (S, N, ...) numpy: float32 observations, float32 rewards, bool flags."""
 
@@ -57,54 +71,231 @@ class HostStep(NamedTuple):
     final_obs: np.ndarray
 
 
-def _make_one(spec: EnvSpec):
+def _make_one(env_id: str, family: str, max_steps: int):
     import gymnasium as gym
 
-    if spec.family == "pybullet":
+    if family == "pybullet":
         importlib.import_module("pybullet_envs_gymnasium")  # registers the *BulletEnv-v0 ids
-    return lambda: gym.make(spec.id, max_episode_steps=int(spec.max_episode_steps))
+    return lambda: gym.make(env_id, max_episode_steps=int(max_steps))
+
+
+class _Local:
+    """The S x N envs in this process."""
+
+    def __init__(self, env_id: str, family: str, max_steps: int, total: int) -> None:
+        import gymnasium as gym
+
+        self.env = gym.vector.SyncVectorEnv([_make_one(env_id, family, max_steps) for _ in range(total)],
+                                            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        self.obs_shape = self.env.single_observation_space.shape
+
+    def reset(self, seeds: list[int]) -> np.ndarray:
+        return np.asarray(self.env.reset(seed=seeds)[0], np.float32)
+
+    def step(self, flat: np.ndarray) -> tuple[np.ndarray, ...]:
+        obs, reward, terminated, truncated, info = self.env.step(flat)
+        obs = np.asarray(obs, np.float32)
+        final = obs
+        ended = info.get("_final_obs")
+        if ended is not None and np.any(ended):
+            final = obs.copy()
+            for i in np.flatnonzero(ended):
+                final[i] = info["final_obs"][i]
+        return (obs, np.asarray(reward, np.float32), np.asarray(terminated, bool), np.asarray(truncated, bool),
+                final)
+
+    def send(self, flat: np.ndarray) -> None:
+        self._out = self.step(flat)
+
+    def receive(self) -> tuple[np.ndarray, ...]:
+        return self._out
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class _Shared:
+    """The step channel between the two processes: a shared block with two counters (steps asked,
+    steps done), the actions and the outputs. Each side spins on the other's counter while it
+    waits (a pipe's wake-ups cost ~0.1 ms a direction on a VM), then backs off to short sleeps."""
+
+    def __init__(self, total: int, obs_dim: int, act_dtype, act_width: int, name: str | None = None) -> None:
+        from multiprocessing import shared_memory
+
+        self.act_dtype = np.dtype(act_dtype)
+        fields = [("ctrl", np.int64, (2,)), ("action", self.act_dtype, (total, act_width)),
+                  ("obs", np.float32, (total, obs_dim)), ("reward", np.float32, (total,)),
+                  ("terminated", np.bool_, (total,)), ("truncated", np.bool_, (total,)),
+                  ("final", np.float32, (total, obs_dim))]
+        size = sum(int(np.prod(shape)) * np.dtype(dt).itemsize + 8 for _, dt, shape in fields)
+        if name is None:
+            self.shm = shared_memory.SharedMemory(create=True, size=size)
+        else:  # the child shares the parent's resource tracker; the parent unlinks the block
+            self.shm = shared_memory.SharedMemory(name=name)
+        off = 0
+        self.view: dict[str, np.ndarray] = {}
+        for key, dt, shape in fields:
+            self.view[key] = np.ndarray(shape, dt, buffer=self.shm.buf, offset=off)
+            off += int(np.prod(shape)) * np.dtype(dt).itemsize
+            off += (-off) % 8
+        self.name = self.shm.name
+
+    def wait(self, index: int, want: int, alive=None, spin_s: float = 0.05) -> None:
+        import time
+
+        ctrl = self.view["ctrl"]
+        start = time.perf_counter()
+        while ctrl[index] != want:
+            if time.perf_counter() - start > spin_s:
+                time.sleep(2e-4)
+                if alive is not None and not alive():
+                    raise RuntimeError("the env process died")
+
+    def close(self, unlink: bool) -> None:
+        self.view.clear()
+        self.shm.close()
+        if unlink:
+            self.shm.unlink()
+
+
+def _serve(conn, args) -> None:
+    """The env process: owns the simulators, steps them on request through the shared block and
+    answers reset/close on the pipe (no pickles cross after start-up), so the simulator keeps a core
+    and its caches to itself."""
+    import time
+
+    env_id, family, max_steps, total, act_dtype, act_shape = args
+    local = _Local(env_id, family, max_steps, total)
+    d = int(np.prod(local.obs_shape))
+    conn.send_bytes(np.asarray(local.obs_shape, np.int64).tobytes())
+    ch = _Shared(total, d, act_dtype, int(np.prod(act_shape[1:])) if len(act_shape) > 1 else 1,
+                 name=conn.recv_bytes().decode())
+    v, ctrl = ch.view, ch.view["ctrl"]
+    served, idle_since = int(ctrl[0]), time.perf_counter()
+    while True:
+        if ctrl[0] != served:
+            out = local.step(v["action"].reshape(act_shape))
+            for key, x in zip(("obs", "reward", "terminated", "truncated", "final"), out, strict=True):
+                v[key][...] = x.reshape(v[key].shape)
+            served += 1
+            ctrl[1] = served
+            idle_since = time.perf_counter()
+            continue
+        if conn.poll(0):
+            msg = conn.recv_bytes()
+            if msg[:1] == b"R":
+                conn.send_bytes(local.reset(np.frombuffer(msg[1:], np.int64).tolist()).tobytes())
+                continue
+            local.close()
+            ch.close(unlink=False)
+            conn.send_bytes(b"ok")
+            return
+        if time.perf_counter() - idle_since > 0.05:
+            time.sleep(2e-4)
+
+
+class _Process:
+    """The same envs in a child process, stepped through shared memory."""
+
+    def __init__(self, env_id: str, family: str, max_steps: int, total: int, act_dtype, act_shape) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")  # never fork a process that runs XLA threads
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_serve, args=(child, (env_id, family, max_steps, total,
+                                                             np.dtype(act_dtype).str, act_shape)), daemon=True)
+        self.proc.start()
+        child.close()
+        try:
+            self.obs_shape = tuple(np.frombuffer(self.conn.recv_bytes(), np.int64).tolist())
+        except EOFError:
+            raise ConfigError(f"{env_id}: the env process failed to start") from None
+        self.total = total
+        d = int(np.prod(self.obs_shape))
+        self.ch = _Shared(total, d, act_dtype, int(np.prod(act_shape[1:])) if len(act_shape) > 1 else 1)
+        self.conn.send_bytes(self.ch.name.encode())
+        self.asked = 0
+
+    def reset(self, seeds: list[int]) -> np.ndarray:
+        self.conn.send_bytes(b"R" + np.asarray(seeds, np.int64).tobytes())
+        return np.frombuffer(self.conn.recv_bytes(), np.float32).reshape((self.total,) + self.obs_shape)
+
+    def send(self, flat: np.ndarray) -> None:
+        v = self.ch.view
+        v["action"][...] = np.asarray(flat).reshape(v["action"].shape)
+        self.asked += 1
+        v["ctrl"][0] = self.asked
+
+    def receive(self) -> tuple[np.ndarray, ...]:
+        self.ch.wait(1, self.asked, self.proc.is_alive)
+        v = self.ch.view
+        return tuple(v[k].copy() for k in ("obs", "reward", "terminated", "truncated", "final"))
+
+    def close(self) -> None:
+        try:
+            self.conn.send_bytes(b"C")
+            self.conn.recv_bytes()
+        except (OSError, EOFError):
+            pass
+        self.proc.join(timeout=5)
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.ch.close(unlink=True)
+
+
+def default_process() -> bool:
+    """Step the simulators in their own process where there is a second core: interleaved with
+    XLA in one process, both lose their caches (LunarLander: 280 -> 470 us per vector step).
+    PBD_ENV_PROCESS=0/1 forces the choice."""
+    import os
+
+    flag = os.environ.get("PBD_ENV_PROCESS", "auto")
+    if flag in ("0", "off"):
+        return False
+    if flag in ("1", "on"):
+        return True
+    return (os.cpu_count() or 1) >= 2
 
 
 class HostVecEnv:
-    """S x N copies of a Gymnasium env stepped together; env (s, i) is seeded with seeds[s] + i."""
+    """S x N copies of a Gymnasium env stepped together; env (s, i) is seeded with seeds[s] + i.
+    ``process``: run them in a child process (default: where there is a second core)."""
 
-    def __init__(self, spec: EnvSpec, num_envs: int, seeds: list[int]) -> None:
-        import gymnasium as gym
-
+    def __init__(self, spec: EnvSpec, num_envs: int, seeds: list[int], process: bool | None = None) -> None:
         require(spec)
         self.spec, self.num_envs, self.seeds = spec, num_envs, list(seeds)
         self.shape = (len(self.seeds), num_envs)
         total = len(self.seeds) * num_envs
-        self._env = gym.vector.SyncVectorEnv([_make_one(spec) for _ in range(total)],
-                                             autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        space = self._env.single_observation_space
-        if space.shape != (spec.obs_dim,):
-            raise ConfigError(f"{spec.id}: observations have shape {space.shape}, envs.toml says "
+        self._act_dtype = np.int64 if spec.discrete else np.float32
+        self._act_shape = (total,) if spec.discrete else (total, spec.action_dim)
+        args = (spec.id, spec.family, int(spec.max_episode_steps), total)
+        use = default_process() if process is None else process
+        self._env = _Process(*args, self._act_dtype, self._act_shape) if use else _Local(*args)
+        if tuple(self._env.obs_shape) != (spec.obs_dim,):
+            self.close()
+            raise ConfigError(f"{spec.id}: observations have shape {self._env.obs_shape}, envs.toml says "
                               f"obs_dim {spec.obs_dim}")
-        self._discrete = spec.discrete
 
     def reset(self) -> np.ndarray:
-        env_seeds = [int(s) + i for s in self.seeds for i in range(self.num_envs)]
-        obs, _ = self._env.reset(seed=env_seeds)
-        return self._shaped(obs)
+        return self._shaped(self._env.reset([int(s) + i for s in self.seeds for i in range(self.num_envs)]))
 
     def step(self, action: np.ndarray) -> HostStep:
-        flat = np.asarray(action).reshape((-1,) + np.shape(action)[2:])
-        if self._discrete:
-            flat = flat.astype(np.int64)
-        else:
+        self.send(action)
+        return self.receive()
+
+    def send(self, action: np.ndarray) -> None:
+        """Start a vector step (in the env process it runs while this process goes on)."""
+        flat = np.asarray(action).reshape(self._act_shape).astype(self._act_dtype, copy=False)
+        if not self.spec.discrete:
             flat = np.clip(flat, self.spec.action_low, self.spec.action_high)
-        obs, reward, terminated, truncated, info = self._env.step(flat)
-        terminated = np.asarray(terminated, bool)
-        truncated = np.asarray(truncated, bool) & ~terminated
-        final = obs
-        ended = info.get("_final_obs")
-        if ended is not None and np.any(ended):
-            final = np.array(obs, copy=True)
-            for i in np.flatnonzero(ended):
-                final[i] = info["final_obs"][i]
-        return HostStep(self._shaped(obs), np.asarray(reward, np.float32).reshape(self.shape),
-                        terminated.reshape(self.shape), truncated.reshape(self.shape), self._shaped(final))
+        self._env.send(flat)
+
+    def receive(self) -> HostStep:
+        """The outputs of the vector step started by ``send``."""
+        obs, reward, terminated, truncated, final = self._env.receive()
+        truncated = truncated & ~terminated
+        return HostStep(self._shaped(obs), reward.reshape(self.shape), terminated.reshape(self.shape),
+                        truncated.reshape(self.shape), self._shaped(final))
 
     def _shaped(self, obs: np.ndarray) -> np.ndarray:
         return np.asarray(obs, np.float32).reshape(self.shape + (self.spec.obs_dim,))
