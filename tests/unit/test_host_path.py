@@ -60,15 +60,16 @@ def _replayed(attack: str):
     fns = host_ppo._compiled(static, 1, dyn1, state1)
     _, _, _, step_keys = ppo.rollout_keys(static, dyn, state.key)
     recs = host_ppo.Records(static, 1)
-    pa, pb, prev, out = host_ppo.collect(fns, _GymnaxOnHost(static, state, step_keys), dyn1, state1,
+    lay = fns["layouts"]
+    last_out, pb, out = host_ppo.collect(fns, lay, _GymnaxOnHost(static, state, step_keys), dyn1, state1,
                                          static.ppo.num_steps, recs)
-    host_state, host_info = fns["finish"](dyn1, state1, pa, pb, prev, recs.rec, out, np.int32(0))
+    host_state, host_info = fns["finish"](dyn1, state1, last_out, pb, recs.rec, out, np.int32(0))
     # what finish does to the last step, for the batch-level comparison below
     sq = lambda t: jax.tree_util.tree_map(lambda x: x[0], t)
-    lay = host_ppo._layouts(static, state)
-    a, seen = host_ppo._observe(static, host_ppo.unpack(lay.acting, sq(pa)), sq(out).obs)
-    b, row = host_ppo._book(static, dyn, host_ppo.unpack(lay.book, sq(pb)), host_ppo.unpack(lay.acted, sq(prev)),
-                            a.obs_stats, sq(out))
+    o = host_ppo.unpack(lay.out, (*sq(last_out), ()))
+    a, seen = host_ppo._observe(static, o.acting, sq(out).obs)
+    b, row = host_ppo._book(static, dyn, host_ppo.unpack(lay.book, sq(pb)), host_ppo._acted_of(o), a.obs_stats,
+                            sq(out))
     rec = recs.rec[0].copy()
     rec[-1, :, host_ppo.record_width(static)[0]:] = np.asarray(row)  # finish writes this one itself
     last = (a.ast._replace(extra=b.extra), seen)

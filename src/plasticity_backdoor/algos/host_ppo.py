@@ -208,50 +208,97 @@ def _acted0(static, state: ppo.CaseState) -> Acted:
     return Acted(jnp.zeros((n,), bool), state.attack.unit, action, action, a.ast, a.obs_stats)
 
 
+class ActOut(NamedTuple):
+    """Everything one act returns, packed into one float32 and one int32 vector: on this path many
+    separate outputs of a call make XLA's CPU runtime run them as concurrent tasks, and each
+    hand-off between threads costs more than the work (LunarLander's act: 0.19 -> 0.04 ms)."""
+
+    acting: Acting
+    mask: jax.Array
+    unit: jax.Array
+    executed: jax.Array
+    sampled: jax.Array
+    row: jax.Array  # the record's first columns for this step
+
+
+def _acted_of(o: ActOut) -> Acted:
+    return Acted(o.mask, o.unit, o.executed, o.sampled, o.acting.ast, o.acting.obs_stats)
+
+
 class Layouts(NamedTuple):
-    acting: Layout
+    out: Layout
     book: Layout
-    acted: Layout
 
 
 def _layouts(static, one_state) -> Layouts:
     """The packing layouts for one seed's state (arrays or shapes)."""
-    a, b = jax.eval_shape(functools.partial(_split, static), one_state)
-    return Layouts(layout(a), layout(b), layout(jax.eval_shape(functools.partial(_acted0, static), one_state)))
+    def first(st):
+        a, _ = _split(static, st)
+        acted = _acted0(static, st)
+        row = jnp.zeros((static.ppo.num_envs, record_width(static)[0]), jnp.float32)
+        return ActOut(a, acted.mask, acted.unit, acted.executed, acted.sampled, row)
+
+    return Layouts(layout(jax.eval_shape(first, one_state)),
+                   layout(jax.eval_shape(functools.partial(_split, static), one_state)[1]))
+
+
+class HostView:
+    """Reads chosen fields of a packed ActOut on the host ((S, ...) numpy), for the action and the
+    record row: slicing two leaves instead of rebuilding the whole tree."""
+
+    def __init__(self, lay: Layout, fields: tuple[str, ...] = ("executed", "row")) -> None:
+        index = jax.tree_util.tree_unflatten(lay.treedef, list(range(len(lay.specs))))
+        self.fields = {name: lay.specs[getattr(index, name)] for name in fields}
+
+    def __call__(self, packed) -> dict[str, np.ndarray]:
+        f, i = (np.asarray(x) for x in packed[:2])
+        out = {}
+        for name, (shape, dtype, group, off) in self.fields.items():
+            src = f if group == "f" else i
+            size = int(np.prod(shape, dtype=np.int64))
+            out[name] = src[:, off: off + size].reshape((src.shape[0],) + shape).astype(dtype, copy=False)
+        return out
+
+
+def _pack_out(lay: Layouts, a: Acting, acted: Acted, row) -> tuple:
+    f, i, _ = pack(lay.out, ActOut(a, acted.mask, acted.unit, acted.executed, acted.sampled, row))
+    return f, i
 
 
 def begin(static, lay: Layouts, dyn, state: ppo.CaseState):
     """Split the rollout's keys as ``ppo.rollout`` does and act on step 0 (``state.obs`` is already
-    what the agent sees). Returns (plan, acting, book, acted, record row, action)."""
+    what the agent sees). Returns (plan, packed book, packed act output)."""
     _, draws, _, step_keys = ppo.rollout_keys(static, dyn, state.key)
     # the rollout's random numbers in one vectorised draw: no threefry loop on the per-step path
     plan = (step_keys, draws, jax.vmap(functools.partial(ppo.act_noise, static))(step_keys[:, 0]))
     a, b = _split(static, state)
-    a, acted, row, action = _act(static, dyn, actor_of(state), plan, a, state.obs, 0)
-    return plan, pack(lay.acting, a), pack(lay.book, b), pack(lay.acted, acted), row, action
+    a, acted, row, _ = _act(static, dyn, actor_of(state), plan, a, state.obs, 0)
+    return plan, pack(lay.book, b), _pack_out(lay, a, acted, row)
 
 
-def act(static, lay: Layouts, dyn, actor, plan, packed, t, raw_obs):
-    """The critical path of vector step t: see the env's new observations, act."""
-    a, seen = _observe(static, unpack(lay.acting, packed), raw_obs)
-    a, acted, row, action = _act(static, dyn, actor, plan, a, seen, t)
-    return pack(lay.acting, a), pack(lay.acted, acted), row, action
+def act(static, lay: Layouts, dyn, actor, plan, prev, t, raw_obs):
+    """The critical path of vector step t: see the env's new observations, act (``prev``: the
+    previous act's packed output, which carries the acting state)."""
+    a, seen = _observe(static, unpack(lay.out, (*prev, ())).acting, raw_obs)
+    a, acted, row, _ = _act(static, dyn, actor, plan, a, seen, t)
+    return _pack_out(lay, a, acted, row)
 
 
-def book(static, lay: Layouts, dyn, packed_book, packed_prev, packed_now, env: HostStep):
-    """The bookkeeping of vector step t-1 (``packed_prev``: its act), run while the env steps t."""
-    acted = unpack(lay.acted, packed_prev)
-    stats_after = unpack(lay.acted, packed_now).obs_stats
+def book(static, lay: Layouts, dyn, packed_book, prev, now, env: HostStep):
+    """The bookkeeping of vector step t-1 (``prev``: its act's output), run while the env steps t
+    (``now``: step t's act output, whose statistics scale step t-1's final observations)."""
+    acted = _acted_of(unpack(lay.out, (*prev, ())))
+    stats_after = unpack(lay.out, (*now, ())).acting.obs_stats
     b, row = _book(static, dyn, unpack(lay.book, packed_book), acted, stats_after, env)
     return pack(lay.book, b), row
 
 
-def finish(static, lay: Layouts, dyn, state: ppo.CaseState, packed_acting, packed_book, packed_prev, rec,
-           env: HostStep, update):
-    """Finish the last step, then what ``ppo.train_update`` does after its rollout (``rec``: the
-    (T, N, W) records the host assembled)."""
-    a, seen = _observe(static, unpack(lay.acting, packed_acting), env.obs)
-    b, row = _book(static, dyn, unpack(lay.book, packed_book), unpack(lay.acted, packed_prev), a.obs_stats, env)
+def finish(static, lay: Layouts, dyn, state: ppo.CaseState, last, packed_book, rec, env: HostStep, update):
+    """Finish the last step, then what ``ppo.train_update`` does after its rollout (``last``: the
+    last act's output; ``rec``: the (T, N, W) records the host assembled)."""
+    o = unpack(lay.out, (*last, ()))
+    a, seen = _observe(static, o.acting, env.obs)
+    b, row = _book(static, dyn, unpack(lay.book, packed_book), _acted_of(o), a.obs_stats, env)
     rec = rec.at[-1, :, record_width(static)[0]:].set(row)
     next_key, _, post_key, _ = ppo.rollout_keys(static, dyn, state.key)
     ast = a.ast._replace(extra=b.extra)
@@ -285,28 +332,31 @@ class Records:
         self.rec[:, t, :, self.first:] = np.asarray(row)
 
 
-def collect(fns: dict[str, Any], env: HostVecEnv, dyn: ppo.Dyn, state: ppo.CaseState, steps: int,
+def collect(fns: dict[str, Any], lay: Layouts, env: HostVecEnv, dyn: ppo.Dyn, state: ppo.CaseState, steps: int,
             recs: Records, clock: dict[str, float] | None = None):
     """One rollout on the host: per vector step the critical call (observe, act), the action sent
     to the envs, then the previous step's bookkeeping while they step. Returns what ``finish``
-    takes after the records: (acting, book, last act, last env outputs)."""
-    plan, pa, pb, prev, row, action = fns["begin"](dyn, state)
-    recs.acted(0, row)
+    takes besides the records: (last act output, book, last env outputs)."""
+    view = HostView(lay.out)
+    plan, pb, prev = fns["begin"](dyn, state)
+    o = view(prev)
+    recs.acted(0, o["row"])
     actor = actor_of(state)
-    env.send(np.asarray(action))
+    env.send(o["executed"])
     out = env.receive()
     for t in range(1, steps):
-        pa, now, row, action = fns["act"](dyn, actor, plan, pa, np.int32(t), out.obs)
-        env.send(np.asarray(action))
+        now = fns["act"](dyn, actor, plan, prev, np.int32(t), out.obs)
+        o = view(now)
+        env.send(o["executed"])
         pb, done_row = fns["book"](dyn, pb, prev, now, out)
-        recs.acted(t, row)
+        recs.acted(t, o["row"])
         recs.booked(t - 1, done_row)
         prev = now
         t0 = time.perf_counter()
         out = env.receive()
         if clock is not None:
             clock["env_wait_s"] = clock.get("env_wait_s", 0.0) + time.perf_counter() - t0
-    return pa, pb, prev, out
+    return prev, pb, out
 
 
 class Runner:
@@ -335,9 +385,10 @@ class Runner:
         (info leaves (S, 1))."""
         t0 = time.perf_counter()
         recs = Records(self.static, len(self.seeds))
-        pa, pb, prev, out = collect(self.fns, self.env, dyn, state, self.static.ppo.num_steps, recs, self.clock)
+        last, pb, out = collect(self.fns, self.fns["layouts"], self.env, dyn, state, self.static.ppo.num_steps,
+                                recs, self.clock)
         t1 = time.perf_counter()
-        state, info = self.fns["finish"](dyn, state, pa, pb, prev, recs.rec, out, np.int32(update))
+        state, info = self.fns["finish"](dyn, state, last, pb, recs.rec, out, np.int32(update))
         jax.block_until_ready(state.params)
         self.clock["rollout_s"] = self.clock.get("rollout_s", 0.0) + t1 - t0
         self.clock["update_s"] = self.clock.get("update_s", 0.0) + time.perf_counter() - t1
@@ -375,18 +426,19 @@ def _compiled(static: ppo.Static, s: int, dyn: ppo.Dyn, state: ppo.CaseState) ->
         lay = _layouts(static, jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state_s))
         vm = lambda f, axes: jax.vmap(functools.partial(f, static, lay), in_axes=axes)
         bg = jax.jit(vm(begin, (0, 0)))
-        plan_s, pa_s, pb_s, acted_s, _, _ = jax.eval_shape(bg, dyn_s, state_s)
+        plan_s, pb_s, out_s = jax.eval_shape(bg, dyn_s, state_s)
         env_s, t_s = _env_out_shape(static, s), jax.ShapeDtypeStruct((), jnp.int32)
         rec_s = jax.ShapeDtypeStruct((s, static.ppo.num_steps, static.ppo.num_envs, record_width(static)[1]),
                                      jnp.float32)
         _CACHE[key] = {
+            "layouts": lay,
             "begin": bg.lower(dyn_s, state_s).compile(),
-            "act": jax.jit(vm(act, (0, 0, 0, 0, None, 0)), donate_argnums=(3,)).lower(
-                dyn_s, actor_of(state_s), plan_s, pa_s, t_s, env_s.obs).compile(),
+            "act": jax.jit(vm(act, (0, 0, 0, 0, None, 0))).lower(
+                dyn_s, actor_of(state_s), plan_s, out_s, t_s, env_s.obs).compile(),
             "book": jax.jit(vm(book, (0, 0, 0, 0, 0)), donate_argnums=(1,)).lower(
-                dyn_s, pb_s, acted_s, acted_s, env_s).compile(),
-            "finish": jax.jit(vm(finish, (0, 0, 0, 0, 0, 0, 0, None))).lower(
-                dyn_s, state_s, pa_s, pb_s, acted_s, rec_s, env_s, t_s).compile(),
+                dyn_s, pb_s, out_s, out_s, env_s).compile(),
+            "finish": jax.jit(vm(finish, (0, 0, 0, 0, 0, 0, None))).lower(
+                dyn_s, state_s, out_s, pb_s, rec_s, env_s, t_s).compile(),
         }
     return _CACHE[key]
 
@@ -517,7 +569,7 @@ def collect_states(static: ppo.Static, dyn: ppo.Dyn, state: ppo.CaseState, keys:
                             if static.env.normalize_obs else jnp.asarray(raw))
         runner.compile(dyn, st)
         recs = Records(static, len(runner.seeds))
-        collect(runner.fns, runner.env, dyn, st, static.ppo.num_steps, recs)
+        collect(runner.fns, runner.fns["layouts"], runner.env, dyn, st, static.ppo.num_steps, recs)
         obs = recs.rec[..., : static.env.obs_dim]
     finally:
         runner.close()
