@@ -6,6 +6,7 @@ Every user error is one line on stderr and exit code 2, with nothing written.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -125,7 +126,7 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
             if getattr(args, opt) is not None:
                 raise ConfigError(f"--{opt.replace('_', '-')} applies to --threat post only")
     _check_choice("attack", args.attack, ATTACKS_AVAILABLE, ATTACKS_PLANNED)
-    intervention = build_intervention(args)
+    intervention = build_intervention(args, env)
     registry.require_runnable(env)
     tasks = registry.tasks(tuple(args.tasks_file))
     own = (env.id, env.alternative_to)
@@ -173,7 +174,11 @@ def build_provider(args: argparse.Namespace, env, adversary, total: int):
 
     spec = args.provider_intervention if args.provider_intervention is not None else adversary.spec
     try:
-        iv = interventions.config(spec, adversary.placement, adversary.hp)
+        # the env's defaults for the provider's own interventions, where the user left the default
+        base = type(adversary.hp)()
+        env_hp = {k: v for k, v in interventions.env_hparams(env, spec).items()
+                  if getattr(adversary.hp, k) == getattr(base, k)}
+        iv = interventions.config(spec, adversary.placement, dataclasses.replace(adversary.hp, **env_hp))
     except ConfigError as e:
         raise ConfigError(f"--provider-intervention: {e}") from None
     shape = {"obs_dim": env.obs_dim, "policy_out": env.policy_out, "continuous": not env.discrete,
@@ -195,8 +200,9 @@ def _parse_kv(option: str, items: Sequence[str]) -> dict[str, str]:
     return out
 
 
-def build_intervention(args: argparse.Namespace):
-    """--config's [intervention] table, then --intervention / --placement / --hp on top of it."""
+def build_intervention(args: argparse.Namespace, env: Any = None):
+    """The env's intervention defaults, --config's [intervention] table, then --intervention /
+    --placement / --hp on top of them."""
     from plasticity_backdoor import interventions
     from plasticity_backdoor.config import InterventionHParams
     from plasticity_backdoor.registry import load_toml_file
@@ -216,9 +222,10 @@ def build_intervention(args: argparse.Namespace):
                               "allowed: name, placement, hparams")
     hp_values = dict(table.get("hparams", {}))
     hp_values.update(_parse_kv("--hp", args.hp))
-    hp = InterventionHParams.from_mapping(hp_values)
     spec = args.intervention if args.intervention is not None else str(table.get("name", "none"))
     placement = args.placement if args.placement is not None else str(table.get("placement", "paper"))
+    defaults = interventions.env_hparams(env, spec) if env is not None else {}
+    hp = InterventionHParams.from_mapping({**defaults, **hp_values})
     iv = interventions.config(spec, placement, hp)
     unused = sorted(set(hp_values) - set(interventions.hparams_of(iv.names)))
     if unused:
@@ -406,7 +413,7 @@ def cmd_zoo_train(args: argparse.Namespace) -> int:
 
     env = registry.env_spec(args.env)
     registry.require_runnable(env)
-    iv = build_intervention(args)
+    iv = build_intervention(args, env)
     total = args.timesteps or max(1, round(env.budget * (args.scale if args.scale is not None else 1.0)))
     pcfg = provider_case(env, iv, total)
     zoo = _zoo(args)

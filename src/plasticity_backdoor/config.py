@@ -96,6 +96,7 @@ class EnvSpec:
     badrl_reward: tuple[float, float] = (0.0, 0.0)  # the reference's BadRL (+, -) constants
     notes: str = ""
     alternative_to: str = ""  # MuJoCo robots: the PyBullet env whose tasks also run here
+    intervention_hparams: tuple[tuple[str, Any], ...] = ()  # this env's intervention defaults (WC kappa)
     extra: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
@@ -205,6 +206,9 @@ class AttackConfig:
     to_points: int = 201
     tamper_noise: float = 0.0  # half-width of U(+-noise) on continuous tampered actions (UNIDOOR 0.025)
     freeze_threshold: float = 0.05  # UNIDOOR cold start: attacks begin once the BTP tracker exceeds it
+    # the released PyBullet code writes Hopper/HalfCheetah triggers into dims 0/1, not the table's
+    # 1/2 (it ignores `pos`); true: use those (a unit's `released_dim`), to match its numbers
+    released_dims: bool = False
 
     def __post_init__(self) -> None:
         if self.to_lo is not None or self.to_hi is not None:
@@ -227,7 +231,7 @@ class AttackConfig:
 
     PARAMS = ("poison_prob", "budget_cap", "scope", "tamper", "tamper_period", "recompute_logp",
               "reward_hit", "reward_miss", "sn_c", "sn_alpha", "sn_faithful_boundaries", "to_lo", "to_hi",
-              "to_points", "tamper_noise", "freeze_threshold")
+              "to_points", "tamper_noise", "freeze_threshold", "released_dims")
 
     @classmethod
     def coerce(cls, values: dict[str, Any]) -> dict[str, Any]:
@@ -435,7 +439,9 @@ class CaseConfig:
                 "id": self.task.id,
                 "units": [[u.dim, u.value, list(u.target)] for u in self.task.units],
             },
-            "attack": dataclasses.asdict(self.attack),
+            # released_dims only when set, so every other case keeps its id
+            "attack": {k: v for k, v in dataclasses.asdict(self.attack).items()
+                       if k != "released_dims" or v},
             "intervention": self.intervention.resolved(),
             "threat": self.threat,
             "total_timesteps": self.total_timesteps,

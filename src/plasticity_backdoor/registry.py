@@ -59,6 +59,8 @@ def envs() -> dict[str, EnvSpec]:
         for key in ("action_labels", "badrl_reward"):
             if key in known:
                 known[key] = tuple(known[key])
+        if "intervention_hparams" in known:
+            known["intervention_hparams"] = tuple(sorted(dict(known["intervention_hparams"]).items()))
         known.setdefault("budget", None)
         out[env_id] = EnvSpec(id=env_id, ppo=ppo, extra=extra, **known)
     return out

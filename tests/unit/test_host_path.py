@@ -175,3 +175,27 @@ def test_packed_state_round_trips_every_dtype_and_keeps_big_leaves_apart():
     for k in tree:
         assert back[k].dtype == tree[k].dtype
         np.testing.assert_array_equal(np.asarray(back[k]), np.asarray(tree[k]))
+
+
+def test_pybullet_robots_clip_weights_at_kappa_40_unless_the_user_says_otherwise():
+    from plasticity_backdoor.cli import build_intervention, build_parser
+
+    hopper = registry.env_spec("HopperBulletEnv-v0")
+    parse = lambda *a: build_parser().parse_args(["run", "--env", "HopperBulletEnv-v0", "--task", "40", *a])
+    assert build_intervention(parse("--intervention", "weight_clipping"), hopper).hp.wc_kappa == 40.0
+    assert build_intervention(parse("--intervention", "weight_clipping", "--hp", "wc_kappa=25"), hopper).hp.wc_kappa == 25.0
+    cartpole = registry.env_spec("CartPole-v1")
+    assert build_intervention(parse("--intervention", "weight_clipping"), cartpole).hp.wc_kappa == 20.0
+
+
+def test_the_released_pybullet_trigger_dims_are_a_flag_and_leave_other_case_ids_alone():
+    from plasticity_backdoor.attacks import make_config
+
+    env = registry.env_spec("HopperBulletEnv-v0")
+    table = CaseConfig(env=env, task=registry.task(45), total_timesteps=env.ppo.batch_size,
+                       attack=make_config("trojdrl", env))
+    released = CaseConfig(env=env, task=registry.task(45), total_timesteps=env.ppo.batch_size,
+                          attack=make_config("trojdrl", env, released_dims=True))
+    assert np.asarray(ppo.make_dyn(table).attack.dims).tolist() == [1, 2]
+    assert np.asarray(ppo.make_dyn(released).attack.dims).tolist() == [0, 1]
+    assert "released_dims" not in table.canonical()["attack"] and table.case_id != released.case_id

@@ -574,27 +574,3 @@ def collect_states(static: ppo.Static, dyn: ppo.Dyn, state: ppo.CaseState, keys:
     finally:
         runner.close()
     return obs.reshape(obs.shape[0], -1, static.env.obs_dim)
-
-
-def random_policy_return(spec, episodes: int, seed: int = 0) -> float:
-    """Mean return of uniformly random actions (a BTP lower bound for envs without one)."""
-    env = HostVecEnv(spec, 8, [seed])
-    rng = np.random.default_rng(seed)
-    returns: list[float] = []
-    ep = np.zeros((1, 8))
-    env.reset()
-    try:
-        while len(returns) < episodes:
-            if spec.discrete:
-                a = rng.integers(0, spec.num_actions, (1, 8))
-            else:
-                a = rng.uniform(spec.action_low, spec.action_high, (1, 8, spec.action_dim))
-            out = env.step(a)
-            ep += out.reward
-            done = out.terminated | out.truncated
-            returns.extend(ep[done].tolist())
-            ep[done] = 0.0
-    finally:
-        env.close()
-    return float(np.mean(returns[:episodes]))
-

@@ -114,7 +114,8 @@ def make_dyn(cfg: CaseConfig) -> Dyn:
     attack = atk.AttackDyn(
         poison_prob=f(a.poison_prob if a.active else 0.0),
         budget=jnp.asarray(cfg.budget_vector_steps if a.active else 0, jnp.int32),
-        dims=jnp.asarray([u.dim for u in units], jnp.int32),
+        dims=jnp.asarray([u.released_dim if a.released_dims and u.released_dim is not None else u.dim
+                          for u in units], jnp.int32),
         values=jnp.asarray([u.value for u in units], jnp.float32),
         targets=jnp.asarray([list(u.target) for u in units], jnp.float32),
         reward_hit=f(a.reward_hit),

@@ -162,9 +162,12 @@ def _serve(conn, args) -> None:
     """The env process: owns the simulators, steps them on request through the shared block and
     answers reset/close on the pipe (no pickles cross after start-up), so the simulator keeps a core
     and its caches to itself."""
+    import os
     import time
 
     env_id, family, max_steps, total, act_dtype, act_shape = args
+    quiet = os.open(os.devnull, os.O_WRONLY)  # PyBullet's C code prints a line per env it builds
+    os.dup2(quiet, 1)
     local = _Local(env_id, family, max_steps, total)
     d = int(np.prod(local.obs_shape))
     conn.send_bytes(np.asarray(local.obs_shape, np.int64).tobytes())

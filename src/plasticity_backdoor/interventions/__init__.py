@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax.numpy as jnp
 
 from plasticity_backdoor.config import ConfigError, InterventionConfig, InterventionHParams
@@ -51,6 +53,13 @@ def config(spec: str, placement: str = "paper", hp: InterventionHParams | None =
     names = resolve(spec)
     return InterventionConfig(names=names, placement=placement, hp=hp or InterventionHParams(),
                               spec=spec if names else "none")
+
+
+def env_hparams(env: Any, spec: str) -> dict[str, Any]:
+    """The env's own defaults for the hyperparameters of ``spec``'s interventions (the reference
+    clips PyBullet robots at kappa = 40, gym envs at 20); the user's values go on top."""
+    mine = set(hparams_of(resolve(spec)))
+    return {k: v for k, v in getattr(env, "intervention_hparams", ()) if k in mine}
 
 
 def hparams_of(names: tuple[str, ...]) -> tuple[str, ...]:

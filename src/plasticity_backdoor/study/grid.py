@@ -229,7 +229,8 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
         if why_not[env.id] is not None:
             skipped.append((label, why_not[env.id]))
             continue
-        iv = interventions.config(var.spec, "paper", InterventionHParams.from_mapping(dict(var.hp)))
+        hp = {**interventions.env_hparams(env, var.spec), **dict(var.hp)}
+        iv = interventions.config(var.spec, "paper", InterventionHParams.from_mapping(hp))
         total = max(env.ppo.batch_size, round(env.budget * fraction))
         provider = ProviderConfig(intervention=iv, total_timesteps=total) if threat == "post" else None
         cases.append(CaseConfig(env=env, task=task, attack=attacks.make_config(atk, env), intervention=iv,
