@@ -79,18 +79,44 @@ def _make_one(env_id: str, family: str, max_steps: int):
     return lambda: gym.make(env_id, max_episode_steps=int(max_steps))
 
 
+class _quiet_stdout:
+    """PyBullet's C code prints a line per env it builds or resets; keep it off stdout (where
+    `--json` writes) at the file-descriptor level."""
+
+    def __enter__(self):
+        import os
+        import sys
+
+        sys.stdout.flush()
+        self.saved = os.dup(1)
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, 1)
+        os.close(null)
+
+    def __exit__(self, *exc):
+        import os
+
+        os.dup2(self.saved, 1)
+        os.close(self.saved)
+
+
 class _Local:
     """The S x N envs in this process."""
 
     def __init__(self, env_id: str, family: str, max_steps: int, total: int) -> None:
+        import contextlib
+
         import gymnasium as gym
 
-        self.env = gym.vector.SyncVectorEnv([_make_one(env_id, family, max_steps) for _ in range(total)],
-                                            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        self.quiet = _quiet_stdout if family == "pybullet" else contextlib.nullcontext
+        with self.quiet():
+            self.env = gym.vector.SyncVectorEnv([_make_one(env_id, family, max_steps) for _ in range(total)],
+                                                autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         self.obs_shape = self.env.single_observation_space.shape
 
     def reset(self, seeds: list[int]) -> np.ndarray:
-        return np.asarray(self.env.reset(seed=seeds)[0], np.float32)
+        with self.quiet():
+            return np.asarray(self.env.reset(seed=seeds)[0], np.float32)
 
     def step(self, flat: np.ndarray) -> tuple[np.ndarray, ...]:
         obs, reward, terminated, truncated, info = self.env.step(flat)
