@@ -38,8 +38,17 @@ def test_ppo_overrides_and_defaults():
     assert (hc.ppo.num_envs, hc.ppo.num_steps, hc.ppo.num_minibatches, hc.ppo.update_epochs) == (1, 2048, 32, 10)
     assert envs["BipedalWalker-v3"].asr_eps == 0.1 and envs["Pendulum-v1"].asr_eps == 0.05
     assert [k for k, e in envs.items() if e.cold_start] == [
-        "MountainCar-v0", "BipedalWalker-v3", "HalfCheetahBulletEnv-v0", "MPE_simple_tag_v3",
+        "MountainCar-v0", "BipedalWalker-v3", "HalfCheetahBulletEnv-v0", "HalfCheetah-v5", "MPE_simple_tag_v3",
         "MPE_simple_world_comm_v3"]
+    # the MuJoCo robots mirror the PyBullet ones: settings, normalisation, tasks and kappa 40
+    for mj, pb in (("Hopper-v5", "HopperBulletEnv-v0"), ("Reacher-v5", "ReacherBulletEnv-v0"),
+                   ("HalfCheetah-v5", "HalfCheetahBulletEnv-v0")):
+        a, b = envs[mj], envs[pb]
+        assert a.alternative_to == pb and a.ppo == b.ppo and a.budget == b.budget
+        assert (a.normalize_obs, a.normalize_reward, a.obs_clip) == (True, True, 10.0)
+        assert dict(a.intervention_hparams) == dict(b.intervention_hparams) == {"wc_kappa": 40.0}
+    assert (envs["Hopper-v5"].btp_lower, envs["Reacher-v5"].btp_lower, envs["HalfCheetah-v5"].btp_lower) == (
+        16.6, -42.8, -288.0)
 
 
 def test_tasks_match_the_paper_table():
