@@ -217,6 +217,19 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path: str, dpi: int = 120) -> str:
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def _in_order(present) -> list[str]:
+    """Settings in the paper's order (None, the seven, the combinations), then any others."""
+    known = ["none", *SINGLE, *COMBINATIONS]
+    return [s for s in known if s in present] + sorted(set(present) - set(known))
+
+
 def fig_impact(runs: list[dict], path: str) -> str | None:
     """ΔASR and ΔBTP of each intervention vs None, per env, one row of panels per threat model."""
     rows = [r for r in runs if r["attack"] != "none"]
@@ -247,10 +260,7 @@ def fig_impact(runs: list[dict], path: str) -> str | None:
             ax.set_title(f"{THREAT_LABELS[t]}: {metric.upper()}")
             if i == 0 and j == 0:
                 ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, 120)
 
 
 def fig_asr_btp(runs: list[dict], path: str) -> str | None:
@@ -275,10 +285,7 @@ def fig_asr_btp(runs: list[dict], path: str) -> str | None:
         ax.set_ylim(-0.05, 1.05)
         ax.set_title(f"{THREAT_LABELS[t]}: every run")
         ax.legend(fontsize=6, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, 120)
 
 
 def density(x: np.ndarray, y: np.ndarray, grid: np.ndarray) -> np.ndarray:
@@ -297,8 +304,7 @@ def fig_asr_btp_contours(runs: list[dict], path: str) -> str | None:
     every attack and task, the runs as dots, the None setting's mode marked in every panel."""
     rows = [r for r in runs if r["attack"] != "none"]
     threats = [t for t in ("scratch", "post") if any(r["threat"] == t for r in rows)]
-    settings = [s for s in ["none", *SINGLE, *COMBINATIONS] if any(r["intervention"] == s for r in rows)]
-    settings += sorted({r["intervention"] for r in rows} - set(settings))
+    settings = _in_order({r["intervention"] for r in rows})
     if not threats or not settings:
         return None
     plt = _plt()
@@ -336,10 +342,7 @@ def fig_asr_btp_contours(runs: list[dict], path: str) -> str | None:
     for ax in axes[:, 0]:
         ax.set_ylabel("ASR")
     fig.suptitle("ASR-BTP density per setting (x: the None setting's densest point)", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, 110)
 
 
 def _series(store: Store, r: dict, name: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -381,8 +384,7 @@ def fig_sam_sharpness(store: Store, runs: list[dict], path: str) -> str | None:
     a.set_title("under attack: None vs SAM (median, 25-75% band)")
     if a.lines:
         a.legend(fontsize=8)
-    order = [s for s in ["none", *SINGLE, *COMBINATIONS] if s in finals] + sorted(set(finals) - {"none", *SINGLE,
-                                                                                                  *COMBINATIONS})
+    order = _in_order(finals)
     b.boxplot([finals[s] for s in order], showfliers=True)
     b.set_xticks(range(1, len(order) + 1))
     b.set_xticklabels([setting_label(s) for s in order], rotation=35, ha="right", fontsize=8)
@@ -393,10 +395,7 @@ def fig_sam_sharpness(store: Store, runs: list[dict], path: str) -> str | None:
         ratio = np.median(finals["none"]) / max(np.median(finals["sam"]), 1e-12)
         title += f"\nmedian None / median SAM = {ratio:.2f}x"
     b.set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, 120)
 
 
 def fig_rank_heatmaps(runs: list[dict], path: str) -> str | None:
@@ -421,10 +420,7 @@ def fig_rank_heatmaps(runs: list[dict], path: str) -> str | None:
         ax.set_yticklabels([f"Task{t}" for t in tasks], fontsize=8)
         ax.set_title(f"mean rank: {p.replace('_', ' ')}")
         fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, 120)
 
 
 def fig_grad_dot(store: Store, runs: list[dict], path: str) -> str | None:
@@ -456,10 +452,7 @@ def fig_grad_dot(store: Store, runs: list[dict], path: str) -> str | None:
         ax.set_title(f"{setting_label(r['intervention'])}, {r['env']} Task{r['task']} {ATTACK_LABELS[r['attack']]}\n"
                      f"update {mats['updates'][-1]}; green: the triggered state (index {ti})", fontsize=9)
         fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, 120)
 
 
 def fig_curves(store: Store, runs: list[dict], path: str) -> str | None:
@@ -490,10 +483,7 @@ def fig_curves(store: Store, runs: list[dict], path: str) -> str | None:
         axes[a].ticklabel_format(axis="y", useOffset=False)
         if axes[a].lines:
             axes[a].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, 120)
 
 
 def write_report(db: str, out: str) -> dict[str, Any]:
