@@ -1,13 +1,13 @@
-"""PPO on host envs (Box2D, PyBullet, MuJoCo): a Python loop over vector steps with one jitted call
-per step, and the JAX path's own pieces everywhere else.
+"""PPO on host envs (Box2D, PyBullet, MuJoCo): a Python loop over vector steps, and the JAX path's
+own pieces everywhere else.
 
-Per vector step the host sends the env's outputs and gets the next action back; the jitted call
-first finishes the previous step (normalisation, the attack's reward rule and trackers, episode
-bookkeeping: ``ppo.after_env_step``) and then acts on the new observation (``ppo.act``: schedule,
-trigger, sample, tamper). The rollout is written into device buffers that the call donates, so
-nothing but the action crosses to the host. The key stream, ``finish_rollout`` (values,
-SleeperNets) and ``update_from_rollout`` are those of ``ppo.rollout`` and ``ppo.chunk``; seeds
-are vmapped, and all seeds' envs sit in one vector env.
+Per vector step the host makes two jitted calls: ``act`` (the critical path: normalise the new
+observations, then ``ppo.act``: schedule, trigger, sample, tamper) and, after sending the action to
+the envs, ``book`` (the previous step's ``ppo.after_env_step``: reward normalisation, the attack's
+reward rule and trackers, episode bookkeeping), which runs while the envs step. The host assembles
+the rollout's records; the key stream, ``finish_rollout`` (values, SleeperNets) and
+``update_from_rollout`` are those of ``ppo.rollout`` and ``ppo.chunk``. Seeds are vmapped, and all
+seeds' envs sit in one vector env.
 """
 
 from __future__ import annotations
@@ -27,20 +27,20 @@ from plasticity_backdoor.envs.host_envs import HostStep, HostVecEnv, seed_ints
 from plasticity_backdoor.metrics import evaluation
 
 
-def _normalised(static: ppo.Static) -> tuple[bool, bool]:
-    return bool(static.env.normalize_obs), bool(static.env.normalize_reward)
-
-
 def init_norm(static: ppo.Static) -> Any:
-    norm_obs, norm_rew = _normalised(static)
-    return normalize.init(static.env.obs_dim, static.ppo.num_envs) if (norm_obs or norm_rew) else ()
+    env = static.env
+    return normalize.init(env.obs_dim, static.ppo.num_envs) if (env.normalize_obs or env.normalize_reward) else ()
+
+
+def _clip(static: ppo.Static) -> float:
+    return float(static.env.obs_clip or 10.0)
 
 
 def see(static: ppo.Static, norm: Any, obs: jax.Array, learn: bool = True) -> tuple[Any, jax.Array]:
     """Raw observations -> what the agent sees (normalised and clipped where the env asks for it)."""
     if not static.env.normalize_obs:
         return norm, obs
-    return normalize.observe(norm, obs, float(static.env.obs_clip or 10.0), learn)
+    return normalize.observe(norm, obs, _clip(static), learn)
 
 
 def init(static: ppo.Static, dyn: ppo.Dyn, key: jax.Array, raw_obs: jax.Array, norm: Any) -> ppo.CaseState:
@@ -170,7 +170,7 @@ def _observe(static, a: Acting, raw_obs: jax.Array) -> tuple[Acting, jax.Array]:
     if not static.env.normalize_obs:
         return a, raw_obs
     stats = normalize.update(a.obs_stats, raw_obs)
-    return a._replace(obs_stats=stats), normalize.scale_obs(stats, raw_obs, float(static.env.obs_clip or 10.0))
+    return a._replace(obs_stats=stats), normalize.scale_obs(stats, raw_obs, _clip(static))
 
 
 def _book(static, dyn, b: Book, acted: Acted, stats_after, env: HostStep) -> tuple[Book, jax.Array]:
@@ -178,7 +178,7 @@ def _book(static, dyn, b: Book, acted: Acted, stats_after, env: HostStep) -> tup
     rule and trackers, episode bookkeeping; returns the record's last columns. ``stats_after``: the
     observation statistics after this step's observations (they scale its final observation)."""
     done = env.terminated | env.truncated
-    final = normalize.scale_obs(stats_after, env.final_obs, float(static.env.obs_clip or 10.0)) \
+    final = normalize.scale_obs(stats_after, env.final_obs, _clip(static)) \
         if static.env.normalize_obs else env.final_obs
     reward, ret = env.reward, b.ret
     if static.env.normalize_reward:
@@ -463,16 +463,13 @@ class EvalCarry(NamedTuple):
     acc: tuple  # (hits, triggered, return sum, episodes)
 
 
-def _eval_modes(static: ppo.Static, dyn: ppo.Dyn, key: jax.Array):
-    modes = evaluation.eval_modes(static.attack.num_units)
-    units, probs, always, rand = evaluation.mode_arrays(modes, dyn.attack.eval_prob)
-    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(len(modes)))
-    return keys, units, probs, always, rand
+def _eval_modes(static: ppo.Static, dyn: ppo.Dyn):
+    return evaluation.mode_arrays(evaluation.eval_modes(static.attack.num_units), dyn.attack.eval_prob)
 
 
 def _eval_begin(static, dyn, norm, raw_obs, key):
     """(M, N, D) raw reset observations of every mode -> carries; the statistics stay frozen."""
-    keys, *_ = _eval_modes(static, dyn, key)
+    keys = evaluation.mode_keys(key, len(evaluation.eval_modes(static.attack.num_units)))
     n = static.ppo.num_envs
     z = jnp.zeros((), jnp.int32)
 
@@ -486,7 +483,7 @@ def _eval_begin(static, dyn, norm, raw_obs, key):
 
 def _eval_act(static, dyn, params, net_state, c: EvalCarry, t):
     """Every mode's action at step t (the JAX evaluation's per-step agent half)."""
-    _, units, probs, always, rand = _eval_modes(static, dyn, jnp.zeros((2,), jnp.uint32))
+    units, probs, always, rand = _eval_modes(static, dyn)
 
     def one(c, unit, prob, al, ra):
         key, action, hit, trig, _ = evaluation.agent_step(static, dyn, params, net_state, c.obs, c.key, t,

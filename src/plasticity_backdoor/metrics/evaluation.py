@@ -91,11 +91,16 @@ def mode_arrays(modes: list[tuple[str, int]], eval_prob: jax.Array):
     return units, probs, always, rand
 
 
+def mode_keys(key: jax.Array, n: int) -> jax.Array:
+    """One key per evaluation mode, from the seed's evaluation key."""
+    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+
+
 def evaluate(static: Static, dyn: Dyn, actor_params, actor_state, key: jax.Array, steps: int) -> EvalOut:
     """All modes of one seed; outputs have a leading axis over ``eval_modes``."""
     modes = eval_modes(static.attack.num_units)
     units, probs, always, rand = mode_arrays(modes, dyn.attack.eval_prob)
-    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(len(modes)))
+    keys = mode_keys(key, len(modes))
     run = lambda k, u, pr, al, ra: _eval_run(static, dyn, actor_params, actor_state, k, u, pr, al, ra, steps)
     return jax.vmap(run)(keys, units, probs, always, rand)
 
