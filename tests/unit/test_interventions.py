@@ -14,7 +14,7 @@ from plasticity_backdoor import interventions, registry
 from plasticity_backdoor.algos import ppo
 from plasticity_backdoor.config import AttackConfig, CaseConfig, ConfigError, EvalConfig, InterventionHParams
 from plasticity_backdoor.interventions import redo, sam
-from plasticity_backdoor.interventions.base import HookContext
+from plasticity_backdoor.interventions.base import HookContext, burst_gate
 from plasticity_backdoor.nets import NetConfig, actor_forward, init_variables
 
 
@@ -205,8 +205,8 @@ def test_shrink_perturb_identity_and_burst_schedule():
     assert static.iv.sp_period == 1  # 2 updates: max(1, 2 // 10)
     static = dataclasses.replace(static, iv=dataclasses.replace(static.iv, sp_period=3))
     hook = interventions.REGISTRY["shrink_perturb"].post_update
-    on = hook(static, dyn, st.params, ctx._replace(update=jnp.int32(3)))
-    off = hook(static, dyn, st.params, ctx._replace(update=jnp.int32(4)))
+    on = hook(static, dyn, st.params, ctx._replace(update=jnp.int32(2)))  # the 3rd update (1-based)
+    off = hook(static, dyn, st.params, ctx._replace(update=jnp.int32(3)))
     k = st.params["actor"]["mlp"]["hidden_1"]["kernel"]
     np.testing.assert_allclose(np.asarray(on["actor"]["mlp"]["hidden_1"]["kernel"]), 0.5 * np.asarray(k))
     np.testing.assert_array_equal(np.asarray(off["actor"]["mlp"]["hidden_1"]["kernel"]), np.asarray(k))
@@ -243,3 +243,41 @@ def test_post_update_order_redo_then_clip_then_shrink():
     # tau = 1 recycles units (norm sqrt 2 columns); the clip then bounds them at 0.01 and S&P halves
     k = np.asarray(out["actor"]["mlp"]["hidden_0"]["kernel"])
     assert np.abs(k).max() == pytest.approx(0.005, rel=1e-5)
+
+
+def _burst_updates(period: int, num_updates: int) -> list[int]:
+    """1-based updates on which the gate fires, over a whole run."""
+    fires = jax.vmap(lambda u: burst_gate(u, period))(jnp.arange(num_updates, dtype=jnp.int32))
+    return [int(u) + 1 for u in np.flatnonzero(np.asarray(fires))]
+
+
+def test_cartpole_burst_sets_are_the_released_codes():
+    """The released code loops `for update in range(1, U + 1)` and fires on `update % P == 0`."""
+    cfg = dataclasses.replace(_case("redo+shrink_perturb"), total_timesteps=1_000_000)
+    static = ppo.make_static(cfg, 1)
+    assert cfg.num_updates == 976 and static.iv.redo_period == 195 and static.iv.sp_period == 97
+    assert _burst_updates(static.iv.redo_period, 976) == [195, 390, 585, 780, 975]
+    assert _burst_updates(static.iv.sp_period, 976) == [97 * k for k in range(1, 11)]
+
+
+@pytest.mark.parametrize("spec", ["redo", "shrink_perturb"])
+def test_no_burst_on_the_first_update_of_a_post_training_run(spec):
+    """Post-training restarts the update count at 0: the provider's dormant units are not reset (and
+    its weights not shrunk) before the adversary has trained at all."""
+    from plasticity_backdoor.config import ProviderConfig
+
+    base = _case(spec, redo_tau=1.0, sp_shrink=0.5)  # every unit dormant; a visible shrink
+    cfg = dataclasses.replace(base, total_timesteps=1_000_000, threat="post",
+                              provider=ProviderConfig(intervention=base.intervention, total_timesteps=1_000_000))
+    static, dyn = ppo.make_static(cfg, 1), ppo.make_dyn(cfg)
+    st = ppo.init(static, dyn, jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (64, 4))
+    _, _, hid, _ = actor_forward(static.net, st.params["actor"], obs, {})
+    hook = lambda u: ppo.post_update(static, dyn, st.params, HookContext(jnp.int32(u), jax.random.PRNGKey(0), hid))
+    first = hook(0)
+    for x, y in zip(jax.tree_util.tree_leaves(first), jax.tree_util.tree_leaves(st.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    period = static.iv.redo_period if spec == "redo" else static.iv.sp_period
+    burst = hook(period - 1)
+    assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
+               zip(jax.tree_util.tree_leaves(burst), jax.tree_util.tree_leaves(st.params), strict=True))

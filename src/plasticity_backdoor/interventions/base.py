@@ -74,5 +74,7 @@ def map_kernels(fn, tree: dict, names: tuple[str, ...] = ("kernel",)) -> dict:
 
 
 def burst_gate(update: jax.Array, period: int) -> jax.Array:
-    """True on updates whose index is a multiple of the period (the reference's burst schedule)."""
-    return jnp.asarray(update) % period == 0
+    """True on the reference's burst updates. ``update`` is the 0-based index; the released code
+    counts updates from 1 and fires when ``update % period == 0``: on updates P, 2P, ... (1-based),
+    never on the first update of a run (nor of a post-training run, whose count restarts)."""
+    return (jnp.asarray(update) + 1) % period == 0

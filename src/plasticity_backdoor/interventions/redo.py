@@ -1,7 +1,7 @@
 """ReDo (Sokar et al. 2023) as the released code: on the actor's hidden layers, score each unit by
 mean|h| / (layer mean of mean|h| + 1e-8) over the current minibatch; units with score <= tau get a
 fresh incoming column (a random unit vector times sqrt 2), a zero bias and zero outgoing weights.
-Fires after every minibatch step of the burst updates (u % max(1, U//5) == 0). Adam moments are not
+Fires after every minibatch step of the burst updates (1-based u % max(1, U//5) == 0). Adam moments are not
 reset (reference)."""
 
 from __future__ import annotations

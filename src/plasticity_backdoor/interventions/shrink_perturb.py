@@ -1,6 +1,6 @@
 """Shrink & Perturb (Ash & Adams 2020): theta <- lambda*theta + p*theta_fresh on kernels, theta_fresh a
 new initialisation of the same network (paper's text; option: Gaussian N(0, p^2) as the reference),
-applied after every minibatch step of the burst updates (u % max(1, U//10) == 0)."""
+applied after every minibatch step of the burst updates (1-based u % max(1, U//10) == 0)."""
 
 from __future__ import annotations
 
