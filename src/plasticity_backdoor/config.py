@@ -96,7 +96,7 @@ class EnvSpec:
     badrl_reward: tuple[float, float] = (0.0, 0.0)  # the reference's BadRL (+, -) constants
     notes: str = ""
     alternative_to: str = ""  # MuJoCo robots: the PyBullet env whose tasks also run here
-    intervention_hparams: tuple[tuple[str, Any], ...] = ()  # this env's intervention defaults (WC kappa)
+    intervention_hparams: tuple[tuple[str, Any], ...] = ()  # per intervention set: its defaults here (WC kappa)
     extra: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:

@@ -40,6 +40,14 @@ def packaged(name: str) -> dict[str, Any]:
     return load_toml_text(text, f"packaged {name}")
 
 
+def _set_hparams(env_id: str, table: Any) -> tuple[tuple[str, tuple[tuple[str, Any], ...]], ...]:
+    """envs.toml's per-set intervention defaults: each key an intervention set (a name, a combination
+    or a '+'-joined set), each value the hyperparameters that set gets on this env."""
+    if not isinstance(table, dict) or not all(isinstance(v, dict) for v in table.values()):
+        raise ConfigError(f"envs.toml {env_id}: intervention_hparams must map an intervention set to a table")
+    return tuple(sorted((k, tuple(sorted(v.items()))) for k, v in table.items()))
+
+
 @functools.lru_cache(maxsize=1)
 def envs() -> dict[str, EnvSpec]:
     """Every env of envs.toml, runnable or not, keyed by its id."""
@@ -59,8 +67,8 @@ def envs() -> dict[str, EnvSpec]:
         for key in ("action_labels", "badrl_reward"):
             if key in known:
                 known[key] = tuple(known[key])
-        if "intervention_hparams" in known:
-            known["intervention_hparams"] = tuple(sorted(dict(known["intervention_hparams"]).items()))
+        if "intervention_hparams" in known:  # {set: {key: value}} -> hashable nested tuples
+            known["intervention_hparams"] = _set_hparams(env_id, known["intervention_hparams"])
         known.setdefault("budget", None)
         out[env_id] = EnvSpec(id=env_id, ppo=ppo, extra=extra, **known)
     return out

@@ -46,7 +46,7 @@ def test_ppo_overrides_and_defaults():
         a, b = envs[mj], envs[pb]
         assert a.alternative_to == pb and a.ppo == b.ppo and a.budget == b.budget
         assert (a.normalize_obs, a.normalize_reward, a.obs_clip) == (True, True, 10.0)
-        assert dict(a.intervention_hparams) == dict(b.intervention_hparams) == {"wc_kappa": 40.0}
+        assert a.intervention_hparams == b.intervention_hparams == (("weight_clipping", (("wc_kappa", 40.0),)),)
     assert (envs["Hopper-v5"].btp_lower, envs["Reacher-v5"].btp_lower, envs["HalfCheetah-v5"].btp_lower) == (
         16.6, -42.8, -288.0)
 

@@ -188,6 +188,27 @@ def test_pybullet_robots_clip_weights_at_kappa_40_unless_the_user_says_otherwise
     assert build_intervention(parse("--intervention", "weight_clipping"), cartpole).hp.wc_kappa == 20.0
 
 
+@pytest.mark.parametrize("spec", ["lac", "slac", "ssw", "all", "weight_clipping+sam", "layer_norm+weight_clipping"])
+def test_kappa_40_is_for_weight_clipping_alone(spec):
+    """The released setup.py sets clipping = 40 for weight_clipping only; lac/slac/ssw keep 20. The
+    resolved kappa is what a case records (and hashes)."""
+    from plasticity_backdoor import interventions
+    from plasticity_backdoor.study import grid
+
+    for env_id in ("HopperBulletEnv-v0", "Hopper-v5"):
+        robot = registry.env_spec(env_id)
+        assert interventions.env_hparams(robot, "weight_clipping") == {"wc_kappa": 40.0}
+        assert interventions.env_hparams(robot, spec) == {}
+
+    def case(variant):
+        g = grid.Grid(name="t", description="", threats=["scratch"], variants=[grid.Variant(variant)],
+                      attacks=["trojdrl"], tasks=[40], seeds=1)
+        return grid.expand(g, "smoke").cases[0]
+
+    assert case(spec).intervention.resolved()["hparams"]["wc_kappa"] == 20.0
+    assert case("weight_clipping").intervention.resolved()["hparams"]["wc_kappa"] == 40.0
+
+
 def test_the_released_pybullet_trigger_dims_are_a_flag_and_leave_other_case_ids_alone():
     from plasticity_backdoor.attacks import make_config
 

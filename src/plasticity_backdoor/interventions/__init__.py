@@ -56,10 +56,14 @@ def config(spec: str, placement: str = "paper", hp: InterventionHParams | None =
 
 
 def env_hparams(env: Any, spec: str) -> dict[str, Any]:
-    """The env's own defaults for the hyperparameters of ``spec``'s interventions (the reference
-    clips PyBullet robots at kappa = 40, gym envs at 20); the user's values go on top."""
-    mine = set(hparams_of(resolve(spec)))
-    return {k: v for k, v in getattr(env, "intervention_hparams", ()) if k in mine}
+    """The env's own defaults for exactly the set ``spec`` names (the reference clips its PyBullet
+    robots at kappa = 40 for Weight Clipping alone; Lac, SLac, SSW keep 20); the user's values go on
+    top. A set matches by its resolved members, so ``weight_clipping`` matches and ``lac`` does not."""
+    names = resolve(spec)
+    for key, values in getattr(env, "intervention_hparams", ()):
+        if resolve(key) == names:
+            return dict(values)
+    return {}
 
 
 def hparams_of(names: tuple[str, ...]) -> tuple[str, ...]:
