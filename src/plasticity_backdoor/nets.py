@@ -1,5 +1,6 @@
 """Actor and critic MLPs (flax.linen), initialised as the released code: orthogonal sqrt(2) hidden
-layers, 0.01 policy head, 1.0 value head, zero biases, state-independent log-std at 0.
+layers, a 0.01 discrete logits head but a sqrt(2) continuous mean head (the released code passes
+std=0.01 only to the logits layer), 1.0 value head, zero biases, state-independent log-std at 0.
 
 Actor: 3 linear layers (discrete) / 4 (continuous); critic: 3. The network flags of the
 interventions are static fields of ``NetConfig``: LayerNorm (pre-activation Linear -> LN -> tanh, or
@@ -84,13 +85,19 @@ class _MLP(nn.Module):
         return head, tuple(hiddens)
 
 
+def policy_head_scale(cfg: NetConfig) -> float:
+    """Orthogonal gain of the policy head: 0.01 for logits (a near-uniform first policy), sqrt(2) for
+    a continuous mean, as the released code's ``layer_init`` default."""
+    return math.sqrt(2.0) if cfg.continuous else 0.01
+
+
 class Actor(nn.Module):
     cfg: NetConfig
 
     @nn.compact
     def __call__(self, x: jax.Array, update_stats: bool = False):
-        out, hiddens = _MLP(self.cfg, "actor", self.cfg.actor_hidden_layers, self.cfg.policy_out, 0.01,
-                            name="mlp")(x, update_stats)
+        out, hiddens = _MLP(self.cfg, "actor", self.cfg.actor_hidden_layers, self.cfg.policy_out,
+                            policy_head_scale(self.cfg), name="mlp")(x, update_stats)
         log_std = None
         if self.cfg.continuous:
             log_std = self.param("log_std", nn.initializers.zeros, (self.cfg.policy_out,))
