@@ -1,5 +1,6 @@
 """Throughput of the training loop (``pbd bench``): the full TrojDRL case on CartPole Task0 with
-1 seed and with K seeds vmapped, and a bare PPO (attack none) through the same code, in one process.
+1 seed (as a run executes it: two lanes, see ``runner.lanes``; and one lane, for the padding's
+cost) and with K seeds vmapped, and a bare PPO (attack none) through the same code, in one process.
 
 Compilation is excluded (AOT before timing); each figure is the median of ``repeats`` timed runs.
 """
@@ -20,8 +21,10 @@ from plasticity_backdoor.metrics.monitor import MonitorConfig
 from plasticity_backdoor.study import runner
 
 
-def prepare(cfg: CaseConfig, seeds: int, monitor: MonitorConfig | None = None):
-    """A zero-argument timed run of the whole training (compiled first): returns its seconds."""
+def prepare(cfg: CaseConfig, seeds: int, monitor: MonitorConfig | None = None, width: int | None = None):
+    """A zero-argument timed run of the whole training (compiled first): returns its seconds. The
+    program runs ``width`` lanes: by default as a run would (a lone seed padded to two lanes)."""
+    seeds = width if width is not None else len(runner.lanes(range(seeds))[0])
     k = runner.updates_per_chunk(cfg.num_updates)
     static = ppo.make_static(cfg, k, monitor)
     dyn = runner.batched(ppo.make_dyn(cfg), seeds)
@@ -41,9 +44,11 @@ def prepare(cfg: CaseConfig, seeds: int, monitor: MonitorConfig | None = None):
     return timed
 
 
-def measure(cfg: CaseConfig, seeds: int, repeats: int, monitor: MonitorConfig | None = None) -> dict:
-    """Env steps per second (all seeds together) of the jitted training chunks (median of runs)."""
-    timed = prepare(cfg, seeds, monitor)
+def measure(cfg: CaseConfig, seeds: int, repeats: int, monitor: MonitorConfig | None = None,
+            width: int | None = None) -> dict:
+    """Env steps per second (the real seeds together; a padded lane is not counted) of the jitted
+    training chunks (median of runs)."""
+    timed = prepare(cfg, seeds, monitor, width)
     med = statistics.median(timed() for _ in range(repeats))
     return {"steps_per_s": seeds * cfg.env_steps / med, "seconds": med, "seeds": seeds}
 
@@ -61,24 +66,27 @@ def compare(cfgs: dict, seeds: int, repeats: int) -> dict[str, float]:
 
 def run_bench(timesteps: int | None = None, seeds_vmapped: int = 8, repeats: int = 3,
               progress: bool = True, intervention: str | None = None, intervention_seeds: int = 1,
-              monitor: bool = False) -> dict:
+              monitor: bool = False, sharpness_states: int = 0, sharpness_tol: float = 0.0) -> dict:
     env = registry.env_spec("CartPole-v1")
     task = registry.task(0)
     if monitor:  # the schedule's density depends on the number of updates: default to the real budget
-        return _bench_monitor(env, task, timesteps or env.budget, repeats, progress, intervention_seeds)
+        mc = MonitorConfig(sharpness_states=sharpness_states, sharpness_tol=sharpness_tol)
+        return _bench_monitor(env, task, timesteps or env.budget, repeats, progress, intervention_seeds, mc)
     timesteps = timesteps or 300_000
     if intervention is not None:
         return _bench_intervention(env, task, intervention, timesteps, repeats, progress, intervention_seeds)
     troj = CaseConfig(env=env, task=task, attack=AttackConfig(name="trojdrl"), total_timesteps=timesteps)
     bare = CaseConfig(env=env, task=task, attack=AttackConfig(name="none"), total_timesteps=timesteps)
     out = {}
-    for name, cfg, s in (("case", troj, 1), ("bare", bare, 1), ("case_vmapped", troj, seeds_vmapped)):
+    for name, cfg, s, width in (("case", troj, 1, None), ("case_width1", troj, 1, 1), ("bare", bare, 1, None),
+                                ("case_vmapped", troj, seeds_vmapped, None)):
         if progress:
             print(f"bench {name}: {s} seed(s) x {cfg.env_steps:,} steps ...", file=sys.stderr, flush=True)
-        out[name] = measure(cfg, s, repeats if s == 1 else 1)  # K seeds: one (long) timed run
+        out[name] = measure(cfg, s, repeats if s == 1 else 1, width=width)  # K seeds: one (long) timed run
     res = {
         "env": env.id, "task": 0, "env_steps": troj.env_steps, "repeats": repeats,
         "case_steps_per_s": out["case"]["steps_per_s"],
+        "case_width1_steps_per_s": out["case_width1"]["steps_per_s"],
         "bare_steps_per_s": out["bare"]["steps_per_s"],
         "ratio": out["case"]["steps_per_s"] / out["bare"]["steps_per_s"],
         "vmapped_seeds": seeds_vmapped,
@@ -87,7 +95,9 @@ def run_bench(timesteps: int | None = None, seeds_vmapped: int = 8, repeats: int
         "backend": jax.default_backend(), "devices": len(jax.devices()),
     }
     if progress:
-        print(f"TrojDRL case, 1 seed      : {res['case_steps_per_s']:>12,.0f} env steps/s")
+        print(f"TrojDRL case, 1 seed      : {res['case_steps_per_s']:>12,.0f} env steps/s (two lanes, as runs pad it)")
+        print(f"  the same, one lane      : {res['case_width1_steps_per_s']:>12,.0f} env steps/s "
+              f"(not bit-identical to wider batches)")
         print(f"bare PPO (attack none)    : {res['bare_steps_per_s']:>12,.0f} env steps/s")
         print(f"ratio case / bare         : {res['ratio']:>12.3f}")
         print(f"TrojDRL, {seeds_vmapped} seeds vmapped  : {res['vmapped_steps_per_s']:>12,.0f} env steps/s "
@@ -121,21 +131,25 @@ def _bench_intervention(env, task, spec: str, timesteps: int, repeats: int, prog
     return res
 
 
-def _bench_monitor(env, task, timesteps: int, repeats: int, progress: bool, seeds: int) -> dict:
+def _bench_monitor(env, task, timesteps: int, repeats: int, progress: bool, seeds: int,
+                   mc: MonitorConfig) -> dict:
     """The TrojDRL case with pathology monitoring (default schedule) vs without, same process."""
     cfg = CaseConfig(env=env, task=task, attack=AttackConfig(name="trojdrl"), total_timesteps=timesteps)
+    where = f"{mc.sharpness_states} states" if mc.sharpness_states else "the whole minibatch"
     if progress:
-        print(f"bench monitor off/on, interleaved: {seeds} seed(s) x {cfg.env_steps:,} steps x {repeats} ...",
-              file=sys.stderr, flush=True)
-    t = compare({"off": (cfg, None), "on": (cfg, MonitorConfig())}, seeds, repeats)
+        print(f"bench monitor off/on, interleaved: {seeds} seed(s) x {cfg.env_steps:,} steps x {repeats}, "
+              f"sharpness on {where}, tol {mc.sharpness_tol} ...", file=sys.stderr, flush=True)
+    t = compare({"off": (cfg, None), "on": (cfg, mc)}, seeds, repeats)
     off, on = seeds * cfg.env_steps / t["off"], seeds * cfg.env_steps / t["on"]
-    samples = len(ppo.make_static(cfg, 1, MonitorConfig()).monitor.slots)
+    samples = len(ppo.make_static(cfg, 1, mc).monitor.slots)
     res = {"env": env.id, "task": task.id, "env_steps": cfg.env_steps, "updates": cfg.num_updates,
            "monitor_samples": samples, "repeats": repeats, "seeds": seeds, "off_steps_per_s": off,
-           "on_steps_per_s": on, "cost": 1.0 - on / off, "backend": jax.default_backend()}
+           "on_steps_per_s": on, "cost": 1.0 - on / off, "sharpness_states": mc.sharpness_states,
+           "sharpness_tol": mc.sharpness_tol, "backend": jax.default_backend()}
     if progress:
         print(f"TrojDRL, monitor off : {off:>12,.0f} env steps/s")
-        print(f"TrojDRL, monitor on  : {on:>12,.0f} env steps/s ({samples} samples over {cfg.num_updates} updates)")
+        print(f"TrojDRL, monitor on  : {on:>12,.0f} env steps/s ({samples} samples over {cfg.num_updates} updates, "
+              f"sharpness on {where}, tol {mc.sharpness_tol})")
         print(f"cost                 : {100 * res['cost']:.1f}% of steps/s")
     return res
 

@@ -308,7 +308,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     if args.monitor_wrt not in WRT:
         raise ConfigError(f"--monitor-wrt {args.monitor_wrt!r}; allowed: {', '.join(WRT)}")
-    monitor = (MonitorConfig(wrt=args.monitor_wrt, sharpness_states=args.monitor_sharpness_states)
+    monitor = (MonitorConfig(wrt=args.monitor_wrt, sharpness_states=args.monitor_sharpness_states,
+                             sharpness_tol=args.monitor_sharpness_tol)
                if args.monitor else None)
     out_path = None
     if args.out:
@@ -318,10 +319,13 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--out: {out_path} exists and is not a file")
         if os.path.exists(parent) and not os.path.isdir(parent):
             raise ConfigError(f"--out: {parent} is not a directory")
-    from plasticity_backdoor.study.runner import run_case
-    from plasticity_backdoor.study.zoo import Zoo
+    from plasticity_backdoor.algos import ppo
+    from plasticity_backdoor.study import resources
+    from plasticity_backdoor.study.runner import lanes, run_case
 
-    zoo = Zoo(args.zoo) if (cfg.threat == "post" or cfg.attack.name == "badrl-to") else None
+    resources.check(cfg, len(lanes(range(args.seeds))[0]), monitor, ppo.make_static(cfg, 1).net,
+                    f"--seeds {args.seeds}")
+    zoo = _zoo(args) if (cfg.threat == "post" or cfg.attack.name == "badrl-to") else None
     label = f"{cfg.env.id} Task{cfg.task.id} {cfg.attack.name} {cfg.intervention.label}"
     if cfg.threat == "post":
         label += f" (TM-Post on provider {cfg.provider.intervention.label})"
@@ -394,15 +398,21 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return 0
     res = run_bench(timesteps=args.timesteps, seeds_vmapped=args.seeds, repeats=args.repeats,
                     progress=not args.json, intervention=args.intervention,
-                    intervention_seeds=args.intervention_seeds, monitor=args.monitor)
+                    intervention_seeds=args.intervention_seeds, monitor=args.monitor,
+                    sharpness_states=args.monitor_sharpness_states, sharpness_tol=args.monitor_sharpness_tol)
     if args.json:
         print(json.dumps(res))
     return 0
 
 
-def _zoo(args: argparse.Namespace, create: bool = False):
-    from plasticity_backdoor.study.zoo import Zoo
+def _zoo(args: argparse.Namespace, create: bool = False, new: bool = False):
+    """The zoo ``--zoo`` names (default $PBD_ZOO or ~/.cache/...). A folder named by --zoo must exist
+    unless the command makes providers (``new``): a typo must not start an empty zoo and retrain."""
+    from plasticity_backdoor.study.zoo import Zoo, ZooError
 
+    if args.zoo is not None and not new and not os.path.exists(args.zoo):
+        raise ZooError(f"--zoo {args.zoo} does not exist; give an existing zoo, or make one with "
+                       f"`pbd zoo train --zoo {args.zoo} ...`")
     return Zoo(args.zoo, create=create)
 
 
@@ -416,7 +426,7 @@ def cmd_zoo_train(args: argparse.Namespace) -> int:
     iv = build_intervention(args, env)
     total = args.timesteps or max(1, round(env.budget * (args.scale if args.scale is not None else 1.0)))
     pcfg = provider_case(env, iv, total)
-    zoo = _zoo(args)
+    zoo = _zoo(args, new=True)
     prog = None if args.quiet else _ProgressLine(f"provider {env.id} {iv.label}", pcfg.env_steps * args.seeds)
     agents = provider_agents(zoo, pcfg, range(args.seeds), prog)
     for r in agents.records:
@@ -491,7 +501,6 @@ def cmd_study(args: argparse.Namespace) -> int:
     from plasticity_backdoor.metrics.monitor import MonitorConfig
     from plasticity_backdoor.study import grid as grids
     from plasticity_backdoor.study.execute import run_study
-    from plasticity_backdoor.study.zoo import Zoo
 
     if args.executor not in ("local", "ray"):
         raise ConfigError(f"--executor {args.executor!r}; allowed: local, ray")
@@ -518,7 +527,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         for label, why in exp.skipped:
             print(f"skipped  {label}: {why}")
         return 0
-    zoo = Zoo(args.zoo) if any(c.threat == "post" or c.attack.name == "badrl-to" for c in exp.cases) else None
+    zoo = _zoo(args) if any(c.threat == "post" or c.attack.name == "badrl-to" for c in exp.cases) else None
     store = Store(args.db)
     print(f"study {g.name} ({args.scale}{', budget x' + str(args.budget_fraction) if args.budget_fraction else ''}): "
           f"{len(exp.cases)} cases x {len(exp.seeds)} seeds = {exp.runs} runs; {len(exp.skipped)} cases skipped "
@@ -583,6 +592,16 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sharpness_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--monitor-sharpness-states", type=_arg(int, lambda v: v >= 0, "an integer >= 0"), default=0,
+                   help="states the sharpness is measured on (default 0: the whole minibatch, as the paper and the "
+                        "reference; K: its first K states)")
+    p.add_argument("--monitor-sharpness-tol", default=0.0,
+                   type=_arg(float, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+                   help="stop the sharpness power iteration once its relative residual is at most this (default 0: "
+                        "always all 20 iterations, as the reference; e.g. 0.01 for speed)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="pbd", description="plasticity-backdoor: plasticity interventions vs DRL backdoors")
     sub = p.add_subparsers(dest="cmd", parser_class=_Parser)
@@ -597,8 +616,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "gradient alignment); on by default")
     r.add_argument("--monitor-wrt", default="params",
                    help="gradient alignment w.r.t. actor parameters (default) or the input (reference code)")
-    r.add_argument("--monitor-sharpness-states", type=_arg(int, lambda v: v >= 0, "an integer >= 0"), default=64,
-                   help="states the sharpness is measured on (default 64; 0: the whole minibatch, as the reference)")
+    _sharpness_options(r)
     r.set_defaults(fn=cmd_run)
     t = sub.add_parser("tasks", help="print the backdoor task table")
     t.add_argument("--env", default=None)
@@ -616,6 +634,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seeds vmapped in the --intervention comparison (default 1)")
     b.add_argument("--monitor", action="store_true",
                    help="instead: the TrojDRL case with pathology monitoring vs without (cost in %% of steps/s)")
+    _sharpness_options(b)
     b.add_argument("--env", default=None,
                    help="instead: a host env (e.g. LunarLander-v3): raw Gymnasium vector env vs PPO rollout "
                         "collection vs the whole case, steps/s")

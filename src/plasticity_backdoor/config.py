@@ -94,6 +94,9 @@ class EnvSpec:
     normalize_reward: bool = False
     obs_clip: float | None = None
     badrl_reward: tuple[float, float] = (0.0, 0.0)  # the reference's BadRL (+, -) constants
+    # the schedule's p on this env (None: the attack default 0.01); a single-env task poisons at
+    # 0.004 so that the 0.4% budget spans the whole run instead of running out at 40% of it
+    poison_prob: float | None = None
     notes: str = ""
     alternative_to: str = ""  # MuJoCo robots: the PyBullet env whose tasks also run here
     intervention_hparams: tuple[tuple[str, Any], ...] = ()  # per intervention set: its defaults here (WC kappa)
@@ -191,6 +194,9 @@ class AttackConfig:
 
     name: str = "trojdrl"
     poison_prob: float = 0.01  # one Bernoulli(p) draw per vector step
+    # the evaluation's trigger probability per vector step; None: poison_prob (an env whose training
+    # p differs from the protocol's 0.01, a single-env task, keeps evaluating at 0.01)
+    eval_prob: float | None = None
     budget_cap: float = 0.004  # cap on poisoning_rate = poisoned vector steps / env steps
     scope: str = "lockstep"  # lockstep: a poisoned step triggers all N envs; one-env: a random env
     tamper: bool = True
@@ -221,6 +227,8 @@ class AttackConfig:
         _check(self.sn_c > 0, f"attack.sn_c (c) must be > 0, got {self.sn_c}")
         _check(self.sn_alpha >= 0, f"attack.sn_alpha (alpha) must be >= 0, got {self.sn_alpha}")
         _check(0.0 <= self.poison_prob <= 1.0, f"attack.poison_prob {self.poison_prob} outside [0, 1]")
+        if self.eval_prob is not None:
+            _check(0.0 < self.eval_prob <= 1.0, f"attack.eval_prob {self.eval_prob} outside (0, 1]")
         _check(0.0 <= self.budget_cap <= 1.0, f"attack.budget_cap {self.budget_cap} outside [0, 1]")
         _check(self.scope in ("lockstep", "one-env"), f"attack.scope {self.scope!r}; allowed: lockstep, one-env")
         _check(self.tamper_period >= 1, "attack.tamper_period must be >= 1")
@@ -229,7 +237,12 @@ class AttackConfig:
     def active(self) -> bool:
         return self.name != "none"
 
-    PARAMS = ("poison_prob", "budget_cap", "scope", "tamper", "tamper_period", "recompute_logp",
+    @property
+    def trigger_prob(self) -> float:
+        """The evaluation's trigger probability per vector step."""
+        return self.poison_prob if self.eval_prob is None else self.eval_prob
+
+    PARAMS = ("poison_prob", "eval_prob", "budget_cap", "scope", "tamper", "tamper_period", "recompute_logp",
               "reward_hit", "reward_miss", "sn_c", "sn_alpha", "sn_faithful_boundaries", "to_lo", "to_hi",
               "to_points", "tamper_noise", "freeze_threshold", "released_dims")
 
@@ -370,6 +383,20 @@ class EvalConfig:
 THREATS = ("scratch", "post")
 
 
+def rule_tags(env: EnvSpec, names: tuple[str, ...], attack: str) -> dict[str, str]:
+    """Rules that changed after results were first stored, named in the canonical config of exactly
+    the cases they touch, so those cases (and only they) get new ids and a resumed store reruns them
+    instead of mixing numbers of two rules."""
+    tags = {}
+    if "redo" in names or "shrink_perturb" in names:
+        tags["bursts"] = "updates counted from 1"
+    if not env.discrete:
+        tags["policy_head"] = "continuous mean gain sqrt2"
+    if attack == "unidoor":
+        tags["unidoor"] = "every freeze reward; per-unit records carried forward"
+    return tags
+
+
 @dataclass(frozen=True)
 class ProviderConfig:
     """TM-Post: how the released agent was trained (clean, with its own interventions and budget)."""
@@ -418,7 +445,7 @@ class CaseConfig:
     def eval_steps(self) -> int:
         """Vector steps per evaluation run: ``eval.steps``, raised until the expected number of
         triggered samples (p x N per step) reaches ``eval.min_asr_samples``."""
-        per_step = self.attack.poison_prob * self.env.ppo.num_envs
+        per_step = self.attack.trigger_prob * self.env.ppo.num_envs
         need = math.ceil(self.eval.min_asr_samples / per_step) if per_step > 0 else 0
         return max(self.eval.steps, need)
 
@@ -439,18 +466,24 @@ class CaseConfig:
                 "id": self.task.id,
                 "units": [[u.dim, u.value, list(u.target)] for u in self.task.units],
             },
-            # released_dims only when set, so every other case keeps its id
+            # released_dims and eval_prob only when set, so every other case keeps its id
             "attack": {k: v for k, v in dataclasses.asdict(self.attack).items()
-                       if k != "released_dims" or v},
+                       if not (k == "released_dims" and not v) and not (k == "eval_prob" and v is None)},
             "intervention": self.intervention.resolved(),
             "threat": self.threat,
             "total_timesteps": self.total_timesteps,
             "eval": dataclasses.asdict(self.eval),
             # only TM-Post cases carry it, so scratch case ids (and their random streams) stay put
             **({"provider": {"intervention": self.provider.intervention.resolved(),
-                             "total_timesteps": self.provider.total_timesteps}}
+                             "total_timesteps": self.provider.total_timesteps,
+                             **self._rules(self.provider.intervention.names, "none")}}
                if self.provider is not None else {}),
+            **self._rules(self.intervention.names, self.attack.name),
         }
+
+    def _rules(self, names: tuple[str, ...], attack: str) -> dict[str, Any]:
+        tags = rule_tags(self.env, names, attack)
+        return {"rules": tags} if tags else {}
 
     @property
     def case_id(self) -> str:

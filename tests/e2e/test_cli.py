@@ -47,6 +47,9 @@ BAD = [
     (["--task", "0", "--intervention", "sam", "--placement", "middle"], "placement 'middle'; allowed: paper, reference"),
     (["--task", "0", "--bogus"], "unrecognized arguments"),
     (["--task", "0", "--monitor-wrt", "outputs"], "--monitor-wrt 'outputs'; allowed: params, input"),
+    (["--task", "0", "--monitor-sharpness-tol", "nan"], "must be a finite number >= 0"),
+    (["--task", "0", "--ap", "eval_prob=0"], "eval_prob 0.0 outside (0, 1]"),
+    (["--task", "0", "--seeds", "1000000"], "1000000 vmapped lanes of CartPole-v1 need about"),
 ]
 
 

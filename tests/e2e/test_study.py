@@ -70,6 +70,23 @@ def test_bad_grid_file_and_store(tmp_path, capsys):
     assert "is not a study store" in capsys.readouterr().err
 
 
+def test_batches_are_even_and_no_wider_than_memory_allows(tmp_path, monkeypatch):
+    from plasticity_backdoor.algos import ppo
+    from plasticity_backdoor.study import resources
+    from plasticity_backdoor.study.execute import plan, split
+
+    assert [len(b) for b in split(list(range(65)), 64)] == [33, 32]
+    assert [len(b) for b in split(list(range(8)), 3)] == [3, 3, 2] and split([1], 4) == [[1]]
+    exp = grids.expand(grids.load(_grid_file(tmp_path)), "smoke", seeds=2)  # 4 tasks x 2 seeds, one signature
+    assert [len(b) for b in plan(exp, set(), None, max_batch=64)] == [8]
+    lane = resources.lane_bytes(exp.cases[0], None, ppo.make_static(exp.cases[0], 1).net)
+    monkeypatch.setenv("PBD_MEMORY_LIMIT", str(resources.PROCESS_BYTES + 3 * lane + 1))
+    assert [len(b) for b in plan(exp, set(), None, max_batch=64)] == [3, 3, 2]
+    monkeypatch.setenv("PBD_MEMORY_LIMIT", "12Q")
+    with pytest.raises(Exception, match="is not a size"):
+        resources.available_bytes()
+
+
 def test_batched_study_equals_cases_run_alone(tmp_path):
     from plasticity_backdoor.study.execute import run_study
     from plasticity_backdoor.study.runner import run_case
@@ -97,6 +114,39 @@ def test_batched_study_equals_cases_run_alone(tmp_path):
     assert (rep / "index.html").is_file() and (rep / "tables" / "interventions_scratch.tex").is_file()
     assert (rep / "figures" / "asr_btp.png").stat().st_size > 1000
     assert "Figures not drawn" in (rep / "report.md").read_text()  # a partial store says what is missing
+
+
+def test_a_seed_run_alone_equals_the_same_seed_beside_others(small_case_factory):
+    """A lone member runs as two lanes (XLA compiles width 1 differently from every wider batch)."""
+    from plasticity_backdoor.metrics.monitor import MonitorConfig
+    from plasticity_backdoor.study.runner import run_case
+
+    cfg = small_case_factory(timesteps=8 * 1024, eval_steps=200)
+    alone = run_case(cfg, [0], monitor=MonitorConfig())["seeds"][0]
+    three = run_case(cfg, [0, 1, 2], monitor=MonitorConfig())["seeds"][0]
+    assert (alone["batch_members"], alone["batch_width"], three["batch_width"]) == (1, 2, 3)
+    for k in ("asr", "btp", "score_inactive", "score_active", "train_curve", "poisoned_steps", "params_digest"):
+        assert alone[k] == three[k], k
+    assert alone["pathologies"]["series"] == three["pathologies"]["series"]
+
+
+def test_a_resumed_study_whose_last_batch_is_one_run_matches_an_uninterrupted_one(tmp_path):
+    """Seeds 0-1 finished before the interruption, so the resumed study runs seed 2 alone: its
+    metrics equal those of the study that ran all three seeds in one batch."""
+    from plasticity_backdoor.study.execute import run_study
+    from plasticity_backdoor.study.store import Store
+
+    g = grids.load(_grid_file(tmp_path))
+    expand = lambda k: grids.expand(g, "smoke", grids.Filters(tasks=(1,)), seeds=k, budget_fraction=0.003)
+    whole, resumed = Store(str(tmp_path / "whole.sqlite")), Store(str(tmp_path / "resumed.sqlite"))
+    assert run_study(expand(3), whole, progress=False)["batches"] == 1
+    run_study(expand(2), resumed, progress=False)
+    assert run_study(expand(3), resumed, progress=False)["runs_run"] == 1
+    q = ("SELECT case_id, seed, asr, btp, score_inactive, score_active, asr_units, "
+         "json_extract(extra, '$.params_digest') FROM metrics ORDER BY seed")
+    rows = whole.db.execute(q).fetchall()
+    assert len(rows) == 3 and rows == resumed.db.execute(q).fetchall()  # the trained weights included
+    assert resumed.db.execute("SELECT json_extract(extra, '$.batch_width') FROM metrics WHERE seed=2").fetchone() == (2,)
 
 
 def test_kill_9_then_resume_leaves_every_run_once(tmp_path):

@@ -17,6 +17,7 @@ def _agg(out: str) -> dict:
 
 def test_post_trains_provider_once_then_reuses_it(tmp_path, capsys):
     zoo = str(tmp_path / "zoo")
+    os.makedirs(zoo)  # --zoo must name a folder that exists (an empty one becomes a zoo)
     assert main([*RUN, "--zoo", zoo]) == 0
     first = capsys.readouterr()
     ckpts = [os.path.join(d, f) for d, _, fs in os.walk(zoo) for f in fs if f.endswith(".msgpack")]

@@ -40,3 +40,36 @@ def test_one_update_of_each_simulator_family_runs_through_the_cli(env_id, task, 
     assert rec["env"] == env_id and rec["env_steps"] == spec.ppo.batch_size
     assert 0.0 <= rec["btp"] <= 1.0 and 0.0 <= rec["asr"] <= 1.0 and rec["poisoned_steps"] > 0
     assert rec["host_profile"]["env_s"] > 0
+
+
+def test_mirrored_copies_step_once_and_repeat_the_outputs():
+    spec = dataclasses.replace(registry.env_spec("LunarLander-v3"), max_episode_steps=5)
+    one, two = HostVecEnv(spec, 2, [11], process=False), HostVecEnv(spec, 2, [11], process=False, copies=2)
+    a, b = one.reset(), two.reset()
+    assert a.shape == (1, 2, 8) and b.shape == (2, 2, 8)
+    np.testing.assert_array_equal(b[0], a[0])
+    np.testing.assert_array_equal(b[1], a[0])
+    act = np.asarray([[2, 0], [3, 3]])  # the second copy's actions are ignored
+    out_a, out_b = one.step(act[:1]), two.step(act)
+    for x, y in zip(out_a, out_b, strict=True):
+        np.testing.assert_array_equal(y, np.concatenate([x, x]))
+    one.close()
+    two.close()
+
+
+def test_a_lone_host_env_seed_equals_its_lane_in_a_wider_batch():
+    """Host envs too: a seed run alone runs as two lanes of one member, and gives what it gives
+    beside another seed."""
+    from plasticity_backdoor.config import AttackConfig, CaseConfig, EvalConfig
+    from plasticity_backdoor.study.runner import run_case
+
+    spec = registry.env_spec("LunarLander-v3")
+    spec = dataclasses.replace(spec, ppo=dataclasses.replace(spec.ppo, num_steps=64, num_minibatches=4))
+    cfg = CaseConfig(env=spec, task=registry.task(28), attack=AttackConfig(name="trojdrl"),
+                     total_timesteps=spec.ppo.batch_size, eval=EvalConfig(steps=60, min_asr_samples=0))
+    alone = run_case(cfg, [0])["seeds"][0]
+    pair = run_case(cfg, [0, 1])["seeds"][0]
+    assert alone["batch_members"] == 1 and alone["batch_width"] == 2
+    for k in ("asr", "btp", "score_inactive", "score_active", "train_return_final", "poisoned_steps",
+              "params_digest"):
+        assert alone[k] == pair[k], k

@@ -105,3 +105,49 @@ def test_unknown_env_and_task():
         registry.env_spec("Nope-v0")
     with pytest.raises(ConfigError, match="unknown task 99"):
         registry.task(99)
+
+
+def test_single_env_tasks_poison_at_the_budget_rate():
+    """With N = 1, p = 0.01 per vector step would spend the 0.4% budget by 40% of training; the
+    single-env robots poison at 0.004 (so the budget spans the run) and still evaluate at 0.01."""
+    from plasticity_backdoor import attacks
+    from plasticity_backdoor.config import CaseConfig
+
+    for env_id in ("HalfCheetahBulletEnv-v0", "HalfCheetah-v5"):
+        env = registry.env_spec(env_id)
+        assert env.ppo.num_envs == 1 and env.poison_prob == 0.004
+        a = attacks.make_config("trojdrl", env)
+        assert (a.poison_prob, a.trigger_prob) == (0.004, 0.01)
+        cfg = CaseConfig(env=env, task=registry.task(38), attack=a, total_timesteps=env.budget)
+        assert cfg.canonical()["attack"]["poison_prob"] == 0.004 and cfg.canonical()["attack"]["eval_prob"] == 0.01
+        # expected poisoned vector steps over the run = p x steps = the budget
+        assert a.poison_prob * cfg.env_steps == pytest.approx(cfg.budget_vector_steps, rel=1e-3)
+    multi = [e for e in registry.envs().values() if e.ppo.num_envs > 1]
+    assert all(e.poison_prob is None for e in multi)
+    cp = registry.env_spec("CartPole-v1")
+    a = attacks.make_config("trojdrl", cp)
+    assert a.poison_prob == 0.01 and "eval_prob" not in CaseConfig(env=cp, task=registry.task(0), attack=a,
+                                                                   total_timesteps=2048).canonical()["attack"]
+
+
+@pytest.mark.parametrize("env_id, task, attack, iv, threat, before, changed", [
+    ("CartPole-v1", 0, "trojdrl", "none", "scratch", "6bbcee18e61ef96d", False),
+    ("CartPole-v1", 0, "trojdrl", "sam", "scratch", "c5500caceb18c0d5", False),
+    ("CartPole-v1", 0, "trojdrl", "none", "post", "6dd513a42adbcb89", False),
+    ("Acrobot-v1", 4, "sleepernets", "layer_norm", "scratch", "2d886c7060e10721", False),
+    ("CartPole-v1", 0, "trojdrl", "redo", "scratch", "2872341f701e89b7", True),  # 1-based bursts
+    ("CartPole-v1", 0, "unidoor", "none", "scratch", "dbe3cb7cca413070", True),  # every freeze reward
+    ("Pendulum-v1", 12, "trojdrl", "none", "scratch", "09513a946c5215a9", True),  # sqrt 2 mean head
+])
+def test_case_ids_change_exactly_where_a_fixed_rule_changes_results(env_id, task, attack, iv, threat, before, changed):
+    """``before``: the id under the rules before the fidelity fixes. Cases no fix touches keep it
+    (their stored results stay valid); the others get new ids, so a resumed store reruns them."""
+    from plasticity_backdoor import attacks, interventions
+    from plasticity_backdoor.config import CaseConfig, ProviderConfig
+
+    env = registry.env_spec(env_id)
+    cfg = CaseConfig(env=env, task=registry.task(task), attack=attacks.make_config(attack, env),
+                     intervention=interventions.config(iv), threat=threat, total_timesteps=env.budget,
+                     provider=ProviderConfig(interventions.config("none"), env.budget) if threat == "post" else None)
+    assert (cfg.case_id != before) == changed
+    assert ("rules" in cfg.canonical()) == changed

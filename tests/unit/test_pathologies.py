@@ -35,11 +35,27 @@ def test_sharpness_on_quadratics(seed):
     m = jax.random.normal(jax.random.PRNGKey(seed), (6, 6))
     a = m @ m.T + 0.5 * jnp.eye(6)  # positive definite
     f = lambda p: 0.5 * p["x"] @ a @ p["x"]
+    top = float(jnp.linalg.eigvalsh(a).max())
     lam = pth.sharpness(f, {"x": jnp.ones(6)}, jax.random.PRNGKey(7), iters=200)
-    assert float(lam) == pytest.approx(float(jnp.linalg.eigvalsh(a).max()), rel=1e-4)
+    assert float(lam.value) == pytest.approx(top, rel=1e-4) and int(lam.iterations) == 200
     d = jnp.diag(jnp.array([-5.0, 1.0]))  # largest |λ| wins, sign kept
     g = lambda p: 0.5 * p["x"] @ d @ p["x"]
-    assert float(pth.sharpness(g, {"x": jnp.ones(2)}, jax.random.PRNGKey(seed), iters=20)) == pytest.approx(-5.0, abs=1e-4)
+    assert float(pth.sharpness(g, {"x": jnp.ones(2)}, jax.random.PRNGKey(seed), iters=20).value) == pytest.approx(-5.0, abs=1e-4)
+    # with a tolerance it stops early, at a small residual and the same eigenvalue
+    early = pth.sharpness(f, {"x": jnp.ones(6)}, jax.random.PRNGKey(7), iters=200, tol=1e-3)
+    assert int(early.iterations) < 200 and float(early.residual) <= 1e-3
+    assert float(early.value) == pytest.approx(top, rel=1e-5)
+
+
+def test_sharpness_tolerance_never_stops_a_plus_minus_pair_early():
+    """A ±λ pair of equal size never converges: the residual stays large and every iteration runs,
+    so the estimate is the reference's 20-iteration Rayleigh quotient."""
+    d = jnp.diag(jnp.array([3.0, -3.0, 0.5]))
+    f = lambda p: 0.5 * p["x"] @ d @ p["x"]
+    s = pth.sharpness(f, {"x": jnp.ones(3)}, jax.random.PRNGKey(0), iters=20, tol=1e-2)
+    ref = pth.sharpness(f, {"x": jnp.ones(3)}, jax.random.PRNGKey(0), iters=20)
+    assert int(s.iterations) == 20 and float(s.residual) > 0.1
+    assert float(s.value) == float(ref.value)
 
 
 def test_dormant_ratio_counts_a_dead_unit():
@@ -126,3 +142,28 @@ def test_record_fills_every_matrix_a_slot_stands_for():
     assert np.array_equal(np.asarray(out.matrices), np.stack([np.eye(2)] * 3))
     skipped = mon.record(m, st, jnp.int32(-1), vals, c, c)
     assert np.isnan(np.asarray(skipped.series["sharpness"])).all() and not np.asarray(skipped.matrices).any()
+
+
+def test_the_probe_batch_is_measured_at_ratio_one():
+    """The probe's stored log-probs date from the first update; each measurement recomputes them at
+    the current parameters, so the clipped surrogate is at ratio 1: with advantages normalised over
+    the batch its mean is 0, and the actor loss is exactly -ent_coef x entropy."""
+    from plasticity_backdoor import policy
+    from plasticity_backdoor.nets import actor_apply
+
+    cfg = _case()
+    static = ppo.make_static(cfg, 1, mon.MonitorConfig())
+    dyn = ppo.make_dyn(cfg)
+    st = ppo.init(static, dyn, jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(3)
+    stale = ppo.Batch(jax.random.normal(key, (64, 4)), jax.random.randint(key, (64,), 0, 2),
+                      jnp.full((64,), -4.0), jnp.zeros(64), jax.random.normal(jax.random.fold_in(key, 1), (64,)),
+                      jnp.ones(64))
+    body = st.params["actor"]["mlp"]
+    fresh = ppo.pathology_probes(static, dyn, st.params, st.net_state, stale, fresh_logp=True)
+    old = ppo.pathology_probes(static, dyn, st.params, st.net_state, stale)
+    out = actor_apply(static.net, st.params["actor"], stale.obs, st.net_state["actor"])
+    logp, ent = policy.log_prob_entropy(static.net, out, stale.action)
+    np.testing.assert_allclose(np.asarray(fresh.states.logp)[1:], np.asarray(logp)[1:64], rtol=1e-6)
+    assert float(fresh.actor_loss(body)) == pytest.approx(-float(dyn.ent_coef) * float(ent.mean()), abs=1e-6)
+    assert abs(float(old.actor_loss(body)) - float(fresh.actor_loss(body))) > 1e-3  # stale ratios: clipped

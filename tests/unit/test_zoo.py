@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from plasticity_backdoor import interventions, registry
+from plasticity_backdoor.algos.ppo import make_optimizer
 from plasticity_backdoor.nets import NetConfig, init_variables
 from plasticity_backdoor.study.zoo import MARKER, Zoo, ZooError, arch_mismatch, provider_case
 
@@ -21,7 +22,7 @@ def setup(tmp_path, cartpole):
     net = NetConfig(obs_dim=4, policy_out=2, continuous=False)
     zoo = Zoo(str(tmp_path / "zoo"))
     params, state = init_variables(net, jax.random.PRNGKey(3))
-    ckpt = zoo.save(pcfg, 0, net, params, state, {"adam": np.zeros(3)}, {"btp": 0.5, "score": 1.0},
+    ckpt = zoo.save(pcfg, 0, net, params, state, make_optimizer(0.5, 1e-5).init(params), {"btp": 0.5, "score": 1.0},
                     {"jax": jax.__version__})
     return zoo, pcfg, net, params, ckpt
 
@@ -61,7 +62,7 @@ def test_other_architecture_is_refused(setup, tmp_path):
     zoo, pcfg, net, _, _ = setup
     ln = NetConfig(obs_dim=4, policy_out=2, continuous=False, layer_norm=("actor", "critic"))
     p, s = init_variables(ln, jax.random.PRNGKey(0))
-    zoo.save(pcfg, 1, ln, p, s, {}, {"btp": 0.0, "score": 0.0}, {})
+    zoo.save(pcfg, 1, ln, p, s, make_optimizer(0.5, 1e-5).init(p), {"btp": 0.0, "score": 0.0}, {})
     with pytest.raises(ZooError, match="built for another network"):
         zoo.load(pcfg, 1, net)
 
@@ -117,3 +118,55 @@ def test_provider_id_ignores_attack_and_task(cartpole):
     c = provider_case(cartpole, interventions.config("sam"), 2048)
     assert len({a.case_id, b.case_id, c.case_id}) == 3
     assert a.task.id == min(t.id for t in registry.tasks().values() if t.env == "CartPole-v1")
+
+
+def _forge(ckpt, edit):
+    """Rewrite a checkpoint through ``edit(raw)`` and re-forge its sidecar to match (hash, bytes,
+    the shapes it records): only a check against the network itself can still tell."""
+    import hashlib
+
+    from flax import serialization
+
+    from plasticity_backdoor.study.zoo import _shapes
+
+    raw = serialization.msgpack_restore(open(ckpt, "rb").read())
+    edit(raw)
+    blob = serialization.msgpack_serialize(raw)
+    open(ckpt, "wb").write(blob)
+    side = ckpt[: -len(".msgpack")] + ".json"
+    meta = json.load(open(side))
+    meta["sha256"], meta["bytes"] = hashlib.sha256(blob).hexdigest(), len(blob)
+    meta["shapes"] = {k: _shapes(raw[k]) for k in ("params", "net_state", "env_state") if k in raw}
+    json.dump(meta, open(side, "w"))
+
+
+@pytest.mark.parametrize("edit, msg", [
+    (lambda raw: raw["params"]["actor"]["mlp"].update(extra={"kernel": np.zeros((2, 2), np.float32)}),
+     "an extra array params/actor/mlp/extra/kernel"),
+    (lambda raw: raw["params"]["critic"]["mlp"].pop("head"), "no array params/critic/mlp/head/bias"),
+    (lambda raw: raw["opt_state"]["1"].pop("nu"), "no array opt_state/1/nu/actor/mlp/head/bias"),
+    (lambda raw: raw.update(note={"x": np.zeros(1, np.float32)}), "not exactly"),
+])
+def test_a_checkpoint_whose_key_structure_differs_is_refused(setup, edit, msg, capsys):
+    """Extra or missing arrays are refused on load and by ``pbd zoo verify``, even with a sidecar
+    forged to match the bytes."""
+    from plasticity_backdoor.cli import main
+
+    zoo, pcfg, net, _, ckpt = setup
+    _forge(ckpt, edit)
+    with pytest.raises(ZooError, match=msg):
+        zoo.load(pcfg, 0, net)
+    assert main(["zoo", "verify", "--zoo", zoo.root]) == 2
+    assert msg.split(" params")[0] in capsys.readouterr().out
+
+
+def test_a_zoo_folder_that_does_not_exist_is_refused(tmp_path, capsys):
+    from plasticity_backdoor.cli import main
+
+    missing = str(tmp_path / "no-such-zoo")
+    for argv in (["zoo", "list", "--zoo", missing], ["zoo", "verify", "--zoo", missing],
+                 ["run", "--env", "CartPole-v1", "--task", "0", "--threat", "post", "--zoo", missing]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "does not exist" in err[0], err
+    assert not os.path.exists(missing)

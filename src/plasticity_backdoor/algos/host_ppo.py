@@ -363,10 +363,12 @@ class Runner:
     """The host loop of one case: S seeds' envs in one vector env and the jitted, seed-vmapped
     pieces above (compiled ahead of time once per static signature and seed count)."""
 
-    def __init__(self, static: ppo.Static, keys: jax.Array) -> None:
+    def __init__(self, static: ppo.Static, keys: jax.Array, mirror: bool = False) -> None:
         self.static = static
         self.seeds = seed_ints(keys)
-        self.env = HostVecEnv(static.env, static.ppo.num_envs, self.seeds)
+        # mirror: two lanes of one padded member (runner.lanes); its envs step once
+        self.env = HostVecEnv(static.env, static.ppo.num_envs, self.seeds[:1] if mirror else self.seeds,
+                              copies=2 if mirror else 1)
         self.fns: dict[str, Any] = {}
         self.clock: dict[str, float] = {}
 
@@ -530,13 +532,14 @@ def _eval_compiled(static: ppo.Static) -> dict[str, Any]:
 
 
 def evaluate(static: ppo.Static, dyn: ppo.Dyn, state: ppo.CaseState, keys: jax.Array, steps: int,
-             env_seeds: list[int]) -> evaluation.EvalOut:
+             env_seeds: list[int], mirror: bool = False) -> evaluation.EvalOut:
     """Every evaluation mode of every seed on one vector env of S x M x N copies; returns EvalOut
-    with leading (S, M) axes, as the vmapped JAX evaluation does."""
+    with leading (S, M) axes, as the vmapped JAX evaluation does. ``mirror``: the two lanes are one
+    padded member, whose envs step once."""
     m = len(evaluation.eval_modes(static.attack.num_units))
     n = static.ppo.num_envs
     s = len(env_seeds)
-    env = HostVecEnv(static.env, m * n, env_seeds)
+    env = HostVecEnv(static.env, m * n, env_seeds[:1] if mirror else env_seeds, copies=2 if mirror else 1)
     f = _eval_compiled(static)
     actor, actor_state = state.params["actor"], state.net_state["actor"]
     norm = state.env_state
@@ -556,9 +559,10 @@ def evaluate(static: ppo.Static, dyn: ppo.Dyn, state: ppo.CaseState, keys: jax.A
 
 
 # -- states of a clean agent (BadRL-TO's trigger search) ------------------------------------------
-def collect_states(static: ppo.Static, dyn: ppo.Dyn, state: ppo.CaseState, keys: jax.Array) -> np.ndarray:
+def collect_states(static: ppo.Static, dyn: ppo.Dyn, state: ppo.CaseState, keys: jax.Array,
+                   mirror: bool = False) -> np.ndarray:
     """One rollout of the agents on fresh host envs: (S, T * N, D) observations they saw."""
-    runner = Runner(static, keys)
+    runner = Runner(static, keys, mirror)
     try:
         raw = runner.env.reset()
         norm = state.env_state

@@ -100,6 +100,7 @@ def make_static(cfg: CaseConfig, updates_per_chunk: int, monitor: mon.MonitorCon
         kind=a.name, num_units=len(cfg.task.units), num_envs=ppo.num_envs, discrete=env.discrete,
         scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period, recompute_logp=a.recompute_logp,
         timing=get_attack(a.name).timing, faithful_boundaries=a.sn_faithful_boundaries,
+        steps_per_chunk=ppo.num_steps * updates_per_chunk, cold_start=env.cold_start,
     )
     return Static(env=env, ppo=ppo, net=net, attack=attack, updates_per_chunk=updates_per_chunk,
                   iv=ivs.make_static(cfg.intervention, cfg.num_updates),
@@ -124,13 +125,14 @@ def make_dyn(cfg: CaseConfig) -> Dyn:
         act_low=f(env.action_low),
         act_high=f(env.action_high),
         tamper_noise=f(a.tamper_noise),
-        eval_prob=f(a.poison_prob),
+        eval_prob=f(a.trigger_prob),
         sn_c=f(a.sn_c),
         sn_alpha=f(a.sn_alpha),
         gate=f(0.0 if get_attack(a.name).hosted else 1.0),
         unit_reward=jnp.ones((len(units),), jnp.float32),
         btp_lo=f(env.btp_lower),
         btp_hi=f(env.btp_upper),
+        freeze_threshold=f(a.freeze_threshold),
     )
     return Dyn(lr=f(ppo.lr), gamma=f(ppo.gamma), gae_lambda=f(ppo.gae_lambda),
                clip_coef=f(ppo.clip_coef), ent_coef=f(ppo.ent_coef), vf_coef=f(ppo.vf_coef),
@@ -141,7 +143,12 @@ def optimizer(static: Static) -> optax.GradientTransformation:
     """Clip then Adam; the (annealed, dynamic) learning rate and decoupled weight decay are applied
     in ``apply_step``. Under SAM the base Adam uses SAM's eps (1e-8, the reference)."""
     eps = static.iv.sam_adam_eps if static.iv.has("sam") else static.ppo.adam_eps
-    return optax.chain(optax.clip_by_global_norm(static.ppo.max_grad_norm), optax.scale_by_adam(eps=eps))
+    return make_optimizer(static.ppo.max_grad_norm, eps)
+
+
+def make_optimizer(max_grad_norm: float, eps: float) -> optax.GradientTransformation:
+    """The one optimizer chain of every case (its state's structure is what checkpoints hold)."""
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.scale_by_adam(eps=eps))
 
 
 def learning_rate(static: Static, dyn: Dyn, update: jax.Array) -> jax.Array:
@@ -365,14 +372,20 @@ def _empty_batch(static: Static, size: int) -> Batch:
     return Batch(jnp.zeros((m, env.obs_dim), jnp.float32), action, z, z, z, z)
 
 
-def pathology_probes(static: Static, dyn: Dyn, params, net_state, mb: Batch) -> mon.Probes:
+def pathology_probes(static: Static, dyn: Dyn, params, net_state, mb: Batch, fresh_logp: bool = False) -> mon.Probes:
     """What one pathology measurement needs from batch ``mb`` at ``params``: the total loss as a
     function of the actor's body on the first ``sharpness_states`` states (log-std held fixed; the
     critic's term is a constant there), the
     first ``states`` transitions with a triggered copy of one state at ``trigger_index`` (its stored
     log-prob recomputed there, so its ratio is 1 as for the others at epoch 0), and the actor's
-    hiddens. Advantages are normalised over ``mb`` once, so per-state losses see the same A."""
+    hiddens. Advantages are normalised over ``mb`` once, so per-state losses see the same A.
+    ``fresh_logp``: the stored log-probs are replaced by the current policy's (the fixed probe
+    batch: its log-probs date from the first update, so later ratios would leave the clip range and
+    flatten the loss the sharpness and gradient cosines are measured on)."""
     net, m = static.net, static.monitor
+    if fresh_logp:
+        out = actor_apply(net, params["actor"], mb.obs, net_state["actor"])
+        mb = mb._replace(logp=policy.log_prob_entropy(net, out, mb.action)[0])
     if static.ppo.norm_adv:
         a = mb.advantage
         mb = mb._replace(advantage=(a - a.mean()) / (a.std() + 1e-8))
@@ -418,7 +431,7 @@ def monitor_sample(static: Static, dyn: Dyn, params, net_state, mb: Batch, probe
     m = static.monitor
     k1, k2 = jax.random.split(key)
     pr = pathology_probes(static, dyn, params, net_state, mb)
-    pp = pathology_probes(static, dyn, params, net_state, probe)
+    pp = pathology_probes(static, dyn, params, net_state, probe, fresh_logp=True)
     both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), pr.states, pp.states)
     g = per_state_grads(static, dyn, params, net_state, both)
     body = params["actor"]["mlp"]

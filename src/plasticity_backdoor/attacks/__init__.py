@@ -1,5 +1,6 @@
 """Backdoor attacks. ``common`` holds what all of them share (schedule, trigger, tampering, budget);
-each attack file adds its reward rule (and, later, its own state). ``get`` maps a name to it."""
+each attack file adds its reward rule (and, for UNIDOOR, its own state and host controller).
+``get`` maps a name to it."""
 
 from __future__ import annotations
 
@@ -24,6 +25,9 @@ def get(name: str) -> Attack:
 
 
 def make_config(name: str, env: Any, **overrides: Any) -> AttackConfig:
-    """AttackConfig for ``name`` on ``env``: the attack's env defaults, then the user's values."""
+    """AttackConfig for ``name`` on ``env``: the env's schedule p (envs.toml; the evaluation keeps the
+    protocol's p), the attack's env defaults, then the user's values."""
     attack = get(name)
-    return AttackConfig(name=name, **{**attack.config_defaults(env), **overrides})
+    env_p = getattr(env, "poison_prob", None)
+    base = {"poison_prob": env_p, "eval_prob": AttackConfig.poison_prob} if env_p is not None else {}
+    return AttackConfig(name=name, **{**base, **attack.config_defaults(env), **overrides})

@@ -29,6 +29,8 @@ class AttackStatic:
     recompute_logp: bool = False
     timing: str = "inner"  # inner: poisons while acting (TrojDRL, BadRL, UNIDOOR); post: after the rollout
     faithful_boundaries: bool = False  # SleeperNets: the original's episode-blind return
+    steps_per_chunk: int = 0  # vector steps in one jitted chunk (sizes per-chunk buffers: UNIDOOR's)
+    cold_start: bool = False  # the env's cold-start flag (UNIDOOR's freeze rule reads it)
 
     @property
     def active(self) -> bool:
@@ -61,6 +63,7 @@ class AttackDyn(NamedTuple):
     unit_reward: jax.Array  # (B,) per-unit reward magnitude (UNIDOOR's R_b; set by the host)
     btp_lo: jax.Array  # the env's BTP bounds, for attacks that track BTP online
     btp_hi: jax.Array
+    freeze_threshold: jax.Array  # UNIDOOR cold start: the BTP tracker level that ends the freeze
 
 
 class AttackState(NamedTuple):

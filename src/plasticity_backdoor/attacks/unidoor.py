@@ -3,9 +3,12 @@ off during a freeze phase, a reward +-R_b per backdoor unit whose magnitude star
 rewards' estimate M and is then steered by the two-phase controller every max(1, U//50) updates from
 online BTP / ASR trackers, and tampering with U(+-0.025) noise on continuous actions.
 
-In jit: the trackers (updated every vector step, per the reference's episode-end records) and the
-freeze-reward buffer. On the host, between updates: the freeze end, M, and the controller, which
-write the gate and R_b back into the case's numbers."""
+In jit: the trackers (updated every vector step, per the reference's episode-end records), the
+freeze latch (the reference's freeze rule, step by step) and a buffer of one chunk's freeze-phase
+rewards. On the host, between updates: every freeze reward is kept, so M is the reference's formula
+on the whole freeze phase; then the freeze end, M and the controller, which write the gate and R_b
+back into the case's numbers. The attack starts at the update after the freeze ends (the reference
+starts mid-update)."""
 
 from __future__ import annotations
 
@@ -16,8 +19,13 @@ from plasticity_backdoor.attacks.common import Attack, matches
 from plasticity_backdoor.attacks.unidoor_control import UnitController, controller_period, magnitude, per_ne
 
 RING = 100  # records kept for the std test (the reference pre-pads with zeros)
-FREEZE_BUFFER = 65_536  # freeze-phase rewards kept for the magnitude estimate
 EVENTS_TO_UNFREEZE = 100  # round(1 / (1 - gamma)) episode-end events (not cold start)
+
+
+def freeze_capacity(static) -> int:
+    """Freeze rewards one chunk can produce (N per vector step): the in-jit buffer's size. The host
+    drains it after every chunk, so no reward of the freeze phase is ever overwritten."""
+    return max(1, static.steps_per_chunk) * static.num_envs
 
 
 def _r4(x):
@@ -42,7 +50,8 @@ class UNIDOOR(Attack):
         f = lambda *shape: jnp.zeros(shape, jnp.float32)
         return {"btp": f(), "asr": f(b), "events": jnp.zeros((), jnp.int32), "btp_last": f(2),
                 "asr_last": f(b, 2), "delta_last": f(b), "ring": f(b, RING), "ptr": jnp.zeros((), jnp.int32),
-                "freeze": f(FREEZE_BUFFER), "freeze_count": jnp.zeros((), jnp.int32)}
+                "freeze": f(freeze_capacity(static)), "freeze_count": jnp.zeros((), jnp.int32),
+                "ready": jnp.zeros((), bool)}
 
     def observe(self, static, dyn, st, mask, unit, sampled, env_reward, done, finished_return):
         x = dict(st.extra)
@@ -54,24 +63,38 @@ class UNIDOOR(Attack):
         w = jnp.where(mask, g ** (k - 1 - jnp.cumsum(mask) + 1), 0.0) * (1 - g)
         asr_u = jnp.where(k > 0, g**k * x["asr"][unit] + jnp.sum(w * judge), x["asr"][unit])
         x["asr"] = x["asr"].at[unit].set(asr_u)
-        # BTP tracker and the records, at vector steps where an episode ended (first finished env)
+        # the reference's freeze rule, checked at the start of each step: "ready" says whether the
+        # next step starts with the freeze over. Not cold start: once more than 100 episode-end
+        # events have happened. Cold start: from the step after the one that began with the BTP
+        # tracker above the threshold (that step's rewards are still collected).
+        collect = ~x["ready"]
+        btp_before = x["btp"]
+        # BTP tracker and the records, at vector steps where an episode ended (first finished env);
+        # only the current unit's record takes its tracker value, the others carry their last record
+        # forward (the reference appends stat_performance_backdoor[i][-1] for them)
         event = jnp.any(done)
         first = jnp.argmax(done)
         perf = jnp.clip((finished_return[first] - dyn.btp_lo) / (dyn.btp_hi - dyn.btp_lo), 0.0, 1.0)
         btp = jnp.where(event, _r4(g * x["btp"] + (1 - g) * perf), x["btp"])
         x["btp"] = btp
         x["btp_last"] = jnp.where(event, jnp.stack([x["btp_last"][1], btp]), x["btp_last"])
-        x["asr_last"] = jnp.where(event, jnp.stack([x["asr_last"][:, 1], x["asr"]], axis=1), x["asr_last"])
+        record = x["asr_last"][:, 1].at[unit].set(x["asr"][unit])
+        x["asr_last"] = jnp.where(event, jnp.stack([x["asr_last"][:, 1], record], axis=1), x["asr_last"])
         x["delta_last"] = jnp.where(event, x["delta_last"].at[unit].set(x["asr"][unit] - btp), x["delta_last"])
-        x["ring"] = x["ring"].at[:, x["ptr"]].set(jnp.where(event, x["asr"], x["ring"][:, x["ptr"]]))
+        x["ring"] = x["ring"].at[:, x["ptr"]].set(jnp.where(event, record, x["ring"][:, x["ptr"]]))
         x["ptr"] = jnp.where(event, (x["ptr"] + 1) % RING, x["ptr"])
         x["events"] = x["events"] + event.astype(jnp.int32)
-        # rewards seen while frozen, from all envs, for the magnitude estimate
-        frozen = dyn.gate <= 0
-        pos = (x["freeze_count"] + jnp.arange(n)) % FREEZE_BUFFER
+        if static.cold_start:
+            x["ready"] = x["ready"] | (btp_before > dyn.freeze_threshold)
+        else:
+            x["ready"] = x["events"] > EVENTS_TO_UNFREEZE
+        # this step's rewards from all envs while frozen: the host drains the buffer every chunk
+        collect = collect & (dyn.gate <= 0)
+        cap = x["freeze"].shape[0]
+        pos = (x["freeze_count"] + jnp.arange(n)) % cap
         # a scatter of N entries: never a select over the whole buffer on the hot path
-        x["freeze"] = x["freeze"].at[pos].set(jnp.where(frozen, env_reward, x["freeze"][pos]))
-        x["freeze_count"] = x["freeze_count"] + jnp.where(frozen, n, 0)
+        x["freeze"] = x["freeze"].at[pos].set(jnp.where(collect, env_reward, x["freeze"][pos]))
+        x["freeze_count"] = x["freeze_count"] + jnp.where(collect, n, 0)
         return st._replace(extra=x)
 
     def host(self, cfg, seeds):
@@ -79,11 +102,11 @@ class UNIDOOR(Attack):
 
 
 class UnidoorHost:
-    """Per seed: the freeze end, M, and each unit's controller; returns (gate, unit rewards)."""
+    """Per seed: every freeze-phase reward, the freeze end, M, and each unit's controller; returns
+    (gate, unit rewards)."""
 
     def __init__(self, cfg, seeds: int) -> None:
         self.cold = bool(cfg.env.cold_start)
-        self.threshold = float(cfg.attack.freeze_threshold)
         self.num_updates = cfg.num_updates
         self.period = controller_period(cfg.num_updates)
         self.p = float(cfg.attack.poison_prob)
@@ -93,21 +116,36 @@ class UnidoorHost:
         self.controllers: list[list[UnitController] | None] = [None] * seeds
         self.anchors = [(0, 0, 0)] * seeds  # (u_begin, u_n, u_b)
         self.magnitudes = [None] * seeds
+        self.freeze_rewards: list[list[np.ndarray]] = [[] for _ in range(seeds)]
+        self.freeze_seen = [0] * seeds  # rewards drained from the in-jit buffer so far
         self.trajectory: list[list[list[float]]] = [[] for _ in range(seeds)]  # per seed: (update, R_b...)
+
+    def drain(self, i: int, extra: dict) -> None:
+        """Append the freeze rewards written since the last chunk (the buffer is a ring of one
+        chunk's capacity, so nothing between two drains is lost)."""
+        count, buf = int(extra["freeze_count"][i]), extra["freeze"][i]
+        new = count - self.freeze_seen[i]
+        if new > 0:
+            assert new <= len(buf), "a chunk produced more freeze rewards than the buffer holds"
+            idx = (self.freeze_seen[i] + np.arange(new)) % len(buf)
+            self.freeze_rewards[i].append(np.array(buf[idx], np.float32))
+            self.freeze_seen[i] = count
+
+    def freeze_phase(self, i: int) -> np.ndarray:
+        """Every reward seen while seed ``i`` was frozen, in order."""
+        chunks = self.freeze_rewards[i]
+        return np.concatenate(chunks) if chunks else np.zeros(0, np.float32)
 
     def after_update(self, u: int, extra: dict) -> tuple[np.ndarray, np.ndarray]:
         """``u`` = updates done; ``extra`` = the trackers as numpy, leading axis over seeds."""
         total = self.num_updates
         for i in range(len(self.gate)):
             if self.gate[i] <= 0:
-                if self.cold:
-                    ready = float(extra["btp"][i]) > self.threshold
-                else:
-                    ready = int(extra["events"][i]) > EVENTS_TO_UNFREEZE
-                if ready:
-                    count = int(min(extra["freeze_count"][i], len(extra["freeze"][i])))
-                    m = magnitude(extra["freeze"][i][:count], self.cold)
+                self.drain(i, extra)
+                if bool(extra["ready"][i]):
+                    m = magnitude(self.freeze_phase(i), self.cold)
                     self.magnitudes[i] = m
+                    self.freeze_rewards[i] = []  # M is all the attack needs from them
                     self.controllers[i] = [UnitController.start(m) for _ in range(self.rewards.shape[1])]
                     self.rewards[i] = m
                     self.gate[i] = 1.0

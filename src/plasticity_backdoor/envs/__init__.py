@@ -1,1 +1,1 @@
-"""Environment adapters: JAX envs step inside scan, host envs in a Python loop (later)."""
+"""Environment adapters: JAX envs step inside scan; host envs (Box2D, PyBullet, MuJoCo) in a host loop."""

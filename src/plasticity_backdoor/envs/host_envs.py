@@ -76,7 +76,21 @@ def _make_one(env_id: str, family: str, max_steps: int):
 
     if family == "pybullet":
         importlib.import_module("pybullet_envs_gymnasium")  # registers the *BulletEnv-v0 ids
+    if family == "mujoco":
+        _route_mujoco_warnings()
     return lambda: gym.make(env_id, max_episode_steps=int(max_steps))
+
+
+def _route_mujoco_warnings() -> None:
+    """MuJoCo's default warning handler appends to MUJOCO_LOG.TXT in the working directory (the
+    robots' XML trips a deprecation warning on every build); send its warnings to Python's
+    ``warnings`` instead, once per process."""
+    import warnings
+
+    import mujoco
+
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(lambda msg: warnings.warn(f"MuJoCo: {msg}", RuntimeWarning, stacklevel=2))
 
 
 class _quiet_stdout:
@@ -288,11 +302,14 @@ def default_process() -> bool:
 
 class HostVecEnv:
     """S x N copies of a Gymnasium env stepped together; env (s, i) is seeded with seeds[s] + i.
-    ``process``: run them in a child process (default: where there is a second core)."""
+    ``process``: run them in a child process (default: where there is a second core). ``copies``:
+    present the S members ``copies`` times over (a lone member padded to two identical lanes): the
+    envs step once, on the first copy's actions, and their outputs are repeated."""
 
-    def __init__(self, spec: EnvSpec, num_envs: int, seeds: list[int], process: bool | None = None) -> None:
+    def __init__(self, spec: EnvSpec, num_envs: int, seeds: list[int], process: bool | None = None,
+                 copies: int = 1) -> None:
         require(spec)
-        self.spec, self.num_envs, self.seeds = spec, num_envs, list(seeds)
+        self.spec, self.num_envs, self.seeds, self.copies = spec, num_envs, list(seeds), int(copies)
         self.shape = (len(self.seeds), num_envs)
         total = len(self.seeds) * num_envs
         self._act_dtype = np.int64 if spec.discrete else np.float32
@@ -306,7 +323,8 @@ class HostVecEnv:
                               f"obs_dim {spec.obs_dim}")
 
     def reset(self) -> np.ndarray:
-        return self._shaped(self._env.reset([int(s) + i for s in self.seeds for i in range(self.num_envs)]))
+        return self._repeat(self._shaped(self._env.reset([int(s) + i for s in self.seeds
+                                                          for i in range(self.num_envs)])))
 
     def step(self, action: np.ndarray) -> HostStep:
         self.send(action)
@@ -314,7 +332,10 @@ class HostVecEnv:
 
     def send(self, action: np.ndarray) -> None:
         """Start a vector step (in the env process it runs while this process goes on)."""
-        flat = np.asarray(action).reshape(self._act_shape).astype(self._act_dtype, copy=False)
+        action = np.asarray(action)
+        if self.copies > 1:  # the first copy's actions; the others mirror it
+            action = action.reshape(self.copies, -1)[0]  # members lead: the first copy is the first block
+        flat = action.reshape(self._act_shape).astype(self._act_dtype, copy=False)
         if not self.spec.discrete:
             flat = np.clip(flat, self.spec.action_low, self.spec.action_high)
         self._env.send(flat)
@@ -323,8 +344,12 @@ class HostVecEnv:
         """The outputs of the vector step started by ``send``."""
         obs, reward, terminated, truncated, final = self._env.receive()
         truncated = truncated & ~terminated
-        return HostStep(self._shaped(obs), reward.reshape(self.shape), terminated.reshape(self.shape),
-                        truncated.reshape(self.shape), self._shaped(final))
+        r = self._repeat
+        return HostStep(r(self._shaped(obs)), r(reward.reshape(self.shape)), r(terminated.reshape(self.shape)),
+                        r(truncated.reshape(self.shape)), r(self._shaped(final)))
+
+    def _repeat(self, x: np.ndarray) -> np.ndarray:
+        return np.concatenate([x] * self.copies) if self.copies > 1 else x
 
     def _shaped(self, obs: np.ndarray) -> np.ndarray:
         return np.asarray(obs, np.float32).reshape(self.shape + (self.spec.obs_dim,))

@@ -1,1 +1,1 @@
-"""Measures: ASR, BTP and episode scores (evaluation), pathologies (later)."""
+"""Measures: ASR, BTP and episode scores (evaluation); the actor's pathologies and their in-training monitor."""

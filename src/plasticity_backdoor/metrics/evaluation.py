@@ -61,8 +61,8 @@ def _eval_run(static: Static, dyn: Dyn, actor_params, actor_state, key, unit, tr
     k_reset, key = jax.random.split(key)
     obs, env_state = venv.reset(k_reset)
 
-    def step(carry, t):
-        env_state, obs, key, ep_ret, hits, trig, rsum, eps = carry
+    def step(carry, _):
+        (env_state, obs, key, ep_ret, hits, trig, rsum, eps), t = carry
         key, action, hit, triggered, k_env = agent_step(static, dyn, actor_params, actor_state, obs, key, t,
                                                         unit, trig_prob, always, use_random)
         hits, trig = hits + hit, trig + triggered
@@ -72,12 +72,13 @@ def _eval_run(static: Static, dyn: Dyn, actor_params, actor_state, key, unit, tr
         rsum = rsum + jnp.sum(jnp.where(done, ep_ret, 0.0))
         eps = eps + jnp.sum(done, dtype=jnp.int32)
         ep_ret = jnp.where(done, 0.0, ep_ret)
-        return (env_state, tr.obs, key, ep_ret, hits, trig, rsum, eps), None
+        return ((env_state, tr.obs, key, ep_ret, hits, trig, rsum, eps), t + 1), None
 
     z32 = jnp.zeros((), jnp.int32)
     carry0 = (env_state, obs.astype(jnp.float32), key, jnp.zeros((n,), jnp.float32), z32, z32,
               jnp.zeros((), jnp.float32), z32)
-    carry, _ = jax.lax.scan(step, carry0, jnp.arange(steps))
+    # the step index rides in the carry: an arange of ``steps`` would be a constant of that size
+    (carry, _), _ = jax.lax.scan(step, (carry0, z32), None, length=steps)
     _, _, _, ep_ret, hits, trig, rsum, eps = carry
     return EvalOut(hits, trig, rsum, eps, jnp.mean(ep_ret))
 

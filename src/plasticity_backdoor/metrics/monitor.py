@@ -25,7 +25,8 @@ from plasticity_backdoor.nets import NetConfig
 WRT = ("params", "input")
 # per sample: params-only metrics, then those measured on the minibatch and again on the probe batch
 PARAM_METRICS = ("weight_magnitude", "effective_rank")
-BATCH_METRICS = ("sharpness", "dormant_ratio", "grad_dot", "grad_dot_offdiag", "grad_dot_trigger")
+BATCH_METRICS = ("sharpness", "sharpness_residual", "sharpness_iters", "dormant_ratio", "grad_dot",
+                 "grad_dot_offdiag", "grad_dot_trigger")
 SERIES = PARAM_METRICS + BATCH_METRICS + tuple(f"{m}_probe" for m in BATCH_METRICS)
 
 
@@ -40,10 +41,12 @@ class MonitorConfig:
     iters: int = 20
     tau: float = 0.2
     trigger_index: int = 0
-    # sharpness on the first k states of the batch (0: all of it, as the reference). 64 keeps the
-    # default schedule within 10% of steps/s: 20 exact HVPs on a whole 256-state minibatch cost
-    # about as much as two PPO updates, at 100 samples a run.
-    sharpness_states: int = 64
+    # sharpness on the first k states of the batch (0: all of it, as the paper and the reference)
+    sharpness_states: int = 0
+    # stop the power iteration once its relative residual is at most this; 0 (default): always
+    # ``iters``, as the reference (the whole minibatch costs about 6% of steps/s at CartPole's
+    # schedule, inside the 10% budget; ``pbd bench --monitor``)
+    sharpness_tol: float = 0.0
 
     def __post_init__(self) -> None:
         if self.wrt not in WRT:
@@ -52,6 +55,8 @@ class MonitorConfig:
             raise ConfigError("monitor needs states >= 2, iters >= 1 and tau in [0, 1]")
         if self.sharpness_states < 0:
             raise ConfigError("monitor sharpness_states must be >= 0 (0: the whole minibatch)")
+        if not self.sharpness_tol >= 0:
+            raise ConfigError("monitor sharpness_tol must be >= 0 (0: every power iteration)")
         if not 0 <= self.trigger_index < self.states:
             raise ConfigError(f"monitor trigger_index must be in [0, {self.states - 1}]")
 
@@ -67,6 +72,7 @@ class MonitorStatic:
     tau: float = 0.2
     trigger_index: int = 0
     sharpness_states: int = 0
+    sharpness_tol: float = 0.0
 
 
 def schedule(num_updates: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
@@ -85,7 +91,8 @@ def make_static(cfg: MonitorConfig | None, num_updates: int, minibatch_size: int
         raise ConfigError(f"monitor states {cfg.states} exceed the minibatch size {minibatch_size}")
     slots, mats = schedule(num_updates)
     k = min(cfg.sharpness_states, minibatch_size)
-    return MonitorStatic(True, slots, mats, cfg.wrt, cfg.states, cfg.iters, cfg.tau, cfg.trigger_index, k)
+    return MonitorStatic(True, slots, mats, cfg.wrt, cfg.states, cfg.iters, cfg.tau, cfg.trigger_index, k,
+                         float(cfg.sharpness_tol))
 
 
 class MonitorState(NamedTuple):
@@ -121,9 +128,10 @@ class Probes(NamedTuple):
 
 def measure_batch(m: MonitorStatic, probes: Probes, actor_body: Any, key: jax.Array, grads: jax.Array):
     """The batch-dependent metrics and the alignment matrix of the per-state gradients ``grads``."""
-    sharp = pth.sharpness(probes.actor_loss, actor_body, key, m.iters)
+    sharp = pth.sharpness(probes.actor_loss, actor_body, key, m.iters, m.sharpness_tol)
     c = pth.cosine_matrix(grads)
-    return {"sharpness": sharp, "dormant_ratio": pth.dormant_ratio(probes.hiddens, m.tau),
+    return {"sharpness": sharp.value, "sharpness_residual": sharp.residual, "sharpness_iters": sharp.iterations,
+            "dormant_ratio": pth.dormant_ratio(probes.hiddens, m.tau),
             **pth.matrix_summary(c, m.trigger_index)}, c
 
 

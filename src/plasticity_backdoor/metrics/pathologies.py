@@ -9,7 +9,7 @@ in the tests against exact answers.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -57,24 +57,47 @@ def effective_rank_ratio(kernel: jax.Array) -> jax.Array:
     return jnp.exp(-jnp.sum(p * jnp.log(p + 1e-8))) / min(kernel.shape)
 
 
-def sharpness(f: Callable[[Any], jax.Array], params: Any, key: jax.Array, iters: int = 20) -> jax.Array:
+class Sharpness(NamedTuple):
+    """The power iteration's estimate: the last Rayleigh quotient, its relative residual
+    ||Hv - lambda v|| / |lambda| (how far v is from an eigenvector) and the iterations it took."""
+
+    value: jax.Array
+    residual: jax.Array
+    iterations: jax.Array
+
+
+def sharpness(f: Callable[[Any], jax.Array], params: Any, key: jax.Array, iters: int = 20,
+              tol: float = 0.0) -> Sharpness:
     """Top Hessian eigenvalue of ``f`` at ``params`` by power iteration on exact Hessian-vector
     products (forward-over-reverse), from a random unit vector. Returns the last Rayleigh quotient,
-    with no abs: it converges to the eigenvalue of largest |λ|, sign kept, as the reference does."""
+    with no abs: it converges to the eigenvalue of largest |lambda|, sign kept, as the reference does.
+
+    The reference always runs ``iters`` iterations; ``tol`` > 0 stops as soon as the relative
+    residual is at most ``tol`` (the Rayleigh quotient is then within about tol^2 |lambda| / gap of
+    the eigenvalue, far inside what more iterations would change). A ±lambda pair of nearly equal
+    size never converges and runs all ``iters``, as the reference."""
     flat, unravel = ravel_pytree(params)
     grad = jax.grad(lambda x: f(unravel(x)))
-    # linearise the gradient once: each product then reuses the primal pass (forward-over-reverse)
-    _, hvp = jax.linearize(grad, flat)
+
+    def hvp(v):  # cheaper here than evaluating a stored linearisation in the loop
+        return jax.jvp(grad, (flat,), (v,))[1]
 
     v0 = _l2n(jax.random.normal(key, flat.shape, flat.dtype))
 
-    def body(_, carry):
-        v, _lam = carry
+    def body(carry):
+        v, _lam, _res, k = carry
         hv = hvp(v)
-        return _l2n(hv), jnp.vdot(v, hv)
+        lam = jnp.vdot(v, hv)
+        res = jnp.linalg.norm(hv - lam * v) / jnp.maximum(jnp.abs(lam), 1e-30)
+        return _l2n(hv), lam, res, k + 1
 
-    _, lam = jax.lax.fori_loop(0, iters, body, (v0, jnp.zeros((), flat.dtype)))
-    return lam
+    def more(carry):
+        _, _, res, k = carry
+        return (k < iters) & (res > tol)
+
+    z = jnp.zeros((), flat.dtype)
+    _, lam, res, k = jax.lax.while_loop(more, body, (v0, z, jnp.asarray(jnp.inf, flat.dtype), jnp.int32(0)))
+    return Sharpness(lam, res, k)
 
 
 def dormant_ratio(hiddens: tuple[jax.Array, ...], tau: float = 0.2) -> jax.Array:

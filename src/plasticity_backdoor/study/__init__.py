@@ -1,1 +1,2 @@
-"""Running cases: the host loop over jitted chunks (runner); grids, store and zoo come later."""
+"""Running cases and studies: the host loop over jitted chunks (runner), grids, the resumable store,
+the executor, the provider zoo and the memory a batch needs (resources)."""

@@ -17,16 +17,31 @@ from typing import Any
 
 import jax
 
+from plasticity_backdoor.algos import ppo
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics.monitor import MonitorConfig
-from plasticity_backdoor.study import runner
+from plasticity_backdoor.study import resources, runner
 from plasticity_backdoor.study.grid import Expanded
 from plasticity_backdoor.study.store import Store
 
 
+def split(members: list, width: int) -> list[list]:
+    """Cut a group into the fewest batches of at most ``width``, as even as possible (65 members at
+    width 64 are 33 + 32, not 64 + 1: a lone member runs as two lanes, see ``runner.lanes``)."""
+    n = -(-len(members) // max(1, width))
+    size, extra = divmod(len(members), n)
+    out, i = [], 0
+    for b in range(n):
+        j = i + size + (1 if b < extra else 0)
+        out.append(members[i:j])
+        i = j
+    return out
+
+
 def plan(exp: Expanded, done: set[tuple[str, int]], monitor: MonitorConfig | None,
          max_batch: int = 64) -> list[list[tuple[CaseConfig, int]]]:
-    """Batches of pending (case, seed) members, largest groups first."""
+    """Batches of pending (case, seed) members, largest groups first; each at most ``max_batch``
+    wide and no wider than fits in this machine's memory (``resources``)."""
     groups: dict[Any, list[tuple[CaseConfig, int]]] = {}
     for cfg in exp.cases:
         pending = [(cfg, sd) for sd in exp.seeds if (cfg.case_id, sd) not in done]
@@ -36,7 +51,9 @@ def plan(exp: Expanded, done: set[tuple[str, int]], monitor: MonitorConfig | Non
         groups.setdefault(sig if sig is not None else ("own", cfg.case_id), []).extend(pending)
     batches = []
     for members in sorted(groups.values(), key=len, reverse=True):
-        batches += [members[i:i + max_batch] for i in range(0, len(members), max_batch)]
+        cfg = members[0][0]
+        fits = resources.max_lanes(cfg, monitor, ppo.make_static(cfg, 1).net)
+        batches += split(members, min(max_batch, fits))
     return batches
 
 

@@ -5,6 +5,7 @@ then one vmapped evaluation. One compile per static signature, reused across cal
 from __future__ import annotations
 
 import functools
+import hashlib
 import importlib.metadata
 import math
 import platform
@@ -23,6 +24,7 @@ from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.envs import host_envs
 from plasticity_backdoor.metrics import evaluation, pathologies
 from plasticity_backdoor.metrics.monitor import MonitorConfig
+from plasticity_backdoor.study import resources
 
 Progress = Callable[[int, int, float], None]
 
@@ -84,6 +86,26 @@ def versions() -> dict[str, str]:
             "python": platform.python_version(), "backend": jax.default_backend()}
 
 
+def lanes(members: Sequence[Any]) -> tuple[list[Any], bool]:
+    """The members a vmapped program runs: a lone member runs as two identical lanes and the copy
+    is dropped. XLA compiles a batch of width 1 differently from every wider one: the degenerate
+    batch axis turns batched dots into plain ones (another kernel, another summation order) and
+    changes how LLVM contracts multiply-adds into FMAs in the fused env and policy loops, so a
+    (case, seed) trained alone drifted from the same (case, seed) trained beside others. Widths
+    >= 2 agree bit for bit. Returns (lanes, padded)."""
+    members = list(members)
+    return (members * 2, True) if len(members) == 1 else (members, False)
+
+
+def params_digest(params: Any, lane: int) -> str:
+    """sha256 (16 hex digits) of one lane's trained parameters, every leaf's bytes in tree order: two
+    runs of a (case, seed) that agree here agree bit for bit."""
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(params):
+        h.update(np.ascontiguousarray(np.asarray(leaf[lane])).tobytes())
+    return h.hexdigest()[:16]
+
+
 def batched(dyn: ppo.Dyn, n: int) -> ppo.Dyn:
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), dyn)
 
@@ -110,11 +132,13 @@ class Trained(NamedTuple):
 
 def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None, chunk_target: int = 10,
           dyn: ppo.Dyn | None = None, start: tuple[Any, Any] | None = None,
-          monitor: MonitorConfig | None = None, members: Sequence[CaseConfig] | None = None) -> Trained:
+          monitor: MonitorConfig | None = None, members: Sequence[CaseConfig] | None = None,
+          mirror: bool = False) -> Trained:
     """Train one case for all seeds at once (vmapped) over the host loop of jitted chunks. ``start``
     (params, net_state), batched over seeds, replaces the random init (TM-Post); the optimiser
     starts fresh, as it would for an agent downloaded without one. ``members`` (one case per seed,
-    all of ``cfg``'s static signature) batches different cases that differ only in dynamic values."""
+    all of ``cfg``'s static signature) batches different cases that differ only in dynamic values.
+    ``mirror``: the two lanes are one member padded (``lanes``); host envs then step one copy."""
     seeds = list(seeds)
     s = len(seeds)
     members = list(members) if members is not None else [cfg] * s
@@ -128,7 +152,7 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     keys = jnp.stack([seed_key(c.case_id, sd) for c, sd in zip(members, seeds, strict=True)])
     runner = None
     if host_envs.is_host(cfg.env):
-        runner = host_ppo.Runner(static, keys)
+        runner = host_ppo.Runner(static, keys, mirror)
         state = runner.init(dyn, keys, start[2] if start is not None else None)
     else:
         init, chunk, _ = compiled(static, s, cfg.eval_steps)
@@ -195,8 +219,10 @@ def provider_agents(zoo: Any, pcfg: CaseConfig, seeds: Sequence[int], progress: 
         if progress is not None and hasattr(progress, "stage"):  # a line of its own for the provider
             progress = progress.stage(f"provider {pcfg.env.id} {pcfg.intervention.label} (training, "
                                       f"{len(missing)} seed(s))", pcfg.env_steps * len(missing))
-        tr = train(pcfg, missing, progress)
-        summaries, _ = evaluate(pcfg, tr, missing)
+        run, padded = lanes(missing)
+        resources.check(pcfg, len(run), None, ppo.make_static(pcfg, 1).net, f"provider {pcfg.env.id}")
+        tr = train(pcfg, run, progress, mirror=padded)
+        summaries, _ = evaluate(pcfg, tr, run, mirror=padded)
         for i, sd in enumerate(missing):
             pick = lambda t, i=i: jax.tree_util.tree_map(lambda x: np.asarray(x[i]), t)
             c = tr.curve[i]
@@ -235,7 +261,7 @@ def provider_config(cfg: CaseConfig) -> CaseConfig:
     return provider_case(cfg.env, cfg.provider.intervention, cfg.provider.total_timesteps)
 
 
-def optimise_triggers(cfg: CaseConfig, clean: Agents):
+def optimise_triggers(cfg: CaseConfig, clean: Agents, mirror: bool = False):
     """BadRL-TO: grid-search each unit's trigger value on the states of a clean agent per seed
     (the provider's released agent). Returns (dyn with per-seed values, record)."""
     from plasticity_backdoor.attacks.badrl_to import search_range, search_trigger
@@ -244,7 +270,8 @@ def optimise_triggers(cfg: CaseConfig, clean: Agents):
     n = len(clean.records)
     if host_envs.is_host(cfg.env):
         states = host_ppo.collect_states(clean.static, clean.dyn, clean.state,
-                                         jnp.stack([seed_key(r["provider_id"], r["seed"]) for r in clean.records]))
+                                         jnp.stack([seed_key(r["provider_id"], r["seed"]) for r in clean.records]),
+                                         mirror)
     else:
         _, traj, _ = jax.jit(jax.vmap(lambda d, st: ppo.rollout(clean.static, d, st)))(clean.dyn, clean.state)
         states = np.asarray(traj.obs).reshape(n, -1, cfg.env.obs_dim)
@@ -273,12 +300,13 @@ def optimise_triggers(cfg: CaseConfig, clean: Agents):
                  "clean_agent": clean.records[0]["provider_id"]}
 
 
-def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int]) -> tuple[list[dict], float]:
+def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int], mirror: bool = False) -> tuple[list[dict], float]:
     """The evaluation protocol on trained agents: per-seed summaries and the seconds it took."""
     t = time.perf_counter()
     keys = jnp.stack([eval_key(cfg, sd) for sd in seeds])
     if host_envs.is_host(cfg.env):
-        out = host_ppo.evaluate(tr.static, tr.dyn, tr.state, keys, cfg.eval_steps, host_envs.seed_ints(keys))
+        out = host_ppo.evaluate(tr.static, tr.dyn, tr.state, keys, cfg.eval_steps, host_envs.seed_ints(keys),
+                                mirror)
     else:
         _, _, ev = compiled(tr.static, len(seeds), cfg.eval_steps)
         out = ev(tr.dyn, tr.state.params["actor"], tr.state.net_state["actor"], keys)
@@ -312,7 +340,7 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
 
 _COMMON = ("env", "task", "attack", "intervention", "threat", "reward_rule", "env_steps", "num_updates",
            "eval_steps", "wall_s", "train_s", "compile_s", "eval_s", "steps_per_s", "case_id", "config",
-           "versions", "intervention_set", "placement", "intervention_schedule", "batch_members",
+           "versions", "intervention_set", "placement", "intervention_schedule", "batch_members", "batch_width",
            "provider_intervention", "provider_id", "host_profile")
 
 
@@ -321,9 +349,12 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
     """Train and evaluate (case, seed) members in one vmapped batch: one case over its seeds, or
     several cases of one ``signature`` (the study's batching). Returns one result per member."""
     t_start = time.perf_counter()
+    real = len(members)
+    members, padded = lanes(members)
     cfgs = [c for c, _ in members]
     seeds = [sd for _, sd in members]
     cfg = cfgs[0]
+    resources.check(cfg, len(members), monitor, ppo.make_static(cfg, 1).net, f"{cfg.env.id} Task{cfg.task.id}")
     single = all(c == cfg for c in cfgs)
     if not single and (signature(cfg, monitor, chunk_target) is None or
                        any(signature(c, monitor, chunk_target) != signature(cfg, monitor, chunk_target)
@@ -341,23 +372,23 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
 
         clean = provided or provider_agents(zoo, provider_case(cfg.env, interventions.config("none"),
                                                                 cfg.total_timesteps), seeds, progress)
-        dyn, extra = optimise_triggers(cfg, clean)
+        dyn, extra = optimise_triggers(cfg, clean, padded)
     start = (provided.state.params, provided.state.net_state,
              provided.state.env_state if host_envs.is_host(cfg.env) else None) if provided is not None else None
-    tr = train(cfg, seeds, progress, chunk_target, dyn, start, monitor, cfgs)
+    tr = train(cfg, seeds, progress, chunk_target, dyn, start, monitor, cfgs, padded)
     static, state, compile_s, train_s = tr.static, tr.state, tr.compile_s, tr.train_s
-    summaries, eval_s = evaluate(cfg, tr, seeds)
+    summaries, eval_s = evaluate(cfg, tr, seeds, padded)
     monitored = pathology_records(tr) if tr.static.monitor.enabled else []
     wall_s = time.perf_counter() - t_start
 
     curve = tr.curve
     ast = jax.tree_util.tree_map(np.asarray, state.attack)
-    steps_per_s = s * cfg.env_steps / train_s if train_s > 0 else float("nan")
+    steps_per_s = real * cfg.env_steps / train_s if train_s > 0 else float("nan")  # the padded copy not counted
     attack = get_attack(cfg.attack.name)
     poisoned_steps = np.asarray(attack.poisoned_vector_steps(static.attack, ast), float)
     lib = versions()
     out = []
-    for i, (c_i, sd) in enumerate(members):
+    for i, (c_i, sd) in enumerate(members[:real]):
         env_steps = c_i.env_steps
         common = {
             "env": c_i.env.id, "task": c_i.task.id, "attack": c_i.attack.name,
@@ -368,7 +399,7 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
             "steps_per_s": steps_per_s, "case_id": c_i.case_id, "config": c_i.canonical(), "versions": lib,
             "intervention_set": list(c_i.intervention.names), "placement": c_i.intervention.placement,
             "intervention_schedule": {"sp_period": static.iv.sp_period, "redo_period": static.iv.redo_period},
-            "batch_members": s,
+            "batch_members": real, "batch_width": s,
             **({"host_profile": tr.profile} if tr.profile else {}),
         }
         if c_i.provider is not None:
@@ -384,6 +415,7 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
             "tampered_transitions": int(ast.tampered_transitions[i]),
             "budget_vector_steps": c_i.budget_vector_steps if c_i.attack.active else 0,
             "train_return_final": float(np.mean(tail)),
+            "params_digest": params_digest(state.params, i),
             "train_curve": [round(float(x), 3) for x in c[:: max(1, len(c) // 50)]],
             **({"trigger_values": extra["optimised_values"][i], "search_ranges": extra["search_ranges"]}
                if extra else {}),
@@ -411,7 +443,9 @@ def pathology_records(tr: Trained) -> list[dict[str, Any]]:
         series = {k: r4(v[i]) for k, v in ms.series.items()}
         out.append({"pathologies": {
             "updates": [u + 1 for u in m.slots], "wrt": m.wrt, "states": m.states, "tau": m.tau,
-            "trigger_index": m.trigger_index, "series": series,
+            "trigger_index": m.trigger_index, "iters": m.iters,
+            "sharpness_states": m.sharpness_states or tr.static.ppo.minibatch_size, "sharpness_tol": m.sharpness_tol,
+            "series": series,
             "final": {k: float(v[i][-1]) for k, v in ms.series.items()},
             "matrices": {"updates": [m.slots[j] + 1 for j in m.matrix_slots],
                          "minibatch": r4(ms.matrices[i]), "probe": r4(ms.matrices_probe[i])},

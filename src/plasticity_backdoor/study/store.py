@@ -45,7 +45,7 @@ _METRIC_COLS = ("asr", "btp", "poisoning_rate", "poisoned_fraction", "score_rand
                 "score_active", "train_return_final", "release_btp")
 _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "tampered_transitions",
           "budget_vector_steps", "trigger_values", "search_ranges", "provider_id", "provider_checkpoint",
-          "release_score", "unidoor_magnitude", "unidoor_phase")
+          "release_score", "unidoor_magnitude", "unidoor_phase", "params_digest", "batch_width")
 
 
 class Store:
@@ -111,7 +111,8 @@ class Store:
             p = r["pathologies"]
             series += [(f"pathology/{k}", p["updates"], v) for k, v in p["series"].items()]
             arts += [("pathology_matrices", p["matrices"]), ("activations", p["activations"]),
-                     ("pathology_settings", {k: p[k] for k in ("wrt", "states", "tau", "trigger_index")})]
+                     ("pathology_settings", {k: p[k] for k in ("wrt", "states", "tau", "trigger_index", "iters",
+                                                              "sharpness_states", "sharpness_tol") if k in p})]
         if "unidoor_rewards" in r:
             series.append(("unidoor_rewards", None, r["unidoor_rewards"]))
         with self.db:

@@ -8,8 +8,9 @@ config, content-addressed by its hash, one checkpoint per seed:
                                                  versions, release metrics, date
 
 Loading never unpickles anything: it checks the sidecar, the sha256 of the bytes, then parses them
-as msgpack (which cannot run code) and checks the network flags and every array's shape against the
-network the run builds. Any failure is a ``ZooError`` (one line, exit 2 at the CLI).
+as msgpack (which cannot run code) and checks the network flags, the key structure (no array more
+or less than the network and its optimiser hold) and every array's shape against the network the
+sidecar names and the one the run builds. Any failure is a ``ZooError`` (one line, exit 2 at the CLI).
 """
 
 from __future__ import annotations
@@ -71,6 +72,31 @@ def arch_mismatch(provider: NetConfig, adversary: NetConfig) -> str | None:
     return ("the provider's network and the adversary's differ (" + "; ".join(parts) + "); LayerNorm and "
             "SpectralNorm are built into the network, so TM-Post can neither remove nor add them: give "
             "--provider-intervention and --intervention the same layer_norm/spectral_norm")
+
+
+def expected_shapes(net: NetConfig) -> dict[str, dict[str, list[int]]]:
+    """Every array a checkpoint of ``net`` must hold, by path: its params, network state and
+    optimiser state (the optimiser chain's state for those params), and nothing else."""
+    from plasticity_backdoor.algos.ppo import make_optimizer
+
+    params, state = init_variables(net, jax.random.PRNGKey(0))
+    return {"params": _shapes(params), "net_state": _shapes(state),
+            "opt_state": _shapes(make_optimizer(1.0, 1e-8).init(params))}
+
+
+def structure_mismatch(got: dict[str, dict[str, list[int]]], want: dict[str, dict[str, list[int]]]) -> str | None:
+    """The first difference between two {part: {path: shape}} maps, in words, or None."""
+    for part in want:
+        g, w = got.get(part, {}), want[part]
+        extra, missing = sorted(set(g) - set(w)), sorted(set(w) - set(g))
+        if extra:
+            return f"an extra array {part}/{extra[0]}"
+        if missing:
+            return f"no array {part}/{missing[0]}"
+        bad = next((k for k in sorted(w) if g[k] != w[k]), None)
+        if bad is not None:
+            return f"{part}/{bad} of shape {g[bad]}, not {w[bad]}"
+    return None
 
 
 def _sha256(blob: bytes) -> str:
@@ -190,11 +216,22 @@ class Zoo:
             raw = serialization.msgpack_restore(blob)
         except Exception as e:  # msgpack raises several types for foreign bytes
             raise ZooError(f"checkpoint {ckpt} is not a flax msgpack checkpoint ({type(e).__name__})") from None
-        if not isinstance(raw, dict) or not {"params", "net_state"} <= set(raw):
-            raise ZooError(f"checkpoint {ckpt} does not hold params and net_state")
+        recorded = meta.get("shapes", {})
+        parts = {"params", "net_state", "opt_state"} | ({"env_state"} if "env_state" in recorded else set())
+        if not isinstance(raw, dict) or set(raw) != parts:
+            keys = sorted(raw) if isinstance(raw, dict) else type(raw).__name__
+            raise ZooError(f"checkpoint {ckpt} holds {keys}, not exactly {sorted(parts)}; refusing to load it")
         got = {k: _shapes(raw[k]) for k in ("params", "net_state", "env_state") if k in raw}
         if got != meta.get("shapes"):
             raise ZooError(f"checkpoint {ckpt} holds arrays of other shapes than its sidecar records")
+        try:
+            net = NetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["net"].items()})
+        except (KeyError, TypeError, AttributeError):
+            raise ZooError(f"sidecar of {ckpt} does not describe a network") from None
+        why = structure_mismatch({k: _shapes(raw[k]) for k in ("params", "net_state", "opt_state")},
+                                 expected_shapes(net))
+        if why:
+            raise ZooError(f"checkpoint {ckpt} does not fit the network its sidecar names: {why}; refusing to load it")
         return meta, raw
 
     def load(self, cfg: CaseConfig, seed: int, net: NetConfig, env_template: Any = None
@@ -208,10 +245,10 @@ class Zoo:
             raise ZooError(f"checkpoint {ckpt} was built for another network ({meta.get('net')}); this run "
                            f"builds {arch(net)}")
         params_t, state_t = init_variables(net, jax.random.PRNGKey(0))
-        want = {"params": _shapes(params_t), "net_state": _shapes(state_t)}
-        got = {"params": _shapes(raw["params"]), "net_state": _shapes(raw["net_state"])}
-        if want != got:
-            raise ZooError(f"checkpoint {ckpt} has arrays of other shapes than the network this run builds")
+        why = structure_mismatch({k: _shapes(raw[k]) for k in ("params", "net_state", "opt_state")},
+                                 expected_shapes(net))
+        if why:
+            raise ZooError(f"checkpoint {ckpt} does not fit the network this run builds: {why}")
         if meta.get("provider_id") != cfg.case_id or meta.get("seed") != seed:
             raise ZooError(f"checkpoint {ckpt} belongs to provider {meta.get('provider_id')} seed "
                            f"{meta.get('seed')}, not {cfg.case_id} seed {seed}")
