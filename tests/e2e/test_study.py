@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sqlite3
@@ -116,24 +117,12 @@ def test_batched_study_equals_cases_run_alone(tmp_path):
     assert "Figures not drawn" in (rep / "report.md").read_text()  # a partial store says what is missing
 
 
-def test_a_seed_run_alone_equals_the_same_seed_beside_others(small_case_factory):
-    """A lone member runs as two lanes (XLA compiles width 1 differently from every wider batch)."""
-    from plasticity_backdoor.metrics.monitor import MonitorConfig
-    from plasticity_backdoor.study.runner import run_case
-
-    cfg = small_case_factory(timesteps=8 * 1024, eval_steps=200)
-    alone = run_case(cfg, [0], monitor=MonitorConfig())["seeds"][0]
-    three = run_case(cfg, [0, 1, 2], monitor=MonitorConfig())["seeds"][0]
-    assert (alone["batch_members"], alone["batch_width"], three["batch_width"]) == (1, 2, 3)
-    for k in ("asr", "btp", "score_inactive", "score_active", "train_curve", "poisoned_steps", "params_digest"):
-        assert alone[k] == three[k], k
-    assert alone["pathologies"]["series"] == three["pathologies"]["series"]
-
-
 def test_a_resumed_study_whose_last_batch_is_one_run_matches_an_uninterrupted_one(tmp_path):
     """Seeds 0-1 finished before the interruption, so the resumed study runs seed 2 alone: its
-    metrics equal those of the study that ran all three seeds in one batch."""
+    metrics and trained weights equal those of the study that ran all three seeds in one batch, and
+    so does seed 0 run alone (a lone member runs as two lanes: XLA compiles width 1 differently)."""
     from plasticity_backdoor.study.execute import run_study
+    from plasticity_backdoor.study.runner import run_case
     from plasticity_backdoor.study.store import Store
 
     g = grids.load(_grid_file(tmp_path))
@@ -147,6 +136,14 @@ def test_a_resumed_study_whose_last_batch_is_one_run_matches_an_uninterrupted_on
     rows = whole.db.execute(q).fetchall()
     assert len(rows) == 3 and rows == resumed.db.execute(q).fetchall()  # the trained weights included
     assert resumed.db.execute("SELECT json_extract(extra, '$.batch_width') FROM metrics WHERE seed=2").fetchone() == (2,)
+    series = "SELECT seed, name, y FROM series ORDER BY seed, name"  # the training curves
+    assert whole.db.execute(series).fetchall() == resumed.db.execute(series).fetchall()
+    alone = run_case(expand(1).cases[0], [0])["seeds"][0]
+    assert (alone["batch_members"], alone["batch_width"]) == (1, 2)
+    assert (alone["asr"], alone["btp"], alone["score_inactive"], alone["params_digest"]) == (rows[0][2], rows[0][3],
+                                                                                             rows[0][4], rows[0][7])
+    curve = whole.db.execute("SELECT y FROM series WHERE seed=0 AND name='train_curve'").fetchone()[0]
+    assert alone["train_curve"] == json.loads(curve)
 
 
 def test_kill_9_then_resume_leaves_every_run_once(tmp_path):

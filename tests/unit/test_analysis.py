@@ -54,3 +54,22 @@ def test_paper_column_matches_the_papers_csv():
             assert row[5] == f"{float(p['asr_mean']):.3f} ± {float(p['asr_std']):.3f}"
             assert row[7] == f"{float(p['btp_mean']):.3f} ± {float(p['btp_std']):.3f}"
     assert "No runs" in t.note
+
+
+def test_the_report_says_how_sharpness_was_measured(tmp_path):
+    import json
+
+    from plasticity_backdoor.analysis.report import monitor_settings
+    from plasticity_backdoor.study.store import Store
+
+    store = Store(str(tmp_path / "s.sqlite"))
+    assert monitor_settings(store) is None
+    new = {"wrt": "params", "states": 64, "tau": 0.2, "trigger_index": 0, "iters": 20, "sharpness_states": 256,
+           "sharpness_tol": 0.0}
+    old = {"wrt": "params", "states": 64, "tau": 0.2, "trigger_index": 0}
+    with store.db:
+        for i, v in enumerate((new, new, old)):
+            store.db.execute("INSERT INTO artifacts VALUES (?, ?, ?, ?)", ("c", i, "pathology_settings", json.dumps(v)))
+    line = monitor_settings(store)
+    assert "2 runs with sharpness on 256 states (the whole minibatch), 20 power iterations" in line
+    assert "1 runs stored before the whole-minibatch default" in line

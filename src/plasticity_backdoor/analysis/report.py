@@ -486,6 +486,28 @@ def fig_curves(store: Store, runs: list[dict], path: str) -> str | None:
     return _save(plt, fig, path, 120)
 
 
+def monitor_settings(store: Store) -> str | None:
+    """One sentence on how the stored pathologies were measured: the sharpness's states and power
+    iterations, and how many runs predate the whole-minibatch default (their sharpness used the
+    first 64 states, and their probe metrics stale log-probs)."""
+    counts: dict[tuple, int] = defaultdict(int)
+    for (value,) in store.db.execute("SELECT value FROM artifacts WHERE name='pathology_settings'"):
+        v = json.loads(value)
+        counts[(v.get("sharpness_states"), v.get("iters"), v.get("sharpness_tol"))] += 1
+    if not counts:
+        return None
+    parts = []
+    for (states, iters, tol), n in sorted(counts.items(), key=lambda kv: -kv[1]):
+        if states is None:
+            parts.append(f"{n} runs stored before the whole-minibatch default (sharpness on the first 64 "
+                         "states; probe metrics at stale log-probs): rerun them to compare")
+        else:
+            stop = f", stopping at residual {tol}" if tol else ""
+            parts.append(f"{n} runs with sharpness on {states} states (the whole minibatch), "
+                         f"{iters} power iterations{stop}")
+    return "Pathology monitor: " + "; ".join(parts) + "."
+
+
 def write_report(db: str, out: str) -> dict[str, Any]:
     """Write the whole report into ``out``; returns what was written and what was missing."""
     store = Store(db, create=False)
@@ -508,10 +530,11 @@ def write_report(db: str, out: str) -> dict[str, Any]:
         p = fn(*args, os.path.join(out, "figures", f"{name}.png"))
         (figs if p else missing).append(name)
     status = store.status()
+    monitored = monitor_settings(store)
     store.close()
     md = [f"# Study report: {os.path.basename(db)}", "",
           f"{status['runs_done']} of {status['runs_expected']} runs done ({status['runs_missing']} missing), "
-          f"{status['cases']} cases.", ""]
+          f"{status['cases']} cases.", "", *([monitored, ""] if monitored else [])]
     md += [t.markdown() for t in tables]
     md += [f"![{f}](figures/{f}.png)\n" for f in figs]
     if missing:
@@ -522,7 +545,8 @@ def write_report(db: str, out: str) -> dict[str, Any]:
              "font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}img{max-width:100%}")
     body = [f"<h1>Study report: {html.escape(os.path.basename(db))}</h1>",
             f"<p>{status['runs_done']} of {status['runs_expected']} runs done ({status['runs_missing']} missing), "
-            f"{status['cases']} cases. Tables as <a href='tables/'>Markdown, LaTeX and CSV</a>.</p>"]
+            f"{status['cases']} cases. Tables as <a href='tables/'>Markdown, LaTeX and CSV</a>.</p>",
+            *([f"<p>{html.escape(monitored)}</p>"] if monitored else [])]
     body += [t.html() for t in tables]
     body += [f"<h3>{f}</h3><img src='figures/{f}.png'>" for f in figs]
     if missing:
