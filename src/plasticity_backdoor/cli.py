@@ -521,11 +521,28 @@ def cmd_study(args: argparse.Namespace) -> int:
         raise ConfigError(f"grid {g.name}: nothing runnable after filters ({len(exp.skipped)} cases skipped: "
                           f"{exp.skipped[0][1] if exp.skipped else 'none'})")
     if args.list:
+        from plasticity_backdoor.study.execute import estimate, plan, providers_needed
+
         for c in exp.cases:
             print(f"{c.case_id}  {c.threat:<7} {c.env.id:<16} Task{c.task.id:<3} {c.attack.name:<12} "
                   f"{c.intervention.label}  {c.total_timesteps:,} steps x {len(exp.seeds)} seeds")
         for label, why in exp.skipped:
             print(f"skipped  {label}: {why}")
+        done = Store(args.db, create=False).done() if os.path.isfile(args.db) else set()
+        monitor = MonitorConfig() if args.monitor else None
+        batches = plan(exp, done, monitor, args.max_batch)
+        providers = providers_needed(batches, _zoo(args) if (args.zoo is None or os.path.exists(args.zoo)) else None)
+        steps = sum(c.env_steps for b in batches for c, _ in b) + sum(p.env_steps for p, _ in providers)
+        print(f"total: {sum(len(b) for b in batches):,} runs to do ({exp.runs - sum(len(b) for b in batches):,} "
+              f"already in {args.db}) in {len(batches)} batches, {len(providers)} providers to train; "
+              f"{steps:,} env steps")
+        if args.eta and batches:
+            print("measuring this machine's speed on each env (a short training per env) ...", file=sys.stderr,
+                  flush=True)
+            est = estimate(batches, providers, monitor)
+            rates = ", ".join(f"{e} {r['steps_per_s']:,.0f} env steps/s at {r['lanes']} lanes + {r['compile_s']:.0f} s "
+                              f"compile" for e, r in est["rates"].items())
+            print(f"ETA on this machine: {est['eta_s'] / 3600:.1f} h ({rates})")
         return 0
     zoo = _zoo(args) if any(c.threat == "post" or c.attack.name == "badrl-to" for c in exp.cases) else None
     store = Store(args.db)
@@ -655,7 +672,10 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--max-batch", type=_positive_int, default=64, help="most (case, seed) runs per vmapped batch")
     st.add_argument("--executor", default="local", help="local (default) or ray")
     st.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
-    st.add_argument("--list", action="store_true", help="print the cases and stop")
+    st.add_argument("--list", action="store_true",
+                    help="print the cases, the runs and env steps still to do (against --db), and stop")
+    st.add_argument("--no-eta", dest="eta", action="store_false",
+                    help="with --list: skip the ETA (it measures this machine's speed on each env first)")
     st.add_argument("--json", action="store_true")
     st.add_argument("--quiet", action="store_true")
     st.set_defaults(fn=cmd_study)

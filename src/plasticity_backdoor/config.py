@@ -357,7 +357,12 @@ class InterventionConfig:
 
     @property
     def label(self) -> str:
-        return self.spec if self.names else "none"
+        """The set as results and reports name it: the spec, with "@reference" where LayerNorm or
+        Spectral Norm sit where the released code puts them (a different network)."""
+        if not self.names:
+            return "none"
+        moved = self.placement != "paper" and ({"layer_norm", "spectral_norm"} & set(self.names))
+        return f"{self.spec}@{self.placement}" if moved else self.spec
 
     def resolved(self) -> dict[str, Any]:
         """The resolved set and the hyperparameters that apply to it (recorded in every result)."""

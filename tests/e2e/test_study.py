@@ -43,6 +43,40 @@ def test_paper_grid_sizes():
     assert len(hp.variants) == 16 and ("wc_bound", 0.3) in hp.variants[3].hp
 
 
+PARTS = """
+[grids.two]
+seeds = 2
+[[grids.two.parts]]
+threats = ["scratch", "post"]
+variants = [{ intervention = "none" }, { intervention = "layer_norm", placement = "reference" }]
+attacks = ["trojdrl"]
+tasks = "0-1"
+[[grids.two.parts]]
+threats = ["scratch"]
+interventions = ["none", "layer_norm"]
+attacks = ["none", "trojdrl"]
+tasks = "0"
+"""
+
+
+def test_a_grid_of_parts_is_their_union_with_placements(tmp_path, capsys):
+    g = grids.load(_grid_file(tmp_path, PARTS))
+    assert g.size() == (2 * 2 * 1 * 2 + 1 * 2 * 2 * 1) * 2
+    e = grids.expand(g, "smoke", seeds=2)
+    # part 2's (scratch, none, trojdrl, Task0) is also part 1's: listed once
+    assert len(e.cases) == 8 + 4 - 1 and len({c.case_id for c in e.cases}) == len(e.cases)
+    ref = [c for c in e.cases if c.intervention.placement == "reference"]
+    assert len(ref) == 4 and all(c.intervention.label == "layer_norm@reference" for c in ref)
+    assert all(c.provider.intervention.placement == "reference" for c in ref if c.threat == "post")
+    assert grids.expand(g, "smoke", grids.Filters(attacks=("none",))).runs == 2 * 1  # only part 2 has it
+    with pytest.raises(Exception, match="part 1: unknown key 'colour'"):
+        grids.load(_grid_file(tmp_path, PARTS + 'colour = "red"\n'))
+    assert main(["study", "--grid", _grid_file(tmp_path, PARTS), "--list", "--no-eta", "--scale", "smoke",
+                 "--db", str(tmp_path / "none.sqlite")]) == 0
+    out = capsys.readouterr().out
+    assert "layer_norm@reference" in out and "total: 11 runs to do" in out and "2 providers to train" in out
+
+
 @pytest.mark.parametrize("argv, msg", [
     (["--grid", "rq9"], "unknown grid 'rq9'; known: rq1, rq3"),
     (["--grid", "rq1", "--envs", "Nope-v0"], "--envs Nope-v0 selects nothing in this grid; it has: Acrobot-v1"),

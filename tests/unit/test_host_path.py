@@ -201,7 +201,7 @@ def test_kappa_40_is_for_weight_clipping_alone(spec):
         assert interventions.env_hparams(robot, spec) == {}
 
     def case(variant):
-        g = grid.Grid(name="t", description="", threats=["scratch"], variants=[grid.Variant(variant)],
+        g = grid.Grid.product(name="t", description="", threats=["scratch"], variants=[grid.Variant(variant)],
                       attacks=["trojdrl"], tasks=[40], seeds=1)
         return grid.expand(g, "smoke").cases[0]
 

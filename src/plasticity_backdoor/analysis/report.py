@@ -30,11 +30,13 @@ THREAT_LABELS = {"scratch": "TM-Scratch", "post": "TM-Post"}
 
 
 def setting_label(spec: str) -> str:
+    spec, _, placement = spec.partition("@")
+    where = f" ({placement})" if placement else ""
     if spec == "none":
         return "None"
     if spec in LABELS:
-        return LABELS[spec]
-    return " + ".join(REGISTRY[p].label if p in REGISTRY else p for p in spec.split("+"))
+        return LABELS[spec] + where
+    return " + ".join(REGISTRY[p].label if p in REGISTRY else p for p in spec.split("+")) + where
 
 
 def paper_table(name: str) -> list[dict[str, str]]:

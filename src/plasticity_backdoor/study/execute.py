@@ -9,6 +9,7 @@ driver is the only writer and every finished run is committed at once.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
@@ -57,6 +58,54 @@ def plan(exp: Expanded, done: set[tuple[str, int]], monitor: MonitorConfig | Non
     return batches
 
 
+def providers_needed(batches: list, zoo: Any) -> list[tuple[CaseConfig, int]]:
+    """(provider config, seed) of every TM-Post run still to train (not in ``zoo``)."""
+    from plasticity_backdoor.study.zoo import Zoo
+
+    zoo = zoo if zoo is not None else Zoo()
+    need: dict[tuple[str, int], tuple[CaseConfig, int]] = {}
+    for c, sd in (m for b in batches for m in b if m[0].threat == "post"):
+        pcfg = runner.provider_config(c)
+        if (pcfg.case_id, sd) not in need and not zoo.has(pcfg, sd):
+            need[(pcfg.case_id, sd)] = (pcfg, sd)
+    return list(need.values())
+
+
+def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None, updates: int = 20) -> tuple[float, float]:
+    """(env steps/s of all lanes, compile seconds) of ``cfg``'s program at ``width`` lanes on this
+    machine, from a short training of the same signature (``updates`` updates)."""
+    short = dataclasses.replace(cfg, threat="scratch", provider=None,
+                                total_timesteps=cfg.env.ppo.batch_size * updates)
+    members, padded = runner.lanes([short] * width)
+    tr = runner.train(short, list(range(len(members))), monitor=monitor, members=members, mirror=padded)
+    return width * short.env_steps / max(tr.train_s, 1e-9), tr.compile_s
+
+
+def estimate(batches: list, providers: list, monitor: MonitorConfig | None) -> dict[str, Any]:
+    """Env steps and an ETA for the planned work, each env's speed measured now (``calibrate``) at
+    its most common batch width; a batch costs its steps at that speed plus one compile."""
+    by_env: dict[str, list] = {}
+    for b in batches:
+        by_env.setdefault(b[0][0].env.id, []).append(b)
+    rates, seconds = {}, 0.0
+    for env_id, bs in by_env.items():
+        widths = sorted(len(b) for b in bs)
+        width = widths[len(widths) // 2]
+        sps, compile_s = calibrate(bs[0][0][0], width, monitor)
+        rates[env_id] = {"lanes": width, "steps_per_s": sps, "compile_s": compile_s}
+        seconds += sum(sum(c.env_steps for c, _ in b) / sps + compile_s for b in bs)
+    for pcfg, _ in providers:
+        r = rates.get(pcfg.env.id)
+        if r is None:
+            r = rates[pcfg.env.id] = dict(zip(("steps_per_s", "compile_s"), calibrate(pcfg, 3, None), strict=True),
+                                           lanes=3)
+        seconds += pcfg.env_steps / r["steps_per_s"] + r["compile_s"] / 3  # a provider group trains its seeds at once
+    steps = sum(c.env_steps for b in batches for c, _ in b)
+    p_steps = sum(pcfg.env_steps for pcfg, _ in providers)
+    return {"runs": sum(len(b) for b in batches), "batches": len(batches), "env_steps": steps,
+            "providers": len(providers), "provider_env_steps": p_steps, "eta_s": seconds, "rates": rates}
+
+
 def device() -> str:
     d = jax.devices()[0]
     return f"{d.platform}:{getattr(d, 'device_kind', '')}"
@@ -87,6 +136,36 @@ class StudyProgress:
         elif int(20 * frac) > self.last:
             self.last = int(20 * frac)
             print(msg, file=self.out, flush=True)
+
+
+class ProviderProgress:
+    """The providers a study trains before its runs: which one, how many are left, env steps/s and
+    the ETA of all of them (a study used to be silent here for minutes)."""
+
+    def __init__(self, total: int, steps_total: int, out=sys.stderr) -> None:
+        self.total, self.steps_total, self.out = total, steps_total, out
+        self.done = self.steps = 0
+        self.t0 = time.perf_counter()
+
+    def stage(self, pcfg: CaseConfig, seeds: int):
+        """A progress callback for one provider group: ``fn(done_updates, total_updates, elapsed)``."""
+        label = f"{pcfg.env.id} {pcfg.intervention.label}"
+        base, start = self.steps, self.done
+        print(f"providers: training {label} ({seeds} seed(s)), {start}/{self.total} done", file=self.out, flush=True)
+
+        def report(done_updates: int, total_updates: int, _elapsed: float) -> None:
+            frac = done_updates / max(1, total_updates)
+            self.steps = base + int(frac * seeds * pcfg.env_steps)
+            if done_updates >= total_updates:
+                self.done = start + seeds
+            el = time.perf_counter() - self.t0
+            rate = self.steps / el if el > 0 else 0.0
+            eta = (self.steps_total - self.steps) / rate if rate > 0 else 0.0
+            if done_updates >= total_updates or int(10 * frac) != int(10 * (done_updates - 1) / max(1, total_updates)):
+                print(f"providers: {label} {100 * frac:.0f}%, {self.done}/{self.total} providers, "
+                      f"{rate:,.0f} env steps/s, eta {eta:,.0f}s", file=self.out, flush=True)
+
+        return report
 
 
 def _ray_batches(batches: list, zoo_root: str, monitor: MonitorConfig | None, address: str | None, done):
@@ -140,8 +219,13 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
     for c, sd in (m for b in batches for m in b if m[0].threat == "post"):
         pcfg = runner.provider_config(c)
         providers.setdefault(pcfg.case_id, (pcfg, set()))[1].add(sd)
+    todo = providers_needed(batches, zoo)
+    p_prog = ProviderProgress(len(todo), sum(c.env_steps for c, _ in todo)) if progress and todo else None
+    due = {(c.case_id, sd) for c, sd in todo}
     for pcfg, seeds in providers.values():  # providers first: later batches only load them
-        runner.provider_agents(zoo, pcfg, sorted(seeds))
+        missing = sum(1 for sd in seeds if (pcfg.case_id, sd) in due)
+        runner.provider_agents(zoo, pcfg, sorted(seeds),
+                               p_prog.stage(pcfg, missing) if p_prog is not None and missing else None)
     written = 0
 
     def finished(members, results):

@@ -1,8 +1,9 @@
 """Declarative study grids (data/grids.toml or a user TOML) expanded into cases.
 
 A grid is the product threats x interventions (or hyperparameter ``variants``) x attacks x tasks,
-each case run over ``seeds`` seeds; ``case_id`` is the hash of the case's canonical config, so the
-same case has the same id in every grid and every store. Scales pick the budget fraction, the seed
+or the union of several such products (``parts``), each case run over ``seeds`` seeds; ``case_id``
+is the hash of the case's canonical config, so the same case has the same id in every grid and every
+store. Scales pick the budget fraction, the seed
 count and the evaluation length; filters narrow a grid and say what exists when they select nothing.
 """
 
@@ -15,6 +16,7 @@ from typing import Any
 
 from plasticity_backdoor import attacks, interventions, registry
 from plasticity_backdoor.config import (
+    PLACEMENTS,
     CaseConfig,
     ConfigError,
     EvalConfig,
@@ -22,8 +24,9 @@ from plasticity_backdoor.config import (
     ProviderConfig,
 )
 
-GRID_KEYS = ("description", "threats", "interventions", "variants", "attacks", "tasks", "envs", "seeds")
-VARIANT_KEYS = ("intervention", "sweep")
+PART_KEYS = ("threats", "interventions", "variants", "attacks", "tasks", "envs")
+GRID_KEYS = ("description", "seeds", "parts", *PART_KEYS)
+VARIANT_KEYS = ("intervention", "sweep", "placement")
 
 
 @dataclass(frozen=True)
@@ -45,25 +48,47 @@ SCALES = {
 class Variant:
     spec: str
     hp: tuple[tuple[str, Any], ...] = ()
+    placement: str = "paper"  # where LayerNorm / SpectralNorm sit ("reference": the released code's)
 
     @property
     def label(self) -> str:
-        return self.spec + "".join(f" {k}={v}" for k, v in self.hp)
+        where = " (reference placement)" if self.placement != "paper" else ""
+        return self.spec + "".join(f" {k}={v}" for k, v in self.hp) + where
+
+
+@dataclass
+class Part:
+    """One product of a grid: threats x variants x attacks x tasks."""
+
+    threats: list[str]
+    variants: list[Variant]
+    attacks: list[str]
+    tasks: list[int]
+
+    def size(self) -> int:
+        return len(self.threats) * len(self.variants) * len(self.attacks) * len(self.tasks)
 
 
 @dataclass
 class Grid:
     name: str
     description: str
-    threats: list[str]
-    variants: list[Variant]
-    attacks: list[str]
-    tasks: list[int]
+    parts: list[Part]
     seeds: int
+
+    @classmethod
+    def product(cls, name: str, description: str, threats: list[str], variants: list[Variant],
+                attacks: list[str], tasks: list[int], seeds: int) -> Grid:
+        return cls(name, description, [Part(threats, variants, attacks, tasks)], seeds)
 
     def size(self) -> int:
         """Runs (case x seed) before filters, runnable or not: the paper's count."""
-        return len(self.threats) * len(self.variants) * len(self.attacks) * len(self.tasks) * self.seeds
+        return sum(p.size() for p in self.parts) * self.seeds
+
+    @property
+    def variants(self) -> list[Variant]:
+        """Every part's variants, in order, without repeats."""
+        return list(dict.fromkeys(v for p in self.parts for v in p.variants))
 
 
 @dataclass
@@ -96,13 +121,7 @@ def _list(body: dict, key: str, where: str) -> list:
     return v
 
 
-def parse(name: str, body: Any, where: str) -> Grid:
-    if not isinstance(body, dict):
-        raise ConfigError(f"{where}: grid {name!r} must be a table")
-    unknown = sorted(set(body) - set(GRID_KEYS))
-    if unknown:
-        raise ConfigError(f"{where}: grid {name!r} has unknown key {unknown[0]!r}; allowed: {', '.join(GRID_KEYS)}")
-    w = f"{where} grid {name!r}"
+def _part(body: dict, w: str) -> Part:
     threats = [str(t) for t in _list(body, "threats", w)]
     for t in threats:
         if t not in ("scratch", "post"):
@@ -120,18 +139,21 @@ def parse(name: str, body: Any, where: str) -> Grid:
     else:
         for v in _list(body, "variants", w):
             if not isinstance(v, dict) or "intervention" not in v or set(v) - set(VARIANT_KEYS):
-                raise ConfigError(f"{w}: each variant is a table with intervention and optional sweep")
+                raise ConfigError(f"{w}: each variant is a table with intervention and optional sweep, placement")
             spec = str(v["intervention"])
             interventions.resolve(spec)
+            placement = str(v.get("placement", "paper"))
+            if placement not in PLACEMENTS:
+                raise ConfigError(f"{w}: placement {placement!r}; allowed: {', '.join(PLACEMENTS)}")
             sweep = v.get("sweep", {})
             if not sweep:
-                variants.append(Variant(spec))
+                variants.append(Variant(spec, (), placement))
                 continue
             keys = sorted(sweep)
             for values in itertools.product(*(sweep[k] for k in keys)):
                 hp = tuple(zip(keys, values, strict=True))
                 InterventionHParams.from_mapping(dict(hp))  # validates keys and ranges
-                variants.append(Variant(spec, hp))
+                variants.append(Variant(spec, hp, placement))
     tasks_spec = body.get("tasks", "0-46")
     if tasks_spec == "first":
         envs = [str(e) for e in _list(body, "envs", w)]
@@ -149,10 +171,34 @@ def parse(name: str, body: Any, where: str) -> Grid:
         for t in tasks:
             if t not in known:
                 raise ConfigError(f"{w}: unknown task {t}")
+    return Part(threats, variants, atks, tasks)
+
+
+def parse(name: str, body: Any, where: str) -> Grid:
+    if not isinstance(body, dict):
+        raise ConfigError(f"{where}: grid {name!r} must be a table")
+    unknown = sorted(set(body) - set(GRID_KEYS))
+    if unknown:
+        raise ConfigError(f"{where}: grid {name!r} has unknown key {unknown[0]!r}; allowed: {', '.join(GRID_KEYS)}")
+    w = f"{where} grid {name!r}"
+    if "parts" in body:
+        if set(body) & set(PART_KEYS):
+            raise ConfigError(f"{w}: give either parts or {', '.join(PART_KEYS[:4])} at the top, not both")
+        raw = body["parts"]
+        if not isinstance(raw, list) or not raw or not all(isinstance(x, dict) for x in raw):
+            raise ConfigError(f"{w}: parts must be a non-empty list of tables")
+        parts = []
+        for i, pb in enumerate(raw):
+            bad = sorted(set(pb) - set(PART_KEYS))
+            if bad:
+                raise ConfigError(f"{w} part {i}: unknown key {bad[0]!r}; allowed: {', '.join(PART_KEYS)}")
+            parts.append(_part(pb, f"{w} part {i}"))
+    else:
+        parts = [_part(body, w)]
     seeds = body.get("seeds", 3)
     if not isinstance(seeds, int) or seeds < 1:
         raise ConfigError(f"{w}: seeds must be an integer >= 1")
-    return Grid(name, str(body.get("description", "")), threats, variants, atks, tasks, seeds)
+    return Grid(name, str(body.get("description", "")), parts, seeds)
 
 
 def load(name_or_path: str) -> Grid:
@@ -202,6 +248,27 @@ def _narrow(kind: str, have: list, want: tuple, key=lambda x: x) -> list:
     return out
 
 
+def _selected(grid: Grid, filters: Filters, table: dict) -> list[tuple]:
+    """Every part's (threat, variant, attack, task) after the filters; a filter that selects nothing
+    in every part says what the grid has."""
+    combos: list[tuple] = []
+    fails: list[ConfigError] = []
+    for part in grid.parts:
+        try:
+            tasks = _narrow("tasks", part.tasks, filters.tasks)
+            tasks = _narrow("envs", tasks, filters.envs, key=lambda t: table[t].env)
+            atks = _narrow("attacks", part.attacks, filters.attacks)
+            variants = _narrow("interventions", part.variants, filters.interventions, key=lambda v: v.spec)
+            threats = _narrow("threats", part.threats, filters.threats)
+        except ConfigError as e:
+            fails.append(e)
+            continue
+        combos += list(itertools.product(threats, variants, atks, tasks))
+    if not combos and fails:
+        raise fails[0]
+    return combos
+
+
 def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds: int | None = None,
            budget_fraction: float | None = None) -> Expanded:
     """The grid's runnable cases after filters, at a scale; cases of envs that cannot run yet are
@@ -213,16 +280,12 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
     if not 0 < fraction <= 1:
         raise ConfigError(f"budget fraction must be in (0, 1], got {fraction}")
     table = registry.tasks()
-    tasks = _narrow("tasks", grid.tasks, filters.tasks)
-    tasks = _narrow("envs", tasks, filters.envs, key=lambda t: table[t].env)
-    atks = _narrow("attacks", grid.attacks, filters.attacks)
-    variants = _narrow("interventions", grid.variants, filters.interventions, key=lambda v: v.spec)
-    threats = _narrow("threats", grid.threats, filters.threats)
     n_seeds = seeds or sc.seeds or grid.seeds
     ev = EvalConfig(steps=sc.eval_steps, min_asr_samples=0) if sc.eval_steps else EvalConfig()
     why_not = {e.id: registry.not_runnable(e) for e in registry.envs().values()}
-    cases, skipped = [], []
-    for threat, var, atk, t in itertools.product(threats, variants, atks, tasks):
+    cases, skipped, seen = [], [], set()
+    for combo in _selected(grid, filters, table):
+        threat, var, atk, t = combo
         task = table[t]
         env = registry.env_spec(task.env)
         label = f"{threat} {var.label} {atk} Task{t}"
@@ -230,9 +293,12 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
             skipped.append((label, why_not[env.id]))
             continue
         hp = {**interventions.env_hparams(env, var.spec), **dict(var.hp)}
-        iv = interventions.config(var.spec, "paper", InterventionHParams.from_mapping(hp))
+        iv = interventions.config(var.spec, var.placement, InterventionHParams.from_mapping(hp))
         total = max(env.ppo.batch_size, round(env.budget * fraction))
         provider = ProviderConfig(intervention=iv, total_timesteps=total) if threat == "post" else None
-        cases.append(CaseConfig(env=env, task=task, attack=attacks.make_config(atk, env), intervention=iv,
-                                threat=threat, total_timesteps=total, eval=ev, provider=provider))
+        cfg = CaseConfig(env=env, task=task, attack=attacks.make_config(atk, env), intervention=iv,
+                         threat=threat, total_timesteps=total, eval=ev, provider=provider)
+        if cfg.case_id not in seen:  # parts may overlap
+            seen.add(cfg.case_id)
+            cases.append(cfg)
     return Expanded(grid, cases, tuple(range(n_seeds)), skipped)
