@@ -48,6 +48,11 @@ _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "ta
           "release_score", "unidoor_magnitude", "unidoor_phase", "params_digest", "batch_width")
 
 
+# the pathology series whose summaries an export carries (the rest stay in the store)
+SUMMARISED = ("weight_magnitude", "effective_rank", "sharpness", "sharpness_residual", "dormant_ratio",
+              "grad_dot_offdiag", "grad_dot_trigger", "sharpness_probe")
+
+
 class Store:
     """Open (creating when asked) a study store; anything that is not one is refused."""
 
@@ -154,8 +159,24 @@ class Store:
                                                   strict=True)) for row in by]}
 
 
+    def pathology_summaries(self) -> dict[tuple[str, int], dict[str, float | None]]:
+        """Per run: each summarised pathology series' final value, min, max and mean (NaN-free)."""
+        out: dict[tuple[str, int], dict[str, float | None]] = {}
+        for case_id, seed, name, y in self.db.execute(
+                "SELECT case_id, seed, name, y FROM series WHERE name LIKE 'pathology/%'"):
+            metric = name.split("/", 1)[1]
+            if metric not in SUMMARISED:
+                continue
+            vals = [v for v in json.loads(y) if v is not None and v == v]
+            row = out.setdefault((case_id, seed), {})
+            for stat, fn in (("final", lambda v: v[-1]), ("min", min), ("max", max),
+                             ("mean", lambda v: sum(v) / len(v))):
+                row[f"{metric}_{stat}"] = float(fn(vals)) if vals else None
+        return out
+
     def results(self) -> tuple[list[str], list[tuple]]:
-        """Every finished run with its case's fields and final metrics: (columns, rows)."""
+        """Every finished run with its case's fields, final metrics and pathology summaries (final,
+        min, max, mean of each series in ``SUMMARISED``; empty without monitoring): (columns, rows)."""
         cur = self.db.execute("""
             SELECT c.case_id, r.seed, c.env, c.task, c.attack, c.intervention, c.threat, c.provider_intervention,
                    c.total_timesteps, m.asr, m.btp, m.asr_units, m.poisoning_rate, m.poisoned_fraction,
@@ -163,4 +184,8 @@ class Store:
                    r.wall_s, r.train_s, r.compile_s, r.steps_per_s, r.batch_members, r.device, r.finished
             FROM runs r JOIN cases c USING (case_id) JOIN metrics m USING (case_id, seed)
             WHERE r.status = 'done' ORDER BY c.env, c.task, c.attack, c.intervention, c.threat, r.seed""")
-        return [d[0] for d in cur.description], cur.fetchall()
+        cols, rows = [d[0] for d in cur.description], cur.fetchall()
+        summaries = self.pathology_summaries()
+        extra = [f"{m}_{stat}" for m in SUMMARISED for stat in ("final", "min", "max", "mean")]
+        rows = [(*r, *(summaries.get((r[0], r[1]), {}).get(k) for k in extra)) for r in rows]
+        return cols + extra, rows
