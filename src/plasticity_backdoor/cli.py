@@ -609,6 +609,38 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_claims(args: argparse.Namespace) -> int:
+    """The paper's claims tested on a store or an export (the same function the report uses)."""
+    from plasticity_backdoor.analysis import claims as cl
+    from plasticity_backdoor.analysis.report import paper_tables, setting_label
+
+    if (args.db is None) == (args.csv is None):
+        raise ConfigError("pbd claims: give one of --db STORE or --csv EXPORT")
+    if args.csv is not None:
+        if not os.path.isfile(args.csv):
+            raise ConfigError(f"--csv {args.csv} does not exist")
+        try:
+            runs = cl.read_csv(args.csv)
+        except (StopIteration, ValueError, KeyError) as e:
+            raise ConfigError(f"--csv {args.csv} is not a `pbd export` CSV ({type(e).__name__})") from None
+    else:
+        from plasticity_backdoor.study.store import Store
+
+        if not os.path.exists(args.db):
+            raise ConfigError(f"--db {args.db} does not exist")
+        store = Store(args.db, create=False)
+        runs = cl.runs_from_rows(*store.results())
+        store.close()
+    found = cl.all_claims(runs, paper_tables(), setting_label)
+    if args.json:
+        for c in found:
+            print(json.dumps({k: getattr(c, k) for k in ("id", "text", "paper", "ours", "ci", "n", "verdict",
+                                                          "reading", "note", "values")}))
+    else:
+        print(cl.table_markdown(found), end="")
+    return 0
+
+
 def _sharpness_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--monitor-sharpness-states", type=_arg(int, lambda v: v >= 0, "an integer >= 0"), default=0,
                    help="states the sharpness is measured on (default 0: the whole minibatch, as the paper and the "
@@ -684,6 +716,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default=None, metavar="DIR", help="default: report/ beside the store")
     rp.add_argument("--json", action="store_true")
     rp.set_defaults(fn=cmd_report)
+    cp = sub.add_parser("claims", help="the paper's claims tested on a store or an export: paper, ours, CI, verdict")
+    cp.add_argument("--db", default=None, help="a study store")
+    cp.add_argument("--csv", default=None, help="or a `pbd export` CSV (what results/<study>/ publishes)")
+    cp.add_argument("--json", action="store_true")
+    cp.set_defaults(fn=cmd_claims)
     ex = sub.add_parser("export", help="a study store's finished runs as CSV (or Parquet with pyarrow)")
     ex.add_argument("--db", default=os.path.join("runs", "study.sqlite"))
     ex.add_argument("--format", default="csv")

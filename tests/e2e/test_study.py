@@ -122,7 +122,7 @@ def test_batches_are_even_and_no_wider_than_memory_allows(tmp_path, monkeypatch)
         resources.available_bytes()
 
 
-def test_batched_study_equals_cases_run_alone(tmp_path):
+def test_batched_study_equals_cases_run_alone(tmp_path, capsys):
     from plasticity_backdoor.study.execute import run_study
     from plasticity_backdoor.study.runner import run_case
     from plasticity_backdoor.study.store import Store
@@ -143,6 +143,11 @@ def test_batched_study_equals_cases_run_alone(tmp_path):
     assert main(["export", "--db", store.path, "--out", str(csv_path)]) == 0
     lines = csv_path.read_text().splitlines()
     assert len(lines) == 5 and lines[0].startswith("case_id,seed,env,task,attack")
+    assert main(["claims", "--csv", str(csv_path)]) == 0  # the claims table from the export alone
+    assert "| claim | statement | paper | ours | 95% CI | n | verdict | note |" in capsys.readouterr().out
+    assert main(["claims"]) == 2 and "give one of --db STORE or --csv EXPORT" in capsys.readouterr().err
+    (tmp_path / "notes.csv").write_text("")
+    assert main(["claims", "--csv", str(tmp_path / "notes.csv")]) == 2
     assert main(["study", "status", "--db", store.path, "--json"]) == 0
     rep = tmp_path / "report"
     assert main(["report", "--db", store.path, "--out", str(rep)]) == 0

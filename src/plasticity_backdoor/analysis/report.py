@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from plasticity_backdoor import registry
-from plasticity_backdoor.analysis import ranking, stats
+from plasticity_backdoor.analysis import claims, ranking, stats
 from plasticity_backdoor.interventions import REGISTRY
 from plasticity_backdoor.interventions.combinations import COMBINATIONS, LABELS, SINGLE
 from plasticity_backdoor.study.store import Store
@@ -37,6 +37,13 @@ def setting_label(spec: str) -> str:
     if spec in LABELS:
         return LABELS[spec] + where
     return " + ".join(REGISTRY[p].label if p in REGISTRY else p for p in spec.split("+")) + where
+
+
+def paper_tables() -> dict[str, list[dict[str, str]]]:
+    """Every packaged paper table by name (data/paper/*.csv)."""
+    names = [f.name[:-4] for f in resources.files("plasticity_backdoor.data").joinpath("paper").iterdir()
+             if f.name.endswith(".csv")]
+    return {n: paper_table(n) for n in names}
 
 
 def paper_table(name: str) -> list[dict[str, str]]:
@@ -520,6 +527,9 @@ def write_report(db: str, out: str) -> dict[str, Any]:
     tables += [iqm_table(runs), conventional_table(runs)]
     diag, _ = diagnosis(runs)
     tables.append(diag)
+    found = claims.all_claims(claims.runs_from_rows(*store.results()), paper_tables(), setting_label)
+    tables.insert(0, Table("claims", "The paper's claims on this store (verdict rules: analysis/claims.py)",
+                           claims.COLUMNS, [c.row() for c in found]))
     for t in tables:
         for ext, text in (("md", t.markdown()), ("tex", t.latex()), ("csv", t.csv())):
             with open(os.path.join(out, "tables", f"{t.name}.{ext}"), "w", encoding="utf-8") as f:
