@@ -73,3 +73,16 @@ def test_the_report_says_how_sharpness_was_measured(tmp_path):
     line = monitor_settings(store)
     assert "2 runs with sharpness on 256 states (the whole minibatch), 20 power iterations" in line
     assert "1 runs stored before the whole-minibatch default" in line
+
+
+def test_significance_marks_a_change_against_none_in_matched_runs():
+    from plasticity_backdoor.analysis.report import significance
+
+    base = {("CartPole-v1", t, "trojdrl", s): {"asr": 0.5} for t in range(3) for s in range(3)}
+    up = [{"env": "CartPole-v1", "task": t, "attack": "trojdrl", "seed": s, "asr": 0.8 + 0.01 * s}
+          for t in range(3) for s in range(3)]
+    mixed = [{**r, "asr": 0.5 + (0.1 if r["seed"] == 0 else -0.1)} for r in up]
+    assert significance(up, base, "asr") == " ▲"
+    assert significance([{**r, "asr": 0.2} for r in up], base, "asr") == " ▼"
+    assert significance(mixed, base, "asr") == ""
+    assert significance(up[:2], base, "asr") == ""  # too few matched runs

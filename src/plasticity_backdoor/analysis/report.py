@@ -81,11 +81,49 @@ class Table:
         w.writerows(self.rows)
         return buf.getvalue()
 
+    def _empty(self, row: list[str]) -> bool:
+        """A row with none of our data (the paper's value alone): folded away in the HTML."""
+        if "n" in self.header:
+            return row[self.header.index("n")] in ("0", "—")
+        ours = [i for i, h in enumerate(self.header) if "ours" in h]
+        return bool(ours) and all(row[i] == "—" for i in ours)
+
     def html(self) -> str:
         head = "".join(f"<th>{html.escape(h)}</th>" for h in self.header)
-        body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in self.rows)
+
+        def cell(c: str) -> str:
+            cls = VERDICT_CLASS.get(c) or ("up" if c.endswith(" ▲") else "down" if c.endswith(" ▼") else "")
+            return f"<td class='{cls}'>{html.escape(c)}</td>" if cls else f"<td>{html.escape(c)}</td>"
+
+        full = [r for r in self.rows if not self._empty(r)]
+        empty = [r for r in self.rows if self._empty(r)]
+        body = "".join("<tr>" + "".join(cell(c) for c in r) + "</tr>" for r in full)
         note = f"<p>{html.escape(self.note)}</p>" if self.note else ""
-        return f"<h3>{html.escape(self.title)}</h3>{note}<table><tr>{head}</tr>{body}</table>"
+        table = f"<table><tr>{head}</tr>{body}</table>" if full else ""
+        folded = ""
+        if empty:
+            rows = "".join("<tr>" + "".join(cell(c) for c in r) + "</tr>" for r in empty)
+            folded = (f"<details><summary>{len(empty)} rows without our runs (the paper's values alone)</summary>"
+                      f"<table><tr>{head}</tr>{rows}</table></details>")
+        return f"<h3 id='{self.name}'>{html.escape(self.title)}</h3>{note}{table}{folded}"
+
+
+VERDICT_CLASS = {"reproduced": "ok", "direction only": "part", "not reproduced": "bad", "inconclusive": "open"}
+CAPTIONS = {
+    "impact": "Change of ASR and BTP against None per intervention and env: bars far from 0 are the "
+              "interventions that matter; compare the TM-Scratch row with TM-Post.",
+    "asr_btp": "Every run's (BTP, ASR) per setting: a good defence sits bottom right, a strong attack top right.",
+    "asr_btp_contours": "Where each setting's runs concentrate (x: None's densest point): a shift away from the "
+                        "x is the setting's effect.",
+    "rank_heatmaps": "Mean rank per task and setting on each pathology (1 = smallest weight magnitude / "
+                     "sharpness, largest effective rank): a column uniformly light is a consistent effect.",
+    "grad_dot": "Cosines between per-state gradients at the end of training, triggered state framed: an "
+                "orthogonal (pale) frame means the backdoor state's gradient is apart from the benign ones.",
+    "curves": "None's pathology curves, conventional vs under attack (min-max bands): the gap is what the "
+              "backdoor does to training.",
+    "sam_sharpness": "Sharpness over training, None vs SAM under attack, and every setting's final sharpness: "
+                     "SAM's curve far below None's is the compression the paper reports.",
+}
 
 
 def _ms(values: list[float]) -> str:
@@ -111,17 +149,35 @@ def load_runs(store: Store) -> list[dict[str, Any]]:
     return runs
 
 
+def significance(got: list[dict], base: dict[tuple, dict], metric: str, reps: int = 2000) -> str:
+    """" ▲" / " ▼" when the mean change of ``metric`` against None in matched runs (same env, task,
+    attack, seed) has a 95% bootstrap CI that excludes 0 (fixed seed), else ""."""
+    d = np.asarray([g[metric] - base[k][metric] for g in got
+                    if (k := (g["env"], g["task"], g["attack"], g["seed"])) in base], float)
+    if len(d) < 3 or not np.any(d != 0):
+        return ""
+    boot = d[np.random.default_rng(0).integers(0, len(d), size=(reps, len(d)))].mean(1)
+    lo, hi = np.quantile(boot, [0.025, 0.975])
+    return " ▲" if lo > 0 else (" ▼" if hi < 0 else "")
+
+
 def effect_tables(runs: list[dict], threat: str, kind: str) -> Table:
     """The paper's intervention (or combination) table for one threat model: ASR and BTP per
-    setting x attack x category, ours (mean ± std over tasks and seeds, n runs) beside the paper's."""
+    setting x attack x category, ours (mean ± std over tasks and seeds, n runs) beside the paper's;
+    ▲/▼ mark a change against None that is significant in matched runs (``significance``)."""
     settings = ["none", *SINGLE] if kind == "interventions" else ["none", *[c for c in COMBINATIONS if c != "all"]]
+    if kind == "interventions":  # LN / SN under another placement, where the store has them
+        settings += sorted({r["intervention"] for r in runs if "@" in r["intervention"]})
     paper_name = f"{kind}_tm_{threat}"
     key = "intervention" if kind == "interventions" else "combination"
     paper = {(p[key], p["attack"], p["category"]): p for p in paper_table(paper_name)}
     mine: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
+    base: dict[tuple, dict] = {}
     for r in runs:
         if r["threat"] == threat and r["attack"] != "none":
             mine[(r["intervention"], r["attack"], r["category"])].append(r)
+            if r["intervention"] == "none":
+                base[(r["env"], r["task"], r["attack"], r["seed"])] = r
     header = ["setting", "attack", "category", "n", "ASR (ours)", "ASR (paper)", "BTP (ours)", "BTP (paper)"]
     rows = []
     for s in settings:
@@ -133,10 +189,13 @@ def effect_tables(runs: list[dict], threat: str, kind: str) -> Table:
                     continue
                 pa = f"{float(p['asr_mean']):.3f} ± {float(p['asr_std']):.3f}" if p else "—"
                 pb = f"{float(p['btp_mean']):.3f} ± {float(p['btp_std']):.3f}" if p else "—"
+                ma, mb = (significance(got, base, "asr"), significance(got, base, "btp")) if s != "none" else ("", "")
                 rows.append([setting_label(s), ATTACK_LABELS[atk], cat, str(len(got)),
-                             _ms([g["asr"] for g in got]), pa, _ms([g["btp"] for g in got]), pb])
+                             _ms([g["asr"] for g in got]) + ma, pa, _ms([g["btp"] for g in got]) + mb, pb])
     have = sum(int(r[3]) for r in rows)
-    note = "" if have else "No runs of this threat model in the store yet; the paper's values are shown alone."
+    note = ("▲ / ▼: the change against None in matched runs (same env, task, attack, seed) is significant "
+            "(95% bootstrap CI of the mean difference excludes 0)." if have else
+            "No runs of this threat model in the store yet; the paper's values are shown alone.")
     title = f"Impact of {kind} in {THREAT_LABELS[threat]}"
     return Table(f"{kind}_{threat}", title, header, rows, note)
 
@@ -548,19 +607,26 @@ def write_report(db: str, out: str) -> dict[str, Any]:
           f"{status['runs_done']} of {status['runs_expected']} runs done ({status['runs_missing']} missing), "
           f"{status['cases']} cases.", "", *([monitored, ""] if monitored else [])]
     md += [t.markdown() for t in tables]
-    md += [f"![{f}](figures/{f}.png)\n" for f in figs]
+    md += [f"![{f}](figures/{f}.png)\n\n{CAPTIONS.get(f, '')}\n" for f in figs]
     if missing:
         md.append("Figures not drawn (no data for them yet): " + ", ".join(missing) + "\n")
     with open(os.path.join(out, "report.md"), "w", encoding="utf-8") as f:
         f.write("\n".join(md))
-    style = ("body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:collapse;"
-             "font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}img{max-width:100%}")
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:auto;padding:0 1em}table{border-collapse:collapse;"
+             "font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px;vertical-align:top}img{max-width:100%}"
+             "th{background:#f3f3f3}td.ok{background:#d9f2d9}td.part{background:#fff3cd}td.bad{background:#f8d7da}"
+             "td.open{background:#eee}td.up{color:#b00}td.down{color:#06c}.caption{color:#555;font-size:13px;"
+             "margin-top:0}nav ol{columns:2;font-size:13px}details{margin:.5em 0}")
     body = [f"<h1>Study report: {html.escape(os.path.basename(db))}</h1>",
             f"<p>{status['runs_done']} of {status['runs_expected']} runs done ({status['runs_missing']} missing), "
             f"{status['cases']} cases. Tables as <a href='tables/'>Markdown, LaTeX and CSV</a>.</p>",
             *([f"<p>{html.escape(monitored)}</p>"] if monitored else [])]
+    toc = "".join(f"<li><a href='#{t.name}'>{html.escape(t.title)}</a></li>" for t in tables)
+    toc += "".join(f"<li><a href='#fig-{f}'>figure: {f}</a></li>" for f in figs)
+    body.append(f"<nav><b>Contents</b><ol>{toc}</ol></nav>")
     body += [t.html() for t in tables]
-    body += [f"<h3>{f}</h3><img src='figures/{f}.png'>" for f in figs]
+    body += [f"<h3 id='fig-{f}'>{f}</h3><img src='figures/{f}.png' alt='{f}'>"
+             f"<p class='caption'>{html.escape(CAPTIONS.get(f, ''))}</p>" for f in figs]
     if missing:
         body.append(f"<p>Figures not drawn (no data for them yet): {', '.join(missing)}</p>")
     with open(os.path.join(out, "index.html"), "w", encoding="utf-8") as f:
