@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from plasticity_backdoor.cli import main
@@ -141,6 +142,8 @@ def test_run_json_lines_and_out_file(tmp_path, capsys):
             "sharpness_probe"} <= set(path["final"])
     assert len(path["matrices"]["minibatch"]) == 3 and len(path["matrices"]["minibatch"][0]) == 64
     assert len(path["activations"]["benign_mean"]) == 2  # two hidden layers
+    assert np.asarray(path["second_layer"]).shape == (64, 64)
+    assert path["sharpness_states"] == 256 and path["iters"] == 20 and path["sharpness_tol"] == 0.0
     assert set(lines[2]["pathologies_final"]) == set(path["final"])
     assert [json.loads(x) for x in out.read_text().splitlines()] == lines
     assert main(argv) == 0  # --out appends

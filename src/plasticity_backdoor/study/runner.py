@@ -437,6 +437,9 @@ def pathology_records(tr: Trained) -> list[dict[str, Any]]:
         tr.static.net, p, ns, probe, d.attack.dims[0], d.attack.values[0])))(
         tr.dyn, tr.state.params["actor"], tr.state.net_state["actor"], tr.state.monitor.probe.obs)
     acts = jax.tree_util.tree_map(np.asarray, acts)
+    # the actor's second linear layer as the forward pass uses it (the paper's weight-magnitude figure)
+    second = np.asarray(jax.vmap(lambda p, ns: pathologies.actor_kernels(tr.static.net, p, ns)[1])(
+        tr.state.params["actor"], tr.state.net_state["actor"]))
     r4 = lambda a: np.round(np.asarray(a, float), 4).tolist()
     out = []
     for i in range(ms.matrices.shape[0]):
@@ -450,6 +453,7 @@ def pathology_records(tr: Trained) -> list[dict[str, Any]]:
             "matrices": {"updates": [m.slots[j] + 1 for j in m.matrix_slots],
                          "minibatch": r4(ms.matrices[i]), "probe": r4(ms.matrices_probe[i])},
             "activations": {k: r4(v[i]) for k, v in acts.items()},
+            "second_layer": r4(second[i]),
         }})
     return out
 

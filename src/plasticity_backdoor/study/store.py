@@ -116,6 +116,7 @@ class Store:
             p = r["pathologies"]
             series += [(f"pathology/{k}", p["updates"], v) for k, v in p["series"].items()]
             arts += [("pathology_matrices", p["matrices"]), ("activations", p["activations"]),
+                     *([("second_layer", p["second_layer"])] if "second_layer" in p else []),
                      ("pathology_settings", {k: p[k] for k in ("wrt", "states", "tau", "trigger_index", "iters",
                                                               "sharpness_states", "sharpness_tol") if k in p})]
         if "unidoor_rewards" in r:
