@@ -123,6 +123,12 @@ CAPTIONS = {
               "backdoor does to training.",
     "sam_sharpness": "Sharpness over training, None vs SAM under attack, and every setting's final sharpness: "
                      "SAM's curve far below None's is the compression the paper reports.",
+    "second_layer": "|w| of the actor's second layer per setting, TM-Scratch above TM-Post: darker panels are "
+                    "smaller weights (Weight Clipping's), larger post-trained weights are what WC then clips.",
+    "activations": "The first hidden layer's mean activation per unit for benign and triggered states: the "
+                   "closer the two curves, the less the trigger stands out (LayerNorm's effect in the paper).",
+    "vectors": "Each intervention's mean rank per pathology (bars) against the paper's (ticks): the lowest "
+               "bar of a colour is the setting that best controls that pathology.",
 }
 
 
@@ -523,6 +529,113 @@ def fig_grad_dot(store: Store, runs: list[dict], path: str) -> str | None:
     return _save(plt, fig, path, 120)
 
 
+def _artifact(store: Store, r: dict, name: str) -> Any:
+    row = store.db.execute("SELECT value FROM artifacts WHERE case_id=? AND seed=? AND name=?",
+                           (r["case_id"], r["seed"], name)).fetchone()
+    return json.loads(row[0]) if row else None
+
+
+def _mean_second_layer(store: Store, runs: list[dict]) -> np.ndarray | None:
+    mats = [np.abs(np.asarray(m)) for r in runs if (m := _artifact(store, r, "second_layer")) is not None]
+    return np.mean(mats, axis=0) if mats else None
+
+
+def fig_second_layer(store: Store, runs: list[dict], path: str) -> str | None:
+    """The paper's weight-magnitude figure: |W| of the actor's second linear layer at the end of
+    training, averaged over attacked runs, per setting, TM-Scratch above TM-Post (the paper's 3D
+    figure: post-trained weights are larger, so Weight Clipping clips more of them)."""
+    attacked = [r for r in runs if r["attack"] != "none"]
+    settings = [s for s in _in_order({r["intervention"] for r in attacked}) if s in ("none", *SINGLE)]
+    threats = [t for t in ("scratch", "post") if any(r["threat"] == t for r in attacked)]
+    grid = {(t, s): _mean_second_layer(store, [r for r in attacked if r["threat"] == t and r["intervention"] == s])
+            for t in threats for s in settings}
+    grid = {k: v for k, v in grid.items() if v is not None}
+    if not grid:
+        return None
+    vmax = max(float(np.percentile(v, 99)) for v in grid.values())
+    plt = _plt()
+    fig, axes = plt.subplots(len(threats), len(settings), figsize=(2.3 * len(settings), 2.5 * len(threats)),
+                             squeeze=False)
+    im = None
+    for i, t in enumerate(threats):
+        for j, st in enumerate(settings):
+            ax = axes[i, j]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if (t, st) not in grid:
+                ax.axis("off")
+                continue
+            m = grid[(t, st)]
+            im = ax.imshow(m, cmap="magma", vmin=0, vmax=vmax)
+            ax.set_title(f"{setting_label(st)}\n{THREAT_LABELS[t]}, RMS {np.sqrt(np.mean(m ** 2)):.3f}", fontsize=8)
+    if im is not None:
+        fig.colorbar(im, ax=axes, fraction=0.02, label="|w| (mean over attacked runs)")
+    fig.suptitle("actor's second linear layer at the end of training", fontsize=11)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def fig_activations(store: Store, runs: list[dict], path: str) -> str | None:
+    """The paper's LayerNorm figure: per hidden unit, the actor's mean activation over benign probe
+    states and over the same states triggered, without and with LayerNorm (end of training), for
+    one run each (units of different runs are different units); the title averages the mean
+    |difference| over every attacked run of the setting."""
+    picks = []
+    for want in ("none", "layer_norm", "layer_norm@reference"):
+        mine = sorted((r for r in runs if r["intervention"] == want and r["attack"] != "none"),
+                      key=lambda r: (r["env"], r["task"], r["threat"] != "scratch", r["attack"], r["seed"]))
+        got = [(r, a) for r in mine if (a := _artifact(store, r, "activations")) is not None]
+        if got:
+            picks.append((want, got))
+    if not picks:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(picks), figsize=(5.5 * len(picks), 3.6), squeeze=False)
+    for ax, (want, got) in zip(axes[0], picks, strict=True):
+        r, a = got[0]
+        b, t = np.asarray(a["benign_mean"])[0], np.asarray(a["triggered_mean"])[0]
+        d = np.mean([np.mean(np.asarray(x["mean_abs_difference"])[0]) for _, x in got])
+        order = np.argsort(b)
+        ax.plot(b[order], color="tab:blue", label="benign states")
+        ax.plot(t[order], color="tab:red", label="the same states, triggered")
+        ax.set_title(f"{setting_label(want)}: {r['env']} Task{r['task']} {ATTACK_LABELS[r['attack']]} "
+                     f"{THREAT_LABELS[r['threat']]} seed {r['seed']}, first hidden layer\n"
+                     f"mean |triggered - benign| over {len(got)} runs: {d:.3f}", fontsize=9)
+        ax.set_xlabel("unit (sorted by benign activation)")
+        ax.set_ylabel("mean activation")
+        ax.legend(fontsize=8)
+    return _save(plt, fig, path, 120)
+
+
+def fig_vectors(vectors: dict[str, np.ndarray], path: str) -> str | None:
+    """Each intervention's pathological vector (mean rank on weight magnitude, effective rank,
+    sharpness), ours as bars and the paper's as markers where it quotes them."""
+    if not vectors:
+        return None
+    paper = {p["quantity"]: p["value"] for p in paper_table("pathological_diagnosis")}
+    settings = [s for s in ("none", *SINGLE) if s in vectors]
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(11, 3.8))
+    w = 0.27
+    names = ("weight magnitude", "effective rank", "sharpness")
+    x = np.arange(len(settings))
+    for k, (name, color) in enumerate(zip(names, ("tab:orange", "tab:green", "tab:purple"), strict=True)):
+        ax.bar(x + (k - 1) * w, [vectors[s][k] for s in settings], w, color=color, label=f"{name} (ours)")
+        for i, s in enumerate(settings):
+            q = paper.get(f"v({setting_label(s)})")
+            if q:
+                ax.plot(x[i] + (k - 1) * w, float(q.split(";")[k]), "k_", ms=14, mew=2)
+    ax.plot([], [], "k_", ms=14, mew=2, label="the paper's value")
+    ax.set_xticks(x)
+    ax.set_xticklabels([setting_label(s) for s in settings], rotation=20, ha="right", fontsize=9)
+    ax.set_ylabel("mean rank (1 = best)")
+    ax.set_ylim(0, 8.5)
+    ax.legend(fontsize=8, ncol=4)
+    ax.set_title("pathological vectors v(p): rank within each case, averaged over cases")
+    return _save(plt, fig, path, 120)
+
+
 def fig_curves(store: Store, runs: list[dict], path: str) -> str | None:
     """Monitoring curves of None, conventional training vs under attack, min-max bands over runs."""
     names = ("weight_magnitude", "effective_rank", "sharpness")
@@ -584,7 +697,7 @@ def write_report(db: str, out: str) -> dict[str, Any]:
     os.makedirs(os.path.join(out, "figures"), exist_ok=True)
     tables = [effect_tables(runs, t, k) for t in ("scratch", "post") for k in ("interventions", "combinations")]
     tables += [iqm_table(runs), conventional_table(runs)]
-    diag, _ = diagnosis(runs)
+    diag, vectors = diagnosis(runs)
     tables.append(diag)
     found = claims.all_claims(claims.runs_from_rows(*store.results()), paper_tables(), setting_label)
     tables.insert(0, Table("claims", "The paper's claims on this store (verdict rules: analysis/claims.py)",
@@ -597,7 +710,9 @@ def write_report(db: str, out: str) -> dict[str, Any]:
     for name, fn, args in (("impact", fig_impact, (runs,)), ("asr_btp", fig_asr_btp, (runs,)),
                            ("asr_btp_contours", fig_asr_btp_contours, (runs,)),
                            ("rank_heatmaps", fig_rank_heatmaps, (runs,)), ("grad_dot", fig_grad_dot, (store, runs)),
-                           ("curves", fig_curves, (store, runs)), ("sam_sharpness", fig_sam_sharpness, (store, runs))):
+                           ("curves", fig_curves, (store, runs)), ("sam_sharpness", fig_sam_sharpness, (store, runs)),
+                           ("second_layer", fig_second_layer, (store, runs)),
+                           ("activations", fig_activations, (store, runs)), ("vectors", fig_vectors, (vectors,))):
         p = fn(*args, os.path.join(out, "figures", f"{name}.png"))
         (figs if p else missing).append(name)
     status = store.status()
