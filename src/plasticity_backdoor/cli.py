@@ -323,7 +323,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from plasticity_backdoor.study import resources
     from plasticity_backdoor.study.runner import lanes, run_case
 
-    resources.check(cfg, len(lanes(range(args.seeds))[0]), monitor, ppo.make_static(cfg, 1).net,
+    resources.check(cfg, len(lanes(range(args.seeds))[0]), monitor, ppo.net_config(cfg),
                     f"--seeds {args.seeds}")
     zoo = _zoo(args) if (cfg.threat == "post" or cfg.attack.name == "badrl-to") else None
     label = f"{cfg.env.id} Task{cfg.task.id} {cfg.attack.name} {cfg.intervention.label}"

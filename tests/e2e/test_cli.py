@@ -103,7 +103,7 @@ def test_run_records_the_resolved_intervention(tmp_path, capsys):
     agg = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert "pathologies_final" not in agg
     iv = agg["config"]["intervention"]
-    assert agg["intervention"] == "slac" and iv["set"] == ["weight_clipping", "layer_norm", "sam"]
+    assert agg["intervention"] == "slac@reference" and iv["set"] == ["weight_clipping", "layer_norm", "sam"]
     assert iv["placement"] == "reference" and iv["hparams"]["sam_rho"] == 0.02
     assert iv["hparams"]["wc_bound"] == 0.3 and iv["hparams"]["wc_kappa"] == 20.0 and "wd" not in iv["hparams"]
 

@@ -114,7 +114,7 @@ def test_batches_are_even_and_no_wider_than_memory_allows(tmp_path, monkeypatch)
     assert [len(b) for b in split(list(range(8)), 3)] == [3, 3, 2] and split([1], 4) == [[1]]
     exp = grids.expand(grids.load(_grid_file(tmp_path)), "smoke", seeds=2)  # 4 tasks x 2 seeds, one signature
     assert [len(b) for b in plan(exp, set(), None, max_batch=64)] == [8]
-    lane = resources.lane_bytes(exp.cases[0], None, ppo.make_static(exp.cases[0], 1).net)
+    lane = resources.lane_bytes(exp.cases[0], None, ppo.net_config(exp.cases[0]))
     monkeypatch.setenv("PBD_MEMORY_LIMIT", str(resources.PROCESS_BYTES + 3 * lane + 1))
     assert [len(b) for b in plan(exp, set(), None, max_batch=64)] == [3, 3, 2]
     monkeypatch.setenv("PBD_MEMORY_LIMIT", "12Q")

@@ -76,5 +76,17 @@ def test_claims_on_hand_made_runs():
                                          "asr": 0.5, "btp": 1.0}]])
 def test_claims_without_data_are_inconclusive_not_errors(rows):
     found = cl.all_claims(rows, paper_tables(), setting_label)
-    assert found and all(c.verdict in ("inconclusive", "see note", "reproduced", "not reproduced") for c in found)
-    assert "| claim |" in cl.table_markdown(found)
+    assert {c.id for c in found} == {"1-5", "1-5ref", "6", "7", "8", "9", "10"}
+    # nothing that needs several settings, both threats or monitoring can be decided from these rows
+    for c in found:
+        if c.id in ("1-5", "1-5ref", "6", "7", "9"):
+            assert (c.verdict, c.n, c.ours) == ("inconclusive", 0, "—") and c.note, c
+    if not rows:
+        assert all(c.verdict == "inconclusive" and c.n == 0 for c in found)
+        assert "nan" not in cl.table_markdown(found)
+    else:  # the one None run is a claim-8 cell and a claim-10 case, reported with its seed
+        c8 = next(c for c in found if c.id == "8")
+        assert c8.verdict == "see note" and c8.ours == "0/4" and "ASR 0.673 vs 0.500" in c8.note
+        c10 = next(c for c in found if c.id == "10" and c.text.endswith("None ASR"))
+        assert (c10.n, c10.ours, c10.ci, c10.verdict) == (1, "0.500 ± 0.000", "seeds 0.500", "not reproduced")
+    assert cl.table_markdown(found).startswith("| claim |")

@@ -91,10 +91,16 @@ class Rollout(NamedTuple):
     tampered: jax.Array
 
 
+def net_config(cfg: CaseConfig) -> NetConfig:
+    """The actor-critic ``cfg`` trains (shapes and the interventions' network flags)."""
+    env = cfg.env
+    return NetConfig(obs_dim=env.obs_dim, policy_out=env.policy_out, continuous=not env.discrete,
+                     hidden=env.ppo.hidden, **ivs.net_flags(cfg.intervention))
+
+
 def make_static(cfg: CaseConfig, updates_per_chunk: int, monitor: mon.MonitorConfig | None = None) -> Static:
     env, ppo = cfg.env, cfg.env.ppo
-    net = NetConfig(obs_dim=env.obs_dim, policy_out=env.policy_out, continuous=not env.discrete,
-                    hidden=ppo.hidden, **ivs.net_flags(cfg.intervention))
+    net = net_config(cfg)
     a = cfg.attack
     attack = atk.AttackStatic(
         kind=a.name, num_units=len(cfg.task.units), num_envs=ppo.num_envs, discrete=env.discrete,

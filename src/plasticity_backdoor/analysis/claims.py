@@ -314,11 +314,14 @@ def cell_claim(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[
                     else:
                         misses.append(f"{threat} {setting} {attack} {metric.upper()} {p:.3f} vs "
                                       f"{v.mean():.3f}±{v.std():.3f}")
-    frac = inside / total if total else float("nan")
+    if not total:
+        return Claim("8", "classic-control cells: paper mean inside our mean ± std", "—", "—", "—", 0,
+                     "inconclusive", "ASR and BTP cells (our envs, tasks)",
+                     "needs classic-control runs of the paper's settings and attacks", {"misses": []})
+    note = f"{100 * inside / total:.0f}% inside" + ("; outside: " + "; ".join(misses[:12]) if misses else "")
     return Claim("8", "classic-control cells: paper mean inside our mean ± std", "—", f"{inside}/{total}",
-                 "—", total, "see note" if total else "inconclusive", "ASR and BTP cells (our envs, tasks)",
-                 f"{100 * frac:.0f}% inside; outside: " + "; ".join(misses[:12]) + (" …" if len(misses) > 12 else ""),
-                 {"misses": misses})
+                 "—", total, "see note", "ASR and BTP cells (our envs, tasks)",
+                 note + (" …" if len(misses) > 12 else ""), {"misses": misses})
 
 
 def threat_claim(runs: list[dict]) -> list[Claim]:
@@ -346,7 +349,8 @@ def threat_claim(runs: list[dict]) -> list[Claim]:
                                            ("spectral_norm", "asr", 0.615, 0.749)):
         m, _ = _cases([r for r in runs if r["threat"] == "post"], ["none", who], metric)
         if len(m) < 2:
-            out.append(Claim("9", f"TM-Post {who} {metric.upper()}", f"{paper:.3f}", "—", "—", len(m), "inconclusive"))
+            out.append(Claim("9", f"TM-Post {who} lowers {metric.upper()} vs None", f"{paper:.3f}", "—", "—", len(m),
+                             "inconclusive", note=f"needs at least two TM-Post cases with None and {who}"))
             continue
         d = m[:, 1] - m[:, 0]
         b = d[_boot(len(d))].mean(1)
@@ -374,7 +378,7 @@ def reference_claim(runs: list[dict]) -> list[Claim]:
             continue
         near = abs(v.mean() - paper) <= max(NEAR["rate"], v.std())
         out.append(Claim("10", f"released code: CartPole Task0 {name} {metric.upper()}", f"{paper:.3f} (seed 1)",
-                         f"{v.mean():.3f} ± {v.std():.3f}", f"seeds {[round(x, 3) for x in v]}", len(v),
+                         f"{v.mean():.3f} ± {v.std():.3f}", "seeds " + ", ".join(f"{x:.3f}" for x in v), len(v),
                          "reproduced" if near else "not reproduced", "one run of theirs, our seeds",
                          "reproduced: within max(0.05, our std) of their run"))
     return out

@@ -53,7 +53,7 @@ def plan(exp: Expanded, done: set[tuple[str, int]], monitor: MonitorConfig | Non
     batches = []
     for members in sorted(groups.values(), key=len, reverse=True):
         cfg = members[0][0]
-        fits = resources.max_lanes(cfg, monitor, ppo.make_static(cfg, 1).net)
+        fits = resources.max_lanes(cfg, monitor, ppo.net_config(cfg))
         batches += split(members, min(max_batch, fits))
     return batches
 

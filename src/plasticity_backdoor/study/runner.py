@@ -220,7 +220,7 @@ def provider_agents(zoo: Any, pcfg: CaseConfig, seeds: Sequence[int], progress: 
             progress = progress.stage(f"provider {pcfg.env.id} {pcfg.intervention.label} (training, "
                                       f"{len(missing)} seed(s))", pcfg.env_steps * len(missing))
         run, padded = lanes(missing)
-        resources.check(pcfg, len(run), None, ppo.make_static(pcfg, 1).net, f"provider {pcfg.env.id}")
+        resources.check(pcfg, len(run), None, ppo.net_config(pcfg), f"provider {pcfg.env.id}")
         tr = train(pcfg, run, progress, mirror=padded)
         summaries, _ = evaluate(pcfg, tr, run, mirror=padded)
         for i, sd in enumerate(missing):
@@ -354,7 +354,7 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
     cfgs = [c for c, _ in members]
     seeds = [sd for _, sd in members]
     cfg = cfgs[0]
-    resources.check(cfg, len(members), monitor, ppo.make_static(cfg, 1).net, f"{cfg.env.id} Task{cfg.task.id}")
+    resources.check(cfg, len(members), monitor, ppo.net_config(cfg), f"{cfg.env.id} Task{cfg.task.id}")
     single = all(c == cfg for c in cfgs)
     if not single and (signature(cfg, monitor, chunk_target) is None or
                        any(signature(c, monitor, chunk_target) != signature(cfg, monitor, chunk_target)
