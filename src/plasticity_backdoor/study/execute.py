@@ -112,7 +112,8 @@ def device() -> str:
 
 
 class StudyProgress:
-    """One line: runs done / total, env steps/s, ETA (a bar on a terminal, every 5% otherwise)."""
+    """One line: runs done / total, env steps/s, ETA (a bar on a terminal, every 5% of the steps
+    otherwise), moving within a batch as well as between batches."""
 
     def __init__(self, total: int, steps_total: int, out=sys.stderr) -> None:
         self.total, self.steps_total, self.out = total, steps_total, out
@@ -124,10 +125,23 @@ class StudyProgress:
     def advance(self, runs: int, steps: int) -> None:
         self.done += runs
         self.steps += steps
+        self._show(self.steps)
+
+    def within(self, steps: int):
+        """A ``runner.Progress`` for the batch now training (``steps`` env steps in all): the line
+        moves while a long batch trains, not only when it ends."""
+
+        def report(done_updates: int, total_updates: int, _elapsed: float) -> None:
+            if done_updates < total_updates:
+                self._show(self.steps + steps * done_updates // max(1, total_updates))
+
+        return report
+
+    def _show(self, steps: int) -> None:
         el = time.perf_counter() - self.t0
-        rate = self.steps / el if el > 0 else 0.0
-        eta = (self.steps_total - self.steps) / rate if rate > 0 else 0.0
-        frac = self.done / max(1, self.total)
+        rate = steps / el if el > 0 else 0.0
+        eta = (self.steps_total - steps) / rate if rate > 0 else 0.0
+        frac = steps / max(1, self.steps_total)
         bar = "#" * int(30 * frac)
         msg = (f"study: [{bar:<30}] {self.done}/{self.total} runs, {rate:,.0f} env steps/s, "
                f"{el:,.0f}s elapsed, eta {eta:,.0f}s")
@@ -249,7 +263,8 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
             if sig is None or sig != last:  # a new program: let the previous ones go
                 runner.release_compiled()
             last = sig
-            finished(members, runner.run_members(members, None, zoo=zoo, monitor=monitor))
+            within = prog.within(sum(c.env_steps for c, _ in members)) if prog is not None else None
+            finished(members, runner.run_members(members, within, zoo=zoo, monitor=monitor))
     compiles = written
     return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": pending, "runs_skipped_done": exp.runs - pending,
             "batches": compiles, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0}
