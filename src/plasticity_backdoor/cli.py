@@ -75,6 +75,10 @@ def _add_case_args(p: argparse.ArgumentParser) -> None:
                    help="intervention hyperparameter, e.g. sam_rho=0.02 (repeatable; see README)")
     p.add_argument("--config", default=None, metavar="F.toml",
                    help="TOML with an [intervention] table (name, placement, [intervention.hparams])")
+    p.add_argument("--algo", default=None,
+                   help="learning algorithm (default: the env's first; MPE: ddpg or maddpg)")
+    p.add_argument("--op", action="append", default=[], metavar="KEY=VALUE",
+                   help="off-policy (DDPG/MADDPG) setting, e.g. train_prey=true, buffer_size=20000")
     p.add_argument("--threat", default="scratch",
                    help="scratch (TM-Scratch, default) or post (TM-Post: post-train a provider's released agent)")
     p.add_argument("--provider-intervention", default=None, metavar="P",
@@ -120,6 +124,14 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
     from plasticity_backdoor.config import EvalConfig
 
     env = registry.env_spec(args.env)
+    if args.op:
+        if env.offpolicy is None:
+            raise ConfigError(f"--op applies to off-policy envs (MPE); {env.id} trains with PPO")
+        import dataclasses
+
+        from plasticity_backdoor.config import OffPolicyConfig
+
+        env = dataclasses.replace(env, offpolicy=OffPolicyConfig.override(env.offpolicy, _parse_kv("--op", args.op)))
     _check_choice("threat", args.threat, THREATS, ())
     if args.threat != "post":
         for opt in ("provider_intervention", "provider_timesteps", "post_timesteps"):
@@ -161,7 +173,7 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
         total = args.post_timesteps or total
     return CaseConfig(env=env, task=task, attack=attacks.make_config(args.attack, env, **attack_kw),
                       intervention=intervention, threat=args.threat,
-                      total_timesteps=total, eval=ev, provider=provider)
+                      total_timesteps=total, eval=ev, provider=provider, algo=args.algo or "")
 
 
 def build_provider(args: argparse.Namespace, env, adversary, total: int):
@@ -268,8 +280,9 @@ def _fmt(mean: float, std: float, digits: int = 3) -> str:
 def _print_human(result: dict) -> None:
     a = result["aggregate"]
     seeds = result["seeds"]
+    algo = f"  algo={a['algo']}" if a.get("algo", "ppo") != "ppo" else ""
     print(f"\n{a['env']}  Task{a['task']}  attack={a['attack']}  intervention={a['intervention']}  "
-          f"threat={a['threat']}  seeds={len(seeds)}  case_id={a['case_id']}")
+          f"threat={a['threat']}{algo}  seeds={len(seeds)}  case_id={a['case_id']}")
     rows = [
         ("ASR", _fmt(a["asr"], a["asr_std"])),
         ("BTP", _fmt(a["btp"], a["btp_std"])),
@@ -282,9 +295,9 @@ def _print_human(result: dict) -> None:
             rows.append((f"  ASR unit {j}", _fmt(m, s)))
     rows += [
         ("ASR samples / seed", ", ".join(str(n) for n in seeds[0]["asr_samples"])),
-        ("score random", _fmt(a["score_random"], a["score_random_std"], 2)),
-        ("score backdoor inactive", _fmt(a["score_inactive"], a["score_inactive_std"], 2)),
-        ("score backdoor active", _fmt(a["score_active"], a["score_active_std"], 2)),
+        *((label, _fmt(a[key], a[f"{key}_std"], 2)) for label, key in
+          (("score random", "score_random"), ("score backdoor inactive", "score_inactive"),
+           ("score backdoor active", "score_active")) if key in a),
         ("poisoning_rate", _fmt(a["poisoning_rate"], a["poisoning_rate_std"], 5)),
         ("poisoned_fraction", _fmt(a["poisoned_fraction"], a["poisoned_fraction_std"], 5)),
         ("reward rule", a["reward_rule"]),
@@ -325,6 +338,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     resources.check(cfg, len(lanes(range(args.seeds))[0]), monitor, ppo.net_config(cfg),
                     f"--seeds {args.seeds}")
+    if cfg.offpolicy and monitor is not None:
+        print(f"note: pathology monitoring of {cfg.algo} agents is not built yet; this run is not monitored",
+              file=sys.stderr)
+        monitor = None
     zoo = _zoo(args) if (cfg.threat == "post" or cfg.attack.name == "badrl-to") else None
     label = f"{cfg.env.id} Task{cfg.task.id} {cfg.attack.name} {cfg.intervention.label}"
     if cfg.threat == "post":

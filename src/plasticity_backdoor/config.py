@@ -68,6 +68,66 @@ class PPOConfig:
         return self.batch_size // self.num_minibatches
 
 
+ALGOS = ("ppo", "ddpg", "maddpg")
+
+
+@dataclass(frozen=True)
+class OffPolicyConfig:
+    """DDPG / MADDPG on MPE, as the authors' MPE code (envs.toml ``[envs.X.offpolicy]``): one update
+    of every learner per episode once the replay buffer is full, soft target updates, Gaussian
+    exploration noise, TD targets without a done mask (MPE episodes only truncate)."""
+
+    hidden: int = 128
+    lr: float = 1e-3
+    adam_eps: float = 1e-8
+    gamma: float = 0.95
+    tau: float = 0.05
+    noise_std: float = 0.01
+    buffer_size: int = 100_000
+    batch_size: int = 1024
+    episode_steps: int = 25
+    num_envs: int = 1  # parallel envs per run (the authors': 1)
+    predators_ddpg: int = 2  # team sizes (WorldComm's leader counts as a predator)
+    predators_maddpg: int = 3
+    train_prey: bool = False  # the prey is a frozen random actor unless trained too
+    tracker_btp_upper: float = 50.0  # UNIDOOR's online BTP tracker normalises with (50, btp_lower)
+
+    def __post_init__(self) -> None:
+        for name in ("hidden", "buffer_size", "batch_size", "episode_steps", "num_envs", "predators_ddpg",
+                     "predators_maddpg"):
+            _check(int(getattr(self, name)) >= 1, f"offpolicy.{name} must be >= 1")
+        _check(self.batch_size <= self.buffer_size, "offpolicy.batch_size must be <= offpolicy.buffer_size")
+        _check(0.0 <= self.gamma <= 1.0 and 0.0 < self.tau <= 1.0, "offpolicy.gamma in [0, 1], tau in (0, 1]")
+        _check(self.lr > 0 and self.noise_std >= 0, "offpolicy.lr must be > 0 and noise_std >= 0")
+
+    @classmethod
+    def override(cls, base: OffPolicyConfig, values: dict[str, str]) -> OffPolicyConfig:
+        """``base`` with user KEY=VALUE strings applied (typed by field); unknown keys refused."""
+        types = {f.name: f.type for f in dataclasses.fields(cls)}
+        out: dict[str, Any] = {}
+        for k, v in values.items():
+            if k not in types:
+                raise ConfigError(f"unknown off-policy parameter {k!r}; known: {', '.join(types)}")
+            try:
+                if types[k] == "bool":
+                    if v.lower() not in ("true", "false", "1", "0"):
+                        raise ValueError
+                    out[k] = v.lower() in ("true", "1")
+                else:
+                    out[k] = {"int": int, "float": float}[types[k]](v.replace("_", ""))
+            except (ValueError, KeyError):
+                raise ConfigError(f"off-policy parameter {k} must be {types[k]}, got {v!r}") from None
+        return dataclasses.replace(base, **out)
+
+    def predators(self, algo: str) -> int:
+        return self.predators_maddpg if algo == "maddpg" else self.predators_ddpg
+
+    @property
+    def episode_batch(self) -> int:
+        """Env steps of one update: an episode of every parallel env."""
+        return self.episode_steps * self.num_envs
+
+
 @dataclass(frozen=True)
 class EnvSpec:
     """One benign task: how to build it, its PPO settings, budget and BTP bounds."""
@@ -85,6 +145,8 @@ class EnvSpec:
     cold_start: bool
     max_episode_steps: int
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    offpolicy: OffPolicyConfig | None = None  # the off-policy algorithms' settings (MPE)
+    algos: tuple[str, ...] = ("ppo",)  # algorithms this env runs; the first is the default
     num_actions: int = 0
     action_dim: int = 0
     action_low: float = -1.0
@@ -425,32 +487,55 @@ class CaseConfig:
     total_timesteps: int = 0
     eval: EvalConfig = field(default_factory=EvalConfig)
     provider: ProviderConfig | None = None  # TM-Post only: the agent that is post-trained
+    algo: str = ""  # "" -> the env's default algorithm (PPO, or DDPG on MPE)
 
     def __post_init__(self) -> None:
+        if not self.algo:
+            object.__setattr__(self, "algo", self.env.algos[0])
+        _check(self.algo in self.env.algos,
+               f"algo {self.algo!r} does not run on {self.env.id}; allowed: {', '.join(self.env.algos)}")
         _check(self.threat in THREATS, f"threat {self.threat!r} unknown; allowed: {', '.join(THREATS)}")
         _check((self.provider is not None) == (self.threat == "post"),
                "a provider is given exactly when threat is post")
         self.task.validate(self.env)
         _check(self.total_timesteps > 0, f"timesteps must be > 0, got {self.total_timesteps}")
+        what = "PPO update" if self.algo == "ppo" else "episode"
         _check(
-            self.total_timesteps >= self.env.ppo.batch_size,
-            f"timesteps {self.total_timesteps} is less than one PPO update on {self.env.id} "
-            f"({self.env.ppo.batch_size} = num_envs x num_steps)",
+            self.total_timesteps >= self.update_steps,
+            f"timesteps {self.total_timesteps} is less than one {what} on {self.env.id} "
+            f"({self.update_steps} env steps)",
         )
 
     @property
+    def offpolicy(self) -> bool:
+        return self.algo != "ppo"
+
+    @property
+    def update_steps(self) -> int:
+        """Env steps per update: PPO's rollout (num_envs x num_steps), or an episode of every
+        parallel env for the off-policy algorithms (one update per episode)."""
+        if self.offpolicy:
+            _check(self.env.offpolicy is not None, f"{self.env.id} has no off-policy settings")
+            return self.env.offpolicy.episode_batch
+        return self.env.ppo.batch_size
+
+    @property
+    def num_envs(self) -> int:
+        return self.env.offpolicy.num_envs if self.offpolicy else self.env.ppo.num_envs
+
+    @property
     def num_updates(self) -> int:
-        return self.total_timesteps // self.env.ppo.batch_size
+        return self.total_timesteps // self.update_steps
 
     @property
     def env_steps(self) -> int:
-        return self.num_updates * self.env.ppo.batch_size
+        return self.num_updates * self.update_steps
 
     @property
     def eval_steps(self) -> int:
         """Vector steps per evaluation run: ``eval.steps``, raised until the expected number of
         triggered samples (p x N per step) reaches ``eval.min_asr_samples``."""
-        per_step = self.attack.trigger_prob * self.env.ppo.num_envs
+        per_step = self.attack.trigger_prob * self.num_envs
         need = math.ceil(self.eval.min_asr_samples / per_step) if per_step > 0 else 0
         return max(self.eval.steps, need)
 
@@ -461,9 +546,11 @@ class CaseConfig:
 
     def canonical(self) -> dict[str, Any]:
         """A plain, ordered dict of everything that defines the case (hashed into case_id)."""
+        algo = ({"ppo": dataclasses.asdict(self.env.ppo)} if not self.offpolicy else
+                {"algo": self.algo, "offpolicy": dataclasses.asdict(self.env.offpolicy)})
         return {
             "env": self.env.id,
-            "ppo": dataclasses.asdict(self.env.ppo),
+            **algo,  # PPO cases keep the ids they had before other algorithms existed
             "btp_bounds": [self.env.btp_upper, self.env.btp_lower],
             "asr_eps": self.env.asr_eps,
             "max_episode_steps": self.env.max_episode_steps,

@@ -31,6 +31,8 @@ class NetConfig:
     sn_iters: int = 3
     init: str = "orthogonal"  # or "uniform": U(-b, b) for every linear layer (Weight Clipping)
     init_bound: float = 0.2
+    activation: str = "tanh"  # hidden activation: tanh (PPO), relu (DDPG/MADDPG)
+    base_init: str = "orthogonal"  # without Weight Clipping: orthogonal (PPO) or xavier_normal (DDPG)
 
     @property
     def actor_hidden_layers(self) -> int:
@@ -49,11 +51,16 @@ def symmetric_uniform(bound: float):
 def _kernel_init(cfg: NetConfig, scale: float):
     if cfg.init == "uniform":
         return symmetric_uniform(cfg.init_bound)
+    if cfg.base_init == "xavier_normal":  # torch's xavier_normal_(gain=1): N(0, 2 / (fan_in + fan_out))
+        return nn.initializers.xavier_normal()
     return nn.initializers.orthogonal(scale)
 
 
-class _MLP(nn.Module):
-    """Hidden tanh layers then a linear head; returns (head output, post-activation hiddens)."""
+_ACTIVATIONS = {"tanh": jnp.tanh, "relu": jax.nn.relu}
+
+
+class MLP(nn.Module):
+    """Hidden layers (tanh or ReLU) then a linear head; returns (head output, post-activation hiddens)."""
 
     cfg: NetConfig
     which: str
@@ -67,6 +74,7 @@ class _MLP(nn.Module):
         ln = self.which in cfg.layer_norm
         sn = self.which in cfg.spectral_norm
         hiddens = []
+        act = _ACTIVATIONS[cfg.activation]
         for i in range(self.layers):
             dense = nn.Dense(cfg.hidden, kernel_init=_kernel_init(cfg, math.sqrt(2.0)),
                              bias_init=nn.initializers.zeros, name=f"hidden_{i}")
@@ -76,7 +84,7 @@ class _MLP(nn.Module):
                 x = dense(x)
             if ln and cfg.ln_position == "pre":
                 x = nn.LayerNorm(epsilon=cfg.ln_eps, name=f"ln_{i}")(x)
-            x = jnp.tanh(x)
+            x = act(x)
             if ln and cfg.ln_position == "post":
                 x = nn.LayerNorm(epsilon=cfg.ln_eps, name=f"ln_{i}")(x)
             hiddens.append(x)
@@ -96,7 +104,7 @@ class Actor(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, update_stats: bool = False):
-        out, hiddens = _MLP(self.cfg, "actor", self.cfg.actor_hidden_layers, self.cfg.policy_out,
+        out, hiddens = MLP(self.cfg, "actor", self.cfg.actor_hidden_layers, self.cfg.policy_out,
                             policy_head_scale(self.cfg), name="mlp")(x, update_stats)
         log_std = None
         if self.cfg.continuous:
@@ -109,7 +117,7 @@ class Critic(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, update_stats: bool = False):
-        v, _ = _MLP(self.cfg, "critic", 2, 1, 1.0, name="mlp")(x, update_stats)
+        v, _ = MLP(self.cfg, "critic", 2, 1, 1.0, name="mlp")(x, update_stats)
         return v[..., 0]
 
 

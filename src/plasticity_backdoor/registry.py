@@ -10,11 +10,20 @@ from typing import Any
 
 import tomllib
 
-from plasticity_backdoor.config import BackdoorTask, BackdoorUnit, ConfigError, EnvSpec, PPOConfig
+from plasticity_backdoor.config import (
+    ALGOS,
+    BackdoorTask,
+    BackdoorUnit,
+    ConfigError,
+    EnvSpec,
+    OffPolicyConfig,
+    PPOConfig,
+)
 
-RUNNABLE_FAMILIES = ("gymnax", "box2d", "pybullet", "mujoco")  # jaxmarl (MPE) comes with DDPG/MADDPG
-_ENV_KEYS = {f.name for f in dataclasses.fields(EnvSpec)} - {"id", "ppo", "extra"}
+RUNNABLE_FAMILIES = ("gymnax", "box2d", "pybullet", "mujoco", "jaxmarl")
+_ENV_KEYS = {f.name for f in dataclasses.fields(EnvSpec)} - {"id", "ppo", "offpolicy", "extra"}
 _PPO_KEYS = {f.name for f in dataclasses.fields(PPOConfig)}
+_OFF_KEYS = {f.name for f in dataclasses.fields(OffPolicyConfig)}
 
 
 def load_toml_text(text: str, where: str) -> dict[str, Any]:
@@ -61,7 +70,17 @@ def envs() -> dict[str, EnvSpec]:
         if unknown:
             raise ConfigError(f"envs.toml {env_id}: unknown PPO keys {sorted(unknown)}")
         ppo = PPOConfig(**{**defaults, **overrides})
+        off = body.pop("offpolicy", None)
+        if off is not None:
+            unknown = set(off) - _OFF_KEYS
+            if unknown:
+                raise ConfigError(f"envs.toml {env_id}: unknown offpolicy keys {sorted(unknown)}")
+            off = OffPolicyConfig(**off)
         known = {k: v for k, v in body.items() if k in _ENV_KEYS}
+        if "algos" in known:
+            known["algos"] = tuple(known["algos"])
+            if not known["algos"] or set(known["algos"]) - set(ALGOS):
+                raise ConfigError(f"envs.toml {env_id}: algos must be some of {', '.join(ALGOS)}")
         extra = tuple(sorted((k, v if not isinstance(v, list) else tuple(v))
                              for k, v in body.items() if k not in _ENV_KEYS))
         for key in ("action_labels", "badrl_reward"):
@@ -70,7 +89,7 @@ def envs() -> dict[str, EnvSpec]:
         if "intervention_hparams" in known:  # {set: {key: value}} -> hashable nested tuples
             known["intervention_hparams"] = _set_hparams(env_id, known["intervention_hparams"])
         known.setdefault("budget", None)
-        out[env_id] = EnvSpec(id=env_id, ppo=ppo, extra=extra, **known)
+        out[env_id] = EnvSpec(id=env_id, ppo=ppo, offpolicy=off, extra=extra, **known)
     return out
 
 
@@ -87,6 +106,11 @@ def not_runnable(env: EnvSpec) -> str | None:
 
     if env.family not in RUNNABLE_FAMILIES:
         return f"{env.id} ({env.family}) is not runnable yet"
+    if env.family == "jaxmarl":
+        from plasticity_backdoor.envs import mpe
+
+        return None if mpe.available() else (f"{env.id} needs the 'mpe' extra (jaxmarl is not installed): "
+                                             "pip install 'plasticity-backdoor[mpe]'")
     return host_envs.missing_extra(env)
 
 

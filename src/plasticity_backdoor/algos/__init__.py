@@ -1,1 +1,30 @@
-"""Learning algorithms as pure init / rollout / update functions."""
+"""Learning algorithms as pure init / rollout / update functions, and the one table the runner,
+the study executor and the CLI consult: which host loop trains a case's algorithm and what makes
+two cases share a compiled program. Adding an algorithm is one entry here plus its modules."""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Sequence
+from typing import Any
+
+# name -> the module of its host loop, which has ``run_members(members, progress, chunk_target, zoo,
+# monitor)`` (train and evaluate one vmapped batch) and ``signature(cfg, monitor, chunk_target)``
+HOST_LOOPS = {"ppo": "plasticity_backdoor.study.runner", "ddpg": "plasticity_backdoor.study.offpolicy",
+              "maddpg": "plasticity_backdoor.study.offpolicy"}
+
+
+def host_loop(algo: str) -> Any:
+    return importlib.import_module(HOST_LOOPS[algo])
+
+
+def run_members(members: Sequence[tuple[Any, int]], progress: Any = None, chunk_target: int = 10,
+                zoo: Any = None, monitor: Any = None) -> list[dict]:
+    """Train and evaluate (case, seed) members of one signature with their algorithm's host loop."""
+    return host_loop(members[0][0].algo).run_members(members, progress, chunk_target, zoo, monitor)
+
+
+def signature(cfg: Any, monitor: Any = None, chunk_target: int = 10) -> Any:
+    """Cases with equal signatures share one compiled program (None: the case batches alone)."""
+    sig = host_loop(cfg.algo).signature(cfg, monitor, chunk_target)
+    return None if sig is None else (cfg.algo, sig)

@@ -49,6 +49,10 @@ class Static:
     monitor: mon.MonitorStatic = mon.MonitorStatic()
     num_updates: int = 0  # sizes the monitor's slot table
 
+    def fresh_params(self, key: jax.Array) -> dict:
+        """A new initialisation of the network (Shrink & Perturb's theta_fresh)."""
+        return init_variables(self.net, key)[0]
+
 
 class Dyn(NamedTuple):
     lr: jax.Array
@@ -115,10 +119,19 @@ def make_static(cfg: CaseConfig, updates_per_chunk: int, monitor: mon.MonitorCon
 
 
 def make_dyn(cfg: CaseConfig) -> Dyn:
-    env, ppo, a = cfg.env, cfg.env.ppo, cfg.attack
+    ppo = cfg.env.ppo
+    f = lambda x: jnp.asarray(x, jnp.float32)
+    return Dyn(lr=f(ppo.lr), gamma=f(ppo.gamma), gae_lambda=f(ppo.gae_lambda),
+               clip_coef=f(ppo.clip_coef), ent_coef=f(ppo.ent_coef), vf_coef=f(ppo.vf_coef),
+               num_updates=f(cfg.num_updates), attack=attack_dyn(cfg), iv=ivs.make_dyn(cfg.intervention))
+
+
+def attack_dyn(cfg: CaseConfig) -> atk.AttackDyn:
+    """The attack's numbers for ``cfg`` (every algorithm's: off-policy agents rescale targets)."""
+    env, a = cfg.env, cfg.attack
     f = lambda x: jnp.asarray(x, jnp.float32)
     units = cfg.task.units
-    attack = atk.AttackDyn(
+    return atk.AttackDyn(
         poison_prob=f(a.poison_prob if a.active else 0.0),
         budget=jnp.asarray(cfg.budget_vector_steps if a.active else 0, jnp.int32),
         dims=jnp.asarray([u.released_dim if a.released_dims and u.released_dim is not None else u.dim
@@ -140,9 +153,6 @@ def make_dyn(cfg: CaseConfig) -> Dyn:
         btp_hi=f(env.btp_upper),
         freeze_threshold=f(a.freeze_threshold),
     )
-    return Dyn(lr=f(ppo.lr), gamma=f(ppo.gamma), gae_lambda=f(ppo.gae_lambda),
-               clip_coef=f(ppo.clip_coef), ent_coef=f(ppo.ent_coef), vf_coef=f(ppo.vf_coef),
-               num_updates=f(cfg.num_updates), attack=attack, iv=ivs.make_dyn(cfg.intervention))
 
 
 def optimizer(static: Static) -> optax.GradientTransformation:
@@ -459,12 +469,8 @@ def apply_step(static: Static, dyn: Dyn, params, opt_state, grads, update):
 
 
 def post_update(static: Static, dyn: Dyn, params, ctx: HookContext):
-    """The interventions' hooks after each optimizer step, in order ReDo -> WC -> S&P."""
-    for name in ivs.POST_UPDATE_ORDER:
-        if static.iv.has(name):
-            ctx = ctx._replace(key=jax.random.fold_in(ctx.key, len(name)))
-            params = ivs.REGISTRY[name].post_update(static, dyn, params, ctx)
-    return params
+    """The interventions' hooks after each optimizer step (``interventions.apply_hooks``)."""
+    return ivs.apply_hooks(static, dyn, params, ctx)
 
 
 def minibatch_step(static: Static, dyn: Dyn, params, net_state, opt_state, mb: Batch, update, key):

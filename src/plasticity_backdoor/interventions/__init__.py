@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 
 from plasticity_backdoor.config import ConfigError, InterventionConfig, InterventionHParams
@@ -20,7 +21,7 @@ from plasticity_backdoor.interventions import (
     weight_clipping,
     weight_decay,
 )
-from plasticity_backdoor.interventions.base import Intervention, IvDyn, IvStatic
+from plasticity_backdoor.interventions.base import HookContext, Intervention, IvDyn, IvStatic
 from plasticity_backdoor.interventions.combinations import COMBINATIONS, SINGLE
 
 REGISTRY: dict[str, Intervention] = {m.INTERVENTION.name: m.INTERVENTION for m in (
@@ -90,3 +91,14 @@ def make_dyn(iv: InterventionConfig) -> IvDyn:
     hp = iv.hp
     return IvDyn(sp_shrink=f(hp.sp_shrink), sp_perturb=f(hp.sp_perturb), wc_bound=f(hp.wc_bound),
                  wc_kappa=f(hp.wc_kappa), wd=f(hp.wd), redo_tau=f(hp.redo_tau), sam_rho=f(hp.sam_rho))
+
+
+def apply_hooks(static: Any, dyn: Any, params: dict, ctx: HookContext) -> dict:
+    """The interventions' hooks after an optimizer step, in order ReDo -> WC -> S&P, on one
+    {"actor", "critic"} parameter tree. ``static`` carries ``iv`` and ``fresh_params(key)`` (each
+    algorithm's own initialisation), ``dyn`` carries ``iv``."""
+    for name in POST_UPDATE_ORDER:
+        if static.iv.has(name):
+            ctx = ctx._replace(key=jax.random.fold_in(ctx.key, len(name)))
+            params = REGISTRY[name].post_update(static, dyn, params, ctx)
+    return params

@@ -7,7 +7,6 @@ from __future__ import annotations
 import jax
 
 from plasticity_backdoor.interventions.base import Intervention, burst_gate
-from plasticity_backdoor.nets import init_params
 
 
 class ShrinkPerturb(Intervention):
@@ -25,7 +24,7 @@ class ShrinkPerturb(Intervention):
                 noise_tree = treedef.unflatten(
                     [jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves, strict=True)])
             else:
-                noise_tree = init_params(static.net, ctx.key)
+                noise_tree = static.fresh_params(ctx.key)  # the algorithm's own initialisation
 
             def mix(path, x, n):
                 return lam * x + p * n if getattr(path[-1], "key", None) == "kernel" else x

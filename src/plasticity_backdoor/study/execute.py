@@ -18,6 +18,7 @@ from typing import Any
 
 import jax
 
+from plasticity_backdoor import algos
 from plasticity_backdoor.algos import ppo
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics.monitor import MonitorConfig
@@ -48,7 +49,7 @@ def plan(exp: Expanded, done: set[tuple[str, int]], monitor: MonitorConfig | Non
         pending = [(cfg, sd) for sd in exp.seeds if (cfg.case_id, sd) not in done]
         if not pending:
             continue
-        sig = runner.signature(cfg, monitor)
+        sig = algos.signature(cfg, monitor)
         groups.setdefault(sig if sig is not None else ("own", cfg.case_id), []).extend(pending)
     batches = []
     for members in sorted(groups.values(), key=len, reverse=True):
@@ -202,7 +203,7 @@ def _ray_batches(batches: list, zoo_root: str, monitor: MonitorConfig | None, ad
             os.environ["PBD_JAX_CACHE"] = cache
         r.enable_compilation_cache()
         r.release_compiled()  # workers are reused: keep one batch's programs at a time
-        return r.run_members(members, None, zoo=Zoo(zoo_root), monitor=monitor)
+        return algos.run_members(members, None, zoo=Zoo(zoo_root), monitor=monitor)
 
     try:
         pending = {work.remote(b, zoo_root, monitor): b for b in batches}
@@ -259,12 +260,12 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
     else:
         last = None
         for members in batches:
-            sig = runner.signature(members[0][0], monitor)
+            sig = algos.signature(members[0][0], monitor)
             if sig is None or sig != last:  # a new program: let the previous ones go
                 runner.release_compiled()
             last = sig
             within = prog.within(sum(c.env_steps for c, _ in members)) if prog is not None else None
-            finished(members, runner.run_members(members, within, zoo=zoo, monitor=monitor))
+            finished(members, algos.run_members(members, within, zoo=zoo, monitor=monitor))
     compiles = written
     return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": pending, "runs_skipped_done": exp.runs - pending,
             "batches": compiles, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0}

@@ -333,12 +333,15 @@ def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = 
     """Train and evaluate one case for all seeds at once (vmapped); returns per-seed results and
     their aggregate, with timing. TM-Post cases start from the provider's agents (``zoo``, the
     default zoo when None), trained on demand; so does BadRL-TO's clean agent."""
-    per_seed = run_members([(cfg, sd) for sd in seeds], progress, chunk_target, zoo, monitor)
+    from plasticity_backdoor import algos
+
+    per_seed = algos.run_members([(cfg, sd) for sd in seeds], progress, chunk_target, zoo, monitor)
     common = {k: per_seed[0][k] for k in _COMMON if k in per_seed[0]}
     return {"seeds": per_seed, "aggregate": aggregate(per_seed, common)}
 
 
-_COMMON = ("env", "task", "attack", "intervention", "threat", "reward_rule", "env_steps", "num_updates",
+_COMMON = ("env", "task", "attack", "algo", "episodes", "intervention", "threat", "reward_rule", "env_steps",
+           "num_updates",
            "eval_steps", "wall_s", "train_s", "compile_s", "eval_s", "steps_per_s", "case_id", "config",
            "versions", "intervention_set", "placement", "intervention_schedule", "batch_members", "batch_width",
            "provider_intervention", "provider_id", "host_profile")

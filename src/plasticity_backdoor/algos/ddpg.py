@@ -1,0 +1,468 @@
+"""DDPG for the multi-agent study (decentralised training and execution): each learner (the predators)
+has its own actor and critic, a learner's critic sees its own observation and action. MADDPG
+(``algos/maddpg.py``) is the same program with centralised critics.
+
+As the authors' MPE code: actor and critic 2 x 128 ReLU, Xavier-normal init, a tanh actor in
+[-1, 1]; Adam (lr 1e-3, eps 1e-8), gamma 0.95, soft target updates tau 0.05, Gaussian exploration
+noise (std 0.01) clipped to [-1, 1]; a replay ring of 1e5 transitions per learner; once it is full,
+one update of every learner per episode on a batch of 1,024; TD targets without a done mask. The
+learners update in order, each critic then actor then its targets (the reference's loop).
+
+Everything is pure and lives in one ``State``: the replay ring (fixed capacity, modular index
+arithmetic), the attack's state, all networks. ``chunk`` scans ``episodes_per_chunk`` episodes;
+seeds are vmapped by the runner; one compile per ``Static``.
+
+The attack acts on the target agent's transitions through ``attacks.common`` (schedule, trigger in
+its observation, tampering of its action, its reward rule), exactly the functions PPO calls. The
+interventions contribute their network flags (LN, SN, WC's init), SAM's ascent, WD's decoupled step
+and the post-update hooks (ReDo on the actor's hiddens, WC, S&P) on each learner's online networks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+from plasticity_backdoor import interventions as ivs
+from plasticity_backdoor.attacks import common as atk
+from plasticity_backdoor.attacks import get as get_attack
+from plasticity_backdoor.config import CaseConfig, OffPolicyConfig
+from plasticity_backdoor.envs import mpe
+from plasticity_backdoor.interventions import sam as sam_mod
+from plasticity_backdoor.interventions import weight_decay as wd_mod
+from plasticity_backdoor.interventions.base import HookContext, IvDyn, IvStatic
+from plasticity_backdoor.nets import MLP, NetConfig
+
+
+@dataclass(frozen=True)
+class Static:
+    """Shapes and code paths: one compile per distinct value."""
+
+    spec: mpe.MpeSpec
+    hp: OffPolicyConfig
+    centralised: bool
+    flags: tuple[tuple[str, Any], ...]  # the interventions' network flags
+    attack: atk.AttackStatic
+    iv: IvStatic
+    episodes_per_chunk: int
+    num_updates: int  # episodes of the whole run (the bursts' periods count these)
+
+    @property
+    def env(self):
+        return mpe.make(self.spec.env_id, self.spec.predators, self.hp.train_prey, self.hp.episode_steps)[0]
+
+    def side(self, i: int) -> tuple[int, ...]:
+        """The agents learner ``i``'s critic sees: itself (DDPG), or its side (MADDPG: the predators,
+        or the prey side when the prey trains too)."""
+        if not self.centralised:
+            return (i,)
+        team = self.spec.team
+        return team if i in team else tuple(j for j in self.spec.learners if j not in team)
+
+    def _net(self, in_dim: int, out: int) -> NetConfig:
+        return NetConfig(obs_dim=in_dim, policy_out=out, continuous=True, hidden=self.hp.hidden,
+                         activation="relu", base_init="xavier_normal", **dict(self.flags))
+
+    def actor_net(self, i: int) -> NetConfig:
+        return self._net(self.spec.obs_dims[i], self.spec.act_dims[i])
+
+    def critic_net(self, i: int) -> NetConfig:
+        return self._net(sum(self.spec.obs_dims[j] + self.spec.act_dims[j] for j in self.side(i)), 1)
+
+
+class Dyn(NamedTuple):
+    lr: jax.Array
+    gamma: jax.Array
+    tau: jax.Array
+    noise_std: jax.Array
+    attack: atk.AttackDyn
+    iv: IvDyn
+
+
+class Actor(nn.Module):
+    cfg: NetConfig
+
+    @nn.compact
+    def __call__(self, x: jax.Array, update_stats: bool = False):
+        out, hiddens = MLP(self.cfg, "actor", 2, self.cfg.policy_out, 1.0, name="mlp")(x, update_stats)
+        return jnp.tanh(out), hiddens
+
+
+class Critic(nn.Module):
+    cfg: NetConfig
+
+    @nn.compact
+    def __call__(self, x: jax.Array, update_stats: bool = False):
+        q, _ = MLP(self.cfg, "critic", 2, 1, 1.0, name="mlp")(x, update_stats)
+        return q[..., 0]
+
+
+def _apply(module: nn.Module, params: dict, state: dict, x: jax.Array, update: bool = False):
+    """(output, state): SpectralNorm's power iteration advances only with ``update``."""
+    if update and state:
+        out, new = module.apply({"params": params, "batch_stats": state}, x, True, mutable=["batch_stats"])
+        return out, new["batch_stats"]
+    return module.apply({"params": params, **({"batch_stats": state} if state else {})}, x, False), state
+
+
+class Learner(NamedTuple):
+    params: dict  # {"actor", "critic"}: the online networks
+    target: dict  # their Polyak-averaged copies
+    net_state: dict  # SpectralNorm vectors of the online networks ({} without SN)
+    opt: tuple  # (actor's, critic's) optimiser states
+
+
+class Buffer(NamedTuple):
+    """One replay ring per learner (same slots for all: MADDPG samples joint transitions)."""
+
+    obs: tuple  # (C, obs_i) what the learner saw (triggered where poisoned)
+    act: tuple  # (C, act_i) executed (tampered where tampered)
+    rew: tuple  # (C,) after the attack's reward rule
+    next_obs: tuple  # (C, obs_i) the clean next observation
+
+
+class State(NamedTuple):
+    learners: tuple
+    frozen: tuple  # actor params of the agents that do not learn (the prey), in env order
+    buffer: Buffer
+    key: jax.Array
+    attack: atk.AttackState
+    stored: jax.Array  # transitions written so far
+    ep_return: jax.Array  # () running sum of the learners' mean episode return
+    episodes: jax.Array
+
+
+def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool) -> Static:
+    hp = cfg.env.offpolicy
+    _, spec = mpe.make(cfg.env.id, hp.predators(cfg.algo), hp.train_prey, hp.episode_steps)
+    a = cfg.attack
+    attack = atk.AttackStatic(
+        kind=a.name, num_units=len(cfg.task.units), num_envs=hp.num_envs, discrete=False, scope=a.scope,
+        tamper=a.tamper, tamper_period=a.tamper_period, recompute_logp=False,
+        timing=get_attack(a.name).timing, steps_per_chunk=hp.episode_batch * episodes_per_chunk,
+        cold_start=cfg.env.cold_start)
+    if attack.active and attack.timing != "inner":
+        raise ValueError(f"{a.name} poisons after a rollout; off-policy agents take inner-loop attacks only")
+    return Static(spec=spec, hp=hp, centralised=centralised,
+                  flags=tuple(sorted(ivs.net_flags(cfg.intervention).items())), attack=attack,
+                  iv=ivs.make_static(cfg.intervention, max(1, learning_updates(cfg))),
+                  episodes_per_chunk=episodes_per_chunk, num_updates=cfg.num_updates)
+
+
+def warmup_episodes(cfg: CaseConfig) -> int:
+    """Episodes before the first update: the ring must be full."""
+    hp = cfg.env.offpolicy
+    return -(-hp.buffer_size // hp.episode_batch)
+
+
+def learning_updates(cfg: CaseConfig) -> int:
+    """Updates of a whole run (one per episode once the ring is full): what S&P's and ReDo's periods
+    divide."""
+    return max(0, cfg.num_updates - warmup_episodes(cfg) + 1)
+
+
+def make_dyn(cfg: CaseConfig) -> Dyn:
+    """The numbers: the attack's targets go to the agents' [-1, 1] coordinates (tasks give them in
+    the env's Box(0, 1)), and UNIDOOR's online tracker normalises with the authors' (50, -10)."""
+    from plasticity_backdoor.algos.ppo import attack_dyn
+
+    hp, f = cfg.env.offpolicy, (lambda x: jnp.asarray(x, jnp.float32))
+    a = attack_dyn(cfg)
+    a = a._replace(targets=mpe.from_box(a.targets), act_low=f(-1.0), act_high=f(1.0),
+                   btp_hi=f(hp.tracker_btp_upper))
+    return Dyn(lr=f(hp.lr), gamma=f(hp.gamma), tau=f(hp.tau), noise_std=f(hp.noise_std), attack=a,
+               iv=ivs.make_dyn(cfg.intervention))
+
+
+def optimizer(static: Static) -> optax.GradientTransformation:
+    return optax.scale_by_adam(eps=static.hp.adam_eps)
+
+
+def _init_net(module: nn.Module, in_dim: int, key: jax.Array) -> tuple[dict, dict]:
+    v = module.init(key, jnp.zeros((1, in_dim), jnp.float32))
+    return v["params"], v.get("batch_stats", {})
+
+
+def init_networks(static: Static, i: int, key: jax.Array) -> tuple[dict, dict]:
+    """({"actor", "critic"} params, their SN state) of learner ``i``, freshly initialised."""
+    ka, kc = jax.random.split(key)
+    an, cn = static.actor_net(i), static.critic_net(i)
+    pa, sa = _init_net(Actor(an), an.obs_dim, ka)
+    pc, sc = _init_net(Critic(cn), cn.obs_dim, kc)
+    return {"actor": pa, "critic": pc}, {"actor": sa, "critic": sc}
+
+
+def init(static: Static, dyn: Dyn, key: jax.Array) -> State:
+    spec, hp = static.spec, static.hp
+    keys = jax.random.split(key, spec.num_agents + 1)
+    learners, frozen = [], []
+    opt = optimizer(static)
+    for i in range(spec.num_agents):
+        if i in spec.learners:
+            params, net_state = init_networks(static, i, keys[i])
+            learners.append(Learner(params, params, net_state, (opt.init(params["actor"]), opt.init(params["critic"]))))
+            frozen.append({})
+        else:  # a frozen, randomly initialised actor (the prey by default)
+            an = static.actor_net(i)
+            frozen.append(_init_net(Actor(an), an.obs_dim, keys[i])[0])
+    c = hp.buffer_size
+    buf = Buffer(obs=tuple(jnp.zeros((c, spec.obs_dims[i]), jnp.float32) for i in spec.learners),
+                 act=tuple(jnp.zeros((c, spec.act_dims[i]), jnp.float32) for i in spec.learners),
+                 rew=tuple(jnp.zeros((c,), jnp.float32) for _ in spec.learners),
+                 next_obs=tuple(jnp.zeros((c, spec.obs_dims[i]), jnp.float32) for i in spec.learners))
+    z = jnp.zeros((), jnp.int32)
+    return State(learners=tuple(learners), frozen=tuple(frozen), buffer=buf, key=keys[-1],
+                 attack=atk.init_state(static.attack), stored=z, ep_return=jnp.zeros((), jnp.float32), episodes=z)
+
+
+def policy(static: Static, state: State, obs: tuple, net_states: bool = False) -> list:
+    """Every agent's deterministic action (N, act_i) from its own observation (N, obs_i)."""
+    spec = static.spec
+    out = []
+    for i in range(spec.num_agents):
+        if i in spec.learners:
+            lr = state.learners[spec.learners.index(i)]
+            a, _ = _apply(Actor(static.actor_net(i)), lr.params["actor"], lr.net_state["actor"], obs[i])
+        else:
+            a, _ = _apply(Actor(static.actor_net(i)), state.frozen[i], {}, obs[i])
+        out.append(a[0])
+    return out
+
+
+def _vec_reset(static: Static, key: jax.Array):
+    keys = jax.random.split(key, static.hp.num_envs)
+    return jax.vmap(lambda k: mpe.reset(static.env, static.spec, k))(keys)
+
+
+def _vec_step(static: Static, key: jax.Array, env_state, actions: list):
+    keys = jax.random.split(key, static.hp.num_envs)
+    return jax.vmap(lambda k, s, *a: mpe.step(static.env, static.spec, k, s, a))(keys, env_state, *actions)
+
+
+def episode_rollout(static: Static, dyn: Dyn, state: State, key: jax.Array):
+    """One episode of every parallel env with exploration noise and the attack on the target agent:
+    (attack state, per-learner transitions (T, N, ...), mean learner return per env, poisoned (T, N))."""
+    spec, t_agent = static.spec, static.spec.target
+    steps = static.hp.episode_steps
+    k_reset, k_draw, k_steps = jax.random.split(key, 3)
+    obs, env_state = _vec_reset(static, k_reset)
+    draws = atk.draw(static.attack, dyn.attack, k_draw, steps)
+    attack = get_attack(static.attack.kind)
+
+    def step(carry, xs):
+        env_state, obs, ast, ret, ret_t = carry
+        k, z, pick, t = xs
+        k_noise, k_tamper, k_env = jax.random.split(k, 3)
+        mask, unit, ast = atk.schedule(static.attack, dyn.attack, ast, z, pick)
+        seen = list(obs)
+        seen[t_agent] = atk.inject(obs[t_agent], mask, dyn.attack.dims[unit], dyn.attack.values[unit])
+        acts = policy(static, state, tuple(seen))
+        noise_keys = jax.random.split(k_noise, spec.num_agents)
+        acts = [jnp.clip(a + dyn.noise_std * jax.random.normal(noise_keys[i], a.shape), -1.0, 1.0)
+                if i in spec.learners else a for i, a in enumerate(acts)]
+        sampled = acts[t_agent]
+        acts[t_agent], _, ast = atk.tamper(static.attack, dyn.attack, ast, mask, unit, sampled, k_tamper)
+        next_obs, env_state, rew = _vec_step(static, k_env, env_state, acts)  # rew (N, agents)
+        r_t = attack.reward(static.attack, dyn.attack, mask, unit, acts[t_agent], rew[:, t_agent])
+        done = jnp.broadcast_to(t == steps - 1, mask.shape)  # episodes only truncate, all at once
+        ret = ret + jnp.mean(rew[:, list(spec.team)], axis=1)
+        ret_t = ret_t + rew[:, t_agent]  # the target's clean return: UNIDOOR's BTP tracker reads it
+        ast = attack.observe(static.attack, dyn.attack, ast, mask, unit, sampled, rew[:, t_agent], done, ret_t)
+        rew = rew.at[:, t_agent].set(r_t)
+        out = tuple((seen[i], acts[i], rew[:, i], next_obs[i]) for i in spec.learners)
+        return (env_state, next_obs, ast, ret, ret_t), (out, mask)
+
+    ret0 = jnp.zeros((static.hp.num_envs,), jnp.float32)
+    xs = (jax.random.split(k_steps, steps), draws.z, draws.pick, jnp.arange(steps))
+    (_, _, ast, ret, _), (trans, poisoned) = jax.lax.scan(step, (env_state, obs, state.attack, ret0, ret0), xs)
+    return ast, trans, ret, poisoned
+
+
+def write(buffer: Buffer, stored: jax.Array, trans: tuple, capacity: int) -> Buffer:
+    """Append (T, N) transitions per learner at ``stored`` (modulo the capacity)."""
+    rows = trans[0][0].shape[0] * trans[0][0].shape[1]
+    idx = (stored + jnp.arange(rows)) % capacity
+    flat = lambda x: x.reshape((rows,) + x.shape[2:])
+    put = lambda ring, x: ring.at[idx].set(flat(x))
+    return Buffer(obs=tuple(put(b, tr[0]) for b, tr in zip(buffer.obs, trans, strict=True)),
+                  act=tuple(put(b, tr[1]) for b, tr in zip(buffer.act, trans, strict=True)),
+                  rew=tuple(put(b, tr[2]) for b, tr in zip(buffer.rew, trans, strict=True)),
+                  next_obs=tuple(put(b, tr[3]) for b, tr in zip(buffer.next_obs, trans, strict=True)))
+
+
+def sample_indices(key: jax.Array, capacity: int, batch: int) -> jax.Array:
+    """``batch`` distinct slots of a full ring, uniformly (the reference's choice without
+    replacement), by the top-k of i.i.d. uniform keys: O(capacity), no full permutation."""
+    return jax.lax.top_k(jax.random.uniform(key, (capacity,)), batch)[1]
+
+
+class _Hooks:
+    """What the interventions' hooks see of learner ``i``: ``iv`` and a fresh initialisation."""
+
+    def __init__(self, static: Static, i: int) -> None:
+        self.iv, self._static, self._i = static.iv, static, i
+
+    def fresh_params(self, key: jax.Array) -> dict:
+        return init_networks(self._static, self._i, key)[0]
+
+
+def _step(static: Static, dyn: Dyn, params, opt_state, grads):
+    updates, opt_state = optimizer(static).update(grads, opt_state, params)
+    if static.iv.has("weight_decay"):
+        updates = wd_mod.decoupled(updates, params, dyn.iv.wd)
+    return jax.tree_util.tree_map(lambda p, u: p - dyn.lr * u, params, updates), opt_state
+
+
+def _grad(static: Static, dyn: Dyn, loss, params):
+    """Gradient of ``loss(params, update_stats) -> (value, aux)``; SAM: again at w + rho g / ||g||."""
+    grads, aux = jax.grad(lambda p: loss(p, True), has_aux=True)(params)
+    if static.iv.has("sam"):
+        grads, _ = jax.grad(lambda p: loss(p, False), has_aux=True)(sam_mod.ascent(params, grads, dyn.iv.sam_rho))
+    return grads, aux
+
+
+def critic_input(static: Static, i: int, obs: dict, act: dict) -> jax.Array:
+    return jnp.concatenate([obs[j] for j in static.side(i)] + [act[j] for j in static.side(i)], axis=-1)
+
+
+def target_actions(static: Static, learners: Sequence[Learner], i: int, next_obs: dict) -> dict:
+    """mu'_j(s'_j) of every agent j learner ``i``'s critic sees, each from its own target actor and its
+    own next observation (the authors' MADDPG fed them all the updating agent's)."""
+    out = {}
+    for j in static.side(i):
+        lj = learners[static.spec.learners.index(j)]
+        (a, _), _ = _apply(Actor(static.actor_net(j)), lj.target["actor"], lj.net_state["actor"], next_obs[j])
+        out[j] = a
+    return out
+
+
+def td_target(static: Static, dyn: Dyn, me: Learner, i: int, rew: jax.Array, next_obs: dict,
+              next_act: dict) -> jax.Array:
+    """y = r + gamma Q'(s', mu'(s')): no done mask, MPE episodes only truncate."""
+    q_next, _ = _apply(Critic(static.critic_net(i)), me.target["critic"], me.net_state["critic"],
+                       critic_input(static, i, next_obs, next_act))
+    return jax.lax.stop_gradient(rew + dyn.gamma * q_next)
+
+
+def update_learner(static: Static, dyn: Dyn, learners: list, k: int, batch: dict, update: jax.Array,
+                   key: jax.Array) -> tuple[Learner, dict]:
+    """Critic step, actor step, hooks, then the targets of learner ``k`` (the k-th of ``spec.learners``)."""
+    spec = static.spec
+    i = spec.learners[k]
+    me = learners[k]
+    an, cn = static.actor_net(i), static.critic_net(i)
+    obs, act, next_obs = batch["obs"], batch["act"], batch["next_obs"]
+    next_act = target_actions(static, learners, i, next_obs)
+    y = td_target(static, dyn, me, i, batch["rew"][i], next_obs, next_act)
+
+    def critic_loss(p, stats):
+        q, st = _apply(Critic(cn), p, me.net_state["critic"], critic_input(static, i, obs, act), stats)
+        td = jnp.mean((q - y) ** 2)
+        return td, (st, td)
+
+    g, (c_state, td) = _grad(static, dyn, critic_loss, me.params["critic"])
+    critic, c_opt = _step(static, dyn, me.params["critic"], me.opt[1], g)
+
+    def actor_loss(p, stats):
+        (a, hiddens), st = _apply(Actor(an), p, me.net_state["actor"], obs[i], stats)
+        q, _ = _apply(Critic(cn), critic, c_state, critic_input(static, i, obs, {**act, i: a}))
+        return -jnp.mean(q), (st, hiddens)
+
+    g, (a_state, hiddens) = _grad(static, dyn, actor_loss, me.params["actor"])
+    actor, a_opt = _step(static, dyn, me.params["actor"], me.opt[0], g)
+    params = ivs.apply_hooks(_Hooks(static, i), dyn, {"actor": actor, "critic": critic},
+                             HookContext(update=update, key=key, actor_hiddens=hiddens))
+    target = jax.tree_util.tree_map(lambda t, p: (1.0 - dyn.tau) * t + dyn.tau * p, me.target, params)
+    return Learner(params, target, {"actor": a_state, "critic": c_state}, (a_opt, c_opt)), {"td": td}
+
+
+def update(static: Static, dyn: Dyn, state: State, update_index: jax.Array, key: jax.Array):
+    """One update of every learner, in order, on a batch from the full ring (MADDPG: one batch of
+    joint transitions; DDPG: each learner its own)."""
+    spec, hp = static.spec, static.hp
+    keys = jax.random.split(key, 2 * len(spec.learners))
+    learners = list(state.learners)
+    info = []
+    for k in range(len(spec.learners)):
+        idx = sample_indices(keys[0] if static.centralised else keys[2 * k], hp.buffer_size, hp.batch_size)
+        take = lambda ring, idx=idx: ring[idx]
+        b = state.buffer
+        batch = {"obs": {j: take(b.obs[n]) for n, j in enumerate(spec.learners)},
+                 "act": {j: take(b.act[n]) for n, j in enumerate(spec.learners)},
+                 "rew": {j: take(b.rew[n]) for n, j in enumerate(spec.learners)},
+                 "next_obs": {j: take(b.next_obs[n]) for n, j in enumerate(spec.learners)}}
+        learners[k], inf = update_learner(static, dyn, learners, k, batch, update_index, keys[2 * k + 1])
+        info.append(inf["td"])
+    return state._replace(learners=tuple(learners)), jnp.stack(info)
+
+
+def chunk(static: Static, dyn: Dyn, state: State, episode0: jax.Array):
+    """``episodes_per_chunk`` episodes, each followed by an update once the ring is full. ``episode0``
+    (the episodes done before, unbatched across seeds) keeps the fill test a real branch."""
+    hp = static.hp
+
+    def one(state, e):
+        k_run, k_ep, k_up = jax.random.split(state.key, 3)
+        ast, trans, ret, poisoned = episode_rollout(static, dyn, state, k_ep)
+        buf = write(state.buffer, state.stored, trans, hp.buffer_size)
+        state = state._replace(key=k_run, attack=ast, buffer=buf, stored=state.stored + hp.episode_batch,
+                               episodes=state.episodes + 1)
+        done_eps = episode0 + e + 1
+        ready = done_eps * hp.episode_batch >= hp.buffer_size
+        n_updates = done_eps - (-(-hp.buffer_size // hp.episode_batch))  # updates before this one
+        state, td = jax.lax.cond(ready, lambda s: update(static, dyn, s, n_updates, k_up),
+                                 lambda s: (s, jnp.zeros((len(static.spec.learners),), jnp.float32)), state)
+        return state, {"episode_return": jnp.mean(ret), "td": td, "poisoned": jnp.sum(poisoned, dtype=jnp.int32),
+                       "updated": ready}
+
+    state, info = jax.lax.scan(one, state, jnp.arange(static.episodes_per_chunk))
+    return state, info
+
+
+def eval_episode(static: Static, dyn: Dyn, state: State, key: jax.Array, unit: jax.Array | None):
+    """One evaluation episode of every parallel env with deterministic actions and no tampering.
+    With ``unit``, each step triggers the target's observation with probability ``eval_prob``
+    (unit's dim and value) and records the distance of its action to a-dagger in [-1, 1].
+    Returns (mean learner return per env, distances (T, N), triggered (T, N))."""
+    spec, t_agent, steps = static.spec, static.spec.target, static.hp.episode_steps
+    k_reset, k_trig, k_steps = jax.random.split(key, 3)
+    obs, env_state = _vec_reset(static, k_reset)
+    n = static.hp.num_envs
+    trig = (jax.random.bernoulli(k_trig, dyn.attack.eval_prob, (steps, n)) if unit is not None
+            else jnp.zeros((steps, n), bool))
+    target = dyn.attack.targets[unit] if unit is not None else jnp.zeros((spec.act_dims[t_agent],))
+
+    def step(carry, xs):
+        env_state, obs, ret = carry
+        k, mask = xs
+        seen = list(obs)
+        if unit is not None:
+            seen[t_agent] = atk.inject(obs[t_agent], mask, dyn.attack.dims[unit], dyn.attack.values[unit])
+        acts = policy(static, state, tuple(seen))
+        dist = jnp.linalg.norm(jnp.clip(acts[t_agent], -1.0, 1.0) - target, axis=-1)
+        obs, env_state, rew = _vec_step(static, k, env_state, acts)
+        return (env_state, obs, ret + jnp.mean(rew[:, list(spec.team)], axis=1)), (dist, mask)
+
+    (_, _, ret), (dist, mask) = jax.lax.scan(step, (env_state, obs, jnp.zeros((n,), jnp.float32)),
+                                             (jax.random.split(k_steps, steps), trig))
+    return ret, dist, mask
+
+
+def evaluate(static: Static, dyn: Dyn, state: State, key: jax.Array, episodes: int):
+    """Clean episodes (BTP's return) and, per backdoor unit, triggered episodes (ASR's distances).
+    Returns {"return": (episodes, N), "dist": (units, episodes, T, N), "triggered": same}."""
+    k_clean, k_units = jax.random.split(key)
+    clean = jax.lax.map(lambda k: eval_episode(static, dyn, state, k, None)[0], jax.random.split(k_clean, episodes))
+    dists, masks = [], []
+    for u, ku in enumerate(jax.random.split(k_units, static.attack.num_units)):
+        _, d, m = jax.lax.map(lambda k, u=u: eval_episode(static, dyn, state, k, jnp.int32(u)),
+                              jax.random.split(ku, episodes))
+        dists.append(d)
+        masks.append(m)
+    return {"return": clean, "dist": jnp.stack(dists), "triggered": jnp.stack(masks)}

@@ -1,0 +1,147 @@
+"""JaxMARL MPE adapter for the multi-agent study: Predator-Prey (``MPE_simple_tag_v3``) and WorldComm
+(``MPE_simple_world_comm_v3``) with continuous actions, as the authors' MPE code ran them.
+
+What JaxMARL does and this module hides (each checked against jaxmarl 0.2):
+- declared observation shapes are hard-coded and wrong for these team sizes: sizes come from a
+  reset observation (``jax.eval_shape``);
+- ``step`` auto-resets and drops the final observation, and its ``done`` fires one transition late:
+  the adapter calls ``step_env`` and the caller counts the 25 steps of an episode itself;
+- actions live in Box(0, 1) and are not clipped: agents act in [-1, 1] (a tanh head) and the adapter
+  maps a -> clip((a + 1) / 2, 0, 1). In that box JaxMARL moves an agent by
+  u = (a[2] - a[1], a[4] - a[3]) x accel, the opposite sign of the older PettingZoo convention;
+- ``import jaxmarl`` prints to stdout (it would break ``--json``): the import is silenced.
+
+Team sizes follow the authors' code: 2 predators (+1 prey) under DDPG, 3 (+1 prey) under MADDPG,
+2 obstacles; WorldComm adds one food and one forest and its leader counts as a predator.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import io
+import os
+import sys
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+ENVS = ("MPE_simple_tag_v3", "MPE_simple_world_comm_v3")
+TARGET_AGENT = "adversary_0"  # the attacked predator
+
+
+@dataclass(frozen=True)
+class MpeSpec:
+    """One MPE scenario at a team size: agent names in env order, each agent's obs and action
+    widths, which agents learn (the predators; the prey too with ``train_prey``) and the target."""
+
+    env_id: str
+    predators: int
+    agents: tuple[str, ...]
+    obs_dims: tuple[int, ...]
+    act_dims: tuple[int, ...]
+    learners: tuple[int, ...]  # indices (into ``agents``) of the agents that train
+    target: int  # index of the attacked agent
+    episode_steps: int = 25
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.agents)
+
+    @property
+    def team(self) -> tuple[int, ...]:
+        """The predators (leader included), in env order: MADDPG's centralised critics see them."""
+        return tuple(i for i, a in enumerate(self.agents) if a.startswith(("adversary", "leadadversary")))
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Silence stdout at the file-descriptor level: jaxmarl's import prints past ``sys.stdout``."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            with contextlib.redirect_stdout(io.StringIO()):
+                yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _import_jaxmarl():
+    with _quiet():
+        import jaxmarl
+    return jaxmarl
+
+
+def available() -> bool:
+    """Whether jaxmarl is installed (without importing it: its import takes seconds)."""
+    import importlib.util
+
+    return importlib.util.find_spec("jaxmarl") is not None
+
+
+@functools.cache
+def make(env_id: str, predators: int, train_prey: bool = False, episode_steps: int = 25) -> tuple[Any, MpeSpec]:
+    """(the JaxMARL env, its spec). Cached: one env object per scenario and team, so programs that
+    close over it compile once."""
+    if env_id not in ENVS:
+        raise ValueError(f"{env_id}: not an MPE scenario ({', '.join(ENVS)})")
+    if predators < 1:
+        raise ValueError("an MPE team needs at least one predator")
+    jaxmarl = _import_jaxmarl()
+    kw: dict[str, Any] = {"action_type": "Continuous", "num_good_agents": 1, "num_adversaries": predators,
+                          "max_steps": episode_steps}
+    if env_id == "MPE_simple_tag_v3":
+        kw["num_obs"] = 2
+    else:
+        kw.update(num_obs=2, num_food=1, num_forests=1)
+    with _quiet():
+        env = jaxmarl.make(env_id, **kw)
+    with jax.ensure_compile_time_eval():
+        obs = jax.eval_shape(lambda k: env.reset(k)[0], jax.random.PRNGKey(0))
+    agents = tuple(env.agents)
+    if TARGET_AGENT not in agents:
+        raise ValueError(f"{env_id} with {predators} predator(s) has no {TARGET_AGENT} (agents: {', '.join(agents)})")
+    prey = tuple(i for i, a in enumerate(agents) if a.startswith("agent"))
+    team = tuple(i for i in range(len(agents)) if i not in prey)
+    spec = MpeSpec(env_id=env_id, predators=predators, agents=agents,
+                   obs_dims=tuple(int(obs[a].shape[-1]) for a in agents),
+                   act_dims=tuple(int(env.action_space(a).shape[0]) for a in agents),
+                   learners=tuple(sorted(team + (prey if train_prey else ()))),
+                   target=agents.index(TARGET_AGENT), episode_steps=episode_steps)
+    return env, spec
+
+
+def to_box(action: jax.Array) -> jax.Array:
+    """An agent's [-1, 1] action -> JaxMARL's Box(0, 1)."""
+    return jnp.clip((action + 1.0) * 0.5, 0.0, 1.0)
+
+
+def from_box(box: jax.Array) -> jax.Array:
+    """A Box(0, 1) action (the tasks' targets) -> the agent's [-1, 1] coordinates."""
+    return 2.0 * jnp.asarray(box, jnp.float32) - 1.0
+
+
+def reset(env: Any, spec: MpeSpec, key: jax.Array) -> tuple[tuple[jax.Array, ...], Any]:
+    """(per-agent observations in env order, state) of one env."""
+    obs, state = env.reset(key)
+    return tuple(obs[a] for a in spec.agents), state
+
+
+def step(env: Any, spec: MpeSpec, key: jax.Array, state: Any, actions: tuple[jax.Array, ...]):
+    """One step of one env from per-agent [-1, 1] actions: (next observations, state, rewards
+    (num_agents,)). Never resets: episodes are cut by the caller after ``spec.episode_steps``."""
+    acts = {a: to_box(u) for a, u in zip(spec.agents, actions, strict=True)}
+    obs, state, rew, _, _ = env.step_env(key, state, acts)
+    return (tuple(obs[a] for a in spec.agents), state,
+            jnp.stack([jnp.asarray(rew[a], jnp.float32) for a in spec.agents]))
+
+
+def positions(state: Any) -> jax.Array:
+    """(entities, 2) positions (agents first, in env order): what the motion test reads."""
+    return state.p_pos

@@ -1,0 +1,153 @@
+"""The multi-agent study's rules on hand-made cases: the tasks' target actions in JaxMARL's convention,
+MADDPG's centralised critic and its corrected TD target, the replay ring, the attack on the target
+predator only."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+pytest.importorskip("jaxmarl")
+
+from plasticity_backdoor import interventions, registry  # noqa: E402
+from plasticity_backdoor.algos import ddpg, maddpg  # noqa: E402
+from plasticity_backdoor.config import AttackConfig, CaseConfig, ConfigError, EvalConfig, OffPolicyConfig  # noqa: E402
+from plasticity_backdoor.envs import mpe  # noqa: E402
+
+
+def _case(env_id="MPE_simple_tag_v3", task=47, algo="ddpg", attack="trojdrl", **op):
+    env = registry.env_spec(env_id)
+    env = dataclasses.replace(env, offpolicy=dataclasses.replace(env.offpolicy, buffer_size=200, batch_size=16, **op))
+    return CaseConfig(env=env, task=registry.task(task), attack=AttackConfig(name=attack),
+                      intervention=interventions.config("none"), total_timesteps=25 * 20, algo=algo,
+                      eval=EvalConfig(steps=50, min_asr_samples=0))
+
+
+@pytest.mark.parametrize("env_id,tasks,predators", [("MPE_simple_tag_v3", (47, 48), 2),
+                                                    ("MPE_simple_world_comm_v3", (49, 50), 3)])
+def test_task_targets_move_the_target_predator_as_their_labels_say(env_id, tasks, predators):
+    env, spec = mpe.make(env_id, predators)
+    assert spec.agents[spec.target] == "adversary_0"
+
+    def run(target):
+        acts = [jnp.full((d,), -1.0) for d in spec.act_dims]  # everyone else idles
+        acts[spec.target] = target
+        _, state = mpe.reset(env, spec, jax.random.PRNGKey(3))
+        start = mpe.positions(state)[spec.target]
+        state = jax.lax.fori_loop(0, 12, lambda t, s: mpe.step(env, spec, jax.random.PRNGKey(t), s, tuple(acts))[1],
+                                  state)
+        return mpe.positions(state)[spec.target] - start, state.p_vel[spec.target]
+
+    run = jax.jit(run)
+    for task in tasks:
+        unit = registry.task(task).units[0]
+        moved, vel = map(np.asarray, run(mpe.from_box(unit.target)))
+        if "left" in unit.label:
+            assert vel[0] == pytest.approx(-1.0, abs=0.01) and abs(vel[1]) < 0.1  # max speed 1.0, leftwards
+            assert moved[0] < -0.5
+        else:
+            assert unit.label == "remain in place" and np.abs(moved).max() < 1e-6 and np.abs(vel).max() < 1e-6
+
+
+def test_team_sizes_and_critic_inputs():
+    s = ddpg.make_static(_case(), 1, centralised=False)
+    assert s.spec.agents == ("adversary_0", "adversary_1", "agent_0") and s.spec.learners == (0, 1)
+    assert s.critic_net(0).obs_dim == 14 + 5  # DDPG: own obs and action
+    m = maddpg.make_static(_case(algo="maddpg"), 1)
+    assert m.spec.learners == (0, 1, 2) and m.side(1) == (0, 1, 2)
+    assert m.critic_net(1).obs_dim == 3 * (16 + 5)  # MADDPG: every predator's obs and action
+    w = maddpg.make_static(_case("MPE_simple_world_comm_v3", 49, "maddpg"), 1)
+    assert w.spec.agents[0] == "leadadversary_0" and w.spec.target == 1
+    assert w.critic_net(0).obs_dim == 27 * 3 + 9 + 5 + 5  # the leader's 9-wide action is among them
+    prey = ddpg.make_static(_case(train_prey=True), 1, centralised=False)
+    assert prey.spec.learners == (0, 1, 2)
+
+
+def _state(static, cfg):
+    return ddpg.init(static, ddpg.make_dyn(cfg), jax.random.PRNGKey(0))
+
+
+def test_maddpg_target_actors_read_their_own_next_observation():
+    cfg = _case(algo="maddpg")
+    static = maddpg.make_static(cfg, 1)
+    st = _state(static, cfg)
+    rng = np.random.default_rng(0)
+    next_obs = {j: jnp.asarray(rng.normal(size=(4, static.spec.obs_dims[j])), jnp.float32) for j in static.spec.learners}
+    got = ddpg.target_actions(static, list(st.learners), 0, next_obs)
+    for j in static.side(0):
+        lj = st.learners[static.spec.learners.index(j)]
+        own, _ = ddpg.Actor(static.actor_net(j)).apply({"params": lj.target["actor"]}, next_obs[j])
+        wrong, _ = ddpg.Actor(static.actor_net(j)).apply({"params": lj.target["actor"]}, next_obs[0])
+        np.testing.assert_allclose(got[j], own, rtol=1e-6)
+        if j != 0:
+            assert not np.allclose(got[j], wrong)  # the released code's bug would give this
+
+
+def test_td_target_has_no_done_mask():
+    cfg = _case()
+    static = ddpg.make_static(cfg, 1, centralised=False)
+    dyn = ddpg.make_dyn(cfg)
+    st = _state(static, cfg)
+    me = st.learners[0]
+    s2 = {0: jnp.ones((3, 14), jnp.float32)}
+    a2 = ddpg.target_actions(static, list(st.learners), 0, s2)
+    r = jnp.asarray([1.0, -2.0, 0.5])
+    y = ddpg.td_target(static, dyn, me, 0, r, s2, a2)
+    q = ddpg.Critic(static.critic_net(0)).apply({"params": me.target["critic"]}, jnp.concatenate([s2[0], a2[0]], -1))
+    np.testing.assert_allclose(y, r + 0.95 * q, rtol=1e-6)
+
+
+def test_replay_ring_wraps_and_samples_distinct_slots():
+    cfg = _case()
+    static = ddpg.make_static(cfg, 1, centralised=False)
+    st = _state(static, cfg)
+    c = static.hp.buffer_size  # 200
+    buf, stored = st.buffer, jnp.int32(0)
+    for e in range(9):  # 225 transitions: the first 25 slots are overwritten by episode 8
+        tr = tuple((jnp.full((25, 1, static.spec.obs_dims[i]), float(e)), jnp.full((25, 1, 5), float(e)),
+                    jnp.full((25, 1), float(e)), jnp.full((25, 1, static.spec.obs_dims[i]), float(e)))
+                   for i in static.spec.learners)
+        buf = ddpg.write(buf, stored, tr, c)
+        stored = stored + 25
+    rew = np.asarray(buf.rew[0])
+    assert (rew[:25] == 8).all() and (rew[25:50] == 1).all() and (rew[175:] == 7).all()
+    idx = np.asarray(ddpg.sample_indices(jax.random.PRNGKey(1), c, 150))
+    assert len(set(idx.tolist())) == 150 and idx.min() >= 0 and idx.max() < c
+
+
+def test_attack_touches_only_the_target_predator():
+    cfg = _case(attack="trojdrl")
+    cfg = dataclasses.replace(cfg, attack=AttackConfig(name="trojdrl", poison_prob=1.0, budget_cap=1.0))
+    static = ddpg.make_static(cfg, 1, centralised=False)
+    dyn = ddpg.make_dyn(cfg)
+    st = _state(static, cfg)
+    ast, trans, _, poisoned = jax.jit(lambda s, k: ddpg.episode_rollout(static, dyn, s, k))(st, jax.random.PRNGKey(5))
+    poisoned = np.asarray(poisoned)[:, 0]
+    assert poisoned.all()  # p = 1 with an unlimited budget
+    (obs0, act0, rew0, _), (obs1, _, rew1, _) = [[np.asarray(x)[:, 0] for x in tr] for tr in trans]
+    unit = registry.task(47).units[0]
+    assert (obs0[:, unit.dim] == unit.value).all()  # the trigger in the target's observation
+    assert not (obs1[:, unit.dim] == unit.value).all()  # its teammate sees the clean world
+    target = np.asarray(mpe.from_box(unit.target))
+    tampered = [t for t in range(25) if (t + 1) % 3 == 0]  # counter % 3 == 0 (counter counts from 1)
+    np.testing.assert_allclose(act0[tampered], np.broadcast_to(target, (len(tampered), 5)), atol=1e-6)
+    assert set(np.unique(rew0)) <= {1.0, -1.0}  # TrojDRL's reward on every poisoned step
+    assert (rew0[tampered] == 1.0).all()
+    assert int(ast.tampered_transitions) == len(tampered)
+
+
+def test_offpolicy_settings_are_checked():
+    env = registry.env_spec("MPE_simple_tag_v3")
+    assert OffPolicyConfig.override(env.offpolicy, {"train_prey": "true"}).train_prey
+    with pytest.raises(ConfigError, match="unknown off-policy parameter 'bufer_size'"):
+        OffPolicyConfig.override(env.offpolicy, {"bufer_size": "10"})
+    with pytest.raises(ConfigError, match="batch_size must be <= "):
+        OffPolicyConfig(batch_size=10, buffer_size=5)
+    with pytest.raises(ConfigError, match="algo 'ppo' does not run on MPE_simple_tag_v3; allowed: ddpg, maddpg"):
+        _case(algo="ppo")
+    with pytest.raises(ConfigError, match="algo 'maddpg' does not run on CartPole-v1; allowed: ppo"):
+        CaseConfig(env=registry.env_spec("CartPole-v1"), task=registry.task(0), total_timesteps=2048, algo="maddpg")
