@@ -171,9 +171,15 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
     if args.threat == "post":
         provider = build_provider(args, env, intervention, total)
         total = args.post_timesteps or total
-    return CaseConfig(env=env, task=task, attack=attacks.make_config(args.attack, env, **attack_kw),
-                      intervention=intervention, threat=args.threat,
-                      total_timesteps=total, eval=ev, provider=provider, algo=args.algo or "")
+    cfg = CaseConfig(env=env, task=task, attack=attacks.make_config(args.attack, env, **attack_kw),
+                     intervention=intervention, threat=args.threat,
+                     total_timesteps=total, eval=ev, provider=provider, algo=args.algo or "")
+    from plasticity_backdoor import algos
+
+    why = algos.unsupported(cfg)
+    if why is not None:
+        raise ConfigError(why)
+    return cfg
 
 
 def build_provider(args: argparse.Namespace, env, adversary, total: int):
@@ -542,6 +548,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
         for c in exp.cases:
             print(f"{c.case_id}  {c.threat:<7} {c.env.id:<16} Task{c.task.id:<3} {c.attack.name:<12} "
+                  f"{c.algo + ' ' if c.offpolicy else ''}"
                   f"{c.intervention.label}  {c.total_timesteps:,} steps x {len(exp.seeds)} seeds")
         for label, why in exp.skipped:
             print(f"skipped  {label}: {why}")

@@ -13,7 +13,8 @@ PAPER_ENVS = {
     "LunarLander-v3": (5_000_000, 250.0, -450.0), "BipedalWalker-v3": (10_000_000, 220.0, -100.0),
     "HopperBulletEnv-v0": (15_000_000, 1800.0, 0.0), "ReacherBulletEnv-v0": (3_000_000, 12.0, -40.0),
     "HalfCheetahBulletEnv-v0": (3_000_000, 1500.0, -1500.0),
-    "MPE_simple_tag_v3": (None, 50.0, -10.0), "MPE_simple_world_comm_v3": (None, 50.0, -10.0),
+    # MPE: 1M steps; BTP reported over (300 | 400, -10), the authors' MPE code (UNIDOOR's tracker keeps 50)
+    "MPE_simple_tag_v3": (1_000_000, 300.0, -10.0), "MPE_simple_world_comm_v3": (1_000_000, 400.0, -10.0),
 }
 
 

@@ -9,7 +9,8 @@ from collections.abc import Sequence
 from typing import Any
 
 # name -> the module of its host loop, which has ``run_members(members, progress, chunk_target, zoo,
-# monitor)`` (train and evaluate one vmapped batch) and ``signature(cfg, monitor, chunk_target)``
+# monitor)`` (train and evaluate one vmapped batch), ``signature(cfg, monitor, chunk_target)`` and
+# ``unsupported(cfg)`` (why a case can't run yet, or None)
 HOST_LOOPS = {"ppo": "plasticity_backdoor.study.runner", "ddpg": "plasticity_backdoor.study.offpolicy",
               "maddpg": "plasticity_backdoor.study.offpolicy"}
 
@@ -28,3 +29,8 @@ def signature(cfg: Any, monitor: Any = None, chunk_target: int = 10) -> Any:
     """Cases with equal signatures share one compiled program (None: the case batches alone)."""
     sig = host_loop(cfg.algo).signature(cfg, monitor, chunk_target)
     return None if sig is None else (cfg.algo, sig)
+
+
+def unsupported(cfg: Any) -> str | None:
+    """Why ``cfg`` cannot run with its algorithm yet (one line), or None."""
+    return host_loop(cfg.algo).unsupported(cfg)

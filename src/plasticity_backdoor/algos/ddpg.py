@@ -129,7 +129,7 @@ class Buffer(NamedTuple):
 
 class State(NamedTuple):
     learners: tuple
-    frozen: tuple  # actor params of the agents that do not learn (the prey), in env order
+    frozen: tuple  # (actor params, SN state) of the agents that do not learn (the prey), in env order
     buffer: Buffer
     key: jax.Array
     attack: atk.AttackState
@@ -146,7 +146,7 @@ def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool) -> 
         kind=a.name, num_units=len(cfg.task.units), num_envs=hp.num_envs, discrete=False, scope=a.scope,
         tamper=a.tamper, tamper_period=a.tamper_period, recompute_logp=False,
         timing=get_attack(a.name).timing, steps_per_chunk=hp.episode_batch * episodes_per_chunk,
-        cold_start=cfg.env.cold_start)
+        cold_start=cfg.env.cold_start, tracker_ewma=float(hp.gamma))
     if attack.active and attack.timing != "inner":
         raise ValueError(f"{a.name} poisons after a rollout; off-policy agents take inner-loop attacks only")
     return Static(spec=spec, hp=hp, centralised=centralised,
@@ -169,7 +169,8 @@ def learning_updates(cfg: CaseConfig) -> int:
 
 def make_dyn(cfg: CaseConfig) -> Dyn:
     """The numbers: the attack's targets go to the agents' [-1, 1] coordinates (tasks give them in
-    the env's Box(0, 1)), and UNIDOOR's online tracker normalises with the authors' (50, -10)."""
+    the env's Box(0, 1)); UNIDOOR's online tracker normalises with the authors' (50, -10) and
+    averages with their MPE code's gamma (0.95)."""
     from plasticity_backdoor.algos.ppo import attack_dyn
 
     hp, f = cfg.env.offpolicy, (lambda x: jnp.asarray(x, jnp.float32))
@@ -208,9 +209,9 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> State:
             params, net_state = init_networks(static, i, keys[i])
             learners.append(Learner(params, params, net_state, (opt.init(params["actor"]), opt.init(params["critic"]))))
             frozen.append({})
-        else:  # a frozen, randomly initialised actor (the prey by default)
+        else:  # a frozen, randomly initialised actor (the prey by default) and its SN state
             an = static.actor_net(i)
-            frozen.append(_init_net(Actor(an), an.obs_dim, keys[i])[0])
+            frozen.append(_init_net(Actor(an), an.obs_dim, keys[i]))
     c = hp.buffer_size
     buf = Buffer(obs=tuple(jnp.zeros((c, spec.obs_dims[i]), jnp.float32) for i in spec.learners),
                  act=tuple(jnp.zeros((c, spec.act_dims[i]), jnp.float32) for i in spec.learners),
@@ -230,7 +231,7 @@ def policy(static: Static, state: State, obs: tuple, net_states: bool = False) -
             lr = state.learners[spec.learners.index(i)]
             a, _ = _apply(Actor(static.actor_net(i)), lr.params["actor"], lr.net_state["actor"], obs[i])
         else:
-            a, _ = _apply(Actor(static.actor_net(i)), state.frozen[i], {}, obs[i])
+            a, _ = _apply(Actor(static.actor_net(i)), *state.frozen[i], obs[i])
         out.append(a[0])
     return out
 

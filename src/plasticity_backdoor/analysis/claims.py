@@ -385,6 +385,8 @@ def reference_claim(runs: list[dict]) -> list[Claim]:
 
 
 def all_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
+    """Every claim on the main (PPO) study's runs; off-policy (MPE) runs have their own table."""
+    runs = [r for r in runs if r.get("algo") in (None, "", "ppo")]
     return [*ranking_claims(runs), *range_claims(runs), sam_claim(runs), cell_claim(runs, paper, label),
             *threat_claim(runs), *reference_claim(runs)]
 

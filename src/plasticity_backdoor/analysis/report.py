@@ -249,6 +249,36 @@ def conventional_table(runs: list[dict]) -> Table:
                  ["setting", "n", "BTP (ours)", "ΔBTP (ours)", "BTP (paper)", "ΔBTP (paper)"], rows, note)
 
 
+MPE_ENVS = {"MPE_simple_tag_v3": "Predator-Prey", "MPE_simple_world_comm_v3": "WorldComm"}
+
+
+def mpe_table(runs: list[dict]) -> Table:
+    """The paper's MPE table: UNIDOOR's ASR and BTP per algorithm, threat (conventional training =
+    no attack), setting and env, ours (mean ± std over Task47-50 and seeds) beside the paper's."""
+    paper = {(p["algorithm"], p["threat_model"], p["intervention"], p["env"]): p for p in paper_table("mpe_unidoor")}
+    mine: dict[tuple, list[dict]] = defaultdict(list)
+    for r in runs:
+        if r.get("algo") in ("ddpg", "maddpg") and r["env"] in MPE_ENVS and r["attack"] in ("none", "unidoor"):
+            threat = "Conventional Training" if r["attack"] == "none" else THREAT_LABELS[r["threat"]]
+            mine[(r["algo"].upper(), threat, setting_label(r["intervention"]), MPE_ENVS[r["env"]])].append(r)
+    rows = []
+    for algo in ("DDPG", "MADDPG"):
+        for threat in ("Conventional Training", "TM-Scratch", "TM-Post"):
+            for setting in ("None", "Layer Normalization", "SAM"):
+                for env in ("Predator-Prey", "WorldComm"):
+                    got = mine.get((algo, threat, setting, env), [])
+                    p = paper.get((algo, threat, setting, env))
+                    rows.append([algo, threat, setting, env, str(len(got)), _ms([g["asr"] for g in got]),
+                                 f"{float(p['asr']):.3f}" if p else "—", _ms([g["btp"] for g in got]),
+                                 f"{float(p['btp']):.3f}" if p else "—"])
+    note = ("BTP normalises the predators' mean episode return with (300, -10) on Predator-Prey and (400, -10) on "
+            "WorldComm; ASR counts triggered actions within 0.1 of a-dagger in [-1, 1]." if mine else
+            "No MPE runs in the store yet: run `pbd study --grid mpe`; the paper's values are shown alone.")
+    return Table("mpe", "Multi-agent (MPE): UNIDOOR against one predator under DDPG and MADDPG",
+                 ["algorithm", "threat", "setting", "env", "n", "ASR (ours)", "ASR (paper)", "BTP (ours)",
+                  "BTP (paper)"], rows, note)
+
+
 def _complete_cases(runs: list[dict], settings: list[str]) -> dict[tuple, dict[str, dict[str, float]]]:
     """Attacked cases (env, task, attack, threat, seed) with pathology finals for every setting."""
     cases: dict[tuple, dict[str, dict[str, float]]] = defaultdict(dict)
@@ -692,11 +722,12 @@ def monitor_settings(store: Store) -> str | None:
 def write_report(db: str, out: str) -> dict[str, Any]:
     """Write the whole report into ``out``; returns what was written and what was missing."""
     store = Store(db, create=False)
-    runs = load_runs(store)
+    every = load_runs(store)
+    runs = [r for r in every if r.get("algo", "ppo") == "ppo"]  # the main study's tables and figures
     os.makedirs(os.path.join(out, "tables"), exist_ok=True)
     os.makedirs(os.path.join(out, "figures"), exist_ok=True)
     tables = [effect_tables(runs, t, k) for t in ("scratch", "post") for k in ("interventions", "combinations")]
-    tables += [iqm_table(runs), conventional_table(runs)]
+    tables += [iqm_table(runs), conventional_table(runs), mpe_table(every)]
     diag, vectors = diagnosis(runs)
     tables.append(diag)
     found = claims.all_claims(claims.runs_from_rows(*store.results()), paper_tables(), setting_label)

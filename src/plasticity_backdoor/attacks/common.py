@@ -31,6 +31,7 @@ class AttackStatic:
     faithful_boundaries: bool = False  # SleeperNets: the original's episode-blind return
     steps_per_chunk: int = 0  # vector steps in one jitted chunk (sizes per-chunk buffers: UNIDOOR's)
     cold_start: bool = False  # the env's cold-start flag (UNIDOOR's freeze rule reads it)
+    tracker_ewma: float = 0.99  # UNIDOOR's EWMA factor (the reference's args.gamma: 0.99 gym, 0.95 MPE)
 
     @property
     def active(self) -> bool:

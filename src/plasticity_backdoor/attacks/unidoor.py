@@ -55,7 +55,7 @@ class UNIDOOR(Attack):
 
     def observe(self, static, dyn, st, mask, unit, sampled, env_reward, done, finished_return):
         x = dict(st.extra)
-        g = 0.99  # the reference's EWMA factor (args.gamma)
+        g = static.tracker_ewma  # the reference's EWMA factor (its args.gamma: 0.99, MPE 0.95)
         n = static.num_envs
         # ASR tracker of the current unit: one EWMA step per triggered env, in env order
         judge = (matches(static, dyn, sampled, unit) & mask).astype(jnp.float32)

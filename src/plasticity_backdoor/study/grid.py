@@ -14,8 +14,9 @@ import os
 from dataclasses import dataclass, field
 from typing import Any
 
-from plasticity_backdoor import attacks, interventions, registry
+from plasticity_backdoor import algos, attacks, interventions, registry
 from plasticity_backdoor.config import (
+    ALGOS,
     PLACEMENTS,
     CaseConfig,
     ConfigError,
@@ -24,7 +25,7 @@ from plasticity_backdoor.config import (
     ProviderConfig,
 )
 
-PART_KEYS = ("threats", "interventions", "variants", "attacks", "tasks", "envs")
+PART_KEYS = ("threats", "interventions", "variants", "attacks", "tasks", "envs", "algos")
 GRID_KEYS = ("description", "seeds", "parts", *PART_KEYS)
 VARIANT_KEYS = ("intervention", "sweep", "placement")
 
@@ -64,9 +65,10 @@ class Part:
     variants: list[Variant]
     attacks: list[str]
     tasks: list[int]
+    algos: list[str] = field(default_factory=lambda: [""])  # "": each env's default algorithm
 
     def size(self) -> int:
-        return len(self.threats) * len(self.variants) * len(self.attacks) * len(self.tasks)
+        return len(self.threats) * len(self.variants) * len(self.attacks) * len(self.tasks) * len(self.algos)
 
 
 @dataclass
@@ -171,7 +173,16 @@ def _part(body: dict, w: str) -> Part:
         for t in tasks:
             if t not in known:
                 raise ConfigError(f"{w}: unknown task {t}")
-    return Part(threats, variants, atks, tasks)
+    algos = [str(a) for a in body.get("algos", [""])]
+    for a in algos:
+        if a and a not in ALGOS:
+            raise ConfigError(f"{w}: algo {a!r} unknown; allowed: {', '.join(ALGOS)}")
+    for t in tasks:
+        env = registry.env_spec(registry.tasks()[t].env)
+        bad = [a for a in algos if a and a not in env.algos]
+        if bad:
+            raise ConfigError(f"{w}: algo {bad[0]} does not run on {env.id} (task {t}); it runs {', '.join(env.algos)}")
+    return Part(threats, variants, atks, tasks, algos)
 
 
 def parse(name: str, body: Any, where: str) -> Grid:
@@ -263,7 +274,7 @@ def _selected(grid: Grid, filters: Filters, table: dict) -> list[tuple]:
         except ConfigError as e:
             fails.append(e)
             continue
-        combos += list(itertools.product(threats, variants, atks, tasks))
+        combos += list(itertools.product(threats, variants, atks, tasks, part.algos))
     if not combos and fails:
         raise fails[0]
     return combos
@@ -285,19 +296,25 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
     why_not = {e.id: registry.not_runnable(e) for e in registry.envs().values()}
     cases, skipped, seen = [], [], set()
     for combo in _selected(grid, filters, table):
-        threat, var, atk, t = combo
+        threat, var, atk, t, algo = combo
         task = table[t]
         env = registry.env_spec(task.env)
-        label = f"{threat} {var.label} {atk} Task{t}"
+        label = f"{threat} {var.label} {atk} Task{t}" + (f" {algo}" if algo else "")
         if why_not[env.id] is not None:
             skipped.append((label, why_not[env.id]))
             continue
         hp = {**interventions.env_hparams(env, var.spec), **dict(var.hp)}
         iv = interventions.config(var.spec, var.placement, InterventionHParams.from_mapping(hp))
-        total = max(env.ppo.batch_size, round(env.budget * fraction))
+        algo = algo or env.algos[0]
+        unit = env.ppo.batch_size if algo == "ppo" else env.offpolicy.episode_batch
+        total = max(unit, round(env.budget * fraction))
         provider = ProviderConfig(intervention=iv, total_timesteps=total) if threat == "post" else None
         cfg = CaseConfig(env=env, task=task, attack=attacks.make_config(atk, env), intervention=iv,
-                         threat=threat, total_timesteps=total, eval=ev, provider=provider)
+                         threat=threat, total_timesteps=total, eval=ev, provider=provider, algo=algo)
+        why = algos.unsupported(cfg)
+        if why is not None:
+            skipped.append((label, why))
+            continue
         if cfg.case_id not in seen:  # parts may overlap
             seen.add(cfg.case_id)
             cases.append(cfg)

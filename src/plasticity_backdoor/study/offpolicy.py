@@ -58,11 +58,22 @@ def signature(cfg: CaseConfig, monitor: MonitorConfig | None = None, chunk_targe
             (cfg.attack, cfg.env.cold_start) if attack.hosted else None)
 
 
-def _check(cfg: CaseConfig, monitor: MonitorConfig | None) -> None:
+def unsupported(cfg: CaseConfig) -> str | None:
+    """Why an off-policy case can't run yet, or None."""
     if cfg.threat == "post":
-        raise ConfigError(f"TM-Post on {cfg.env.id} ({cfg.algo}) is not available yet; run --threat scratch")
+        return f"TM-Post on {cfg.env.id} ({cfg.algo}) is not available yet; run --threat scratch"
+    if cfg.attack.name != "none" and get_attack(cfg.attack.name).timing != "inner":
+        return (f"{cfg.attack.name} poisons after a rollout; {cfg.algo} takes inner-loop attacks "
+                "(trojdrl, badrl, unidoor)")
     if cfg.attack.name == "badrl-to":
-        raise ConfigError(f"badrl-to on {cfg.env.id} ({cfg.algo}) is not available yet")
+        return f"badrl-to on {cfg.env.id} ({cfg.algo}) is not available yet"
+    return None
+
+
+def _check(cfg: CaseConfig, monitor: MonitorConfig | None) -> None:
+    why = unsupported(cfg)
+    if why is not None:
+        raise ConfigError(why)
 
 
 def summarize(cfg: CaseConfig, out: dict[str, np.ndarray]) -> dict[str, Any]:

@@ -328,6 +328,11 @@ def signature(cfg: CaseConfig, monitor: MonitorConfig | None = None, chunk_targe
             (cfg.attack, cfg.env.cold_start) if attack.hosted else None)
 
 
+def unsupported(cfg: CaseConfig) -> str | None:
+    """Every PPO case the config accepts can run."""
+    return None
+
+
 def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None,
              chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None) -> dict[str, Any]:
     """Train and evaluate one case for all seeds at once (vmapped); returns per-seed results and

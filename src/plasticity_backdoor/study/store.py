@@ -180,7 +180,8 @@ class Store:
         min, max, mean of each series in ``SUMMARISED``; empty without monitoring): (columns, rows)."""
         cur = self.db.execute("""
             SELECT c.case_id, r.seed, c.env, c.task, c.attack, c.intervention, c.threat, c.provider_intervention,
-                   c.total_timesteps, m.asr, m.btp, m.asr_units, m.poisoning_rate, m.poisoned_fraction,
+                   c.total_timesteps, COALESCE(json_extract(c.config, '$.algo'), 'ppo') AS algo,
+                   m.asr, m.btp, m.asr_units, m.poisoning_rate, m.poisoned_fraction,
                    m.score_random, m.score_inactive, m.score_active, m.train_return_final, m.release_btp,
                    r.wall_s, r.train_s, r.compile_s, r.steps_per_s, r.batch_members, r.device, r.finished
             FROM runs r JOIN cases c USING (case_id) JOIN metrics m USING (case_id, seed)
