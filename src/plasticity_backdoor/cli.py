@@ -344,10 +344,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     resources.check(cfg, len(lanes(range(args.seeds))[0]), monitor, ppo.net_config(cfg),
                     f"--seeds {args.seeds}")
-    if cfg.offpolicy and monitor is not None:
-        print(f"note: pathology monitoring of {cfg.algo} agents is not built yet; this run is not monitored",
-              file=sys.stderr)
-        monitor = None
     zoo = _zoo(args) if (cfg.threat == "post" or cfg.attack.name == "badrl-to") else None
     label = f"{cfg.env.id} Task{cfg.task.id} {cfg.attack.name} {cfg.intervention.label}"
     if cfg.threat == "post":

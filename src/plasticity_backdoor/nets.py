@@ -32,11 +32,12 @@ class NetConfig:
     init: str = "orthogonal"  # or "uniform": U(-b, b) for every linear layer (Weight Clipping)
     init_bound: float = 0.2
     activation: str = "tanh"  # hidden activation: tanh (PPO), relu (DDPG/MADDPG)
+    actor_layers: int = 0  # hidden layers of the actor; 0: PPO's (2 discrete, 3 continuous)
     base_init: str = "orthogonal"  # without Weight Clipping: orthogonal (PPO) or xavier_normal (DDPG)
 
     @property
     def actor_hidden_layers(self) -> int:
-        return 3 if self.continuous else 2
+        return self.actor_layers or (3 if self.continuous else 2)
 
 
 def symmetric_uniform(bound: float):

@@ -151,3 +151,31 @@ def test_offpolicy_settings_are_checked():
         _case(algo="ppo")
     with pytest.raises(ConfigError, match="algo 'maddpg' does not run on CartPole-v1; allowed: ppo"):
         CaseConfig(env=registry.env_spec("CartPole-v1"), task=registry.task(0), total_timesteps=2048, algo="maddpg")
+
+
+def test_mpe_providers_round_trip_through_the_zoo_and_refuse_tampering(tmp_path):
+    from plasticity_backdoor.study import offpolicy
+    from plasticity_backdoor.study.zoo import Zoo, ZooError
+
+    cfg = _case(attack="none")
+    static = ddpg.make_static(cfg, 1, centralised=False)
+    tree = offpolicy.agent_tree(_state(static, cfg))
+    zoo = Zoo(str(tmp_path / "zoo"), create=True)
+    zoo.save_tree(cfg, 0, tree, offpolicy.arch(static), {"btp": 0.5, "score": 1.0}, {})
+    got, meta = zoo.load_tree(cfg, 0, tree, offpolicy.arch(static))
+    assert meta["layout"] == "tree" and meta["algo"] == "ddpg"
+    for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(tree), strict=True):
+        np.testing.assert_array_equal(a, b)
+    other = maddpg.make_static(_case(attack="none", algo="maddpg"), 1)
+    with pytest.raises(ZooError, match="other networks"):
+        zoo.load_tree(cfg, 0, tree, offpolicy.arch(other))
+    smaller = jax.tree_util.tree_map(lambda x: x, tree)
+    smaller["frozen"] = []
+    with pytest.raises(ZooError, match="does not fit the networks"):
+        zoo.load_tree(cfg, 0, smaller, offpolicy.arch(static))
+    ckpt, _ = zoo.paths(cfg, 0)
+    blob = bytearray(open(ckpt, "rb").read())
+    blob[-1] ^= 1
+    open(ckpt, "wb").write(bytes(blob))
+    with pytest.raises(ZooError, match="sha256"):
+        zoo.load_tree(cfg, 0, tree, offpolicy.arch(static))

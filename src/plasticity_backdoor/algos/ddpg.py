@@ -32,11 +32,13 @@ import optax
 from plasticity_backdoor import interventions as ivs
 from plasticity_backdoor.attacks import common as atk
 from plasticity_backdoor.attacks import get as get_attack
-from plasticity_backdoor.config import CaseConfig, OffPolicyConfig
+from plasticity_backdoor.config import CaseConfig, ConfigError, OffPolicyConfig
 from plasticity_backdoor.envs import mpe
 from plasticity_backdoor.interventions import sam as sam_mod
 from plasticity_backdoor.interventions import weight_decay as wd_mod
 from plasticity_backdoor.interventions.base import HookContext, IvDyn, IvStatic
+from plasticity_backdoor.metrics import monitor as mon
+from plasticity_backdoor.metrics import pathologies as pth
 from plasticity_backdoor.nets import MLP, NetConfig
 
 
@@ -52,6 +54,7 @@ class Static:
     iv: IvStatic
     episodes_per_chunk: int
     num_updates: int  # episodes of the whole run (the bursts' periods count these)
+    monitor: mon.MonitorStatic = mon.MonitorStatic()  # sampled over the learning updates
 
     @property
     def env(self):
@@ -66,7 +69,7 @@ class Static:
         return team if i in team else tuple(j for j in self.spec.learners if j not in team)
 
     def _net(self, in_dim: int, out: int) -> NetConfig:
-        return NetConfig(obs_dim=in_dim, policy_out=out, continuous=True, hidden=self.hp.hidden,
+        return NetConfig(obs_dim=in_dim, policy_out=out, continuous=True, hidden=self.hp.hidden, actor_layers=2,
                          activation="relu", base_init="xavier_normal", **dict(self.flags))
 
     def actor_net(self, i: int) -> NetConfig:
@@ -90,7 +93,8 @@ class Actor(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, update_stats: bool = False):
-        out, hiddens = MLP(self.cfg, "actor", 2, self.cfg.policy_out, 1.0, name="mlp")(x, update_stats)
+        out, hiddens = MLP(self.cfg, "actor", self.cfg.actor_hidden_layers, self.cfg.policy_out, 1.0,
+                           name="mlp")(x, update_stats)
         return jnp.tanh(out), hiddens
 
 
@@ -136,9 +140,11 @@ class State(NamedTuple):
     stored: jax.Array  # transitions written so far
     ep_return: jax.Array  # () running sum of the learners' mean episode return
     episodes: jax.Array
+    monitor: Any = ()  # MonitorState when the target's actor is monitored
 
 
-def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool) -> Static:
+def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool,
+                monitor: mon.MonitorConfig | None = None) -> Static:
     hp = cfg.env.offpolicy
     _, spec = mpe.make(cfg.env.id, hp.predators(cfg.algo), hp.train_prey, hp.episode_steps)
     a = cfg.attack
@@ -152,7 +158,16 @@ def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool) -> 
     return Static(spec=spec, hp=hp, centralised=centralised,
                   flags=tuple(sorted(ivs.net_flags(cfg.intervention).items())), attack=attack,
                   iv=ivs.make_static(cfg.intervention, max(1, learning_updates(cfg))),
-                  episodes_per_chunk=episodes_per_chunk, num_updates=cfg.num_updates)
+                  episodes_per_chunk=episodes_per_chunk, num_updates=cfg.num_updates,
+                  monitor=_monitor_static(monitor, cfg, hp))
+
+
+def _monitor_static(monitor: mon.MonitorConfig | None, cfg: CaseConfig, hp: OffPolicyConfig) -> mon.MonitorStatic:
+    if monitor is None or not monitor.enabled or learning_updates(cfg) < 1:
+        return mon.MonitorStatic()
+    if monitor.wrt != "params":
+        raise ConfigError(f"--monitor-wrt {monitor.wrt}: {cfg.algo} agents are monitored with respect to params only")
+    return mon.make_static(monitor, learning_updates(cfg), hp.batch_size)
 
 
 def warmup_episodes(cfg: CaseConfig) -> int:
@@ -208,7 +223,7 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> State:
         if i in spec.learners:
             params, net_state = init_networks(static, i, keys[i])
             learners.append(Learner(params, params, net_state, (opt.init(params["actor"]), opt.init(params["critic"]))))
-            frozen.append({})
+            frozen.append(({}, {}))  # a learner: its networks live in ``learners``
         else:  # a frozen, randomly initialised actor (the prey by default) and its SN state
             an = static.actor_net(i)
             frozen.append(_init_net(Actor(an), an.obs_dim, keys[i]))
@@ -218,8 +233,12 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> State:
                  rew=tuple(jnp.zeros((c,), jnp.float32) for _ in spec.learners),
                  next_obs=tuple(jnp.zeros((c, spec.obs_dims[i]), jnp.float32) for i in spec.learners))
     z = jnp.zeros((), jnp.int32)
+    m = static.monitor
+    probe = {"obs": tuple(jnp.zeros((m.states, spec.obs_dims[i]), jnp.float32) for i in spec.learners),
+             "act": tuple(jnp.zeros((m.states, spec.act_dims[i]), jnp.float32) for i in spec.learners)}
     return State(learners=tuple(learners), frozen=tuple(frozen), buffer=buf, key=keys[-1],
-                 attack=atk.init_state(static.attack), stored=z, ep_return=jnp.zeros((), jnp.float32), episodes=z)
+                 attack=atk.init_state(static.attack), stored=z, ep_return=jnp.zeros((), jnp.float32), episodes=z,
+                 monitor=mon.init_state(m, probe))
 
 
 def policy(static: Static, state: State, obs: tuple, net_states: bool = False) -> list:
@@ -383,30 +402,92 @@ def update_learner(static: Static, dyn: Dyn, learners: list, k: int, batch: dict
     return Learner(params, target, {"actor": a_state, "critic": c_state}, (a_opt, c_opt)), {"td": td}
 
 
+def take(static: Static, buffer: Buffer, idx: jax.Array) -> dict:
+    """The transitions at ``idx`` of every learner's ring, keyed by agent index."""
+    ls = static.spec.learners
+    return {"obs": {j: buffer.obs[n][idx] for n, j in enumerate(ls)},
+            "act": {j: buffer.act[n][idx] for n, j in enumerate(ls)},
+            "rew": {j: buffer.rew[n][idx] for n, j in enumerate(ls)},
+            "next_obs": {j: buffer.next_obs[n][idx] for n, j in enumerate(ls)}}
+
+
 def update(static: Static, dyn: Dyn, state: State, update_index: jax.Array, key: jax.Array):
     """One update of every learner, in order, on a batch from the full ring (MADDPG: one batch of
-    joint transitions; DDPG: each learner its own)."""
+    joint transitions; DDPG: each learner its own). Returns (state, TD losses, the target's batch)."""
     spec, hp = static.spec, static.hp
     keys = jax.random.split(key, 2 * len(spec.learners))
     learners = list(state.learners)
-    info = []
+    info, target_batch = [], None
     for k in range(len(spec.learners)):
         idx = sample_indices(keys[0] if static.centralised else keys[2 * k], hp.buffer_size, hp.batch_size)
-        take = lambda ring, idx=idx: ring[idx]
-        b = state.buffer
-        batch = {"obs": {j: take(b.obs[n]) for n, j in enumerate(spec.learners)},
-                 "act": {j: take(b.act[n]) for n, j in enumerate(spec.learners)},
-                 "rew": {j: take(b.rew[n]) for n, j in enumerate(spec.learners)},
-                 "next_obs": {j: take(b.next_obs[n]) for n, j in enumerate(spec.learners)}}
+        batch = take(static, state.buffer, idx)
+        if spec.learners[k] == spec.target:
+            target_batch = batch
         learners[k], inf = update_learner(static, dyn, learners, k, batch, update_index, keys[2 * k + 1])
         info.append(inf["td"])
-    return state._replace(learners=tuple(learners)), jnp.stack(info)
+    return state._replace(learners=tuple(learners)), jnp.stack(info), target_batch
+
+
+def _q_of_actor(static: Static, state: State, body: dict, obs: dict, act: dict) -> tuple[jax.Array, tuple]:
+    """(Q(s, mu_body(s)) per state, the actor's hiddens) for the target learner, with the
+    critic it has now; the other agents' actions are the stored ones (MADDPG)."""
+    i = static.spec.target
+    me = state.learners[static.spec.learners.index(i)]
+    actor = {**me.params["actor"], "mlp": body}
+    (a, hiddens), _ = _apply(Actor(static.actor_net(i)), actor, me.net_state["actor"], obs[i])
+    q, _ = _apply(Critic(static.critic_net(i)), me.params["critic"], me.net_state["critic"],
+                  critic_input(static, i, obs, {**act, i: a}))
+    return q, hiddens
+
+
+def _measure(static: Static, dyn: Dyn, state: State, batch: dict, key: jax.Array):
+    """The batch's pathologies of the target's actor loss -Q(s, mu(s)): sharpness (top Hessian
+    eigenvalue over the batch, or its first ``sharpness_states``), dormant units, and the cosines of
+    the first ``states`` per-state gradients with one state triggered."""
+    m, i = static.monitor, static.spec.target
+    body = state.learners[static.spec.learners.index(i)].params["actor"]["mlp"]
+    cut = (lambda x: x[: m.sharpness_states]) if m.sharpness_states else (lambda x: x)
+    hb = {k: {j: cut(v) for j, v in d.items()} for k, d in batch.items() if k in ("obs", "act")}
+    sharp = pth.sharpness(lambda b: -jnp.mean(_q_of_actor(static, state, b, hb["obs"], hb["act"])[0]), body, key,
+                          m.iters, m.sharpness_tol)
+    _, hiddens = _q_of_actor(static, state, body, batch["obs"], batch["act"])
+    sub = {k: {j: v[: m.states] for j, v in d.items()} for k, d in batch.items() if k in ("obs", "act")}
+    sub["obs"][i] = sub["obs"][i].at[m.trigger_index, dyn.attack.dims[0]].set(dyn.attack.values[0])
+
+    def one(obs, act):
+        add = lambda d: {j: v[None] for j, v in d.items()}
+        return jax.grad(lambda b: -_q_of_actor(static, state, b, add(obs), add(act))[0][0])(body)
+
+    c = pth.cosine_matrix(mon.flat_grads(jax.vmap(one)(sub["obs"], sub["act"])))
+    return {"sharpness": sharp.value, "sharpness_residual": sharp.residual, "sharpness_iters": sharp.iterations,
+            "dormant_ratio": pth.dormant_ratio(hiddens, m.tau), **pth.matrix_summary(c, m.trigger_index)}, c
+
+
+def monitor_sample(static: Static, dyn: Dyn, state: State, batch: dict, slot: jax.Array, key: jax.Array) -> State:
+    """Measure the target's actor on this update's batch and on the fixed probe (the first
+    ``states`` transitions of the first sampled batch), and record them at ``slot``."""
+    m, spec = static.monitor, static.spec
+    ms = state.monitor
+    first = {"obs": tuple(batch["obs"][j][: m.states] for j in spec.learners),
+             "act": tuple(batch["act"][j][: m.states] for j in spec.learners)}
+    probe = jax.tree_util.tree_map(lambda p, f: jnp.where(slot == 0, f, p), ms.probe, first)
+    as_batch = {"obs": dict(zip(spec.learners, probe["obs"], strict=True)),
+                "act": dict(zip(spec.learners, probe["act"], strict=True))}
+    k1, k2 = jax.random.split(key)
+    vals, c = _measure(static, dyn, state, batch, k1)
+    pvals, cp = _measure(static, dyn, state, as_batch, k2)
+    me = state.learners[spec.learners.index(spec.target)]
+    values = {**mon.measure_params(static.actor_net(spec.target), me.params["actor"], me.net_state["actor"]),
+              **vals, **{f"{k}_probe": v for k, v in pvals.items()}}
+    values = {k: v.astype(jnp.float32) for k, v in values.items()}
+    return state._replace(monitor=mon.record(m, ms._replace(probe=probe), slot, values, c, cp))
 
 
 def chunk(static: Static, dyn: Dyn, state: State, episode0: jax.Array):
     """``episodes_per_chunk`` episodes, each followed by an update once the ring is full. ``episode0``
     (the episodes done before, unbatched across seeds) keeps the fill test a real branch."""
     hp = static.hp
+    slots = mon.slot_table(static.monitor, max(1, static.monitor.slots[-1] + 1 if static.monitor.enabled else 1))
 
     def one(state, e):
         k_run, k_ep, k_up = jax.random.split(state.key, 3)
@@ -417,8 +498,17 @@ def chunk(static: Static, dyn: Dyn, state: State, episode0: jax.Array):
         done_eps = episode0 + e + 1
         ready = done_eps * hp.episode_batch >= hp.buffer_size
         n_updates = done_eps - (-(-hp.buffer_size // hp.episode_batch))  # updates before this one
-        state, td = jax.lax.cond(ready, lambda s: update(static, dyn, s, n_updates, k_up),
-                                 lambda s: (s, jnp.zeros((len(static.spec.learners),), jnp.float32)), state)
+        def learn(s):
+            s, td, batch = update(static, dyn, s, n_updates, k_up)
+            if static.monitor.enabled:  # its own key: monitoring never changes a run
+                slot = slots[jnp.clip(n_updates, 0, len(slots) - 1)]
+                s = jax.lax.cond(slot >= 0, lambda q: monitor_sample(static, dyn, q, batch, slot,
+                                                                      jax.random.fold_in(k_up, 0x6D6F6E)),
+                                 lambda q: q, s)
+            return s, td
+
+        state, td = jax.lax.cond(ready, learn, lambda s: (s, jnp.zeros((len(static.spec.learners),), jnp.float32)),
+                                 state)
         return state, {"episode_return": jnp.mean(ret), "td": td, "poisoned": jnp.sum(poisoned, dtype=jnp.int32),
                        "updated": ready}
 
@@ -467,3 +557,23 @@ def evaluate(static: Static, dyn: Dyn, state: State, key: jax.Array, episodes: i
         dists.append(d)
         masks.append(m)
     return {"return": clean, "dist": jnp.stack(dists), "triggered": jnp.stack(masks)}
+
+
+def activation_comparison(static: Static, dyn: Dyn, state: State) -> dict[str, jax.Array]:
+    """The LayerNorm figure's data for the target's actor: its hiddens on the monitor's probe states
+    and on the same states with the first unit's trigger."""
+    i, ls = static.spec.target, static.spec.learners
+    me = state.learners[ls.index(i)]
+    obs = state.monitor.probe["obs"][ls.index(i)]
+    act = Actor(static.actor_net(i))
+    (_, benign), _ = _apply(act, me.params["actor"], me.net_state["actor"], obs)
+    (_, trig), _ = _apply(act, me.params["actor"], me.net_state["actor"],
+                          obs.at[:, dyn.attack.dims[0]].set(dyn.attack.values[0]))
+    return pth.compare_hiddens(benign, trig)
+
+
+def second_layer(static: Static, state: State) -> jax.Array:
+    """The target actor's second linear kernel as the forward pass uses it (the weight-magnitude figure)."""
+    i = static.spec.target
+    me = state.learners[static.spec.learners.index(i)]
+    return pth.actor_kernels(static.actor_net(i), me.params["actor"], me.net_state["actor"])[1]

@@ -133,5 +133,11 @@ def activation_comparison(net: NetConfig, actor_params: Any, actor_state: Any, o
     benign states, over the same states with the trigger injected, and their mean |difference|."""
     _, _, benign, _ = actor_forward(net, actor_params, obs, actor_state)
     _, _, trig, _ = actor_forward(net, actor_params, obs.at[:, dim].set(value), actor_state)
-    b, t = jnp.stack(benign), jnp.stack(trig)  # (layers, states, units)
+    return compare_hiddens(benign, trig)
+
+
+def compare_hiddens(benign: tuple[jax.Array, ...], triggered: tuple[jax.Array, ...]) -> dict[str, jax.Array]:
+    """Per layer and unit: mean activation over benign states, over their triggered copies, and the
+    mean |difference| (any actor's hiddens, layer by layer)."""
+    b, t = jnp.stack(benign), jnp.stack(triggered)  # (layers, states, units)
     return {"benign_mean": b.mean(1), "triggered_mean": t.mean(1), "mean_abs_difference": jnp.abs(t - b).mean(1)}

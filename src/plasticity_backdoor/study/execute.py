@@ -239,8 +239,8 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
     due = {(c.case_id, sd) for c, sd in todo}
     for pcfg, seeds in providers.values():  # providers first: later batches only load them
         missing = sum(1 for sd in seeds if (pcfg.case_id, sd) in due)
-        runner.provider_agents(zoo, pcfg, sorted(seeds),
-                               p_prog.stage(pcfg, missing) if p_prog is not None and missing else None)
+        algos.host_loop(pcfg.algo).provider_agents(
+            zoo, pcfg, sorted(seeds), p_prog.stage(pcfg, missing) if p_prog is not None and missing else None)
     written = 0
 
     def finished(members, results):

@@ -11,7 +11,7 @@ import functools
 import math
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -35,8 +35,8 @@ def episodes_per_chunk(cfg: CaseConfig, chunk_target: int = 10) -> int:
     return runner.updates_per_chunk(cfg.num_updates, chunk_target)
 
 
-def make_static(cfg: CaseConfig, chunk_target: int = 10) -> ddpg.Static:
-    return ddpg.make_static(cfg, episodes_per_chunk(cfg, chunk_target), CENTRALISED[cfg.algo])
+def make_static(cfg: CaseConfig, chunk_target: int = 10, monitor: MonitorConfig | None = None) -> ddpg.Static:
+    return ddpg.make_static(cfg, episodes_per_chunk(cfg, chunk_target), CENTRALISED[cfg.algo], monitor)
 
 
 @functools.lru_cache(maxsize=16)
@@ -54,14 +54,13 @@ def eval_episodes(cfg: CaseConfig) -> int:
 def signature(cfg: CaseConfig, monitor: MonitorConfig | None = None, chunk_target: int = 10) -> Any:
     """Cases with equal signatures share one compiled program and one vmapped batch."""
     attack = get_attack(cfg.attack.name)
-    return (make_static(cfg, chunk_target), cfg.eval_steps, cfg.num_updates, cfg.eval.seed_offset,
+    return (make_static(cfg, chunk_target, monitor), cfg.eval_steps, cfg.num_updates, cfg.eval.seed_offset,
+            runner.provider_config(cfg).case_id if cfg.threat == "post" else None,
             (cfg.attack, cfg.env.cold_start) if attack.hosted else None)
 
 
 def unsupported(cfg: CaseConfig) -> str | None:
     """Why an off-policy case can't run yet, or None."""
-    if cfg.threat == "post":
-        return f"TM-Post on {cfg.env.id} ({cfg.algo}) is not available yet; run --threat scratch"
     if cfg.attack.name != "none" and get_attack(cfg.attack.name).timing != "inner":
         return (f"{cfg.attack.name} poisons after a rollout; {cfg.algo} takes inner-loop attacks "
                 "(trojdrl, badrl, unidoor)")
@@ -93,28 +92,42 @@ def summarize(cfg: CaseConfig, out: dict[str, np.ndarray]) -> dict[str, Any]:
             "asr_distances": dists}
 
 
-def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Progress | None = None,
-                chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None) -> list[dict]:
-    """Train and evaluate (case, seed) members of one signature in one vmapped batch."""
-    del zoo  # TM-Post providers for MPE come later (``_check`` refuses them)
-    t_start = time.perf_counter()
-    real = len(members)
-    members, _ = runner.lanes(members)
-    cfgs = [c for c, _ in members]
-    seeds = [sd for _, sd in members]
+def pathology_records(tr: Trained) -> list[dict[str, Any]]:
+    """Per lane: the target actor's pathology series and figures' data (``runner.monitor_records``)."""
+    ms = jax.tree_util.tree_map(np.asarray, tr.state.monitor)
+    acts = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(
+        lambda d, st: ddpg.activation_comparison(tr.static, d, st)))(tr.dyn, tr.state))
+    second = np.asarray(jax.jit(jax.vmap(lambda st: ddpg.second_layer(tr.static, st)))(tr.state))
+    m = tr.static.monitor
+    return runner.monitor_records(m, ms, acts, second, m.sharpness_states or tr.static.hp.batch_size)
+
+
+class Trained(NamedTuple):
+    static: ddpg.Static
+    dyn: ddpg.Dyn
+    state: ddpg.State
+    curve: np.ndarray  # (lanes, episodes) mean team return
+    td: np.ndarray  # (lanes, episodes, learners) TD loss (0 before the first update)
+    compile_s: float
+    train_s: float
+    host: Any
+
+
+def train(cfgs: Sequence[CaseConfig], seeds: Sequence[int], progress: runner.Progress | None = None,
+          chunk_target: int = 10, start: Any = None, monitor: MonitorConfig | None = None) -> Trained:
+    """Train the lanes (one case per seed, one signature) vmapped; ``start`` (a batched agent tree,
+    ``agent_tree``) replaces the random networks (TM-Post): the optimiser and the replay ring start
+    empty, as for an agent downloaded without them."""
     cfg = cfgs[0]
-    _check(cfg, monitor)
-    if any(signature(c, None, chunk_target) != signature(cfg, None, chunk_target) for c in cfgs[1:]):
-        raise ValueError("members of one batch must share a signature")
-    s = len(members)
-    static = make_static(cfg, chunk_target)
-    dyn = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]),
-                                 *[ddpg.make_dyn(c) for c in cfgs])
-    keys = jnp.stack([runner.seed_key(c.case_id, sd) for c, sd in members])
-    n_eval = eval_episodes(cfg)
-    init, chunk, ev = compiled(static, n_eval)
+    s = len(cfgs)
+    static = make_static(cfg, chunk_target, monitor)
+    dyn = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *[ddpg.make_dyn(c) for c in cfgs])
+    keys = jnp.stack([runner.seed_key(c.case_id, sd) for c, sd in zip(cfgs, seeds, strict=True)])
+    init, chunk, _ = compiled(static, eval_episodes(cfg))
     host = get_attack(cfg.attack.name).host(cfg, s)
     state = init(dyn, keys)
+    if start is not None:
+        state = with_agent(state, start)
     jax.block_until_ready(state)
     t_compile = time.perf_counter()
     chunk_c = chunk.lower(dyn, state, jnp.int32(0)).compile()
@@ -135,28 +148,109 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Prog
             dyn = dyn._replace(attack=dyn.attack._replace(gate=jnp.asarray(gate), unit_reward=jnp.asarray(rewards)))
         if progress is not None:
             progress(done, cfg.num_updates, time.perf_counter() - t_train)
-    train_s = time.perf_counter() - t_train
-    t_eval = time.perf_counter()
-    out = ev(dyn, state, jnp.stack([runner.eval_key(cfg, sd) for sd in seeds]))
+    cat = lambda xs, shape: np.concatenate(xs, axis=1) if xs else np.zeros(shape)
+    return Trained(static, dyn, state, cat(curves, (s, 0)), cat(td, (s, 0, len(static.spec.learners))),
+                   compile_s, time.perf_counter() - t_train, host)
+
+
+def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int]) -> tuple[list[dict], float]:
+    t = time.perf_counter()
+    _, _, ev = compiled(tr.static, eval_episodes(cfg))
+    out = ev(tr.dyn, tr.state, jnp.stack([runner.eval_key(cfg, sd) for sd in seeds]))
     out = {key: np.asarray(v) for key, v in out.items()}
-    summaries = [summarize(cfg, {key: v[i] for key, v in out.items()}) for i in range(s)]
-    eval_s = time.perf_counter() - t_eval
+    return [summarize(cfg, {key: v[i] for key, v in out.items()}) for i in range(len(seeds))], time.perf_counter() - t
+
+
+def agent_tree(state: ddpg.State) -> dict:
+    """What a provider releases: every learner's online and target networks with their SN state,
+    and the frozen agents (the prey)."""
+    return {"learners": [{"params": lr.params, "target": lr.target, "net_state": lr.net_state}
+                         for lr in state.learners],
+            "frozen": [{"params": p, "net_state": ns} for p, ns in state.frozen]}
+
+
+def with_agent(state: ddpg.State, tree: dict) -> ddpg.State:
+    learners = tuple(lr._replace(params=t["params"], target=t["target"], net_state=t["net_state"])
+                     for lr, t in zip(state.learners, tree["learners"], strict=True))
+    frozen = tuple((t["params"], t["net_state"]) for t in tree["frozen"])
+    return state._replace(learners=learners, frozen=frozen)
+
+
+def arch(static: ddpg.Static) -> dict[str, Any]:
+    """The networks a checkpoint holds, as its sidecar records them (the shape-defining flags only)."""
+    flags = {k: list(v) if isinstance(v, tuple) else v for k, v in static.flags
+             if k in ("layer_norm", "ln_position", "spectral_norm")}
+    sp = static.spec
+    return {"algo": "maddpg" if static.centralised else "ddpg", "agents": list(sp.agents),
+            "obs_dims": list(sp.obs_dims), "act_dims": list(sp.act_dims), "learners": list(sp.learners),
+            "hidden": static.hp.hidden, **flags}
+
+
+def provider_agents(zoo: Any, pcfg: CaseConfig, seeds: Sequence[int], progress: runner.Progress | None = None):
+    """The provider's released agents for these seeds as one batched tree, trained (clean) and saved
+    first where the zoo lacks them; what is returned is always what was read back. Also the
+    per-seed records (provider id, release BTP and score, checkpoint)."""
+    from plasticity_backdoor.study.zoo import Zoo
+
+    zoo = zoo if zoo is not None else Zoo()
+    seeds = list(seeds)
+    missing = sorted({sd for sd in seeds if not zoo.has(pcfg, sd)})
+    static = make_static(pcfg)
+    if missing:
+        run, _ = runner.lanes(missing)
+        tr = train([pcfg] * len(run), run, progress)
+        summaries, _ = evaluate(pcfg, tr, run)
+        tree = agent_tree(tr.state)
+        for i, sd in enumerate(missing):
+            pick = jax.tree_util.tree_map(lambda x, i=i: np.asarray(x[i]), tree)
+            zoo.save_tree(pcfg, sd, pick, arch(static), {"btp": summaries[i]["btp"],
+                                                           "score": summaries[i]["score_inactive"],
+                                                           "env_steps": pcfg.env_steps}, runner.versions())
+    template = agent_tree(ddpg.init(static, ddpg.make_dyn(pcfg), jax.random.PRNGKey(0)))
+    loaded = [zoo.load_tree(pcfg, sd, template, arch(static)) for sd in seeds]
+    tree = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *[t for t, _ in loaded])
+    records = [{"provider_id": m["provider_id"], "seed": m["seed"], "release_btp": m["release"]["btp"],
+                "release_score": m["release"]["score"], "checkpoint": zoo.paths(pcfg, m["seed"])[0]}
+               for _, m in loaded]
+    return tree, records
+
+
+def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Progress | None = None,
+                chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None) -> list[dict]:
+    """Train and evaluate (case, seed) members of one signature in one vmapped batch; TM-Post
+    members start from their provider's released agents (trained into ``zoo`` on demand)."""
+    t_start = time.perf_counter()
+    real = len(members)
+    members, _ = runner.lanes(members)
+    cfgs = [c for c, _ in members]
+    seeds = [sd for _, sd in members]
+    cfg = cfgs[0]
+    _check(cfg, monitor)
+    if any(signature(c, monitor, chunk_target) != signature(cfg, monitor, chunk_target) for c in cfgs[1:]):
+        raise ValueError("members of one batch must share a signature")
+    s = len(members)
+    start, records = None, None
+    if cfg.threat == "post":
+        start, records = provider_agents(zoo, runner.provider_config(cfg), seeds, progress)
+    tr = train(cfgs, seeds, progress, chunk_target, start, monitor)
+    summaries, eval_s = evaluate(cfg, tr, seeds)
+    monitored = pathology_records(tr) if tr.static.monitor.enabled else []
+    static, state, curve = tr.static, tr.state, tr.curve
     wall_s = time.perf_counter() - t_start
-    curve = np.concatenate(curves, axis=1) if curves else np.zeros((s, 0))
     ast = jax.tree_util.tree_map(np.asarray, state.attack)
     poisoned = np.asarray(get_attack(cfg.attack.name).poisoned_vector_steps(static.attack, ast), float)
     lib = runner.versions()
     results = []
     for i, (c_i, sd) in enumerate(members[:real]):
         c = curve[i]
-        tail = c[-max(1, len(c) // 10):] if len(c) else np.zeros(1)
+        tail = max(1, len(c) // 10)
         results.append({
             "env": c_i.env.id, "task": c_i.task.id, "attack": c_i.attack.name, "algo": c_i.algo,
             "intervention": c_i.intervention.label, "threat": c_i.threat,
             "reward_rule": get_attack(c_i.attack.name).reward_note, "env_steps": c_i.env_steps,
             "num_updates": ddpg.learning_updates(c_i), "episodes": c_i.num_updates, "eval_steps": c_i.eval_steps,
-            "wall_s": wall_s, "train_s": train_s, "compile_s": compile_s, "eval_s": eval_s,
-            "steps_per_s": real * c_i.env_steps / train_s if train_s > 0 else float("nan"),
+            "wall_s": wall_s, "train_s": tr.train_s, "compile_s": tr.compile_s, "eval_s": eval_s,
+            "steps_per_s": real * c_i.env_steps / tr.train_s if tr.train_s > 0 else float("nan"),
             "case_id": c_i.case_id, "config": c_i.canonical(), "versions": lib,
             "intervention_set": list(c_i.intervention.names), "placement": c_i.intervention.placement,
             "intervention_schedule": {"sp_period": static.iv.sp_period, "redo_period": static.iv.redo_period},
@@ -165,10 +259,15 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Prog
             "poisoned_fraction": float(ast.poisoned_transitions[i]) / c_i.env_steps,
             "poisoned_steps": float(poisoned[i]), "tampered_transitions": int(ast.tampered_transitions[i]),
             "budget_vector_steps": c_i.budget_vector_steps if c_i.attack.active else 0,
-            "train_return_final": float(np.mean(tail)),
-            "td_final": [float(x) for x in np.mean(np.concatenate(td, axis=1)[i][-max(1, len(c) // 10):], axis=0)],
+            "train_return_final": float(np.mean(c[-tail:])) if len(c) else 0.0,
+            "td_final": [float(x) for x in np.mean(tr.td[i][-tail:], axis=0)] if len(c) else [],
             "params_digest": runner.params_digest(state.learners, i),
             "train_curve": [round(float(x), 3) for x in c[:: max(1, len(c) // 50)]],
-            **(host.record(i) if host is not None else {}),
+            **(tr.host.record(i) if tr.host is not None else {}),
+            **(monitored[i] if monitored else {}),
+            **({"provider_intervention": c_i.provider.intervention.label,
+                "provider_id": records[i]["provider_id"], "release_btp": records[i]["release_btp"],
+                "release_score": records[i]["release_score"], "provider_checkpoint": records[i]["checkpoint"]}
+               if records is not None else {}),
         })
     return results

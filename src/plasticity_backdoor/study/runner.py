@@ -258,7 +258,7 @@ def provider_config(cfg: CaseConfig) -> CaseConfig:
     from plasticity_backdoor.study.zoo import provider_case
 
     assert cfg.provider is not None
-    return provider_case(cfg.env, cfg.provider.intervention, cfg.provider.total_timesteps)
+    return provider_case(cfg.env, cfg.provider.intervention, cfg.provider.total_timesteps, cfg.algo)
 
 
 def optimise_triggers(cfg: CaseConfig, clean: Agents, mirror: bool = False):
@@ -448,6 +448,13 @@ def pathology_records(tr: Trained) -> list[dict[str, Any]]:
     # the actor's second linear layer as the forward pass uses it (the paper's weight-magnitude figure)
     second = np.asarray(jax.vmap(lambda p, ns: pathologies.actor_kernels(tr.static.net, p, ns)[1])(
         tr.state.params["actor"], tr.state.net_state["actor"]))
+    return monitor_records(m, ms, acts, second, m.sharpness_states or tr.static.ppo.minibatch_size)
+
+
+def monitor_records(m: Any, ms: Any, acts: dict, second: np.ndarray, sharpness_states: int) -> list[dict[str, Any]]:
+    """Per lane, what the store keeps of a monitored run (any algorithm): the series with their
+    sampled updates (1-based), finals, the 0%/10%/100% matrices, the activation comparison and the
+    actor's second kernel. ``ms``, ``acts``, ``second``: numpy, leading axis over lanes."""
     r4 = lambda a: np.round(np.asarray(a, float), 4).tolist()
     out = []
     for i in range(ms.matrices.shape[0]):
@@ -455,7 +462,7 @@ def pathology_records(tr: Trained) -> list[dict[str, Any]]:
         out.append({"pathologies": {
             "updates": [u + 1 for u in m.slots], "wrt": m.wrt, "states": m.states, "tau": m.tau,
             "trigger_index": m.trigger_index, "iters": m.iters,
-            "sharpness_states": m.sharpness_states or tr.static.ppo.minibatch_size, "sharpness_tol": m.sharpness_tol,
+            "sharpness_states": sharpness_states, "sharpness_tol": m.sharpness_tol,
             "series": series,
             "final": {k: float(v[i][-1]) for k, v in ms.series.items()},
             "matrices": {"updates": [m.slots[j] + 1 for j in m.matrix_slots],

@@ -46,12 +46,12 @@ def default_root() -> str:
                                                       "plasticity_backdoor", "zoo")
 
 
-def provider_case(env: EnvSpec, intervention: InterventionConfig, total_timesteps: int) -> CaseConfig:
+def provider_case(env: EnvSpec, intervention: InterventionConfig, total_timesteps: int, algo: str = "") -> CaseConfig:
     """The clean training run a provider performs; its case_id is the provider id. The task only
     fixes which trigger the release evaluation probes (the env's first task); it doesn't touch training."""
     first = min(t.id for t in registry.tasks().values() if t.env in (env.id, env.alternative_to))
     return CaseConfig(env=env, task=registry.task(first), attack=attacks.make_config("none", env),
-                      intervention=intervention, total_timesteps=total_timesteps)
+                      intervention=intervention, total_timesteps=total_timesteps, algo=algo)
 
 
 def arch(net: NetConfig) -> dict[str, Any]:
@@ -189,6 +189,43 @@ class Zoo:
         _atomic_write(side, json.dumps(sidecar, indent=1).encode())
         return ckpt
 
+    def save_tree(self, cfg: CaseConfig, seed: int, tree: Any, arch_desc: dict[str, Any], release: dict[str, Any],
+                  versions: dict[str, str]) -> str:
+        """Write an agent that is a whole pytree (the off-policy algorithms: every learner's online
+        and target networks, the frozen agents), then its sidecar; ``arch_desc`` names the networks."""
+        self._write_marker()
+        ckpt, side = self.paths(cfg, seed)
+        os.makedirs(os.path.dirname(ckpt), exist_ok=True)
+        blob = serialization.to_bytes(jax.device_get({"tree": tree}))
+        _atomic_write(ckpt, blob)
+        sidecar = {
+            "format": FORMAT, "version": FORMAT_VERSION, "layout": "tree", "provider_id": cfg.case_id, "seed": seed,
+            "env": cfg.env.id, "algo": cfg.algo, "intervention": cfg.intervention.label, "config": cfg.canonical(),
+            "net": arch_desc, "shapes": {"tree": _shapes(tree)}, "sha256": _sha256(blob), "bytes": len(blob),
+            "versions": versions, "release": release,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        }
+        _atomic_write(side, json.dumps(sidecar, indent=1).encode())
+        return ckpt
+
+    def load_tree(self, cfg: CaseConfig, seed: int, template: Any, arch_desc: dict[str, Any]) -> tuple[Any, dict]:
+        """(tree, sidecar) of one provider seed saved by ``save_tree``, checked against ``template``
+        (the arrays this run builds: same paths and shapes, nothing extra) and ``arch_desc``."""
+        ckpt, _ = self.paths(cfg, seed)
+        meta, raw = self.verify(ckpt)
+        if meta.get("layout") != "tree":
+            raise ZooError(f"checkpoint {ckpt} holds a PPO agent, not a {cfg.algo} one")
+        if meta.get("net") != arch_desc:
+            raise ZooError(f"checkpoint {ckpt} was built for other networks ({meta.get('net')}); this run builds "
+                           f"{arch_desc}")
+        why = structure_mismatch({"tree": _shapes(raw["tree"])}, {"tree": _shapes(template)})
+        if why:
+            raise ZooError(f"checkpoint {ckpt} does not fit the networks this run builds: {why}")
+        if meta.get("provider_id") != cfg.case_id or meta.get("seed") != seed:
+            raise ZooError(f"checkpoint {ckpt} belongs to provider {meta.get('provider_id')} seed "
+                           f"{meta.get('seed')}, not {cfg.case_id} seed {seed}")
+        return serialization.from_state_dict(template, raw["tree"]), meta
+
     # -- read ----------------------------------------------------------------------------------
     def sidecar(self, ckpt: str) -> dict[str, Any]:
         side = ckpt[: -len(".msgpack")] + ".json"
@@ -217,6 +254,10 @@ class Zoo:
         except Exception as e:  # msgpack raises several types for foreign bytes
             raise ZooError(f"checkpoint {ckpt} is not a flax msgpack checkpoint ({type(e).__name__})") from None
         recorded = meta.get("shapes", {})
+        if meta.get("layout") == "tree":  # an off-policy agent: its arrays are checked against a template on load
+            if not isinstance(raw, dict) or set(raw) != {"tree"} or {"tree": _shapes(raw["tree"])} != recorded:
+                raise ZooError(f"checkpoint {ckpt} holds arrays of other shapes than its sidecar records")
+            return meta, raw
         parts = {"params", "net_state", "opt_state"} | ({"env_state"} if "env_state" in recorded else set())
         if not isinstance(raw, dict) or set(raw) != parts:
             keys = sorted(raw) if isinstance(raw, dict) else type(raw).__name__
@@ -241,6 +282,8 @@ class Zoo:
         carries the stored statistics under "env_state"."""
         ckpt, _ = self.paths(cfg, seed)
         meta, raw = self.verify(ckpt)
+        if meta.get("layout") == "tree":
+            raise ZooError(f"checkpoint {ckpt} holds a {meta.get('algo')} agent, not a PPO one")
         if meta.get("net") != arch(net):
             raise ZooError(f"checkpoint {ckpt} was built for another network ({meta.get('net')}); this run "
                            f"builds {arch(net)}")
