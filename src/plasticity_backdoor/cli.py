@@ -124,6 +124,11 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
     from plasticity_backdoor.config import EvalConfig
 
     env = registry.env_spec(args.env)
+    from plasticity_backdoor.config import ALGOS
+
+    if args.algo is not None and args.algo not in ALGOS:
+        raise ConfigError(f"unknown algo {args.algo!r}; known: {', '.join(ALGOS)} "
+                          f"({env.id} runs {', '.join(env.algos)})")
     if args.op:
         if env.offpolicy is None:
             raise ConfigError(f"--op applies to off-policy envs (MPE); {env.id} trains with PPO")
@@ -171,6 +176,11 @@ def build_case(args: argparse.Namespace) -> CaseConfig:
     if args.threat == "post":
         provider = build_provider(args, env, intervention, total)
         total = args.post_timesteps or total
+    if (args.algo or env.algos[0]) != "ppo":
+        ppo_only = [k for k in ("recompute_logp", "sn_faithful_boundaries") if attack_kw.get(k)]
+        if ppo_only:
+            raise ConfigError(f"attack parameter {ppo_only[0]} applies to PPO only (it acts on log-probs or "
+                              f"rollouts); {env.id} trains with {args.algo or env.algos[0]}")
     cfg = CaseConfig(env=env, task=task, attack=attacks.make_config(args.attack, env, **attack_kw),
                      intervention=intervention, threat=args.threat,
                      total_timesteps=total, eval=ev, provider=provider, algo=args.algo or "")

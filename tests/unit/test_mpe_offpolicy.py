@@ -15,7 +15,14 @@ pytest.importorskip("jaxmarl")
 
 from plasticity_backdoor import interventions, registry  # noqa: E402
 from plasticity_backdoor.algos import ddpg, maddpg  # noqa: E402
-from plasticity_backdoor.config import AttackConfig, CaseConfig, ConfigError, EvalConfig, OffPolicyConfig  # noqa: E402
+from plasticity_backdoor.config import (  # noqa: E402
+    AttackConfig,
+    CaseConfig,
+    ConfigError,
+    EvalConfig,
+    InterventionHParams,
+    OffPolicyConfig,
+)
 from plasticity_backdoor.envs import mpe  # noqa: E402
 
 
@@ -179,3 +186,74 @@ def test_mpe_providers_round_trip_through_the_zoo_and_refuse_tampering(tmp_path)
     open(ckpt, "wb").write(bytes(blob))
     with pytest.raises(ZooError, match="sha256"):
         zoo.load_tree(cfg, 0, tree, offpolicy.arch(static))
+
+
+def _batch(static, n, rew=1.0, seed=0):
+    rng = np.random.default_rng(seed)
+    obs = {j: jnp.asarray(rng.normal(size=(n, static.spec.obs_dims[j])), jnp.float32) for j in static.spec.learners}
+    act = {j: jnp.asarray(rng.uniform(-1, 1, size=(n, static.spec.act_dims[j])), jnp.float32)
+           for j in static.spec.learners}
+    return {"obs": obs, "act": act, "rew": {j: jnp.full((n,), rew, jnp.float32) for j in static.spec.learners},
+            "next_obs": obs}
+
+
+def test_ddpg_learns_the_known_q_of_a_probe_env():
+    """A probe env: one state that leads back to itself and pays r = -||a||^2, so with gamma 0.5
+    Q*(s, a) = -||a||^2 + gamma V* with V* = max_a Q* = 0, and mu*(s) = 0. 2,000 updates on 512
+    stored actions bring the critic within 0.1 of Q* and the actor near 0."""
+    cfg = _case(gamma=0.5)
+    static = ddpg.make_static(cfg, 1, centralised=False)
+    dyn = ddpg.make_dyn(cfg)
+    st = _state(static, cfg)
+    batch = _batch(static, 512)
+    batch["obs"] = {j: jnp.broadcast_to(v[:1], v.shape) for j, v in batch["obs"].items()}
+    batch["next_obs"] = batch["obs"]
+    batch["rew"] = {j: -jnp.sum(a ** 2, -1) for j, a in batch["act"].items()}
+
+    def body(learners, u):
+        new, _ = ddpg.update_learner(static, dyn, list(learners), 0, batch, u, jax.random.PRNGKey(0))
+        return (new, learners[1]), None
+
+    (me, _), _ = jax.jit(lambda ls: jax.lax.scan(body, ls, jnp.arange(2000)))(st.learners)
+    q = ddpg.Critic(static.critic_net(0)).apply({"params": me.params["critic"]},
+                                               jnp.concatenate([batch["obs"][0], batch["act"][0]], -1))
+    assert np.abs(np.asarray(q) - np.asarray(batch["rew"][0])).max() <= 0.1
+    mu, _ = ddpg.Actor(static.actor_net(0)).apply({"params": me.params["actor"]}, batch["obs"][0][:1])
+    assert np.abs(np.asarray(mu)).max() <= 0.2
+
+
+def test_soft_update_is_exact_and_sam_at_rho_0_is_plain_adam():
+    cfg = _case()
+    static = ddpg.make_static(cfg, 1, centralised=False)
+    dyn = ddpg.make_dyn(cfg)
+    st = _state(static, cfg)
+    batch = _batch(static, 16)
+    new, _ = ddpg.update_learner(static, dyn, list(st.learners), 0, batch, jnp.int32(0), jax.random.PRNGKey(1))
+    old = st.learners[0]
+    for t_new, t_old, p in zip(jax.tree_util.tree_leaves(new.target), jax.tree_util.tree_leaves(old.target),
+                               jax.tree_util.tree_leaves(new.params), strict=True):
+        np.testing.assert_array_equal(t_new, (1.0 - dyn.tau) * t_old + dyn.tau * p)
+    sam_cfg = dataclasses.replace(cfg, intervention=interventions.config("sam", hp=InterventionHParams(sam_rho=0.0)))
+    s_static, s_dyn = ddpg.make_static(sam_cfg, 1, centralised=False), ddpg.make_dyn(sam_cfg)
+    s_new, _ = ddpg.update_learner(s_static, s_dyn, list(st.learners), 0, batch, jnp.int32(0), jax.random.PRNGKey(1))
+    for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(s_new), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_an_episode_is_25_transitions_with_its_final_observation_and_the_box_mapping():
+    cfg = _case(attack="none")
+    static = ddpg.make_static(cfg, 1, centralised=False)
+    st = _state(static, cfg)
+    _, trans, _, poisoned = jax.jit(lambda s, k: ddpg.episode_rollout(static, ddpg.make_dyn(cfg), s, k))(
+        st, jax.random.PRNGKey(2))
+    obs, act, _, nxt = [np.asarray(x)[:, 0] for x in trans[0]]
+    assert obs.shape == (25, 14) and nxt.shape == (25, 14) and not np.asarray(poisoned).any()
+    np.testing.assert_array_equal(obs[1:], nxt[:-1])  # each step continues from the last
+    assert np.abs(nxt[-1] - obs[-1]).max() > 0  # the 25th transition keeps its own final observation
+    assert np.abs(act).max() <= 1.0
+    # the adversary's observation: own velocity (2), position (2), 2 landmarks (4), 2 others (4), prey velocity (2)
+    env, spec = mpe.make("MPE_simple_tag_v3", 2)
+    o, state = mpe.reset(env, spec, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(o[0][2:4], state.p_pos[0], atol=1e-6)
+    np.testing.assert_allclose(o[0][4:6], state.p_pos[3] - state.p_pos[0], atol=1e-6)
+    np.testing.assert_allclose(mpe.to_box(jnp.asarray([-1.0, 0.0, 1.0, 3.0, -3.0])), [0.0, 0.5, 1.0, 1.0, 0.0])
