@@ -416,6 +416,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from plasticity_backdoor.envs import host_envs
 
         env = registry.env_spec(args.env)
+        if env.offpolicy is not None:
+            from plasticity_backdoor.bench import bench_offpolicy
+
+            res = bench_offpolicy(env.id, args.algo or "", repeats=args.repeats, seeds=(1, args.seeds),
+                                  progress=not args.json)
+            if args.json:
+                print(json.dumps(res))
+            return 0
+        if args.algo is not None:
+            raise ConfigError("pbd bench --algo applies to the off-policy envs (MPE)")
         if not host_envs.is_host(env):
             hosts = [e.id for e in registry.envs().values() if host_envs.is_host(e)]
             raise ConfigError(f"pbd bench --env takes a host env ({', '.join(hosts)}); {env.id} runs in JAX: "
@@ -718,6 +728,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: a host env (e.g. LunarLander-v3): raw Gymnasium vector env vs PPO rollout "
                         "collection vs the whole case, steps/s")
     b.add_argument("--rollouts", type=_positive_int, default=2, help="rollouts per timed repeat (with --env)")
+    b.add_argument("--algo", default=None, help="with an MPE --env: ddpg (default) or maddpg")
     b.add_argument("--json", action="store_true")
     b.set_defaults(fn=cmd_bench)
     st = sub.add_parser("study", help="run a grid of cases into a SQLite store (resumable); `status` summarises")

@@ -487,7 +487,7 @@ def chunk(static: Static, dyn: Dyn, state: State, episode0: jax.Array):
     """``episodes_per_chunk`` episodes, each followed by an update once the ring is full. ``episode0``
     (the episodes done before, unbatched across seeds) keeps the fill test a real branch."""
     hp = static.hp
-    slots = mon.slot_table(static.monitor, max(1, static.monitor.slots[-1] + 1 if static.monitor.enabled else 1))
+    slots = mon.slot_table(static.monitor, static.monitor.slots[-1] + 1) if static.monitor.enabled else None
 
     def one(state, e):
         k_run, k_ep, k_up = jax.random.split(state.key, 3)
