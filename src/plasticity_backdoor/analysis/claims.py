@@ -380,7 +380,7 @@ def reference_claim(runs: list[dict]) -> list[Claim]:
         out.append(Claim("10", f"released code: CartPole Task0 {name} {metric.upper()}", f"{paper:.3f} (seed 1)",
                          f"{v.mean():.3f} ± {v.std():.3f}", "seeds " + ", ".join(f"{x:.3f}" for x in v), len(v),
                          "reproduced" if near else "not reproduced", "one run of theirs, our seeds",
-                         "reproduced: within max(0.05, our std) of their run"))
+                         "rule: reproduced when within max(0.05, our std) of their run"))
     return out
 
 
