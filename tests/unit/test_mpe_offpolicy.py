@@ -5,6 +5,7 @@ predator only."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -74,6 +75,7 @@ def test_team_sizes_and_critic_inputs():
     assert prey.spec.learners == (0, 1, 2)
 
 
+@functools.lru_cache(maxsize=8)
 def _state(static, cfg):
     return ddpg.init(static, ddpg.make_dyn(cfg), jax.random.PRNGKey(0))
 
@@ -228,14 +230,17 @@ def test_soft_update_is_exact_and_sam_at_rho_0_is_plain_adam():
     dyn = ddpg.make_dyn(cfg)
     st = _state(static, cfg)
     batch = _batch(static, 16)
-    new, _ = ddpg.update_learner(static, dyn, list(st.learners), 0, batch, jnp.int32(0), jax.random.PRNGKey(1))
+    def step(s, d, ls):  # eager: the soft update is checked bit for bit against numpy's arithmetic
+        return ddpg.update_learner(s, d, list(ls), 0, batch, jnp.int32(0), jax.random.PRNGKey(1))[0]
+
+    new = step(static, dyn, st.learners)
     old = st.learners[0]
     for t_new, t_old, p in zip(jax.tree_util.tree_leaves(new.target), jax.tree_util.tree_leaves(old.target),
                                jax.tree_util.tree_leaves(new.params), strict=True):
         np.testing.assert_array_equal(t_new, (1.0 - dyn.tau) * t_old + dyn.tau * p)
     sam_cfg = dataclasses.replace(cfg, intervention=interventions.config("sam", hp=InterventionHParams(sam_rho=0.0)))
     s_static, s_dyn = ddpg.make_static(sam_cfg, 1, centralised=False), ddpg.make_dyn(sam_cfg)
-    s_new, _ = ddpg.update_learner(s_static, s_dyn, list(st.learners), 0, batch, jnp.int32(0), jax.random.PRNGKey(1))
+    s_new = step(s_static, s_dyn, st.learners)
     for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(s_new), strict=True):
         np.testing.assert_array_equal(a, b)
 
