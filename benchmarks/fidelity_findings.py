@@ -1,0 +1,53 @@
+"""The supporting figures of results/fidelity/FINDINGS.md, recomputed from the committed export alone:
+
+    python benchmarks/fidelity_findings.py --csv results/fidelity/runs.csv
+
+Per attack, setting and threat: runs, ASR and BTP (mean ± std over tasks and seeds); the final
+sharpness of SAM against None in matched runs (signed and |λ|, with the power iteration's relative
+residual); the spread of the final sharpness's sign. The claims themselves come from
+``pbd claims --csv results/fidelity/runs.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+
+import numpy as np
+
+from plasticity_backdoor.analysis.claims import read_csv
+
+
+def _ms(v: list[float]) -> str:
+    a = np.asarray(v, float)
+    return f"{a.mean():.3f} ± {a.std():.3f}" if len(a) else "—"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--csv", default="results/fidelity/runs.csv")
+    runs = read_csv(ap.parse_args().csv)
+    by = defaultdict(list)
+    for r in runs:
+        by[(r["attack"], r["threat"], r["intervention"])].append(r)
+    print("| attack | threat | setting | n | ASR | BTP |\n|---|---|---|---|---|---|")
+    for (atk, threat, iv), rs in sorted(by.items()):
+        asr, btp = _ms([r["asr"] for r in rs]), _ms([r["btp"] for r in rs])
+        print(f"| {atk} | {threat} | {iv} | {len(rs)} | {asr} | {btp} |")
+    attacked = [r for r in runs if r["attack"] != "none" and np.isfinite(r.get("sharpness_final", np.nan))]
+    key = lambda r: (r["env"], r["task"], r["attack"], r["threat"], r["seed"])
+    none = {key(r): r for r in attacked if r["intervention"] == "none"}
+    pairs = [(r, none[key(r)]) for r in attacked if r["intervention"] == "sam" and key(r) in none]
+    if pairs:
+        s = np.asarray([[p["sharpness_final"], b["sharpness_final"]] for p, b in pairs], float)
+        print(f"\nSAM vs None, final sharpness in {len(pairs)} matched runs: SAM {_ms(list(s[:, 0]))}, "
+              f"None {_ms(list(s[:, 1]))}; |SAM| / |None| median {np.median(np.abs(s[:, 0]) / np.abs(s[:, 1])):.3f}")
+    res = np.asarray([r["sharpness_residual_final"] for r in attacked], float)
+    sh = np.asarray([r["sharpness_final"] for r in attacked], float)
+    if len(res):
+        print(f"final sharpness over {len(sh)} attacked runs: {np.mean(sh < 0) * 100:.0f}% negative; relative residual "
+              f"of the power iteration median {np.median(res):.3g}, {np.mean(res > 0.1) * 100:.0f}% above 0.1")
+
+
+if __name__ == "__main__":
+    main()
