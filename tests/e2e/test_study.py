@@ -218,6 +218,7 @@ def test_kill_9_then_resume_leaves_every_run_once(tmp_path):
     assert orphans == 0
 
 
+@pytest.mark.slow  # a Ray cluster beside another pytest worker on two cores takes minutes: `pytest -m slow`
 def test_ray_executor_gives_the_local_metrics(tmp_path):
     pytest.importorskip("ray")
     grid = _grid_file(tmp_path, TINY.replace('tasks = "0-3"', 'tasks = "0-1"').replace("seeds = 2", "seeds = 1"))
