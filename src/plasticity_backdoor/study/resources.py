@@ -80,6 +80,10 @@ def lane_bytes(cfg: CaseConfig, monitor: MonitorConfig | None, net: NetConfig) -
         total += 3 * mb  # forward-over-reverse products
     if cfg.attack.name == "unidoor":
         total += 4 * p.num_envs * p.num_steps + 4 * len(cfg.task.units) * 110
+    if cfg.offpolicy:  # the replay ring: every learner's (obs, action, reward, next obs) rows
+        hp = cfg.env.offpolicy
+        learners = hp.predators(cfg.algo) + (1 if hp.train_prey else 0)
+        total += hp.buffer_size * learners * 4 * (2 * env.obs_dim + env.action_dim + 1)
     modes = len(evaluation.eval_modes(len(cfg.task.units)))
     total += modes * p.num_envs * 4 * (3 * env.obs_dim + 8)  # evaluation carries
     total = int(HEADROOM * total)
