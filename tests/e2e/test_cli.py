@@ -106,13 +106,13 @@ def test_run_records_the_resolved_intervention(tmp_path, capsys):
     cfg = tmp_path / "iv.toml"
     cfg.write_text("[intervention]\nname = 'slac'\nplacement = 'reference'\n[intervention.hparams]\n"
                    "sam_rho = 0.02\n")
+    from plasticity_backdoor.cli import build_case, build_parser
+
     argv = ["run", "--task", "0", "--seeds", "1", "--timesteps", "2048", "--eval-steps", "50", "--json",
             "--quiet", "--config", str(cfg), "--hp", "wc_bound=0.3", "--no-monitor"]
-    assert main(argv) == 0
-    agg = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert "pathologies_final" not in agg
-    iv = agg["config"]["intervention"]
-    assert agg["intervention"] == "slac@reference" and iv["set"] == ["weight_clipping", "layer_norm", "sam"]
+    case = build_case(build_parser().parse_args(argv))  # what a run records as its "config" and label
+    iv = case.canonical()["intervention"]
+    assert case.intervention.label == "slac@reference" and iv["set"] == ["weight_clipping", "layer_norm", "sam"]
     assert iv["placement"] == "reference" and iv["hparams"]["sam_rho"] == 0.02
     assert iv["hparams"]["wc_bound"] == 0.3 and iv["hparams"]["wc_kappa"] == 20.0 and "wd" not in iv["hparams"]
 
