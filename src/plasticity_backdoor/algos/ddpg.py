@@ -138,7 +138,6 @@ class State(NamedTuple):
     key: jax.Array
     attack: atk.AttackState
     stored: jax.Array  # transitions written so far
-    ep_return: jax.Array  # () running sum of the learners' mean episode return
     episodes: jax.Array
     monitor: Any = ()  # MonitorState when the target's actor is monitored
 
@@ -237,11 +236,11 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> State:
     probe = {"obs": tuple(jnp.zeros((m.states, spec.obs_dims[i]), jnp.float32) for i in spec.learners),
              "act": tuple(jnp.zeros((m.states, spec.act_dims[i]), jnp.float32) for i in spec.learners)}
     return State(learners=tuple(learners), frozen=tuple(frozen), buffer=buf, key=keys[-1],
-                 attack=atk.init_state(static.attack), stored=z, ep_return=jnp.zeros((), jnp.float32), episodes=z,
+                 attack=atk.init_state(static.attack), stored=z, episodes=z,
                  monitor=mon.init_state(m, probe))
 
 
-def policy(static: Static, state: State, obs: tuple, net_states: bool = False) -> list:
+def policy(static: Static, state: State, obs: tuple) -> list:
     """Every agent's deterministic action (N, act_i) from its own observation (N, obs_i)."""
     spec = static.spec
     out = []

@@ -69,7 +69,7 @@ def unsupported(cfg: CaseConfig) -> str | None:
     return None
 
 
-def _check(cfg: CaseConfig, monitor: MonitorConfig | None) -> None:
+def _check(cfg: CaseConfig) -> None:
     why = unsupported(cfg)
     if why is not None:
         raise ConfigError(why)
@@ -225,7 +225,7 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Prog
     cfgs = [c for c, _ in members]
     seeds = [sd for _, sd in members]
     cfg = cfgs[0]
-    _check(cfg, monitor)
+    _check(cfg)
     if any(signature(c, monitor, chunk_target) != signature(cfg, monitor, chunk_target) for c in cfgs[1:]):
         raise ValueError("members of one batch must share a signature")
     s = len(members)
