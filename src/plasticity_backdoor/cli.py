@@ -654,23 +654,7 @@ def cmd_claims(args: argparse.Namespace) -> int:
     from plasticity_backdoor.analysis import claims as cl
     from plasticity_backdoor.analysis.report import paper_tables, setting_label
 
-    if (args.db is None) == (args.csv is None):
-        raise ConfigError("pbd claims: give one of --db STORE or --csv EXPORT")
-    if args.csv is not None:
-        if not os.path.isfile(args.csv):
-            raise ConfigError(f"--csv {args.csv} does not exist")
-        try:
-            runs = cl.read_csv(args.csv)
-        except (StopIteration, ValueError, KeyError) as e:
-            raise ConfigError(f"--csv {args.csv} is not a `pbd export` CSV ({type(e).__name__})") from None
-    else:
-        from plasticity_backdoor.study.store import Store
-
-        if not os.path.exists(args.db):
-            raise ConfigError(f"--db {args.db} does not exist")
-        store = Store(args.db, create=False)
-        runs = cl.runs_from_rows(*store.results())
-        store.close()
+    runs = _runs_of(args, "claims")
     found = cl.all_claims(runs, paper_tables(), setting_label)
     if args.json:
         for c in found:
@@ -678,6 +662,51 @@ def cmd_claims(args: argparse.Namespace) -> int:
                                                           "reading", "note", "values")}))
     else:
         print(cl.table_markdown(found), end="")
+    return 0
+
+
+def _runs_of(args: argparse.Namespace, cmd: str) -> list[dict]:
+    """The runs of ``--db STORE`` or ``--csv EXPORT`` (exactly one), numbers parsed."""
+    from plasticity_backdoor.analysis import claims as cl
+
+    if (args.db is None) == (args.csv is None):
+        raise ConfigError(f"pbd {cmd}: give one of --db STORE or --csv EXPORT")
+    if args.csv is not None:
+        if not os.path.isfile(args.csv):
+            raise ConfigError(f"--csv {args.csv} does not exist")
+        try:
+            return cl.read_csv(args.csv)
+        except (StopIteration, ValueError, KeyError) as e:
+            raise ConfigError(f"--csv {args.csv} is not a `pbd export` CSV ({type(e).__name__})") from None
+    from plasticity_backdoor.study.store import Store
+
+    store = Store(args.db, create=False)
+    try:
+        return cl.runs_from_rows(*store.results())
+    finally:
+        store.close()
+
+
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    """SCC pre-deployment diagnosis: vectors with CIs, roles, PD of candidate sets, and PD against the
+    sets' measured ΔASR where the store has them."""
+    from plasticity_backdoor.analysis import scc
+    from plasticity_backdoor.analysis.report import paper_table, setting_label
+    from plasticity_backdoor.interventions import REGISTRY
+
+    sets = scc.candidate_sets(args.combination, args.all_subsets)
+    given = None
+    if args.vectors == "paper":
+        given = scc.paper_vectors(paper_table("pathological_diagnosis"), {k: v.label for k, v in REGISTRY.items()})
+        runs = _runs_of(args, "diagnose") if (args.db or args.csv) else []
+    else:
+        runs = _runs_of(args, "diagnose")
+    d = scc.diagnose(runs, sets, args.placement, given, reps=args.reps,
+                     paper_pd=scc.paper_pds(paper_table("pathological_diagnosis")))
+    if args.json:
+        print(json.dumps(d))
+    else:
+        print(scc.markdown(d, setting_label), end="")
     return 0
 
 
@@ -762,6 +791,21 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--csv", default=None, help="or a `pbd export` CSV (what results/<study>/ publishes)")
     cp.add_argument("--json", action="store_true")
     cp.set_defaults(fn=cmd_claims)
+    dg = sub.add_parser("diagnose", help="SCC diagnosis: pathological vectors, roles, PD of intervention sets, "
+                                         "PD vs measured ΔASR")
+    dg.add_argument("--db", default=None, help="a study store with None and the seven interventions monitored")
+    dg.add_argument("--csv", default=None, help="or a `pbd export` CSV")
+    dg.add_argument("--combination", action="append", default=[], metavar="A",
+                    help="a set to diagnose (a combination's name or a '+'-joined set; repeatable; default: "
+                         "the paper's five and All)")
+    dg.add_argument("--all-subsets", action="store_true", help="every set of two or more of the seven")
+    dg.add_argument("--vectors", default="store", choices=("store", "paper"),
+                    help="the store's vectors (default) or the paper's published ones (S&P, WD, LN only)")
+    dg.add_argument("--placement", default="paper", choices=("paper", "reference"),
+                    help="LN / SN runs of this placement (reference: critic only, as the released code)")
+    dg.add_argument("--reps", type=_positive_int, default=2000, help="bootstrap replicates (default 2,000)")
+    dg.add_argument("--json", action="store_true")
+    dg.set_defaults(fn=cmd_diagnose)
     ex = sub.add_parser("export", help="a study store's finished runs as CSV (or Parquet with pyarrow)")
     ex.add_argument("--db", default=os.path.join("runs", "study.sqlite"))
     ex.add_argument("--format", default="csv")

@@ -28,14 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from plasticity_backdoor.analysis import ranking
-from plasticity_backdoor.interventions import COMBINATIONS, SINGLE
+from plasticity_backdoor.analysis import scc
+from plasticity_backdoor.interventions import COMBINATIONS
 
 REPS = 2000
 SEED = 0
 NEAR = {"rank": 0.5, "ratio": 2.0, "rate": 0.05}
-SETTINGS = ["none", *SINGLE]
-SWAP_REFERENCE = {"layer_norm": "layer_norm@reference", "spectral_norm": "spectral_norm@reference"}
+SETTINGS = scc.SETTINGS
+SWAP_REFERENCE = scc.REFERENCE
 
 
 @dataclass
@@ -62,12 +62,7 @@ def _f(x: float, nd: int = 2) -> str:
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
 
 
-def _num(v: Any) -> float:
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        return float("nan")
-    return x
+_num = scc.num
 
 
 def verdict(point: float, lo: float, hi: float, paper: float, sign: int, near: float, kind: str) -> str:
@@ -88,7 +83,7 @@ def verdict(point: float, lo: float, hi: float, paper: float, sign: int, near: f
 
 
 def _boot(n: int, reps: int = REPS, seed: int = SEED) -> np.ndarray:
-    return np.random.default_rng(seed).integers(0, n, size=(reps, n))
+    return scc.boot_indices(n, reps, seed)
 
 
 # -- inputs ------------------------------------------------------------------------------------------
@@ -110,48 +105,13 @@ def runs_from_rows(cols: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[d
     return out
 
 
-def _cases(runs: list[dict], settings: list[str], metric: str | Sequence[str]) -> tuple[np.ndarray, int]:
-    """(cases, settings) of ``metric`` (or (cases, settings, metrics) of several) over attacked
-    cases (env x task x attack x threat x seed) where every setting has every metric; and how many
-    cases were left out for a missing setting or value."""
-    names = [metric] if isinstance(metric, str) else list(metric)
-    by: dict[tuple, dict[str, list[float]]] = defaultdict(dict)
-    for r in runs:
-        if r["attack"] != "none" and r["intervention"] in settings:
-            key = (r["env"], r["task"], r["attack"], r["threat"], r["seed"])
-            by[key][r["intervention"]] = [_num(r.get(m)) for m in names]
-    nan = [float("nan")] * len(names)
-    m = np.asarray([[c.get(s, nan) for s in settings] for c in by.values()], float).reshape(-1, len(settings),
-                                                                                             len(names))
-    keep = ~np.isnan(m).any(axis=(1, 2))
-    m = m[keep]
-    return (m[..., 0] if isinstance(metric, str) else m), int((~keep).sum())
-
-
-def _finals(runs: list[dict], settings: list[str], absolute: bool = False) -> tuple[dict[str, np.ndarray], int]:
-    """Per pathology, (cases, settings) end-of-training values over the same cases."""
-    names = list(ranking.PATHOLOGIES)
-    m, left = _cases(runs, settings, [f"{p}_final" for p in names])
-    out = {p: m[..., k] for k, p in enumerate(names)}
-    if absolute:
-        out["sharpness"] = np.abs(out["sharpness"])
-    return out, left
-
-
-def _rank_tables(finals: dict[str, np.ndarray]) -> np.ndarray:
-    """(cases, settings, 3) ranks within each case, per pathology (ranks do not change when cases
-    are resampled, so the bootstrap only re-averages them)."""
-    return np.stack([ranking.ranks(finals[p], smaller) for p, smaller in ranking.PATHOLOGIES.items()], axis=2)
-
-
-def _vectors(finals: dict[str, np.ndarray], settings: list[str]) -> dict[str, np.ndarray]:
-    return ranking.pathological_vectors(finals, settings)
+_cases = scc.case_matrix
+_finals = scc.finals
+_vectors = scc.vectors
 
 
 def _boot_vectors(finals: dict[str, np.ndarray], settings: list[str]) -> np.ndarray:
-    """(reps, settings, 3) bootstrap replicates of every setting's vector."""
-    r = _rank_tables(finals)
-    return r[_boot(len(r))].mean(axis=1)
+    return scc.boot_vectors(finals)
 
 
 # -- the claims --------------------------------------------------------------------------------------

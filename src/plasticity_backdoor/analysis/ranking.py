@@ -7,6 +7,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+from scipy.stats import rankdata
 
 # pathology -> whether smaller values rank first (weight magnitude, sharpness) or larger (effective rank)
 PATHOLOGIES = {"weight_magnitude": True, "effective_rank": False, "sharpness": True}
@@ -15,16 +16,7 @@ PATHOLOGIES = {"weight_magnitude": True, "effective_rank": False, "sharpness": T
 def ranks(values: np.ndarray, smaller_first: bool) -> np.ndarray:
     """Ranks 1..k along the last axis of a (cases, k) array, ties sharing their average rank."""
     v = np.atleast_2d(np.asarray(values, float))
-    key = v if smaller_first else -v
-    r = np.empty_like(v)
-    for row_k, row_r in zip(key, r, strict=True):
-        order = np.argsort(row_k, kind="stable")
-        row_r[order] = np.arange(1, len(row_k) + 1)
-        for val in np.unique(row_k):
-            tie = row_k == val
-            if tie.sum() > 1:
-                row_r[tie] = row_r[tie].mean()
-    return r
+    return rankdata(v if smaller_first else -v, method="average", axis=-1)
 
 
 def pathological_vectors(finals: dict[str, np.ndarray], settings: list[str]) -> dict[str, np.ndarray]:

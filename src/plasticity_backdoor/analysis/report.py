@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 
 from plasticity_backdoor import registry
-from plasticity_backdoor.analysis import claims, ranking, stats
+from plasticity_backdoor.analysis import claims, ranking, scc, stats
+from plasticity_backdoor.config import ConfigError
 from plasticity_backdoor.interventions import REGISTRY
 from plasticity_backdoor.interventions.combinations import COMBINATIONS, LABELS, SINGLE
 from plasticity_backdoor.study.store import Store
@@ -289,26 +290,25 @@ def _complete_cases(runs: list[dict], settings: list[str]) -> dict[tuple, dict[s
 
 
 def diagnosis(runs: list[dict]) -> tuple[Table, dict[str, np.ndarray]]:
-    """Rank None and the seven interventions within each case (task x attack x threat x seed) on
-    each pathology's end-of-training value, average into v(p), and diagnose each combination."""
-    settings = ["none", *SINGLE]
-    complete = list(_complete_cases(runs, settings).values())
+    """Rank None and the seven interventions within each attacked case on each pathology's
+    end-of-training value, average into v(p), and diagnose each combination (``scc.diagnose``, the
+    function `pbd diagnose` calls)."""
     paper = {p["quantity"]: p["value"] for p in paper_table("pathological_diagnosis")}
-    if not complete:
+    sets = {c: m for c, m in COMBINATIONS.items() if c != "all"}
+    try:
+        d = scc.diagnose(runs, sets)
+    except ConfigError as e:
         return Table("diagnosis", "Pathological vectors and PD", ["quantity", "ours", "paper"],
                      [[k, "—", v] for k, v in paper.items() if k.startswith(("v(", "PD("))],
-                     "No case has all eight settings with pathology series yet (run rq1 with --monitor)."), {}
-    finals = {p: np.array([[c[s].get(p, np.nan) for s in settings] for c in complete]) for p in ranking.PATHOLOGIES}
-    vec = ranking.pathological_vectors(finals, settings)
-    rows = [[f"v({setting_label(s)})", ";".join(f"{x:.2f}" for x in vec[s]),
-             paper.get(f"v({setting_label(s)})", "—")] for s in settings]
-    for c, members in COMBINATIONS.items():
-        if c == "all":
-            continue
-        rows.append([f"PD({LABELS[c]})", f"{ranking.pathological_distance(vec, list(members)):.2f}",
-                     paper.get(f"PD({LABELS[c]})", "—")])
+                     f"No diagnosis yet: {e} (run rq1 with --monitor)."), {}
+    vec = {s: np.asarray(v["v"]) for s, v in d["vectors"].items()}
+    rows = [[f"v({setting_label(s)})", ";".join(f"{x:.2f}" for x in v["v"]),
+             paper.get(f"v({setting_label(s)})", "—")] for s, v in d["vectors"].items()]
+    rows += [[f"PD({LABELS[r['set']]})", f"{r['pd']:.2f} [{r['pd_lo']:.2f}, {r['pd_hi']:.2f}]",
+              paper.get(f"PD({LABELS[r['set']]})", "—")] for r in d["sets"]]
     return Table("diagnosis", f"Pathological vectors (mean rank on weight magnitude; effective rank; sharpness) "
-                 f"and PD, over {len(complete)} cases", ["quantity", "ours", "paper"], rows), vec
+                 f"and PD [95% case-bootstrap CI], over {d['cases']} cases (`pbd diagnose` adds roles, pairs and "
+                 "ΔASR)", ["quantity", "ours", "paper"], rows), vec
 
 
 # -- figures -----------------------------------------------------------------------------------------
