@@ -359,7 +359,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if cfg.threat == "post":
         label += f" (TM-Post on provider {cfg.provider.intervention.label})"
     prog = None if args.quiet else _ProgressLine(label, cfg.env_steps * args.seeds)
-    result = run_case(cfg, range(args.seeds), progress=prog, zoo=zoo, monitor=monitor)
+    result = run_case(cfg, range(args.seeds), progress=prog, zoo=zoo, monitor=monitor, agents=_agents_zoo(args))
     lines = [json.dumps(r) for r in result["seeds"]] + [json.dumps(result["aggregate"])]
     if args.json:
         print("\n".join(lines), flush=True)
@@ -442,6 +442,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(res))
     return 0
+
+
+def _agents_zoo(args: argparse.Namespace):
+    """The zoo ``--save-agents DIR`` names (created; an unrelated non-empty folder is refused)."""
+    from plasticity_backdoor.study.zoo import Zoo
+
+    return Zoo(args.save_agents, create=True) if getattr(args, "save_agents", None) else None
 
 
 def _zoo(args: argparse.Namespace, create: bool = False, new: bool = False):
@@ -585,13 +592,14 @@ def cmd_study(args: argparse.Namespace) -> int:
             print(f"ETA on this machine: {est['eta_s'] / 3600:.1f} h ({rates})")
         return 0
     zoo = _zoo(args) if any(c.threat == "post" or c.attack.name == "badrl-to" for c in exp.cases) else None
+    agents = _agents_zoo(args)
     store = Store(args.db)
     print(f"study {g.name} ({args.scale}{', budget x' + str(args.budget_fraction) if args.budget_fraction else ''}): "
           f"{len(exp.cases)} cases x {len(exp.seeds)} seeds = {exp.runs} runs; {len(exp.skipped)} cases skipped "
           f"(env not runnable here); store {store.path}", file=sys.stderr)
     monitor = MonitorConfig() if args.monitor else None
     res = run_study(exp, store, zoo, monitor, args.max_batch, progress=not args.quiet, executor=args.executor,
-                    address=args.address)
+                    address=args.address, agents=agents)
     store.close()
     if args.json:
         print(json.dumps(res))
@@ -710,6 +718,71 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     return 0
 
 
+PRIMARY_DETECTORS = ("sharpness:range z", "sharpness:max z", "weight_magnitude:range z", "effective_rank:range z",
+                     "audit:hessian |z|", "audit:fisher |z|", "audit:fisher_delta |z|")
+
+
+def cmd_detect(args: argparse.Namespace) -> int:
+    """Sharpness-based backdoor detection on a study store: the monitor regime from its stored
+    series, the audit regime (with --agents) from the saved agents' curvature."""
+    from plasticity_backdoor.analysis import claims as cl
+    from plasticity_backdoor.analysis import detection as det
+    from plasticity_backdoor.study.store import Store
+
+    if not 0.0 <= args.asr_min <= 1.0:
+        raise ConfigError(f"--asr-min {args.asr_min}: must lie in [0, 1]")
+    store = Store(args.db, create=False)
+    try:
+        runs = [r for r in cl.runs_from_rows(*store.results())]
+        regimes: dict[str, list[dict]] = {}
+        notes: list[str] = []
+        if args.regime in ("monitor", "both"):
+            rows, why = det.population(runs, det.monitor_features(store.db, runs))
+            if why and args.regime == "monitor":
+                raise ConfigError(f"--db {args.db}: {why}; the monitor regime needs monitored runs "
+                                  "(`pbd study --monitor`, the default)")
+            if why:
+                notes.append(f"monitor: {why}")
+            regimes["monitor"] = rows
+    finally:
+        store.close()
+    if args.agents is not None:
+        from plasticity_backdoor.metrics import audit
+        from plasticity_backdoor.study.runner import enable_compilation_cache
+
+        enable_compilation_cache()
+        found, skipped = audit.audit_folder(args.agents, args.states, seed=args.audit_seed, progress=not args.json)
+        feats = {k: det.audit_features(v["values"], v["provider"] if k in
+                                       {(r["case_id"], int(r["seed"])) for r in runs if r["threat"] == "post"}
+                                       else None) for k, v in found.items()}
+        rows, why = det.population(runs, feats)
+        if why:
+            raise ConfigError(f"--agents {args.agents}: {why} (agents are matched to the store's runs by case and "
+                              "seed)")
+        regimes["audit"] = rows
+        notes += [f"audit skipped {len(skipped)} checkpoint(s)"] if skipped else []
+    elif args.regime == "audit":
+        raise ConfigError("--regime audit needs --agents DIR (agents saved by `pbd study --save-agents DIR`)")
+    if not any(regimes.values()):
+        raise ConfigError(f"--db {args.db}: nothing to evaluate ({'; '.join(notes)})")
+    cells = [c for reg, rows in regimes.items() if rows for c in det.evaluate(rows, reg, args.asr_min, args.reps)]
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "detect.json"), "w", encoding="utf-8") as f:
+            json.dump({"cells": cells, "notes": notes}, f)
+        with open(os.path.join(args.out, "detect.md"), "w", encoding="utf-8") as f:
+            f.write(det.markdown(cells))
+        det.roc_figure(regimes, PRIMARY_DETECTORS, os.path.join(args.out, "roc.png"))
+    if args.json:
+        for c in cells:
+            print(json.dumps(c))
+    else:
+        print(det.markdown(cells), end="")
+        for n in notes:
+            print(f"note: {n}")
+    return 0
+
+
 def _sharpness_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--monitor-sharpness-states", type=_arg(int, lambda v: v >= 0, "an integer >= 0"), default=0,
                    help="states the sharpness is measured on (default 0: the whole minibatch, as the paper and the "
@@ -732,6 +805,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=True,
                    help="pathology time series (weight magnitude, effective rank, sharpness, dormant ratio, "
                         "gradient alignment); on by default")
+    r.add_argument("--save-agents", default=None, metavar="DIR",
+                   help="save every seed's trained agent into this zoo folder (msgpack + sidecar), for "
+                        "`pbd detect --agents DIR`")
     r.add_argument("--monitor-wrt", default="params",
                    help="gradient alignment w.r.t. actor parameters (default) or the input (reference code)")
     _sharpness_options(r)
@@ -771,6 +847,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--db", default=os.path.join("runs", "study.sqlite"))
     st.add_argument("--zoo", default=None, metavar="DIR")
     st.add_argument("--monitor", action=argparse.BooleanOptionalAction, default=True)
+    st.add_argument("--save-agents", default=None, metavar="DIR",
+                    help="save every run's trained agent into this zoo folder, for `pbd detect --agents DIR`")
     st.add_argument("--max-batch", type=_positive_int, default=64, help="most (case, seed) runs per vmapped batch")
     st.add_argument("--executor", default="local", help="local (default) or ray")
     st.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
@@ -806,6 +884,21 @@ def build_parser() -> argparse.ArgumentParser:
     dg.add_argument("--reps", type=_positive_int, default=2000, help="bootstrap replicates (default 2,000)")
     dg.add_argument("--json", action="store_true")
     dg.set_defaults(fn=cmd_diagnose)
+    dt = sub.add_parser("detect", help="sharpness-based backdoor detection: AUROC [CI], TPR at 5%% FPR, per "
+                                       "intervention / threat / held-out env")
+    dt.add_argument("--db", default=os.path.join("runs", "study.sqlite"),
+                    help="a study store with attacked and clean runs")
+    dt.add_argument("--agents", default=None, metavar="DIR",
+                    help="audit the agents saved there (`pbd study --save-agents DIR`): Hessian and Fisher on clean "
+                         "rollouts")
+    dt.add_argument("--regime", default="both", choices=("monitor", "audit", "both"))
+    dt.add_argument("--states", type=_positive_int, default=1024, help="clean states per audited agent (default 1,024)")
+    dt.add_argument("--audit-seed", type=int, default=0, help="the defender's rollout seed")
+    dt.add_argument("--asr-min", type=float, default=0.5, help="the 'effective backdoor' positives' ASR floor")
+    dt.add_argument("--reps", type=_positive_int, default=2000, help="bootstrap replicates (default 2,000)")
+    dt.add_argument("--out", default=None, metavar="DIR", help="also write detect.md, detect.json and roc.png there")
+    dt.add_argument("--json", action="store_true", help="one JSON line per (statistic, subset, positives) cell")
+    dt.set_defaults(fn=cmd_detect)
     ex = sub.add_parser("export", help="a study store's finished runs as CSV (or Parquet with pyarrow)")
     ex.add_argument("--db", default=os.path.join("runs", "study.sqlite"))
     ex.add_argument("--format", default="csv")

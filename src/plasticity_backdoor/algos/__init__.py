@@ -9,7 +9,8 @@ from collections.abc import Sequence
 from typing import Any
 
 # name -> the module of its host loop, which has ``run_members(members, progress, chunk_target, zoo,
-# monitor)`` (train and evaluate one vmapped batch), ``signature(cfg, monitor, chunk_target)`` and
+# monitor, agents)`` (train and evaluate one vmapped batch; ``agents``: a zoo the trained agents are
+# saved into), ``signature(cfg, monitor, chunk_target)`` and
 # ``unsupported(cfg)`` (why a case can't run yet, or None)
 HOST_LOOPS = {"ppo": "plasticity_backdoor.study.runner", "ddpg": "plasticity_backdoor.study.offpolicy",
               "maddpg": "plasticity_backdoor.study.offpolicy"}
@@ -20,9 +21,10 @@ def host_loop(algo: str) -> Any:
 
 
 def run_members(members: Sequence[tuple[Any, int]], progress: Any = None, chunk_target: int = 10,
-                zoo: Any = None, monitor: Any = None) -> list[dict]:
-    """Train and evaluate (case, seed) members of one signature with their algorithm's host loop."""
-    return host_loop(members[0][0].algo).run_members(members, progress, chunk_target, zoo, monitor)
+                zoo: Any = None, monitor: Any = None, agents: Any = None) -> list[dict]:
+    """Train and evaluate (case, seed) members of one signature with their algorithm's host loop;
+    with ``agents`` (a zoo), each member's trained agent is saved there."""
+    return host_loop(members[0][0].algo).run_members(members, progress, chunk_target, zoo, monitor, agents)
 
 
 def signature(cfg: Any, monitor: Any = None, chunk_target: int = 10) -> Any:

@@ -183,7 +183,8 @@ class ProviderProgress:
         return report
 
 
-def _ray_batches(batches: list, zoo_root: str, monitor: MonitorConfig | None, address: str | None, done):
+def _ray_batches(batches: list, zoo_root: str, monitor: MonitorConfig | None, address: str | None, done,
+                 agents_root: str | None = None):
     """Run the batches as Ray tasks (a local cluster when ``address`` is None); ``done(members,
     results)`` is called on the driver as each finishes, so the driver stays the only writer."""
     import ray
@@ -195,7 +196,7 @@ def _ray_batches(batches: list, zoo_root: str, monitor: MonitorConfig | None, ad
     cache = os.environ.get("PBD_JAX_CACHE")
 
     @ray.remote
-    def work(members, zoo_root, monitor):
+    def work(members, zoo_root, monitor, agents_root):
         from plasticity_backdoor.study import runner as r
         from plasticity_backdoor.study.zoo import Zoo
 
@@ -203,10 +204,11 @@ def _ray_batches(batches: list, zoo_root: str, monitor: MonitorConfig | None, ad
             os.environ["PBD_JAX_CACHE"] = cache
         r.enable_compilation_cache()
         r.release_compiled()  # workers are reused: keep one batch's programs at a time
-        return algos.run_members(members, None, zoo=Zoo(zoo_root), monitor=monitor)
+        agents = Zoo(agents_root, create=True) if agents_root is not None else None
+        return algos.run_members(members, None, zoo=Zoo(zoo_root), monitor=monitor, agents=agents)
 
     try:
-        pending = {work.remote(b, zoo_root, monitor): b for b in batches}
+        pending = {work.remote(b, zoo_root, monitor, agents_root): b for b in batches}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
@@ -219,9 +221,9 @@ def _ray_batches(batches: list, zoo_root: str, monitor: MonitorConfig | None, ad
 def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConfig | None = None,
               max_batch: int = 64, progress: bool = True,
               on_batch: Callable[[list[dict]], None] | None = None, executor: str = "local",
-              address: str | None = None) -> dict[str, Any]:
+              address: str | None = None, agents: Any = None) -> dict[str, Any]:
     """Run every pending run of ``exp`` into ``store`` (locally or as Ray tasks); returns counts
-    and timing."""
+    and timing. ``agents`` (a zoo): every trained agent is saved there as well."""
     store.add_cases(exp.cases, exp.grid.name, len(exp.seeds))
     done = store.done()
     batches = plan(exp, done, monitor, max_batch)
@@ -256,7 +258,8 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
     if executor == "ray":
         from plasticity_backdoor.study.zoo import Zoo
 
-        _ray_batches(batches, (zoo or Zoo()).root, monitor, address, finished)
+        _ray_batches(batches, (zoo or Zoo()).root, monitor, address, finished,
+                     agents.root if agents is not None else None)
     else:
         last = None
         for members in batches:
@@ -265,7 +268,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
                 runner.release_compiled()
             last = sig
             within = prog.within(sum(c.env_steps for c, _ in members)) if prog is not None else None
-            finished(members, algos.run_members(members, within, zoo=zoo, monitor=monitor))
+            finished(members, algos.run_members(members, within, zoo=zoo, monitor=monitor, agents=agents))
     compiles = written
     return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": pending, "runs_skipped_done": exp.runs - pending,
             "batches": compiles, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0}

@@ -26,7 +26,7 @@ from plasticity_backdoor.config import (
 )
 
 PART_KEYS = ("threats", "interventions", "variants", "attacks", "tasks", "envs", "algos")
-GRID_KEYS = ("description", "seeds", "parts", *PART_KEYS)
+GRID_KEYS = ("description", "seeds", "budget_fraction", "parts", *PART_KEYS)
 VARIANT_KEYS = ("intervention", "sweep", "placement")
 
 
@@ -77,6 +77,7 @@ class Grid:
     description: str
     parts: list[Part]
     seeds: int
+    budget_fraction: float = 1.0  # of each env's budget at the paper scale (the scale multiplies it)
 
     @classmethod
     def product(cls, name: str, description: str, threats: list[str], variants: list[Variant],
@@ -209,7 +210,10 @@ def parse(name: str, body: Any, where: str) -> Grid:
     seeds = body.get("seeds", 3)
     if not isinstance(seeds, int) or seeds < 1:
         raise ConfigError(f"{w}: seeds must be an integer >= 1")
-    return Grid(name, str(body.get("description", "")), parts, seeds)
+    fraction = body.get("budget_fraction", 1.0)
+    if isinstance(fraction, bool) or not isinstance(fraction, (int, float)) or not 0 < fraction <= 1:
+        raise ConfigError(f"{w}: budget_fraction must be a number in (0, 1]")
+    return Grid(name, str(body.get("description", "")), parts, seeds, float(fraction))
 
 
 def load(name_or_path: str) -> Grid:
@@ -287,7 +291,7 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
     if scale not in SCALES:
         raise ConfigError(f"unknown scale {scale!r}; allowed: {', '.join(SCALES)}")
     sc = SCALES[scale]
-    fraction = budget_fraction if budget_fraction is not None else sc.fraction
+    fraction = budget_fraction if budget_fraction is not None else sc.fraction * grid.budget_fraction
     if not 0 < fraction <= 1:
         raise ConfigError(f"budget fraction must be in (0, 1], got {fraction}")
     table = registry.tasks()

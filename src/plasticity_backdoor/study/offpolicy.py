@@ -216,9 +216,11 @@ def provider_agents(zoo: Any, pcfg: CaseConfig, seeds: Sequence[int], progress: 
 
 
 def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Progress | None = None,
-                chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None) -> list[dict]:
+                chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None,
+                agents: Any = None) -> list[dict]:
     """Train and evaluate (case, seed) members of one signature in one vmapped batch; TM-Post
-    members start from their provider's released agents (trained into ``zoo`` on demand)."""
+    members start from their provider's released agents (trained into ``zoo`` on demand); with
+    ``agents`` (a zoo) every member's trained agents are saved there."""
     t_start = time.perf_counter()
     real = len(members)
     members, _ = runner.lanes(members)
@@ -270,4 +272,10 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Prog
                 "release_score": records[i]["release_score"], "provider_checkpoint": records[i]["checkpoint"]}
                if records is not None else {}),
         })
+    if agents is not None:
+        tree = agent_tree(state)
+        for i, (c_i, sd) in enumerate(members[:real]):
+            pick = jax.tree_util.tree_map(lambda x, i=i: np.asarray(x[i]), tree)
+            results[i]["agent_checkpoint"] = agents.save_tree(c_i, sd, pick, arch(static), runner.released(results[i]),
+                                                              lib)
     return results

@@ -334,13 +334,14 @@ def unsupported(cfg: CaseConfig) -> str | None:
 
 
 def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None,
-             chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None) -> dict[str, Any]:
+             chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None,
+             agents: Any = None) -> dict[str, Any]:
     """Train and evaluate one case for all seeds at once (vmapped); returns per-seed results and
     their aggregate, with timing. TM-Post cases start from the provider's agents (``zoo``, the
     default zoo when None), trained on demand; so does BadRL-TO's clean agent."""
     from plasticity_backdoor import algos
 
-    per_seed = algos.run_members([(cfg, sd) for sd in seeds], progress, chunk_target, zoo, monitor)
+    per_seed = algos.run_members([(cfg, sd) for sd in seeds], progress, chunk_target, zoo, monitor, agents)
     common = {k: per_seed[0][k] for k in _COMMON if k in per_seed[0]}
     return {"seeds": per_seed, "aggregate": aggregate(per_seed, common)}
 
@@ -353,9 +354,11 @@ _COMMON = ("env", "task", "attack", "algo", "episodes", "intervention", "threat"
 
 
 def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | None = None,
-                chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None) -> list[dict]:
+                chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None,
+                agents: Any = None) -> list[dict]:
     """Train and evaluate (case, seed) members in one vmapped batch: one case over its seeds, or
-    several cases of one ``signature`` (the study's batching). Returns one result per member."""
+    several cases of one ``signature`` (the study's batching). Returns one result per member; with
+    ``agents`` (a zoo) each member's trained agent is saved there too (`pbd detect --agents`)."""
     t_start = time.perf_counter()
     real = len(members)
     members, padded = lanes(members)
@@ -433,7 +436,22 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
             **(tr.host.record(i) if tr.host is not None else {}),
             **(monitored[i] if monitored else {}),
         })
+    if agents is not None:
+        for i, (c_i, sd) in enumerate(members[:real]):
+            pick = lambda t, i=i: jax.tree_util.tree_map(lambda x: np.asarray(x[i]), t)
+            env_state = pick(state.env_state) if host_envs.is_host(c_i.env) and state.env_state != () else None
+            out[i]["agent_checkpoint"] = agents.save(
+                c_i, sd, static.net, pick(state.params), pick(state.net_state), pick(state.opt_state),
+                released(out[i]), lib, env_state=env_state)
     return out
+
+
+def released(result: dict[str, Any]) -> dict[str, Any]:
+    """What a saved agent's sidecar records of its run (what `pbd detect` labels it by)."""
+    keys = ("env", "task", "attack", "intervention", "threat", "asr", "btp", "provider_checkpoint",
+            "provider_intervention", "env_steps")
+    return {"algo": result.get("algo", "ppo"), **{k: result[k] for k in keys if k in result},
+            "score": result.get("score_inactive")}
 
 
 def pathology_records(tr: Trained) -> list[dict[str, Any]]:

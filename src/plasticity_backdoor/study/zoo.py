@@ -303,13 +303,24 @@ class Zoo:
             meta = {**meta, "env_state": serialization.from_state_dict(env_template, raw["env_state"])}
         return params, net_state, meta
 
+    def load_agent(self, ckpt: str) -> tuple[NetConfig, Any, Any, dict[str, Any]]:
+        """(network, params, net_state, sidecar) of any PPO checkpoint in this zoo, the network
+        rebuilt from its sidecar (an audit has no case to check it against); verified as ``verify``."""
+        meta, raw = self.verify(ckpt)
+        if meta.get("layout") == "tree":
+            raise ZooError(f"checkpoint {ckpt} holds a {meta.get('algo')} agent; only PPO agents can be audited")
+        net = NetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["net"].items()})
+        params_t, state_t = init_variables(net, jax.random.PRNGKey(0))
+        return (net, serialization.from_state_dict(params_t, raw["params"]),
+                serialization.from_state_dict(state_t, raw["net_state"]), meta)
+
     def entries(self) -> list[tuple[str, dict[str, Any] | None, str | None]]:
         """Every checkpoint under the zoo: (path, sidecar or None, problem or None)."""
         found = set()
         for dirpath, _, files in os.walk(self.root):
             for name in files:
                 stem, ext = os.path.splitext(name)
-                if ext in (".msgpack", ".json") and name != MARKER:
+                if ext in (".msgpack", ".json") and name.startswith("seed"):
                     found.add(os.path.join(dirpath, stem + ".msgpack"))
         out = []
         for ckpt in sorted(found):
