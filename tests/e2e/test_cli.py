@@ -137,9 +137,18 @@ REQUIRED = ("env", "task", "attack", "intervention", "threat", "asr", "asr_units
 def test_run_json_lines_and_out_file(tmp_path, capsys):
     out = tmp_path / "new_dir" / "res.jsonl"
     argv = ["run", "--env", "CartPole-v1", "--task", "19", "--attack", "trojdrl", "--seeds", "2",
-            "--timesteps", "4096", "--eval-steps", "200", "--json", "--quiet", "--out", str(out)]
+            "--timesteps", "4096", "--eval-steps", "200", "--json", "--quiet", "--out", str(out),
+            "--save-agents", str(tmp_path / "agents")]
     assert main(argv) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    # --save-agents: each seed's agent, verified and auditable (`pbd detect --agents`)
+    from plasticity_backdoor.metrics import audit
+
+    found, skipped = audit.audit_folder(str(tmp_path / "agents"), states=64, steps=5)
+    assert skipped == [] and set(found) == {(lines[0]["case_id"], 0), (lines[0]["case_id"], 1)}
+    for v in found.values():
+        assert v["release"]["attack"] == "trojdrl" and v["provider"] is None
+        assert np.isfinite(v["values"]["hessian"]) and v["values"]["fisher"] > 0
     assert [x.get("seed") for x in lines[:2]] == [0, 1] and lines[2]["aggregate"] is True
     for x in lines:
         assert all(k in x for k in REQUIRED), set(REQUIRED) - set(x)

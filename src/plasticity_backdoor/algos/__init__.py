@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Protocol
 
 # name -> the module of its host loop, which has ``run_members(members, progress, chunk_target, zoo,
 # monitor, agents)`` (train and evaluate one vmapped batch; ``agents``: a zoo the trained agents are
@@ -16,8 +16,25 @@ HOST_LOOPS = {"ppo": "plasticity_backdoor.study.runner", "ddpg": "plasticity_bac
               "maddpg": "plasticity_backdoor.study.offpolicy"}
 
 
-def host_loop(algo: str) -> Any:
-    return importlib.import_module(HOST_LOOPS[algo])
+class HostLoop(Protocol):
+    """What the runner, the study executor, the zoo and the CLI need of an algorithm; each host-loop
+    module implements it over its algorithm's pure ``make_static`` / ``make_dyn`` / ``init`` /
+    ``chunk`` / ``evaluate`` functions (``algos/ppo.py``, ``algos/ddpg.py``)."""
+
+    def run_members(self, members: Sequence[tuple[Any, int]], progress: Any, chunk_target: int, zoo: Any,
+                    monitor: Any, agents: Any) -> list[dict]: ...  # train, evaluate, measure; one result each
+
+    def signature(self, cfg: Any, monitor: Any, chunk_target: int) -> Any: ...  # equal: one compiled program
+
+    def unsupported(self, cfg: Any) -> str | None: ...  # why the case can't run, one line
+
+    def provider_agents(self, zoo: Any, pcfg: Any, seeds: Sequence[int], progress: Any) -> Any: ...  # TM-Post
+
+    def budget_unit(self, env: Any) -> int: ...  # env steps one update consumes (budgets round to it)
+
+
+def host_loop(algo: str) -> HostLoop:
+    return importlib.import_module(HOST_LOOPS[algo])  # type: ignore[return-value]
 
 
 def run_members(members: Sequence[tuple[Any, int]], progress: Any = None, chunk_target: int = 10,

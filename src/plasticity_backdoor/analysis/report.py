@@ -130,6 +130,9 @@ CAPTIONS = {
                    "closer the two curves, the less the trigger stands out (LayerNorm's effect in the paper).",
     "vectors": "Each intervention's mean rank per pathology (bars) against the paper's (ticks): the lowest "
                "bar of a colour is the setting that best controls that pathology.",
+    "detection_roc": "Sharpness-based detection from the monitored series (`pbd detect`): ROC on the test seeds "
+                     "of attacked vs matched clean runs, each feature z-scored against the calibration seeds' clean "
+                     "runs; curves above the diagonal separate backdoored agents.",
 }
 
 
@@ -638,6 +641,18 @@ def fig_activations(store: Store, runs: list[dict], path: str) -> str | None:
     return _save(plt, fig, path, 120)
 
 
+def fig_detection_roc(store: Store, runs: list[dict], path: str) -> str | None:
+    """The monitor regime's ROC curves (the audit needs saved agents: `pbd detect --agents`)."""
+    from plasticity_backdoor.analysis import detection
+
+    typed = claims.runs_from_rows(*store.results())
+    rows, why = detection.population(typed, detection.monitor_features(store.db, typed))
+    if why or len(detection.split_seeds(rows)) < 2:
+        return None
+    stats = ("sharpness:range z", "sharpness:max z", "weight_magnitude:range z", "effective_rank:range z")
+    return detection.roc_figure({"monitor": rows}, stats, path)
+
+
 def fig_vectors(vectors: dict[str, np.ndarray], path: str) -> str | None:
     """Each intervention's pathological vector (mean rank on weight magnitude, effective rank,
     sharpness), ours as bars and the paper's as markers where it quotes them."""
@@ -743,7 +758,8 @@ def write_report(db: str, out: str) -> dict[str, Any]:
                            ("rank_heatmaps", fig_rank_heatmaps, (runs,)), ("grad_dot", fig_grad_dot, (store, runs)),
                            ("curves", fig_curves, (store, runs)), ("sam_sharpness", fig_sam_sharpness, (store, runs)),
                            ("second_layer", fig_second_layer, (store, runs)),
-                           ("activations", fig_activations, (store, runs)), ("vectors", fig_vectors, (vectors,))):
+                           ("activations", fig_activations, (store, runs)), ("vectors", fig_vectors, (vectors,)),
+                           ("detection_roc", fig_detection_roc, (store, runs))):
         p = fn(*args, os.path.join(out, "figures", f"{name}.png"))
         (figs if p else missing).append(name)
     status = store.status()

@@ -310,7 +310,7 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
         hp = {**interventions.env_hparams(env, var.spec), **dict(var.hp)}
         iv = interventions.config(var.spec, var.placement, InterventionHParams.from_mapping(hp))
         algo = algo or env.algos[0]
-        unit = env.ppo.batch_size if algo == "ppo" else env.offpolicy.episode_batch
+        unit = algos.host_loop(algo).budget_unit(env)
         total = max(unit, round(env.budget * fraction))
         provider = ProviderConfig(intervention=iv, total_timesteps=total) if threat == "post" else None
         cfg = CaseConfig(env=env, task=task, attack=attacks.make_config(atk, env), intervention=iv,

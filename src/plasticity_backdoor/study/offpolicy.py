@@ -51,6 +51,11 @@ def eval_episodes(cfg: CaseConfig) -> int:
     return max(1, math.ceil(cfg.eval_steps / cfg.env.offpolicy.episode_steps))
 
 
+def budget_unit(env: Any) -> int:
+    """An episode of every parallel env."""
+    return env.offpolicy.episode_batch
+
+
 def signature(cfg: CaseConfig, monitor: MonitorConfig | None = None, chunk_target: int = 10) -> Any:
     """Cases with equal signatures share one compiled program and one vmapped batch."""
     attack = get_attack(cfg.attack.name)

@@ -315,6 +315,11 @@ def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int], mirror: bool = 
         time.perf_counter() - t
 
 
+def budget_unit(env: Any) -> int:
+    """One PPO rollout (num_envs x num_steps)."""
+    return env.ppo.batch_size
+
+
 def signature(cfg: CaseConfig, monitor: MonitorConfig | None = None, chunk_target: int = 10) -> Any:
     """Cases with equal signatures compile to the same program and can share one vmapped batch:
     same static config, budget and evaluation, and for TM-Post the same provider, for a host
