@@ -1,0 +1,21 @@
+"""benchmarks/gpu_check.sh runs on CPU with tiny sizes and leaves its JSON."""
+
+import json
+import os
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def test_gpu_check_smoke_on_cpu(tmp_path):
+    env = {**os.environ, "GPU_CHECK_SEEDS": "1", "GPU_CHECK_TIMESTEPS": "1024", "GPU_CHECK_STUDY_SEEDS": "1",
+           "GPU_CHECK_STUDY_FRACTION": "0.001", "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]}
+    out = tmp_path / "out"
+    r = subprocess.run(["bash", os.path.join(ROOT, "benchmarks", "gpu_check.sh"), str(out)], env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["device"]["backend"] == "cpu" and s["bench"]["1"]["steps_per_s"] > 0
+    assert s["fidelity_batch"]["runs"] == 4 and s["fidelity_batch"]["batches"] == 1
+    assert "memory high-water" in r.stdout
