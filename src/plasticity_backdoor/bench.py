@@ -219,16 +219,6 @@ def bench_host(env_id: str, repeats: int = 3, rollouts: int = 2, progress: bool 
     return res
 
 
-def _median_s(repeats: int, fn, *args) -> float:
-    """Median seconds of ``fn(*args)`` run to completion ``repeats`` times."""
-    vals = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        vals.append(time.perf_counter() - t)
-    return statistics.median(vals)
-
-
 def bench_offpolicy(env_id: str, algo: str = "", repeats: int = 3, episodes: int = 20, seeds: tuple[int, ...] = (1, 8),
                     progress: bool = True) -> dict:
     """DDPG / MADDPG on an MPE env (TrojDRL on the env's first task, paper settings): env steps/s of
@@ -236,44 +226,21 @@ def bench_offpolicy(env_id: str, algo: str = "", repeats: int = 3, episodes: int
     plus one update of every learner) and of the update alone, at 1 (two lanes, as a run) and K
     seeds vmapped; the whole 1M-step case's steps/s from the two phases; the ``mpe`` grid's ETA."""
     from plasticity_backdoor import attacks
-    from plasticity_backdoor.algos import ddpg
     from plasticity_backdoor.study import grid as grids
     from plasticity_backdoor.study import offpolicy
 
     env = registry.env_spec(env_id)
     registry.require_runnable(env)
     algo = algo or env.algos[0]
-    hp = env.offpolicy
     task = next(t for t in sorted(registry.tasks().values(), key=lambda t: t.id) if t.env == env.id)
     cfg = CaseConfig(env=env, task=task, attack=attacks.make_config("trojdrl", env), algo=algo,
-                     total_timesteps=hp.episode_batch * episodes)
-    static = ddpg.make_static(cfg, episodes, offpolicy.CENTRALISED[algo])
-    warm = ddpg.warmup_episodes(cfg)
+                     total_timesteps=env.budget)
     out: dict = {"env": env.id, "algo": algo, "device": jax.devices()[0].device_kind, "by_seeds": {}}
     for s in seeds:
-        lanes = len(runner.lanes(range(s))[0])
-        dyn = runner.batched(ddpg.make_dyn(cfg), lanes)
-        keys = jnp.stack([runner.seed_key(cfg.case_id, i) for i in range(lanes)])
-        init = jax.jit(jax.vmap(lambda d, k: ddpg.init(static, d, k)))
-        chunk = jax.jit(jax.vmap(lambda d, st, e: ddpg.chunk(static, d, st, e), in_axes=(0, 0, None)))
-        upd = jax.jit(jax.vmap(lambda d, st, k: ddpg.update(static, d, st, jnp.int32(0), k)[0]))
-        st0 = init(dyn, keys)
-        full = st0._replace(stored=jnp.full((lanes,), hp.buffer_size, jnp.int32))
-        t0 = time.perf_counter()
-        c = chunk.lower(dyn, st0, jnp.int32(0)).compile()
-        u = upd.lower(dyn, full, keys).compile()
-        compile_s = time.perf_counter() - t0
-
-        collect = _median_s(repeats, c, dyn, st0, jnp.int32(0))  # the ring is not full: no updates
-        learn = _median_s(repeats, c, dyn, full, jnp.int32(warm))  # every episode updates
-        update = _median_s(repeats, u, dyn, full, keys)
-        steps = s * episodes * hp.episode_batch
-        total_eps = env.budget // hp.episode_batch
-        case_s = (warm * collect + (total_eps - warm) * learn) / episodes
-        row = {"lanes": lanes, "collect_steps_per_s": steps / collect, "learn_steps_per_s": steps / learn,
-               "update_s": update, "updates_per_s": s / update,
-               "case_steps_per_s": s * env.budget / case_s, "case_s": case_s, "compile_s": compile_s}
+        row = offpolicy.calibrate(cfg, s, None, episodes, repeats)
+        row["case_steps_per_s"] = row["steps_per_s"]
         out["by_seeds"][str(s)] = row
+        update, case_s, compile_s = row["update_s"], row["case_s"], row["compile_s"]
         if progress:
             print(f"{env.id} {algo} x{s} seed(s): collection {row['collect_steps_per_s']:,.0f} env steps/s, learning "
                   f"{row['learn_steps_per_s']:,.0f} (update alone {update * 1e3:.1f} ms = {row['updates_per_s']:,.1f} "

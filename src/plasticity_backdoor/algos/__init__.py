@@ -32,6 +32,8 @@ class HostLoop(Protocol):
 
     def budget_unit(self, env: Any) -> int: ...  # env steps one update consumes (budgets round to it)
 
+    def calibrate(self, cfg: Any, width: int, monitor: Any) -> dict[str, float]: ...  # steps_per_s, compile_s
+
 
 def host_loop(algo: str) -> HostLoop:
     return importlib.import_module(HOST_LOOPS[algo])  # type: ignore[return-value]

@@ -9,7 +9,6 @@ driver is the only writer and every finished run is committed at once.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import time
@@ -72,14 +71,11 @@ def providers_needed(batches: list, zoo: Any) -> list[tuple[CaseConfig, int]]:
     return list(need.values())
 
 
-def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None, updates: int = 20) -> tuple[float, float]:
+def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None) -> tuple[float, float]:
     """(env steps/s of all lanes, compile seconds) of ``cfg``'s program at ``width`` lanes on this
-    machine, from a short training of the same signature (``updates`` updates)."""
-    short = dataclasses.replace(cfg, threat="scratch", provider=None,
-                                total_timesteps=cfg.env.ppo.batch_size * updates)
-    members, padded = runner.lanes([short] * width)
-    tr = runner.train(short, list(range(len(members))), monitor=monitor, members=members, mirror=padded)
-    return width * short.env_steps / max(tr.train_s, 1e-9), tr.compile_s
+    machine, as its algorithm's host loop measures it."""
+    r = algos.host_loop(cfg.algo).calibrate(cfg, width, monitor)
+    return r["steps_per_s"], r["compile_s"]
 
 
 def estimate(batches: list, providers: list, monitor: MonitorConfig | None) -> dict[str, Any]:

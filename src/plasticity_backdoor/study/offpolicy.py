@@ -7,8 +7,10 @@ tolerance can be recomputed.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
+import statistics
 import time
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -49,6 +51,50 @@ def compiled(static: ddpg.Static, eval_episodes: int):
 
 def eval_episodes(cfg: CaseConfig) -> int:
     return max(1, math.ceil(cfg.eval_steps / cfg.env.offpolicy.episode_steps))
+
+
+def _median_s(repeats: int, fn, *args) -> float:
+    jax.block_until_ready(fn(*args))
+    vals = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        vals.append(time.perf_counter() - t)
+    return statistics.median(vals)
+
+
+def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None = None, episodes: int = 20,
+              repeats: int = 1) -> dict[str, float]:
+    """This machine's speed on ``cfg``'s program at ``width`` lanes: a chunk of ``episodes``
+    episodes while the ring fills (no updates) and one where every episode updates, timed apart
+    (compiled first), combined into the whole run's env steps/s of all lanes; the update alone too.
+    A short training would only ever see the filling phase."""
+    hp = cfg.env.offpolicy
+    short = dataclasses.replace(cfg, threat="scratch", provider=None, total_timesteps=hp.episode_batch * episodes)
+    static = ddpg.make_static(short, episodes, CENTRALISED[cfg.algo], monitor)
+    lanes, _ = runner.lanes(range(width))
+    n = len(lanes)
+    dyn = runner.batched(ddpg.make_dyn(short), n)
+    keys = jnp.stack([runner.seed_key(short.case_id, i) for i in range(n)])
+    init = jax.jit(jax.vmap(lambda d, k: ddpg.init(static, d, k)))
+    chunk = jax.jit(jax.vmap(lambda d, st, e: ddpg.chunk(static, d, st, e), in_axes=(0, 0, None)))
+    upd = jax.jit(jax.vmap(lambda d, st, k: ddpg.update(static, d, st, jnp.int32(0), k)[0]))
+    st0 = init(dyn, keys)
+    full = st0._replace(stored=jnp.full((n,), hp.buffer_size, jnp.int32))
+    warm = ddpg.warmup_episodes(cfg)
+    t0 = time.perf_counter()
+    c = chunk.lower(dyn, st0, jnp.int32(0)).compile()
+    u = upd.lower(dyn, full, keys).compile()
+    compile_s = time.perf_counter() - t0
+    collect = _median_s(repeats, c, dyn, st0, jnp.int32(0))
+    learn = _median_s(repeats, c, dyn, full, jnp.int32(warm))
+    update = _median_s(repeats, u, dyn, full, keys)
+    total_eps = cfg.total_timesteps // hp.episode_batch
+    case_s = (min(warm, total_eps) * collect + max(0, total_eps - warm) * learn) / episodes
+    steps = width * episodes * hp.episode_batch
+    return {"lanes": n, "collect_steps_per_s": steps / collect, "learn_steps_per_s": steps / learn,
+            "update_s": update, "updates_per_s": width / update,
+            "steps_per_s": width * cfg.total_timesteps / case_s, "case_s": case_s, "compile_s": compile_s}
 
 
 def budget_unit(env: Any) -> int:

@@ -4,6 +4,7 @@ then one vmapped evaluation. One compile per static signature, reused across cal
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import importlib.metadata
@@ -313,6 +314,17 @@ def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int], mirror: bool = 
     out = {f: np.asarray(v) for f, v in out._asdict().items()}
     return [evaluation.summarize(tr.static, {f: v[i] for f, v in out.items()}) for i in range(len(seeds))], \
         time.perf_counter() - t
+
+
+def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None = None, updates: int = 20
+              ) -> dict[str, float]:
+    """This machine's env steps/s (all lanes) and compile seconds for ``cfg``'s program at ``width``
+    lanes, from a short training of the same signature (``updates`` updates)."""
+    short = dataclasses.replace(cfg, threat="scratch", provider=None,
+                                total_timesteps=cfg.env.ppo.batch_size * updates)
+    members, padded = lanes([short] * width)
+    tr = train(short, list(range(len(members))), monitor=monitor, members=members, mirror=padded)
+    return {"steps_per_s": width * short.env_steps / max(tr.train_s, 1e-9), "compile_s": tr.compile_s}
 
 
 def budget_unit(env: Any) -> int:
