@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timesteps", type=int, default=300_000, help="env steps per seed in the bench stages")
     p.add_argument("--study-seeds", type=int, default=128, help="seeds per case in the fidelity batch")
     p.add_argument("--study-fraction", type=float, default=0.1, help="budget fraction of the fidelity batch")
+    p.add_argument("--study-scale", default="paper", help="the fidelity batch's scale (its evaluation length)")
     p.add_argument("--max-batch", type=int, default=512)
     a = p.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
@@ -72,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         summary["bench"][str(k)] = _write(a.out, f"bench_{k}", {
             "seeds": k, "env_steps_per_seed": cfg.env_steps, "steps_per_s": k * cfg.env_steps / run_s,
             "train_s": run_s, "compile_s": compile_s, **memory()})
-    exp = grids.expand(grids.load("fidelity"), "paper",
+    exp = grids.expand(grids.load("fidelity"), a.study_scale,
                        grids.Filters(envs=("CartPole-v1",), tasks=(0, 1, 2, 3), attacks=("trojdrl",),
                                      interventions=("none",), threats=("scratch",)),
                        a.study_seeds, a.study_fraction)

@@ -2,7 +2,8 @@
 # The GPU path in one prepared run, under 10 minutes on one GPU (CPU too, with small sizes):
 #   benchmarks/gpu_check.sh [OUT]                  # default OUT: $OUT or gpu_check_out
 # Sizes (environment): GPU_CHECK_SEEDS (1,8,64,512), GPU_CHECK_TIMESTEPS (300000),
-# GPU_CHECK_STUDY_SEEDS (128), GPU_CHECK_STUDY_FRACTION (0.1), GPU_CHECK_MAX_BATCH (512),
+# GPU_CHECK_STUDY_SEEDS (128), GPU_CHECK_STUDY_FRACTION (0.1), GPU_CHECK_STUDY_SCALE (paper: its
+# evaluation length; smoke: 1,000 steps), GPU_CHECK_MAX_BATCH (512),
 # GPU_CHECK_TIMEOUT (540 s for the whole check). Needs only what the repository installs, plus jax
 # with CUDA on a GPU machine (pip install -U "jax[cuda12]" within the pinned range).
 # Everything lands as JSON under OUT (device.json, bench_K.json, fidelity_batch.json, summary.json).
@@ -18,6 +19,7 @@ fi
 timeout "${GPU_CHECK_TIMEOUT:-540}" python "$here/gpu_check.py" --out "$out" \
   --seeds "${GPU_CHECK_SEEDS:-1,8,64,512}" --timesteps "${GPU_CHECK_TIMESTEPS:-300000}" \
   --study-seeds "${GPU_CHECK_STUDY_SEEDS:-128}" --study-fraction "${GPU_CHECK_STUDY_FRACTION:-0.1}" \
+  --study-scale "${GPU_CHECK_STUDY_SCALE:-paper}" \
   --max-batch "${GPU_CHECK_MAX_BATCH:-512}"
 python - "$out" <<'EOF'
 import json, sys

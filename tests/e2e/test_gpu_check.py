@@ -10,7 +10,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 def test_gpu_check_smoke_on_cpu(tmp_path):
     env = {**os.environ, "GPU_CHECK_SEEDS": "1", "GPU_CHECK_TIMESTEPS": "1024", "GPU_CHECK_STUDY_SEEDS": "1",
-           "GPU_CHECK_STUDY_FRACTION": "0.001", "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]}
+           "GPU_CHECK_STUDY_FRACTION": "0.001", "GPU_CHECK_STUDY_SCALE": "smoke",
+           "PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]}
     out = tmp_path / "out"
     r = subprocess.run(["bash", os.path.join(ROOT, "benchmarks", "gpu_check.sh"), str(out)], env=env,
                        capture_output=True, text=True, timeout=600)
