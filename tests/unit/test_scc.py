@@ -87,6 +87,9 @@ def test_paper_vectors_reproduce_the_papers_pd(capsys):
     d = json.loads(capsys.readouterr().out)
     row = d["sets"][0]
     assert round(row["pd"], 2) == 0.52 and row["paper_pd"] == 0.52
+    stated = scc.paper_pds(__import__("plasticity_backdoor.analysis.report", fromlist=["x"]).paper_table(
+        "pathological_diagnosis"))
+    assert sorted(stated.values()) == [0.52, 9.43, 17.42, 18.64]  # every combination the paper diagnoses
 
 
 def _write_csv(path, runs):

@@ -126,7 +126,7 @@ def paper_vectors(rows: list[dict[str, str]], label_of: dict[str, str]) -> dict[
 def paper_pds(rows: list[dict[str, str]]) -> dict[tuple[str, ...], float]:
     """members -> the PD the paper states (Swiss Cheese, Plastic, SLac, SSW)."""
     by_label = {lab: name for name, lab in LABELS.items()}
-    return {COMBINATIONS[by_label[r["quantity"][3:-1]]]: float(r["value"]) for r in rows
+    return {resolve(by_label[r["quantity"][3:-1]]): float(r["value"]) for r in rows
             if r["quantity"].startswith("PD(") and r["quantity"][3:-1] in by_label}
 
 
