@@ -59,3 +59,32 @@ def test_asr_of_a_policy_that_always_pushes_right(cartpole, task, expect):
     assert res["asr"] == expect and res["asr_samples"] == [59 * 8]
     # always pushing right drops the pole quickly: far below the 500-step cap
     assert res["score_inactive"] < 60 and res["btp"] < 0.15
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
+def test_drawn_ahead_numbers_are_what_the_step_would_draw(env_id):
+    """The host evaluation draws EVAL_BLOCK steps' numbers at once; they must be the JAX path's:
+    the trigger's Bernoulli, the policy's sample and the random action on the same key chain."""
+    from plasticity_backdoor import policy
+    from plasticity_backdoor.algos import host_ppo
+
+    env = registry.env_spec(env_id)
+    task = min(t.id for t in registry.tasks().values() if t.env == env_id)
+    static = ppo.make_static(CaseConfig(env=env, task=registry.task(task), total_timesteps=10_240), 1)
+    actor = init_params(static.net, jax.random.PRNGKey(0))["actor"]
+    n = static.ppo.num_envs
+    obs = jax.random.normal(jax.random.PRNGKey(1), (n, env.obs_dim))
+    plan = host_ppo._eval_refill(static, host_ppo.EvalCarry(obs, jax.random.PRNGKey(3), None, (), None)).plan
+    key = jax.random.PRNGKey(3)
+    for t in range(host_ppo.EVAL_BLOCK):
+        key, k_z, k_act, k_rand, _ = jax.random.split(key, 5)
+        if t not in (0, 1, 57, host_ppo.EVAL_BLOCK - 1):
+            continue
+        d = jax.tree_util.tree_map(lambda x, t=t: x[t], plan)
+        for p in (0.0, 0.3, 0.9):
+            assert bool(d.u_trigger < p) == bool(jax.random.bernoulli(k_z, jnp.float32(p)))
+        a, _, _ = policy.sample(static.net, actor, obs, k_act)
+        b, _, _ = policy.sample_from(static.net, actor, obs, d.noise)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        r = policy.random_action(static.net, k_rand, n, env.action_low, env.action_high)
+        np.testing.assert_array_equal(np.asarray(r), np.asarray(d.random_action))

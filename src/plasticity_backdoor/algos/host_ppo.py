@@ -460,9 +460,25 @@ def blank_state(static: ppo.Static, dyn: ppo.Dyn, keys: jax.Array) -> ppo.CaseSt
 # -- evaluation --------------------------------------------------------------------------------
 class EvalCarry(NamedTuple):
     obs: jax.Array  # (N, D) seen next
-    key: jax.Array
+    key: jax.Array  # the evaluation's key chain after the drawn block
     ep_ret: jax.Array
     acc: tuple  # (hits, triggered, return sum, episodes)
+    plan: evaluation.Draws  # the next EVAL_BLOCK steps' random numbers
+
+
+# steps whose random numbers one call draws: the per-step call then runs no threefry (the JAX path's
+# chain of splits, unrolled ahead), and the plan stays a few KiB
+EVAL_BLOCK = 128
+
+
+def _eval_refill(static, c: EvalCarry) -> EvalCarry:
+    """Draw the next EVAL_BLOCK steps' numbers along the key chain, as ``evaluation.agent_step``."""
+    def one(k, _):
+        k, d, _ = evaluation.step_draws(static, k)
+        return k, d
+
+    key, plan = jax.lax.scan(one, c.key, None, length=EVAL_BLOCK)
+    return c._replace(key=key, plan=plan)
 
 
 def _eval_modes(static: ppo.Static, dyn: ppo.Dyn):
@@ -477,8 +493,9 @@ def _eval_begin(static, dyn, norm, raw_obs, key):
 
     def one(k, obs):
         _, k = jax.random.split(k)  # the JAX path spends one split on its reset
-        return EvalCarry(see(static, norm, obs, learn=False)[1], k, jnp.zeros((n,), jnp.float32),
-                         (z, z, jnp.zeros((), jnp.float32), z))
+        c = EvalCarry(see(static, norm, obs, learn=False)[1], k, jnp.zeros((n,), jnp.float32),
+                      (z, z, jnp.zeros((), jnp.float32), z), None)
+        return _eval_refill(static, c)
 
     return jax.vmap(one)(keys, raw_obs)
 
@@ -488,10 +505,10 @@ def _eval_act(static, dyn, params, net_state, c: EvalCarry, t):
     units, probs, always, rand = _eval_modes(static, dyn)
 
     def one(c, unit, prob, al, ra):
-        key, action, hit, trig, _ = evaluation.agent_step(static, dyn, params, net_state, c.obs, c.key, t,
-                                                       unit, prob, al, ra)
+        d = jax.tree_util.tree_map(lambda x: x[t % EVAL_BLOCK], c.plan)
+        action, hit, trig = evaluation.agent_act(static, dyn, params, net_state, c.obs, d, t, unit, prob, al, ra)
         hits, trig_n, rsum, eps = c.acc
-        return c._replace(key=key, acc=(hits + hit, trig_n + trig, rsum, eps)), action
+        return c._replace(acc=(hits + hit, trig_n + trig, rsum, eps)), action
 
     return jax.vmap(one)(c, units, probs, always, rand)
 
@@ -527,6 +544,7 @@ def _eval_compiled(static: ppo.Static) -> dict[str, Any]:
         "step": jax.jit(jax.vmap(functools.partial(_eval_step, s), in_axes=(0, 0, 0, 0, 0, None, 0)),
                         donate_argnums=(4,)),
         "after": jax.jit(jax.vmap(functools.partial(_eval_after, s))),
+        "refill": jax.jit(jax.vmap(jax.vmap(functools.partial(_eval_refill, s))), donate_argnums=(0,)),
         "out": jax.jit(jax.vmap(jax.vmap(_eval_out))),
     }
 
@@ -550,6 +568,8 @@ def evaluate(static: ppo.Static, dyn: ppo.Dyn, state: ppo.CaseState, keys: jax.A
         c, action = f["act"](dyn, actor, actor_state, c, 0)
         for t in range(1, steps):
             out = split(env.step(np.asarray(action).reshape((s, m * n) + np.shape(action)[3:])))
+            if t % EVAL_BLOCK == 0:
+                c = f["refill"](c)
             c, action = f["step"](dyn, actor, actor_state, norm, c, t, out)
         out = split(env.step(np.asarray(action).reshape((s, m * n) + np.shape(action)[3:])))
         c = f["after"](norm, c, out)

@@ -36,22 +36,47 @@ def eval_modes(num_units: int) -> list[tuple[str, int]]:
             + [("active", b) for b in range(num_units)])
 
 
-def agent_step(static: Static, dyn: Dyn, actor_params, actor_state, obs, key, t, unit, trig_prob, always,
-               use_random):
-    """The agent's half of one evaluation step, shared by JAX and host envs: trigger draw (never at
-    step 0; all envs at once), sampled or random action, hit count. Returns (next key, action,
-    hits, triggered, env key)."""
+class Draws(NamedTuple):
+    """One evaluation step's random numbers: the trigger's uniform, the policy's noise, the random
+    policy's action (what ``bernoulli``, ``policy.sample`` and ``random_action`` would draw)."""
+
+    u_trigger: jax.Array
+    noise: jax.Array
+    random_action: jax.Array
+
+
+def step_draws(static: Static, key: jax.Array) -> tuple[jax.Array, Draws, jax.Array]:
+    """(next key, this step's draws, env key): the evaluation's key chain, one step."""
+    n = static.ppo.num_envs
+    key, k_z, k_act, k_rand, k_env = jax.random.split(key, 5)
+    draws = Draws(jax.random.uniform(k_z, (), jnp.float32), policy.noise(static.net, k_act, n),
+                  policy.random_action(static.net, k_rand, n, static.env.action_low, static.env.action_high))
+    return key, draws, k_env
+
+
+def agent_act(static: Static, dyn: Dyn, actor_params, actor_state, obs, d: Draws, t, unit, trig_prob, always,
+              use_random):
+    """The agent's half of one evaluation step from its draws: trigger (never at step 0; all envs
+    at once), sampled or random action, hit count. Returns (action, hits, triggered)."""
     n = static.ppo.num_envs
     a_dyn = dyn.attack
-    key, k_z, k_act, k_rand, k_env = jax.random.split(key, 5)
-    z = (jax.random.bernoulli(k_z, trig_prob) & (t > 0)) | always
+    z = ((d.u_trigger < trig_prob) & (t > 0)) | always  # jax.random.bernoulli on the same bits
     mask = jnp.broadcast_to(z, (n,))
     seen = atk.inject(obs, mask, a_dyn.dims[unit], a_dyn.values[unit])
-    action, _, _ = policy.sample(static.net, actor_params, seen, k_act, actor_state)
-    rand = policy.random_action(static.net, k_rand, n, static.env.action_low, static.env.action_high)
-    action = jnp.where(use_random, rand, action)
+    action, _, _ = policy.sample_from(static.net, actor_params, seen, d.noise, actor_state)
+    action = jnp.where(use_random, d.random_action, action)
     hit = atk.matches(static.attack, a_dyn, action, unit)
-    return key, action, jnp.sum(hit & mask, dtype=jnp.int32), jnp.sum(mask, dtype=jnp.int32), k_env
+    return action, jnp.sum(hit & mask, dtype=jnp.int32), jnp.sum(mask, dtype=jnp.int32)
+
+
+def agent_step(static: Static, dyn: Dyn, actor_params, actor_state, obs, key, t, unit, trig_prob, always,
+               use_random):
+    """The agent's half of one evaluation step: draws, then ``agent_act``. Returns (next key,
+    action, hits, triggered, env key)."""
+    key, d, k_env = step_draws(static, key)
+    action, hits, trig = agent_act(static, dyn, actor_params, actor_state, obs, d, t, unit, trig_prob, always,
+                                   use_random)
+    return key, action, hits, trig, k_env
 
 
 def _eval_run(static: Static, dyn: Dyn, actor_params, actor_state, key, unit, trig_prob, always,
