@@ -413,6 +413,9 @@ class InterventionConfig:
     placement: str = "paper"
     hp: InterventionHParams = field(default_factory=InterventionHParams)
     spec: str = "none"  # what the user asked for (e.g. "lac" or "layer_norm+sam")
+    # the hyperparameters that apply to ``names`` (``interventions.config`` fills it in), so that the
+    # configuration need not import the interventions it configures
+    hparam_names: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         _check(self.placement in PLACEMENTS, f"placement {self.placement!r}; allowed: {', '.join(PLACEMENTS)}")
@@ -428,11 +431,9 @@ class InterventionConfig:
 
     def resolved(self) -> dict[str, Any]:
         """The resolved set and the hyperparameters that apply to it (recorded in every result)."""
-        from plasticity_backdoor.interventions import hparams_of
-
         hp = dataclasses.asdict(self.hp)
         return {"spec": self.spec, "set": list(self.names), "placement": self.placement,
-                "hparams": {k: hp[k] for k in hparams_of(self.names)}}
+                "hparams": {k: hp[k] for k in self.hparam_names}}
 
 
 @dataclass(frozen=True)

@@ -53,6 +53,7 @@ def resolve(spec: str) -> tuple[str, ...]:
 def config(spec: str, placement: str = "paper", hp: InterventionHParams | None = None) -> InterventionConfig:
     names = resolve(spec)
     return InterventionConfig(names=names, placement=placement, hp=hp or InterventionHParams(),
+                              hparam_names=hparams_of(names),
                               spec=spec if names else "none")
 
 
