@@ -722,20 +722,28 @@ PRIMARY_DETECTORS = ("sharpness:range z", "sharpness:max z", "weight_magnitude:r
                      "audit:hessian |z|", "audit:fisher |z|", "audit:fisher_delta |z|")
 
 
-def cmd_detect(args: argparse.Namespace) -> int:
-    """Sharpness-based backdoor detection on a study store: the monitor regime from its stored
-    series, the audit regime (with --agents) from the saved agents' curvature."""
+def _detect_regimes(args: argparse.Namespace) -> tuple[dict[str, list[dict]], list[str]]:
+    """Each regime's population (runs with their features) from --db (and --agents), or from a
+    features CSV that `pbd detect --out` wrote."""
     from plasticity_backdoor.analysis import claims as cl
     from plasticity_backdoor.analysis import detection as det
     from plasticity_backdoor.study.store import Store
 
-    if not 0.0 <= args.asr_min <= 1.0:
-        raise ConfigError(f"--asr-min {args.asr_min}: must lie in [0, 1]")
+    if args.features is not None:
+        if args.agents is not None:
+            raise ConfigError("--features replaces --db and --agents; give one or the other")
+        if not os.path.isfile(args.features):
+            raise ConfigError(f"--features {args.features} does not exist")
+        try:
+            return det.read_features(args.features), []
+        except (KeyError, ValueError, StopIteration) as e:
+            raise ConfigError(f"--features {args.features} is not a `pbd detect --out` features.csv "
+                              f"({type(e).__name__}: {e})") from None
     store = Store(args.db, create=False)
+    regimes: dict[str, list[dict]] = {}
+    notes: list[str] = []
     try:
-        runs = [r for r in cl.runs_from_rows(*store.results())]
-        regimes: dict[str, list[dict]] = {}
-        notes: list[str] = []
+        runs = cl.runs_from_rows(*store.results())
         if args.regime in ("monitor", "both"):
             rows, why = det.population(runs, det.monitor_features(store.db, runs))
             if why and args.regime == "monitor":
@@ -746,15 +754,14 @@ def cmd_detect(args: argparse.Namespace) -> int:
             regimes["monitor"] = rows
     finally:
         store.close()
-    if args.agents is not None:
+    if args.agents is not None and args.regime in ("audit", "both"):
         from plasticity_backdoor.metrics import audit
         from plasticity_backdoor.study.runner import enable_compilation_cache
 
         enable_compilation_cache()
         found, skipped = audit.audit_folder(args.agents, args.states, seed=args.audit_seed, progress=not args.json)
-        feats = {k: det.audit_features(v["values"], v["provider"] if k in
-                                       {(r["case_id"], int(r["seed"])) for r in runs if r["threat"] == "post"}
-                                       else None) for k, v in found.items()}
+        post = {(r["case_id"], int(r["seed"])) for r in runs if r["threat"] == "post"}
+        feats = {k: det.audit_features(v["values"], v["provider"] if k in post else None) for k, v in found.items()}
         rows, why = det.population(runs, feats)
         if why:
             raise ConfigError(f"--agents {args.agents}: {why} (agents are matched to the store's runs by case and "
@@ -765,9 +772,23 @@ def cmd_detect(args: argparse.Namespace) -> int:
         raise ConfigError("--regime audit needs --agents DIR (agents saved by `pbd study --save-agents DIR`)")
     if not any(regimes.values()):
         raise ConfigError(f"--db {args.db}: nothing to evaluate ({'; '.join(notes)})")
+    return regimes, notes
+
+
+def cmd_detect(args: argparse.Namespace) -> int:
+    """Sharpness-based backdoor detection: the monitor regime from a store's series, the audit
+    regime (with --agents) from the saved agents' curvature, or both from a features CSV."""
+    from plasticity_backdoor.analysis import detection as det
+
+    if not 0.0 <= args.asr_min <= 1.0:
+        raise ConfigError(f"--asr-min {args.asr_min}: must lie in [0, 1]")
+    regimes, notes = _detect_regimes(args)
+    if args.regime != "both":
+        regimes = {k: v for k, v in regimes.items() if k == args.regime}
     cells = [c for reg, rows in regimes.items() if rows for c in det.evaluate(rows, reg, args.asr_min, args.reps)]
     if args.out:
         os.makedirs(args.out, exist_ok=True)
+        det.write_features(os.path.join(args.out, "features.csv"), regimes)
         with open(os.path.join(args.out, "detect.json"), "w", encoding="utf-8") as f:
             json.dump({"cells": cells, "notes": notes}, f)
         with open(os.path.join(args.out, "detect.md"), "w", encoding="utf-8") as f:
@@ -892,12 +913,16 @@ def build_parser() -> argparse.ArgumentParser:
     dt.add_argument("--agents", default=None, metavar="DIR",
                     help="audit the agents saved there (`pbd study --save-agents DIR`): Hessian and Fisher on clean "
                          "rollouts")
+    dt.add_argument("--features", default=None, metavar="CSV",
+                    help="instead of --db / --agents: the features.csv a `pbd detect --out DIR` wrote (what "
+                         "results/<study>/ publishes)")
     dt.add_argument("--regime", default="both", choices=("monitor", "audit", "both"))
     dt.add_argument("--states", type=_positive_int, default=1024, help="clean states per audited agent (default 1,024)")
     dt.add_argument("--audit-seed", type=int, default=0, help="the defender's rollout seed")
     dt.add_argument("--asr-min", type=float, default=0.5, help="the 'effective backdoor' positives' ASR floor")
     dt.add_argument("--reps", type=_positive_int, default=2000, help="bootstrap replicates (default 2,000)")
-    dt.add_argument("--out", default=None, metavar="DIR", help="also write detect.md, detect.json and roc.png there")
+    dt.add_argument("--out", default=None, metavar="DIR",
+                    help="also write features.csv, detect.md, detect.json and roc.png there")
     dt.add_argument("--json", action="store_true", help="one JSON line per (statistic, subset, positives) cell")
     dt.set_defaults(fn=cmd_detect)
     ex = sub.add_parser("export", help="a study store's finished runs as CSV (or Parquet with pyarrow)")

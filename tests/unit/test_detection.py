@@ -96,3 +96,14 @@ def test_detect_bad_input_exits_2(tmp_path, capsys):
     assert cli.main(["detect", "--db", str(tmp_path / "s.sqlite")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "attacked" in err
+
+
+def test_the_published_features_csv_recomputes_the_same_cells(tmp_path):
+    runs, feats = _population(shift=2.0)
+    rows, _ = det.population(runs, feats)
+    path = str(tmp_path / "features.csv")
+    det.write_features(path, {"monitor": rows})
+    back = det.read_features(path)
+    a = det.evaluate(rows, "monitor", reps=100)
+    b = det.evaluate(back["monitor"], "monitor", reps=100)
+    assert a == b

@@ -261,6 +261,41 @@ def markdown(cells: list[dict], subsets: Sequence[str] = ()) -> str:
     return "\n".join(out)
 
 
+# -- the published form: one row per (regime, run) with its features ------------------------------
+RUN_FIELDS = ("case_id", "seed", "env", "algo", "task", "attack", "intervention", "threat", "total_timesteps",
+              "asr", "btp")
+
+
+def write_features(path: str, regimes: dict[str, list[dict]]) -> None:
+    """What `pbd detect --features` needs to recompute every figure: each run's fields and features."""
+    import csv
+
+    names = sorted({k for rows in regimes.values() for r in rows for k in r["features"]})
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(["regime", *RUN_FIELDS, *names])
+        for reg, rows in regimes.items():
+            for r in rows:
+                w.writerow([reg, *(r.get(k, "") for k in RUN_FIELDS),
+                            *(repr(float(r["features"][n])) if n in r["features"] else "" for n in names)])
+
+
+def read_features(path: str) -> dict[str, list[dict]]:
+    import csv
+
+    out: dict[str, list[dict]] = defaultdict(list)
+    with open(path, newline="", encoding="utf-8") as f:
+        rd = csv.DictReader(f)
+        for row in rd:
+            r = {k: row[k] for k in RUN_FIELDS}
+            r["seed"], r["asr"] = int(r["seed"]), float(r["asr"] or 0.0)
+            r["features"] = {k: float(v) for k, v in row.items() if k not in RUN_FIELDS and k != "regime" and v != ""}
+            out[row["regime"]].append(r)
+    if not out:
+        raise ValueError("no rows")
+    return dict(out)
+
+
 # -- inputs from a store ---------------------------------------------------------------------------
 def monitor_features(db: Any, runs: list[dict]) -> dict[tuple, dict[str, float]]:
     """(case_id, seed) -> the monitor regime's features, from a store's pathology series."""
