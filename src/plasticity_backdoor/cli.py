@@ -786,6 +786,11 @@ def cmd_detect(args: argparse.Namespace) -> int:
     if args.regime != "both":
         regimes = {k: v for k, v in regimes.items() if k == args.regime}
     cells = [c for reg, rows in regimes.items() if rows for c in det.evaluate(rows, reg, args.asr_min, args.reps)]
+    if not any(c["auroc"] is not None for c in cells):
+        seeds = sorted({int(r["seed"]) for rows in regimes.values() for r in rows})
+        raise ConfigError("no statistic could be scored: each (env, intervention, threat, budget) group needs at "
+                          f"least 2 clean runs among the calibration seeds (the lower half of {seeds}) and attacked "
+                          "and clean runs among the others; run at least 4 seeds (the detect grid runs 10)")
     if args.out:
         os.makedirs(args.out, exist_ok=True)
         det.write_features(os.path.join(args.out, "features.csv"), regimes)
