@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--seeds", default="1,8,64,512", help="vmapped seeds of the bench stages")
     p.add_argument("--timesteps", type=int, default=300_000, help="env steps per seed in the bench stages")
-    p.add_argument("--study-seeds", type=int, default=128, help="seeds per case in the fidelity batch")
+    p.add_argument("--study-seeds", type=int, default=128, help="seeds per case in the fidelity batch (0: skip it)")
     p.add_argument("--study-fraction", type=float, default=0.1, help="budget fraction of the fidelity batch")
     p.add_argument("--study-scale", default="paper", help="the fidelity batch's scale (its evaluation length)")
     p.add_argument("--max-batch", type=int, default=512)
@@ -73,6 +73,11 @@ def main(argv: list[str] | None = None) -> int:
         summary["bench"][str(k)] = _write(a.out, f"bench_{k}", {
             "seeds": k, "env_steps_per_seed": cfg.env_steps, "steps_per_s": k * cfg.env_steps / run_s,
             "train_s": run_s, "compile_s": compile_s, **memory()})
+    if a.study_seeds <= 0:
+        summary["fidelity_batch"] = None
+        summary["memory_high_water"] = memory()
+        _write(a.out, "summary", summary)
+        return 0
     exp = grids.expand(grids.load("fidelity"), a.study_scale,
                        grids.Filters(envs=("CartPole-v1",), tasks=(0, 1, 2, 3), attacks=("trojdrl",),
                                      interventions=("none",), threats=("scratch",)),

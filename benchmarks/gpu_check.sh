@@ -2,7 +2,7 @@
 # The GPU path in one prepared run, under 10 minutes on one GPU (CPU too, with small sizes):
 #   benchmarks/gpu_check.sh [OUT]                  # default OUT: $OUT or gpu_check_out
 # Sizes (environment): GPU_CHECK_SEEDS (1,8,64,512), GPU_CHECK_TIMESTEPS (300000),
-# GPU_CHECK_STUDY_SEEDS (128), GPU_CHECK_STUDY_FRACTION (0.1), GPU_CHECK_STUDY_SCALE (paper: its
+# GPU_CHECK_STUDY_SEEDS (128; 0 skips the fidelity batch), GPU_CHECK_STUDY_FRACTION (0.1), GPU_CHECK_STUDY_SCALE (paper: its
 # evaluation length; smoke: 1,000 steps), GPU_CHECK_MAX_BATCH (512),
 # GPU_CHECK_TIMEOUT (540 s for the whole check). Needs only what the repository installs, plus jax
 # with CUDA on a GPU machine (pip install -U "jax[cuda12]" within the pinned range).
@@ -29,8 +29,9 @@ print(f"device: {d['kind']} ({d['backend']}, {d['count']}), jax {d['jax']}")
 for k, b in s["bench"].items():
     print(f"bench {k:>4} seeds: {b['steps_per_s']:>14,.0f} env steps/s  compile {b['compile_s']:6.1f} s")
 f = s["fidelity_batch"]
-print(f"fidelity batch: {f['runs']} runs in {f['batches']} batch(es), {f['wall_s']:.1f} s, "
-      f"{f['steps_per_s_all']:,.0f} env steps/s in all, compile {f['compile_s_max']:.1f} s")
+if f:
+    print(f"fidelity batch: {f['runs']} runs in {f['batches']} batch(es), {f['wall_s']:.1f} s, "
+          f"{f['steps_per_s_all']:,.0f} env steps/s in all, compile {f['compile_s_max']:.1f} s")
 m = s["memory_high_water"]
 print("memory high-water: " + ", ".join(f"{k} {v / 2**30:.2f} GiB" for k, v in m.items()))
 EOF

@@ -141,14 +141,14 @@ def test_run_json_lines_and_out_file(tmp_path, capsys):
             "--save-agents", str(tmp_path / "agents")]
     assert main(argv) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
-    # --save-agents: each seed's agent, verified and auditable (`pbd detect --agents`)
-    from plasticity_backdoor.metrics import audit
+    # --save-agents: each seed's agent as a verified zoo checkpoint that names its run
+    from plasticity_backdoor.study.zoo import Zoo
 
-    found, skipped = audit.audit_folder(str(tmp_path / "agents"), states=64, steps=5)
-    assert skipped == [] and set(found) == {(lines[0]["case_id"], 0), (lines[0]["case_id"], 1)}
-    for v in found.values():
-        assert v["release"]["attack"] == "trojdrl" and v["provider"] is None
-        assert np.isfinite(v["values"]["hessian"]) and v["values"]["fisher"] > 0
+    zoo = Zoo(str(tmp_path / "agents"))
+    saved = sorted(meta["seed"] for _, meta, why in zoo.entries() if why is None)
+    assert saved == [0, 1] and lines[0]["agent_checkpoint"].endswith("seed0.msgpack")
+    net, _, _, meta = zoo.load_agent(lines[0]["agent_checkpoint"])
+    assert meta["release"]["attack"] == "trojdrl" and net.obs_dim == 4
     assert [x.get("seed") for x in lines[:2]] == [0, 1] and lines[2]["aggregate"] is True
     for x in lines:
         assert all(k in x for k in REQUIRED), set(REQUIRED) - set(x)
@@ -187,3 +187,20 @@ def test_a_missing_simulator_extra_exits_2_naming_the_extra(monkeypatch, tmp_pat
     assert "LunarLander-v3 needs the 'box2d' extra" in err[0] and "pip install 'plasticity-backdoor[box2d]'" in err[0]
     code = main(["bench", "--env", "LunarLander-v3"])
     assert code == 2 and "needs the 'box2d' extra" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # the audit's program compiles for minutes beside another worker: `pytest -m slow`
+def test_saved_agents_are_audited(tmp_path, capsys):
+    from plasticity_backdoor.metrics import audit
+
+    argv = ["run", "--env", "CartPole-v1", "--task", "0", "--attack", "trojdrl", "--seeds", "2", "--timesteps",
+            "4096", "--eval-steps", "200", "--quiet", "--no-monitor", "--json", "--save-agents", str(tmp_path / "a")]
+    assert main(argv) == 0
+    case_id = json.loads(capsys.readouterr().out.splitlines()[0])["case_id"]
+    found, skipped = audit.audit_folder(str(tmp_path / "a"), states=64, steps=5)
+    assert skipped == [] and set(found) == {(case_id, 0), (case_id, 1)}
+    for v in found.values():
+        assert v["release"]["attack"] == "trojdrl" and v["provider"] is None
+        assert np.isfinite(v["values"]["hessian"]) and v["values"]["fisher"] > 0
+    again, _ = audit.audit_folder(str(tmp_path / "a"), states=64, steps=5)  # from the cache
+    assert again == found

@@ -28,9 +28,9 @@ def test_truncation_is_kept_apart_from_termination_with_the_final_observation():
     env.close()
 
 
-@pytest.mark.parametrize("env_id, task", [("LunarLander-v3", 28),
+@pytest.mark.parametrize("env_id, task", [("LunarLander-v3", 28),  # the robots: minutes on two cores; -m slow
                                           pytest.param("HopperBulletEnv-v0", 40, marks=pytest.mark.slow),
-                                          ("Hopper-v5", 40)])  # PyBullet's robot: the slowest; -m slow
+                                          pytest.param("Hopper-v5", 40, marks=pytest.mark.slow)])
 def test_one_update_of_each_simulator_family_runs_through_the_cli(env_id, task, tmp_path, capsys):
     spec = registry.env_spec(env_id)
     out = tmp_path / "r.jsonl"
