@@ -795,4 +795,4 @@ def write_report(db: str, out: str) -> dict[str, Any]:
         f.write(f"<!doctype html><html><head><meta charset='utf-8'><style>{style}</style>"
                 f"<title>Study report</title></head><body>{''.join(body)}</body></html>")
     return {"out": out, "tables": [t.name for t in tables], "figures": figs, "missing_figures": missing,
-            "runs": len(runs)}
+            "runs": len(every)}
