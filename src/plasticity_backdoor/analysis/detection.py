@@ -211,7 +211,7 @@ def evaluate(rows: list[dict], regime: str, asr_min: float = 0.5, reps: int = RE
                     sel = keep & m
                     out.append({"regime": regime, "statistic": f"{name} {score}", "subset": sub,
                                 "positives": pos_label, **_cell(sc[sel], labels[sel], envs[sel], reps, seed)})
-                for held in sorted(set(envs)):
+                for held in sorted(set(envs)) if len(set(envs)) > 1 else ():  # needs another env to calibrate
                     h, o = keep & (envs == held), keep & (envs != held)
                     neg_o = sc[o & ~labels]
                     neg_o = neg_o[np.isfinite(neg_o)]
@@ -249,9 +249,10 @@ def markdown(cells: list[dict], subsets: Sequence[str] = ()) -> str:
         for pos in sorted({c["positives"] for c in cells}, key=lambda p: p != "all"):
             sel = {(c["statistic"], c["subset"]): c for c in cells if c["regime"] == regime and c["positives"] == pos}
             stats = sorted({k[0] for k in sel})
-            first = next(iter(sel.values()))
-            out += [f"**{regime}** regime, positives: {pos} (test split: n+ {first['n_pos']}, n- {first['n_neg']} "
-                    "overall); AUROC [95% CI]", "",
+            whole = [c for (st, sub), c in sel.items() if sub == "all"]
+            n_pos, n_neg = max(c["n_pos"] for c in whole), max(c["n_neg"] for c in whole)
+            out += [f"**{regime}** regime, positives: {pos} (test split: up to n+ {n_pos}, n- {n_neg}; the TM-Post "
+                    "features have the TM-Post runs only); AUROC [95% CI]", "",
                     "| statistic | TPR@5%FPR | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
             for st in stats:
                 allc = sel.get((st, "all"))
