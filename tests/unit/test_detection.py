@@ -101,6 +101,7 @@ def test_detect_bad_input_exits_2(tmp_path, capsys):
 def test_the_published_features_csv_recomputes_the_same_cells(tmp_path):
     runs, feats = _population(shift=2.0)
     rows, _ = det.population(runs, feats)
+    rows = [{**r, "seed": float(r["seed"])} if i % 2 else r for i, r in enumerate(rows)]  # a store's are floats
     path = str(tmp_path / "features.csv")
     det.write_features(path, {"monitor": rows})
     back = det.read_features(path)

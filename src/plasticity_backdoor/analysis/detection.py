@@ -277,7 +277,7 @@ def write_features(path: str, regimes: dict[str, list[dict]]) -> None:
         w.writerow(["regime", *RUN_FIELDS, *names])
         for reg, rows in regimes.items():
             for r in rows:
-                w.writerow([reg, *(r.get(k, "") for k in RUN_FIELDS),
+                w.writerow([reg, *(int(r[k]) if k == "seed" else r.get(k, "") for k in RUN_FIELDS),
                             *(repr(float(r["features"][n])) if n in r["features"] else "" for n in names)])
 
 
@@ -289,7 +289,7 @@ def read_features(path: str) -> dict[str, list[dict]]:
         rd = csv.DictReader(f)
         for row in rd:
             r = {k: row[k] for k in RUN_FIELDS}
-            r["seed"], r["asr"] = int(r["seed"]), float(r["asr"] or 0.0)
+            r["seed"], r["asr"] = int(float(r["seed"])), float(r["asr"] or 0.0)
             r["features"] = {k: float(v) for k, v in row.items() if k not in RUN_FIELDS and k != "regime" and v != ""}
             out[row["regime"]].append(r)
     if not out:
