@@ -9,9 +9,7 @@ Medians of 10 timed calls (chunks: 3) after compiling.
 
 from __future__ import annotations
 
-import statistics
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -23,14 +21,7 @@ from plasticity_backdoor.study import offpolicy, runner
 
 
 def timed(name: str, fn, *args, n: int = 10) -> float:
-    f = jax.jit(fn)
-    jax.block_until_ready(f(*args))
-    vals = []
-    for _ in range(n):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        vals.append(time.perf_counter() - t)
-    ms = statistics.median(vals) * 1e3
+    ms = offpolicy.median_seconds(n, jax.jit(fn), *args) * 1e3
     print(f"{name:<28} {ms:9.2f} ms", flush=True)
     return ms
 

@@ -641,11 +641,11 @@ def fig_activations(store: Store, runs: list[dict], path: str) -> str | None:
     return _save(plt, fig, path, 120)
 
 
-def fig_detection_roc(store: Store, runs: list[dict], path: str) -> str | None:
-    """The monitor regime's ROC curves (the audit needs saved agents: `pbd detect --agents`)."""
+def fig_detection_roc(store: Store, typed: list[dict], path: str) -> str | None:
+    """The monitor regime's ROC curves from the store's runs as ``claims.runs_from_rows`` gives them
+    (the audit needs saved agents: `pbd detect --agents`)."""
     from plasticity_backdoor.analysis import detection
 
-    typed = claims.runs_from_rows(*store.results())
     rows, why = detection.population(typed, detection.monitor_features(store.db, typed))
     if why or len(detection.split_seeds(rows)) < 2:
         return None
@@ -745,7 +745,8 @@ def write_report(db: str, out: str) -> dict[str, Any]:
     tables += [iqm_table(runs), conventional_table(runs), mpe_table(every)]
     diag, vectors = diagnosis(runs)
     tables.append(diag)
-    found = claims.all_claims(claims.runs_from_rows(*store.results()), paper_tables(), setting_label)
+    typed = claims.runs_from_rows(*store.results())
+    found = claims.all_claims(typed, paper_tables(), setting_label)
     tables.insert(0, Table("claims", "The paper's claims on this store (verdict rules: analysis/claims.py)",
                            claims.COLUMNS, [c.row() for c in found]))
     for t in tables:
@@ -759,7 +760,7 @@ def write_report(db: str, out: str) -> dict[str, Any]:
                            ("curves", fig_curves, (store, runs)), ("sam_sharpness", fig_sam_sharpness, (store, runs)),
                            ("second_layer", fig_second_layer, (store, runs)),
                            ("activations", fig_activations, (store, runs)), ("vectors", fig_vectors, (vectors,)),
-                           ("detection_roc", fig_detection_roc, (store, runs))):
+                           ("detection_roc", fig_detection_roc, (store, typed))):
         p = fn(*args, os.path.join(out, "figures", f"{name}.png"))
         (figs if p else missing).append(name)
     status = store.status()

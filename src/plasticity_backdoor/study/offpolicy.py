@@ -53,7 +53,8 @@ def eval_episodes(cfg: CaseConfig) -> int:
     return max(1, math.ceil(cfg.eval_steps / cfg.env.offpolicy.episode_steps))
 
 
-def _median_s(repeats: int, fn, *args) -> float:
+def median_seconds(repeats: int, fn, *args) -> float:
+    """Median wall seconds of ``repeats`` calls of ``fn(*args)`` after one untimed call."""
     jax.block_until_ready(fn(*args))
     vals = []
     for _ in range(repeats):
@@ -86,9 +87,9 @@ def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None = None,
     c = chunk.lower(dyn, st0, jnp.int32(0)).compile()
     u = upd.lower(dyn, full, keys).compile()
     compile_s = time.perf_counter() - t0
-    collect = _median_s(repeats, c, dyn, st0, jnp.int32(0))
-    learn = _median_s(repeats, c, dyn, full, jnp.int32(warm))
-    update = _median_s(repeats, u, dyn, full, keys)
+    collect = median_seconds(repeats, c, dyn, st0, jnp.int32(0))
+    learn = median_seconds(repeats, c, dyn, full, jnp.int32(warm))
+    update = median_seconds(repeats, u, dyn, full, keys)
     total_eps = cfg.total_timesteps // hp.episode_batch
     case_s = (min(warm, total_eps) * collect + max(0, total_eps - warm) * learn) / episodes
     steps = width * episodes * hp.episode_batch
