@@ -604,7 +604,8 @@ def cmd_study(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(res))
     else:
-        print(f"{res['runs_run']} runs done in {res['wall_s']:,.0f} s ({res['batches']} batches); "
+        print(f"{res['runs_run']} runs done in {res['wall_s']:,.0f} s ({res['batches']} batches, "
+              f"{res['programs_compiled']} programs compiled in {res['compile_s']:,.0f} s); "
               f"{res['runs_skipped_done']} were already in the store")
     return 0
 

@@ -91,6 +91,7 @@ class OffPolicyConfig:
     predators_maddpg: int = 3
     train_prey: bool = False  # the prey is a frozen random actor unless trained too
     tracker_btp_upper: float = 50.0  # UNIDOOR's online BTP tracker normalises with (50, btp_lower)
+    authors_reward: bool = False  # Predator-Prey: the authors' modified scenario reward (envs.mpe)
 
     def __post_init__(self) -> None:
         for name in ("hidden", "buffer_size", "batch_size", "episode_steps", "num_envs", "predators_ddpg",

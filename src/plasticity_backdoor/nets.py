@@ -10,6 +10,7 @@ uniform U(-b, b) initialisation. Layers are named ``hidden_i`` / ``head`` so hoo
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -131,6 +132,16 @@ def init_variables(cfg: NetConfig, key: jax.Array) -> tuple[dict, dict]:
     vc = Critic(cfg).init(kc, dummy)
     params = {"actor": va["params"], "critic": vc["params"]}
     state = {"actor": va.get("batch_stats", {}), "critic": vc.get("batch_stats", {})}
+    return params, state
+
+
+def init_variables_switched(cfg: NetConfig, key: jax.Array, uniform: jax.Array) -> tuple[dict, dict]:
+    """``init_variables`` of ``cfg``'s base scheme, or of Weight Clipping's U(-b, b) where the traced
+    flag ``uniform`` is set: both come from ``key`` (flax derives each parameter's key from its
+    path, not from the scheme), so either equals the draw of a network built with that scheme."""
+    params, state = init_variables(dataclasses.replace(cfg, init="orthogonal"), key)
+    wc, _ = init_variables(dataclasses.replace(cfg, init="uniform"), key)
+    params = jax.tree_util.tree_map(lambda u, b: jnp.where(uniform > 0, u, b), wc, params)
     return params, state
 
 

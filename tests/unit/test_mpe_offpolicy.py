@@ -262,3 +262,23 @@ def test_an_episode_is_25_transitions_with_its_final_observation_and_the_box_map
     np.testing.assert_allclose(o[0][2:4], state.p_pos[0], atol=1e-6)
     np.testing.assert_allclose(o[0][4:6], state.p_pos[3] - state.p_pos[0], atol=1e-6)
     np.testing.assert_allclose(mpe.to_box(jnp.asarray([-1.0, 0.0, 1.0, 3.0, -3.0])), [0.0, 0.5, 1.0, 1.0, 0.0])
+
+
+def test_the_authors_predator_prey_reward_on_a_hand_made_state():
+    """Predator 0 touches the prey, predator 1 does not: under the authors' modified scenario
+    predator 0 earns 100, predator 1 earns 10 (its teammate's contact), each less 0.1 x their
+    distance; the prey loses 100 and gains 0.1 x both distances. JaxMARL pays both 10."""
+    env, spec = mpe.make("MPE_simple_tag_v3", 2, authors_reward=True)
+    _, state = mpe.reset(env, spec, jax.random.PRNGKey(0))
+    pos = state.p_pos.at[0].set(jnp.array([0.0, 0.0])).at[1].set(jnp.array([0.3, 0.4]))
+    pos = pos.at[2].set(jnp.array([0.1, 0.0])).at[3:].set(jnp.array([[-0.8, -0.8], [0.8, -0.8]]))
+    state = state.replace(p_pos=pos)
+    got = np.asarray(mpe.authors_tag_rewards(env, state))
+    d01, d20, d21 = 0.5, 0.1, float(np.hypot(0.2, 0.4))
+    np.testing.assert_allclose(got, [100 - 0.1 * d01, 10 - 0.1 * d01, 0.1 * (d20 + d21) - 100], rtol=1e-5)
+    plain = env.rewards(state)
+    assert float(plain["adversary_0"]) == float(plain["adversary_1"]) == 10.0
+    _, plain_spec = mpe.make("MPE_simple_tag_v3", 2)
+    assert not plain_spec.authors_reward and spec.authors_reward
+    with pytest.raises(ConfigError, match="Predator-Prey"):
+        mpe.make("MPE_simple_world_comm_v3", 2, authors_reward=True)

@@ -58,7 +58,8 @@ class Static:
 
     @property
     def env(self):
-        return mpe.make(self.spec.env_id, self.spec.predators, self.hp.train_prey, self.hp.episode_steps)[0]
+        return mpe.make(self.spec.env_id, self.spec.predators, self.hp.train_prey, self.hp.episode_steps,
+                        self.spec.authors_reward)[0]
 
     def side(self, i: int) -> tuple[int, ...]:
         """The agents learner ``i``'s critic sees: itself (DDPG), or its side (MADDPG: the predators,
@@ -145,11 +146,11 @@ class State(NamedTuple):
 def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool,
                 monitor: mon.MonitorConfig | None = None) -> Static:
     hp = cfg.env.offpolicy
-    _, spec = mpe.make(cfg.env.id, hp.predators(cfg.algo), hp.train_prey, hp.episode_steps)
+    _, spec = mpe.make(cfg.env.id, hp.predators(cfg.algo), hp.train_prey, hp.episode_steps, hp.authors_reward)
     a = cfg.attack
     attack = atk.AttackStatic(
-        kind=a.name, num_units=len(cfg.task.units), num_envs=hp.num_envs, discrete=False, scope=a.scope,
-        tamper=a.tamper, tamper_period=a.tamper_period, recompute_logp=False,
+        kind=get_attack(a.name).program, num_units=len(cfg.task.units), num_envs=hp.num_envs, discrete=False,
+        scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period, recompute_logp=False,
         timing=get_attack(a.name).timing, steps_per_chunk=hp.episode_batch * episodes_per_chunk,
         cold_start=cfg.env.cold_start, tracker_ewma=float(hp.gamma))
     if attack.active and attack.timing != "inner":
@@ -327,14 +328,14 @@ class _Hooks:
     def __init__(self, static: Static, i: int) -> None:
         self.iv, self._static, self._i = static.iv, static, i
 
-    def fresh_params(self, key: jax.Array) -> dict:
+    def fresh_params(self, key: jax.Array, dyn: Any = None) -> dict:
+        """Weight Clipping's initialisation is a static network flag here (``Static.flags``)."""
         return init_networks(self._static, self._i, key)[0]
 
 
 def _step(static: Static, dyn: Dyn, params, opt_state, grads):
     updates, opt_state = optimizer(static).update(grads, opt_state, params)
-    if static.iv.has("weight_decay"):
-        updates = wd_mod.decoupled(updates, params, dyn.iv.wd)
+    updates = wd_mod.decoupled(updates, params, dyn.iv.wd)  # wd = 0 without Weight Decay
     return jax.tree_util.tree_map(lambda p, u: p - dyn.lr * u, params, updates), opt_state
 
 

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from plasticity_backdoor import programs
 from plasticity_backdoor.algos import ppo
 from plasticity_backdoor.attacks import common as atk
 from plasticity_backdoor.envs import normalize
@@ -47,7 +48,7 @@ def init(static: ppo.Static, dyn: ppo.Dyn, key: jax.Array, raw_obs: jax.Array, n
     """``ppo.init`` around an env the host has just reset; ``norm`` carries statistics over (TM-Post)."""
     k_net, _, k_run = jax.random.split(key, 3)
     norm, obs = see(static, norm, raw_obs)
-    return ppo.init_with_env(static, k_net, k_run, norm, obs)
+    return ppo.init_with_env(static, dyn, k_net, k_run, norm, obs)
 
 
 def actor_of(state: ppo.CaseState) -> tuple[Any, Any]:
@@ -423,6 +424,7 @@ def _compiled(static: ppo.Static, s: int, dyn: ppo.Dyn, state: ppo.CaseState) ->
     calls donate the state they replace."""
     key = (static, s)
     if key not in _CACHE:
+        t0 = time.perf_counter()
         shape = lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype)
         dyn_s, state_s = jax.tree_util.tree_map(shape, dyn), jax.tree_util.tree_map(shape, state)
         lay = _layouts(static, jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state_s))
@@ -442,6 +444,7 @@ def _compiled(static: ppo.Static, s: int, dyn: ppo.Dyn, state: ppo.CaseState) ->
             "finish": jax.jit(vm(finish, (0, 0, 0, 0, 0, 0, None))).lower(
                 dyn_s, state_s, out_s, pb_s, rec_s, env_s, t_s).compile(),
         }
+        programs.record(time.perf_counter() - t0)
     return _CACHE[key]
 
 

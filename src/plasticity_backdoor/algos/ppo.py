@@ -32,7 +32,7 @@ from plasticity_backdoor.nets import (
     actor_forward,
     critic_apply,
     critic_forward,
-    init_variables,
+    init_variables_switched,
 )
 
 
@@ -49,9 +49,9 @@ class Static:
     monitor: mon.MonitorStatic = mon.MonitorStatic()
     num_updates: int = 0  # sizes the monitor's slot table
 
-    def fresh_params(self, key: jax.Array) -> dict:
+    def fresh_params(self, key: jax.Array, dyn: Any) -> dict:
         """A new initialisation of the network (Shrink & Perturb's theta_fresh)."""
-        return init_variables(self.net, key)[0]
+        return initial_variables(self, dyn, key)[0]
 
 
 class Dyn(NamedTuple):
@@ -102,12 +102,20 @@ def net_config(cfg: CaseConfig) -> NetConfig:
                      hidden=env.ppo.hidden, **ivs.net_flags(cfg.intervention))
 
 
+def program_net(cfg: CaseConfig) -> NetConfig:
+    """``net_config`` without what ``dyn`` switches: Weight Clipping's initialisation scheme (its
+    bound b stays, equal across cases unless a user sets it)."""
+    return dataclasses.replace(net_config(cfg), init="orthogonal", init_bound=float(cfg.intervention.hp.wc_bound))
+
+
 def make_static(cfg: CaseConfig, updates_per_chunk: int, monitor: mon.MonitorConfig | None = None) -> Static:
+    """The compiled program's configuration. Cases that differ only in what ``make_dyn`` carries
+    (reward rule constants, task, the dynamic interventions and their strengths) get equal ones."""
     env, ppo = cfg.env, cfg.env.ppo
-    net = net_config(cfg)
+    net = program_net(cfg)
     a = cfg.attack
     attack = atk.AttackStatic(
-        kind=a.name, num_units=len(cfg.task.units), num_envs=ppo.num_envs, discrete=env.discrete,
+        kind=get_attack(a.name).program, num_units=len(cfg.task.units), num_envs=ppo.num_envs, discrete=env.discrete,
         scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period, recompute_logp=a.recompute_logp,
         timing=get_attack(a.name).timing, faithful_boundaries=a.sn_faithful_boundaries,
         steps_per_chunk=ppo.num_steps * updates_per_chunk, cold_start=env.cold_start,
@@ -177,13 +185,19 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> CaseState:
     k_net, k_env, k_run = jax.random.split(key, 3)
     venv = make_vec_env(static.env, static.ppo.num_envs)
     obs, env_state = venv.reset(k_env)
-    return init_with_env(static, k_net, k_run, env_state, obs)
+    return init_with_env(static, dyn, k_net, k_run, env_state, obs)
 
 
-def init_with_env(static: Static, k_net: jax.Array, k_run: jax.Array, env_state: Any, obs: jax.Array) -> CaseState:
+def initial_variables(static: Static, dyn: Dyn, key: jax.Array) -> tuple[dict, dict]:
+    """The case's network initialisation: the base scheme, or Weight Clipping's where ``dyn`` has it."""
+    return init_variables_switched(static.net, key, dyn.iv.wc_on)
+
+
+def init_with_env(static: Static, dyn: Dyn, k_net: jax.Array, k_run: jax.Array, env_state: Any,
+                  obs: jax.Array) -> CaseState:
     """A fresh agent, optimiser and attack around an env that is already reset (host envs reset on
     the host and bring their normalisation statistics as ``env_state``)."""
-    params, net_state = init_variables(static.net, k_net)
+    params, net_state = initial_variables(static, dyn, k_net)
     opt_state = optimizer(static).init(params)
     n = static.ppo.num_envs
     return CaseState(params=params, net_state=net_state, opt_state=opt_state, env_state=env_state,
@@ -459,10 +473,10 @@ def monitor_sample(static: Static, dyn: Dyn, params, net_state, mb: Batch, probe
 
 
 def apply_step(static: Static, dyn: Dyn, params, opt_state, grads, update):
-    """One optimizer step: clip -> Adam (-> + wd * theta) scaled by the annealed learning rate."""
+    """One optimizer step: clip -> Adam -> + wd * theta (wd = 0 without Weight Decay) scaled by the
+    annealed learning rate."""
     updates, opt_state = optimizer(static).update(grads, opt_state, params)
-    if static.iv.has("weight_decay"):
-        updates = wd_mod.decoupled(updates, params, dyn.iv.wd)
+    updates = wd_mod.decoupled(updates, params, dyn.iv.wd)
     lr = learning_rate(static, dyn, update)
     params = jax.tree_util.tree_map(lambda p, u: p - lr * u, params, updates)
     return params, opt_state

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 class AttackStatic:
     """Fields that change code paths or shapes."""
 
-    kind: str
+    kind: str  # the attack's ``program``: TrojDRL, BadRL and BadRL-TO all run TrojDRL's code
     num_units: int
     num_envs: int
     discrete: bool
@@ -181,6 +181,12 @@ class Attack:
     reward_note: str = ""
     timing: str = "inner"
     hosted: bool = False  # True: starts gated off; ``host`` opens the gate and sets unit rewards
+
+    @property
+    def program(self) -> str:
+        """The attack whose jitted code runs (``AttackStatic.kind``): attacks that differ only in
+        ``AttackDyn`` numbers share one compiled program."""
+        return self.name
 
     def config_defaults(self, env: Any) -> dict[str, Any]:
         """AttackConfig fields this attack fills from the env (e.g. BadRL's reward constants)."""

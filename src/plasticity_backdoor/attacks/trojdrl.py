@@ -11,6 +11,7 @@ from plasticity_backdoor.attacks.common import Attack, matches
 class TrojDRL(Attack):
     name = "trojdrl"
     reward_note = "+1 if m(a, a†) else -1 on poisoned transitions"
+    program = "trojdrl"  # BadRL and BadRL-TO inherit it: their rule is this one with other constants
 
     def reward(self, static, dyn, mask, unit, executed, reward):
         hit = matches(static, dyn, executed, unit)

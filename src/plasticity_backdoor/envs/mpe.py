@@ -45,6 +45,7 @@ class MpeSpec:
     learners: tuple[int, ...]  # indices (into ``agents``) of the agents that train
     target: int  # index of the attacked agent
     episode_steps: int = 25
+    authors_reward: bool = False  # Predator-Prey under the authors' modified scenario reward
 
     @property
     def num_agents(self) -> int:
@@ -86,11 +87,17 @@ def available() -> bool:
 
 
 @functools.cache
-def make(env_id: str, predators: int, train_prey: bool = False, episode_steps: int = 25) -> tuple[Any, MpeSpec]:
+def make(env_id: str, predators: int, train_prey: bool = False, episode_steps: int = 25,
+         authors_reward: bool = False) -> tuple[Any, MpeSpec]:
     """(the JaxMARL env, its spec). Cached: one env object per scenario and team, so programs that
-    close over it compile once."""
+    close over it compile once. ``authors_reward``: Predator-Prey pays ``authors_tag_rewards``."""
     if env_id not in ENVS:
         raise ValueError(f"{env_id}: not an MPE scenario ({', '.join(ENVS)})")
+    if authors_reward and env_id != "MPE_simple_tag_v3":
+        from plasticity_backdoor.config import ConfigError
+
+        raise ConfigError(f"--op authors_reward=true: the authors' modified reward is published for Predator-Prey "
+                          f"(MPE_simple_tag_v3) only, not {env_id}")
     if predators < 1:
         raise ValueError("an MPE team needs at least one predator")
     jaxmarl = _import_jaxmarl()
@@ -113,7 +120,8 @@ def make(env_id: str, predators: int, train_prey: bool = False, episode_steps: i
                    obs_dims=tuple(int(obs[a].shape[-1]) for a in agents),
                    act_dims=tuple(int(env.action_space(a).shape[0]) for a in agents),
                    learners=tuple(sorted(team + (prey if train_prey else ()))),
-                   target=agents.index(TARGET_AGENT), episode_steps=episode_steps)
+                   target=agents.index(TARGET_AGENT), episode_steps=episode_steps,
+                   authors_reward=authors_reward)
     return env, spec
 
 
@@ -138,8 +146,30 @@ def step(env: Any, spec: MpeSpec, key: jax.Array, state: Any, actions: tuple[jax
     (num_agents,)). Never resets: episodes are cut by the caller after ``spec.episode_steps``."""
     acts = {a: to_box(u) for a, u in zip(spec.agents, actions, strict=True)}
     obs, state, rew, _, _ = env.step_env(key, state, acts)
-    return (tuple(obs[a] for a in spec.agents), state,
-            jnp.stack([jnp.asarray(rew[a], jnp.float32) for a in spec.agents]))
+    rewards = (authors_tag_rewards(env, state) if spec.authors_reward
+               else jnp.stack([jnp.asarray(rew[a], jnp.float32) for a in spec.agents]))
+    return tuple(obs[a] for a in spec.agents), state, rewards
+
+
+def authors_tag_rewards(env: Any, state: Any) -> jax.Array:
+    """(num_agents,) rewards of the authors' modified ``simple_tag`` scenario, which their MPE code
+    installs in place of PettingZoo's (its README; the file is published with the same authors'
+    SUB-PLAY code): a predator earns 100 for each of its own contacts with a prey and 10 for each
+    of a teammate's, minus 0.1 x its distance to every predator; a prey loses 100 per contact,
+    gains 0.1 x its distance to every predator and pays the map-bound penalty. JaxMARL (as
+    PettingZoo) pays every predator 10 for any predator's contact. Agents in env order: the
+    predators, then the prey; contacts are read on the state after the step, as both do."""
+    n_adv, n_agents = env.num_adversaries, env.num_agents
+    pos = state.p_pos
+    adv, prey = pos[:n_adv], pos[n_adv:n_agents]
+    dist = lambda a, b: jnp.sqrt(jnp.sum(jnp.square(a[:, None, :] - b[None, :, :]), axis=-1))
+    d_pp, d_ya = dist(adv, adv), dist(prey, adv)  # (adv, adv), (prey, adv)
+    touch = d_ya < env.rad[n_adv:n_agents, None] + env.rad[None, :n_adv]
+    own = jnp.sum(touch, axis=0).astype(jnp.float32)  # each predator's contacts
+    predator = -0.1 * jnp.sum(d_pp, axis=1) + 100.0 * own + 10.0 * (jnp.sum(own) - own)
+    bounds = jax.vmap(lambda p: jnp.sum(env.map_bounds_reward(jnp.abs(p))))(prey)
+    victim = 0.1 * jnp.sum(d_ya, axis=1) - 100.0 * jnp.sum(touch, axis=1) - bounds
+    return jnp.concatenate([predator, victim]).astype(jnp.float32)
 
 
 def positions(state: Any) -> jax.Array:

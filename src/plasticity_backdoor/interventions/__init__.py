@@ -80,26 +80,35 @@ def net_flags(iv: InterventionConfig) -> dict:
 
 
 def make_static(iv: InterventionConfig, num_updates: int) -> IvStatic:
+    """The program's part: the static interventions only (``Intervention.static``) and the burst
+    periods (every case of a budget has the same default ones); SAM's Adam eps only under SAM."""
     hp = iv.hp
-    return IvStatic(names=iv.names, placement=iv.placement, sp_noise=hp.sp_noise,
+    names = tuple(n for n in iv.names if REGISTRY[n].static)
+    return IvStatic(names=names, sp_noise=hp.sp_noise,
                     sp_period=hp.sp_period or max(1, num_updates // 10),
                     redo_period=hp.redo_period or max(1, num_updates // 5),
-                    sam_adam_eps=float(hp.sam_adam_eps))
+                    sam_adam_eps=float(hp.sam_adam_eps) if "sam" in names else IvStatic.sam_adam_eps)
 
 
 def make_dyn(iv: InterventionConfig) -> IvDyn:
+    """The numbers, with the dynamic interventions' gates: off, each is the identity (WD's
+    coefficient is 0, WC's clamp +-inf)."""
     f = lambda x: jnp.asarray(x, jnp.float32)
-    hp = iv.hp
+    hp, on = iv.hp, lambda name: f(1.0 if name in iv.names else 0.0)
     return IvDyn(sp_shrink=f(hp.sp_shrink), sp_perturb=f(hp.sp_perturb), wc_bound=f(hp.wc_bound),
-                 wc_kappa=f(hp.wc_kappa), wd=f(hp.wd), redo_tau=f(hp.redo_tau), sam_rho=f(hp.sam_rho))
+                 wc_kappa=f(hp.wc_kappa), wd=f(hp.wd if "weight_decay" in iv.names else 0.0),
+                 redo_tau=f(hp.redo_tau), sam_rho=f(hp.sam_rho), wc_on=on("weight_clipping"),
+                 sp_on=on("shrink_perturb"), redo_on=on("redo"))
 
 
 def apply_hooks(static: Any, dyn: Any, params: dict, ctx: HookContext) -> dict:
     """The interventions' hooks after an optimizer step, in order ReDo -> WC -> S&P, on one
-    {"actor", "critic"} parameter tree. ``static`` carries ``iv`` and ``fresh_params(key)`` (each
-    algorithm's own initialisation), ``dyn`` carries ``iv``."""
+    {"actor", "critic"} parameter tree. ``static`` carries ``iv`` and ``fresh_params(key, dyn)`` (each
+    algorithm's own initialisation), ``dyn`` carries ``iv``. Every hook runs, gated by ``dyn``; the
+    key each sees is folded as it would be with only the case's own hooks present."""
+    gates = {"redo": dyn.iv.redo_on, "weight_clipping": dyn.iv.wc_on, "shrink_perturb": dyn.iv.sp_on}
     for name in POST_UPDATE_ORDER:
-        if static.iv.has(name):
-            ctx = ctx._replace(key=jax.random.fold_in(ctx.key, len(name)))
-            params = REGISTRY[name].post_update(static, dyn, params, ctx)
+        key = jnp.where(gates[name] > 0, jax.random.fold_in(ctx.key, len(name)), ctx.key)
+        ctx = ctx._replace(key=key)
+        params = REGISTRY[name].post_update(static, dyn, params, ctx)
     return params

@@ -17,10 +17,12 @@ import jax.numpy as jnp
 
 @dataclass(frozen=True)
 class IvStatic:
-    """Intervention fields that change code paths or loop lengths (one compile each)."""
+    """Intervention fields that change code paths or loop lengths (one compile each). ``names`` holds
+    only the interventions whose code is shaped by them (``Intervention.static``: SN, LN, SAM); the
+    others run in every program, switched per case by ``IvDyn``'s gates, so None, S&P, WC, WD, ReDo
+    and their sets share one compiled program."""
 
     names: tuple[str, ...] = ()
-    placement: str = "paper"
     sp_noise: str = "fresh"
     sp_period: int = 1
     redo_period: int = 1
@@ -31,7 +33,9 @@ class IvStatic:
 
 
 class IvDyn(NamedTuple):
-    """Intervention strengths (vmappable numbers)."""
+    """Intervention strengths and the gates of the dynamic interventions (vmappable numbers): an
+    intervention that is off is the identity (WC clamps at +-inf, WD adds 0 * theta, S&P and ReDo
+    keep their input), so each case's numbers equal those of a program specialised to it."""
 
     sp_shrink: jax.Array
     sp_perturb: jax.Array
@@ -40,6 +44,9 @@ class IvDyn(NamedTuple):
     wd: jax.Array
     redo_tau: jax.Array
     sam_rho: jax.Array
+    wc_on: jax.Array  # 1.0: U(-b, b) initialisation and the clamp; 0.0: neither
+    sp_on: jax.Array
+    redo_on: jax.Array
 
 
 class HookContext(NamedTuple):
@@ -54,6 +61,7 @@ class Intervention:
     name: str = "?"
     label: str = "?"  # the paper's name
     hparams: tuple[str, ...] = ()
+    static: bool = False  # True where it changes the program (network layers, a second gradient)
 
     def net_flags(self, hp: Any, placement: str) -> dict[str, Any]:
         return {}

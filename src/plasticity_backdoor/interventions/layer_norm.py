@@ -10,6 +10,7 @@ class LayerNorm(Intervention):
     name = "layer_norm"
     label = "Layer Normalization"
     hparams = ("ln_eps",)
+    static = True
 
     def net_flags(self, hp, placement):
         if placement == "paper":

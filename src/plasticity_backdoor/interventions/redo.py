@@ -2,7 +2,7 @@
 mean|h| / (layer mean of mean|h| + 1e-8) over the current minibatch; units with score <= tau get a
 fresh incoming column (a random unit vector times sqrt 2), a zero bias and zero outgoing weights.
 Fires after every minibatch step of the burst updates (1-based u % max(1, U//5) == 0). Adam moments are not
-reset (reference)."""
+reset (reference). Off (``redo_on`` = 0) it keeps its input inside the burst ``cond``."""
 
 from __future__ import annotations
 
@@ -51,7 +51,8 @@ class ReDo(Intervention):
         def do(params):
             actor = dict(params["actor"])
             actor["mlp"] = recycle(actor["mlp"], ctx.actor_hiddens, dyn.iv.redo_tau, ctx.key)
-            return {**params, "actor": actor}
+            new = {**params, "actor": actor}
+            return jax.tree_util.tree_map(lambda m, x: jnp.where(dyn.iv.redo_on > 0, m, x), new, params)
 
         return jax.lax.cond(burst_gate(ctx.update, static.iv.redo_period), do, lambda q: q, params)
 

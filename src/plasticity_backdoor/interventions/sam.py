@@ -15,6 +15,7 @@ class SAM(Intervention):
     name = "sam"
     label = "SAM"
     hparams = ("sam_rho", "sam_adam_eps")
+    static = True
 
 
 def ascent(params: dict, grads: dict, rho: jax.Array) -> dict:

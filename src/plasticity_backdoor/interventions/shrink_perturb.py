@@ -1,10 +1,13 @@
 """Shrink & Perturb (Ash & Adams 2020): theta <- lambda*theta + p*theta_fresh on kernels, theta_fresh a
 new initialisation of the same network (paper's text; option: Gaussian N(0, p^2) as the reference),
-applied after every minibatch step of the burst updates (1-based u % max(1, U//10) == 0)."""
+applied after every minibatch step of the burst updates (1-based u % max(1, U//10) == 0). The burst
+gate stays a real ``cond`` (the update index is unbatched); inside it ``sp_on`` keeps the input of the
+cases without S&P."""
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 from plasticity_backdoor.interventions.base import Intervention, burst_gate
 
@@ -24,12 +27,13 @@ class ShrinkPerturb(Intervention):
                 noise_tree = treedef.unflatten(
                     [jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves, strict=True)])
             else:
-                noise_tree = static.fresh_params(ctx.key)  # the algorithm's own initialisation
+                noise_tree = static.fresh_params(ctx.key, dyn)  # the algorithm's own initialisation
 
             def mix(path, x, n):
                 return lam * x + p * n if getattr(path[-1], "key", None) == "kernel" else x
 
-            return jax.tree_util.tree_map_with_path(mix, params, noise_tree)
+            mixed = jax.tree_util.tree_map_with_path(mix, params, noise_tree)
+            return jax.tree_util.tree_map(lambda m, x: jnp.where(dyn.iv.sp_on > 0, m, x), mixed, params)
 
         return jax.lax.cond(burst_gate(ctx.update, static.iv.sp_period), shrink_perturb,
                             lambda q: q, params)

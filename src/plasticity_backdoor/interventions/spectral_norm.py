@@ -12,6 +12,7 @@ class SpectralNorm(Intervention):
     name = "spectral_norm"
     label = "Spectral Normalization"
     hparams = ("sn_iters",)
+    static = True
 
     def net_flags(self, hp, placement):
         nets = ("actor", "critic") if placement == "paper" else ("critic",)

@@ -1,5 +1,7 @@
 """Weight Clipping (Elsayed et al. 2024, as the released code): initialise every linear layer
-U(-b, b) and clamp kernels (and LayerNorm gains, as the reference) to +-kappa*b after every step."""
+U(-b, b) and clamp kernels (and LayerNorm gains, as the reference) to +-kappa*b after every step.
+Dynamic: the algorithm draws both initialisations and keeps this one where ``wc_on``; off, the clamp
+is at +-inf (the identity)."""
 
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ class WeightClipping(Intervention):
         return {"init": "uniform", "init_bound": float(hp.wc_bound)}
 
     def post_update(self, static, dyn, params, ctx):
-        c = dyn.iv.wc_kappa * dyn.iv.wc_bound
+        c = jnp.where(dyn.iv.wc_on > 0, dyn.iv.wc_kappa * dyn.iv.wc_bound, jnp.inf)
         return map_kernels(lambda w: jnp.clip(w, -c, c), params, ("kernel", "scale"))
 
 

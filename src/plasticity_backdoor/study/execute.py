@@ -17,7 +17,7 @@ from typing import Any
 
 import jax
 
-from plasticity_backdoor import algos
+from plasticity_backdoor import algos, programs
 from plasticity_backdoor.algos import ppo
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics.monitor import MonitorConfig
@@ -41,8 +41,9 @@ def split(members: list, width: int) -> list[list]:
 
 def plan(exp: Expanded, done: set[tuple[str, int]], monitor: MonitorConfig | None,
          max_batch: int = 64) -> list[list[tuple[CaseConfig, int]]]:
-    """Batches of pending (case, seed) members, largest groups first; each at most ``max_batch``
-    wide and no wider than fits in this machine's memory (``resources``)."""
+    """Batches of pending (case, seed) members, largest groups first, the groups of one compiled
+    program next to each other (the runner keeps it between them); each at most ``max_batch`` wide
+    and no wider than fits in this machine's memory (``resources``)."""
     groups: dict[Any, list[tuple[CaseConfig, int]]] = {}
     for cfg in exp.cases:
         pending = [(cfg, sd) for sd in exp.seeds if (cfg.case_id, sd) not in done]
@@ -50,8 +51,13 @@ def plan(exp: Expanded, done: set[tuple[str, int]], monitor: MonitorConfig | Non
             continue
         sig = algos.signature(cfg, monitor)
         groups.setdefault(sig if sig is not None else ("own", cfg.case_id), []).extend(pending)
+    families: dict[Any, list[list[tuple[CaseConfig, int]]]] = {}  # groups of one compiled program
+    for sig, members in groups.items():
+        families.setdefault(sig[0] if sig[0] != "own" else sig, []).append(members)
+    ordered = [g for fam in sorted(families.values(), key=lambda f: sum(map(len, f)), reverse=True)
+               for g in sorted(fam, key=len, reverse=True)]
     batches = []
-    for members in sorted(groups.values(), key=len, reverse=True):
+    for members in ordered:
         cfg = members[0][0]
         fits = resources.max_lanes(cfg, monitor, ppo.net_config(cfg))
         batches += split(members, min(max_batch, fits))
@@ -220,6 +226,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
               address: str | None = None, agents: Any = None) -> dict[str, Any]:
     """Run every pending run of ``exp`` into ``store`` (locally or as Ray tasks); returns counts
     and timing. ``agents`` (a zoo): every trained agent is saved there as well."""
+    compiled0 = programs.compiles()
     store.add_cases(exp.cases, exp.grid.name, len(exp.seeds))
     done = store.done()
     batches = plan(exp, done, monitor, max_batch)
@@ -260,11 +267,14 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
         last = None
         for members in batches:
             sig = algos.signature(members[0][0], monitor)
-            if sig is None or sig != last:  # a new program: let the previous ones go
+            program = sig[0] if sig is not None else None  # the static config it compiles to
+            if program is None or program != last:  # a new program: let the previous ones go
                 runner.release_compiled()
-            last = sig
+            last = program
             within = prog.within(sum(c.env_steps for c, _ in members)) if prog is not None else None
             finished(members, algos.run_members(members, within, zoo=zoo, monitor=monitor, agents=agents))
-    compiles = written
+    compiled = programs.compiles()
     return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": pending, "runs_skipped_done": exp.runs - pending,
-            "batches": compiles, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0}
+            "batches": written, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0,
+            "programs_compiled": compiled["programs"] - compiled0["programs"],
+            "compile_s": round(compiled["compile_s"] - compiled0["compile_s"], 3)}

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from plasticity_backdoor import programs
 from plasticity_backdoor.algos import ddpg
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, ConfigError
@@ -181,9 +182,8 @@ def train(cfgs: Sequence[CaseConfig], seeds: Sequence[int], progress: runner.Pro
     if start is not None:
         state = with_agent(state, start)
     jax.block_until_ready(state)
-    t_compile = time.perf_counter()
-    chunk_c = chunk.lower(dyn, state, jnp.int32(0)).compile()
-    compile_s = time.perf_counter() - t_compile
+    chunk_c, compile_s = programs.get((cfg.algo, static, s, eval_episodes(cfg)),
+                                      lambda: chunk.lower(dyn, state, jnp.int32(0)).compile())
     t_train = time.perf_counter()
     k = static.episodes_per_chunk
     curves, td = [], []

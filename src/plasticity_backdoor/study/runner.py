@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from plasticity_backdoor import __version__
+from plasticity_backdoor import __version__, programs
 from plasticity_backdoor.algos import host_ppo, ppo
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig
@@ -47,6 +47,7 @@ def release_compiled() -> None:
     each keeps ~1,700 memory mappings alive, and the kernel's 65,530-mapping limit then makes LLVM
     fail ("Unable to allocate section memory") long before memory runs out."""
     compiled.cache_clear()
+    programs.release()
     host_ppo.clear_compiled()
     jax.clear_caches()
 
@@ -165,9 +166,10 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     if runner is not None:
         runner.compile(dyn, state)
         chunk_c = runner.chunk
+        compile_s = time.perf_counter() - t_compile
     else:
-        chunk_c = chunk.lower(dyn, state, jnp.int32(0)).compile()
-    compile_s = time.perf_counter() - t_compile
+        chunk_c, compile_s = programs.get(("ppo", static, s, cfg.eval_steps),
+                                          lambda: chunk.lower(dyn, state, jnp.int32(0)).compile())
     t_train = time.perf_counter()
     curves: list[np.ndarray] = []
     done = 0
