@@ -567,7 +567,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         raise ConfigError(f"grid {g.name}: nothing runnable after filters ({len(exp.skipped)} cases skipped: "
                           f"{exp.skipped[0][1] if exp.skipped else 'none'})")
     if args.list:
-        from plasticity_backdoor.study.execute import estimate, plan, providers_needed
+        from plasticity_backdoor.study.execute import estimate, plan, programs_needed, providers_needed
 
         for c in exp.cases:
             print(f"{c.case_id}  {c.threat:<7} {c.env.id:<16} Task{c.task.id:<3} {c.attack.name:<12} "
@@ -582,7 +582,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         steps = sum(c.env_steps for b in batches for c, _ in b) + sum(p.env_steps for p, _ in providers)
         print(f"total: {sum(len(b) for b in batches):,} runs to do ({exp.runs - sum(len(b) for b in batches):,} "
               f"already in {args.db}) in {len(batches)} batches, {len(providers)} providers to train; "
-              f"{steps:,} env steps")
+              f"{steps:,} env steps; {programs_needed(batches, providers, monitor)} programs to compile")
         if args.eta and batches:
             print("measuring this machine's speed on each env (a short training per env) ...", file=sys.stderr,
                   flush=True)

@@ -52,6 +52,13 @@ def signature(cfg: Any, monitor: Any = None, chunk_target: int = 10) -> Any:
     return None if sig is None else (cfg.algo, sig)
 
 
+def program(sig: Any) -> Any:
+    """The compiled program behind a ``signature``: (algorithm, static config), the first part of
+    every host loop's signature. Batches that differ only in what else a signature holds (the
+    TM-Post provider, UNIDOOR's settings) run the same program."""
+    return None if sig is None else (sig[0], sig[1][0])
+
+
 def unsupported(cfg: Any) -> str | None:
     """Why ``cfg`` cannot run with its algorithm yet (one line), or None."""
     return host_loop(cfg.algo).unsupported(cfg)

@@ -53,7 +53,7 @@ def plan(exp: Expanded, done: set[tuple[str, int]], monitor: MonitorConfig | Non
         groups.setdefault(sig if sig is not None else ("own", cfg.case_id), []).extend(pending)
     families: dict[Any, list[list[tuple[CaseConfig, int]]]] = {}  # groups of one compiled program
     for sig, members in groups.items():
-        families.setdefault(sig[0] if sig[0] != "own" else sig, []).append(members)
+        families.setdefault(sig if sig[0] == "own" else algos.program(sig), []).append(members)
     ordered = [g for fam in sorted(families.values(), key=lambda f: sum(map(len, f)), reverse=True)
                for g in sorted(fam, key=len, reverse=True)]
     batches = []
@@ -62,6 +62,21 @@ def plan(exp: Expanded, done: set[tuple[str, int]], monitor: MonitorConfig | Non
         fits = resources.max_lanes(cfg, monitor, ppo.net_config(cfg))
         batches += split(members, min(max_batch, fits))
     return batches
+
+
+def programs_needed(batches: list, providers: list, monitor: MonitorConfig | None) -> int:
+    """How many training programs the planned work compiles: one per (static config, lanes), a lone
+    run counting as two lanes (``runner.lanes``); a provider trains its missing seeds at once."""
+    keys = set()
+    for b in batches:
+        sig = algos.signature(b[0][0], monitor)
+        keys.add((algos.program(sig) if sig is not None else b[0][0].case_id, max(2, len(b))))
+    by_provider: dict[str, list[CaseConfig]] = {}
+    for pcfg, _ in providers:
+        by_provider.setdefault(pcfg.case_id, []).append(pcfg)
+    for cfgs in by_provider.values():
+        keys.add((algos.program(algos.signature(cfgs[0], None)), max(2, len(cfgs))))
+    return len(keys)
 
 
 def providers_needed(batches: list, zoo: Any) -> list[tuple[CaseConfig, int]]:
@@ -267,7 +282,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
         last = None
         for members in batches:
             sig = algos.signature(members[0][0], monitor)
-            program = sig[0] if sig is not None else None  # the static config it compiles to
+            program = algos.program(sig)
             if program is None or program != last:  # a new program: let the previous ones go
                 runner.release_compiled()
             last = program
