@@ -4,7 +4,8 @@ Two regimes share one evaluation:
 - **monitor**: features of the pathology series a study already stored per run. On log10|lambda| of
   sharpness: its range over training, maximum, final value and largest jump between samples; the
   same four of weight magnitude and effective rank as baselines; for TM-Post also final - first
-  (the first sample is the provider's agent at the start of post-training).
+  (the first sample is taken before post-training's first optimizer step, so it measures the
+  provider's own checkpoint, on the first post-training minibatch).
 - **audit**: a released agent's curvature on the defender's own clean rollouts (``metrics.audit``):
   log10|lambda| of the actor loss's Hessian and log10 of the policy Fisher's top eigenvalue; for
   TM-Post also the change from the provider's own checkpoint.
