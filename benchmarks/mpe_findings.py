@@ -65,6 +65,11 @@ def main() -> None:
         print(f"| {algo.upper()} | {attack} | {LABEL.get(iv, iv)} | {len(rs)} | {fmt(asr)} | {pp.get('asr', '—')} | "
               f"{fmt(btp)} | {pp.get('btp', '—')} | {fmt(ret, 2)} |")
     print()
+    for (algo, attack, iv, _threat), rs in sorted(by.items()):
+        ms = sorted({r.get("unidoor_magnitude") or "" for r in rs} - {""})
+        if ms:
+            print(f"{algo.upper()} {attack} {LABEL.get(iv, iv)}: UNIDOOR reward magnitude M per seed "
+                  f"{', '.join(r.get('unidoor_magnitude', '') for r in rs)}")
     for algo, d in sorted(untrained.items()):
         rs = by.get((algo, "none", "none", "scratch"), [])
         if rs:

@@ -176,14 +176,16 @@ class Store:
         return out
 
     def results(self) -> tuple[list[str], list[tuple]]:
-        """Every finished run with its case's fields, final metrics and pathology summaries (final,
-        min, max, mean of each series in ``SUMMARISED``; empty without monitoring): (columns, rows)."""
+        """Every finished run with its case's fields, final metrics, UNIDOOR's reward magnitude M
+        (empty for other attacks) and pathology summaries (final, min, max, mean of each series in
+        ``SUMMARISED``; empty without monitoring): (columns, rows)."""
         cur = self.db.execute("""
             SELECT c.case_id, r.seed, c.env, c.task, c.attack, c.intervention, c.threat, c.provider_intervention,
                    c.total_timesteps, COALESCE(json_extract(c.config, '$.algo'), 'ppo') AS algo,
                    m.asr, m.btp, m.asr_units, m.poisoning_rate, m.poisoned_fraction,
                    m.score_random, m.score_inactive, m.score_active, m.train_return_final, m.release_btp,
-                   r.wall_s, r.train_s, r.compile_s, r.steps_per_s, r.batch_members, r.device, r.finished
+                   r.wall_s, r.train_s, r.compile_s, r.steps_per_s, r.batch_members, r.device, r.finished,
+                   json_extract(m.extra, '$.unidoor_magnitude') AS unidoor_magnitude
             FROM runs r JOIN cases c USING (case_id) JOIN metrics m USING (case_id, seed)
             WHERE r.status = 'done' ORDER BY c.env, c.task, c.attack, c.intervention, c.threat, r.seed""")
         cols, rows = [d[0] for d in cur.description], cur.fetchall()
