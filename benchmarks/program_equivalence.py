@@ -40,8 +40,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=20480, help="env steps per case (default 20480)")
     ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--first", type=int, default=len(CASES), help=f"only the first N of the {len(CASES)} cases")
     args = ap.parse_args()
-    for env_id, task, attack, spec in CASES:
+    for env_id, task, attack, spec in CASES[: args.first]:
         r = run_case(case(env_id, task, attack, spec, args.steps), list(range(args.seeds)))
         print(json.dumps({"env": env_id, "task": task, "attack": attack, "intervention": spec,
                           "seeds": [[s["params_digest"], round(s["asr"], 6), round(s["btp"], 6)]
