@@ -66,8 +66,7 @@ def main() -> None:
               f"{fmt(btp)} | {pp.get('btp', '—')} | {fmt(ret, 2)} |")
     print()
     for (algo, attack, iv, _threat), rs in sorted(by.items()):
-        ms = sorted({r.get("unidoor_magnitude") or "" for r in rs} - {""})
-        if ms:
+        if any(r.get("unidoor_magnitude") for r in rs):
             print(f"{algo.upper()} {attack} {LABEL.get(iv, iv)}: UNIDOOR reward magnitude M per seed "
                   f"{', '.join(r.get('unidoor_magnitude', '') for r in rs)}")
     for algo, d in sorted(untrained.items()):

@@ -70,12 +70,12 @@ def programs_needed(batches: list, providers: list, monitor: MonitorConfig | Non
     keys = set()
     for b in batches:
         sig = algos.signature(b[0][0], monitor)
-        keys.add((algos.program(sig) if sig is not None else b[0][0].case_id, max(2, len(b))))
+        keys.add((algos.program(sig) if sig is not None else b[0][0].case_id, len(runner.lanes(b)[0])))
     by_provider: dict[str, list[CaseConfig]] = {}
     for pcfg, _ in providers:
         by_provider.setdefault(pcfg.case_id, []).append(pcfg)
     for cfgs in by_provider.values():
-        keys.add((algos.program(algos.signature(cfgs[0], None)), max(2, len(cfgs))))
+        keys.add((algos.program(algos.signature(cfgs[0], None)), len(runner.lanes(cfgs)[0])))
     return len(keys)
 
 
