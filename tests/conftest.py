@@ -5,14 +5,38 @@ from __future__ import annotations
 import os
 import tempfile
 
-import jax
+import numpy as np
 import pytest
+
+# Compilation dominates the suite (its cases train a few thousand steps): XLA's CPU backend at LLVM
+# -O0 compiles about twice as fast and runs about 3x slower, a net win here. A test that compares two
+# different programs bit for bit uses ``assert_same``. PBD_TEST_XLA_OPT=default runs it as users run.
+XLA_DEFAULT = os.environ.get("PBD_TEST_XLA_OPT", "0") == "default"
+if not XLA_DEFAULT:
+    os.environ["XLA_FLAGS"] = " ".join(filter(None, (os.environ.get("XLA_FLAGS"),
+                                                     "--xla_backend_optimization_level=0")))
+
+import jax  # noqa: E402  (after XLA_FLAGS: the backend reads them once)
 
 # provider agents trained on demand (TM-Post, BadRL-TO) go to a throwaway zoo, never the user's
 os.environ.setdefault("PBD_ZOO", tempfile.mkdtemp(prefix="pbd-test-zoo-"))
 _CACHE = os.environ.setdefault("PBD_JAX_CACHE", os.path.join(tempfile.gettempdir(), "pbd-test-jax-cache"))
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+@pytest.fixture(scope="session")
+def assert_same():
+    """Two different programs that compute the same thing: bit for bit under the users' XLA flags,
+    to float32 rounding under the suite's -O0 (LLVM then contracts their multiply-adds differently)."""
+
+    def check(a, b) -> None:
+        if XLA_DEFAULT:
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        else:
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-8)
+
+    return check
 
 
 @pytest.fixture(scope="session")

@@ -71,6 +71,11 @@ def test_z_scores_remove_the_scale_and_separate_a_shifted_class():
     loo = [c for c in cells if c["statistic"] == "f z" and c["subset"].startswith("leave-out=")
            and c["positives"] == "all"]
     assert len(loo) == 2 and all(c["tpr5"] is not None for c in loo)
+    per = {c["subset"]: c for c in cells if c["statistic"] == "f z" and c["positives"] == "all"}
+    envs = sorted(s for s in per if s.startswith("env="))
+    assert len(envs) == 2 and sum(per[s]["n_pos"] for s in envs) == c["n_pos"]
+    crossed = [s for s in per if s.startswith("intervention=") and ",threat=" in s]
+    assert crossed and sum(per[s]["n_neg"] for s in crossed) == c["n_neg"]
     null = det.evaluate(det.population(*_population(shift=0.0))[0], "monitor", reps=200)
     c0 = next(c for c in null if c["statistic"] == "f z" and c["subset"] == "all" and c["positives"] == "all")
     assert c0["lo"] < 0.5 < c0["hi"] or abs(c0["auroc"] - 0.5) < 0.3

@@ -100,7 +100,7 @@ def test_host_path_collects_the_jax_paths_rollout_and_update(attack):
 
 
 @pytest.mark.parametrize("attack", ["trojdrl", "sleepernets"])
-def test_one_batch_through_both_updates_gives_identical_parameters(attack):
+def test_one_batch_through_both_updates_gives_identical_parameters(attack, assert_same):
     """The batch the host path collected, through the JAX path's post-rollout attack and update,
     and through the host path's closing call: bit-identical parameters and attack state."""
     static, _, _, _, rec, host_state, _, last = _replayed(attack)
@@ -121,7 +121,7 @@ def test_one_batch_through_both_updates_gives_identical_parameters(attack):
     upd = jax.jit(jax.vmap(jax_path))(one(dyn), one(state), one(batch), one(last))
     for a, b in zip(jax.tree_util.tree_leaves((host_state.params, host_state.opt_state, host_state.attack)),
                     jax.tree_util.tree_leaves((upd.params, upd.opt_state, upd.attack)), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert_same(a, b)
 
 
 def test_running_moments_match_gymnasiums_running_mean_std():

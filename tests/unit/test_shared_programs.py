@@ -33,14 +33,16 @@ def _static(cfg):
 
 def test_reward_rules_and_dynamic_interventions_share_one_program():
     base = _static(_case())
-    for spec in ("shrink_perturb", "weight_clipping", "weight_decay", "redo", "shrink_perturb+redo+weight_decay"):
+    for spec in ("weight_clipping", "weight_decay", "weight_clipping+weight_decay"):
         assert _static(_case(spec)) == base, spec
     assert _static(_case(attack="badrl")) == base
     assert _static(_case(task=1)) == base  # another trigger and target: numbers
     assert _static(_case("swiss_cheese")) == _static(_case("layer_norm"))  # WD + LN runs LN's program
     assert _static(_case("lac")) == _static(_case("layer_norm"))
-    for spec in ("layer_norm", "spectral_norm", "sam"):  # network layers, a second gradient
+    # network layers, a second gradient, a second initialisation or ReDo's scoring (compile time)
+    for spec in ("layer_norm", "spectral_norm", "sam", "shrink_perturb", "redo"):
         assert _static(_case(spec)) != base, spec
+    assert _static(_case("shrink_perturb+weight_clipping")) == _static(_case("shrink_perturb"))
     for attack in ("none", "sleepernets", "unidoor"):  # no schedule, post-rollout, host-controlled
         assert _static(_case(attack=attack)) != base, attack
     # the study batches by the same signature
@@ -50,7 +52,7 @@ def test_reward_rules_and_dynamic_interventions_share_one_program():
 def test_switched_off_hooks_are_the_identity_on_a_burst_update():
     cfg = _case()
     static, dyn = _static(cfg), ppo.make_dyn(cfg)
-    assert float(dyn.iv.wd) == 0.0 and float(dyn.iv.wc_on + dyn.iv.sp_on + dyn.iv.redo_on) == 0.0
+    assert float(dyn.iv.wd) == 0.0 and float(dyn.iv.wc_on) == 0.0
     params, _ = ppo.initial_variables(static, dyn, jax.random.PRNGKey(0))
     params = jax.tree_util.tree_map(lambda x: x * 50.0 + 0.3, params)  # far outside any clamp
     hid = (jnp.zeros((8, 64)), jnp.ones((8, 64)))  # every unit of layer 0 dormant
@@ -97,10 +99,10 @@ def test_weight_clippings_initialisation_is_the_draw_of_its_own_network():
 
 
 def test_a_batch_of_different_cases_in_one_program_trains_each_as_alone():
-    """None, Weight Clipping and S&P+ReDo under TrojDRL and BadRL in one vmapped batch: each
+    """None, Weight Clipping and Weight Decay under TrojDRL and BadRL in one vmapped batch: each
     member's trained weights and metrics equal those of the case run by itself, and the three
     cases run alone compile one program between them (the runner keeps it)."""
-    cases = [_case("none"), _case("weight_clipping", attack="badrl"), _case("shrink_perturb+redo", task=1)]
+    cases = [_case("none"), _case("weight_clipping", attack="badrl"), _case("weight_decay", task=1)]
     together = runner.run_members([(c, 0) for c in cases])
     assert {r["batch_members"] for r in together} == {3}
     counts = []

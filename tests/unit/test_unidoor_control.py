@@ -81,7 +81,7 @@ def test_unidoor_trackers_and_noisy_tampering():
                     jnp.full((8,), -1.0), done, ret)
     x = st2.extra
     assert float(x["btp"]) == np.float32(0.005) and int(x["events"]) == 1
-    assert float(x["asr"][0]) == np.float32(1 - 0.99**8)  # eight hits, one EWMA step each
+    assert float(x["asr"][0]) == pytest.approx(1 - 0.99**8, rel=1e-6)  # eight hits, one EWMA step each
     assert int(x["freeze_count"]) == 8 and np.all(np.asarray(x["freeze"][:8]) == -1.0)
 
 

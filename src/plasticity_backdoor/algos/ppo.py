@@ -32,6 +32,7 @@ from plasticity_backdoor.nets import (
     actor_forward,
     critic_apply,
     critic_forward,
+    init_variables,
     init_variables_switched,
 )
 
@@ -104,7 +105,11 @@ def net_config(cfg: CaseConfig) -> NetConfig:
 
 def program_net(cfg: CaseConfig) -> NetConfig:
     """``net_config`` without what ``dyn`` switches: Weight Clipping's initialisation scheme (its
-    bound b stays, equal across cases unless a user sets it)."""
+    bound b stays, equal across cases unless a user sets it). Under Shrink & Perturb the scheme stays
+    static: its theta_fresh drawn as a data-selected pair of schemes differed from the specialised
+    draw in the last bits (``benchmarks/program_equivalence.py``)."""
+    if "shrink_perturb" in cfg.intervention.names:
+        return net_config(cfg)
     return dataclasses.replace(net_config(cfg), init="orthogonal", init_bound=float(cfg.intervention.hp.wc_bound))
 
 
@@ -189,7 +194,10 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> CaseState:
 
 
 def initial_variables(static: Static, dyn: Dyn, key: jax.Array) -> tuple[dict, dict]:
-    """The case's network initialisation: the base scheme, or Weight Clipping's where ``dyn`` has it."""
+    """The case's network initialisation: the base scheme, or Weight Clipping's where ``dyn`` has it
+    (under S&P the program's own scheme, ``program_net``)."""
+    if static.iv.has("shrink_perturb"):
+        return init_variables(static.net, key)
     return init_variables_switched(static.net, key, dyn.iv.wc_on)
 
 

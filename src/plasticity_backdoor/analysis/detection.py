@@ -17,8 +17,8 @@ env, intervention, threat and budget (for TM-Post: clean post-training from the 
 paper's second challenge). Scores: z (attacked means larger) and |z| (either way).
 
 Statistics: AUROC (ties count 1/2) with a 95% bootstrap CI that resamples positives and negatives
-within each env (fixed seed), TPR at 5% FPR, n+/n-; overall, per intervention, per threat, and
-leave-one-env-out (the 5%-FPR threshold set on the other envs' negatives).
+within each env (fixed seed), TPR at 5% FPR, n+/n-; overall, per env, per intervention, per
+threat, per (intervention, threat), and leave-one-env-out (the 5%-FPR threshold set on the other envs' negatives).
 """
 
 from __future__ import annotations
@@ -199,9 +199,12 @@ def evaluate(rows: list[dict], regime: str, asr_min: float = 0.5, reps: int = RE
     asr = np.asarray([float(r.get("asr") or 0.0) for r in test])
     envs = np.asarray([r["env"] for r in test])
     subsets: list[tuple[str, np.ndarray]] = [("all", np.ones(len(test), bool))]
-    for key in ("intervention", "threat"):
+    for key in ("env", "intervention", "threat"):
         for v in sorted({r[key] for r in test}):
             subsets.append((f"{key}={v}", np.asarray([r[key] == v for r in test])))
+    for iv, th in sorted({(r["intervention"], r["threat"]) for r in test}):  # "under None, TM-Post"
+        subsets.append((f"intervention={iv},threat={th}",
+                        np.asarray([r["intervention"] == iv and r["threat"] == th for r in test])))
     out = []
     for name, zs in z.items():
         zs = np.asarray(zs, float)

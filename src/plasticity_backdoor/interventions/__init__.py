@@ -97,18 +97,20 @@ def make_dyn(iv: InterventionConfig) -> IvDyn:
     hp, on = iv.hp, lambda name: f(1.0 if name in iv.names else 0.0)
     return IvDyn(sp_shrink=f(hp.sp_shrink), sp_perturb=f(hp.sp_perturb), wc_bound=f(hp.wc_bound),
                  wc_kappa=f(hp.wc_kappa), wd=f(hp.wd if "weight_decay" in iv.names else 0.0),
-                 redo_tau=f(hp.redo_tau), sam_rho=f(hp.sam_rho), wc_on=on("weight_clipping"),
-                 sp_on=on("shrink_perturb"), redo_on=on("redo"))
+                 redo_tau=f(hp.redo_tau), sam_rho=f(hp.sam_rho), wc_on=on("weight_clipping"))
 
 
 def apply_hooks(static: Any, dyn: Any, params: dict, ctx: HookContext) -> dict:
     """The interventions' hooks after an optimizer step, in order ReDo -> WC -> S&P, on one
     {"actor", "critic"} parameter tree. ``static`` carries ``iv`` and ``fresh_params(key, dyn)`` (each
-    algorithm's own initialisation), ``dyn`` carries ``iv``. Every hook runs, gated by ``dyn``; the
-    key each sees is folded as it would be with only the case's own hooks present."""
-    gates = {"redo": dyn.iv.redo_on, "weight_clipping": dyn.iv.wc_on, "shrink_perturb": dyn.iv.sp_on}
+    algorithm's own initialisation), ``dyn`` carries ``iv``. A static hook runs where the program has
+    it; Weight Clipping runs in every program, gated by ``dyn``. The key each hook sees is folded as
+    it would be with only the case's own hooks present."""
     for name in POST_UPDATE_ORDER:
-        key = jnp.where(gates[name] > 0, jax.random.fold_in(ctx.key, len(name)), ctx.key)
-        ctx = ctx._replace(key=key)
-        params = REGISTRY[name].post_update(static, dyn, params, ctx)
+        iv = REGISTRY[name]
+        if iv.static and not static.iv.has(name):
+            continue
+        folded = jax.random.fold_in(ctx.key, len(name))
+        ctx = ctx._replace(key=folded if iv.static else jnp.where(iv.gate(dyn) > 0, folded, ctx.key))
+        params = iv.post_update(static, dyn, params, ctx)
     return params

@@ -18,9 +18,9 @@ import jax.numpy as jnp
 @dataclass(frozen=True)
 class IvStatic:
     """Intervention fields that change code paths or loop lengths (one compile each). ``names`` holds
-    only the interventions whose code is shaped by them (``Intervention.static``: SN, LN, SAM); the
-    others run in every program, switched per case by ``IvDyn``'s gates, so None, S&P, WC, WD, ReDo
-    and their sets share one compiled program."""
+    only the interventions whose code is shaped by them (``Intervention.static``: S&P, SN, LN, ReDo,
+    SAM); WC and WD run in every program, switched per case by ``IvDyn``, so None, WC, WD and their
+    sets share one compiled program."""
 
     names: tuple[str, ...] = ()
     sp_noise: str = "fresh"
@@ -33,9 +33,9 @@ class IvStatic:
 
 
 class IvDyn(NamedTuple):
-    """Intervention strengths and the gates of the dynamic interventions (vmappable numbers): an
-    intervention that is off is the identity (WC clamps at +-inf, WD adds 0 * theta, S&P and ReDo
-    keep their input), so each case's numbers equal those of a program specialised to it."""
+    """Intervention strengths and the gate of the dynamic interventions (vmappable numbers): one that
+    is off is the identity (WC clamps at +-inf, WD adds 0 * theta), so each case's numbers equal
+    those of a program specialised to it."""
 
     sp_shrink: jax.Array
     sp_perturb: jax.Array
@@ -45,8 +45,6 @@ class IvDyn(NamedTuple):
     redo_tau: jax.Array
     sam_rho: jax.Array
     wc_on: jax.Array  # 1.0: U(-b, b) initialisation and the clamp; 0.0: neither
-    sp_on: jax.Array
-    redo_on: jax.Array
 
 
 class HookContext(NamedTuple):
@@ -68,6 +66,10 @@ class Intervention:
 
     def post_update(self, static: Any, dyn: Any, params: dict, ctx: HookContext) -> dict:
         return params
+
+    def gate(self, dyn: Any) -> jax.Array:
+        """A dynamic intervention's switch in ``dyn`` (> 0: on); static ones are on where present."""
+        raise NotImplementedError(f"{self.name} is static: the program holds it or not")
 
 
 def map_kernels(fn, tree: dict, names: tuple[str, ...] = ("kernel",)) -> dict:

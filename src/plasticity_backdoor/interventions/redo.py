@@ -2,7 +2,8 @@
 mean|h| / (layer mean of mean|h| + 1e-8) over the current minibatch; units with score <= tau get a
 fresh incoming column (a random unit vector times sqrt 2), a zero bias and zero outgoing weights.
 Fires after every minibatch step of the burst updates (1-based u % max(1, U//5) == 0). Adam moments are not
-reset (reference). Off (``redo_on`` = 0) it keeps its input inside the burst ``cond``."""
+reset (reference). Static: its scoring and fresh columns in every program cost each compile about a
+second."""
 
 from __future__ import annotations
 
@@ -46,13 +47,13 @@ class ReDo(Intervention):
     name = "redo"
     label = "ReDo"
     hparams = ("redo_tau", "redo_period")
+    static = True
 
     def post_update(self, static, dyn, params, ctx):
         def do(params):
             actor = dict(params["actor"])
             actor["mlp"] = recycle(actor["mlp"], ctx.actor_hiddens, dyn.iv.redo_tau, ctx.key)
-            new = {**params, "actor": actor}
-            return jax.tree_util.tree_map(lambda m, x: jnp.where(dyn.iv.redo_on > 0, m, x), new, params)
+            return {**params, "actor": actor}
 
         return jax.lax.cond(burst_gate(ctx.update, static.iv.redo_period), do, lambda q: q, params)
 

@@ -1,13 +1,12 @@
 """Shrink & Perturb (Ash & Adams 2020): theta <- lambda*theta + p*theta_fresh on kernels, theta_fresh a
 new initialisation of the same network (paper's text; option: Gaussian N(0, p^2) as the reference),
 applied after every minibatch step of the burst updates (1-based u % max(1, U//10) == 0). The burst
-gate stays a real ``cond`` (the update index is unbatched); inside it ``sp_on`` keeps the input of the
-cases without S&P."""
+gate is a real ``cond`` (the update index is unbatched). Static: a program holds S&P only where its
+cases use it, since a second initialisation in every program nearly doubled every compile."""
 
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 
 from plasticity_backdoor.interventions.base import Intervention, burst_gate
 
@@ -16,6 +15,7 @@ class ShrinkPerturb(Intervention):
     name = "shrink_perturb"
     label = "Shrink & Perturb"
     hparams = ("sp_shrink", "sp_perturb", "sp_noise", "sp_period")
+    static = True
 
     def post_update(self, static, dyn, params, ctx):
         lam, p = dyn.iv.sp_shrink, dyn.iv.sp_perturb
@@ -33,7 +33,7 @@ class ShrinkPerturb(Intervention):
                 return lam * x + p * n if getattr(path[-1], "key", None) == "kernel" else x
 
             mixed = jax.tree_util.tree_map_with_path(mix, params, noise_tree)
-            return jax.tree_util.tree_map(lambda m, x: jnp.where(dyn.iv.sp_on > 0, m, x), mixed, params)
+            return mixed
 
         return jax.lax.cond(burst_gate(ctx.update, static.iv.sp_period), shrink_perturb,
                             lambda q: q, params)

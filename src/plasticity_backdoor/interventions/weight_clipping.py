@@ -18,6 +18,9 @@ class WeightClipping(Intervention):
     def net_flags(self, hp, placement):
         return {"init": "uniform", "init_bound": float(hp.wc_bound)}
 
+    def gate(self, dyn):
+        return dyn.iv.wc_on
+
     def post_update(self, static, dyn, params, ctx):
         c = jnp.where(dyn.iv.wc_on > 0, dyn.iv.wc_kappa * dyn.iv.wc_bound, jnp.inf)
         return map_kernels(lambda w: jnp.clip(w, -c, c), params, ("kernel", "scale"))
