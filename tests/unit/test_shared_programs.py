@@ -42,7 +42,9 @@ def test_reward_rules_and_dynamic_interventions_share_one_program():
     # network layers, a second gradient, a second initialisation or ReDo's scoring (compile time)
     for spec in ("layer_norm", "spectral_norm", "sam", "shrink_perturb", "redo"):
         assert _static(_case(spec)) != base, spec
-    assert _static(_case("shrink_perturb+weight_clipping")) == _static(_case("shrink_perturb"))
+    assert _static(_case("shrink_perturb+weight_decay")) == _static(_case("shrink_perturb"))
+    # under S&P, Weight Clipping's initialisation scheme is static (theta_fresh is drawn from it)
+    assert _static(_case("shrink_perturb+weight_clipping")) != _static(_case("shrink_perturb"))
     for attack in ("none", "sleepernets", "unidoor"):  # no schedule, post-rollout, host-controlled
         assert _static(_case(attack=attack)) != base, attack
     # the study batches by the same signature
