@@ -7,8 +7,8 @@ of the specialised code (one program per case):
     git worktree add --detach /tmp/specialised 5f6abed
     python benchmarks/program_speed.py --baseline /tmp/specialised/src --pairs 5
 
-Each run is its own process with the compilation cache off, one seed, ``--timesteps`` env steps;
-the figure is the trainer's own steps/s (compile and evaluation excluded). Per case the medians of
+Each run is its own process with the compilation cache off, one seed, ``--timesteps`` env steps,
+no monitor; the figure is the trainer's own steps/s (compile and evaluation excluded). Per case the medians of
 A and B and the median of the pair-by-pair ratios A/B are printed; ``--json`` writes one line each.
 """
 
@@ -31,7 +31,7 @@ def one_run(src: Path, env: str, task: int, attack: str, intervention: str, step
     """One ``pbd run --json`` in a fresh process under ``src``: its steps/s and compile seconds."""
     cmd = [sys.executable, "-m", "plasticity_backdoor", "run", "--env", env, "--task", str(task),
            "--attack", attack, "--intervention", intervention, "--seeds", "1",
-           "--timesteps", str(steps), "--json", "--quiet"]
+           "--timesteps", str(steps), "--no-monitor", "--json", "--quiet"]
     environ = {**os.environ, "PYTHONPATH": str(src), "PBD_JAX_CACHE": "0"}
     out = subprocess.run(cmd, capture_output=True, text=True, env=environ, check=False)
     if out.returncode != 0:
