@@ -2,7 +2,7 @@
 new initialisation of the same network (paper's text; option: Gaussian N(0, p^2) as the reference),
 applied after every minibatch step of the burst updates (1-based u % max(1, U//10) == 0). The burst
 gate is a real ``cond`` (the update index is unbatched). Static: a program holds S&P only where its
-cases use it, since a second initialisation in every program nearly doubled every compile."""
+cases use it; a second initialisation in every program added about a third to every compile."""
 
 from __future__ import annotations
 
