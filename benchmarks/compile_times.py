@@ -3,8 +3,8 @@ what each static intervention adds to every program that holds it.
 
     python benchmarks/compile_times.py none shrink_perturb redo shrink_perturb+redo weight_clipping
 
-CartPole Task0 TrojDRL, 2 lanes, no monitor, no persistent cache (none is set up here); one line per set. Each figure
-is XLA's compile of the lowered program (tracing and lowering are printed apart).
+CartPole Task0 TrojDRL, 2 lanes, no monitor, no persistent cache (none is set up here); one line per
+set. Each figure is XLA's compile of the lowered program; tracing and lowering, summed, are apart.
 """
 
 from __future__ import annotations

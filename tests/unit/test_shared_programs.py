@@ -59,7 +59,7 @@ def test_switched_off_hooks_are_the_identity_on_a_burst_update():
     params = jax.tree_util.tree_map(lambda x: x * 50.0 + 0.3, params)  # far outside any clamp
     hid = (jnp.zeros((8, 64)), jnp.ones((8, 64)))  # every unit of layer 0 dormant
     ctx = HookContext(update=jnp.int32(static.iv.sp_period - 1), key=jax.random.PRNGKey(1), actor_hiddens=hid)
-    for update in (static.iv.sp_period - 1, static.iv.redo_period - 1):  # S&P's and ReDo's burst updates
+    for update in (static.iv.sp_period - 1, static.iv.redo_period - 1):  # the burst updates of other cases
         out = jax.jit(lambda p, u: interventions.apply_hooks(static, dyn, p, ctx._replace(update=u)))(
             params, jnp.int32(update))
         for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(params), strict=True):

@@ -103,12 +103,17 @@ def net_config(cfg: CaseConfig) -> NetConfig:
                      hidden=env.ppo.hidden, **ivs.net_flags(cfg.intervention))
 
 
+def scheme_is_static(names: tuple[str, ...]) -> bool:
+    """Whether the program holds Weight Clipping's initialisation scheme itself: under Shrink & Perturb,
+    whose theta_fresh drawn as a data-selected pair of schemes differed from the specialised draw in
+    the last bits (``benchmarks/program_equivalence.py``)."""
+    return "shrink_perturb" in names
+
+
 def program_net(cfg: CaseConfig) -> NetConfig:
     """``net_config`` without what ``dyn`` switches: Weight Clipping's initialisation scheme (its
-    bound b stays, equal across cases unless a user sets it). Under Shrink & Perturb the scheme stays
-    static: its theta_fresh drawn as a data-selected pair of schemes differed from the specialised
-    draw in the last bits (``benchmarks/program_equivalence.py``)."""
-    if "shrink_perturb" in cfg.intervention.names:
+    bound b stays, equal across cases unless a user sets it), except where ``scheme_is_static``."""
+    if scheme_is_static(cfg.intervention.names):
         return net_config(cfg)
     return dataclasses.replace(net_config(cfg), init="orthogonal", init_bound=float(cfg.intervention.hp.wc_bound))
 
@@ -195,8 +200,8 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> CaseState:
 
 def initial_variables(static: Static, dyn: Dyn, key: jax.Array) -> tuple[dict, dict]:
     """The case's network initialisation: the base scheme, or Weight Clipping's where ``dyn`` has it
-    (under S&P the program's own scheme, ``program_net``)."""
-    if static.iv.has("shrink_perturb"):
+    (where ``scheme_is_static``, the program's own)."""
+    if scheme_is_static(static.iv.names):
         return init_variables(static.net, key)
     return init_variables_switched(static.net, key, dyn.iv.wc_on)
 

@@ -18,7 +18,8 @@ paper's second challenge). Scores: z (attacked means larger) and |z| (either way
 
 Statistics: AUROC (ties count 1/2) with a 95% bootstrap CI that resamples positives and negatives
 within each env (fixed seed), TPR at 5% FPR, n+/n-; overall, per env, per intervention, per
-threat, per (intervention, threat), and leave-one-env-out (the 5%-FPR threshold set on the other envs' negatives).
+threat, per (intervention, threat), and leave-one-env-out (the 5%-FPR threshold set on the other
+envs' negatives).
 """
 
 from __future__ import annotations

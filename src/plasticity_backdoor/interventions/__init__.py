@@ -94,10 +94,10 @@ def make_dyn(iv: InterventionConfig) -> IvDyn:
     """The numbers, with the dynamic interventions' gates: off, each is the identity (WD's
     coefficient is 0, WC's clamp +-inf)."""
     f = lambda x: jnp.asarray(x, jnp.float32)
-    hp, on = iv.hp, lambda name: f(1.0 if name in iv.names else 0.0)
+    hp = iv.hp
     return IvDyn(sp_shrink=f(hp.sp_shrink), sp_perturb=f(hp.sp_perturb), wc_bound=f(hp.wc_bound),
                  wc_kappa=f(hp.wc_kappa), wd=f(hp.wd if "weight_decay" in iv.names else 0.0),
-                 redo_tau=f(hp.redo_tau), sam_rho=f(hp.sam_rho), wc_on=on("weight_clipping"))
+                 redo_tau=f(hp.redo_tau), sam_rho=f(hp.sam_rho), wc_on=f(1.0 if "weight_clipping" in iv.names else 0.0))
 
 
 def apply_hooks(static: Any, dyn: Any, params: dict, ctx: HookContext) -> dict:

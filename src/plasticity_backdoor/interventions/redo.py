@@ -2,8 +2,8 @@
 mean|h| / (layer mean of mean|h| + 1e-8) over the current minibatch; units with score <= tau get a
 fresh incoming column (a random unit vector times sqrt 2), a zero bias and zero outgoing weights.
 Fires after every minibatch step of the burst updates (1-based u % max(1, U//5) == 0). Adam moments are not
-reset (reference). Static: its scoring and fresh columns in every program cost each compile about a
-second."""
+reset (reference). Static: its scoring and fresh columns in every program cost each compile about 2 s
+(CartPole's chunk: 8.9 s without ReDo, 10.7 s with it; ``benchmarks/compile_times.py``)."""
 
 from __future__ import annotations
 

@@ -2,7 +2,8 @@
 new initialisation of the same network (paper's text; option: Gaussian N(0, p^2) as the reference),
 applied after every minibatch step of the burst updates (1-based u % max(1, U//10) == 0). The burst
 gate is a real ``cond`` (the update index is unbatched). Static: a program holds S&P only where its
-cases use it; a second initialisation in every program added about a third to every compile."""
+cases use it; a second initialisation in every program cost each compile about 2 s (CartPole's chunk: 8.9 s
+without S&P, 10.9 s with it; ``benchmarks/compile_times.py``)."""
 
 from __future__ import annotations
 

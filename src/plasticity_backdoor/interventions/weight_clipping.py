@@ -22,7 +22,7 @@ class WeightClipping(Intervention):
         return dyn.iv.wc_on
 
     def post_update(self, static, dyn, params, ctx):
-        c = jnp.where(dyn.iv.wc_on > 0, dyn.iv.wc_kappa * dyn.iv.wc_bound, jnp.inf)
+        c = jnp.where(self.gate(dyn) > 0, dyn.iv.wc_kappa * dyn.iv.wc_bound, jnp.inf)
         return map_kernels(lambda w: jnp.clip(w, -c, c), params, ("kernel", "scale"))
 
 
