@@ -610,6 +610,30 @@ def cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_merge(args: argparse.Namespace) -> int:
+    """Stores of one study run in pieces (one process per env, several machines) into one."""
+    from plasticity_backdoor.study.store import Store
+
+    into = os.path.abspath(args.into)
+    for src in args.stores:  # every source checked before anything is written
+        if not os.path.isfile(src):
+            raise ConfigError(f"{src} does not exist (pbd merge STORE [STORE ...] --into DB)")
+        if os.path.abspath(src) == into:
+            raise ConfigError(f"{src} is --into itself: name the stores to merge and a different --into")
+        Store(src, create=False).close()
+    dest = Store(args.into)
+    total = 0
+    for src in args.stores:
+        r = dest.merge_from(src)
+        total += r["added"]
+        note = f", {r['differing']} of them with other metrics (another version or CPU)" if r["differing"] else ""
+        print(f"{src}: {r['added']} runs added, {r['already_here']} already in {args.into}{note}", file=sys.stderr)
+    runs = dest.db.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+    dest.close()
+    print(f"{total} runs merged; {args.into} holds {runs} runs", file=sys.stderr)
+    return 0
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     import csv
 
@@ -936,6 +960,10 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--format", default="csv")
     ex.add_argument("--out", default=None, metavar="FILE")
     ex.set_defaults(fn=cmd_export)
+    mg = sub.add_parser("merge", help="copy the finished runs of study stores into one (runs it lacks only)")
+    mg.add_argument("stores", nargs="+", metavar="STORE")
+    mg.add_argument("--into", required=True, metavar="DB", help="the store to merge into (created if missing)")
+    mg.set_defaults(fn=cmd_merge)
     z = sub.add_parser("zoo", help="provider agents for TM-Post: train, list, verify")
     zsub = z.add_subparsers(dest="zoo_cmd", parser_class=_Parser)
     zt = zsub.add_parser("train", help="train clean provider agents (missing seeds only) and store them")

@@ -139,6 +139,41 @@ class Store:
                 (*key, r["wall_s"], r["train_s"], r["compile_s"], r["eval_s"], r["steps_per_s"],
                  r.get("batch_members", 1), json.dumps(r["versions"]), device, now))
 
+    def merge_from(self, path: str) -> dict[str, int]:
+        """Copy every finished (case, seed) of the store at ``path`` that this one lacks, each with
+        all its rows, in one transaction; cases and their grids come along. A run both stores hold
+        stays as it is here, and is counted as differing when its metrics row is not the same: the
+        same (case, seed) under the same code and machine gives the same bits, so a difference means
+        another version or CPU trained it (``runs.versions`` and ``device`` say which)."""
+        src = Store(path, create=False)
+        version = dict(src.db.execute("SELECT key, value FROM meta").fetchall()).get("version")
+        src.close()
+        if src.path == self.path:
+            raise ConfigError(f"{path}: a store cannot be merged into itself")
+        if version != str(VERSION):
+            raise ConfigError(f"{path}: store format version {version}, this code reads version {VERSION}")
+        tables = ("runs", "metrics", "series", "artifacts")
+        self.db.execute("ATTACH DATABASE ? AS src", (src.path,))
+        try:
+            with self.db:
+                q = self.db.execute
+                before = q("SELECT COUNT(*) FROM runs").fetchone()[0]
+                both = q("SELECT COUNT(*) FROM src.runs s JOIN main.runs m USING (case_id, seed)").fetchone()[0]
+                differ = q("SELECT COUNT(*) FROM src.metrics s JOIN main.metrics m USING (case_id, seed) "
+                           "WHERE s.asr IS NOT m.asr OR s.btp IS NOT m.btp OR s.extra IS NOT m.extra").fetchone()[0]
+                q("INSERT OR IGNORE INTO main.cases SELECT * FROM src.cases")
+                q("INSERT INTO main.case_grids SELECT * FROM src.case_grids WHERE true ON CONFLICT (case_id, grid) "
+                  "DO UPDATE SET seeds = MAX(seeds, excluded.seeds)")
+                new = ("(case_id, seed) NOT IN (SELECT case_id, seed FROM main.runs) AND (case_id, seed) IN "
+                       "(SELECT case_id, seed FROM src.runs WHERE status = 'done')")
+                for t in tables[1:]:  # a run's rows before the run row, so 'new' still sees it as new
+                    q(f"INSERT OR IGNORE INTO main.{t} SELECT * FROM src.{t} WHERE {new}")
+                q(f"INSERT INTO main.runs SELECT * FROM src.runs WHERE {new}")
+                added = q("SELECT COUNT(*) FROM runs").fetchone()[0] - before
+        finally:
+            self.db.execute("DETACH DATABASE src")
+        return {"added": added, "already_here": both, "differing": differ}
+
     # -- reading ---------------------------------------------------------------------------------
     def done(self) -> set[tuple[str, int]]:
         return {(c, s) for c, s in self.db.execute("SELECT case_id, seed FROM runs WHERE status='done'")}

@@ -1,0 +1,58 @@
+"""`pbd merge`: stores of one study run in pieces become one; a run both hold stays as it was."""
+
+from __future__ import annotations
+
+import json
+
+from plasticity_backdoor.cli import main
+from plasticity_backdoor.study.store import Store
+
+
+def _store(path, runs: dict[tuple[str, int], float], grid_seeds: int) -> str:
+    """A store with hand-made rows: each (case, seed) with its ASR, a series and an artifact."""
+    s = Store(str(path))
+    with s.db:
+        for case, _ in runs:
+            s.db.execute("INSERT OR IGNORE INTO cases VALUES (?, 'CartPole-v1', 0, 'trojdrl', 'none', 'scratch', "
+                         "NULL, 1000, '{}')", (case,))
+            s.db.execute("INSERT OR IGNORE INTO case_grids VALUES (?, 'g', ?)", (case, grid_seeds))
+        for (case, seed), asr in runs.items():
+            s.db.execute("INSERT INTO metrics (case_id, seed, asr, btp, extra) VALUES (?, ?, ?, 0.5, '{}')",
+                         (case, seed, asr))
+            s.db.execute("INSERT INTO series VALUES (?, ?, 'train_curve', NULL, ?)", (case, seed, json.dumps([asr])))
+            s.db.execute("INSERT INTO artifacts VALUES (?, ?, 'activations', ?)", (case, seed, json.dumps({"a": asr})))
+            s.db.execute("INSERT INTO runs (case_id, seed, status, batch_members) VALUES (?, ?, 'done', 1)",
+                         (case, seed))
+    s.close()
+    return s.path
+
+
+def test_merge_adds_what_is_missing_and_keeps_what_is_there(tmp_path, capsys):
+    a = _store(tmp_path / "a.sqlite", {("c1", 0): 0.9, ("c1", 1): 0.8}, 2)
+    b = _store(tmp_path / "b.sqlite", {("c1", 1): 0.1, ("c2", 0): 0.7}, 3)
+    into = tmp_path / "all.sqlite"
+    assert main(["merge", a, b, "--into", str(into)]) == 0
+    err = capsys.readouterr().err
+    assert "b.sqlite: 1 runs added, 1 already in" in err and "1 of them with other metrics" in err
+    d = Store(str(into), create=False)
+    q = d.db.execute
+    assert q("SELECT case_id, seed, asr FROM metrics ORDER BY case_id, seed").fetchall() == [
+        ("c1", 0, 0.9), ("c1", 1, 0.8), ("c2", 0, 0.7)]  # (c1, 1) stays a's, whole
+    assert q("SELECT y FROM series WHERE case_id='c1' AND seed=1").fetchall() == [("[0.8]",)]
+    assert q("SELECT COUNT(*) FROM artifacts").fetchone()[0] == 3
+    assert dict(q("SELECT case_id, seeds FROM case_grids").fetchall()) == {"c1": 3, "c2": 3}
+    d.close()
+    assert main(["merge", a, b, "--into", str(into)]) == 0  # again: nothing new
+    assert "0 runs merged; " in capsys.readouterr().err
+
+
+def test_merge_refuses_bad_input_and_writes_nothing(tmp_path, capsys):
+    a = _store(tmp_path / "a.sqlite", {("c1", 0): 0.9}, 1)
+    into = tmp_path / "new.sqlite"
+    (tmp_path / "notes.txt").write_text("not a store")
+    for argv, says in ((["merge", str(tmp_path / "nope.sqlite"), "--into", str(into)], "does not exist"),
+                       (["merge", a, str(tmp_path / "notes.txt"), "--into", str(into)], "not a study store"),
+                       (["merge", a, "--into", a], "is --into itself")):
+        assert main(argv) == 2
+        assert says in capsys.readouterr().err
+        assert not into.exists()
