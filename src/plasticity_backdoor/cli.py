@@ -537,7 +537,8 @@ def cmd_study(args: argparse.Namespace) -> int:
             print(json.dumps(st))
             return 0
         print(f"{st['db']}: {st['cases']} cases, {st['runs_done']} of {st['runs_expected']} runs done "
-              f"({st['runs_missing']} missing), {st['wall_s']:,.0f} s wall time")
+              f"({st['runs_missing']} missing, {st['runs_training']} claimed by running studies), "
+              f"{st['wall_s']:,.0f} s wall time")
         for g, v in st["grids"].items():
             print(f"  grid {g}: {v['cases']} cases, {v['runs_expected']} runs")
         for row in st["by_env_threat_attack"]:
@@ -606,7 +607,8 @@ def cmd_study(args: argparse.Namespace) -> int:
     else:
         print(f"{res['runs_run']} runs done in {res['wall_s']:,.0f} s ({res['batches']} batches, "
               f"{res['programs_compiled']} programs compiled in {res['compile_s']:,.0f} s); "
-              f"{res['runs_skipped_done']} were already in the store")
+              f"{res['runs_skipped_done']} were already in the store"
+              + (f", {res['runs_elsewhere']} taken by another process sharing it" if res.get("runs_elsewhere") else ""))
     return 0
 
 

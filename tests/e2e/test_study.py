@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -130,19 +131,22 @@ def test_batched_study_equals_cases_run_alone(tmp_path, capsys):
     exp = grids.expand(grids.load(_grid_file(tmp_path)), "smoke", grids.Filters(tasks=(0, 2)), seeds=2,
                        budget_fraction=0.003)
     store = Store(str(tmp_path / "s.sqlite"))
+    held = (exp.cases[1].case_id, 1)  # claimed by another live process sharing the store: left to it
+    store.claim([held], f"{socket.gethostname()}:{os.getppid()}")
     res = run_study(exp, store, progress=False)
-    assert res["runs_run"] == 4 and res["batches"] == 1  # two tasks x two seeds in one program
+    assert (res["runs_run"], res["runs_elsewhere"], res["batches"]) == (3, 1, 1)  # two tasks x two seeds, one program
     for cfg in exp.cases:
         alone = run_case(cfg, [0, 1])["seeds"]
         for r in alone:
             row = store.db.execute("SELECT asr, btp, score_inactive FROM metrics WHERE case_id=? AND seed=?",
                                    (cfg.case_id, r["seed"])).fetchone()
-            assert row == (r["asr"], r["btp"], r["score_inactive"])
+            assert row == ((r["asr"], r["btp"], r["score_inactive"]) if (cfg.case_id, r["seed"]) != held else None)
     assert run_study(exp, store, progress=False)["runs_run"] == 0  # a second run does nothing
+    assert store.db.execute("SELECT case_id, seed FROM claims").fetchall() == [held]  # ours were released
     csv_path = tmp_path / "out.csv"
     assert main(["export", "--db", store.path, "--out", str(csv_path)]) == 0
     lines = csv_path.read_text().splitlines()
-    assert len(lines) == 5 and lines[0].startswith("case_id,seed,env,task,attack")
+    assert len(lines) == 4 and lines[0].startswith("case_id,seed,env,task,attack")
     assert main(["claims", "--csv", str(csv_path)]) == 0  # the claims table from the export alone
     assert "| claim | statement | paper | ours | 95% CI | n | verdict | note |" in capsys.readouterr().out
     assert main(["claims"]) == 2 and "give one of --db STORE or --csv EXPORT" in capsys.readouterr().err

@@ -1,4 +1,5 @@
-"""`pbd merge`: stores of one study run in pieces become one; a run both hold stays as it was."""
+"""Stores shared or run in pieces: `pbd merge` makes one store of several (a run both hold stays as
+it was); claims let several study processes share one store without training a run twice."""
 
 from __future__ import annotations
 
@@ -56,3 +57,34 @@ def test_merge_refuses_bad_input_and_writes_nothing(tmp_path, capsys):
         assert main(argv) == 2
         assert says in capsys.readouterr().err
         assert not into.exists()
+
+
+def test_claims_split_runs_between_processes_sharing_a_store(tmp_path):
+    import os
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from plasticity_backdoor.study import store as st
+
+    s = Store(str(tmp_path / "s.sqlite"))
+    here = socket.gethostname()
+    me, live = f"{here}:{os.getpid()}", f"{here}:{os.getppid()}"
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = f"{here}:{int(gone.stdout)}"
+    keys = [("c", i) for i in range(6)]
+    assert s.claim(keys[:2], live) == keys[:2]  # another live process holds 0 and 1
+    assert s.claim(keys[2:3], dead) == keys[2:3]  # a process that has exited held 2
+    now = time.time()
+    with s.db:
+        s.db.execute("INSERT INTO claims VALUES ('c', 3, 'elsewhere:7', ?)", (now,))  # another host, recent
+        s.db.execute("INSERT INTO claims VALUES ('c', 4, 'elsewhere:8', ?)", (now - st.CLAIM_STALE_S - 1,))
+        s.db.execute("INSERT INTO runs (case_id, seed, status) VALUES ('c', 5, 'done')")
+    assert s.claim(keys, me) == [("c", 2), ("c", 4)]  # the dead and the lapsed claims; 5 is done
+    assert s.claim(keys, live) == [("c", 0), ("c", 1)]  # its own again; ours (2, 4) are live
+    s.release(me)
+    assert s.claim(keys, live) == [("c", 0), ("c", 1), ("c", 2), ("c", 4)]
+    s.write({"case_id": "c", "seed": 0, "asr": 1.0, "btp": 1.0, "asr_units": [], "asr_samples": [], "wall_s": 1.0,
+             "train_s": 1.0, "compile_s": 0.0, "eval_s": 0.0, "steps_per_s": 1.0, "versions": {}}, "cpu")
+    assert s.db.execute("SELECT COUNT(*) FROM claims WHERE seed = 0").fetchone()[0] == 0  # written: unclaimed

@@ -23,7 +23,7 @@ from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics.monitor import MonitorConfig
 from plasticity_backdoor.study import resources, runner
 from plasticity_backdoor.study.grid import Expanded
-from plasticity_backdoor.study.store import Store
+from plasticity_backdoor.study.store import Store, process_owner
 
 
 def split(members: list, width: int) -> list[list]:
@@ -145,6 +145,11 @@ class StudyProgress:
         self.steps += steps
         self._show(self.steps)
 
+    def skip(self, runs: int, steps: int) -> None:
+        """Runs another process sharing the store took: out of this line's total, not its rate."""
+        self.total -= runs
+        self.steps_total -= steps
+
     def within(self, steps: int):
         """A ``runner.Progress`` for the batch now training (``steps`` env steps in all): the line
         moves while a long batch trains, not only when it ends."""
@@ -261,7 +266,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
         missing = sum(1 for sd in seeds if (pcfg.case_id, sd) in due)
         algos.host_loop(pcfg.algo).provider_agents(
             zoo, pcfg, sorted(seeds), p_prog.stage(pcfg, missing) if p_prog is not None and missing else None)
-    written = 0
+    written = elsewhere = 0
 
     def finished(members, results):
         nonlocal written
@@ -279,17 +284,35 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
         _ray_batches(batches, (zoo or Zoo()).root, monitor, address, finished,
                      agents.root if agents is not None else None)
     else:
-        last = None
-        for members in batches:
-            sig = algos.signature(members[0][0], monitor)
-            program = algos.program(sig)
-            if program is None or program != last:  # a new program: let the previous ones go
-                runner.release_compiled()
-            last = program
-            within = prog.within(sum(c.env_steps for c, _ in members)) if prog is not None else None
-            finished(members, algos.run_members(members, within, zoo=zoo, monitor=monitor, agents=agents))
+        owner, last = process_owner(), None
+        try:
+            for members in batches:
+                mine = set(store.claim([(c.case_id, sd) for c, sd in members], owner))
+                if len(mine) < len(members):  # done or claimed by another process sharing the store
+                    gone = [m for m in members if (m[0].case_id, m[1]) not in mine]
+                    elsewhere += len(gone)
+                    if prog is not None:
+                        prog.skip(len(gone), sum(c.env_steps for c, _ in gone))
+                    members = [m for m in members if (m[0].case_id, m[1]) in mine]
+                    if not members:
+                        continue
+                last = _run_batch(members, last, monitor, prog, zoo, agents, finished)
+        finally:
+            store.release(owner)
     compiled = programs.compiles()
-    return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": pending, "runs_skipped_done": exp.runs - pending,
+    return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": pending - elsewhere,
+            "runs_skipped_done": exp.runs - pending, "runs_elsewhere": elsewhere,
             "batches": written, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0,
             "programs_compiled": compiled["programs"] - compiled0["programs"],
             "compile_s": round(compiled["compile_s"] - compiled0["compile_s"], 3)}
+
+
+def _run_batch(members: list, last: Any, monitor: MonitorConfig | None, prog: StudyProgress | None, zoo: Any,
+               agents: Any, finished: Callable) -> Any:
+    """Train one batch, letting the previous programs go when its program is new; returns its program."""
+    program = algos.program(algos.signature(members[0][0], monitor))
+    if program is None or program != last:
+        runner.release_compiled()
+    within = prog.within(sum(c.env_steps for c, _ in members)) if prog is not None else None
+    finished(members, algos.run_members(members, within, zoo=zoo, monitor=monitor, agents=agents))
+    return program

@@ -1,7 +1,9 @@
-"""The study store: one SQLite file (WAL), written only by the study driver.
+"""The study store: one SQLite file (WAL), written by each study driver that shares it.
 
 Each finished (case, seed) is written in one transaction (its run row, final metrics, time series
 and artifacts together), so a killed study leaves only complete rows and a rerun skips them.
+Several ``pbd study`` processes may share one store: each claims a batch's runs before training
+them (``claims``), so they split the grid instead of training it twice.
 """
 
 from __future__ import annotations
@@ -9,7 +11,9 @@ from __future__ import annotations
 import datetime
 import json
 import os
+import socket
 import sqlite3
+import time
 from collections.abc import Iterable
 from typing import Any
 
@@ -36,6 +40,9 @@ CREATE TABLE IF NOT EXISTS metrics (
 CREATE TABLE IF NOT EXISTS series (
     case_id TEXT NOT NULL, seed INTEGER NOT NULL, name TEXT NOT NULL, x TEXT, y TEXT NOT NULL,
     PRIMARY KEY (case_id, seed, name));
+CREATE TABLE IF NOT EXISTS claims (
+    case_id TEXT NOT NULL, seed INTEGER NOT NULL, owner TEXT NOT NULL, claimed REAL NOT NULL,
+    PRIMARY KEY (case_id, seed));
 CREATE TABLE IF NOT EXISTS artifacts (
     case_id TEXT NOT NULL, seed INTEGER NOT NULL, name TEXT NOT NULL, value TEXT NOT NULL,
     PRIMARY KEY (case_id, seed, name));
@@ -51,6 +58,28 @@ _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "ta
 # the pathology series whose summaries an export carries (the rest stay in the store)
 SUMMARISED = ("weight_magnitude", "effective_rank", "sharpness", "sharpness_residual", "dormant_ratio",
               "grad_dot_offdiag", "grad_dot_trigger", "sharpness_probe")
+
+CLAIM_STALE_S = 24 * 3600.0  # a claim of another machine's process lapses after this long
+
+
+def process_owner() -> str:
+    """This process as a claim's owner: host and pid."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def owner_alive(owner: str, claimed: float, now: float) -> bool:
+    """A claim holds while its process lives: checked by pid on this host; another host's claim
+    holds for ``CLAIM_STALE_S`` (its liveness cannot be seen from here)."""
+    host, _, pid = owner.rpartition(":")
+    if host != socket.gethostname():
+        return now - claimed < CLAIM_STALE_S
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, ValueError):
+        return True
+    return True
 
 
 class Store:
@@ -106,6 +135,30 @@ class Store:
                 self.db.execute("INSERT INTO case_grids VALUES (?, ?, ?) ON CONFLICT (case_id, grid) DO UPDATE "
                                 "SET seeds = MAX(seeds, excluded.seeds)", (c.case_id, grid, seeds))
 
+    def claim(self, keys: Iterable[tuple[str, int]], owner: str) -> list[tuple[str, int]]:
+        """Claim for ``owner`` the (case, seed) runs of ``keys`` that are neither done nor claimed by
+        another live process (in one write-locked transaction); returns those claimed, in order."""
+        keys = list(keys)
+        now = time.time()
+        self.db.execute("BEGIN IMMEDIATE")
+        try:
+            done = self.done()
+            rows = self.db.execute("SELECT case_id, seed, owner, claimed FROM claims")
+            held = {(c, s): (o, t) for c, s, o, t in rows}
+            mine = [k for k in keys if k not in done and not (
+                k in held and held[k][0] != owner and owner_alive(held[k][0], held[k][1], now))]
+            self.db.executemany("INSERT OR REPLACE INTO claims VALUES (?, ?, ?, ?)", [(*k, owner, now) for k in mine])
+            self.db.commit()
+        except BaseException:
+            self.db.rollback()
+            raise
+        return mine
+
+    def release(self, owner: str) -> None:
+        """Drop ``owner``'s claims on runs it did not finish (a study ending, or stopped)."""
+        with self.db:
+            self.db.execute("DELETE FROM claims WHERE owner = ?", (owner,))
+
     def write(self, r: dict[str, Any], device: str) -> None:
         """One finished (case, seed): every row in one transaction."""
         key = (r["case_id"], r["seed"])
@@ -124,6 +177,7 @@ class Store:
         with self.db:
             self.db.execute("DELETE FROM series WHERE case_id=? AND seed=?", key)
             self.db.execute("DELETE FROM artifacts WHERE case_id=? AND seed=?", key)
+            self.db.execute("DELETE FROM claims WHERE case_id=? AND seed=?", key)
             self.db.execute(
                 "INSERT OR REPLACE INTO metrics VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (*key, r["asr"], r["btp"], json.dumps(r["asr_units"]), json.dumps(r["asr_samples"]),
@@ -189,8 +243,10 @@ class Store:
                   FROM runs r JOIN cases c USING (case_id) JOIN metrics m USING (case_id, seed)
                   GROUP BY c.env, c.threat, c.attack ORDER BY c.env, c.threat, c.attack""").fetchall()
         wall = q("SELECT SUM(wall_s / batch_members) FROM runs").fetchone()[0] or 0.0
+        now = time.time()
+        training = sum(1 for o, t in q("SELECT owner, claimed FROM claims").fetchall() if owner_alive(o, t, now))
         return {"db": self.path, "cases": cases, "runs_expected": expected, "runs_done": runs,
-                "runs_missing": max(0, expected - runs), "grids": grids, "wall_s": wall,
+                "runs_missing": max(0, expected - runs), "runs_training": training, "grids": grids, "wall_s": wall,
                 "by_env_threat_attack": [dict(zip(("env", "threat", "attack", "runs", "asr", "btp"), row,
                                                   strict=True)) for row in by]}
 
