@@ -600,7 +600,7 @@ def cmd_study(args: argparse.Namespace) -> int:
           f"(env not runnable here); store {store.path}", file=sys.stderr)
     monitor = MonitorConfig() if args.monitor else None
     res = run_study(exp, store, zoo, monitor, args.max_batch, progress=not args.quiet, executor=args.executor,
-                    address=args.address, agents=agents)
+                    address=args.address, agents=agents, from_end=args.from_end)
     store.close()
     if args.json:
         print(json.dumps(res))
@@ -904,6 +904,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--save-agents", default=None, metavar="DIR",
                     help="save every run's trained agent into this zoo folder, for `pbd detect --agents DIR`")
     st.add_argument("--max-batch", type=_positive_int, default=64, help="most (case, seed) runs per vmapped batch")
+    st.add_argument("--from-end", action="store_true",
+                    help="take the batches last first: for a second process sharing the store (--db)")
     st.add_argument("--executor", default="local", help="local (default) or ray")
     st.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
     st.add_argument("--list", action="store_true",

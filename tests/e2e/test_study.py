@@ -141,7 +141,7 @@ def test_batched_study_equals_cases_run_alone(tmp_path, capsys):
             row = store.db.execute("SELECT asr, btp, score_inactive FROM metrics WHERE case_id=? AND seed=?",
                                    (cfg.case_id, r["seed"])).fetchone()
             assert row == ((r["asr"], r["btp"], r["score_inactive"]) if (cfg.case_id, r["seed"]) != held else None)
-    assert run_study(exp, store, progress=False)["runs_run"] == 0  # a second run does nothing
+    assert run_study(exp, store, progress=False, from_end=True)["runs_run"] == 0  # a second run does nothing
     assert store.db.execute("SELECT case_id, seed FROM claims").fetchall() == [held]  # ours were released
     csv_path = tmp_path / "out.csv"
     assert main(["export", "--db", store.path, "--out", str(csv_path)]) == 0

@@ -243,13 +243,18 @@ def _ray_batches(batches: list, zoo_root: str, monitor: MonitorConfig | None, ad
 def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConfig | None = None,
               max_batch: int = 64, progress: bool = True,
               on_batch: Callable[[list[dict]], None] | None = None, executor: str = "local",
-              address: str | None = None, agents: Any = None) -> dict[str, Any]:
+              address: str | None = None, agents: Any = None, from_end: bool = False) -> dict[str, Any]:
     """Run every pending run of ``exp`` into ``store`` (locally or as Ray tasks); returns counts
-    and timing. ``agents`` (a zoo): every trained agent is saved there as well."""
+    and timing. ``agents`` (a zoo): every trained agent is saved there as well. ``from_end``: take
+    the batches last first, so a second process sharing the store meets the first one only at the
+    end and compiles other programs (in the same order the two would alternate batches, each
+    compiling every program)."""
     compiled0 = programs.compiles()
     store.add_cases(exp.cases, exp.grid.name, len(exp.seeds))
     done = store.done()
     batches = plan(exp, done, monitor, max_batch)
+    if from_end:
+        batches.reverse()
     pending = sum(len(b) for b in batches)
     steps_total = sum(c.env_steps for b in batches for c, _ in b)
     prog = StudyProgress(pending, steps_total) if progress and pending else None
