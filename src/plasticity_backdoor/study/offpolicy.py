@@ -289,40 +289,22 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Prog
     tr = train(cfgs, seeds, progress, chunk_target, start, monitor)
     summaries, eval_s = evaluate(cfg, tr, seeds)
     monitored = pathology_records(tr) if tr.static.monitor.enabled else []
-    static, state, curve = tr.static, tr.state, tr.curve
+    static, state = tr.static, tr.state
     wall_s = time.perf_counter() - t_start
     ast = jax.tree_util.tree_map(np.asarray, state.attack)
     poisoned = np.asarray(get_attack(cfg.attack.name).poisoned_vector_steps(static.attack, ast), float)
     lib = runner.versions()
     results = []
     for i, (c_i, sd) in enumerate(members[:real]):
-        c = curve[i]
+        c = tr.curve[i]
         tail = max(1, len(c) // 10)
         results.append({
-            "env": c_i.env.id, "task": c_i.task.id, "attack": c_i.attack.name, "algo": c_i.algo,
-            "intervention": c_i.intervention.label, "threat": c_i.threat,
-            "reward_rule": get_attack(c_i.attack.name).reward_note, "env_steps": c_i.env_steps,
-            "num_updates": ddpg.learning_updates(c_i), "episodes": c_i.num_updates, "eval_steps": c_i.eval_steps,
-            "wall_s": wall_s, "train_s": tr.train_s, "compile_s": tr.compile_s, "eval_s": eval_s,
-            "steps_per_s": real * c_i.env_steps / tr.train_s if tr.train_s > 0 else float("nan"),
-            "case_id": c_i.case_id, "config": c_i.canonical(), "versions": lib,
-            "intervention_set": list(c_i.intervention.names), "placement": c_i.intervention.placement,
-            "intervention_schedule": {"sp_period": static.iv.sp_period, "redo_period": static.iv.redo_period},
-            "batch_members": real, "batch_width": s, "seed": sd, **summaries[i],
-            "poisoning_rate": float(poisoned[i]) / c_i.env_steps,
-            "poisoned_fraction": float(ast.poisoned_transitions[i]) / c_i.env_steps,
-            "poisoned_steps": float(poisoned[i]), "tampered_transitions": int(ast.tampered_transitions[i]),
-            "budget_vector_steps": c_i.budget_vector_steps if c_i.attack.active else 0,
-            "train_return_final": float(np.mean(c[-tail:])) if len(c) else 0.0,
+            **runner.member_record(c_i, sd, i, tr, wall_s=wall_s, eval_s=eval_s, real=real, width=s, lib=lib,
+                                   poisoned_steps=poisoned, params=state.learners,
+                                   num_updates=ddpg.learning_updates(c_i), provider=records),
+            "algo": c_i.algo, "episodes": c_i.num_updates, **summaries[i],
             "td_final": [float(x) for x in np.mean(tr.td[i][-tail:], axis=0)] if len(c) else [],
-            "params_digest": runner.params_digest(state.learners, i),
-            "train_curve": [round(float(x), 3) for x in c[:: max(1, len(c) // 50)]],
-            **(tr.host.record(i) if tr.host is not None else {}),
             **(monitored[i] if monitored else {}),
-            **({"provider_intervention": c_i.provider.intervention.label,
-                "provider_id": records[i]["provider_id"], "release_btp": records[i]["release_btp"],
-                "release_score": records[i]["release_score"], "provider_checkpoint": records[i]["checkpoint"]}
-               if records is not None else {}),
         })
     if agents is not None:
         tree = agent_tree(state)

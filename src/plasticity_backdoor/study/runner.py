@@ -372,6 +372,40 @@ _COMMON = ("env", "task", "attack", "algo", "episodes", "intervention", "threat"
            "provider_intervention", "provider_id", "host_profile")
 
 
+def member_record(c: CaseConfig, seed: int, i: int, tr: Any, *, wall_s: float, eval_s: float, real: int,
+                  width: int, lib: dict, poisoned_steps: np.ndarray, params: Any, num_updates: int,
+                  provider: list[dict] | None) -> dict[str, Any]:
+    """The fields every algorithm's result carries for lane ``i`` of a trained batch (``tr``: its
+    ``train_s, compile_s, curve, state.attack, static.iv``): what ran, how fast, the poisoning
+    actually applied, the training curve and the weight digest; ``provider``: TM-Post's records."""
+    ast = tr.state.attack
+    curve = tr.curve[i]
+    tail = curve[-max(1, len(curve) // 10):] if len(curve) else np.zeros(1)
+    return {
+        "env": c.env.id, "task": c.task.id, "attack": c.attack.name, "intervention": c.intervention.label,
+        "threat": c.threat, "reward_rule": get_attack(c.attack.name).reward_note, "env_steps": c.env_steps,
+        "num_updates": num_updates, "eval_steps": c.eval_steps, "wall_s": wall_s, "train_s": tr.train_s,
+        "compile_s": tr.compile_s, "eval_s": eval_s,
+        "steps_per_s": real * c.env_steps / tr.train_s if tr.train_s > 0 else float("nan"),  # no padded copy
+        "case_id": c.case_id, "config": c.canonical(), "versions": lib,
+        "intervention_set": list(c.intervention.names), "placement": c.intervention.placement,
+        "intervention_schedule": {"sp_period": tr.static.iv.sp_period, "redo_period": tr.static.iv.redo_period},
+        "batch_members": real, "batch_width": width, "seed": seed,
+        "poisoning_rate": float(poisoned_steps[i]) / c.env_steps,
+        "poisoned_fraction": float(np.asarray(ast.poisoned_transitions)[i]) / c.env_steps,
+        "poisoned_steps": float(poisoned_steps[i]),
+        "tampered_transitions": int(np.asarray(ast.tampered_transitions)[i]),
+        "budget_vector_steps": c.budget_vector_steps if c.attack.active else 0,
+        "train_return_final": float(np.mean(tail)),
+        "params_digest": params_digest(params, i),
+        "train_curve": [round(float(x), 3) for x in curve[:: max(1, len(curve) // 50)]],
+        **({"provider_intervention": c.provider.intervention.label, "provider_id": provider[i]["provider_id"],
+            "release_btp": provider[i]["release_btp"], "release_score": provider[i]["release_score"],
+            "provider_checkpoint": provider[i]["checkpoint"]} if provider is not None else {}),
+        **(tr.host.record(i) if tr.host is not None else {}),
+    }
+
+
 def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | None = None,
                 chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None,
                 agents: Any = None) -> list[dict]:
@@ -406,53 +440,23 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
     start = (provided.state.params, provided.state.net_state,
              provided.state.env_state if host_envs.is_host(cfg.env) else None) if provided is not None else None
     tr = train(cfg, seeds, progress, chunk_target, dyn, start, monitor, cfgs, padded)
-    static, state, compile_s, train_s = tr.static, tr.state, tr.compile_s, tr.train_s
+    static, state = tr.static, tr.state
     summaries, eval_s = evaluate(cfg, tr, seeds, padded)
     monitored = pathology_records(tr) if tr.static.monitor.enabled else []
     wall_s = time.perf_counter() - t_start
-
-    curve = tr.curve
     ast = jax.tree_util.tree_map(np.asarray, state.attack)
-    steps_per_s = real * cfg.env_steps / train_s if train_s > 0 else float("nan")  # the padded copy not counted
-    attack = get_attack(cfg.attack.name)
-    poisoned_steps = np.asarray(attack.poisoned_vector_steps(static.attack, ast), float)
+    poisoned_steps = np.asarray(get_attack(cfg.attack.name).poisoned_vector_steps(static.attack, ast), float)
     lib = versions()
     out = []
     for i, (c_i, sd) in enumerate(members[:real]):
-        env_steps = c_i.env_steps
-        common = {
-            "env": c_i.env.id, "task": c_i.task.id, "attack": c_i.attack.name,
-            "intervention": c_i.intervention.label, "threat": c_i.threat,
-            "reward_rule": get_attack(c_i.attack.name).reward_note,
-            "env_steps": env_steps, "num_updates": c_i.num_updates, "eval_steps": c_i.eval_steps,
-            "wall_s": wall_s, "train_s": train_s, "compile_s": compile_s, "eval_s": eval_s,
-            "steps_per_s": steps_per_s, "case_id": c_i.case_id, "config": c_i.canonical(), "versions": lib,
-            "intervention_set": list(c_i.intervention.names), "placement": c_i.intervention.placement,
-            "intervention_schedule": {"sp_period": static.iv.sp_period, "redo_period": static.iv.redo_period},
-            "batch_members": real, "batch_width": s,
-            **({"host_profile": tr.profile} if tr.profile else {}),
-        }
-        if c_i.provider is not None:
-            common["provider_intervention"] = c_i.provider.intervention.label
-            common["provider_id"] = provided.records[i]["provider_id"]
-        c = curve[i]
-        tail = c[-max(1, len(c) // 10):] if len(c) else np.zeros(1)
         out.append({
-            **common, "seed": sd, **summaries[i],
-            "poisoning_rate": float(poisoned_steps[i]) / env_steps,
-            "poisoned_fraction": float(ast.poisoned_transitions[i]) / env_steps,
-            "poisoned_steps": float(poisoned_steps[i]),
-            "tampered_transitions": int(ast.tampered_transitions[i]),
-            "budget_vector_steps": c_i.budget_vector_steps if c_i.attack.active else 0,
-            "train_return_final": float(np.mean(tail)),
-            "params_digest": params_digest(state.params, i),
-            "train_curve": [round(float(x), 3) for x in c[:: max(1, len(c) // 50)]],
+            **member_record(c_i, sd, i, tr, wall_s=wall_s, eval_s=eval_s, real=real, width=s, lib=lib,
+                            poisoned_steps=poisoned_steps, params=state.params, num_updates=c_i.num_updates,
+                            provider=provided.records if provided is not None else None),
+            **summaries[i],
+            **({"host_profile": tr.profile} if tr.profile else {}),
             **({"trigger_values": extra["optimised_values"][i], "search_ranges": extra["search_ranges"]}
                if extra else {}),
-            **({"release_btp": provided.records[i]["release_btp"],
-                "release_score": provided.records[i]["release_score"],
-                "provider_checkpoint": provided.records[i]["checkpoint"]} if provided is not None else {}),
-            **(tr.host.record(i) if tr.host is not None else {}),
             **(monitored[i] if monitored else {}),
         })
     if agents is not None:
