@@ -257,7 +257,6 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
         batches.reverse()
     pending = sum(len(b) for b in batches)
     steps_total = sum(c.env_steps for b in batches for c, _ in b)
-    prog = StudyProgress(pending, steps_total) if progress and pending else None
     t0 = time.perf_counter()
     dev = device()
     providers: dict[str, tuple[CaseConfig, set[int]]] = {}
@@ -271,6 +270,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
         missing = sum(1 for sd in seeds if (pcfg.case_id, sd) in due)
         algos.host_loop(pcfg.algo).provider_agents(
             zoo, pcfg, sorted(seeds), p_prog.stage(pcfg, missing) if p_prog is not None and missing else None)
+    prog = StudyProgress(pending, steps_total) if progress and pending else None  # its clock starts after providers
     written = elsewhere = 0
 
     def finished(members, results):
