@@ -589,7 +589,7 @@ def cmd_study(args: argparse.Namespace) -> int:
                   flush=True)
             est = estimate(batches, providers, monitor)
             rates = ", ".join(f"{e} {r['steps_per_s']:,.0f} env steps/s at {r['lanes']} lanes + {r['compile_s']:.0f} s "
-                              f"compile" for e, r in est["rates"].items())
+                              f"compile + {r['eval_s']:.0f} s evaluation a batch" for e, r in est["rates"].items())
             print(f"ETA on this machine: {est['eta_s'] / 3600:.1f} h ({rates})")
         return 0
     zoo = _zoo(args) if any(c.threat == "post" or c.attack.name == "badrl-to" for c in exp.cases) else None

@@ -1,4 +1,5 @@
-"""A study's progress line moves while a batch trains, by env steps, and never backwards."""
+"""A study's progress line moves while a batch trains, by env steps, and never backwards; its ETA
+adds what each batch costs (training at the measured speed, a compile, an evaluation)."""
 
 from __future__ import annotations
 
@@ -24,3 +25,46 @@ def test_study_line_moves_within_a_batch_and_counts_runs_when_it_ends():
     report2 = prog.within(2_000)
     report2(10, 10, 0.0)  # the end of a batch is counted by advance, not twice
     assert len(out.getvalue().splitlines()) == 10
+
+
+def test_the_eta_charges_the_monitor_at_the_real_runs_count_of_samples(monkeypatch):
+    """A 20-update calibration measures every update; the real run measures ~100 of its updates.
+    The update and the sample are timed apart and each charged at the real run's count."""
+    from types import SimpleNamespace
+
+    from plasticity_backdoor import registry
+    from plasticity_backdoor.config import AttackConfig, CaseConfig
+    from plasticity_backdoor.metrics.monitor import MonitorConfig, schedule
+    from plasticity_backdoor.study import runner
+
+    def fake_train(cfg, seeds, monitor=None, **_):
+        # 0.05 s an update, 0.2 s more a monitored update, 3 s of compile
+        return SimpleNamespace(train_s=cfg.num_updates * (0.05 + (0.2 if monitor is not None else 0.0)), compile_s=3.0)
+
+    calls = []
+    monkeypatch.setattr(runner, "train", fake_train)
+    monkeypatch.setattr(runner, "evaluate", lambda cfg, tr, seeds, mirror: calls.append(1) or ([], 1.5))
+    env = registry.env_spec("CartPole-v1")
+    cfg = CaseConfig(env=env, task=registry.task(0), attack=AttackConfig(name="trojdrl"), total_timesteps=1_000_000)
+    r = runner.calibrate(cfg, 4, MonitorConfig())
+    seconds = cfg.num_updates * 0.05 + len(schedule(cfg.num_updates)[0]) * 0.2
+    assert abs(r["steps_per_s"] - 4 * cfg.env_steps / seconds) < 1e-6 * r["steps_per_s"]
+    assert (r["compile_s"], r["eval_s"], len(calls)) == (3.0, 1.5, 2)  # the evaluation timed once compiled
+    plain = runner.calibrate(cfg, 4, None)
+    assert abs(plain["steps_per_s"] - 4 * cfg.env_steps / (cfg.num_updates * 0.05)) < 1e-6 * plain["steps_per_s"]
+
+
+def test_the_eta_adds_each_batchs_steps_compile_and_evaluation(monkeypatch):
+    from plasticity_backdoor import registry
+    from plasticity_backdoor.config import AttackConfig, CaseConfig
+    from plasticity_backdoor.study import execute
+
+    monkeypatch.setattr(execute, "calibrate", lambda cfg, width, monitor: {"steps_per_s": 1000.0, "compile_s": 10.0,
+                                                                           "eval_s": 4.0})
+    env = registry.env_spec("CartPole-v1")
+    cfg = CaseConfig(env=env, task=registry.task(0), attack=AttackConfig(name="trojdrl"), total_timesteps=10_240)
+    batches = [[(cfg, 0), (cfg, 1)], [(cfg, 2), (cfg, 3)], [(cfg, 4)]]  # most common width: 2
+    est = execute.estimate(batches, [], None)
+    steps = cfg.env_steps
+    assert est["rates"]["CartPole-v1"]["lanes"] == 2
+    assert abs(est["eta_s"] - (5 * steps / 1000.0 + 3 * 10.0 + 4.0 * (2 + 2 + 1) / 2)) < 1e-9

@@ -92,11 +92,11 @@ def providers_needed(batches: list, zoo: Any) -> list[tuple[CaseConfig, int]]:
     return list(need.values())
 
 
-def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None) -> tuple[float, float]:
-    """(env steps/s of all lanes, compile seconds) of ``cfg``'s program at ``width`` lanes on this
-    machine, as its algorithm's host loop measures it."""
+def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None) -> dict[str, float]:
+    """{steps_per_s (all lanes), compile_s, eval_s (one evaluation of the batch)} of ``cfg``'s
+    program at ``width`` lanes on this machine, as its algorithm's host loop measures it."""
     r = algos.host_loop(cfg.algo).calibrate(cfg, width, monitor)
-    return r["steps_per_s"], r["compile_s"]
+    return {"steps_per_s": r["steps_per_s"], "compile_s": r["compile_s"], "eval_s": r.get("eval_s", 0.0)}
 
 
 def estimate(batches: list, providers: list, monitor: MonitorConfig | None) -> dict[str, Any]:
@@ -109,15 +109,16 @@ def estimate(batches: list, providers: list, monitor: MonitorConfig | None) -> d
     for env_id, bs in by_env.items():
         widths = sorted(len(b) for b in bs)
         width = widths[len(widths) // 2]
-        sps, compile_s = calibrate(bs[0][0][0], width, monitor)
-        rates[env_id] = {"lanes": width, "steps_per_s": sps, "compile_s": compile_s}
-        seconds += sum(sum(c.env_steps for c, _ in b) / sps + compile_s for b in bs)
+        r = rates[env_id] = {"lanes": width, **calibrate(bs[0][0][0], width, monitor)}
+        # a batch: its steps at that speed, one compile, its evaluation (which scales with its lanes)
+        seconds += sum(sum(c.env_steps for c, _ in b) / r["steps_per_s"] + r["compile_s"]
+                       + r["eval_s"] * len(b) / width for b in bs)
     for pcfg, _ in providers:
         r = rates.get(pcfg.env.id)
         if r is None:
-            r = rates[pcfg.env.id] = dict(zip(("steps_per_s", "compile_s"), calibrate(pcfg, 3, None), strict=True),
-                                           lanes=3)
-        seconds += pcfg.env_steps / r["steps_per_s"] + r["compile_s"] / 3  # a provider group trains its seeds at once
+            r = rates[pcfg.env.id] = {"lanes": 3, **calibrate(pcfg, 3, None)}
+        # a provider group trains its seeds at once, and evaluates each for its release BTP
+        seconds += pcfg.env_steps / r["steps_per_s"] + r["compile_s"] / 3 + r["eval_s"] / r["lanes"]
     steps = sum(c.env_steps for b in batches for c, _ in b)
     p_steps = sum(pcfg.env_steps for pcfg, _ in providers)
     return {"runs": sum(len(b) for b in batches), "batches": len(batches), "env_steps": steps,

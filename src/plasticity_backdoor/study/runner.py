@@ -25,6 +25,7 @@ from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.envs import host_envs
 from plasticity_backdoor.metrics import evaluation, pathologies
 from plasticity_backdoor.metrics.monitor import MonitorConfig
+from plasticity_backdoor.metrics.monitor import schedule as mon_schedule
 from plasticity_backdoor.study import resources
 
 Progress = Callable[[int, int, float], None]
@@ -320,13 +321,27 @@ def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int], mirror: bool = 
 
 def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None = None, updates: int = 20
               ) -> dict[str, float]:
-    """This machine's env steps/s (all lanes) and compile seconds for ``cfg``'s program at ``width``
-    lanes, from a short training of the same signature (``updates`` updates)."""
+    """This machine's env steps/s (all lanes) for ``cfg``'s whole training at ``width`` lanes, its
+    compile seconds and one evaluation's seconds, from short trainings of the same signature
+    (``updates`` updates). A short monitored run measures every update, a real one about 100 of
+    them (``monitor.schedule``), so the monitor's cost is measured apart, from a second short run
+    without it, and charged at the real run's count of samples."""
     short = dataclasses.replace(cfg, threat="scratch", provider=None,
                                 total_timesteps=cfg.env.ppo.batch_size * updates)
     members, padded = lanes([short] * width)
-    tr = train(short, list(range(len(members))), monitor=monitor, members=members, mirror=padded)
-    return {"steps_per_s": width * short.env_steps / max(tr.train_s, 1e-9), "compile_s": tr.compile_s}
+    seeds = list(range(len(members)))
+    tr = train(short, seeds, members=members, mirror=padded)
+    seconds, compile_s = cfg.num_updates * tr.train_s / short.num_updates, tr.compile_s
+    if monitor is not None and monitor.enabled:
+        plain = tr.train_s
+        tr = train(short, seeds, monitor=monitor, members=members, mirror=padded)
+        per_sample = max(0.0, tr.train_s - plain) / len(mon_schedule(short.num_updates)[0])
+        seconds += len(mon_schedule(cfg.num_updates)[0]) * per_sample
+        compile_s = tr.compile_s
+    _, eval_s = evaluate(short, tr, seeds, padded)
+    if not host_envs.is_host(cfg.env):  # the first call compiled the evaluation: time a second one
+        _, eval_s = evaluate(short, tr, seeds, padded)
+    return {"steps_per_s": width * cfg.env_steps / max(seconds, 1e-9), "compile_s": compile_s, "eval_s": eval_s}
 
 
 def budget_unit(env: Any) -> int:
