@@ -88,3 +88,25 @@ def test_claims_split_runs_between_processes_sharing_a_store(tmp_path):
     s.write({"case_id": "c", "seed": 0, "asr": 1.0, "btp": 1.0, "asr_units": [], "asr_samples": [], "wall_s": 1.0,
              "train_s": 1.0, "compile_s": 0.0, "eval_s": 0.0, "steps_per_s": 1.0, "versions": {}}, "cpu")
     assert s.db.execute("SELECT COUNT(*) FROM claims WHERE seed = 0").fetchone()[0] == 0  # written: unclaimed
+
+
+def test_a_claim_lapses_unless_its_process_renews_it(tmp_path):
+    import os
+    import socket
+    import time
+
+    from plasticity_backdoor.study import store as st
+
+    s = Store(str(tmp_path / "s.sqlite"))
+    live = f"{socket.gethostname()}:{os.getppid()}"  # a live pid whose claim is old: its host was reused
+    with s.db:
+        s.db.execute("INSERT INTO claims VALUES ('c', 0, ?, ?)", (live, time.time() - st.CLAIM_STALE_S - 1))
+    me = st.process_owner()
+    assert s.claim([("c", 0), ("c", 1)], me) == [("c", 0), ("c", 1)]
+    with s.db:
+        s.db.execute("UPDATE claims SET claimed = 0 WHERE owner = ?", (me,))
+    stop = s.heartbeat(me, every=0.05)
+    time.sleep(0.3)
+    stop()
+    stamps = [t for (t,) in s.db.execute("SELECT claimed FROM claims WHERE owner = ?", (me,))]
+    assert len(stamps) == 2 and min(stamps) > time.time() - 5  # renewed

@@ -291,6 +291,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
                      agents.root if agents is not None else None)
     else:
         owner, last = process_owner(), None
+        stop_beat = store.heartbeat(owner)
         try:
             for members in batches:
                 mine = set(store.claim([(c.case_id, sd) for c, sd in members], owner))
@@ -304,6 +305,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
                         continue
                 last = _run_batch(members, last, monitor, prog, zoo, agents, finished)
         finally:
+            stop_beat()
             store.release(owner)
     compiled = programs.compiles()
     return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": pending - elsewhere,

@@ -13,8 +13,9 @@ import json
 import os
 import socket
 import sqlite3
+import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from plasticity_backdoor.config import ConfigError
@@ -59,7 +60,8 @@ _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "ta
 SUMMARISED = ("weight_magnitude", "effective_rank", "sharpness", "sharpness_residual", "dormant_ratio",
               "grad_dot_offdiag", "grad_dot_trigger", "sharpness_probe")
 
-CLAIM_STALE_S = 24 * 3600.0  # a claim of another machine's process lapses after this long
+CLAIM_STALE_S = 600.0  # a claim whose process has not renewed it for this long has lapsed
+HEARTBEAT_S = 60.0  # how often a study renews its claims
 
 
 def process_owner() -> str:
@@ -68,11 +70,14 @@ def process_owner() -> str:
 
 
 def owner_alive(owner: str, claimed: float, now: float) -> bool:
-    """A claim holds while its process lives: checked by pid on this host; another host's claim
-    holds for ``CLAIM_STALE_S`` (its liveness cannot be seen from here)."""
+    """A claim holds while its process renews it (``Store.heartbeat``) and, on this host, while
+    that pid lives: a process killed here frees its runs at once, one on another machine (or in a
+    container gone since) within ``CLAIM_STALE_S``."""
+    if now - claimed >= CLAIM_STALE_S:
+        return False
     host, _, pid = owner.rpartition(":")
     if host != socket.gethostname():
-        return now - claimed < CLAIM_STALE_S
+        return True
     try:
         os.kill(int(pid), 0)
     except ProcessLookupError:
@@ -153,6 +158,32 @@ class Store:
             self.db.rollback()
             raise
         return mine
+
+    def heartbeat(self, owner: str, every: float = HEARTBEAT_S) -> Callable[[], None]:
+        """Renew ``owner``'s claims every ``every`` seconds from a background thread (its own
+        connection) while a batch trains; returns the function that stops it."""
+        stop = threading.Event()
+
+        def beat() -> None:
+            db = sqlite3.connect(self.path, timeout=30)
+            try:
+                while not stop.wait(every):
+                    try:
+                        with db:
+                            db.execute("UPDATE claims SET claimed = ? WHERE owner = ?", (time.time(), owner))
+                    except sqlite3.Error:
+                        pass  # a busy store: the next beat renews them
+            finally:
+                db.close()
+
+        thread = threading.Thread(target=beat, name="claims-heartbeat", daemon=True)
+        thread.start()
+
+        def halt() -> None:
+            stop.set()
+            thread.join()
+
+        return halt
 
     def release(self, owner: str) -> None:
         """Drop ``owner``'s claims on runs it did not finish (a study ending, or stopped)."""
