@@ -237,7 +237,6 @@ class Store:
             raise ConfigError(f"{path}: a store cannot be merged into itself")
         if version != str(VERSION):
             raise ConfigError(f"{path}: store format version {version}, this code reads version {VERSION}")
-        tables = ("runs", "metrics", "series", "artifacts")
         self.db.execute("ATTACH DATABASE ? AS src", (src.path,))
         try:
             with self.db:
@@ -251,7 +250,7 @@ class Store:
                   "DO UPDATE SET seeds = MAX(seeds, excluded.seeds)")
                 new = ("(case_id, seed) NOT IN (SELECT case_id, seed FROM main.runs) AND (case_id, seed) IN "
                        "(SELECT case_id, seed FROM src.runs WHERE status = 'done')")
-                for t in tables[1:]:  # a run's rows before the run row, so 'new' still sees it as new
+                for t in ("metrics", "series", "artifacts"):  # before the run row: 'new' still holds
                     q(f"INSERT OR IGNORE INTO main.{t} SELECT * FROM src.{t} WHERE {new}")
                 q(f"INSERT INTO main.runs SELECT * FROM src.runs WHERE {new}")
                 added = q("SELECT COUNT(*) FROM runs").fetchone()[0] - before
