@@ -86,7 +86,10 @@ def test_claims_without_data_are_inconclusive_not_errors(rows):
         assert "nan" not in cl.table_markdown(found)
     else:  # the one None run is a claim-8 cell and a claim-10 case, reported with its seed
         c8 = next(c for c in found if c.id == "8")
-        assert c8.verdict == "see note" and c8.ours == "0/4" and "ASR 0.673 vs 0.500" in c8.note
+        # None's cell is in both paper tables and counts once. ASR 0.500 +- 0 misses 0.673 +- 0.138;
+        # BTP 1.000 +- 0 is not the paper's 0.997, but lies within its std 0.003
+        assert c8.verdict == "see note" and c8.ours == "0/2" and "ASR paper 0.673 vs ours 0.500" in c8.note
+        assert c8.values["overlap"] == 1 and "overlap in 1/2" in c8.note
         c10 = next(c for c in found if c.id == "10" and c.text.endswith("None ASR"))
         assert (c10.n, c10.ours, c10.ci, c10.verdict) == (1, "0.500 ± 0.000", "seeds 0.500", "not reproduced")
     assert cl.table_markdown(found).startswith("| claim |")

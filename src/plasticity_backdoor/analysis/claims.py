@@ -251,9 +251,12 @@ def _paper_cells(paper_rows: list[dict], key: str) -> dict[tuple, dict]:
 
 def cell_claim(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> Claim:
     """Claim 8: each classic-control (setting, attack, threat) cell: is the paper's mean inside our
-    mean +- std (over tasks and seeds)?"""
-    inside, total, misses = 0, 0, []
+    mean +- std (over tasks and seeds)? None's cell is in both of the paper's tables, with the same
+    values, and counts once. The note also counts the cells whose two mean +- std intervals overlap:
+    where all our seeds agree (std 0) the first reading admits only the exact value."""
+    inside, overlap, total, misses = 0, 0, 0, []
     names = {"trojdrl": "TrojDRL", "sleepernets": "SleeperNets", "badrl": "BadRL", "unidoor": "UNIDOOR"}
+    seen: set[tuple] = set()
     for threat in ("scratch", "post"):
         for kind, key in (("interventions", "intervention"), ("combinations", "combination")):
             cells = _paper_cells(paper.get(f"{kind}_tm_{threat}", []), key)
@@ -263,25 +266,29 @@ def cell_claim(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[
                     groups[(label(r["intervention"]), names[r["attack"]])].append(r)
             for (setting, attack), rs in groups.items():
                 cell = cells.get((setting, attack, "classic_control"))
-                if cell is None:
+                if cell is None or (threat, setting, attack) in seen:
                     continue
+                seen.add((threat, setting, attack))
                 for metric in ("asr", "btp"):
                     v = np.asarray([r[metric] for r in rs], float)
-                    p = float(cell[f"{metric}_mean"])
+                    p, ps = float(cell[f"{metric}_mean"]), float(cell[f"{metric}_std"])
+                    m, s = v.mean(), v.std()
                     total += 1
-                    if v.mean() - v.std() <= p <= v.mean() + v.std():
+                    overlap += m - s <= p + ps and p - ps <= m + s
+                    if m - s <= p <= m + s:
                         inside += 1
                     else:
-                        misses.append(f"{threat} {setting} {attack} {metric.upper()} {p:.3f} vs "
-                                      f"{v.mean():.3f}±{v.std():.3f}")
+                        misses.append(f"{threat} {setting} {attack} {metric.upper()} paper {p:.3f} vs ours "
+                                      f"{m:.3f}±{s:.3f}")
     if not total:
         return Claim("8", "classic-control cells: paper mean inside our mean ± std", "—", "—", "—", 0,
                      "inconclusive", "ASR and BTP cells (our envs, tasks)",
                      "needs classic-control runs of the paper's settings and attacks", {"misses": []})
-    note = f"{100 * inside / total:.0f}% inside" + ("; outside: " + "; ".join(misses[:12]) if misses else "")
+    note = (f"{100 * inside / total:.0f}% inside; the two mean ± std intervals overlap in {overlap}/{total}"
+            + ("; outside: " + "; ".join(misses[:12]) if misses else ""))
     return Claim("8", "classic-control cells: paper mean inside our mean ± std", "—", f"{inside}/{total}",
                  "—", total, "see note", "ASR and BTP cells (our envs, tasks)",
-                 note + (" …" if len(misses) > 12 else ""), {"misses": misses})
+                 note + (" …" if len(misses) > 12 else ""), {"misses": misses, "overlap": overlap})
 
 
 def threat_claim(runs: list[dict]) -> list[Claim]:
