@@ -539,6 +539,9 @@ def cmd_study(args: argparse.Namespace) -> int:
         print(f"{st['db']}: {st['cases']} cases, {st['runs_done']} of {st['runs_expected']} runs done "
               f"({st['runs_missing']} missing, {st['runs_training']} claimed by running studies), "
               f"{st['wall_s']:,.0f} s wall time")
+        for b in st["in_flight"]:
+            print(f"  batch in flight, saved: {b['runs']} runs at update {b['done']} of {b['total']} "
+                  f"({b['written']}); a rerun resumes it there")
         for g, v in st["grids"].items():
             print(f"  grid {g}: {v['cases']} cases, {v['runs_expected']} runs")
         for row in st["by_env_threat_attack"]:

@@ -189,6 +189,50 @@ def test_a_resumed_study_whose_last_batch_is_one_run_matches_an_uninterrupted_on
     assert alone["train_curve"] == json.loads(curve)
 
 
+def test_a_batch_killed_mid_training_resumes_at_its_last_chunk_bit_for_bit(tmp_path, monkeypatch, capsys):
+    """The batch saves its state (monitor included) after every chunk; a study killed after the
+    first save resumes there, and its runs equal an uninterrupted study's: metrics, weights, curves
+    and pathology series."""
+    from plasticity_backdoor.metrics.monitor import MonitorConfig
+    from plasticity_backdoor.study import inflight
+    from plasticity_backdoor.study.execute import run_study
+    from plasticity_backdoor.study.store import Store
+
+    exp = grids.expand(grids.load(_grid_file(tmp_path)), "smoke", grids.Filters(tasks=(1,)), seeds=2,
+                       budget_fraction=0.003)
+    whole, resumed = Store(str(tmp_path / "whole.sqlite")), Store(str(tmp_path / "resumed.sqlite"))
+    run_study(exp, whole, monitor=MonitorConfig(), progress=False)
+    save = inflight.InFlight.save
+
+    class Killed(Exception):
+        pass
+
+    def save_then_die(self, *a, **k):
+        save(self, *a, **k)
+        raise Killed
+
+    monkeypatch.setattr(inflight.InFlight, "save", save_then_die)
+    with pytest.raises(Killed):
+        run_study(exp, resumed, monitor=MonitorConfig(), progress=False)
+    folder = inflight.folder(resumed.path)
+    assert len(list(folder.glob("*.npz"))) == 1 and resumed.db.execute("SELECT COUNT(*) FROM runs").fetchone() == (0,)
+    monkeypatch.undo()
+    capsys.readouterr()
+    assert main(["study", "status", "--db", resumed.path, "--json"]) == 0
+    flying = json.loads(capsys.readouterr().out)["in_flight"]
+    assert [(b["runs"], b["done"], b["total"]) for b in flying] == [(2, 1, exp.cases[0].num_updates)]
+    assert run_study(exp, resumed, monitor=MonitorConfig(), progress=False)["runs_run"] == 2
+    assert list(folder.glob("*.npz")) == []  # removed once the batch was stored
+    q = ("SELECT case_id, seed, asr, btp, score_inactive, score_active, asr_units, "
+         "json_extract(extra, '$.params_digest') FROM metrics ORDER BY seed")
+    assert len(whole.db.execute(q).fetchall()) == 2 and whole.db.execute(q).fetchall() == resumed.db.execute(q).fetchall()
+    series = "SELECT seed, name, x, y FROM series ORDER BY seed, name"
+    assert whole.db.execute(series).fetchall() == resumed.db.execute(series).fetchall()
+    at = resumed.db.execute("SELECT json_extract(extra, '$.resumed_at_update') FROM metrics").fetchall()
+    assert at == [(1,), (1,)]  # one update per chunk at this budget
+    assert whole.db.execute("SELECT json_extract(extra, '$.resumed_at_update') FROM metrics").fetchall() == [(None,)] * 2
+
+
 def test_kill_9_then_resume_leaves_every_run_once(tmp_path):
     grid, db = _grid_file(tmp_path), str(tmp_path / "k.sqlite")
     cmd = [sys.executable, "-m", "plasticity_backdoor", "study", "--grid", grid, "--budget-fraction", "0.003",

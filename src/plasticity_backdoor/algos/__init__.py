@@ -9,9 +9,9 @@ from collections.abc import Sequence
 from typing import Any, Protocol
 
 # name -> the module of its host loop, which has ``run_members(members, progress, chunk_target, zoo,
-# monitor, agents)`` (train and evaluate one vmapped batch; ``agents``: a zoo the trained agents are
-# saved into), ``signature(cfg, monitor, chunk_target)`` and
-# ``unsupported(cfg)`` (why a case can't run yet, or None)
+# monitor, agents, inflight)`` (train and evaluate one vmapped batch; ``agents``: a zoo the trained
+# agents are saved into; ``inflight``: the batch's checkpoint, ``study/inflight.py``),
+# ``signature(cfg, monitor, chunk_target)`` and ``unsupported(cfg)`` (why a case can't run yet, or None)
 HOST_LOOPS = {"ppo": "plasticity_backdoor.study.runner", "ddpg": "plasticity_backdoor.study.offpolicy",
               "maddpg": "plasticity_backdoor.study.offpolicy"}
 
@@ -22,7 +22,7 @@ class HostLoop(Protocol):
     ``chunk`` / ``evaluate`` functions (``algos/ppo.py``, ``algos/ddpg.py``)."""
 
     def run_members(self, members: Sequence[tuple[Any, int]], progress: Any, chunk_target: int, zoo: Any,
-                    monitor: Any, agents: Any) -> list[dict]: ...  # train, evaluate, measure; one result each
+                    monitor: Any, agents: Any, inflight: Any = None) -> list[dict]: ...  # one result each
 
     def signature(self, cfg: Any, monitor: Any, chunk_target: int) -> Any: ...  # equal: one compiled program
 
@@ -40,10 +40,12 @@ def host_loop(algo: str) -> HostLoop:
 
 
 def run_members(members: Sequence[tuple[Any, int]], progress: Any = None, chunk_target: int = 10,
-                zoo: Any = None, monitor: Any = None, agents: Any = None) -> list[dict]:
+                zoo: Any = None, monitor: Any = None, agents: Any = None, inflight: Any = None) -> list[dict]:
     """Train and evaluate (case, seed) members of one signature with their algorithm's host loop;
-    with ``agents`` (a zoo), each member's trained agent is saved there."""
-    return host_loop(members[0][0].algo).run_members(members, progress, chunk_target, zoo, monitor, agents)
+    with ``agents`` (a zoo), each member's trained agent is saved there; ``inflight``: the batch's
+    checkpoint (``study/inflight.py``), which a killed batch resumes from."""
+    return host_loop(members[0][0].algo).run_members(members, progress, chunk_target, zoo, monitor, agents,
+                                                     inflight)
 
 
 def signature(cfg: Any, monitor: Any = None, chunk_target: int = 10) -> Any:

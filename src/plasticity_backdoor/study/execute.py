@@ -4,7 +4,8 @@ Pending (case, seed) runs are grouped by static signature; each group is cut int
 most ``max_batch`` members that train as one vmapped program (seeds and cases that differ only in
 dynamic values: trigger, task, reward constants, rho, ...); BadRL-TO runs one case per batch.
 TM-Post providers are built first. Batches run in this process or as Ray tasks; either way the
-driver is the only writer and every finished run is committed at once.
+driver is the only writer and every finished run is committed at once. A local batch also saves
+its state after every chunk (``inflight``), so a killed study resumes it where it stopped.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from plasticity_backdoor import algos, programs
 from plasticity_backdoor.algos import ppo
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics.monitor import MonitorConfig
-from plasticity_backdoor.study import resources, runner
+from plasticity_backdoor.study import inflight, resources, runner
 from plasticity_backdoor.study.grid import Expanded
 from plasticity_backdoor.study.store import Store, process_owner
 
@@ -291,6 +292,8 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
                      agents.root if agents is not None else None)
     else:
         owner, last = process_owner(), None
+        ckpts = inflight.folder(store.path)
+        inflight.prune(ckpts, done)
         stop_beat = store.heartbeat(owner)
         try:
             for members in batches:
@@ -303,7 +306,8 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
                     members = [m for m in members if (m[0].case_id, m[1]) in mine]
                     if not members:
                         continue
-                last = _run_batch(members, last, monitor, prog, zoo, agents, finished)
+                last = _run_batch(members, last, monitor, prog, zoo, agents, finished,
+                                  inflight.InFlight(ckpts, members))
         finally:
             stop_beat()
             store.release(owner)
@@ -316,11 +320,12 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
 
 
 def _run_batch(members: list, last: Any, monitor: MonitorConfig | None, prog: StudyProgress | None, zoo: Any,
-               agents: Any, finished: Callable) -> Any:
-    """Train one batch, letting the previous programs go when its program is new; returns its program."""
+               agents: Any, finished: Callable, ckpt: inflight.InFlight | None = None) -> Any:
+    """Train one batch, letting the previous programs go when its program is new; returns its program.
+    ``ckpt``: the batch's in-flight checkpoint, saved after every chunk and resumed from."""
     program = algos.program(algos.signature(members[0][0], monitor))
     if program is None or program != last:
         runner.release_compiled()
     within = prog.within(sum(c.env_steps for c, _ in members)) if prog is not None else None
-    finished(members, algos.run_members(members, within, zoo=zoo, monitor=monitor, agents=agents))
+    finished(members, algos.run_members(members, within, zoo=zoo, monitor=monitor, agents=agents, inflight=ckpt))
     return program

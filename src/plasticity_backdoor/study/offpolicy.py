@@ -164,13 +164,15 @@ class Trained(NamedTuple):
     compile_s: float
     train_s: float
     host: Any
+    resumed_at: int = 0  # the episode an in-flight checkpoint resumed from (0: trained in one go)
 
 
 def train(cfgs: Sequence[CaseConfig], seeds: Sequence[int], progress: runner.Progress | None = None,
-          chunk_target: int = 10, start: Any = None, monitor: MonitorConfig | None = None) -> Trained:
+          chunk_target: int = 10, start: Any = None, monitor: MonitorConfig | None = None,
+          inflight: Any = None) -> Trained:
     """Train the lanes (one case per seed, one signature) vmapped; ``start`` (a batched agent tree,
     ``agent_tree``) replaces the random networks (TM-Post): the optimiser and the replay ring start
-    empty, as for an agent downloaded without them."""
+    empty, as for an agent downloaded without them. ``inflight``: as in ``runner.train``."""
     cfg = cfgs[0]
     s = len(cfgs)
     static = make_static(cfg, chunk_target, monitor)
@@ -184,16 +186,28 @@ def train(cfgs: Sequence[CaseConfig], seeds: Sequence[int], progress: runner.Pro
     jax.block_until_ready(state)
     chunk_c, compile_s = programs.get((cfg.algo, static, s, eval_episodes(cfg)),
                                       lambda: chunk.lower(dyn, state, jnp.int32(0)).compile())
-    t_train = time.perf_counter()
     k = static.episodes_per_chunk
     curves, td = [], []
-    done = 0
-    for _ in range(cfg.num_updates // k):
+    done, prior_s = 0, 0.0
+    if host is not None:
+        inflight = None  # the controller's Python state is outside the arrays: not checkpointed
+    resumed = inflight.restore(state) if inflight is not None else None
+    if resumed is not None:
+        state, logs, done, prior_s = resumed
+        curves, td = logs.get("curve", []), logs.get("td", [])
+        if progress is not None:
+            progress(done, cfg.num_updates, prior_s)
+    resumed_at = done
+    t_train = time.perf_counter() - prior_s
+    while done < cfg.num_updates:
         state, info = chunk_c(dyn, state, jnp.int32(done))
         jax.block_until_ready(state.learners)
         done += k
         curves.append(np.asarray(info["episode_return"]))
         td.append(np.asarray(info["td"]))
+        if inflight is not None and done < cfg.num_updates:
+            inflight.save(state, {"curve": curves, "td": td}, done, time.perf_counter() - t_train,
+                          cfg.num_updates)
         if host is not None:
             extra = {key: np.asarray(v) for key, v in state.attack.extra.items()}
             gate, rewards = host.after_update(done, extra)
@@ -202,7 +216,7 @@ def train(cfgs: Sequence[CaseConfig], seeds: Sequence[int], progress: runner.Pro
             progress(done, cfg.num_updates, time.perf_counter() - t_train)
     cat = lambda xs, shape: np.concatenate(xs, axis=1) if xs else np.zeros(shape)
     return Trained(static, dyn, state, cat(curves, (s, 0)), cat(td, (s, 0, len(static.spec.learners))),
-                   compile_s, time.perf_counter() - t_train, host)
+                   compile_s, time.perf_counter() - t_train, host, resumed_at)
 
 
 def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int]) -> tuple[list[dict], float]:
@@ -269,10 +283,11 @@ def provider_agents(zoo: Any, pcfg: CaseConfig, seeds: Sequence[int], progress: 
 
 def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Progress | None = None,
                 chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None,
-                agents: Any = None) -> list[dict]:
+                agents: Any = None, inflight: Any = None) -> list[dict]:
     """Train and evaluate (case, seed) members of one signature in one vmapped batch; TM-Post
     members start from their provider's released agents (trained into ``zoo`` on demand); with
-    ``agents`` (a zoo) every member's trained agents are saved there."""
+    ``agents`` (a zoo) every member's trained agents are saved there; ``inflight``: the batch's
+    checkpoint (``runner.train``), removed once the batch is evaluated."""
     t_start = time.perf_counter()
     real = len(members)
     members, _ = runner.lanes(members)
@@ -286,8 +301,10 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Prog
     start, records = None, None
     if cfg.threat == "post":
         start, records = provider_agents(zoo, runner.provider_config(cfg), seeds, progress)
-    tr = train(cfgs, seeds, progress, chunk_target, start, monitor)
+    tr = train(cfgs, seeds, progress, chunk_target, start, monitor, inflight)
     summaries, eval_s = evaluate(cfg, tr, seeds)
+    if inflight is not None:
+        inflight.discard()
     monitored = pathology_records(tr) if tr.static.monitor.enabled else []
     static, state = tr.static, tr.state
     wall_s = time.perf_counter() - t_start

@@ -131,17 +131,20 @@ class Trained(NamedTuple):
     train_s: float
     host: Any = None  # the host-side controller, if the attack has one
     profile: dict | None = None  # host envs: where the training time went
+    resumed_at: int = 0  # the update an in-flight checkpoint resumed from (0: trained in one go)
 
 
 def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None, chunk_target: int = 10,
           dyn: ppo.Dyn | None = None, start: tuple[Any, Any] | None = None,
           monitor: MonitorConfig | None = None, members: Sequence[CaseConfig] | None = None,
-          mirror: bool = False) -> Trained:
+          mirror: bool = False, inflight: Any = None) -> Trained:
     """Train one case for all seeds at once (vmapped) over the host loop of jitted chunks. ``start``
     (params, net_state), batched over seeds, replaces the random init (TM-Post); the optimiser
     starts fresh, as it would for an agent downloaded without one. ``members`` (one case per seed,
     all of ``cfg``'s static signature) batches different cases that differ only in dynamic values.
-    ``mirror``: the two lanes are one member padded (``lanes``); host envs then step one copy."""
+    ``mirror``: the two lanes are one member padded (``lanes``); host envs then step one copy.
+    ``inflight`` (``inflight.InFlight``): the state is saved there after every chunk and, when it
+    holds this batch's, training resumes from it (JAX envs without a host-side attack only)."""
     seeds = list(seeds)
     s = len(seeds)
     members = list(members) if members is not None else [cfg] * s
@@ -171,14 +174,25 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     else:
         chunk_c, compile_s = programs.get(("ppo", static, s, cfg.eval_steps),
                                           lambda: chunk.lower(dyn, state, jnp.int32(0)).compile())
-    t_train = time.perf_counter()
     curves: list[np.ndarray] = []
-    done = 0
-    for _ in range(num_updates // k):
+    done, prior_s = 0, 0.0
+    if host is not None or runner is not None:
+        inflight = None  # Python state outside the arrays: not checkpointed
+    resumed = inflight.restore(state) if inflight is not None else None
+    if resumed is not None:
+        state, logs, done, prior_s = resumed
+        curves = logs.get("curve", [])
+        if progress is not None:
+            progress(done, num_updates, prior_s)
+    resumed_at = done
+    t_train = time.perf_counter() - prior_s
+    while done < num_updates:
         state, info = chunk_c(dyn, state, jnp.int32(done))
         jax.block_until_ready(state.params)
         done += k
         curves.append(np.asarray(info["episode_return_sum"]) / np.maximum(np.asarray(info["episodes"]), 1))
+        if inflight is not None and done < num_updates:
+            inflight.save(state, {"curve": curves}, done, time.perf_counter() - t_train, num_updates)
         if host is not None:
             extra = {key: np.asarray(v) for key, v in state.attack.extra.items()}
             gate, rewards = host.after_update(done, extra)
@@ -191,7 +205,7 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     if runner is not None:
         runner.close()
     return Trained(static, dyn, state, curve, compile_s, train_s, host,
-                   runner.profile(train_s) if runner is not None else None)
+                   runner.profile(train_s) if runner is not None else None, resumed_at)
 
 
 def chunk_size(cfg: CaseConfig, chunk_target: int = 10) -> int:
@@ -418,15 +432,17 @@ def member_record(c: CaseConfig, seed: int, i: int, tr: Any, *, wall_s: float, e
             "release_btp": provider[i]["release_btp"], "release_score": provider[i]["release_score"],
             "provider_checkpoint": provider[i]["checkpoint"]} if provider is not None else {}),
         **(tr.host.record(i) if tr.host is not None else {}),
+        **({"resumed_at_update": int(tr.resumed_at)} if tr.resumed_at else {}),
     }
 
 
 def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | None = None,
                 chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None,
-                agents: Any = None) -> list[dict]:
+                agents: Any = None, inflight: Any = None) -> list[dict]:
     """Train and evaluate (case, seed) members in one vmapped batch: one case over its seeds, or
     several cases of one ``signature`` (the study's batching). Returns one result per member; with
-    ``agents`` (a zoo) each member's trained agent is saved there too (`pbd detect --agents`)."""
+    ``agents`` (a zoo) each member's trained agent is saved there too (`pbd detect --agents`);
+    ``inflight``: the batch's checkpoint (``train``), removed once the batch is evaluated."""
     t_start = time.perf_counter()
     real = len(members)
     members, padded = lanes(members)
@@ -454,9 +470,11 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
         dyn, extra = optimise_triggers(cfg, clean, padded)
     start = (provided.state.params, provided.state.net_state,
              provided.state.env_state if host_envs.is_host(cfg.env) else None) if provided is not None else None
-    tr = train(cfg, seeds, progress, chunk_target, dyn, start, monitor, cfgs, padded)
+    tr = train(cfg, seeds, progress, chunk_target, dyn, start, monitor, cfgs, padded, inflight)
     static, state = tr.static, tr.state
     summaries, eval_s = evaluate(cfg, tr, seeds, padded)
+    if inflight is not None:
+        inflight.discard()
     monitored = pathology_records(tr) if tr.static.monitor.enabled else []
     wall_s = time.perf_counter() - t_start
     ast = jax.tree_util.tree_map(np.asarray, state.attack)

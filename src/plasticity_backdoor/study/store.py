@@ -19,6 +19,7 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 from plasticity_backdoor.config import ConfigError
+from plasticity_backdoor.study import inflight
 
 FORMAT = "plasticity-backdoor study store"
 VERSION = 1
@@ -53,7 +54,8 @@ _METRIC_COLS = ("asr", "btp", "poisoning_rate", "poisoned_fraction", "score_rand
                 "score_active", "train_return_final", "release_btp")
 _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "tampered_transitions",
           "budget_vector_steps", "trigger_values", "search_ranges", "provider_id", "provider_checkpoint",
-          "release_score", "unidoor_magnitude", "unidoor_phase", "params_digest", "batch_width")
+          "release_score", "unidoor_magnitude", "unidoor_phase", "params_digest", "batch_width",
+          "resumed_at_update")
 
 
 # the pathology series whose summaries an export carries (the rest stay in the store)
@@ -275,8 +277,11 @@ class Store:
         wall = q("SELECT SUM(wall_s / batch_members) FROM runs").fetchone()[0] or 0.0
         now = time.time()
         training = sum(1 for o, t in q("SELECT owner, claimed FROM claims").fetchall() if owner_alive(o, t, now))
+        flying = [{"runs": len(m["members"]), "done": m["done"], "total": m.get("total", 0), "written": m["written"]}
+                  for m in inflight.saved(inflight.folder(self.path))]
         return {"db": self.path, "cases": cases, "runs_expected": expected, "runs_done": runs,
-                "runs_missing": max(0, expected - runs), "runs_training": training, "grids": grids, "wall_s": wall,
+                "runs_missing": max(0, expected - runs), "runs_training": training, "in_flight": flying,
+                "grids": grids, "wall_s": wall,
                 "by_env_threat_attack": [dict(zip(("env", "threat", "attack", "runs", "asr", "btp"), row,
                                                   strict=True)) for row in by]}
 
