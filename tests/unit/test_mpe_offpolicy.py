@@ -282,3 +282,31 @@ def test_the_authors_predator_prey_reward_on_a_hand_made_state():
     assert not plain_spec.authors_reward and spec.authors_reward
     with pytest.raises(ConfigError, match="Predator-Prey"):
         mpe.make("MPE_simple_world_comm_v3", 2, authors_reward=True)
+
+
+def test_an_offpolicy_batch_killed_mid_training_resumes_bit_for_bit(tmp_path, monkeypatch):
+    """The replay ring, the learners and the attack state round-trip through the in-flight file:
+    resumed after the first chunk, the runs' weights, curves and TD losses equal an uninterrupted
+    batch's."""
+    from plasticity_backdoor.study import inflight, offpolicy
+
+    cfg = _case()
+    members = [(cfg, 0), (cfg, 1)]
+    whole = offpolicy.run_members(members, inflight=inflight.InFlight(tmp_path / "a", members))
+    save = inflight.InFlight.save
+
+    def save_then_die(self, *a, **k):
+        save(self, *a, **k)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(inflight.InFlight, "save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        offpolicy.run_members(members, inflight=inflight.InFlight(tmp_path / "b", members))
+    monkeypatch.undo()
+    assert len(list((tmp_path / "b").glob("*.npz"))) == 1
+    resumed = offpolicy.run_members(members, inflight=inflight.InFlight(tmp_path / "b", members))
+    assert list((tmp_path / "b").glob("*.npz")) == []
+    for w, r in zip(whole, resumed, strict=True):
+        assert r["resumed_at_update"] > 0 and "resumed_at_update" not in w
+        for key in ("params_digest", "train_curve", "td_final", "asr", "btp", "score_inactive"):
+            assert w[key] == r[key], key
