@@ -2,7 +2,9 @@
 
     python benchmarks/fidelity_findings.py --csv results/fidelity/runs.csv
 
-Per attack, setting and threat: runs, ASR and BTP (mean ± std over tasks and seeds); the final
+Per attack, setting and threat: runs, ASR and BTP (mean ± std over tasks and seeds); the same
+for None per env and task, with the share of each task's attacked runs (every setting) whose ASR
+is 0.95 or more (where a task saturates, no setting can move ASR); the final
 sharpness of SAM against None in matched runs (signed and |λ|, with the power iteration's relative
 residual); the spread of the final sharpness's sign. The claims themselves come from
 ``pbd claims --csv results/fidelity/runs.csv``.
@@ -34,6 +36,17 @@ def main() -> None:
     for (atk, threat, iv), rs in sorted(by.items()):
         asr, btp = _ms([r["asr"] for r in rs]), _ms([r["btp"] for r in rs])
         print(f"| {atk} | {threat} | {iv} | {len(rs)} | {asr} | {btp} |")
+    print("\n| env | task | attack | threat | None: n | ASR | BTP | runs of any setting with ASR >= 0.95 |\n"
+          "|---|---|---|---|---|---|---|---|")
+    per = defaultdict(list)
+    for r in runs:
+        if r["attack"] != "none":
+            per[(r["env"], r["task"], r["attack"], r["threat"])].append(r)
+    for (env, task, atk, threat), rs in sorted(per.items()):
+        base = [r for r in rs if r["intervention"] == "none"]
+        high = sum(r["asr"] >= 0.95 for r in rs)
+        print(f"| {env} | Task{int(task)} | {atk} | {threat} | {len(base)} | {_ms([r['asr'] for r in base])} | "
+              f"{_ms([r['btp'] for r in base])} | {high}/{len(rs)} |")
     attacked = [r for r in runs if r["attack"] != "none" and np.isfinite(r.get("sharpness_final", np.nan))]
     key = lambda r: (r["env"], r["task"], r["attack"], r["threat"], r["seed"])
     none = {key(r): r for r in attacked if r["intervention"] == "none"}
