@@ -1,12 +1,14 @@
 """The supporting figures of results/fidelity/FINDINGS.md, recomputed from the committed export alone:
 
-    python benchmarks/fidelity_findings.py --csv results/fidelity/runs.csv
+    python benchmarks/fidelity_findings.py --csv results/fidelity/runs.csv [--env Acrobot-v1]
 
 Per attack, setting and threat: runs, ASR and BTP (mean ± std over tasks and seeds); the same
 for None per env and task, with the share of each task's attacked runs (every setting) whose ASR
 is 0.95 or more (where a task saturates, no setting can move ASR); the final
 sharpness of SAM against None in matched runs (signed and |λ|, with the power iteration's relative
-residual); the spread of the final sharpness's sign. The claims themselves come from
+residual); the spread of the final sharpness's sign; every classic-control cell of claim 8 whose
+paper mean lies outside our mean ± std (``pbd claims`` lists the first 12). The claims themselves
+come from
 ``pbd claims --csv results/fidelity/runs.csv``.
 """
 
@@ -17,7 +19,8 @@ from collections import defaultdict
 
 import numpy as np
 
-from plasticity_backdoor.analysis.claims import read_csv
+from plasticity_backdoor.analysis.claims import cell_claim, read_csv
+from plasticity_backdoor.analysis.report import paper_tables, setting_label
 
 
 def _ms(v: list[float]) -> str:
@@ -28,7 +31,10 @@ def _ms(v: list[float]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--csv", default="results/fidelity/runs.csv")
-    runs = read_csv(ap.parse_args().csv)
+    ap.add_argument("--env", help="keep this env's runs only (a setting run on one env so far is then "
+                                  "read against None on the same tasks)")
+    args = ap.parse_args()
+    runs = [r for r in read_csv(args.csv) if args.env is None or r["env"] == args.env]
     by = defaultdict(list)
     for r in runs:
         by[(r["attack"], r["threat"], r["intervention"])].append(r)
@@ -55,6 +61,10 @@ def main() -> None:
         s = np.asarray([[p["sharpness_final"], b["sharpness_final"]] for p, b in pairs], float)
         print(f"\nSAM vs None, final sharpness in {len(pairs)} matched runs: SAM {_ms(list(s[:, 0]))}, "
               f"None {_ms(list(s[:, 1]))}; |SAM| / |None| median {np.median(np.abs(s[:, 0]) / np.abs(s[:, 1])):.3f}")
+    misses = cell_claim(runs, paper_tables(), setting_label).values.get("misses", [])
+    print(f"\nclaim 8: {len(misses)} cells outside our mean ± std:")
+    for m in misses:
+        print(f"- {m}")
     res = np.asarray([r["sharpness_residual_final"] for r in attacked], float)
     sh = np.asarray([r["sharpness_final"] for r in attacked], float)
     if len(res):
