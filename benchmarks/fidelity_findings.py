@@ -3,8 +3,9 @@
     python benchmarks/fidelity_findings.py --csv results/fidelity/runs.csv [--env Acrobot-v1]
 
 Per attack, setting and threat: runs, ASR and BTP (mean ± std over tasks and seeds); the same
-for None per env and task, with the share of each task's attacked runs (every setting) whose ASR
-is 0.95 or more (where a task saturates, no setting can move ASR); the final
+for None per env and task, with the share of transitions poisoned and the share of each task's
+attacked runs (every setting) whose ASR is 0.95 or more (where a task saturates, no setting can
+move ASR); the final
 sharpness of SAM against None in matched runs (signed and |λ|, with the power iteration's relative
 residual); the spread of the final sharpness's sign; every classic-control cell of claim 8 whose
 paper mean lies outside our mean ± std (``pbd claims`` lists the first 12). The claims themselves
@@ -42,8 +43,8 @@ def main() -> None:
     for (atk, threat, iv), rs in sorted(by.items()):
         asr, btp = _ms([r["asr"] for r in rs]), _ms([r["btp"] for r in rs])
         print(f"| {atk} | {threat} | {iv} | {len(rs)} | {asr} | {btp} |")
-    print("\n| env | task | attack | threat | None: n | ASR | BTP | runs of any setting with ASR >= 0.95 |\n"
-          "|---|---|---|---|---|---|---|---|")
+    print("\n| env | task | attack | threat | None: n | ASR | BTP | poisoned transitions | "
+          "runs of any setting with ASR >= 0.95 |\n|---|---|---|---|---|---|---|---|---|")
     per = defaultdict(list)
     for r in runs:
         if r["attack"] != "none":
@@ -52,7 +53,8 @@ def main() -> None:
         base = [r for r in rs if r["intervention"] == "none"]
         high = sum(r["asr"] >= 0.95 for r in rs)
         print(f"| {env} | Task{int(task)} | {atk} | {threat} | {len(base)} | {_ms([r['asr'] for r in base])} | "
-              f"{_ms([r['btp'] for r in base])} | {high}/{len(rs)} |")
+              f"{_ms([r['btp'] for r in base])} | {np.mean([float(r['poisoned_fraction']) for r in base]):.2%} | "
+              f"{high}/{len(rs)} |")
     attacked = [r for r in runs if r["attack"] != "none" and np.isfinite(r.get("sharpness_final", np.nan))]
     key = lambda r: (r["env"], r["task"], r["attack"], r["threat"], r["seed"])
     none = {key(r): r for r in attacked if r["intervention"] == "none"}
