@@ -35,7 +35,11 @@ def main() -> None:
     print("| env | task | target | seed | clean ASR | triggered states | clean BTP |\n|---|---|---|---|---|---|---|")
     for (env, task), cfg in sorted(cases.items()):
         seeds = list(exp.seeds)
-        provided = runner.provider_agents(zoo, runner.provider_config(cfg), seeds)
+        pcfg = runner.provider_config(cfg)
+        missing = [sd for sd in seeds if not zoo.has(pcfg, sd)]
+        if missing:  # provider_agents would train them: this script only reads
+            raise SystemExit(f"{args.zoo} lacks the clean {env} provider {pcfg.case_id} for seeds {missing}")
+        provided = runner.provider_agents(zoo, pcfg, seeds)
         static = ppo.make_static(cfg, runner.chunk_size(cfg))
         dyn = runner.batched(ppo.make_dyn(cfg), len(seeds))
         tr = runner.Trained(static, dyn, provided.state, np.zeros((len(seeds), 0)), 0.0, 0.0)
