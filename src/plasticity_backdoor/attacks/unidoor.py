@@ -164,6 +164,12 @@ class UnidoorHost:
                 self.trajectory[i].append([u] + [float(r) for r in self.rewards[i]])
         return self.gate.copy(), self.rewards.copy()
 
+    def next_dyn(self, u: int, state, dyn):
+        """``dyn`` with the gate and unit rewards the controller sets after ``u`` updates of
+        ``state``: what the next chunk trains under."""
+        gate, rewards = self.after_update(u, {k: np.asarray(v) for k, v in state.attack.extra.items()})
+        return dyn._replace(attack=dyn.attack._replace(gate=jnp.asarray(gate), unit_reward=jnp.asarray(rewards)))
+
     def record(self, i: int) -> dict:
         return {"unidoor_magnitude": self.magnitudes[i],
                 "unidoor_phase": [c.phase for c in self.controllers[i]] if self.controllers[i] else None,

@@ -121,6 +121,20 @@ class InFlight:
         self.path.unlink(missing_ok=True)
 
 
+def resume(ckpt: InFlight | None, state: Any, names: Sequence[str], total: int,
+           progress: Any = None) -> tuple[Any, dict[str, list[np.ndarray]], int, float]:
+    """Where a batch starts: (state, its per-chunk logs by name, updates done, training seconds so
+    far) from ``ckpt`` when it holds this batch, else the fresh ``state`` at update 0. A resumed
+    start is reported to ``progress`` at once, so the bar does not sit at 0 for a chunk."""
+    got = ckpt.restore(state) if ckpt is not None else None
+    if got is None:
+        return state, {n: [] for n in names}, 0, 0.0
+    state, logs, done, prior_s = got
+    if progress is not None:
+        progress(done, total, prior_s)
+    return state, {n: logs.get(n, []) for n in names}, done, prior_s
+
+
 def saved(root: str | os.PathLike) -> list[dict[str, Any]]:
     """The header of every readable checkpoint in ``root`` (members, updates done of total, when
     written), plus its ``path``: what `pbd study status` shows of the batches in flight."""

@@ -25,6 +25,7 @@ from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, ConfigError
 from plasticity_backdoor.metrics import evaluation
 from plasticity_backdoor.metrics.monitor import MonitorConfig
+from plasticity_backdoor.study import inflight as checkpoint
 from plasticity_backdoor.study import runner
 
 CENTRALISED = {"ddpg": False, "maddpg": True}
@@ -187,16 +188,10 @@ def train(cfgs: Sequence[CaseConfig], seeds: Sequence[int], progress: runner.Pro
     chunk_c, compile_s = programs.get((cfg.algo, static, s, eval_episodes(cfg)),
                                       lambda: chunk.lower(dyn, state, jnp.int32(0)).compile())
     k = static.episodes_per_chunk
-    curves, td = [], []
-    done, prior_s = 0, 0.0
     if host is not None:
         inflight = None  # the controller's Python state is outside the arrays: not checkpointed
-    resumed = inflight.restore(state) if inflight is not None else None
-    if resumed is not None:
-        state, logs, done, prior_s = resumed
-        curves, td = logs.get("curve", []), logs.get("td", [])
-        if progress is not None:
-            progress(done, cfg.num_updates, prior_s)
+    state, logs, done, prior_s = checkpoint.resume(inflight, state, ["curve", "td"], cfg.num_updates, progress)
+    curves, td = logs["curve"], logs["td"]
     resumed_at = done
     t_train = time.perf_counter() - prior_s
     while done < cfg.num_updates:
@@ -209,9 +204,7 @@ def train(cfgs: Sequence[CaseConfig], seeds: Sequence[int], progress: runner.Pro
             inflight.save(state, {"curve": curves, "td": td}, done, time.perf_counter() - t_train,
                           cfg.num_updates)
         if host is not None:
-            extra = {key: np.asarray(v) for key, v in state.attack.extra.items()}
-            gate, rewards = host.after_update(done, extra)
-            dyn = dyn._replace(attack=dyn.attack._replace(gate=jnp.asarray(gate), unit_reward=jnp.asarray(rewards)))
+            dyn = host.next_dyn(done, state, dyn)
         if progress is not None:
             progress(done, cfg.num_updates, time.perf_counter() - t_train)
     cat = lambda xs, shape: np.concatenate(xs, axis=1) if xs else np.zeros(shape)

@@ -26,6 +26,7 @@ from plasticity_backdoor.envs import host_envs
 from plasticity_backdoor.metrics import evaluation, pathologies
 from plasticity_backdoor.metrics.monitor import MonitorConfig
 from plasticity_backdoor.metrics.monitor import schedule as mon_schedule
+from plasticity_backdoor.study import inflight as checkpoint
 from plasticity_backdoor.study import resources
 
 Progress = Callable[[int, int, float], None]
@@ -174,16 +175,10 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     else:
         chunk_c, compile_s = programs.get(("ppo", static, s, cfg.eval_steps),
                                           lambda: chunk.lower(dyn, state, jnp.int32(0)).compile())
-    curves: list[np.ndarray] = []
-    done, prior_s = 0, 0.0
     if host is not None or runner is not None:
         inflight = None  # Python state outside the arrays: not checkpointed
-    resumed = inflight.restore(state) if inflight is not None else None
-    if resumed is not None:
-        state, logs, done, prior_s = resumed
-        curves = logs.get("curve", [])
-        if progress is not None:
-            progress(done, num_updates, prior_s)
+    state, logs, done, prior_s = checkpoint.resume(inflight, state, ["curve"], num_updates, progress)
+    curves = logs["curve"]
     resumed_at = done
     t_train = time.perf_counter() - prior_s
     while done < num_updates:
@@ -194,10 +189,7 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
         if inflight is not None and done < num_updates:
             inflight.save(state, {"curve": curves}, done, time.perf_counter() - t_train, num_updates)
         if host is not None:
-            extra = {key: np.asarray(v) for key, v in state.attack.extra.items()}
-            gate, rewards = host.after_update(done, extra)
-            dyn = dyn._replace(attack=dyn.attack._replace(gate=jnp.asarray(gate),
-                                                          unit_reward=jnp.asarray(rewards)))
+            dyn = host.next_dyn(done, state, dyn)
         if progress is not None:
             progress(done, num_updates, time.perf_counter() - t_train)
     curve = np.concatenate(curves, axis=1) if curves else np.zeros((s, 0))
