@@ -7,10 +7,11 @@ for None per env and task, with the share of transitions poisoned and the share 
 attacked runs (every setting) whose ASR is 0.95 or more (where a task saturates, no setting can
 move ASR); the final
 sharpness of SAM against None in matched runs (signed and |λ|, with the power iteration's relative
-residual); the spread of the final sharpness's sign; every classic-control cell of claim 8 whose
-paper mean lies outside our mean ± std (``pbd claims`` lists the first 12). The claims themselves
-come from
-``pbd claims --csv results/fidelity/runs.csv``.
+residual); the spread of the final sharpness's sign; claim 6's monitored ranges (max - min over
+training) of None per env and threat against conventional training (the claim pools every env and
+threat; the envs' scales differ and their shares of attacked and clean runs do not match); every
+classic-control cell of claim 8 whose paper mean lies outside our mean ± std (``pbd claims`` lists
+the first 12). The claims themselves come from ``pbd claims --csv results/fidelity/runs.csv``.
 """
 
 from __future__ import annotations
@@ -63,6 +64,22 @@ def main() -> None:
         s = np.asarray([[p["sharpness_final"], b["sharpness_final"]] for p, b in pairs], float)
         print(f"\nSAM vs None, final sharpness in {len(pairs)} matched runs: SAM {_ms(list(s[:, 0]))}, "
               f"None {_ms(list(s[:, 1]))}; |SAM| / |None| median {np.median(np.abs(s[:, 0]) / np.abs(s[:, 1])):.3f}")
+    print("\nclaim 6 by env and threat: None's mean range (max - min over training), attacked against "
+          "conventional\n| env | pathology | conventional: n, range | TM-Scratch: n, range, change | "
+          "TM-Post: n, range, change |\n|---|---|---|---|---|")
+    for env in sorted({r["env"] for r in runs}):
+        mine = [r for r in runs if r["env"] == env and r["intervention"] == "none"]
+        for p in ("sharpness", "weight_magnitude", "effective_rank"):
+            def rng(rs: list[dict], p: str = p) -> np.ndarray:
+                a = np.asarray([float(r[f"{p}_max"]) - float(r[f"{p}_min"]) for r in rs], float)
+                return a[np.isfinite(a)]
+            con = rng([r for r in mine if r["attack"] == "none"])
+            cells = [f"{len(con)}, {con.mean():.4g}" if len(con) else "0, —"]
+            for threat in ("scratch", "post"):
+                att = rng([r for r in mine if r["attack"] not in ("none", "unidoor") and r["threat"] == threat])
+                change = f"{100 * (att.mean() / con.mean() - 1):+.1f}%" if len(att) and len(con) else "—"
+                cells.append(f"{len(att)}, {att.mean():.4g}, {change}" if len(att) else "0, —")
+            print(f"| {env} | {p} | " + " | ".join(cells) + " |")
     misses = cell_claim(runs, paper_tables(), setting_label).values.get("misses", [])
     print(f"\nclaim 8: {len(misses)} cells outside our mean ± std:")
     for m in misses:
