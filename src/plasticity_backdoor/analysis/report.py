@@ -120,8 +120,8 @@ CAPTIONS = {
                      "sharpness, largest effective rank): a column uniformly light is a consistent effect.",
     "grad_dot": "Cosines between per-state gradients at the end of training, triggered state framed: an "
                 "orthogonal (pale) frame means the backdoor state's gradient is apart from the benign ones.",
-    "curves": "None's pathology curves, conventional vs under attack (min-max bands): the gap is what the "
-              "backdoor does to training.",
+    "curves": "None's pathology curves, conventional vs under attack (min-max bands; TM-Post's post-training "
+              "apart, as it starts from a trained agent): the gap is what the backdoor does to training.",
     "sam_sharpness": "Sharpness over training, None vs SAM under attack, and every setting's final sharpness: "
                      "SAM's curve far below None's is the compression the paper reports.",
     "second_layer": "|w| of the actor's second layer per setting, TM-Scratch above TM-Post: darker panels are "
@@ -682,10 +682,13 @@ def fig_vectors(vectors: dict[str, np.ndarray], path: str) -> str | None:
 
 
 def fig_curves(store: Store, runs: list[dict], path: str) -> str | None:
-    """Monitoring curves of None, conventional training vs under attack, min-max bands over runs."""
+    """Monitoring curves of None, conventional training vs under attack, min-max bands over runs.
+    TM-Post is drawn apart: its training starts from a trained provider, not from initialisation."""
     names = ("weight_magnitude", "effective_rank", "sharpness")
-    groups = {"conventional": [r for r in runs if r["intervention"] == "none" and r["attack"] == "none"],
-              "backdoor": [r for r in runs if r["intervention"] == "none" and r["attack"] != "none"]}
+    none = [r for r in runs if r["intervention"] == "none"]
+    groups = {"conventional": [r for r in none if r["attack"] == "none"],
+              "backdoor, TM-Scratch": [r for r in none if r["attack"] != "none" and r["threat"] != "post"],
+              "backdoor, TM-Post": [r for r in none if r["attack"] != "none" and r["threat"] == "post"]}
     if not any(groups.values()):
         return None
     plt = _plt()
@@ -706,7 +709,11 @@ def fig_curves(store: Store, runs: list[dict], path: str) -> str | None:
     for a, n in enumerate(names):
         axes[a].set_title(n.replace("_", " "))
         axes[a].set_xlabel("% of training")
-        axes[a].ticklabel_format(axis="y", useOffset=False)
+        if n == "sharpness":  # signed, with spikes of hundreds: symlog keeps the bulk readable
+            axes[a].set_yscale("symlog", linthresh=1.0)
+            axes[a].set_title("sharpness (signed, symlog)")
+        else:
+            axes[a].ticklabel_format(axis="y", useOffset=False)
         if axes[a].lines:
             axes[a].legend(fontsize=8)
     return _save(plt, fig, path, 120)
