@@ -86,3 +86,12 @@ def test_significance_marks_a_change_against_none_in_matched_runs():
     assert significance([{**r, "asr": 0.2} for r in up], base, "asr") == " ▼"
     assert significance(mixed, base, "asr") == ""
     assert significance(up[:2], base, "asr") == ""  # too few matched runs
+
+
+def test_a_long_cell_folds_in_the_html_and_stays_whole_elsewhere():
+    misses = "; ".join(f"cell {i} paper 0.9{i} vs ours 1.000±0.000" for i in range(20))
+    t = report.Table("claims", "Claims", ["claim", "note"], [["8", misses], ["9", "short"]])
+    page = t.html()
+    assert page.count("<details>") == 1 and "<summary>cell 0 paper 0.90" in page
+    assert "cell 19 paper" in page and "<td>short</td>" in page  # nothing dropped, short cells plain
+    assert misses in t.markdown() and misses in t.csv()

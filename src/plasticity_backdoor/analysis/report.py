@@ -94,7 +94,11 @@ class Table:
 
         def cell(c: str) -> str:
             cls = VERDICT_CLASS.get(c) or ("up" if c.endswith(" ▲") else "down" if c.endswith(" ▼") else "")
-            return f"<td class='{cls}'>{html.escape(c)}</td>" if cls else f"<td>{html.escape(c)}</td>"
+            text = html.escape(c)
+            if len(c) > LONG_CELL:  # a list (claim 8's misses): its opening, the rest one click away
+                cut = c.rfind(";", 0, LONG_CELL // 2) + 1 or LONG_CELL // 2
+                text = f"<details><summary>{html.escape(c[:cut])} …</summary>{html.escape(c[cut:])}</details>"
+            return f"<td class='{cls}'>{text}</td>" if cls else f"<td>{text}</td>"
 
         full = [r for r in self.rows if not self._empty(r)]
         empty = [r for r in self.rows if self._empty(r)]
@@ -109,6 +113,7 @@ class Table:
         return f"<h3 id='{self.name}'>{html.escape(self.title)}</h3>{note}{table}{folded}"
 
 
+LONG_CELL = 300  # characters; a longer cell folds in the HTML
 VERDICT_CLASS = {"reproduced": "ok", "direction only": "part", "not reproduced": "bad", "inconclusive": "open"}
 CAPTIONS = {
     "impact": "Change of ASR and BTP against None per intervention and env: bars far from 0 are the "
