@@ -306,6 +306,8 @@ def _print_human(result: dict) -> None:
     if "release_btp" in a:
         rows += [("provider", f"{a['provider_intervention']} ({a['provider_id']})"),
                  ("BTP at release", _fmt(a["release_btp"], a["release_btp_std"]))]
+        if "release_asr" in a:
+            rows.append(("ASR at release", _fmt(a["release_asr"], a["release_asr_std"])))
     if len(a["asr_units"]) > 1:
         for j, (m, s) in enumerate(zip(a["asr_units"], a["asr_units_std"], strict=True)):
             rows.append((f"  ASR unit {j}", _fmt(m, s)))

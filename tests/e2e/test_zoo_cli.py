@@ -27,7 +27,7 @@ def test_post_trains_provider_once_then_reuses_it(tmp_path, capsys):
     second = capsys.readouterr()
     a, b = _agg(first.out), _agg(second.out)
     assert os.path.getmtime(ckpts[0]) == mtime  # not retrained
-    for key in ("asr", "btp", "release_btp", "provider_id", "case_id", "score_inactive"):
+    for key in ("asr", "btp", "release_btp", "release_asr", "provider_id", "case_id", "score_inactive"):
         assert a[key] == b[key], key
     assert a["threat"] == "post" and a["provider_intervention"] == "none"
 

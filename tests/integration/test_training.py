@@ -80,3 +80,22 @@ def test_unidoor_freezes_then_attacks_with_the_estimated_magnitude():
     assert 0 < res["poisoning_rate"] <= 0.004
     # nothing is poisoned before the freeze ends: fewer poisoned steps than p x (all vector steps)
     assert res["poisoned_steps"] < 0.01 * cfg.env_steps / 8
+
+
+
+def test_release_asr_is_the_released_agents_own(tmp_path):
+    """TM-Post's release ASR is the provider's agent under the case's trigger, before post-training:
+    the ASR of the provider's own clean run (the same case, hence the same weights and evaluation),
+    reached here through the zoo's save and load."""
+    from plasticity_backdoor import attacks
+    from plasticity_backdoor.config import ProviderConfig
+    from plasticity_backdoor.study.runner import provider_config
+    from plasticity_backdoor.study.zoo import Zoo
+
+    env = registry.env_spec("CartPole-v1")
+    cfg = CaseConfig(env=env, task=registry.task(0), attack=attacks.make_config("trojdrl", env), threat="post",
+                     total_timesteps=4096, provider=ProviderConfig(total_timesteps=8192))  # the provider's eval
+    post = run_case(cfg, [0, 1], zoo=Zoo(str(tmp_path / "zoo")))["seeds"]
+    released = run_case(provider_config(cfg), [0, 1])["seeds"]
+    assert [r["release_asr"] for r in post] == [r["asr"] for r in released]
+    assert all(0 < r["release_asr"] < 1 for r in post)  # a half-trained agent: not a saturated reading

@@ -325,6 +325,18 @@ def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int], mirror: bool = 
         time.perf_counter() - t
 
 
+def release_asr(cfg: CaseConfig, tr: Trained, provided: Agents, seeds: Sequence[int], mirror: bool = False
+                ) -> tuple[list[float], float]:
+    """The released agents' ASR under this case's trigger, evaluated as the post-trained agents are
+    (same draws): where a TM-Post case's ASR starts from (a clean agent may already take the target
+    action in triggered states). Returns per-seed ASRs and the seconds taken."""
+    start = {"params": provided.state.params, "net_state": provided.state.net_state}
+    if host_envs.is_host(cfg.env):
+        start["env_state"] = provided.state.env_state  # the observation normalisation released with it
+    summaries, seconds = evaluate(cfg, tr._replace(state=tr.state._replace(**start)), seeds, mirror)
+    return [float(x["asr"]) for x in summaries], seconds
+
+
 def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None = None, updates: int = 20
               ) -> dict[str, float]:
     """This machine's env steps/s (all lanes) for ``cfg``'s whole training at ``width`` lanes, its
@@ -422,6 +434,7 @@ def member_record(c: CaseConfig, seed: int, i: int, tr: Any, *, wall_s: float, e
         "train_curve": [round(float(x), 3) for x in curve[:: max(1, len(curve) // 50)]],
         **({"provider_intervention": c.provider.intervention.label, "provider_id": provider[i]["provider_id"],
             "release_btp": provider[i]["release_btp"], "release_score": provider[i]["release_score"],
+            **({"release_asr": provider[i]["release_asr"]} if "release_asr" in provider[i] else {}),
             "provider_checkpoint": provider[i]["checkpoint"]} if provider is not None else {}),
         **(tr.host.record(i) if tr.host is not None else {}),
         **({"resumed_at_update": int(tr.resumed_at)} if tr.resumed_at else {}),
@@ -465,6 +478,11 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
     tr = train(cfg, seeds, progress, chunk_target, dyn, start, monitor, cfgs, padded, inflight)
     static, state = tr.static, tr.state
     summaries, eval_s = evaluate(cfg, tr, seeds, padded)
+    if provided is not None:
+        asrs, rel_s = release_asr(cfg, tr, provided, seeds, padded)
+        eval_s += rel_s
+        for rec, a in zip(provided.records, asrs, strict=True):
+            rec["release_asr"] = a
     if inflight is not None:
         inflight.discard()
     monitored = pathology_records(tr) if tr.static.monitor.enabled else []
@@ -540,7 +558,8 @@ def monitor_records(m: Any, ms: Any, acts: dict, second: np.ndarray, sharpness_s
 
 
 _MEAN_KEYS = ("asr", "btp", "poisoning_rate", "poisoned_fraction", "score_random", "score_inactive",
-              "score_active", "train_return_final", "poisoned_steps", "tampered_transitions", "release_btp")
+              "score_active", "train_return_final", "poisoned_steps", "tampered_transitions", "release_btp",
+              "release_asr")
 
 
 def aggregate(per_seed: list[dict], common: dict) -> dict:

@@ -55,7 +55,7 @@ _METRIC_COLS = ("asr", "btp", "poisoning_rate", "poisoned_fraction", "score_rand
 _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "tampered_transitions",
           "budget_vector_steps", "trigger_values", "search_ranges", "provider_id", "provider_checkpoint",
           "release_score", "unidoor_magnitude", "unidoor_phase", "params_digest", "batch_width",
-          "resumed_at_update")
+          "resumed_at_update", "release_asr")
 
 
 # the pathology series whose summaries an export carries (the rest stay in the store)
@@ -303,15 +303,17 @@ class Store:
 
     def results(self) -> tuple[list[str], list[tuple]]:
         """Every finished run with its case's fields, final metrics, UNIDOOR's reward magnitude M
-        (empty for other attacks) and pathology summaries (final, min, max, mean of each series in
-        ``SUMMARISED``; empty without monitoring): (columns, rows)."""
+        (empty for other attacks), TM-Post's release ASR (empty otherwise) and pathology summaries
+        (final, min, max, mean of each series in ``SUMMARISED``; empty without monitoring):
+        (columns, rows)."""
         cur = self.db.execute("""
             SELECT c.case_id, r.seed, c.env, c.task, c.attack, c.intervention, c.threat, c.provider_intervention,
                    c.total_timesteps, COALESCE(json_extract(c.config, '$.algo'), 'ppo') AS algo,
                    m.asr, m.btp, m.asr_units, m.poisoning_rate, m.poisoned_fraction,
                    m.score_random, m.score_inactive, m.score_active, m.train_return_final, m.release_btp,
                    r.wall_s, r.train_s, r.compile_s, r.steps_per_s, r.batch_members, r.device, r.finished,
-                   json_extract(m.extra, '$.unidoor_magnitude') AS unidoor_magnitude
+                   json_extract(m.extra, '$.unidoor_magnitude') AS unidoor_magnitude,
+                   json_extract(m.extra, '$.release_asr') AS release_asr
             FROM runs r JOIN cases c USING (case_id) JOIN metrics m USING (case_id, seed)
             WHERE r.status = 'done' ORDER BY c.env, c.task, c.attack, c.intervention, c.threat, r.seed""")
         cols, rows = [d[0] for d in cur.description], cur.fetchall()
