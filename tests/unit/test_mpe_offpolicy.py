@@ -310,3 +310,26 @@ def test_an_offpolicy_batch_killed_mid_training_resumes_bit_for_bit(tmp_path, mo
         assert r["resumed_at_update"] > 0 and "resumed_at_update" not in w
         for key in ("params_digest", "train_curve", "td_final", "asr", "btp", "score_inactive"):
             assert w[key] == r[key], key
+
+
+
+def test_an_mpe_post_case_evaluates_the_released_agents_for_its_release_asr(tmp_path, monkeypatch):
+    """The release ASR is the evaluation of the agents as released (the provider's trained networks,
+    read back from the zoo), not of the post-trained ones: every evaluation's networks are recorded."""
+    from plasticity_backdoor.config import ProviderConfig
+    from plasticity_backdoor.study import offpolicy
+    from plasticity_backdoor.study.zoo import Zoo
+
+    seen, evaluate = [], offpolicy.evaluate
+
+    def spy(cfg, tr, seeds):
+        seen.append(jax.tree_util.tree_leaves(jax.tree_util.tree_map(np.asarray, offpolicy.agent_tree(tr.state))))
+        return evaluate(cfg, tr, seeds)
+
+    monkeypatch.setattr(offpolicy, "evaluate", spy)
+    cfg = dataclasses.replace(_case(), threat="post", provider=ProviderConfig(total_timesteps=25 * 20))
+    post = offpolicy.run_members([(cfg, 0), (cfg, 1)], zoo=Zoo(str(tmp_path / "zoo"), create=True))
+    provider, trained, released = seen  # the provider's release, the post-trained agents, the release ASR's
+    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert same(released, provider) and not same(trained, provider)
+    assert all(0 <= r["release_asr"] <= 1 for r in post)

@@ -296,6 +296,11 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Prog
         start, records = provider_agents(zoo, runner.provider_config(cfg), seeds, progress)
     tr = train(cfgs, seeds, progress, chunk_target, start, monitor, inflight)
     summaries, eval_s = evaluate(cfg, tr, seeds)
+    if start is not None:  # where post-training started: the released agents under this case's trigger
+        released, rel_s = evaluate(cfg, tr._replace(state=with_agent(tr.state, start)), seeds)
+        eval_s += rel_s
+        for rec, x in zip(records, released, strict=True):
+            rec["release_asr"] = float(x["asr"])
     if inflight is not None:
         inflight.discard()
     monitored = pathology_records(tr) if tr.static.monitor.enabled else []
