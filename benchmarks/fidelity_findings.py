@@ -9,7 +9,8 @@ move ASR); the final
 sharpness of SAM against None in matched runs (signed and |λ|, with the power iteration's relative
 residual); the spread of the final sharpness's sign; claim 6's monitored ranges (max - min over
 training) of None per env and threat against conventional training (the claim pools every env and
-threat; the envs' scales differ and their shares of attacked and clean runs do not match); every
+threat; the envs' scales differ and their shares of attacked and clean runs do not match); the
+changes against None the report marks significant (▲ / ▼, the same test, from the CSV); every
 classic-control cell of claim 8 whose paper mean lies outside our mean ± std (``pbd claims`` lists
 the first 12). The claims themselves come from ``pbd claims --csv results/fidelity/runs.csv``.
 """
@@ -21,8 +22,9 @@ from collections import defaultdict
 
 import numpy as np
 
+from plasticity_backdoor import registry
 from plasticity_backdoor.analysis.claims import cell_claim, read_csv
-from plasticity_backdoor.analysis.report import paper_tables, setting_label
+from plasticity_backdoor.analysis.report import effect_tables, paper_tables, setting_label
 
 
 def _ms(v: list[float]) -> str:
@@ -80,6 +82,16 @@ def main() -> None:
                 change = f"{100 * (att.mean() / con.mean() - 1):+.1f}%" if len(att) and len(con) else "—"
                 cells.append(f"{len(att)}, {att.mean():.4g}, {change}" if len(att) else "0, —")
             print(f"| {env} | {p} | " + " | ".join(cells) + " |")
+    print("\nchanges against None that are significant (the report's ▲ / ▼: matched runs, 95% bootstrap CI "
+          "of the mean difference excludes 0)\n| threat | setting | attack | n | ASR | BTP |\n"
+          "|---|---|---|---|---|---|")
+    for r in runs:
+        r["category"] = registry.env_spec(r["env"]).category
+    for threat in ("scratch", "post"):
+        for kind in ("interventions", "combinations"):
+            for row in effect_tables(runs, threat, kind).rows:
+                if row[4].endswith(("▲", "▼")) or row[6].endswith(("▲", "▼")):
+                    print(f"| {threat} | {row[0]} | {row[1]} | {row[3]} | {row[4]} | {row[6]} |")
     misses = cell_claim(runs, paper_tables(), setting_label).values.get("misses", [])
     print(f"\nclaim 8: {len(misses)} cells outside our mean ± std:")
     for m in misses:
