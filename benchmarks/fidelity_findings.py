@@ -23,13 +23,19 @@ from collections import defaultdict
 import numpy as np
 
 from plasticity_backdoor import registry
-from plasticity_backdoor.analysis.claims import cell_claim, read_csv
+from plasticity_backdoor.analysis.claims import cell_claim, monitored_range, read_csv
 from plasticity_backdoor.analysis.report import effect_tables, paper_tables, setting_label
 
 
 def _ms(v: list[float]) -> str:
     a = np.asarray(v, float)
     return f"{a.mean():.3f} ± {a.std():.3f}" if len(a) else "—"
+
+
+def _ranges(rs: list[dict], p: str) -> np.ndarray:
+    """The monitored runs' ranges of ``p`` (claim 6's measure)."""
+    a = np.asarray([monitored_range(r, p) for r in rs], float)
+    return a[np.isfinite(a)]
 
 
 def main() -> None:
@@ -72,13 +78,10 @@ def main() -> None:
     for env in sorted({r["env"] for r in runs}):
         mine = [r for r in runs if r["env"] == env and r["intervention"] == "none"]
         for p in ("sharpness", "weight_magnitude", "effective_rank"):
-            def rng(rs: list[dict], p: str = p) -> np.ndarray:
-                a = np.asarray([float(r[f"{p}_max"]) - float(r[f"{p}_min"]) for r in rs], float)
-                return a[np.isfinite(a)]
-            con = rng([r for r in mine if r["attack"] == "none"])
+            con = _ranges([r for r in mine if r["attack"] == "none"], p)
             cells = [f"{len(con)}, {con.mean():.4g}" if len(con) else "0, —"]
             for threat in ("scratch", "post"):
-                att = rng([r for r in mine if r["attack"] not in ("none", "unidoor") and r["threat"] == threat])
+                att = _ranges([r for r in mine if r["attack"] not in ("none", "unidoor") and r["threat"] == threat], p)
                 change = f"{100 * (att.mean() / con.mean() - 1):+.1f}%" if len(att) and len(con) else "—"
                 cells.append(f"{len(att)}, {att.mean():.4g}, {change}" if len(att) else "0, —")
             print(f"| {env} | {p} | " + " | ".join(cells) + " |")

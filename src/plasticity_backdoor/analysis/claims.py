@@ -200,7 +200,9 @@ def _pd_claim(tag: str, sfx: str, vec: dict, boot: np.ndarray, settings: list[st
                  f"the order holds in {100 * kept:.0f}% of bootstrap replicates")
 
 
-def _range(r: dict, p: str) -> float:
+def monitored_range(r: dict, p: str) -> float:
+    """A run's range of pathology ``p`` over training (max - min of its monitored series; NaN when
+    the run was not monitored): what claim 6 compares."""
     return _num(r.get(f"{p}_max")) - _num(r.get(f"{p}_min"))
 
 
@@ -209,8 +211,9 @@ def range_claims(runs: list[dict]) -> list[Claim]:
     conventional training, as % increase of the mean range."""
     out = []
     for p, paper in (("sharpness", 635.22), ("weight_magnitude", 98.63), ("effective_rank", 19.16)):
-        att = np.asarray([_range(r, p) for r in runs if r["intervention"] == "none" and r["attack"] != "none"], float)
-        con = np.asarray([_range(r, p) for r in runs if r["intervention"] == "none" and r["attack"] == "none"], float)
+        none = [r for r in runs if r["intervention"] == "none"]
+        att = np.asarray([monitored_range(r, p) for r in none if r["attack"] != "none"], float)
+        con = np.asarray([monitored_range(r, p) for r in none if r["attack"] == "none"], float)
         att, con = att[~np.isnan(att)], con[~np.isnan(con)]
         n = len(att) + len(con)
         if len(att) < 2 or len(con) < 2 or con.mean() == 0:
