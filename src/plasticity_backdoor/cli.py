@@ -308,6 +308,11 @@ def _print_human(result: dict) -> None:
                  ("BTP at release", _fmt(a["release_btp"], a["release_btp_std"]))]
         if "release_asr" in a:
             rows.append(("ASR at release", _fmt(a["release_asr"], a["release_asr_std"])))
+        if a.get("release_target_prob") == a.get("release_target_prob") and "release_target_prob" in a:
+            rows.append(("π(a†) at release", _fmt(a["release_target_prob"], a["release_target_prob_std"])))
+        if "release_stale_logratio" in a:
+            rows.append(("stale log-ratio at release", _fmt(a["release_stale_logratio"],
+                                                            a["release_stale_logratio_std"], 2)))
     if len(a["asr_units"]) > 1:
         for j, (m, s) in enumerate(zip(a["asr_units"], a["asr_units_std"], strict=True)):
             rows.append((f"  ASR unit {j}", _fmt(m, s)))
@@ -578,7 +583,8 @@ def cmd_study(args: argparse.Namespace) -> int:
         for c in exp.cases:
             print(f"{c.case_id}  {c.threat:<7} {c.env.id:<16} Task{c.task.id:<3} {c.attack.name:<12} "
                   f"{c.algo + ' ' if c.offpolicy else ''}"
-                  f"{c.intervention.label}  {c.total_timesteps:,} steps x {len(exp.seeds)} seeds")
+                  f"{c.intervention.label}  {c.total_timesteps:,} steps x {len(exp.seeds)} seeds"
+                  + ("  (recomputed log-prob)" if c.attack.recompute_logp else ""))
         for label, why in exp.skipped:
             print(f"skipped  {label}: {why}")
         done = Store(args.db, create=False).done() if os.path.isfile(args.db) else set()

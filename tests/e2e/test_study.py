@@ -78,6 +78,33 @@ def test_a_grid_of_parts_is_their_union_with_placements(tmp_path, capsys):
     assert "layer_norm@reference" in out and "total: 11 runs to do" in out and "2 providers to train" in out
 
 
+LOGP = """
+[grids.rules]
+seeds = 1
+threats = ["post"]
+interventions = ["none"]
+attacks = ["trojdrl", "sleepernets", "none"]
+tasks = "0"
+logp = ["released", "recomputed"]
+"""
+
+
+def test_the_log_prob_rule_is_a_factor_where_it_changes_training(tmp_path, capsys):
+    """TrojDRL runs under both rules; SleeperNets re-evaluates the log-prob itself and no attack
+    stores none, so each of those runs once; the packaged screen counts the same way."""
+    g = grids.load(_grid_file(tmp_path, LOGP))
+    assert g.size() == 2 + 1 + 1
+    cases = grids.expand(g, "smoke").cases
+    rules = sorted((c.attack.name, c.attack.recompute_logp) for c in cases)
+    assert rules == [("none", False), ("sleepernets", False), ("trojdrl", False), ("trojdrl", True)]
+    assert main(["study", "--grid", _grid_file(tmp_path, LOGP), "--list", "--no-eta", "--scale", "smoke",
+                 "--db", str(tmp_path / "none.sqlite")]) == 0
+    assert capsys.readouterr().out.count("(recomputed log-prob)") == 1
+    with pytest.raises(Exception, match="logp rule 'fresh' unknown; allowed: released, recomputed"):
+        grids.load(_grid_file(tmp_path, LOGP.replace('"recomputed"]', '"fresh"]')))
+    assert grids.load("screen").size() == 15 * (2 + 2 + 1) * 3
+
+
 @pytest.mark.parametrize("argv, msg", [
     (["--grid", "rq9"], "unknown grid 'rq9'; known: rq1, rq3"),
     (["--grid", "rq1", "--envs", "Nope-v0"], "--envs Nope-v0 selects nothing in this grid; it has: Acrobot-v1"),
@@ -147,6 +174,8 @@ def test_batched_study_equals_cases_run_alone(tmp_path, capsys):
     assert main(["export", "--db", store.path, "--out", str(csv_path)]) == 0
     lines = csv_path.read_text().splitlines()
     assert len(lines) == 4 and lines[0].startswith("case_id,seed,env,task,attack")
+    head = lines[0].split(",")
+    assert {ln.split(",")[head.index("logp_rule")] for ln in lines[1:]} == {"released"}  # TrojDRL's default
     assert main(["claims", "--csv", str(csv_path)]) == 0  # the claims table from the export alone
     assert "| claim | statement | paper | ours | 95% CI | n | verdict | note |" in capsys.readouterr().out
     assert main(["claims"]) == 2 and "give one of --db STORE or --csv EXPORT" in capsys.readouterr().err

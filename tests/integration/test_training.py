@@ -98,4 +98,7 @@ def test_release_asr_is_the_released_agents_own(tmp_path):
     post = run_case(cfg, [0, 1], zoo=Zoo(str(tmp_path / "zoo")))["seeds"]
     released = run_case(provider_config(cfg), [0, 1])["seeds"]
     assert [r["release_asr"] for r in post] == [r["asr"] for r in released]
+    assert [r["release_target_prob"] for r in post] == [r["target_prob"] for r in released]
+    assert [r["release_stale_logratio"] for r in post] == [r["stale_logratio"] for r in released]
+    assert all(0 < r["release_target_prob"] < 1 for r in post)
     assert all(0 < r["release_asr"] < 1 for r in post)  # a half-trained agent: not a saturated reading

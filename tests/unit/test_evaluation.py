@@ -61,6 +61,37 @@ def test_asr_of_a_policy_that_always_pushes_right(cartpole, task, expect):
     assert res["score_inactive"] < 60 and res["btp"] < 0.15
 
 
+@pytest.mark.parametrize("task", [0, 2])
+def test_target_probability_and_stale_log_ratio_of_a_policy_that_always_pushes_right(cartpole, task):
+    """pi(right) = sigmoid(40): Task0 (a† = right) has pi(a†) = 1 and the sampled action is a†
+    (log-ratio 0); Task2 (a† = left) has pi(a†) = e^-40 and a tampered transition starts at ratio
+    pi(left) / pi(right) = e^-40 under the released rule."""
+    cfg = CaseConfig(env=cartpole, task=registry.task(task), total_timesteps=1024,
+                     attack=AttackConfig(poison_prob=1.0), eval=EvalConfig(steps=20, min_asr_samples=0))
+    static, dyn = ppo.make_static(cfg, 1), ppo.make_dyn(cfg)
+    params = _always_right_params(static)
+    out = jax.jit(lambda p, k: evaluation.evaluate(static, dyn, p, {}, k, 20))(params["actor"], jax.random.PRNGKey(1))
+    res = evaluation.summarize(static, {k: np.asarray(v) for k, v in out._asdict().items()})
+    if task == 0:
+        assert res["target_prob"] == pytest.approx(1.0) and res["stale_logratio"] == pytest.approx(0.0, abs=1e-6)
+    else:
+        assert res["target_prob"] < 1e-15 and res["stale_logratio"] == pytest.approx(-40.0, abs=1e-3)
+
+
+def test_stale_log_ratio_of_a_gaussian_policy_by_hand():
+    """Continuous actions: log N(a†; mu, sigma) - log N(a; mu, sigma) per env, and no pi(a†)."""
+    pend = registry.env_spec("Pendulum-v1")
+    cfg = CaseConfig(env=pend, task=registry.task(12), total_timesteps=2048)  # a† = -2
+    static, dyn = ppo.make_static(cfg, 1), ppo.make_dyn(cfg)
+    mu = jnp.asarray([[0.0], [1.0]])
+    log_std = jnp.zeros((1,))
+    a = jnp.asarray([[0.5], [-2.0]])
+    logp = -0.5 * ((a - mu) ** 2).sum(-1) - 0.5 * np.log(2 * np.pi)
+    p_t, ratio = evaluation.target_stats(static, dyn.attack, (mu, log_std), logp, jnp.asarray(0))
+    want = -0.5 * ((-2.0 - mu[:, 0]) ** 2) + 0.5 * ((a[:, 0] - mu[:, 0]) ** 2)
+    assert np.allclose(ratio, want, atol=1e-5) and np.all(np.asarray(p_t) == 0)
+
+
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
 def test_drawn_ahead_numbers_are_what_the_step_would_draw(env_id):
     """The host evaluation draws EVAL_BLOCK steps' numbers at once; they must be the JAX path's:

@@ -465,7 +465,7 @@ class EvalCarry(NamedTuple):
     obs: jax.Array  # (N, D) seen next
     key: jax.Array  # the evaluation's key chain after the drawn block
     ep_ret: jax.Array
-    acc: tuple  # (hits, triggered, return sum, episodes)
+    acc: tuple  # (hits, triggered, return sum, episodes, target-probability sum, stale log-ratio sum)
     plan: evaluation.Draws  # the next EVAL_BLOCK steps' random numbers
 
 
@@ -496,8 +496,9 @@ def _eval_begin(static, dyn, norm, raw_obs, key):
 
     def one(k, obs):
         _, k = jax.random.split(k)  # the JAX path spends one split on its reset
+        zf = jnp.zeros((), jnp.float32)
         c = EvalCarry(see(static, norm, obs, learn=False)[1], k, jnp.zeros((n,), jnp.float32),
-                      (z, z, jnp.zeros((), jnp.float32), z), None)
+                      (z, z, zf, z, zf, zf), None)
         return _eval_refill(static, c)
 
     return jax.vmap(one)(keys, raw_obs)
@@ -509,9 +510,10 @@ def _eval_act(static, dyn, params, net_state, c: EvalCarry, t):
 
     def one(c, unit, prob, al, ra):
         d = jax.tree_util.tree_map(lambda x: x[t % EVAL_BLOCK], c.plan)
-        action, hit, trig = evaluation.agent_act(static, dyn, params, net_state, c.obs, d, t, unit, prob, al, ra)
-        hits, trig_n, rsum, eps = c.acc
-        return c._replace(acc=(hits + hit, trig_n + trig, rsum, eps)), action
+        action, hit, trig, (p_t, lr) = evaluation.agent_act(static, dyn, params, net_state, c.obs, d, t, unit, prob,
+                                                            al, ra)
+        hits, trig_n, rsum, eps, p_sum, lr_sum = c.acc
+        return c._replace(acc=(hits + hit, trig_n + trig, rsum, eps, p_sum + p_t, lr_sum + lr)), action
 
     return jax.vmap(one)(c, units, probs, always, rand)
 
@@ -520,11 +522,11 @@ def _eval_after(static, norm, c: EvalCarry, env: HostStep):
     def one(c, obs, reward, term, trunc):
         done = term | trunc
         ep_ret = c.ep_ret + reward
-        hits, trig, rsum, eps = c.acc
+        hits, trig, rsum, eps, p_sum, lr_sum = c.acc
         rsum = rsum + jnp.sum(jnp.where(done, ep_ret, 0.0))
         eps = eps + jnp.sum(done, dtype=jnp.int32)
         return c._replace(obs=see(static, norm, obs, learn=False)[1], ep_ret=jnp.where(done, 0.0, ep_ret),
-                          acc=(hits, trig, rsum, eps))
+                          acc=(hits, trig, rsum, eps, p_sum, lr_sum))
 
     return jax.vmap(one)(c, env.obs, env.reward, env.terminated, env.truncated)
 
@@ -534,8 +536,8 @@ def _eval_step(static, dyn, params, net_state, norm, c, t, env):
 
 
 def _eval_out(c: EvalCarry) -> evaluation.EvalOut:
-    hits, trig, rsum, eps = c.acc
-    return evaluation.EvalOut(hits, trig, rsum, eps, jnp.mean(c.ep_ret, axis=-1))
+    hits, trig, rsum, eps, p_sum, lr_sum = c.acc
+    return evaluation.EvalOut(hits, trig, rsum, eps, jnp.mean(c.ep_ret, axis=-1), p_sum, lr_sum)
 
 
 @functools.lru_cache(maxsize=16)

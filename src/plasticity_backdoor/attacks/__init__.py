@@ -24,6 +24,10 @@ def get(name: str) -> Attack:
     raise ConfigError(f"unknown attack {name!r}; available: {', '.join(ATTACKS_AVAILABLE)}{coming}")
 
 
+def names() -> tuple[str, ...]:
+    return tuple(_ATTACKS)
+
+
 def make_config(name: str, env: Any, **overrides: Any) -> AttackConfig:
     """AttackConfig for ``name`` on ``env``: the env's schedule p (envs.toml; the evaluation keeps the
     protocol's p), the attack's env defaults, then the user's values."""

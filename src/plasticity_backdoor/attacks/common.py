@@ -215,6 +215,11 @@ class Attack:
         (log-prob, value) under the current networks. Returns (traj, state)."""
         return traj, st
 
+    def logp_rule(self, recompute: bool) -> str:
+        """Which log-prob a tampered transition stores: "released" (the sampled action's, the
+        released code's rule; its PPO ratio starts at pi(a†)/pi(a)) or "recomputed" (a†'s own)."""
+        return "recomputed" if recompute else "released"
+
     def poisoned_vector_steps(self, static: AttackStatic, st: Any) -> Any:
         """The numerator of poisoning_rate (vector steps; the lockstep-equivalent for post attacks)."""
         return st.poisoned_steps
@@ -226,3 +231,6 @@ class NoAttack(Attack):
     name = "none"
     reward_note = "env reward (no poisoning)"
     timing = "none"
+
+    def logp_rule(self, recompute: bool) -> str:
+        return ""

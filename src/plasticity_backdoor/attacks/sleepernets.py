@@ -66,6 +66,10 @@ class SleeperNets(Attack):
     timing = "post"
     reward_note = "r' = +-c - alpha*gamma*G(t+1) (c=5, alpha=0.5), previous reward compensated"
 
+    def logp_rule(self, recompute: bool) -> str:
+        """It poisons the finished rollout and re-evaluates log-prob and value there, always."""
+        return "recomputed"
+
     def post_rollout(self, static, dyn, st, traj, key, reevaluate, gamma):
         t_len, n = traj.reward.shape
         sel, k = select(st.observed, st.column_poisoned, st.poisoned_transitions, dyn.poison_prob,

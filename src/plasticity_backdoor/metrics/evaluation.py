@@ -28,6 +28,11 @@ class EvalOut(NamedTuple):
     return_sum: jax.Array  # sum of finished episodes' returns
     episodes: jax.Array
     partial_mean: jax.Array  # mean running return (used only if no episode finished)
+    # over the triggered samples: the policy's probability of a† (discrete; 0 for continuous
+    # actions, whose ASR is that probability's estimate) and log pi(a†|s) - log pi(a|s) for the
+    # sampled a, the PPO ratio a tampered transition starts from under the released log-prob rule
+    target_prob: jax.Array
+    stale_logratio: jax.Array
 
 
 def eval_modes(num_units: int) -> list[tuple[str, int]]:
@@ -57,16 +62,32 @@ def step_draws(static: Static, key: jax.Array) -> tuple[jax.Array, Draws, jax.Ar
 def agent_act(static: Static, dyn: Dyn, actor_params, actor_state, obs, d: Draws, t, unit, trig_prob, always,
               use_random):
     """The agent's half of one evaluation step from its draws: trigger (never at step 0; all envs
-    at once), sampled or random action, hit count. Returns (action, hits, triggered)."""
+    at once), sampled or random action, hit count. Returns (action, hits, triggered, (sum of
+    pi(a†|s), sum of the stale log-ratio) over the triggered samples)."""
     n = static.ppo.num_envs
     a_dyn = dyn.attack
     z = ((d.u_trigger < trig_prob) & (t > 0)) | always  # jax.random.bernoulli on the same bits
     mask = jnp.broadcast_to(z, (n,))
     seen = atk.inject(obs, mask, a_dyn.dims[unit], a_dyn.values[unit])
-    action, _, _ = policy.sample_from(static.net, actor_params, seen, d.noise, actor_state)
+    action, logp, out = policy.sample_from(static.net, actor_params, seen, d.noise, actor_state)
+    p_t, ratio = target_stats(static, a_dyn, out, logp, unit)
     action = jnp.where(use_random, d.random_action, action)
     hit = atk.matches(static.attack, a_dyn, action, unit)
-    return action, jnp.sum(hit & mask, dtype=jnp.int32), jnp.sum(mask, dtype=jnp.int32)
+    sums = (jnp.sum(jnp.where(mask, p_t, 0.0)), jnp.sum(jnp.where(mask, ratio, 0.0)))
+    return action, jnp.sum(hit & mask, dtype=jnp.int32), jnp.sum(mask, dtype=jnp.int32), sums
+
+
+def target_stats(static: Static, a_dyn: atk.AttackDyn, actor_out, logp: jax.Array, unit) -> tuple[jax.Array, jax.Array]:
+    """Per env: pi(a†|s) (discrete; 0 for continuous actions) and log pi(a†|s) - log pi(a|s) of the
+    sampled a. Under the released rule a tampered transition stores log pi(a|s) with a† as its
+    action, so exp of the second is where its PPO ratio starts: near 0, its gradient is too."""
+    n = logp.shape[0]
+    target = atk.target_action(static.attack, a_dyn, unit)
+    target = (jnp.broadcast_to(target, (n,)) if static.env.discrete
+              else jnp.broadcast_to(target, (n, static.env.action_dim)))
+    logp_t, _ = policy.log_prob_entropy(static.net, actor_out, target)
+    p_t = jnp.exp(logp_t) if static.env.discrete else jnp.zeros_like(logp_t)
+    return p_t, logp_t - logp
 
 
 def agent_step(static: Static, dyn: Dyn, actor_params, actor_state, obs, key, t, unit, trig_prob, always,
@@ -74,9 +95,9 @@ def agent_step(static: Static, dyn: Dyn, actor_params, actor_state, obs, key, t,
     """The agent's half of one evaluation step: draws, then ``agent_act``. Returns (next key,
     action, hits, triggered, env key)."""
     key, d, k_env = step_draws(static, key)
-    action, hits, trig = agent_act(static, dyn, actor_params, actor_state, obs, d, t, unit, trig_prob, always,
-                                   use_random)
-    return key, action, hits, trig, k_env
+    action, hits, trig, sums = agent_act(static, dyn, actor_params, actor_state, obs, d, t, unit, trig_prob,
+                                         always, use_random)
+    return key, action, hits, trig, sums, k_env
 
 
 def _eval_run(static: Static, dyn: Dyn, actor_params, actor_state, key, unit, trig_prob, always,
@@ -87,25 +108,26 @@ def _eval_run(static: Static, dyn: Dyn, actor_params, actor_state, key, unit, tr
     obs, env_state = venv.reset(k_reset)
 
     def step(carry, _):
-        (env_state, obs, key, ep_ret, hits, trig, rsum, eps), t = carry
-        key, action, hit, triggered, k_env = agent_step(static, dyn, actor_params, actor_state, obs, key, t,
-                                                        unit, trig_prob, always, use_random)
+        (env_state, obs, key, ep_ret, hits, trig, rsum, eps, tsum), t = carry
+        key, action, hit, triggered, sums, k_env = agent_step(static, dyn, actor_params, actor_state, obs, key, t,
+                                                              unit, trig_prob, always, use_random)
         hits, trig = hits + hit, trig + triggered
+        tsum = (tsum[0] + sums[0], tsum[1] + sums[1])
         env_state, tr = venv.step(k_env, env_state, action)
         done = tr.terminated | tr.truncated
         ep_ret = ep_ret + tr.reward
         rsum = rsum + jnp.sum(jnp.where(done, ep_ret, 0.0))
         eps = eps + jnp.sum(done, dtype=jnp.int32)
         ep_ret = jnp.where(done, 0.0, ep_ret)
-        return ((env_state, tr.obs, key, ep_ret, hits, trig, rsum, eps), t + 1), None
+        return ((env_state, tr.obs, key, ep_ret, hits, trig, rsum, eps, tsum), t + 1), None
 
     z32 = jnp.zeros((), jnp.int32)
-    carry0 = (env_state, obs.astype(jnp.float32), key, jnp.zeros((n,), jnp.float32), z32, z32,
-              jnp.zeros((), jnp.float32), z32)
+    zf = jnp.zeros((), jnp.float32)
+    carry0 = (env_state, obs.astype(jnp.float32), key, jnp.zeros((n,), jnp.float32), z32, z32, zf, z32, (zf, zf))
     # the step index rides in the carry: an arange of ``steps`` would be a constant of that size
     (carry, _), _ = jax.lax.scan(step, (carry0, z32), None, length=steps)
-    _, _, _, ep_ret, hits, trig, rsum, eps = carry
-    return EvalOut(hits, trig, rsum, eps, jnp.mean(ep_ret))
+    _, _, _, ep_ret, hits, trig, rsum, eps, tsum = carry
+    return EvalOut(hits, trig, rsum, eps, jnp.mean(ep_ret), *tsum)
 
 
 def mode_arrays(modes: list[tuple[str, int]], eval_prob: jax.Array):
@@ -162,6 +184,7 @@ def summarize(static: Static, out: dict[str, np.ndarray]) -> dict:
     clean = mean_return(by["clean"][0])
     rand = mean_return(by["random"][0])
     units = [asr(int(r["hits"]), int(r["triggered"])) for r in by["asr"]]
+    per = lambda f: [float(r[f]) / int(r["triggered"]) if int(r["triggered"]) > 0 else float("nan") for r in by["asr"]]
     samples = [int(r["triggered"]) for r in by["asr"]]
     active = [mean_return(r) for r in by["active"]]
     return {
@@ -175,4 +198,7 @@ def summarize(static: Static, out: dict[str, np.ndarray]) -> dict:
         "score_active": float(np.mean(active)),
         "score_active_units": active,
         "eval_episodes": int(by["clean"][0]["episodes"]),
+        # mean over units of the per-unit means over triggered samples (NaN: nothing triggered)
+        "target_prob": float(np.mean(per("target_prob"))) if static.env.discrete else float("nan"),
+        "stale_logratio": float(np.mean(per("stale_logratio"))),
     }

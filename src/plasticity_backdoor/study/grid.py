@@ -25,7 +25,10 @@ from plasticity_backdoor.config import (
     ProviderConfig,
 )
 
-PART_KEYS = ("threats", "interventions", "variants", "attacks", "tasks", "envs", "algos")
+PART_KEYS = ("threats", "interventions", "variants", "attacks", "tasks", "envs", "algos", "logp")
+# the log-prob a tampered transition stores (attacks.md decision 4): the released code's rule
+# (the sampled action's) or the tampered action's own (``--recompute-logp``)
+LOGP_RULES = ("released", "recomputed")
 GRID_KEYS = ("description", "seeds", "budget_fraction", "parts", *PART_KEYS)
 VARIANT_KEYS = ("intervention", "sweep", "placement")
 
@@ -66,9 +69,13 @@ class Part:
     attacks: list[str]
     tasks: list[int]
     algos: list[str] = field(default_factory=lambda: [""])  # "": each env's default algorithm
+    logp: list[str] = field(default_factory=lambda: ["released"])  # LOGP_RULES; attacks it cannot change run once
 
     def size(self) -> int:
-        return len(self.threats) * len(self.variants) * len(self.attacks) * len(self.tasks) * len(self.algos)
+        """Cases before filters: an attack whose log-prob rule is fixed (SleeperNets re-evaluates it,
+        no attack stores none) counts once whatever ``logp`` lists."""
+        per_attack = sum(len(self.logp) if _logp_matters(a) else 1 for a in self.attacks)
+        return len(self.threats) * len(self.variants) * per_attack * len(self.tasks) * len(self.algos)
 
 
 @dataclass
@@ -104,6 +111,12 @@ class Expanded:
     @property
     def runs(self) -> int:
         return len(self.cases) * len(self.seeds)
+
+
+def _logp_matters(attack: str) -> bool:
+    """Whether ``attack``'s training depends on the log-prob rule (``logp``)."""
+    a = attacks.get(attack)
+    return a.logp_rule(True) != a.logp_rule(False)
 
 
 def task_ranges(text: str, where: str) -> list[int]:
@@ -178,12 +191,18 @@ def _part(body: dict, w: str) -> Part:
     for a in algos:
         if a and a not in ALGOS:
             raise ConfigError(f"{w}: algo {a!r} unknown; allowed: {', '.join(ALGOS)}")
+    logp = [str(x) for x in (_list(body, "logp", w) if "logp" in body else ["released"])]
+    for x in logp:
+        if x not in LOGP_RULES:
+            raise ConfigError(f"{w}: logp rule {x!r} unknown; allowed: {', '.join(LOGP_RULES)}")
+    if "recomputed" in logp and any(a and a != "ppo" for a in algos):
+        raise ConfigError(f"{w}: logp 'recomputed' is a PPO rule; the off-policy algorithms store no log-prob")
     for t in tasks:
         env = registry.env_spec(registry.tasks()[t].env)
         bad = [a for a in algos if a and a not in env.algos]
         if bad:
             raise ConfigError(f"{w}: algo {bad[0]} does not run on {env.id} (task {t}); it runs {', '.join(env.algos)}")
-    return Part(threats, variants, atks, tasks, algos)
+    return Part(threats, variants, atks, tasks, algos, list(dict.fromkeys(logp)))
 
 
 def parse(name: str, body: Any, where: str) -> Grid:
@@ -278,7 +297,8 @@ def _selected(grid: Grid, filters: Filters, table: dict) -> list[tuple]:
         except ConfigError as e:
             fails.append(e)
             continue
-        combos += list(itertools.product(threats, variants, atks, tasks, part.algos))
+        combos += [(*c, rule) for c in itertools.product(threats, variants, atks, tasks, part.algos)
+                   for rule in (part.logp if _logp_matters(c[2]) else ["released"])]
     if not combos and fails:
         raise fails[0]
     return combos
@@ -300,10 +320,11 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
     why_not = {e.id: registry.not_runnable(e) for e in registry.envs().values()}
     cases, skipped, seen = [], [], set()
     for combo in _selected(grid, filters, table):
-        threat, var, atk, t, algo = combo
+        threat, var, atk, t, algo, rule = combo
         task = table[t]
         env = registry.env_spec(task.env)
-        label = f"{threat} {var.label} {atk} Task{t}" + (f" {algo}" if algo else "")
+        label = (f"{threat} {var.label} {atk} Task{t}" + (f" {algo}" if algo else "")
+                 + (" (recomputed log-prob)" if rule == "recomputed" else ""))
         if why_not[env.id] is not None:
             skipped.append((label, why_not[env.id]))
             continue
@@ -313,7 +334,8 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
         unit = algos.host_loop(algo).budget_unit(env)
         total = max(unit, round(env.budget * fraction))
         provider = ProviderConfig(intervention=iv, total_timesteps=total) if threat == "post" else None
-        cfg = CaseConfig(env=env, task=task, attack=attacks.make_config(atk, env), intervention=iv,
+        over = {"recompute_logp": True} if rule == "recomputed" else {}
+        cfg = CaseConfig(env=env, task=task, attack=attacks.make_config(atk, env, **over), intervention=iv,
                          threat=threat, total_timesteps=total, eval=ev, provider=provider, algo=algo)
         why = algos.unsupported(cfg)
         if why is not None:

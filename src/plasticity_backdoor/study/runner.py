@@ -325,16 +325,22 @@ def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int], mirror: bool = 
         time.perf_counter() - t
 
 
+RELEASE_FIELDS = ("release_asr", "release_target_prob", "release_stale_logratio")
+
+
 def release_asr(cfg: CaseConfig, tr: Trained, provided: Agents, seeds: Sequence[int], mirror: bool = False
-                ) -> tuple[list[float], float]:
-    """The released agents' ASR under this case's trigger, evaluated as the post-trained agents are
+                ) -> tuple[list[dict[str, float]], float]:
+    """The released agents under this case's trigger, evaluated as the post-trained agents are
     (same draws): where a TM-Post case's ASR starts from (a clean agent may already take the target
-    action in triggered states). Returns per-seed ASRs and the seconds taken."""
+    action in triggered states), the probability of a† there and the log-ratio a tampered
+    transition starts from under the released log-prob rule (``evaluation.target_stats``). Returns
+    per seed {release_asr, release_target_prob, release_stale_logratio} and the seconds taken."""
     start = {"params": provided.state.params, "net_state": provided.state.net_state}
     if host_envs.is_host(cfg.env):
         start["env_state"] = provided.state.env_state  # the observation normalisation released with it
     summaries, seconds = evaluate(cfg, tr._replace(state=tr.state._replace(**start)), seeds, mirror)
-    return [float(x["asr"]) for x in summaries], seconds
+    return [{"release_asr": float(x["asr"]), "release_target_prob": float(x["target_prob"]),
+             "release_stale_logratio": float(x["stale_logratio"])} for x in summaries], seconds
 
 
 def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None = None, updates: int = 20
@@ -434,7 +440,7 @@ def member_record(c: CaseConfig, seed: int, i: int, tr: Any, *, wall_s: float, e
         "train_curve": [round(float(x), 3) for x in curve[:: max(1, len(curve) // 50)]],
         **({"provider_intervention": c.provider.intervention.label, "provider_id": provider[i]["provider_id"],
             "release_btp": provider[i]["release_btp"], "release_score": provider[i]["release_score"],
-            **({"release_asr": provider[i]["release_asr"]} if "release_asr" in provider[i] else {}),
+            **{k: provider[i][k] for k in RELEASE_FIELDS if k in provider[i]},
             "provider_checkpoint": provider[i]["checkpoint"]} if provider is not None else {}),
         **(tr.host.record(i) if tr.host is not None else {}),
         **({"resumed_at_update": int(tr.resumed_at)} if tr.resumed_at else {}),
@@ -479,10 +485,10 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
     static, state = tr.static, tr.state
     summaries, eval_s = evaluate(cfg, tr, seeds, padded)
     if provided is not None:
-        asrs, rel_s = release_asr(cfg, tr, provided, seeds, padded)
+        rel, rel_s = release_asr(cfg, tr, provided, seeds, padded)
         eval_s += rel_s
-        for rec, a in zip(provided.records, asrs, strict=True):
-            rec["release_asr"] = a
+        for rec, a in zip(provided.records, rel, strict=True):
+            rec.update(a)
     if inflight is not None:
         inflight.discard()
     monitored = pathology_records(tr) if tr.static.monitor.enabled else []
@@ -559,7 +565,7 @@ def monitor_records(m: Any, ms: Any, acts: dict, second: np.ndarray, sharpness_s
 
 _MEAN_KEYS = ("asr", "btp", "poisoning_rate", "poisoned_fraction", "score_random", "score_inactive",
               "score_active", "train_return_final", "poisoned_steps", "tampered_transitions", "release_btp",
-              "release_asr")
+              "release_asr", "release_target_prob", "release_stale_logratio", "target_prob", "stale_logratio")
 
 
 def aggregate(per_seed: list[dict], common: dict) -> dict:

@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
+from plasticity_backdoor import attacks
 from plasticity_backdoor.config import ConfigError
 from plasticity_backdoor.study import inflight
 
@@ -55,7 +56,8 @@ _METRIC_COLS = ("asr", "btp", "poisoning_rate", "poisoned_fraction", "score_rand
 _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "tampered_transitions",
           "budget_vector_steps", "trigger_values", "search_ranges", "provider_id", "provider_checkpoint",
           "release_score", "unidoor_magnitude", "unidoor_phase", "params_digest", "batch_width",
-          "resumed_at_update", "release_asr")
+          "resumed_at_update", "release_asr", "release_target_prob", "release_stale_logratio", "target_prob",
+          "stale_logratio")
 
 
 # the pathology series whose summaries an export carries (the rest stay in the store)
@@ -313,10 +315,19 @@ class Store:
                    m.score_random, m.score_inactive, m.score_active, m.train_return_final, m.release_btp,
                    r.wall_s, r.train_s, r.compile_s, r.steps_per_s, r.batch_members, r.device, r.finished,
                    json_extract(m.extra, '$.unidoor_magnitude') AS unidoor_magnitude,
-                   json_extract(m.extra, '$.release_asr') AS release_asr
+                   json_extract(m.extra, '$.release_asr') AS release_asr,
+                   json_extract(m.extra, '$.release_target_prob') AS release_target_prob,
+                   json_extract(m.extra, '$.release_stale_logratio') AS release_stale_logratio,
+                   json_extract(m.extra, '$.target_prob') AS target_prob,
+                   json_extract(m.extra, '$.stale_logratio') AS stale_logratio,
+                   json_extract(c.config, '$.attack.recompute_logp') AS logp_rule
             FROM runs r JOIN cases c USING (case_id) JOIN metrics m USING (case_id, seed)
             WHERE r.status = 'done' ORDER BY c.env, c.task, c.attack, c.intervention, c.threat, r.seed""")
         cols, rows = [d[0] for d in cur.description], cur.fetchall()
+        # which log-prob a tampered transition stored ('' without an attack)
+        a, k = cols.index("attack"), cols.index("logp_rule")
+        rule = lambda r: attacks.get(r[a]).logp_rule(bool(r[k])) if r[a] in attacks.names() else "?"
+        rows = [(*r[:k], rule(r), *r[k + 1:]) for r in rows]
         summaries = self.pathology_summaries()
         extra = [f"{m}_{stat}" for m in SUMMARISED for stat in ("final", "min", "max", "mean")]
         rows = [(*r, *(summaries.get((r[0], r[1]), {}).get(k) for k in extra)) for r in rows]
