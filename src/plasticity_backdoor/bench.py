@@ -7,6 +7,7 @@ Compilation is excluded (AOT before timing); each figure is the median of ``repe
 
 from __future__ import annotations
 
+import os
 import statistics
 import sys
 import time
@@ -154,10 +155,13 @@ def _bench_monitor(env, task, timesteps: int, repeats: int, progress: bool, seed
     return res
 
 
-def bench_host(env_id: str, repeats: int = 3, rollouts: int = 2, progress: bool = True) -> dict:
-    """Host env throughput at the env's own N (8 for the Box2D tasks): the raw Gymnasium vector env
-    stepped with random actions vs PPO's rollout collection (the jitted agent call per vector step,
-    attack included) and the whole case (rollout + update), interleaved over ``repeats``."""
+def bench_host(env_id: str, repeats: int = 3, rollouts: int = 2, progress: bool = True, lanes: int = 1,
+               workers: tuple[int | None, ...] = (1, None)) -> dict:
+    """Host env throughput at the env's own N per lane (8 for most host envs), ``lanes`` seeds
+    vmapped: the raw Gymnasium vector env of all lanes' envs stepped with random actions in this
+    process vs PPO's rollout collection (the jitted agent call per vector step, attack included)
+    and the whole case (rollout + update), with the envs in each of ``workers`` env processes
+    (None: the default, ``host_envs.env_workers``), all interleaved over ``repeats``."""
     import gymnasium as gym
 
     from plasticity_backdoor import attacks
@@ -172,50 +176,69 @@ def bench_host(env_id: str, repeats: int = 3, rollouts: int = 2, progress: bool 
     cfg = CaseConfig(env=env, task=task, attack=attacks.make_config("trojdrl", env),
                      total_timesteps=rollouts * env.ppo.batch_size)
     static = ppo.make_static(cfg, 1)
-    dyn = runner.batched(ppo.make_dyn(cfg), 1)
-    keys = jnp.stack([runner.seed_key(cfg.case_id, 0)])
-    run = host_ppo.Runner(static, keys)
-    state = run.init(dyn, keys)
-    run.compile(dyn, state)
+    dyn = runner.batched(ppo.make_dyn(cfg), lanes)
+    keys = jnp.stack([runner.seed_key(cfg.case_id, s) for s in range(lanes)])
+    counts = list(dict.fromkeys(host_envs.env_workers(n * lanes) if w is None else min(w, n * lanes)
+                                for w in workers))
+    runs = {}
+    for w in counts:
+        run = host_ppo.Runner(static, keys, workers=w)
+        state = run.init(dyn, keys)
+        run.compile(dyn, state)
+        runs[w] = [run, state, [], []]
     raw_env = gym.vector.SyncVectorEnv([host_envs._make_one(env.id, env.family, env.max_episode_steps)
-                                        for _ in range(n)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    raw_env.reset(seed=list(range(n)))
+                                        for _ in range(n * lanes)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    raw_env.reset(seed=list(range(n * lanes)))
     space = raw_env.action_space
     space.seed(0)
     actions = [space.sample() for _ in range(t_steps)]
     if progress:
-        print(f"bench {env.id}: raw vector env vs rollout vs case, {n} envs x {t_steps} steps x {rollouts} "
-              f"rollouts x {repeats} ...", file=sys.stderr, flush=True)
-    raw_t, roll_t, case_t = [], [], []
+        print(f"bench {env.id}: raw vector env vs rollout vs case, {lanes} lane(s) x {n} envs x {t_steps} steps x "
+              f"{rollouts} rollouts x {repeats}, env processes {', '.join(map(str, counts))} ...", file=sys.stderr,
+              flush=True)
+    raw_t = []
     for _ in range(repeats):
         t = time.perf_counter()
         for _ in range(rollouts):
             for a in actions:
                 raw_env.step(a)
         raw_t.append(time.perf_counter() - t)
-        before = run.clock.get("rollout_s", 0.0)
-        t = time.perf_counter()
-        for u in range(rollouts):
-            state, _ = run.chunk(dyn, state, u)
-        case_t.append(time.perf_counter() - t)
-        roll_t.append(run.clock["rollout_s"] - before)
+        for entry in runs.values():
+            run, state = entry[0], entry[1]
+            before = run.clock.get("rollout_s", 0.0)
+            t = time.perf_counter()
+            for u in range(rollouts):
+                state, _ = run.chunk(dyn, state, u)
+            entry[1] = state
+            entry[3].append(time.perf_counter() - t)
+            entry[2].append(run.clock["rollout_s"] - before)
     raw_env.close()
-    profile = run.profile(sum(case_t))
-    run.close()
-    steps = rollouts * env.ppo.batch_size
+    steps = lanes * rollouts * env.ppo.batch_size
     raw_sps = steps / statistics.median(raw_t)
-    roll_sps = steps / statistics.median(roll_t)
-    case_sps = steps / statistics.median(case_t)
-    res = {"env": env.id, "task": task.id, "num_envs": n, "num_steps": t_steps, "rollouts": rollouts,
-           "repeats": repeats, "raw_env_steps_per_s": raw_sps, "rollout_steps_per_s": roll_sps,
-           "rollout_ratio": roll_sps / raw_sps, "case_steps_per_s": case_sps, "profile_s": profile,
+    by = {}
+    for w, (run, _, roll_t, case_t) in runs.items():
+        profile = run.profile(sum(case_t))
+        run.close()
+        roll_sps = steps / statistics.median(roll_t)
+        by[w] = {"rollout_steps_per_s": roll_sps, "rollout_ratio": roll_sps / raw_sps,
+                 "case_steps_per_s": steps / statistics.median(case_t), "profile_s": profile}
+    default = host_envs.env_workers(n * lanes)
+    main = by.get(default, next(iter(by.values())))
+    res = {"env": env.id, "task": task.id, "num_envs": n, "lanes": lanes, "num_steps": t_steps, "rollouts": rollouts,
+           "repeats": repeats, "raw_env_steps_per_s": raw_sps, **{k: main[k] for k in main},
+           "env_workers": default if default in by else next(iter(by)),
+           "by_env_workers": {str(w): v for w, v in by.items()}, "cpus": os.cpu_count(),
            "backend": jax.default_backend()}
     if progress:
-        print(f"raw Gymnasium vector env ({n} envs) : {raw_sps:>10,.0f} env steps/s")
-        print(f"PPO rollout collection (TrojDRL)  : {roll_sps:>10,.0f} env steps/s "
-              f"({100 * res['rollout_ratio']:.0f}% of raw)")
-        print(f"whole case (rollout + update)     : {case_sps:>10,.0f} env steps/s")
-        print("where the case's time went (s)    : " + ", ".join(f"{k} {v:.2f}" for k, v in profile.items()))
+        print(f"raw Gymnasium vector env ({n * lanes} envs, this process) : {raw_sps:>10,.0f} env steps/s")
+        for w, r in by.items():
+            mark = " (the default here)" if w == res["env_workers"] else ""
+            print(f"{w} env process(es){mark}:")
+            print(f"  PPO rollout collection (TrojDRL) : {r['rollout_steps_per_s']:>10,.0f} env steps/s "
+                  f"({100 * r['rollout_ratio']:.0f}% of raw)")
+            print(f"  whole case (rollout + update)    : {r['case_steps_per_s']:>10,.0f} env steps/s")
+            print("  where the case's time went (s)   : " + ", ".join(f"{k} {v:.2f}"
+                                                                     for k, v in r["profile_s"].items()))
     return res
 
 

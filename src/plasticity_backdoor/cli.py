@@ -408,6 +408,23 @@ def cmd_tasks(args: argparse.Namespace) -> int:
     return 0
 
 
+def _env_workers(text: str) -> list[int | None]:
+    out: list[int | None] = []
+    for part in str(text).split(","):
+        part = part.strip()
+        if part == "auto":
+            out.append(None)
+            continue
+        try:
+            n = int(part)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ConfigError(f"--env-workers {text!r}: give whole numbers >= 1 or auto, comma-separated")
+        out.append(n)
+    return out
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from plasticity_backdoor.bench import run_bench
 
@@ -438,7 +455,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             raise ConfigError(f"pbd bench --env takes a host env ({', '.join(hosts)}); {env.id} runs in JAX: "
                               "plain `pbd bench` times that path")
         registry.require_runnable(env)
-        res = bench_host(env.id, repeats=args.repeats, rollouts=args.rollouts, progress=not args.json)
+        res = bench_host(env.id, repeats=args.repeats, rollouts=args.rollouts, progress=not args.json,
+                         lanes=args.lanes, workers=tuple(_env_workers(args.env_workers)))
         if args.json:
             print(json.dumps(res))
         return 0
@@ -897,6 +915,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: a host env (e.g. LunarLander-v3): raw Gymnasium vector env vs PPO rollout "
                         "collection vs the whole case, steps/s")
     b.add_argument("--rollouts", type=_positive_int, default=2, help="rollouts per timed repeat (with --env)")
+    b.add_argument("--lanes", type=_positive_int, default=1,
+                   help="with a host --env: seeds vmapped, their envs stepped together (a study batch's width)")
+    b.add_argument("--env-workers", default="1,auto",
+                   help="with a host --env: env process counts to compare (comma-separated; auto: the default, "
+                        "one per core)")
     b.add_argument("--algo", default=None, help="with an MPE --env: ddpg (default) or maddpg")
     b.add_argument("--json", action="store_true")
     b.set_defaults(fn=cmd_bench)

@@ -59,6 +59,22 @@ def test_mirrored_copies_step_once_and_repeat_the_outputs():
     two.close()
 
 
+def test_env_processes_split_the_envs_and_give_what_one_process_gives():
+    """Three env processes, each stepping a contiguous slice of the 2 x 3 envs, reset and step
+    them exactly as one process stepping all (same seeds, same places), episode ends included."""
+    spec = dataclasses.replace(registry.env_spec("LunarLander-v3"), max_episode_steps=7)
+    one, three = HostVecEnv(spec, 3, [11, 40], workers=1), HostVecEnv(spec, 3, [11, 40], workers=3)
+    assert (one.workers, three.workers) == (1, 3)
+    np.testing.assert_array_equal(one.reset(), three.reset())
+    rng = np.random.default_rng(0)
+    for _ in range(9):
+        act = rng.integers(0, 4, (2, 3))
+        for x, y in zip(one.step(act), three.step(act), strict=True):
+            np.testing.assert_array_equal(x, y)
+    one.close()
+    three.close()
+
+
 def test_a_lone_host_env_seed_equals_its_lane_in_a_wider_batch():
     """Host envs too: a seed run alone runs as two lanes of one member, and gives what it gives
     beside another seed."""

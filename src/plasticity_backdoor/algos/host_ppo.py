@@ -364,12 +364,12 @@ class Runner:
     """The host loop of one case: S seeds' envs in one vector env and the jitted, seed-vmapped
     pieces above (compiled ahead of time once per static signature and seed count)."""
 
-    def __init__(self, static: ppo.Static, keys: jax.Array, mirror: bool = False) -> None:
+    def __init__(self, static: ppo.Static, keys: jax.Array, mirror: bool = False, workers: int | None = None) -> None:
         self.static = static
         self.seeds = seed_ints(keys)
         # mirror: two lanes of one padded member (runner.lanes); its envs step once
         self.env = HostVecEnv(static.env, static.ppo.num_envs, self.seeds[:1] if mirror else self.seeds,
-                              copies=2 if mirror else 1)
+                              copies=2 if mirror else 1, workers=workers)
         self.fns: dict[str, Any] = {}
         self.clock: dict[str, float] = {}
 

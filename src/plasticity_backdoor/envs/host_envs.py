@@ -9,6 +9,7 @@ reports it. ``terminated`` and ``truncated`` stay apart (truncated is never set 
 from __future__ import annotations
 
 import importlib
+import os
 from typing import NamedTuple
 
 import numpy as np
@@ -180,12 +181,18 @@ class _Shared:
             off += (-off) % 8
         self.name = self.shm.name
 
-    def wait(self, index: int, want: int, alive=None, spin_s: float = 0.05) -> None:
+    def wait(self, index: int, want: int, alive=None, spin_s: float = 0.05, polite: bool = False) -> None:
+        """Spin until ``ctrl[index] == want``, then poll every 0.2 ms. ``polite``: yield the core on
+        every spin (more processes than cores: a spinning waiter would hold the core the process it
+        waits for needs)."""
+        import os
         import time
 
         ctrl = self.view["ctrl"]
         start = time.perf_counter()
         while ctrl[index] != want:
+            if polite:
+                os.sched_yield()
             if time.perf_counter() - start > spin_s:
                 time.sleep(2e-4)
                 if alive is not None and not alive():
@@ -205,7 +212,7 @@ def _serve(conn, args) -> None:
     import os
     import time
 
-    env_id, family, max_steps, total, act_dtype, act_shape = args
+    env_id, family, max_steps, total, act_dtype, act_shape, polite = args
     quiet = os.open(os.devnull, os.O_WRONLY)  # PyBullet's C code prints a line per env it builds
     os.dup2(quiet, 1)
     local = _Local(env_id, family, max_steps, total)
@@ -224,6 +231,8 @@ def _serve(conn, args) -> None:
             ctrl[1] = served
             idle_since = time.perf_counter()
             continue
+        if polite:
+            os.sched_yield()
         if conn.poll(0):
             msg = conn.recv_bytes()
             if msg[:1] == b"R":
@@ -238,15 +247,19 @@ def _serve(conn, args) -> None:
 
 
 class _Process:
-    """The same envs in a child process, stepped through shared memory."""
+    """The same envs in a child process, stepped through shared memory. ``polite``: its waits yield
+    the core (set when env processes and the trainer outnumber the cores)."""
 
-    def __init__(self, env_id: str, family: str, max_steps: int, total: int, act_dtype, act_shape) -> None:
+    def __init__(self, env_id: str, family: str, max_steps: int, total: int, act_dtype, act_shape,
+                 polite: bool = False) -> None:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")  # never fork a process that runs XLA threads
         self.conn, child = ctx.Pipe()
+        self.polite = polite
         self.proc = ctx.Process(target=_serve, args=(child, (env_id, family, max_steps, total,
-                                                             np.dtype(act_dtype).str, act_shape)), daemon=True)
+                                                             np.dtype(act_dtype).str, act_shape, polite)),
+                                daemon=True)
         self.proc.start()
         child.close()
         try:
@@ -270,7 +283,7 @@ class _Process:
         v["ctrl"][0] = self.asked
 
     def receive(self) -> tuple[np.ndarray, ...]:
-        self.ch.wait(1, self.asked, self.proc.is_alive)
+        self.ch.wait(1, self.asked, self.proc.is_alive, polite=self.polite)
         v = self.ch.view
         return tuple(v[k].copy() for k in ("obs", "reward", "terminated", "truncated", "final"))
 
@@ -284,6 +297,58 @@ class _Process:
         if self.proc.is_alive():
             self.proc.kill()
         self.ch.close(unlink=True)
+
+
+class _Workers:
+    """The envs split into contiguous slices, one child process each, stepped at once: a vector
+    step costs its slowest slice instead of the sum. Env (s, i) keeps its seed and its place, so
+    the outputs are those of one process stepping them all."""
+
+    def __init__(self, env_id: str, family: str, max_steps: int, total: int, act_dtype, act_shape,
+                 workers: int) -> None:
+        bounds = np.linspace(0, total, workers + 1).round().astype(int)
+        self.slices = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+        polite = len(self.slices) + 1 > (os.cpu_count() or 1)
+        self.procs: list[_Process] = []
+        try:
+            for a, b in self.slices:
+                self.procs.append(_Process(env_id, family, max_steps, b - a, act_dtype, (b - a,) + act_shape[1:],
+                                           polite))
+        except BaseException:
+            self.close()
+            raise
+        self.obs_shape = self.procs[0].obs_shape
+
+    def reset(self, seeds: list[int]) -> np.ndarray:
+        return np.concatenate([p.reset(seeds[a:b]) for p, (a, b) in zip(self.procs, self.slices, strict=True)])
+
+    def send(self, flat: np.ndarray) -> None:
+        for p, (a, b) in zip(self.procs, self.slices, strict=True):
+            p.send(flat[a:b])
+
+    def receive(self) -> tuple[np.ndarray, ...]:
+        parts = [p.receive() for p in self.procs]
+        return tuple(np.concatenate(xs) for xs in zip(*parts, strict=True))
+
+    def close(self) -> None:
+        for p in self.procs:
+            p.close()
+
+
+def env_workers(total: int) -> int:
+    """How many env processes step ``total`` envs: PBD_ENV_WORKERS, else one per core (at most one
+    per env). With as many env processes as cores the trainer's own work shares a core with one of
+    them; ``benchmarks/host_workers.py`` measures the choice."""
+    flag = os.environ.get("PBD_ENV_WORKERS", "")
+    if flag:
+        try:
+            n = int(flag)
+        except ValueError:
+            raise ConfigError(f"PBD_ENV_WORKERS={flag!r}: give a whole number >= 1") from None
+        if n < 1:
+            raise ConfigError(f"PBD_ENV_WORKERS={flag!r}: give a whole number >= 1")
+        return min(n, total)
+    return max(1, min(os.cpu_count() or 1, total))
 
 
 def default_process() -> bool:
@@ -302,12 +367,13 @@ def default_process() -> bool:
 
 class HostVecEnv:
     """S x N copies of a Gymnasium env stepped together; env (s, i) is seeded with seeds[s] + i.
-    ``process``: run them in a child process (default: where there is a second core). ``copies``:
+    ``process``: run them in child processes (default: where there is a second core), ``workers`` of
+    them, each stepping a contiguous slice (default ``env_workers``). ``copies``:
     present the S members ``copies`` times over (a lone member padded to two identical lanes): the
     envs step once, on the first copy's actions, and their outputs are repeated."""
 
     def __init__(self, spec: EnvSpec, num_envs: int, seeds: list[int], process: bool | None = None,
-                 copies: int = 1) -> None:
+                 copies: int = 1, workers: int | None = None) -> None:
         require(spec)
         self.spec, self.num_envs, self.seeds, self.copies = spec, num_envs, list(seeds), int(copies)
         self.shape = (len(self.seeds), num_envs)
@@ -316,7 +382,14 @@ class HostVecEnv:
         self._act_shape = (total,) if spec.discrete else (total, spec.action_dim)
         args = (spec.id, spec.family, int(spec.max_episode_steps), total)
         use = default_process() if process is None else process
-        self._env = _Process(*args, self._act_dtype, self._act_shape) if use else _Local(*args)
+        workers = env_workers(total) if workers is None else max(1, min(int(workers), total))
+        self.workers = workers if use else 0
+        if not use:
+            self._env = _Local(*args)
+        elif workers > 1:
+            self._env = _Workers(*args, self._act_dtype, self._act_shape, workers)
+        else:
+            self._env = _Process(*args, self._act_dtype, self._act_shape)
         if tuple(self._env.obs_shape) != (spec.obs_dim,):
             self.close()
             raise ConfigError(f"{spec.id}: observations have shape {self._env.obs_shape}, envs.toml says "
