@@ -26,7 +26,7 @@ def _dyn(p=1.0, budget=100, targets=((1.0,), (0.0,)), eps=0.05):
                          reward_miss=f(-1.0), eps=f(eps), act_low=f(-2.0), act_high=f(2.0),
                          tamper_noise=f(0.0), eval_prob=f(0.01), sn_c=f(5.0), sn_alpha=f(0.5), gate=f(1.0),
                          unit_reward=jnp.ones((len(targets),), jnp.float32), btp_lo=f(0.0), btp_hi=f(475.0),
-                         freeze_threshold=f(0.05))
+                         freeze_threshold=f(0.05), recompute_logp=f(0.0))
 
 
 def test_trigger_is_written_only_into_poisoned_envs():
@@ -120,3 +120,38 @@ def test_rollout_applies_every_rule(small_case_factory):
     rew = np.asarray(traj.reward)
     assert set(np.unique(rew[:10])) <= {-1.0, 1.0}
     assert np.all(rew[tam.all(axis=1)] == 1.0)  # a tampered step always executes a†
+
+
+def test_the_log_prob_rule_is_a_number_the_two_rules_share_a_program(small_case_factory):
+    """Released rule: a tampered transition keeps the sampled action's log-prob; recomputed: a†'s
+    own. Untampered transitions keep theirs under both, and both cases compile to one program."""
+    from plasticity_backdoor import policy
+
+    released = small_case_factory("trojdrl", timesteps=1024, poison_prob=1.0, tamper_period=1)
+    fresh = small_case_factory("trojdrl", timesteps=1024, poison_prob=1.0, tamper_period=1, recompute_logp=True)
+    assert ppo.make_static(released, 1) == ppo.make_static(fresh, 1) and released.case_id != fresh.case_id
+    static = ppo.make_static(released, 1)
+    state = ppo.init(static, ppo.make_dyn(released), jax.random.PRNGKey(3))
+    obs = state.obs.at[1, 0].set(0.3)  # env 1 differs from the others
+
+    def act(cfg, z):
+        dyn = ppo.make_dyn(cfg)
+        return ppo.act(static, dyn, state.params, state.net_state, obs, state.attack, jax.random.PRNGKey(5),
+                       jnp.asarray(z), jnp.asarray(0, jnp.int32))
+
+    for z in (True, False):
+        seen, ex_r, logp_r, _, tam_r, _, _, sampled = act(released, z)
+        _, ex_f, logp_f, _, tam_f, _, _, _ = act(fresh, z)
+        np.testing.assert_array_equal(ex_r, ex_f)
+        np.testing.assert_array_equal(tam_r, tam_f)
+        out = actor_apply_of(static, state, seen)
+        own = lambda a, out=out: np.asarray(policy.log_prob_entropy(static.net, out, a)[0])
+        np.testing.assert_allclose(logp_r, own(sampled), rtol=1e-6)  # the sampled action's, tampered or not
+        np.testing.assert_allclose(logp_f, np.where(np.asarray(tam_f), own(ex_f), own(sampled)), rtol=1e-6)
+        assert bool(np.asarray(tam_f).all()) == z
+
+
+def actor_apply_of(static, state, obs):
+    from plasticity_backdoor.nets import actor_apply
+
+    return actor_apply(static.net, state.params["actor"], obs, state.net_state["actor"])

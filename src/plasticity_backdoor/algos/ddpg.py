@@ -150,7 +150,7 @@ def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool,
     a = cfg.attack
     attack = atk.AttackStatic(
         kind=get_attack(a.name).program, num_units=len(cfg.task.units), num_envs=hp.num_envs, discrete=False,
-        scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period, recompute_logp=False,
+        scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period,
         timing=get_attack(a.name).timing, steps_per_chunk=hp.episode_batch * episodes_per_chunk,
         cold_start=cfg.env.cold_start, tracker_ewma=float(hp.gamma))
     if attack.active and attack.timing != "inner":

@@ -126,7 +126,7 @@ def make_static(cfg: CaseConfig, updates_per_chunk: int, monitor: mon.MonitorCon
     a = cfg.attack
     attack = atk.AttackStatic(
         kind=get_attack(a.name).program, num_units=len(cfg.task.units), num_envs=ppo.num_envs, discrete=env.discrete,
-        scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period, recompute_logp=a.recompute_logp,
+        scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period,
         timing=get_attack(a.name).timing, faithful_boundaries=a.sn_faithful_boundaries,
         steps_per_chunk=ppo.num_steps * updates_per_chunk, cold_start=env.cold_start,
     )
@@ -170,6 +170,7 @@ def attack_dyn(cfg: CaseConfig) -> atk.AttackDyn:
         btp_lo=f(env.btp_lower),
         btp_hi=f(env.btp_upper),
         freeze_threshold=f(a.freeze_threshold),
+        recompute_logp=f(1.0 if a.recompute_logp else 0.0),
     )
 
 
@@ -245,8 +246,9 @@ def act(static: Static, dyn: Dyn, params: Any, net_state: Any, obs: jax.Array, a
     eps, u = noise if noise is not None else act_noise(static, key)
     action, logp, actor_out = policy.sample_from(static.net, params["actor"], obs, eps, net_state["actor"])
     executed, tampered, ast = atk.tamper(static.attack, a_dyn, ast, mask, unit, action, None, uniform=u)
-    if static.attack.active and static.attack.recompute_logp:
-        logp, _ = policy.log_prob_entropy(static.net, actor_out, executed)
+    if static.attack.inner and static.attack.tamper:  # the rule is a number: both share the program
+        fresh, _ = policy.log_prob_entropy(static.net, actor_out, executed)
+        logp = jnp.where(a_dyn.recompute_logp > 0, fresh, logp)
     return obs, executed, logp, mask, tampered, unit, ast, action
 
 

@@ -26,7 +26,6 @@ class AttackStatic:
     scope: str = "lockstep"
     tamper: bool = True
     tamper_period: int = 3
-    recompute_logp: bool = False
     timing: str = "inner"  # inner: poisons while acting (TrojDRL, BadRL, UNIDOOR); post: after the rollout
     faithful_boundaries: bool = False  # SleeperNets: the original's episode-blind return
     steps_per_chunk: int = 0  # vector steps in one jitted chunk (sizes per-chunk buffers: UNIDOOR's)
@@ -65,6 +64,9 @@ class AttackDyn(NamedTuple):
     btp_lo: jax.Array  # the env's BTP bounds, for attacks that track BTP online
     btp_hi: jax.Array
     freeze_threshold: jax.Array  # UNIDOOR cold start: the BTP tracker level that ends the freeze
+    # 1: a tampered transition stores a†'s own log-prob; 0: the sampled action's (the released
+    # code's rule). A number, so the two rules of a case share one compiled program and one batch
+    recompute_logp: jax.Array
 
 
 class AttackState(NamedTuple):
