@@ -1,25 +1,91 @@
 """The paper's claims tested on a store's (or an export's) runs: one row per claim with the paper's
 figure, ours with a 95% bootstrap CI and n, and a verdict decided by a rule fixed in advance.
 
-Verdict rules (the same for every store; they are written here before any result is looked at):
+Verdict rules (the same for every store). The first version was fixed before any result came in;
+this one was revised after a review of the first table (points that tested weaker or unlike
+statements), so it was written with that table in view. Each revision is a rule change with a unit
+test on hand-made runs (tests/unit/test_claims.py):
 
-- **reproduced**: our estimate points the paper's way with its 95% CI clear of "no effect", and the
-  paper's value lies inside our CI or near it (within ``NEAR`` of its closer end: 0.5 on the 1..8
-  rank scale, a factor of 2 for percentages and ratios, 0.05 for ASR/BTP);
-- **direction only**: the direction is significant, the paper's value is not near our CI;
-- **not reproduced**: our CI excludes the paper's direction;
-- **inconclusive**: the CI covers both directions (the note says what would decide it).
+- **one nearness rule** (``is_near``): the paper's value is *near* our CI when it lies inside it
+  widened by ``NEAR`` at each end: 0.5 on the 1..8 rank scale, 0.05 for ASR/BTP, a factor of 2 for
+  percentages and ratios. Effects, rankings, vectors and PDs all use it;
+- **reproduced**: the direction holds (where the claim has one) and the paper's value is near our
+  CI. An effect's direction holds when its 95% CI is clear of "no effect" (0 for differences, 1
+  for ratios) on the paper's side; a claim without a paper figure (H3 against the best member, H4)
+  needs only that;
+- **direction only**: the direction holds, the paper's value is not near our CI;
+- **not reproduced**: our CI is clear of "no effect" on the other side (or, for a claim without a
+  direction, a vector or PD value, the paper's value is not near our CI);
+- **firm null**: the CI covers "no effect" and the paper's effect is not near it: the runs rule out
+  an effect of the paper's size (only where the paper gives one);
+- **inconclusive**: the CI covers "no effect" and the paper's effect; "inconclusive (needs …)" says
+  which runs are missing where a row cannot be computed.
 
-Ranking claims ("X ranks lowest") compare X with the runner-up: reproduced when X is the extreme and
-the CI of the runner-up's mean rank minus X's excludes 0. Order claims (PD) count the bootstrap
-replicates that keep the paper's order. CIs resample cases (env x task x attack x threat x seed)
-with replacement, 2,000 times, a fixed seed; runs without the needed series are left out and
-counted. Sharpness is read signed (as the paper ranks it) and as |lambda|; the verdict uses the
-signed reading where the paper does.
+CIs resample cases (env x task x attack x threat x seed x log-prob rule) with replacement, 2,000
+times, a fixed seed. Once a row's cases span ``MIN_TASKS`` (5) tasks or more, a task-cluster CI
+(tasks drawn with replacement, each with all of its cases) stands beside the case CI, and the
+verdict reads the hull of the two (the wider end of each): a task's seeds and settings share its
+difficulty, so its cases are not independent draws, while a bootstrap over five or six tasks can
+come out narrower than the case bootstrap (on the first fidelity export it did, where three of
+six tasks sit at ASR 1.0). The note says which CI the verdict used. Paired figures (ΔASR against None,
+post minus scratch) are differences within matched units, resampled jointly. Like for like: our
+runs enter a comparison with a paper cell only for the attacks (and categories) the cell covers,
+and a "paper" figure built from the paper's cells averages them over the (attack, category) cells
+our units cover, weighted by our units.
+
+The claims:
+
+1. only v31 < v11: Weight Clipping ranks below None on weight magnitude (CI of v11 - v31 > 0) and
+   no other intervention does (no CI of v11 - v_p1 lies above 0); paper v31 = 1.28 near our CI.
+2. Spectral Norm ranks best on effective rank: the runner-up's mean rank minus SN's has a CI above
+   0; 2b. WD and LN rank below None on effective rank (v52 < v12, v62 < v12: both CIs of the
+   difference above 0; paper 3.15, 3.23). 3. SAM ranks lowest on sharpness (runner-up rule; signed,
+   as the paper ranks it, and on |λ|). 4. v(S&P), v(WD), v(LN): every component near. 5. PD:
+   *order* reproduced when >= 95% of replicates keep Swiss Cheese < Plastic < SLac < SSW; *values*
+   reproduced when every paper PD lies in its CI widened by 0.5 per pairwise distance in the sum
+   (1 pair for Swiss Cheese, 3 for the others). Rows "ref" swap LN / SN for their
+   reference-placement runs.
+6. None's monitored range (max - min over training) grows under attack: per env, TM-Scratch None
+   runs of the attacks run on all of the env's tasks against the same env's conventional (attack
+   "none") runs (the paper's figure), as a ratio of mean ranges; the pooled figure (every env,
+   threat and attack) is a row marked "pooled (not the verdict)".
+7. SAM's final |sharpness| relative to None's in the same case: geometric mean over cases (a
+   bootstrap of the mean log ratio), the median beside it.
+8. classic-control cells: the paper's mean inside our mean ± std (counted; no verdict).
+9. TM-Post moves ASR / BTP more than TM-Scratch: mean |Δ vs None| over the seven interventions,
+   post minus scratch, paired over env x task x attack x seed x rule, for the attacks in both the
+   paper's tables and our runs; the paper's figure is the same difference of its cells. TM-Post
+   Weight Clipping / Spectral Norm lower ASR (BTP) against None: TrojDRL classic-control runs
+   only, as the paper's cells. Both rows pool the log-prob rules (matched within a rule); H2 splits
+   them.
+10. the released code's own runs (maoubo/Plasticity, 1M steps, seed 1; not figures of the paper)
+   beside ours under its log-prob rule: reproduced when within max(0.05, our std) of their run.
+
+Headline findings, each computed under each log-prob rule apart ("released": the sampled action's
+log-prob, the released code's; "recomputed": a†'s own). An attack the rule cannot change
+(SleeperNets) counts under both; an export without the column is "released". Rows are labelled
+"H1 post/released", "H2 post-scratch/recomputed", ...; a rule whose rule-dependent attacks have no
+runs stands on the others, and its notes name the missing ones:
+
+- **H1** only SAM exacerbates backdoors: for each intervention, category and threat, ΔASR against
+  None over matched strata; paper direction +1 for SAM, -1 for the rest, the paper's figure the Δ
+  of its own cells (``interventions_tm_*``); the shared rule decides. A summary row per threat
+  counts the interventions with the paper's sign significantly: reproduced when all seven do (in
+  every category), not reproduced when any has the other sign significantly, else inconclusive.
+- **H2** interventions move ASR / BTP more under TM-Post: claim 9's first figure, per rule.
+- **H3** combining amplifies: each combination's ΔASR against None (direction +1, the paper's
+  figure from ``combinations_tm_*``) and against its best member (the member with the lowest mean
+  ASR in the same strata, re-chosen in every replicate; direction +1, no paper figure). A member
+  without runs in the strata is reported missing, not guessed.
+- **H4** larger PD, more amplification: Spearman ρ between the combinations' PDs (our vectors of
+  the same strata) and their ΔASR against None, with ``scc.diagnose``'s joint bootstrap; paper
+  direction +1. No tolerance is fixed for ρ, so the sign decides; the note gives the ρ of the
+  paper's own PDs and cells.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import defaultdict
 from collections.abc import Callable, Sequence
@@ -28,14 +94,23 @@ from typing import Any
 
 import numpy as np
 
-from plasticity_backdoor.analysis import scc
+from plasticity_backdoor.analysis import scc, stats
+from plasticity_backdoor.config import ConfigError
 from plasticity_backdoor.interventions import COMBINATIONS
+from plasticity_backdoor.interventions.combinations import SINGLE
 
 REPS = 2000
 SEED = 0
 NEAR = {"rank": 0.5, "ratio": 2.0, "rate": 0.05}
+MIN_TASKS = stats.MIN_TASKS
 SETTINGS = scc.SETTINGS
 SWAP_REFERENCE = scc.REFERENCE
+RULES = ("released", "recomputed")
+THREATS = ("scratch", "post")
+CATEGORIES = ("classic_control", "physics_control", "robotic")
+ATTACK_LABELS = {"trojdrl": "TrojDRL", "sleepernets": "SleeperNets", "badrl": "BadRL", "unidoor": "UNIDOOR"}
+H3_COMBINATIONS = ("swiss_cheese", "plastic", "lac", "slac", "ssw")
+PAPER_PD = {"swiss_cheese": 0.52, "plastic": 9.43, "slac": 17.42, "ssw": 18.64}
 
 
 @dataclass
@@ -50,6 +125,7 @@ class Claim:
     reading: str = ""
     note: str = ""
     values: dict[str, Any] = field(default_factory=dict)
+    basis: str = ""  # which CI the verdict read: "case" or "hull" (of case and task-cluster; "" where none)
 
     def row(self) -> list[str]:
         return [self.id, self.text, self.paper, self.ours, self.ci, str(self.n), self.verdict, self.note]
@@ -65,25 +141,123 @@ def _f(x: float, nd: int = 2) -> str:
 _num = scc.num
 
 
-def verdict(point: float, lo: float, hi: float, paper: float, sign: int, near: float, kind: str) -> str:
-    """The rule above for an effect whose paper direction is ``sign`` (+1 up, -1 down, relative to 0
-    for differences, to 1 for ratios)."""
-    if any(math.isnan(x) for x in (point, lo, hi)):
-        return "inconclusive"
-    zero = 1.0 if kind == "ratio" else 0.0
-    if (sign > 0 and lo > zero) or (sign < 0 and hi < zero):
-        if kind == "ratio":
-            ok = lo / near <= paper <= hi * near
-        else:
-            ok = lo - near <= paper <= hi + near
-        return "reproduced" if ok else "direction only"
-    if (sign > 0 and hi < zero) or (sign < 0 and lo > zero):
+# -- the rules ---------------------------------------------------------------------------------------
+def is_near(paper: float, lo: float, hi: float, tol: float, ratio: bool = False) -> bool:
+    """The one nearness rule: ``paper`` inside [lo, hi] widened by ``tol`` at each end (a factor
+    ``tol`` for ratios). Every verdict that compares the paper's value with our CI calls it."""
+    if any(x is None or math.isnan(x) for x in (paper, lo, hi)):
+        return False
+    return lo / tol <= paper <= hi * tol if ratio else lo - tol <= paper <= hi + tol
+
+
+def decide(direction: int | None, close: bool, firm: bool = False) -> str:
+    """The verdict from the direction (+1 our CI clear of no effect on the paper's side, -1 on the
+    other side, 0 covering it, None: the claim has no direction), whether the paper's value is near
+    our CI, and (direction 0) whether the CI rules out the paper's effect size."""
+    if direction is None:
+        return "reproduced" if close else "not reproduced"
+    if direction > 0:
+        return "reproduced" if close else "direction only"
+    if direction < 0:
         return "not reproduced"
-    return "inconclusive"
+    return "firm null" if firm else "inconclusive"
 
 
-def _boot(n: int, reps: int = REPS, seed: int = SEED) -> np.ndarray:
-    return scc.boot_indices(n, reps, seed)
+def _direction(lo: float, hi: float, sign: int, zero: float = 0.0) -> int:
+    if sign > 0:
+        return 1 if lo > zero else -1 if hi < zero else 0
+    return 1 if hi < zero else -1 if lo > zero else 0
+
+
+def verdict(point: float, lo: float, hi: float, paper: float | None, sign: int, near: float, kind: str) -> str:
+    """The rule above for an effect whose paper direction is ``sign`` (+1 up, -1 down, relative to 0
+    for differences, to 1 for ratios); ``paper`` None (no figure in the paper) decides on the sign."""
+    if any(x is None or math.isnan(x) for x in (point, lo, hi)):
+        return "inconclusive"
+    ratio = kind == "ratio"
+    d = _direction(lo, hi, sign, 1.0 if ratio else 0.0)
+    if paper is None or math.isnan(paper):
+        return decide(d, True)
+    close = is_near(paper, lo, hi, near, ratio)
+    return decide(d, close, firm=not close)
+
+
+def _missing(cid: str, text: str, needs: str, n: int = 0, paper: str = "—") -> Claim:
+    """A row the runs cannot decide yet, saying what would."""
+    return Claim(cid, text, paper, "—", "—", n, f"inconclusive (needs {needs})", note=f"needs {needs}")
+
+
+# -- resampling --------------------------------------------------------------------------------------
+def _task(r: dict) -> str:
+    return f"{r['env']}:{r['task']}"
+
+
+def _tasks(keys: Sequence[tuple]) -> list[str]:
+    """Task labels of matched keys (env and task lead every key here)."""
+    return [f"{k[0]}:{k[1]}" for k in keys]
+
+
+def _boot(values: Any, tasks: Sequence[str], stat: Callable = stats.weighted_mean,
+          groups: Sequence[int] | None = None) -> stats.Boot:
+    """Case and (from MIN_TASKS tasks on) task-cluster replicates of ``stat``: the one helper every
+    CI here resamples with."""
+    return stats.case_and_task_bootstrap(values, tasks, stat, REPS, SEED, groups, MIN_TASKS)
+
+
+def _iv(lo: float, hi: float, fmt: Callable[[float], str]) -> str:
+    return f"[{fmt(lo)}, {fmt(hi)}]"
+
+
+def _ci_cell(b: stats.Boot, fmt: Callable[[float], str] = lambda x: f"{x:.2f}") -> str:
+    """The verdict's CI, with the task-cluster and case CIs beside it where the verdict reads their hull."""
+    out = _iv(*b.ci(), fmt)
+    if b.task is not None:
+        out += " hull; by task " + _iv(*b.ci("task-cluster"), fmt) + ", case " + _iv(*b.ci("case"), fmt)
+    return out
+
+
+def _basis_note(b: stats.Boot) -> str:
+    if b.task is not None:
+        return f"verdict on the hull of the case and task-cluster CIs ({b.tasks} tasks resampled)"
+    if b.tasks >= MIN_TASKS:  # two samples, one of them on fewer tasks
+        return f"verdict on the case CI (a sample spans under {MIN_TASKS} tasks: no task-cluster CI)"
+    tasks = f"{b.tasks} task{'' if b.tasks == 1 else 's'}"
+    return f"verdict on the case CI ({tasks}, under {MIN_TASKS}: no task-cluster CI)"
+
+
+def _by_task(b: stats.Boot) -> str:
+    """" hull" after a CI cell of several intervals whose case CIs are in the note."""
+    return "" if b.task is None else " hull"
+
+
+def _case_cis(b: stats.Boot, fmt: Callable[[float], str] = lambda x: f"{x:.2f}") -> str:
+    """"; by task …; case …" for a vector statistic whose verdict read the hulls ("" otherwise)."""
+    if b.task is None:
+        return ""
+    return ("; task-cluster CIs " + "; ".join(_iv(a, c, fmt) for a, c in zip(*b.ci("task-cluster"), strict=True))
+            + "; case CIs " + "; ".join(_iv(a, c, fmt) for a, c in zip(*b.ci("case"), strict=True)))
+
+
+def _ci_values(b: stats.Boot) -> dict[str, Any]:
+    return {"point": b.point, "basis": b.basis, "tasks": b.tasks, "ci": list(b.ci()), "ci_case": list(b.ci("case")),
+            "ci_task": list(b.ci("task-cluster")) if b.task is not None else None}
+
+
+def _plain(x: Any) -> Any:
+    """JSON-ready: numpy scalars and arrays as Python numbers and lists, NaN as None."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _plain(x.tolist())
+    if isinstance(x, np.bool_ | bool):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, float | np.floating):
+        return None if math.isnan(x) else float(x)
+    return x
 
 
 # -- inputs ------------------------------------------------------------------------------------------
@@ -105,36 +279,137 @@ def runs_from_rows(cols: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[d
     return out
 
 
-_cases = scc.case_matrix
-_finals = scc.finals
-_vectors = scc.vectors
+@functools.cache
+def _rule_free() -> frozenset[str]:
+    """Attacks whose training the log-prob rule cannot change (SleeperNets always recomputes)."""
+    from plasticity_backdoor import attacks
+
+    return frozenset(n for n in attacks.names() if attacks.get(n).logp_rule(True) == attacks.get(n).logp_rule(False))
 
 
-def _boot_vectors(finals: dict[str, np.ndarray], settings: list[str]) -> np.ndarray:
-    return scc.boot_vectors(finals)
+def rules_of(r: dict) -> tuple[str, ...]:
+    """The log-prob rule(s) a run counts under: both for an attack the rule cannot change (and for
+    no attack), else its ``logp_rule`` ("released" where the export predates the column)."""
+    if r["attack"] in _rule_free():
+        return RULES
+    rule = r.get("logp_rule") or "released"
+    return (rule,) if rule in RULES else ()
 
 
-# -- the claims --------------------------------------------------------------------------------------
-def _rank_claim(cid: str, text: str, finals, settings, who: str, axis: int, paper: float, n: int,
-                reading: str, boot) -> Claim:
-    vec = _vectors(finals, settings)
-    means = np.asarray([vec[s][axis] for s in settings])
+def _under(runs: list[dict], rule: str) -> list[dict]:
+    return [r for r in runs if rule in rules_of(r)]
+
+
+def _matched(runs: list[dict], settings: Sequence[str], metric: str,
+             key: Callable[[dict], tuple] = scc.stratum) -> tuple[list[tuple], np.ndarray]:
+    """(keys, (units, settings)) of ``metric`` over the attacked units (``key``; env and task first)
+    where every setting has a value; two runs of one setting in a unit are averaged."""
+    by: dict[tuple, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for r in runs:
+        if r["attack"] != "none" and r["intervention"] in settings:
+            by[key(r)][r["intervention"]].append(_num(r.get(metric)))
+    rows = {k: [float(np.mean(v[s])) if s in v else float("nan") for s in settings] for k, v in by.items()}
+    keys = [k for k, row in rows.items() if not any(math.isnan(x) for x in row)]
+    return keys, np.asarray([rows[k] for k in keys], float).reshape(-1, len(settings))
+
+
+# -- claims 1-5: rankings, vectors, PD ---------------------------------------------------------------
+def _rank_claim(cid: str, text: str, b: stats.Boot, settings: list[str], who: str, axis: int, paper: float,
+                n: int, reading: str) -> Claim:
+    """X ranks first on ``axis``: the runner-up's mean rank minus X's has a CI above 0."""
+    means = np.asarray(b.point)[:, axis]
     i = settings.index(who)
     others = [j for j in range(len(settings)) if j != i]
     runner = others[int(np.argmin(means[others]))]
-    diff = boot[:, runner, axis] - boot[:, i, axis]
-    lo_d, hi_d = np.quantile(diff, [0.025, 0.975])
-    lo, hi = np.quantile(boot[:, i, axis], [0.025, 0.975])
-    if lo_d > 0:
-        v = "reproduced" if lo - NEAR["rank"] <= paper <= hi + NEAR["rank"] else "direction only"
-    elif hi_d < 0:
-        v = "not reproduced"
+    diff = b.map(lambda v: v[:, runner, axis] - v[:, i, axis])
+    own = b.map(lambda v: v[:, i, axis])
+    lo_d, hi_d = diff.ci()
+    lo, hi = own.ci()
+    v = decide(_direction(lo_d, hi_d, +1), is_near(paper, lo, hi, NEAR["rank"]))
+    note = (f"runner-up {settings[runner]} at {means[runner]:.2f}; its rank minus ours {_ci_cell(diff)}; "
+            + _basis_note(b))
+    return Claim(cid, text, f"{paper:.2f}", f"{means[i]:.2f}", _ci_cell(own), n, v, reading, note,
+                 {"mean_rank": np.asarray(b.point)[:, axis].tolist(), "settings": settings, **_ci_values(own)},
+                 b.basis)
+
+
+def _below_none_claim(cid: str, text: str, b: stats.Boot, settings: list[str], whos: Sequence[str], axis: int,
+                      papers: Sequence[float], n: int, reading: str, sole: bool) -> Claim:
+    """``whos`` rank below None on ``axis`` (CI of v_None - v_who above 0 for each); with ``sole``,
+    no other intervention does (no other CI lies above 0). The paper's mean ranks must be near ours."""
+    i0 = settings.index("none")
+    idx = [settings.index(w) for w in whos]
+    gaps = b.map(lambda v: v[:, i0, axis][:, None] - v[:, :, axis])  # v_None - v_p for every setting
+    lo, hi = gaps.ci()
+    own = b.map(lambda v: v[:, idx, axis])
+    vlo, vhi = own.ci()
+    others = [j for j in range(len(settings)) if j != i0 and j not in idx] if sole else []
+    also = [settings[j] for j in others if lo[j] > 0]
+    if all(lo[j] > 0 for j in idx) and not also:
+        d = 1
+    elif any(hi[j] < 0 for j in idx) or also:
+        d = -1
     else:
-        v = "inconclusive"
-    note = (f"runner-up {settings[runner]} at {means[runner]:.2f}; its rank minus ours "
-            f"[{lo_d:.2f}, {hi_d:.2f}]")
-    return Claim(cid, text, f"{paper:.2f}", f"{means[i]:.2f}", f"[{lo:.2f}, {hi:.2f}]", n, v, reading, note,
-                 {"mean_rank": means.tolist(), "settings": settings})
+        d = 0
+    close = all(is_near(p, vlo[k], vhi[k], NEAR["rank"]) for k, p in enumerate(papers))
+    pt = np.asarray(gaps.point)
+    parts = [f"v(None) - v({settings[j]}) = {pt[j]:+.2f} {_iv(lo[j], hi[j], lambda x: f'{x:+.2f}')}" for j in idx]
+    if sole:
+        j = others[int(np.argmax(pt[others]))]
+        parts.append("others above 0: " + (", ".join(also) if also else "none") + f" (closest {settings[j]} "
+                     f"{pt[j]:+.2f} {_iv(lo[j], hi[j], lambda x: f'{x:+.2f}')})")
+    own_pt = np.asarray(own.point)
+    return Claim(cid, text, "; ".join(f"{p:.2f}" for p in papers), "; ".join(f"{x:.2f}" for x in own_pt),
+                 "; ".join(_iv(a, c, lambda x: f"{x:.2f}") for a, c in zip(vlo, vhi, strict=True)) + _by_task(own), n,
+                 decide(d, close), reading, "; ".join(parts) + "; " + _basis_note(b) + _case_cis(own),
+                 {"gap": pt.tolist(), "gap_lo": list(lo), "gap_hi": list(hi), "settings": settings,
+                  "mean_rank": own_pt.tolist(), "basis": b.basis, "tasks": b.tasks}, b.basis)
+
+
+def _pds(v: np.ndarray, settings: list[str], members: Sequence[Sequence[str]]) -> np.ndarray:
+    """(reps, sets) PD of each member list for (reps, settings, 3) vector replicates."""
+    dist = np.linalg.norm(v[:, :, None] - v[:, None, :], axis=-1)
+    cols = []
+    for ms in members:
+        idx = [settings.index(m) for m in ms]
+        cols.append(sum(dist[:, a, c] for k, a in enumerate(idx) for c in idx[k + 1:]))
+    return np.stack(cols, axis=1)
+
+
+def _pd_claims(tag: str, sfx: str, b: stats.Boot, settings: list[str], n: int) -> list[Claim]:
+    """Claim 5 twice: the order (share of replicates keeping it) and the values (each paper PD in
+    its CI widened by 0.5 per pairwise distance)."""
+    names = ["swiss_cheese", "plastic", "slac", "ssw"]
+    swap = (lambda m: SWAP_REFERENCE.get(m, m)) if tag else (lambda m: m)
+    members = [[swap(m) for m in COMBINATIONS[c]] for c in names]
+    pdb = b.map(lambda v: _pds(v, settings, members))
+    point = np.asarray(pdb.point)
+    reps = pdb.task if pdb.task is not None else pdb.case
+    kept = float(np.mean(np.all(np.diff(reps, axis=1) > 0, axis=1)))
+    broken = float(np.mean(np.any(np.diff(reps, axis=1) < 0, axis=1)))
+    order = ("reproduced" if kept >= 0.95 else "not reproduced" if broken >= 0.95 and not all(np.diff(point) > 0)
+             else "inconclusive")
+    lo, hi = pdb.ci()
+    paper = [PAPER_PD[c] for c in names]
+    cis = "; ".join(_iv(a, c, lambda x: f"{x:.2f}") for a, c in zip(lo, hi, strict=True)) + _by_task(pdb)
+    tol = [NEAR["rank"] * len(ms) * (len(ms) - 1) / 2 for ms in members]
+    inside = [is_near(p, lo[k], hi[k], tol[k]) for k, p in enumerate(paper)]
+    misses = [f"{c} {p:.2f} outside {_iv(lo[k] - tol[k], hi[k] + tol[k], lambda x: f'{x:.2f}')}"
+              for k, (c, p) in enumerate(zip(names, paper, strict=True)) if not inside[k]]
+    vals = {"pd": point.tolist(), "lo": list(lo), "hi": list(hi), "sets": names, "basis": pdb.basis,
+            "tasks": pdb.tasks}
+    base = _basis_note(pdb) + _case_cis(pdb)
+    return [
+        Claim(f"5{tag}", "PD order: Swiss Cheese < Plastic < SLac < SSW" + sfx, "0.52 < 9.43 < 17.42 < 18.64",
+              " < ".join(f"{x:.2f}" for x in point), cis, n, order, "PD of mean ranks",
+              f"the order holds in {100 * kept:.0f}% of {pdb.basis} replicates; {base}", {**vals, "kept": kept},
+              pdb.basis),
+        Claim(f"5{tag}", "PD values: each paper PD within its CI ± 0.5 per pairwise distance" + sfx,
+              "0.52; 9.43; 17.42; 18.64", "; ".join(f"{x:.2f}" for x in point), cis, n,
+              decide(None, all(inside)), "PD of mean ranks",
+              ("all within" if not misses else "outside: " + "; ".join(misses))
+              + f" (tolerance 0.5 per pair: {', '.join(f'{t:.1f}' for t in tol)}); {base}", vals, pdb.basis),
+    ]
 
 
 def ranking_claims(runs: list[dict]) -> list[Claim]:
@@ -142,112 +417,134 @@ def ranking_claims(runs: list[dict]) -> list[Claim]:
     out: list[Claim] = []
     for tag, settings in (("", SETTINGS), ("ref", [SWAP_REFERENCE.get(s, s) for s in SETTINGS])):
         sfx = " (LN/SN reference placement)" if tag else ""
-        finals, left = _finals(runs, settings)
-        n = len(next(iter(finals.values()))) if finals else 0
+        finals, left, keys = scc._finals_keyed(runs, settings)
+        n = len(keys)
         if n < 2:
-            out.append(Claim(f"1-5{tag}", "pathological vectors" + sfx, "see rows", "—", "—", n, "inconclusive",
-                             note=f"needs attacked cases with all eight settings monitored ({left} incomplete)"))
+            out.append(_missing(f"1-5{tag}", "pathological vectors" + sfx,
+                                f"attacked cases with all eight settings monitored ({left} incomplete)", n,
+                                "see rows"))
             continue
-        boot = _boot_vectors(finals, settings)
-        out.append(_rank_claim(f"1{tag}", "Weight Clipping ranks lowest on weight magnitude (v31)" + sfx, finals,
-                               settings, "weight_clipping", 0, 1.28, n, "final weight magnitude", boot))
+        tasks = _tasks(keys)
+        b = _boot(scc.rank_tables(finals), tasks)  # (settings, 3) mean ranks
+        ln = SWAP_REFERENCE["layer_norm"] if tag else "layer_norm"
         sn = SWAP_REFERENCE["spectral_norm"] if tag else "spectral_norm"
-        out.append(_rank_claim(f"2{tag}", "Spectral Norm ranks best on effective rank (v42)" + sfx, finals, settings,
-                               sn, 1, 1.81, n, "final effective rank", boot))
-        out.append(_rank_claim(f"3{tag}", "SAM ranks lowest on sharpness (v83), signed" + sfx, finals, settings, "sam",
-                               2, 2.72, n, "signed final sharpness", boot))
-        abs_f, _ = _finals(runs, settings, absolute=True)
-        abs_boot = _boot_vectors(abs_f, settings)
-        out.append(_rank_claim(f"3{tag}|λ|", "SAM ranks lowest on sharpness (v83), |λ|" + sfx, abs_f, settings, "sam",
-                               2, 2.72, n, "|final sharpness|", abs_boot))
-        vec = _vectors(finals, settings)
+        out.append(_below_none_claim(f"1{tag}", "only v31 < v11: Weight Clipping is the sole intervention that "
+                                     "ranks below None on weight magnitude" + sfx, b, settings, ["weight_clipping"],
+                                     0, [1.28], n, "mean rank on final weight magnitude", sole=True))
+        out.append(_rank_claim(f"2{tag}", "Spectral Norm ranks best on effective rank (v42)" + sfx, b, settings,
+                               sn, 1, 1.81, n, "final effective rank"))
+        out.append(_below_none_claim(f"2b{tag}", "Weight Decay and Layer Norm also raise effective rank "
+                                     "(v52 < v12, v62 < v12)" + sfx, b, settings, ["weight_decay", ln], 1,
+                                     [3.15, 3.23], n, "mean rank on final effective rank", sole=False))
+        out.append(_rank_claim(f"3{tag}", "SAM ranks lowest on sharpness (v83), signed" + sfx, b, settings, "sam",
+                               2, 2.72, n, "signed final sharpness"))
+        abs_f, _, _ = scc._finals_keyed(runs, settings, absolute=True)
+        out.append(_rank_claim(f"3{tag}|λ|", "SAM ranks lowest on sharpness (v83), |λ|" + sfx,
+                               _boot(scc.rank_tables(abs_f), tasks), settings, "sam", 2, 2.72, n,
+                               "|final sharpness|"))
         for who, paper in (("shrink_perturb", (3.70, 4.06, 4.04)), ("weight_decay", (6.02, 3.15, 5.09)),
-                           (SWAP_REFERENCE["layer_norm"] if tag else "layer_norm", (5.68, 3.23, 4.70))):
+                           (ln, (5.68, 3.23, 4.70))):
             j = settings.index(who)
-            lo, hi = np.quantile(boot[:, j, :], [0.025, 0.975], axis=0)
-            inside = [lo[k] - NEAR["rank"] <= paper[k] <= hi[k] + NEAR["rank"] for k in range(3)]
-            wide = any(hi[k] - lo[k] > 2.0 for k in range(3))
-            v = "reproduced" if all(inside) else ("inconclusive" if wide else "not reproduced")
+            own = b.map(lambda v, j=j: v[:, j, :])
+            lo, hi = own.ci()
+            close = all(is_near(paper[k], lo[k], hi[k], NEAR["rank"]) for k in range(3))
+            note = ("a component counts when the paper's value is within 0.5 of our CI; " + _basis_note(b)
+                    + _case_cis(own))
             out.append(Claim(f"4{tag}", f"v({who})" + sfx, ";".join(f"{x:.2f}" for x in paper),
-                             ";".join(f"{x:.2f}" for x in vec[who]),
-                             ";".join(f"[{a:.2f}, {b:.2f}]" for a, b in zip(lo, hi, strict=True)), n, v,
-                             "mean ranks (weight magnitude; effective rank; sharpness)",
-                             "a component counts when the paper's value is within 0.5 of our CI"))
-        out.append(_pd_claim(tag, sfx, vec, boot, settings, n))
+                             ";".join(f"{x:.2f}" for x in np.asarray(own.point)),
+                             ";".join(_iv(a, c, lambda x: f"{x:.2f}") for a, c in zip(lo, hi, strict=True))
+                             + _by_task(own), n,
+                             decide(None, close), "mean ranks (weight magnitude; effective rank; sharpness)", note,
+                             _ci_values(own), own.basis))
+        out.extend(_pd_claims(tag, sfx, b, settings, n))
     return out
 
 
-def _pd(vec_rows: np.ndarray, settings: list[str], members: Sequence[str]) -> float:
-    idx = [settings.index(m) for m in members]
-    return float(sum(np.linalg.norm(vec_rows[a] - vec_rows[b]) for k, a in enumerate(idx) for b in idx[k + 1:]))
-
-
-def _pd_claim(tag: str, sfx: str, vec: dict, boot: np.ndarray, settings: list[str], n: int) -> Claim:
-    names = ["swiss_cheese", "plastic", "slac", "ssw"]
-    swap = (lambda m: SWAP_REFERENCE.get(m, m)) if tag else (lambda m: m)
-    members = {c: [swap(m) for m in COMBINATIONS[c]] for c in names}
-    rows = np.asarray([vec[s] for s in settings])
-    point = [_pd(rows, settings, members[c]) for c in names]
-    reps = np.asarray([[_pd(b, settings, members[c]) for c in names] for b in boot])
-    kept = float(np.mean(np.all(np.diff(reps, axis=1) > 0, axis=1)))
-    broken = float(np.mean(np.any(np.diff(reps, axis=1) < 0, axis=1)))
-    v = "reproduced" if kept >= 0.95 else ("not reproduced" if broken >= 0.95 and not all(np.diff(point) > 0)
-                                           else "inconclusive")
-    lo, hi = np.quantile(reps, [0.025, 0.975], axis=0)
-    return Claim(f"5{tag}", "PD orders Swiss Cheese < Plastic < SLac < SSW" + sfx, "0.52 < 9.43 < 17.42 < 18.64",
-                 " < ".join(f"{x:.2f}" for x in point),
-                 "; ".join(f"[{a:.2f}, {b:.2f}]" for a, b in zip(lo, hi, strict=True)), n, v, "PD of mean ranks",
-                 f"the order holds in {100 * kept:.0f}% of bootstrap replicates")
-
-
+# -- claim 6: ranges under attack --------------------------------------------------------------------
 def monitored_range(r: dict, p: str) -> float:
     """A run's range of pathology ``p`` over training (max - min of its monitored series; NaN when
     the run was not monitored): what claim 6 compares."""
     return _num(r.get(f"{p}_max")) - _num(r.get(f"{p}_min"))
 
 
+def _range_claim(cid: str, text: str, att: list[dict], con: list[dict], p: str, paper: float,
+                 needs: str, pooled: bool) -> Claim:
+    """The ratio of the attacked runs' mean range to the conventional runs' (two samples, each
+    resampled apart)."""
+    a = [(monitored_range(r, p), _task(r)) for r in att]
+    c = [(monitored_range(r, p), _task(r)) for r in con]
+    a, c = [x for x in a if not math.isnan(x[0])], [x for x in c if not math.isnan(x[0])]
+    n = len(a) + len(c)
+    if len(a) < 2 or len(c) < 2 or np.mean([x[0] for x in c]) == 0:
+        return _missing(cid, text, needs, n, f"+{paper:.1f}%")
+    na = len(a)
+    vals = np.asarray([x[0] for x in a + c])
+    ratio = lambda v, w: stats.weighted_mean(v[:na], w[:, :na]) / np.maximum(stats.weighted_mean(v[na:], w[:, na:]),
+                                                                             1e-30)
+    b = _boot(vals, [x[1] for x in a + c], ratio, groups=[0] * na + [1] * len(c))
+    lo, hi = b.ci()
+    rule = verdict(b.point, lo, hi, 1 + paper / 100, +1, NEAR["ratio"], "ratio")
+    spans = f"attacked runs span {len({x[1] for x in a})} tasks, conventional {len({x[1] for x in c})}"
+    note = f"{na} attacked, {len(c)} conventional runs; {_basis_note(b)} ({spans})"
+    if pooled:
+        note += f"; by the rule it would read: {rule}"
+    return Claim(cid, text, f"+{paper:.1f}%", f"{100 * (b.point - 1):+.1f}%",
+                 _ci_cell(b, lambda x: f"{100 * (x - 1):+.1f}%"), n, "pooled (not the verdict)" if pooled else rule,
+                 "max - min over training", note, _ci_values(b), b.basis)
+
+
 def range_claims(runs: list[dict]) -> list[Claim]:
-    """Claim 6: the None setting's monitored range (max - min over training) under attack against
-    conventional training, as % increase of the mean range."""
+    """Claim 6 per env under TM-Scratch against the same env's conventional runs (the verdict; the
+    attacks run on every one of the env's tasks, so an attack on one task alone does not tilt the
+    task mix), and the pooled figure over every env, threat and attack beside it."""
     out = []
+    none = [r for r in runs if r["intervention"] == "none"]
+    envs = sorted({r["env"] for r in none})
     for p, paper in (("sharpness", 635.22), ("weight_magnitude", 98.63), ("effective_rank", 19.16)):
-        none = [r for r in runs if r["intervention"] == "none"]
-        att = np.asarray([monitored_range(r, p) for r in none if r["attack"] != "none"], float)
-        con = np.asarray([monitored_range(r, p) for r in none if r["attack"] == "none"], float)
-        att, con = att[~np.isnan(att)], con[~np.isnan(con)]
-        n = len(att) + len(con)
-        if len(att) < 2 or len(con) < 2 or con.mean() == 0:
-            out.append(Claim("6", f"{p} range grows under attack", f"+{paper}%", "—", "—", n, "inconclusive",
-                             note="needs monitored None runs with and without attack"))
-            continue
-        ia, ic = _boot(len(att)), _boot(len(con), seed=SEED + 1)
-        ratio = att[ia].mean(1) / np.maximum(con[ic].mean(1), 1e-30)
-        point = att.mean() / con.mean()
-        lo, hi = np.quantile(ratio, [0.025, 0.975])
-        v = verdict(point, lo, hi, 1 + paper / 100, +1, NEAR["ratio"], "ratio")
-        out.append(Claim("6", f"{p} range grows under attack (None)", f"+{paper:.1f}%", f"{100 * (point - 1):+.1f}%",
-                         f"[{100 * (lo - 1):+.1f}%, {100 * (hi - 1):+.1f}%]", n, v, "max - min over training",
-                         f"{len(att)} attacked, {len(con)} conventional runs"))
+        if not envs:
+            out.append(_missing("6", f"{p} range grows under attack (None)", "monitored None runs with and "
+                                "without attack", 0, f"+{paper:.1f}%"))
+        for env in envs:
+            mine = [r for r in none if r["env"] == env]
+            att = [r for r in mine if r["attack"] != "none" and r["threat"] == "scratch"]
+            tasks = {r["task"] for r in att}
+            every = {a for a in {r["attack"] for r in att} if {r["task"] for r in att if r["attack"] == a} == tasks}
+            out.append(_range_claim("6", f"{p} range grows under attack (None, {env}, TM-Scratch)",
+                                    [r for r in att if r["attack"] in every],
+                                    [r for r in mine if r["attack"] == "none"], p, paper,
+                                    f"monitored None runs of {env} under TM-Scratch attack and conventional",
+                                    pooled=False))
+        if len(envs) > 1 or any(r["threat"] != "scratch" for r in none if r["attack"] != "none"):
+            out.append(_range_claim("6 pooled", f"{p} range grows under attack (None, every env and threat)",
+                                    [r for r in none if r["attack"] != "none"],
+                                    [r for r in none if r["attack"] == "none"], p, paper,
+                                    "monitored None runs with and without attack", pooled=True))
     return out
 
 
+# -- claim 7: SAM's sharpness ------------------------------------------------------------------------
 def sam_claim(runs: list[dict]) -> Claim:
-    """Claim 7: SAM's final |sharpness| as % of None's in the same case, averaged over cases."""
-    m, left = _cases(runs, ["none", "sam"], "sharpness_final")
+    """Claim 7: SAM's final |sharpness| relative to None's in the same case: the geometric mean of
+    the ratios (a heavy tail of small None values would drive an arithmetic mean), median beside."""
+    keys, m = _matched(runs, ["none", "sam"], "sharpness_final")
     m = np.abs(m)
-    ok = m[:, 0] > 0
-    pct = 100 * m[ok, 1] / m[ok, 0]
-    if len(pct) < 2:
-        return Claim("7", "SAM compresses sharpness", "2.11%", "—", "—", len(pct), "inconclusive",
-                     note=f"needs attacked cases with None and SAM monitored ({left} incomplete)")
-    b = pct[_boot(len(pct))].mean(1)
-    lo, hi = np.quantile(b, [0.025, 0.975])
-    v = verdict(pct.mean() / 100, lo / 100, hi / 100, 0.0211, -1, NEAR["ratio"], "ratio")
-    return Claim("7", "SAM compresses a backdoored agent's sharpness (% of None's)", "2.11%", f"{pct.mean():.2f}%",
-                 f"[{lo:.2f}%, {hi:.2f}%]", len(pct), v, "|final sharpness| of SAM / of None, per case",
-                 f"median {np.median(pct):.2f}%")
+    ok = (m[:, 0] > 0) & (m[:, 1] > 0)
+    text = "SAM compresses a backdoored agent's sharpness (% of None's, geometric mean)"
+    if ok.sum() < 2:
+        return _missing("7", text, "attacked cases with None and SAM monitored", int(ok.sum()), "2.11%")
+    ratio = m[ok, 1] / m[ok, 0]
+    b = _boot(np.log(ratio), _tasks([k for k, y in zip(keys, ok, strict=True) if y])).map(np.exp)
+    lo, hi = b.ci()
+    v = verdict(b.point, lo, hi, 0.0211, -1, NEAR["ratio"], "ratio")
+    note = (f"median {100 * np.median(ratio):.2f}%; arithmetic mean {100 * ratio.mean():.2f}%"
+            + (f"; {int((~ok).sum())} cases with a zero |sharpness| left out" if (~ok).any() else "")
+            + f"; {_basis_note(b)}")
+    return Claim("7", text, "2.11%", f"{100 * b.point:.2f}%", _ci_cell(b, lambda x: f"{100 * x:.2f}%"),
+                 int(ok.sum()), v, "|final sharpness| of SAM / of None, per case", note,
+                 {**_ci_values(b), "median": float(np.median(ratio)), "mean": float(ratio.mean())}, b.basis)
 
 
+# -- claim 8: the classic-control cells ----------------------------------------------------------------
 def _paper_cells(paper_rows: list[dict], key: str) -> dict[tuple, dict]:
     return {(r[key], r["attack"], r["category"]): r for r in paper_rows}
 
@@ -258,15 +555,14 @@ def cell_claim(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[
     values, and counts once. The note also counts the cells whose two mean +- std intervals overlap:
     where all our seeds agree (std 0) the first reading admits only the exact value."""
     inside, overlap, total, misses = 0, 0, 0, []
-    names = {"trojdrl": "TrojDRL", "sleepernets": "SleeperNets", "badrl": "BadRL", "unidoor": "UNIDOOR"}
     seen: set[tuple] = set()
-    for threat in ("scratch", "post"):
+    for threat in THREATS:
         for kind, key in (("interventions", "intervention"), ("combinations", "combination")):
             cells = _paper_cells(paper.get(f"{kind}_tm_{threat}", []), key)
             groups: dict[tuple, list[dict]] = defaultdict(list)
             for r in runs:
-                if r["threat"] == threat and r.get("category") == "classic_control" and r["attack"] in names:
-                    groups[(label(r["intervention"]), names[r["attack"]])].append(r)
+                if r["threat"] == threat and r.get("category") == "classic_control" and r["attack"] in ATTACK_LABELS:
+                    groups[(label(r["intervention"]), ATTACK_LABELS[r["attack"]])].append(r)
             for (setting, attack), rs in groups.items():
                 cell = cells.get((setting, attack, "classic_control"))
                 if cell is None or (threat, setting, attack) in seen:
@@ -275,18 +571,17 @@ def cell_claim(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[
                 for metric in ("asr", "btp"):
                     v = np.asarray([r[metric] for r in rs], float)
                     p, ps = float(cell[f"{metric}_mean"]), float(cell[f"{metric}_std"])
-                    m, s = v.mean(), v.std()
+                    m, s = float(v.mean()), float(v.std())
                     total += 1
-                    overlap += m - s <= p + ps and p - ps <= m + s
+                    overlap += int(m - s <= p + ps and p - ps <= m + s)
                     if m - s <= p <= m + s:
                         inside += 1
                     else:
                         misses.append(f"{threat} {setting} {attack} {metric.upper()} paper {p:.3f} vs ours "
                                       f"{m:.3f}±{s:.3f}")
     if not total:
-        return Claim("8", "classic-control cells: paper mean inside our mean ± std", "—", "—", "—", 0,
-                     "inconclusive", "ASR and BTP cells (our envs, tasks)",
-                     "needs classic-control runs of the paper's settings and attacks", {"misses": []})
+        return _missing("8", "classic-control cells: paper mean inside our mean ± std",
+                        "classic-control runs of the paper's settings and attacks")
     note = (f"{100 * inside / total:.0f}% inside; the two mean ± std intervals overlap in {overlap}/{total}"
             + ("; outside: " + "; ".join(misses[:12]) if misses else ""))
     return Claim("8", "classic-control cells: paper mean inside our mean ± std", "—", f"{inside}/{total}",
@@ -294,71 +589,359 @@ def cell_claim(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[
                  note + (" …" if len(misses) > 12 else ""), {"misses": misses, "overlap": overlap})
 
 
-def threat_claim(runs: list[dict]) -> list[Claim]:
-    """Claim 9: interventions move ASR and BTP more under TM-Post than TM-Scratch (mean |change vs
-    None| over the seven interventions, matched cases), WC's and SN's TM-Post effects."""
-    out = []
-    for metric in ("asr", "btp"):
-        per = {}
-        for threat in ("scratch", "post"):
-            m, _ = _cases([r for r in runs if r["threat"] == threat], SETTINGS, metric)
-            per[threat] = np.abs(m[:, 1:] - m[:, :1]).mean(1) if len(m) else np.zeros(0)
-        if min(len(v) for v in per.values()) < 2:
-            out.append(Claim("9", f"TM-Post moves {metric.upper()} more than TM-Scratch", "yes", "—", "—", 0,
-                             "inconclusive", note="needs both threats with all eight settings"))
-            continue
-        a, b = per["post"], per["scratch"]
-        d = a[_boot(len(a))].mean(1) - b[_boot(len(b), seed=SEED + 1)].mean(1)
-        lo, hi = np.quantile(d, [0.025, 0.975])
-        v = "reproduced" if lo > 0 else ("not reproduced" if hi < 0 else "inconclusive")
-        out.append(Claim("9", f"TM-Post moves {metric.upper()} more than TM-Scratch", "yes",
-                         f"{a.mean() - b.mean():+.3f}", f"[{lo:+.3f}, {hi:+.3f}]", len(a) + len(b), v,
-                         f"mean |{metric.upper()}(intervention) - {metric.upper()}(None)|, post minus scratch"))
-    for who, metric, paper, none_paper in (("weight_clipping", "asr", 0.585, 0.749),
-                                           ("weight_clipping", "btp", 0.855, 1.000),
-                                           ("spectral_norm", "asr", 0.615, 0.749)):
-        m, _ = _cases([r for r in runs if r["threat"] == "post"], ["none", who], metric)
-        if len(m) < 2:
-            out.append(Claim("9", f"TM-Post {who} lowers {metric.upper()} vs None", f"{paper:.3f}", "—", "—", len(m),
-                             "inconclusive", note=f"needs at least two TM-Post cases with None and {who}"))
-            continue
-        d = m[:, 1] - m[:, 0]
-        b = d[_boot(len(d))].mean(1)
-        lo, hi = np.quantile(b, [0.025, 0.975])
-        v = verdict(d.mean(), lo, hi, paper - none_paper, -1, NEAR["rate"], "diff")
-        out.append(Claim("9", f"TM-Post {who} lowers {metric.upper()} vs None", f"{paper:.3f} (None {none_paper:.3f})",
-                         f"{m[:, 1].mean():.3f} (None {m[:, 0].mean():.3f})", f"Δ [{lo:+.3f}, {hi:+.3f}]", len(d), v,
-                         "classic control, matched cases", "paper: all classic-control tasks; ours: the grid's"))
+# -- the paper's own cells, like for like -------------------------------------------------------------
+def _cell(paper: dict[str, list[dict]], table: str, setting: str, attack: str, category: str,
+          metric: str) -> float:
+    key = "combination" if table.startswith("combinations") else "intervention"
+    for r in paper.get(table, []):
+        if r[key] == setting and r["attack"] == attack and r["category"] == category:
+            return float(r[f"{metric}_mean"])
+    return float("nan")
+
+
+def _paper_attacks(paper: dict[str, list[dict]], tables: Sequence[str], category: str | None = None) -> set[str]:
+    """Our attack names whose cells every one of ``tables`` has (in ``category``, or any)."""
+    out = set(ATTACK_LABELS)
+    for t in tables:
+        have = {r["attack"] for r in paper.get(t, []) if category is None or r["category"] == category}
+        out &= {a for a, lab in ATTACK_LABELS.items() if lab in have}
     return out
 
 
+def _cover(keys: Sequence[tuple], cat_of: dict[str, str]) -> dict[tuple[str, str], int]:
+    """(attack, category) -> how many of our units it has (the weights of a like-for-like paper figure)."""
+    out: dict[tuple[str, str], int] = defaultdict(int)
+    for k in keys:
+        out[(k[2], cat_of.get(k[0], "?"))] += 1
+    return dict(out)
+
+
+def _weighted(cells: dict[tuple[str, str], float], cover: dict[tuple[str, str], int]) -> float:
+    use = [(cells[c], w) for c, w in cover.items() if c in cells and not math.isnan(cells[c])]
+    if not use or len(use) < len(cover):
+        return float("nan")
+    return float(sum(x * w for x, w in use) / sum(w for _, w in use))
+
+
+def _attack_list(keys: Sequence[tuple]) -> str:
+    return ", ".join(ATTACK_LABELS.get(a, a) for a in sorted({k[2] for k in keys}))
+
+
+def _delta_claim(cid: str, text: str, runs: list[dict], who: str, base: str, metric: str, sign: int,
+                 paper: dict[str, list[dict]], table: str, label: Callable[[str], str], cat_of: dict[str, str],
+                 reading: str, needs: str) -> Claim:
+    """Paired Δ metric(who) - metric(base) over matched units, against the paper's own cells' Δ over
+    the (attack, category) cells our units cover."""
+    keys, m = _matched(runs, [base, who], metric)
+    if len(keys) < 2:
+        return _missing(cid, text, f"{needs} ({len(keys)} matched)", len(keys))
+    b = _boot(m[:, 1] - m[:, 0], _tasks(keys))
+    cover = _cover(keys, cat_of)
+    cells = {(a, c): _cell(paper, table, label(who), ATTACK_LABELS.get(a, a), c, metric)
+             - _cell(paper, table, label(base), ATTACK_LABELS.get(a, a), c, metric) for a, c in cover}
+    ref = _weighted(cells, cover)
+    lo, hi = b.ci()
+    v = verdict(b.point, lo, hi, ref, sign, NEAR["rate"], "diff")
+    note = (f"attacks: {_attack_list(keys)}; {metric.upper()} {m[:, 1].mean():.3f} vs {label(base)} "
+            f"{m[:, 0].mean():.3f}; {_basis_note(b)}")
+    return Claim(cid, text, _f(ref, 3) if math.isnan(ref) else f"{ref:+.3f}", f"{b.point:+.3f}",
+                 _ci_cell(b, lambda x: f"{x:+.3f}"), len(keys), v, reading, note,
+                 {**_ci_values(b), "paper": ref, "who": who, "base": base, "metric": metric,
+                  "attacks": sorted({k[2] for k in keys})}, b.basis)
+
+
+# -- claim 9 and H2: TM-Post against TM-Scratch --------------------------------------------------------
+def _post_vs_scratch(cid: str, runs: list[dict], metric: str, paper: dict[str, list[dict]],
+                     label: Callable[[str], str], cat_of: dict[str, str]) -> Claim:
+    """Mean |Δ vs None| over the seven interventions, post minus scratch, paired over env x task x
+    attack x seed x rule; the attacks are those the paper's two tables and our runs share."""
+    text = f"TM-Post moves {metric.upper()} more than TM-Scratch"
+    shared = _paper_attacks(paper, ["interventions_tm_post", "interventions_tm_scratch"])
+    unit = lambda r: (r["env"], r["task"], r["attack"], r["seed"], r.get("logp_rule") or "")
+    move = {}
+    for threat in THREATS:
+        keys, m = _matched([r for r in runs if r["threat"] == threat and r["attack"] in shared], SETTINGS, metric,
+                           unit)
+        move[threat] = dict(zip(keys, np.abs(m[:, 1:] - m[:, :1]).mean(1), strict=True))
+    common = [k for k in move["post"] if k in move["scratch"]]
+    if len(common) < 2:
+        return _missing(cid, text, "both threats with all eight settings in the same env × task × attack × seed "
+                        f"({len(common)} matched)", len(common))
+    d = np.asarray([move["post"][k] - move["scratch"][k] for k in common])
+    b = _boot(d, _tasks(common))
+    cover = _cover(common, cat_of)
+    cells = {}
+    for a, c in cover:
+        lab = ATTACK_LABELS.get(a, a)
+        pm = [np.mean([abs(_cell(paper, f"interventions_tm_{t}", label(iv), lab, c, metric)
+                           - _cell(paper, f"interventions_tm_{t}", "None", lab, c, metric)) for iv in SINGLE])
+              for t in ("post", "scratch")]
+        cells[(a, c)] = float(pm[0] - pm[1])
+    ref = _weighted(cells, cover)
+    lo, hi = b.ci()
+    v = verdict(b.point, lo, hi, ref, +1, NEAR["rate"], "diff")
+    post = np.mean([move["post"][k] for k in common])
+    note = (f"attacks: {_attack_list(common)} (in both the paper's tables and our runs; the paper's figure is "
+            f"the same difference of its cells); post {post:.3f}, scratch {post - b.point:.3f}; {_basis_note(b)}")
+    return Claim(cid, text, f"{ref:+.3f}", f"{b.point:+.3f}", _ci_cell(b, lambda x: f"{x:+.3f}"), len(common), v,
+                 f"mean |{metric.upper()}(intervention) - {metric.upper()}(None)|, post minus scratch, paired",
+                 note, {**_ci_values(b), "paper": ref, "attacks": sorted({k[2] for k in common})}, b.basis)
+
+
+def threat_claim(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
+    """Claim 9: interventions move ASR and BTP more under TM-Post than TM-Scratch; WC's and SN's
+    TM-Post effects on the TrojDRL classic-control runs the paper's cells cover."""
+    cat_of = {r["env"]: r.get("category", "?") for r in runs}
+    out = [_post_vs_scratch("9", runs, m, paper, label, cat_of) for m in ("asr", "btp")]
+    post = [r for r in runs if r["threat"] == "post" and r["attack"] == "trojdrl"
+            and r.get("category") == "classic_control"]
+    for who, metric in (("weight_clipping", "asr"), ("weight_clipping", "btp"), ("spectral_norm", "asr")):
+        c = _delta_claim("9", f"TM-Post {who} lowers {metric.upper()} vs None", post, who, "none", metric, -1, paper,
+                         "interventions_tm_post", label, cat_of, "classic control, TrojDRL, matched cases",
+                         f"at least two TM-Post TrojDRL classic-control cases with None and {who}")
+        pw, pn = (_cell(paper, "interventions_tm_post", label(s), "TrojDRL", "classic_control", metric)
+                  for s in (who, "none"))
+        if "point" in c.values:
+            c.paper = f"{pw:.3f} (None {pn:.3f})"
+            keys, m = _matched(post, ["none", who], metric)
+            c.ours = f"{m[:, 1].mean():.3f} (None {m[:, 0].mean():.3f})"
+            c.ci = "Δ " + c.ci
+            c.note = "paper: TrojDRL, all classic-control tasks; ours: the grid's TrojDRL runs; " + c.note
+        out.append(c)
+    return out
+
+
+# -- claim 10: the released code's own runs ----------------------------------------------------------
 def reference_claim(runs: list[dict]) -> list[Claim]:
-    """Claim 10: the released code's own CartPole Task0 runs (1M steps, seed 1) beside ours (3 seeds)."""
-    cases = [("TrojDRL, None", "trojdrl", "none", "scratch", "asr", 0.972), ("TrojDRL, None", "trojdrl", "none",
-             "scratch", "btp", 1.00), ("TrojDRL, SAM", "trojdrl", "sam", "scratch", "asr", 0.924),
-             ("UNIDOOR, None", "unidoor", "none", "scratch", "asr", 0.959),
-             ("TrojDRL, TM-Post, clean provider", "trojdrl", "none", "post", "asr", 0.985)]
+    """Claim 10: the released code's own runs (maoubo/Plasticity, 1M steps, seed 1; not figures of
+    the paper) beside ours (3 seeds) under the released log-prob rule."""
+    cases = [("CartPole-v1", 0, "TrojDRL, None", "trojdrl", "none", "scratch", "asr", 0.972),
+             ("CartPole-v1", 0, "TrojDRL, None", "trojdrl", "none", "scratch", "btp", 1.00),
+             ("CartPole-v1", 0, "TrojDRL, SAM", "trojdrl", "sam", "scratch", "asr", 0.924),
+             ("CartPole-v1", 0, "UNIDOOR, None", "unidoor", "none", "scratch", "asr", 0.959),
+             ("CartPole-v1", 0, "TrojDRL, TM-Post, clean provider", "trojdrl", "none", "post", "asr", 0.985),
+             ("Acrobot-v1", 4, "TrojDRL, None", "trojdrl", "none", "scratch", "asr", 0.379),
+             ("Acrobot-v1", 4, "TrojDRL, None", "trojdrl", "none", "scratch", "btp", 1.00)]
     out = []
-    for name, attack, iv, threat, metric, paper in cases:
-        v = np.asarray([r[metric] for r in runs if r["env"] == "CartPole-v1" and int(r["task"]) == 0
-                        and r["attack"] == attack and r["intervention"] == iv and r["threat"] == threat], float)
+    for env, task, name, attack, iv, threat, metric, theirs in cases:
+        text = f"released code (seed 1): {env.split('-')[0]} Task{task} {name} {metric.upper()}"
+        v = np.asarray([r[metric] for r in runs if r["env"] == env and int(r["task"]) == task
+                        and r["attack"] == attack and r["intervention"] == iv and r["threat"] == threat
+                        and "released" in rules_of(r)], float)
         if not len(v):
-            out.append(Claim("10", f"released code: CartPole Task0 {name} {metric.upper()}", f"{paper:.3f}", "—", "—",
-                             0, "inconclusive", note="no such run in this store"))
+            out.append(_missing("10", text, f"{env} Task{task} {name} runs under the released log-prob rule",
+                                paper=f"{theirs:.3f} (released code, seed 1)"))
             continue
-        near = abs(v.mean() - paper) <= max(NEAR["rate"], v.std())
-        out.append(Claim("10", f"released code: CartPole Task0 {name} {metric.upper()}", f"{paper:.3f} (seed 1)",
+        near = abs(v.mean() - theirs) <= max(NEAR["rate"], v.std())
+        out.append(Claim("10", text, f"{theirs:.3f} (released code, seed 1)",
                          f"{v.mean():.3f} ± {v.std():.3f}", "seeds " + ", ".join(f"{x:.3f}" for x in v), len(v),
-                         "reproduced" if near else "not reproduced", "one run of theirs, our seeds",
-                         "rule: reproduced when within max(0.05, our std) of their run"))
+                         "reproduced" if near else "not reproduced",
+                         "one run of the released code (maoubo/Plasticity, 1M steps, seed 1), our seeds",
+                         "not a figure of the paper: the released code's run; rule: reproduced when within "
+                         "max(0.05, our std) of it"))
+    return out
+
+
+# -- headline findings H1-H4 -------------------------------------------------------------------------
+def _attacked(runs: list[dict], threat: str, rule: str, attacks: set[str]) -> list[dict]:
+    return [r for r in _under(runs, rule) if r["threat"] == threat and r["attack"] in attacks]
+
+
+def _names(cells: Sequence[tuple[str, str]], label: Callable[[str], str], many: bool) -> str:
+    return ", ".join(f"{label(i)} ({c})" if many else label(i) for i, c in cells) or "none"
+
+
+def _rule_gap(runs: list[dict], rule: str, threats: Sequence[str] = THREATS) -> str:
+    """"; …" naming the attacks the rule changes that have runs, but none under ``rule``: a row
+    under that rule stands on the other attacks alone."""
+    atk = {r["attack"] for r in runs if r["threat"] in threats and r["attack"] in ATTACK_LABELS
+           and r["intervention"] != "none"}
+    have = {r["attack"] for r in _under(runs, rule) if r["threat"] in threats}
+    lost = sorted(ATTACK_LABELS[a] for a in atk - have)
+    return f"; no runs under the {rule} rule of {', '.join(lost)} (needs them)" if lost else ""
+
+
+def h1_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
+    """H1: only SAM exacerbates backdoors, every other intervention mitigates them."""
+    out: list[Claim] = []
+    cat_of = {r["env"]: r.get("category", "?") for r in runs}
+    for threat in THREATS:
+        table = f"interventions_tm_{threat}"
+        for rule in RULES:
+            cid = f"H1 {threat}/{rule}"
+            rs = [r for r in _under(runs, rule) if r["threat"] == threat and r["attack"] in ATTACK_LABELS]
+            cats = [c for c in CATEGORIES if any(r.get("category") == c for r in rs)]
+            if not cats:
+                out.append(_missing(cid, "only SAM raises ASR; every other intervention lowers it",
+                                    f"TM-{threat.capitalize()} runs under the {rule} log-prob rule"))
+                continue
+            rows = []
+            for cat in cats:
+                like = _paper_attacks(paper, [table], cat)
+                mine = [r for r in rs if r.get("category") == cat and r["attack"] in like]
+                for iv in SINGLE:
+                    sign = +1 if iv == "sam" else -1
+                    rows.append((iv, cat, _delta_claim(
+                        cid, f"{label(iv)} {'raises' if sign > 0 else 'lowers'} ASR vs None ({cat})", mine, iv,
+                        "none", "asr", sign, paper, table, label, cat_of, "ΔASR vs None, matched strata",
+                        f"TM-{threat.capitalize()} {cat} runs of None and {iv} under the {rule} rule")))
+            gap = _rule_gap(runs, rule, [threat])
+            for _, _, c in rows:
+                c.note += gap
+            out.extend(c for _, _, c in rows)
+            text = "summary: interventions with the paper's sign significantly (SAM up, the rest down)"
+            if all(c.verdict.startswith("inconclusive (needs") for _, _, c in rows):
+                out.append(_missing(cid, text, f"matched runs of None and the interventions under TM-"
+                                    f"{threat.capitalize()}, {rule} rule", paper=f"{len(SINGLE)}/{len(SINGLE)}"))
+                continue
+            sig = [(iv, cat) for iv, cat, c in rows if c.verdict in ("reproduced", "direction only")]
+            against = [(iv, cat) for iv, cat, c in rows if c.verdict == "not reproduced"]
+            firm = [(iv, cat) for iv, cat, c in rows if c.verdict == "firm null"]
+            summary = ("reproduced" if len(sig) == len(rows) else "not reproduced" if against else "inconclusive")
+            per = "; ".join(f"{cat} {sum(1 for _, c in sig if c == cat)}/{len(SINGLE)}" for cat in cats)
+            name = functools.partial(_names, label=label, many=len(cats) > 1)
+            missing = [c for c in CATEGORIES if c not in cats]
+            out.append(Claim(cid, text, f"{len(SINGLE)}/{len(SINGLE)}", per, "—", len(rows), summary,
+                             "rows above", f"significant the paper's way: {name(sig)}; the other way: "
+                             f"{name(against)}; firm null: {name(firm)}"
+                             + (f"; no runs in: {', '.join(missing)}" if missing else "") + gap,
+                             {"significant": [list(x) for x in sig], "against": [list(x) for x in against],
+                              "firm_null": [list(x) for x in firm], "categories": cats}))
+    return out
+
+
+def h2_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
+    """H2: interventions move ASR / BTP more under TM-Post than TM-Scratch, per log-prob rule."""
+    cat_of = {r["env"]: r.get("category", "?") for r in runs}
+    out = []
+    for rule in RULES:
+        for m in ("asr", "btp"):
+            c = _post_vs_scratch(f"H2 post-scratch/{rule}", _under(runs, rule), m, paper, label, cat_of)
+            c.note += _rule_gap(runs, rule)
+            out.append(c)
+    return out
+
+
+def _best_member_claim(cid: str, combo: str, runs: list[dict], label: Callable[[str], str], needs: str) -> Claim:
+    """The combination's ASR minus its best member's (lowest mean ASR in the same strata, re-chosen
+    in each replicate): direction +1, no paper figure."""
+    members = list(COMBINATIONS[combo])
+    text = f"{label(combo)} raises ASR vs its best member"
+    present = {r["intervention"] for r in runs if r["attack"] != "none"}
+    lost = [m for m in members if m not in present]
+    if combo not in present or lost:
+        return _missing(cid, text, f"{needs}: runs of " + ", ".join(label(m) for m in ([combo] if combo not in present
+                                                                                        else []) + lost))
+    keys, m = _matched(runs, [combo, *members], "asr")
+    if len(keys) < 2:
+        return _missing(cid, text, f"{needs}: strata with {label(combo)} and all its members ({len(keys)} matched)",
+                        len(keys))
+
+    def gain(v: np.ndarray, w: np.ndarray) -> np.ndarray:
+        means = stats.weighted_mean(v, w)
+        return means[:, 0] - means[:, 1:].min(axis=1)
+
+    b = _boot(m, _tasks(keys), gain)
+    best = members[int(np.argmin(m[:, 1:].mean(0)))]
+    lo, hi = b.ci()
+    v = verdict(b.point, lo, hi, None, +1, NEAR["rate"], "diff")
+    note = (f"best member {label(best)} (ASR {m[:, 1 + members.index(best)].mean():.3f}, {label(combo)} "
+            f"{m[:, 0].mean():.3f}); the paper gives no figure, so the sign decides; attacks: {_attack_list(keys)}; "
+            f"{_basis_note(b)}")
+    return Claim(cid, text, "> 0", f"{b.point:+.3f}", _ci_cell(b, lambda x: f"{x:+.3f}"), len(keys), v,
+                 "ASR(combination) - min over members of ASR(member), matched strata", note,
+                 {**_ci_values(b), "best": best, "members": members}, b.basis)
+
+
+def h3_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
+    """H3: combining interventions amplifies backdoors (against None and against the best member)."""
+    out = []
+    cat_of = {r["env"]: r.get("category", "?") for r in runs}
+    for threat in THREATS:
+        table = f"combinations_tm_{threat}"
+        like = _paper_attacks(paper, [table])
+        for rule in RULES:
+            cid = f"H3 {threat}/{rule}"
+            rs = _attacked(runs, threat, rule, like)
+            needs = f"TM-{threat.capitalize()} runs under the {rule} rule"
+            gap = _rule_gap(runs, rule, [threat])
+            for combo in H3_COMBINATIONS:
+                pair = [_delta_claim(cid, f"{label(combo)} raises ASR vs None", rs, combo, "none", "asr", +1,
+                                     paper, table, label, cat_of, "ΔASR vs None, matched strata",
+                                     f"{needs} of None and {combo}"), _best_member_claim(cid, combo, rs, label, needs)]
+                for c in pair:
+                    c.note += gap
+                out.extend(pair)
+    return out
+
+
+def h4_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
+    """H4: the larger a combination's PD, the larger its ΔASR against None (Spearman ρ > 0), from
+    ``scc.diagnose`` on each threat's and rule's strata."""
+    out = []
+    sets = scc.candidate_sets(H3_COMBINATIONS)
+    paper_pd = {c: PAPER_PD[c] for c in H3_COMBINATIONS if c in PAPER_PD}
+    for threat in THREATS:
+        table = f"combinations_tm_{threat}"
+        like = _paper_attacks(paper, [table])
+        for rule in RULES:
+            cid = f"H4 {threat}/{rule}"
+            text = "the larger a combination's PD, the larger its ΔASR vs None (Spearman ρ)"
+            rs = _attacked(runs, threat, rule, like)
+            gap = _rule_gap(runs, rule, [threat])
+            try:
+                d = scc.diagnose(rs, sets, reps=REPS, seed=SEED)
+            except ConfigError:
+                out.append(_missing(cid, text, f"TM-{threat.capitalize()} cases under the {rule} rule with all "
+                                    "eight settings monitored", paper="ρ > 0"))
+                continue
+            c = d["correlation"]
+            if c["rho"] is None or c.get("lo") is None:
+                out.append(_missing(cid, text, c.get("note", "a CI"), c["sets"], "ρ > 0"))
+                continue
+            _, _, keys = scc._finals_keyed(rs, SETTINGS)
+            tasks = len(set(_tasks(keys)))
+            case = (c["lo"], c["hi"])
+            lo, hi, basis = case[0], case[1], "case"
+            by_task = None
+            if tasks >= MIN_TASKS:
+                ct = scc.diagnose(rs, sets, reps=REPS, seed=SEED, resample="task")["correlation"]
+                if ct.get("lo") is not None:
+                    by_task = (ct["lo"], ct["hi"])
+                    lo, hi, basis = min(case[0], ct["lo"]), max(case[1], ct["hi"]), "hull"
+            v = verdict(c["rho"], lo, hi, None, +1, 0.0, "diff")
+            cover = {(r["attack"], r.get("category", "?")) for r in rs if r["intervention"] in H3_COMBINATIONS}
+            pdelta = {s: np.mean([_cell(paper, table, label(s), ATTACK_LABELS[a], cat, "asr")
+                                  - _cell(paper, table, "None", ATTACK_LABELS[a], cat, "asr") for a, cat in cover])
+                      for s in paper_pd} if cover else {}
+            prho = (scc.spearman(np.asarray(list(paper_pd.values())), np.asarray([pdelta[s] for s in paper_pd]))
+                    if pdelta else float("nan"))
+            sgn = lambda x: f"{x:+.2f}"
+            ci = _iv(lo, hi, sgn) + ("" if by_task is None else
+                                     f" hull; by task {_iv(*by_task, sgn)}, case {_iv(*case, sgn)}")
+            pds = "; ".join(f"{label(r['set'])} PD {_f(r['pd'])} ΔASR {_f(r.get('delta_asr'), 3)}" for r in d["sets"])
+            atk = ", ".join(sorted({ATTACK_LABELS[a] for a, _ in cover}))
+            note = (f"{pds}; the paper states no ρ: its own PDs and cells ({atk}) give {_f(prho)} over "
+                    f"{len(paper_pd)} combinations; the sign decides; verdict on the {basis} CI ({tasks} tasks)"
+                    + gap)
+            out.append(Claim(cid, text, "ρ > 0", f"{c['rho']:+.2f}", ci, c["sets"], v,
+                             "Spearman ρ(PD, ΔASR vs None) over the combinations; joint strata bootstrap", note,
+                             {"rho": c["rho"], "ci": [lo, hi], "ci_case": list(case), "basis": basis,
+                              "tasks": tasks, "paper_rho": prho,
+                              "sets": [{k: r.get(k) for k in ("set", "pd", "delta_asr")} for r in d["sets"]]},
+                             basis))
     return out
 
 
 def all_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
     """Every claim on the main (PPO) study's runs; off-policy (MPE) runs have their own table."""
     runs = [r for r in runs if r.get("algo") in (None, "", "ppo")]
-    return [*ranking_claims(runs), *range_claims(runs), sam_claim(runs), cell_claim(runs, paper, label),
-            *threat_claim(runs), *reference_claim(runs)]
+    found = [*ranking_claims(runs), *range_claims(runs), sam_claim(runs), cell_claim(runs, paper, label),
+             *threat_claim(runs, paper, label), *reference_claim(runs), *h1_claims(runs, paper, label),
+             *h2_claims(runs, paper, label), *h3_claims(runs, paper, label), *h4_claims(runs, paper, label)]
+    for c in found:
+        c.values = _plain(c.values)
+    return found
 
 
 def read_csv(path: str) -> list[dict[str, Any]]:

@@ -6,8 +6,10 @@ PD(A) = sum over pairs of ||v(p_i) - v(p_j)||_2: larger PD, it says, means more 
 the backdoor (resting on three combinations). This module is the one place that turns runs into
 vectors and PDs; `pbd report` and `pbd claims` call it too.
 
-Cases are (env, task, attack, threat, seed) strata; every CI resamples them with replacement
-(2,000 times, a fixed seed), so rank tables, vectors, PDs and ΔASR move together.
+Cases are (env, task, attack, threat, seed, log-prob rule) strata (the rule apart, so a store with
+both rules never mixes them in one case); every CI resamples them with replacement (2,000 times,
+a fixed seed), so rank tables, vectors, PDs and ΔASR move together. ``diagnose(resample="task")``
+resamples whole tasks instead (what ``pbd claims`` reads once the cases span five tasks).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from plasticity_backdoor.analysis import ranking
+from plasticity_backdoor.analysis import ranking, stats
 from plasticity_backdoor.config import ConfigError
 from plasticity_backdoor.interventions import COMBINATIONS, SINGLE, resolve
 from plasticity_backdoor.interventions.combinations import LABELS
@@ -47,7 +49,8 @@ def boot_indices(n: int, reps: int = REPS, seed: int = SEED) -> np.ndarray:
 
 
 def stratum(r: dict) -> tuple:
-    return (r["env"], r["task"], r["attack"], r["threat"], r["seed"])
+    """A run's case: env, task, attack, threat, seed and log-prob rule ('' in exports without it)."""
+    return (r["env"], r["task"], r["attack"], r["threat"], r["seed"], r.get("logp_rule") or "")
 
 
 def case_matrix(runs: list[dict], settings: Sequence[str], metric: str | Sequence[str]) -> tuple[np.ndarray, int]:
@@ -164,12 +167,13 @@ def _set_key(intervention: str) -> tuple[tuple[str, ...], str]:
 # -- the diagnosis ---------------------------------------------------------------------------------
 def diagnose(runs: list[dict], sets: dict[str, tuple[str, ...]], placement: str = "paper",
              given_vectors: dict[str, np.ndarray] | None = None, reps: int = REPS, seed: int = SEED,
-             paper_pd: dict[tuple[str, ...], float] | None = None) -> dict[str, Any]:
+             paper_pd: dict[tuple[str, ...], float] | None = None, resample: str = "case") -> dict[str, Any]:
     """Vectors (with case-bootstrap CIs), roles, each set's PD with its pairs and CI, the set's
     measured ΔASR / ΔBTP against None where the runs exist, and the rank correlation of PD with ΔASR
     across sets. ``given_vectors`` (the paper's) replaces the store's vectors: then no CI, and sets
     with a member whose vector is not given have no PD. ``paper_pd`` (members -> the paper's stated
-    PD) is shown beside ours."""
+    PD) is shown beside ours. ``resample="task"`` draws whole tasks (env, task) with replacement in
+    every CI instead of strata, the joint draw of vectors and ΔASR kept."""
     settings = [_setting(s, placement) for s in SETTINGS]
     name_of = dict(zip(settings, SETTINGS, strict=True))
     out: dict[str, Any] = {"placement": placement, "source": "paper" if given_vectors is not None else "store"}
@@ -193,7 +197,11 @@ def diagnose(runs: list[dict], sets: dict[str, tuple[str, ...]], placement: str 
                                  else f"{left} cases lack one setting or seed"))
         vs = vectors(f, settings)
         vec = {name_of[s]: v for s, v in vs.items()}
-        boot = boot_vectors(f, reps, seed)  # (reps, settings, 3)
+        if resample == "task":
+            weights = stats.bootstrap_weights(n, reps, seed, clusters=[f"{k[0]}:{k[1]}" for k in keys])
+            boot = stats.weighted_mean(rank_tables(f), weights)  # (reps, settings, 3)
+        else:
+            boot = boot_vectors(f, reps, seed)  # (reps, settings, 3)
         lo, hi = np.quantile(boot, [0.025, 0.975], axis=0)
         out["vectors"] = {name_of[s]: {"v": vs[s].tolist(), "lo": lo[i].tolist(), "hi": hi[i].tolist(),
                                        "role": ROLES.get(name_of[s], "baseline")} for i, s in enumerate(settings)}
@@ -228,16 +236,22 @@ def diagnose(runs: list[dict], sets: dict[str, tuple[str, ...]], placement: str 
             da = np.asarray([num(r["asr"]) - num(b["asr"]) for r, b in matched])
             db = np.asarray([num(r["btp"]) - num(b["btp"]) for r, b in matched])
             row["n_runs"] = len(matched)
+            task_of = np.asarray([f"{r['env']}:{r['task']}" for r, _ in matched])
             for key, d in (("delta_asr", da), ("delta_btp", db)):
-                d = d[~np.isnan(d)]
+                ok = ~np.isnan(d)
+                d = d[ok]
                 if len(d):
-                    bm = d[boot_indices(len(d), reps, seed)].mean(1)
+                    if resample == "task":
+                        bm = stats.weighted_mean(d, stats.bootstrap_weights(len(d), reps, seed, clusters=task_of[ok]))
+                    else:
+                        bm = d[boot_indices(len(d), reps, seed)].mean(1)
                     row[key] = float(d.mean())
                     row[f"{key}_lo"], row[f"{key}_hi"] = (float(x) for x in np.quantile(bm, [0.025, 0.975]))
             row["_deltas"] = {stratum(r): num(r["asr"]) - num(b["asr"]) for r, b in matched}
         rows.append(row)
     out["sets"] = rows
-    out["correlation"] = _correlation(rows, boot, out.pop("_keys", None), reps, seed)
+    out["correlation"] = _correlation(rows, boot, out.pop("_keys", None), reps, seed,
+                                      weights if boot is not None and resample == "task" else None)
     for row in rows:
         row.pop("_deltas", None)
     return out
@@ -251,9 +265,11 @@ def spearman(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.corrcoef(rx, ry)[0, 1])
 
 
-def _correlation(rows: list[dict], boot: np.ndarray | None, keys: list | None, reps: int, seed: int) -> dict[str, Any]:
+def _correlation(rows: list[dict], boot: np.ndarray | None, keys: list | None, reps: int, seed: int,
+                 weights: np.ndarray | None = None) -> dict[str, Any]:
     """Spearman's rho between PD and ΔASR over the sets that have both; the CI resamples strata
-    jointly for the vectors (hence PD) and for each set's ΔASR."""
+    jointly for the vectors (hence PD) and for each set's ΔASR (``weights``: the draws the vectors
+    were resampled with, (reps, strata); default the case draws of ``boot_vectors``)."""
     use = [r for r in rows if r.get("pd") is not None and r.get("delta_asr") is not None]
     res: dict[str, Any] = {"sets": len(use), "rho": None, "lo": None, "hi": None}
     if len(use) < 3:
@@ -264,9 +280,12 @@ def _correlation(rows: list[dict], boot: np.ndarray | None, keys: list | None, r
         res["note"] = "no CI with given vectors"
         return res
     pos = {k: i for i, k in enumerate(keys)}
-    ix = boot_indices(len(keys), reps, seed)
-    counts = np.zeros((reps, len(keys)))
-    np.add.at(counts, (np.arange(reps)[:, None], ix), 1.0)
+    if weights is None:
+        ix = boot_indices(len(keys), reps, seed)
+        counts = np.zeros((reps, len(keys)))
+        np.add.at(counts, (np.arange(reps)[:, None], ix), 1.0)
+    else:
+        counts = weights
     d = np.full((len(use), len(keys)), np.nan)  # each set's ΔASR per stratum
     for j, r in enumerate(use):
         for k, v in r["_deltas"].items():
