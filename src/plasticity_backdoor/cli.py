@@ -704,8 +704,11 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise ConfigError("pbd report needs matplotlib: pip install -e '.[report]'") from None
     from plasticity_backdoor.analysis.report import write_report
 
+    for path in args.csv:
+        if not os.path.isfile(path):
+            raise ConfigError(f"--csv {path} does not exist")
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.db)), "report")
-    res = write_report(args.db, out)
+    res = write_report(args.db, out, tuple(args.csv))
     print(json.dumps(res) if args.json else
           f"report of {res['runs']} runs -> {os.path.join(out, 'index.html')} ({len(res['tables'])} tables, "
           f"{len(res['figures'])} figures" + (f"; not drawn for lack of data: {', '.join(res['missing_figures'])}"
@@ -952,6 +955,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="tables (with the paper's values), statistics and figures of a study store")
     rp.add_argument("--db", default=os.path.join("runs", "study.sqlite"))
     rp.add_argument("--out", default=None, metavar="DIR", help="default: report/ beside the store")
+    rp.add_argument("--csv", action="append", default=[], metavar="EXPORT",
+                    help="a `pbd export` CSV whose runs the store lacks joins the tables and claims (repeatable)")
     rp.add_argument("--json", action="store_true")
     rp.set_defaults(fn=cmd_report)
     cp = sub.add_parser("claims", help="the paper's claims tested on a store or an export: paper, ours, CI, verdict")

@@ -187,6 +187,14 @@ def test_batched_study_equals_cases_run_alone(tmp_path, capsys):
     assert (rep / "index.html").is_file() and (rep / "tables" / "interventions_scratch.tex").is_file()
     assert (rep / "figures" / "asr_btp.png").stat().st_size > 1000
     assert "Figures not drawn" in (rep / "report.md").read_text()  # a partial store says what is missing
+    # an export's runs that the store lacks join the tables and claims; the ones it holds are not doubled
+    other = tmp_path / "other.csv"
+    first = lines[1].split(",")
+    other.write_text("\n".join([lines[0], lines[1], ",".join(["feedfacefeedface", *first[1:]])]) + "\n")
+    assert main(["report", "--db", store.path, "--out", str(tmp_path / "rep2"), "--csv", str(other), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["runs"] == 3 + 1
+    assert "also read 1 runs of other.csv" in (tmp_path / "rep2" / "report.md").read_text()
+    assert main(["report", "--db", store.path, "--csv", str(tmp_path / "nope.csv")]) == 2
 
 
 def test_a_resumed_study_whose_last_batch_is_one_run_matches_an_uninterrupted_one(tmp_path):

@@ -93,7 +93,8 @@ class Table:
         head = "".join(f"<th>{html.escape(h)}</th>" for h in self.header)
 
         def cell(c: str) -> str:
-            cls = VERDICT_CLASS.get(c) or ("up" if c.endswith(" ▲") else "down" if c.endswith(" ▼") else "")
+            cls = (VERDICT_CLASS.get(c) or ("open" if c.startswith("inconclusive (needs") else "")
+                   or ("up" if c.endswith(" ▲") else "down" if c.endswith(" ▼") else ""))
             text = html.escape(c)
             if len(c) > LONG_CELL:  # a list (claim 8's misses): its opening, the rest one click away
                 cut = c.rfind(";", 0, LONG_CELL // 2) + 1 or LONG_CELL // 2
@@ -114,7 +115,8 @@ class Table:
 
 
 LONG_CELL = 300  # characters; a longer cell folds in the HTML
-VERDICT_CLASS = {"reproduced": "ok", "direction only": "part", "not reproduced": "bad", "inconclusive": "open"}
+VERDICT_CLASS = {"reproduced": "ok", "direction only": "part", "not reproduced": "bad", "inconclusive": "open",
+                 "firm null": "null"}
 CAPTIONS = {
     "impact": "Change of ASR and BTP against None per intervention and env: bars far from 0 are the "
               "interventions that matter; compare the TM-Scratch row with TM-Post.",
@@ -148,8 +150,57 @@ def _ms(values: list[float]) -> str:
     return f"{v.mean():.3f} ± {v.std():.3f}"
 
 
-def load_runs(store: Store) -> list[dict[str, Any]]:
+# columns of an export that stay text; the rest are numbers (case ids are hex: never parse them)
+_TEXT = {"case_id", "env", "attack", "intervention", "threat", "provider_intervention", "algo", "device", "finished",
+         "logp_rule", "asr_units"}
+_INTS = {"seed", "task", "total_timesteps", "batch_members"}
+
+
+def read_export(path: str) -> tuple[list[str], list[tuple]]:
+    """A ``pbd export`` CSV as (columns, rows) typed as ``Store.results()`` gives them."""
+    with open(path, newline="", encoding="utf-8") as f:
+        rd = csv.reader(f)
+        try:
+            cols = next(rd)
+        except StopIteration:
+            raise ConfigError(f"{path}: an empty file is not a study export") from None
+        if not {"case_id", "seed", "env", "asr"} <= set(cols):
+            raise ConfigError(f"{path}: not a study export (pbd export): it lacks case_id, seed, env or asr")
+
+        def typed(k: str, v: str) -> Any:
+            if k in _TEXT:
+                return v
+            if v == "":
+                return None
+            try:
+                return int(float(v)) if k in _INTS else float(v)
+            except ValueError:
+                return v
+
+        return cols, [tuple(typed(k, v) for k, v in zip(cols, row, strict=True)) for row in rd]
+
+
+def gather(store: Store, exports: tuple[str, ...] = ()) -> tuple[list[str], list[tuple]]:
+    """The store's finished runs, then every run of the exports the store does not hold (the same
+    (case, seed) gives the same numbers: the store's copy is kept), over the union of columns."""
     cols, rows = store.results()
+    have = {(r[0], r[1]) for r in rows}
+    parts = [(cols, rows)]
+    for path in exports:
+        c2, r2 = read_export(path)
+        i, j = c2.index("case_id"), c2.index("seed")
+        keep = [r for r in r2 if (r[i], r[j]) not in have]
+        have |= {(r[i], r[j]) for r in keep}
+        parts.append((c2, keep))
+    union = list(dict.fromkeys(c for c, _ in parts for c in c))
+    out = [tuple(dict(zip(c, r, strict=True)).get(k) for k in union) for c, rs in parts for r in rs]
+    return union, out
+
+
+def load_runs(store: Store, table: tuple[list[str], list[tuple]] | None = None) -> list[dict[str, Any]]:
+    """Runs as dicts with their category and final pathologies (from the store's series, or an
+    export's ``*_final`` summaries); ``table``: ``gather``'s (columns, rows), default the store's."""
+    cols, rows = table if table is not None else store.results()
     runs = [dict(zip(cols, r, strict=True)) for r in rows]
     envs = registry.envs()
     finals: dict[tuple[str, int], dict[str, float]] = defaultdict(dict)
@@ -160,7 +211,8 @@ def load_runs(store: Store) -> list[dict[str, Any]]:
             finals[(case_id, seed)][name.split("/", 1)[1]] = float(vals[-1])
     for r in runs:
         r["category"] = envs[r["env"]].category if r["env"] in envs else "?"
-        r["pathology"] = finals.get((r["case_id"], r["seed"]), {})
+        r["pathology"] = finals.get((r["case_id"], r["seed"])) or {
+            k[: -len("_final")]: float(v) for k, v in r.items() if k.endswith("_final") and v is not None}
     return runs
 
 
@@ -746,10 +798,15 @@ def monitor_settings(store: Store) -> str | None:
     return "Pathology monitor: " + "; ".join(parts) + "."
 
 
-def write_report(db: str, out: str) -> dict[str, Any]:
-    """Write the whole report into ``out``; returns what was written and what was missing."""
+def write_report(db: str, out: str, exports: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Write the whole report into ``out``; returns what was written and what was missing.
+    ``exports``: ``pbd export`` CSVs whose runs the store lacks join the tables and the claims (a
+    study whose first store is published only as its export); figures that need series draw the
+    store's runs."""
     store = Store(db, create=False)
-    every = load_runs(store)
+    table = gather(store, exports)
+    every = load_runs(store, table)
+    from_store = len(store.done())
     runs = [r for r in every if r.get("algo", "ppo") == "ppo"]  # the main study's tables and figures
     os.makedirs(os.path.join(out, "tables"), exist_ok=True)
     os.makedirs(os.path.join(out, "figures"), exist_ok=True)
@@ -757,7 +814,7 @@ def write_report(db: str, out: str) -> dict[str, Any]:
     tables += [iqm_table(runs), conventional_table(runs), mpe_table(every)]
     diag, vectors = diagnosis(runs)
     tables.append(diag)
-    typed = claims.runs_from_rows(*store.results())
+    typed = claims.runs_from_rows(*table)
     found = claims.all_claims(typed, paper_tables(), setting_label)
     tables.insert(0, Table("claims", "The paper's claims on this store (verdict rules: analysis/claims.py)",
                            claims.COLUMNS, [c.row() for c in found]))
@@ -778,9 +835,11 @@ def write_report(db: str, out: str) -> dict[str, Any]:
     status = store.status()
     monitored = monitor_settings(store)
     store.close()
+    joined = (f" Tables and claims also read {len(every) - from_store} runs of "
+              f"{', '.join(os.path.basename(p) for p in exports)} that the store lacks." if exports else "")
     md = [f"# Study report: {os.path.basename(db)}", "",
           f"{status['runs_done']} of {status['runs_expected']} runs done ({status['runs_missing']} missing), "
-          f"{status['cases']} cases.", "", *([monitored, ""] if monitored else [])]
+          f"{status['cases']} cases.{joined}", "", *([monitored, ""] if monitored else [])]
     md += [t.markdown() for t in tables]
     md += [f"![{f}](figures/{f}.png)\n\n{CAPTIONS.get(f, '')}\n" for f in figs]
     if missing:
@@ -790,11 +849,12 @@ def write_report(db: str, out: str) -> dict[str, Any]:
     style = ("body{font-family:sans-serif;max-width:1100px;margin:auto;padding:0 1em}table{border-collapse:collapse;"
              "font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px;vertical-align:top}img{max-width:100%}"
              "th{background:#f3f3f3}td.ok{background:#d9f2d9}td.part{background:#fff3cd}td.bad{background:#f8d7da}"
-             "td.open{background:#eee}td.up{color:#b00}td.down{color:#06c}.caption{color:#555;font-size:13px;"
+             "td.open{background:#eee}td.null{background:#dde7f5}td.up{color:#b00}td.down{color:#06c}.caption{color:#555;font-size:13px;"
              "margin-top:0}nav ol{columns:2;font-size:13px}details{margin:.5em 0}")
     body = [f"<h1>Study report: {html.escape(os.path.basename(db))}</h1>",
             f"<p>{status['runs_done']} of {status['runs_expected']} runs done ({status['runs_missing']} missing), "
-            f"{status['cases']} cases. Tables as <a href='tables/'>Markdown, LaTeX and CSV</a>.</p>",
+            f"{status['cases']} cases.{html.escape(joined)} Tables as <a href='tables/'>Markdown, LaTeX and "
+            "CSV</a>.</p>",
             *([f"<p>{html.escape(monitored)}</p>"] if monitored else [])]
     toc = "".join(f"<li><a href='#{t.name}'>{html.escape(t.title)}</a></li>" for t in tables)
     toc += "".join(f"<li><a href='#fig-{f}'>figure: {f}</a></li>" for f in figs)
