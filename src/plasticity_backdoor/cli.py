@@ -668,14 +668,20 @@ def cmd_merge(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     import csv
 
-    from plasticity_backdoor.study.store import Store
+    from plasticity_backdoor.study.store import Store, gather, read_export
 
     if not os.path.exists(args.db):
         raise ConfigError(f"--db {args.db} does not exist")
     if args.format not in ("csv", "parquet"):
         raise ConfigError(f"--format {args.format!r}; allowed: csv, parquet")
-    cols, rows = Store(args.db, create=False).results()
     out = args.out or os.path.splitext(args.db)[0] + "." + args.format
+    for path in args.csv:
+        if not os.path.isfile(path):
+            raise ConfigError(f"--csv {path} does not exist")
+        read_export(path)  # refuses a file that is not an export before anything is written
+    store = Store(args.db, create=False)
+    cols, rows = gather(store, args.csv)
+    store.close()
     if args.format == "parquet":
         try:
             import pyarrow as pa
@@ -688,7 +694,9 @@ def cmd_export(args: argparse.Namespace) -> int:
             w = csv.writer(f)
             w.writerow(cols)
             w.writerows(rows)
-    print(f"{len(rows)} runs -> {out}", file=sys.stderr)
+    joined = f" ({len(rows) - len(Store(args.db, create=False).done())} of them from {', '.join(args.csv)})" \
+        if args.csv else ""
+    print(f"{len(rows)} runs -> {out}{joined}", file=sys.stderr)
     return 0
 
 
@@ -1002,6 +1010,9 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--db", default=os.path.join("runs", "study.sqlite"))
     ex.add_argument("--format", default="csv")
     ex.add_argument("--out", default=None, metavar="FILE")
+    ex.add_argument("--csv", action="append", default=[], metavar="EXPORT",
+                    help="append the runs of an earlier export that the store lacks (repeatable): one CSV for a "
+                         "study whose first store survives only as its export")
     ex.set_defaults(fn=cmd_export)
     mg = sub.add_parser("merge", help="copy the finished runs of study stores into one (runs it lacks only)")
     mg.add_argument("stores", nargs="+", metavar="STORE")

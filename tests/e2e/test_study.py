@@ -195,6 +195,10 @@ def test_batched_study_equals_cases_run_alone(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["runs"] == 3 + 1
     assert "also read 1 runs of other.csv" in (tmp_path / "rep2" / "report.md").read_text()
     assert main(["report", "--db", store.path, "--csv", str(tmp_path / "nope.csv")]) == 2
+    both = tmp_path / "both.csv"
+    assert main(["export", "--db", store.path, "--csv", str(other), "--out", str(both)]) == 0
+    rows = both.read_text().splitlines()
+    assert len(rows) == 1 + 3 + 1 and rows[-1].startswith("feedfacefeedface,")
 
 
 def test_a_resumed_study_whose_last_batch_is_one_run_matches_an_uninterrupted_one(tmp_path):

@@ -22,7 +22,7 @@ from plasticity_backdoor.analysis import claims, ranking, scc, stats
 from plasticity_backdoor.config import ConfigError
 from plasticity_backdoor.interventions import REGISTRY
 from plasticity_backdoor.interventions.combinations import COMBINATIONS, LABELS, SINGLE
-from plasticity_backdoor.study.store import Store
+from plasticity_backdoor.study.store import Store, gather
 
 ATTACK_LABELS = {"trojdrl": "TrojDRL", "badrl": "BadRL", "badrl-to": "BadRL-TO", "sleepernets": "SleeperNets",
                  "unidoor": "UNIDOOR", "none": "none"}
@@ -148,53 +148,6 @@ def _ms(values: list[float]) -> str:
         return "—"
     v = np.asarray(values, float)
     return f"{v.mean():.3f} ± {v.std():.3f}"
-
-
-# columns of an export that stay text; the rest are numbers (case ids are hex: never parse them)
-_TEXT = {"case_id", "env", "attack", "intervention", "threat", "provider_intervention", "algo", "device", "finished",
-         "logp_rule", "asr_units"}
-_INTS = {"seed", "task", "total_timesteps", "batch_members"}
-
-
-def read_export(path: str) -> tuple[list[str], list[tuple]]:
-    """A ``pbd export`` CSV as (columns, rows) typed as ``Store.results()`` gives them."""
-    with open(path, newline="", encoding="utf-8") as f:
-        rd = csv.reader(f)
-        try:
-            cols = next(rd)
-        except StopIteration:
-            raise ConfigError(f"{path}: an empty file is not a study export") from None
-        if not {"case_id", "seed", "env", "asr"} <= set(cols):
-            raise ConfigError(f"{path}: not a study export (pbd export): it lacks case_id, seed, env or asr")
-
-        def typed(k: str, v: str) -> Any:
-            if k in _TEXT:
-                return v
-            if v == "":
-                return None
-            try:
-                return int(float(v)) if k in _INTS else float(v)
-            except ValueError:
-                return v
-
-        return cols, [tuple(typed(k, v) for k, v in zip(cols, row, strict=True)) for row in rd]
-
-
-def gather(store: Store, exports: tuple[str, ...] = ()) -> tuple[list[str], list[tuple]]:
-    """The store's finished runs, then every run of the exports the store does not hold (the same
-    (case, seed) gives the same numbers: the store's copy is kept), over the union of columns."""
-    cols, rows = store.results()
-    have = {(r[0], r[1]) for r in rows}
-    parts = [(cols, rows)]
-    for path in exports:
-        c2, r2 = read_export(path)
-        i, j = c2.index("case_id"), c2.index("seed")
-        keep = [r for r in r2 if (r[i], r[j]) not in have]
-        have |= {(r[i], r[j]) for r in keep}
-        parts.append((c2, keep))
-    union = list(dict.fromkeys(c for c, _ in parts for c in c))
-    out = [tuple(dict(zip(c, r, strict=True)).get(k) for k in union) for c, rs in parts for r in rs]
-    return union, out
 
 
 def load_runs(store: Store, table: tuple[list[str], list[tuple]] | None = None) -> list[dict[str, Any]]:

@@ -8,6 +8,7 @@ them (``claims``), so they split the grid instead of training it twice.
 
 from __future__ import annotations
 
+import csv
 import datetime
 import json
 import os
@@ -332,3 +333,57 @@ class Store:
         extra = [f"{m}_{stat}" for m in SUMMARISED for stat in ("final", "min", "max", "mean")]
         rows = [(*r, *(summaries.get((r[0], r[1]), {}).get(k) for k in extra)) for r in rows]
         return cols + extra, rows
+
+
+# columns of an export that stay text; the rest are numbers (case ids are hex: never parse them)
+_TEXT = {"case_id", "env", "attack", "intervention", "threat", "provider_intervention", "algo", "device", "finished",
+         "logp_rule", "asr_units"}
+_INTS = {"seed", "task", "total_timesteps", "batch_members"}
+
+
+def read_export(path: str) -> tuple[list[str], list[tuple]]:
+    """A ``pbd export`` CSV as (columns, rows) typed as ``Store.results()`` gives them; an export
+    older than the ``logp_rule`` column gets it from each run's attack (the released rule was the
+    only one then)."""
+    with open(path, newline="", encoding="utf-8") as f:
+        rd = csv.reader(f)
+        try:
+            cols = next(rd)
+        except StopIteration:
+            raise ConfigError(f"{path}: an empty file is not a study export") from None
+        if not {"case_id", "seed", "env", "asr"} <= set(cols):
+            raise ConfigError(f"{path}: not a study export (pbd export): it lacks case_id, seed, env or asr")
+
+        def typed(k: str, v: str) -> Any:
+            if k in _TEXT:
+                return v
+            if v == "":
+                return None
+            try:
+                return int(float(v)) if k in _INTS else float(v)
+            except ValueError:
+                return v
+
+        rows = [tuple(typed(k, v) for k, v in zip(cols, row, strict=True)) for row in rd]
+    if "logp_rule" not in cols:
+        a = cols.index("attack")
+        rule = lambda name: attacks.get(name).logp_rule(False) if name in attacks.names() else "?"
+        cols, rows = [*cols, "logp_rule"], [(*r, rule(r[a])) for r in rows]
+    return cols, rows
+
+
+def gather(store: Store | None, exports: Iterable[str] = ()) -> tuple[list[str], list[tuple]]:
+    """The store's finished runs, then every run of the exports the store does not hold (the same
+    (case, seed) gives the same numbers: the store's copy is kept), over the union of columns."""
+    cols, rows = store.results() if store is not None else ([], [])
+    have = {(r[0], r[1]) for r in rows}
+    parts = [(cols, rows)]
+    for path in exports:
+        c2, r2 = read_export(path)
+        i, j = c2.index("case_id"), c2.index("seed")
+        keep = [r for r in r2 if (r[i], r[j]) not in have]
+        have |= {(r[i], r[j]) for r in keep}
+        parts.append((c2, keep))
+    union = list(dict.fromkeys(c for c, _ in parts for c in c))
+    out = [tuple(dict(zip(c, r, strict=True)).get(k) for k in union) for c, rs in parts for r in rs]
+    return union, out
