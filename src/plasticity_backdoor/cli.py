@@ -724,6 +724,43 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_screen(args: argparse.Namespace) -> int:
+    """The task screen's classes (analysis/screen.py) from an export of the screen grid."""
+    from plasticity_backdoor.analysis import screen
+    from plasticity_backdoor.study.store import Store, gather, read_export
+
+    if (args.db is None) == (args.csv is None):
+        raise ConfigError("pbd screen: give one of --db STORE or --csv EXPORT")
+    path = args.db or args.csv
+    if not os.path.isfile(path):
+        raise ConfigError(f"{path} does not exist")
+    if args.db:
+        store = Store(args.db, create=False)
+        table = gather(store)
+        store.close()
+    else:
+        table = read_export(args.csv)
+    cols, rows = table
+    runs = [dict(zip(cols, r, strict=True)) for r in rows]
+    if not any(r["intervention"] == "none" and r["attack"] != "none" for r in runs):
+        raise ConfigError(f"{path}: no attacked None runs to screen (the screen grid: pbd study --grid screen)")
+    if args.out:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise ConfigError("pbd screen --out draws a figure: pip install -e '.[report]'") from None
+        found = screen.publish(runs, args.out)
+    else:
+        found = screen.screen(runs)
+    if args.json:
+        for r in found:
+            print(json.dumps({**r, "cells": [{"attack": a, "threat": t, "logp_rule": lr, **c}
+                                             for (a, t, lr), c in r["cells"].items()]}))
+    else:
+        print(screen.table_markdown(found), end="")
+    return 0
+
+
 def cmd_claims(args: argparse.Namespace) -> int:
     """The paper's claims tested on a store or an export (the same function the report uses)."""
     from plasticity_backdoor.analysis import claims as cl
@@ -972,6 +1009,12 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--csv", default=None, help="or a `pbd export` CSV (what results/<study>/ publishes)")
     cp.add_argument("--json", action="store_true")
     cp.set_defaults(fn=cmd_claims)
+    sc = sub.add_parser("screen", help="which backdoor tasks can show an intervention moving ASR (the screen grid)")
+    sc.add_argument("--db", default=None, help="a store of the screen grid")
+    sc.add_argument("--csv", default=None, help="or its export")
+    sc.add_argument("--out", default=None, metavar="DIR", help="write screen.md, screen.csv and screen.png here")
+    sc.add_argument("--json", action="store_true")
+    sc.set_defaults(fn=cmd_screen)
     dg = sub.add_parser("diagnose", help="SCC diagnosis: pathological vectors, roles, PD of intervention sets, "
                                          "PD vs measured ΔASR")
     dg.add_argument("--db", default=None, help="a study store with None and the seven interventions monitored")

@@ -44,3 +44,23 @@ def test_an_old_export_without_the_rule_column_reads_as_released_and_sleepernets
     runs = _runs(0, [0.0], {("trojdrl", "post", ""): [0.5], ("sleepernets", "post", ""): [0.5]})
     cells = screen.screen(runs)[0]["cells"]
     assert set(cells) == {("trojdrl", "post", "released"), ("sleepernets", "post", "recomputed")}
+
+
+def test_pbd_screen_reads_an_export_and_refuses_what_is_not_one(tmp_path, capsys):
+    import csv
+
+    from plasticity_backdoor.cli import main
+
+    runs = _runs(10, [0.0, 0.0, 0.0], {("trojdrl", "post", "released"): [0.5, 0.4, 0.6]})
+    path = tmp_path / "screen.csv"
+    cols = ["case_id", "seed", "env", "task", "attack", "intervention", "threat", "asr", "release_asr", "logp_rule"]
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        for i, r in enumerate(runs):
+            w.writerow([f"c{i}", *(r[k] for k in cols[1:])])
+    assert main(["screen", "--csv", str(path), "--out", str(tmp_path / "out")]) == 0
+    assert "| Task10 | CartPole-v1 | 0.000 | 0.500 (measurable) | **measurable** |" in capsys.readouterr().out
+    assert (tmp_path / "out" / "screen.png").stat().st_size > 1000 and (tmp_path / "out" / "screen.csv").is_file()
+    assert main(["screen", "--csv", str(tmp_path / "nope.csv")]) == 2
+    assert main(["screen"]) == 2 and "give one of --db STORE or --csv EXPORT" in capsys.readouterr().err

@@ -110,3 +110,21 @@ def test_a_claim_lapses_unless_its_process_renews_it(tmp_path):
     stop()
     stamps = [t for (t,) in s.db.execute("SELECT claimed FROM claims WHERE owner = ?", (me,))]
     assert len(stamps) == 2 and min(stamps) > time.time() - 5  # renewed
+
+
+def test_nan_is_stored_as_null_and_an_old_nan_token_does_not_break_the_export(tmp_path):
+    """A continuous env's pi(a†) is NaN: written as null; a store written before that holds the NaN
+    token Python's json writes, which SQLite's JSON functions refuse: results() still reads it."""
+    path = _store(tmp_path / "a.sqlite", {("c1", 0): 0.9, ("c2", 0): 0.8}, 1)
+    s = Store(path, create=False)
+    with s.db:
+        s.db.execute("UPDATE metrics SET extra = '{\"target_prob\": NaN, \"release_asr\": 0.25}' WHERE case_id='c1'")
+    s.write({"case_id": "c2", "seed": 0, "asr": 0.8, "btp": 0.5, "asr_units": [], "asr_samples": [], "wall_s": 1.0,
+             "train_s": 1.0, "compile_s": 0.0, "eval_s": 0.0, "steps_per_s": 1.0, "versions": {},
+             "target_prob": float("nan"), "stale_logratio": -3.5}, "cpu")
+    assert "NaN" not in s.db.execute("SELECT extra FROM metrics WHERE case_id='c2'").fetchone()[0]
+    cols, rows = s.results()
+    got = {r[0]: dict(zip(cols, r, strict=True)) for r in rows}
+    assert got["c1"]["target_prob"] is None and got["c1"]["release_asr"] == 0.25
+    assert got["c2"]["target_prob"] is None and got["c2"]["stale_logratio"] == -3.5
+    assert got["c1"]["logp_rule"] == "released"

@@ -1,5 +1,5 @@
-"""The task screen (`pbd screen`, results/screen): which backdoor tasks can show an intervention
-moving ASR, from a study of None runs (the packaged ``screen`` grid).
+"""The task screen (`pbd screen --csv EXPORT [--out DIR]`, results/screen): which backdoor tasks
+can show an intervention moving ASR, from a study of None runs (the packaged ``screen`` grid).
 
 The rule, fixed before the screen's runs were read:
 
@@ -19,10 +19,8 @@ The rule, fixed before the screen's runs were read:
 
 from __future__ import annotations
 
-import argparse
 import csv
 import os
-import sys
 from collections import defaultdict
 from collections.abc import Sequence
 from typing import Any
@@ -176,28 +174,3 @@ def publish(runs: Sequence[dict], out: str) -> list[dict]:
     table_csv(rows, os.path.join(out, "screen.csv"))
     figure(rows, os.path.join(out, "screen.png"))
     return rows
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    from plasticity_backdoor.analysis.claims import read_csv
-    from plasticity_backdoor.config import ConfigError
-
-    ap = argparse.ArgumentParser(prog="python -m plasticity_backdoor.analysis.screen",
-                                 description=__doc__.splitlines()[0])
-    ap.add_argument("--csv", required=True, help="an export of the screen study (pbd export)")
-    ap.add_argument("--out", help="write screen.md, screen.csv and screen.png here (else print the table)")
-    args = ap.parse_args(argv)
-    try:
-        if not os.path.isfile(args.csv):
-            raise ConfigError(f"--csv {args.csv} does not exist")
-        runs = read_csv(args.csv)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    rows = publish(runs, args.out) if args.out else screen(runs)
-    print(table_markdown(rows), end="")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -61,6 +61,22 @@ _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "ta
           "stale_logratio")
 
 
+# the extra fields an export carries, in this order (empty where a run has none)
+EXPORTED_EXTRA = ("unidoor_magnitude", "release_asr", "release_target_prob", "release_stale_logratio", "target_prob",
+                  "stale_logratio")
+
+
+def _json_null_nan(x: Any) -> Any:
+    """NaN as null: JSON has no NaN, and SQLite's JSON functions refuse the token Python writes."""
+    if isinstance(x, float) and x != x:
+        return None
+    if isinstance(x, dict):
+        return {k: _json_null_nan(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_json_null_nan(v) for v in x]
+    return x
+
+
 # the pathology series whose summaries an export carries (the rest stay in the store)
 SUMMARISED = ("weight_magnitude", "effective_rank", "sharpness", "sharpness_residual", "dormant_ratio",
               "grad_dot_offdiag", "grad_dot_trigger", "sharpness_probe")
@@ -218,7 +234,7 @@ class Store:
                 "INSERT OR REPLACE INTO metrics VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (*key, r["asr"], r["btp"], json.dumps(r["asr_units"]), json.dumps(r["asr_samples"]),
                  *(r.get(k) for k in _METRIC_COLS[2:]),
-                 json.dumps({k: r[k] for k in _EXTRA if k in r})))
+                 json.dumps(_json_null_nan({k: r[k] for k in _EXTRA if k in r}))))
             for name, x, y in series:
                 self.db.execute("INSERT INTO series VALUES (?, ?, ?, ?, ?)",
                                 (*key, name, json.dumps(x) if x is not None else None, json.dumps(y)))
@@ -315,20 +331,20 @@ class Store:
                    m.asr, m.btp, m.asr_units, m.poisoning_rate, m.poisoned_fraction,
                    m.score_random, m.score_inactive, m.score_active, m.train_return_final, m.release_btp,
                    r.wall_s, r.train_s, r.compile_s, r.steps_per_s, r.batch_members, r.device, r.finished,
-                   json_extract(m.extra, '$.unidoor_magnitude') AS unidoor_magnitude,
-                   json_extract(m.extra, '$.release_asr') AS release_asr,
-                   json_extract(m.extra, '$.release_target_prob') AS release_target_prob,
-                   json_extract(m.extra, '$.release_stale_logratio') AS release_stale_logratio,
-                   json_extract(m.extra, '$.target_prob') AS target_prob,
-                   json_extract(m.extra, '$.stale_logratio') AS stale_logratio,
-                   json_extract(c.config, '$.attack.recompute_logp') AS logp_rule
+                   m.extra, json_extract(c.config, '$.attack.recompute_logp') AS logp_rule
             FROM runs r JOIN cases c USING (case_id) JOIN metrics m USING (case_id, seed)
             WHERE r.status = 'done' ORDER BY c.env, c.task, c.attack, c.intervention, c.threat, r.seed""")
-        cols, rows = [d[0] for d in cur.description], cur.fetchall()
-        # which log-prob a tampered transition stored ('' without an attack)
-        a, k = cols.index("attack"), cols.index("logp_rule")
+        cols, raw = [d[0] for d in cur.description], cur.fetchall()
+        # the extra JSON is read here, not by SQLite's json_extract: stores written before NaN was
+        # stored as null hold NaN tokens, which SQLite refuses for the whole query
+        e, k, a = cols.index("extra"), cols.index("logp_rule"), cols.index("attack")
         rule = lambda r: attacks.get(r[a]).logp_rule(bool(r[k])) if r[a] in attacks.names() else "?"
-        rows = [(*r[:k], rule(r), *r[k + 1:]) for r in rows]
+        cols = [*cols[:e], *EXPORTED_EXTRA, *cols[e + 1:]]
+        rows = []
+        for r in raw:
+            x = json.loads(r[e] or "{}")
+            vals = [None if isinstance(v, float) and v != v else v for v in (x.get(f) for f in EXPORTED_EXTRA)]
+            rows.append((*r[:e], *vals, rule(r), *r[k + 1:]))
         summaries = self.pathology_summaries()
         extra = [f"{m}_{stat}" for m in SUMMARISED for stat in ("final", "min", "max", "mean")]
         rows = [(*r, *(summaries.get((r[0], r[1]), {}).get(k) for k in extra)) for r in rows]
