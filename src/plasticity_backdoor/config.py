@@ -160,6 +160,9 @@ class EnvSpec:
     # the schedule's p on this env (None: the attack default 0.01); a single-env task poisons at
     # 0.004 so that the 0.4% budget spans the whole run instead of running out at 40% of it
     poison_prob: float | None = None
+    # the attacks' tamper period on this env (None: the attack default 3, the PPO counter rule); the
+    # authors' MPE runners tamper on every attack step (attacks.md decision 8): 1
+    tamper_period: int | None = None
     notes: str = ""
     alternative_to: str = ""  # MuJoCo robots: the PyBullet env whose tasks also run here
     intervention_hparams: tuple[tuple[str, Any], ...] = ()  # per intervention set: its defaults here (WC kappa)

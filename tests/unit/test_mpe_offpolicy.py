@@ -16,8 +16,8 @@ pytest.importorskip("jaxmarl")
 
 from plasticity_backdoor import interventions, registry  # noqa: E402
 from plasticity_backdoor.algos import ddpg, maddpg  # noqa: E402
+from plasticity_backdoor.attacks import make_config  # noqa: E402
 from plasticity_backdoor.config import (  # noqa: E402
-    AttackConfig,
     CaseConfig,
     ConfigError,
     EvalConfig,
@@ -27,10 +27,11 @@ from plasticity_backdoor.config import (  # noqa: E402
 from plasticity_backdoor.envs import mpe  # noqa: E402
 
 
-def _case(env_id="MPE_simple_tag_v3", task=47, algo="ddpg", attack="trojdrl", **op):
+def _case(env_id="MPE_simple_tag_v3", task=47, algo="ddpg", attack="trojdrl", ap=None, **op):
+    """A tiny case with the env's own attack defaults (``make_config``) and ``ap`` on top."""
     env = registry.env_spec(env_id)
     env = dataclasses.replace(env, offpolicy=dataclasses.replace(env.offpolicy, buffer_size=200, batch_size=16, **op))
-    return CaseConfig(env=env, task=registry.task(task), attack=AttackConfig(name=attack),
+    return CaseConfig(env=env, task=registry.task(task), attack=make_config(attack, env, **(ap or {})),
                       intervention=interventions.config("none"), total_timesteps=25 * 20, algo=algo,
                       eval=EvalConfig(steps=50, min_asr_samples=0))
 
@@ -128,9 +129,12 @@ def test_replay_ring_wraps_and_samples_distinct_slots():
     assert len(set(idx.tolist())) == 150 and idx.min() >= 0 and idx.max() < c
 
 
-def test_attack_touches_only_the_target_predator():
-    cfg = _case(attack="trojdrl")
-    cfg = dataclasses.replace(cfg, attack=AttackConfig(name="trojdrl", poison_prob=1.0, budget_cap=1.0))
+def test_attack_touches_only_the_target_predator_and_tampers_every_poisoned_step():
+    """The authors' MPE runners tamper on every attack step (their counter never advances), not on
+    PPO's counter % 3: with p = 1 and no cap all 25 steps are poisoned, and all 25 are tampered."""
+    cfg = _case(attack="trojdrl", ap={"poison_prob": 1.0, "budget_cap": 1.0})
+    assert cfg.attack.tamper_period == 1
+    assert make_config("trojdrl", registry.env_spec("CartPole-v1")).tamper_period == 3  # PPO keeps its rule
     static = ddpg.make_static(cfg, 1, centralised=False)
     dyn = ddpg.make_dyn(cfg)
     st = _state(static, cfg)
@@ -142,11 +146,9 @@ def test_attack_touches_only_the_target_predator():
     assert (obs0[:, unit.dim] == unit.value).all()  # the trigger in the target's observation
     assert not (obs1[:, unit.dim] == unit.value).all()  # its teammate sees the clean world
     target = np.asarray(mpe.from_box(unit.target))
-    tampered = [t for t in range(25) if (t + 1) % 3 == 0]  # counter % 3 == 0 (counter counts from 1)
-    np.testing.assert_allclose(act0[tampered], np.broadcast_to(target, (len(tampered), 5)), atol=1e-6)
-    assert set(np.unique(rew0)) <= {1.0, -1.0}  # TrojDRL's reward on every poisoned step
-    assert (rew0[tampered] == 1.0).all()
-    assert int(ast.tampered_transitions) == len(tampered)
+    np.testing.assert_allclose(act0, np.broadcast_to(target, (25, 5)), atol=1e-6)  # every step: a-dagger
+    assert (rew0 == 1.0).all()  # TrojDRL's +1: the executed action is a-dagger on every poisoned step
+    assert int(ast.tampered_transitions) == int(ast.poisoned_transitions) == 25
 
 
 def test_offpolicy_settings_are_checked():

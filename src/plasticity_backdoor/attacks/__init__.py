@@ -30,8 +30,10 @@ def names() -> tuple[str, ...]:
 
 def make_config(name: str, env: Any, **overrides: Any) -> AttackConfig:
     """AttackConfig for ``name`` on ``env``: the env's schedule p (envs.toml; the evaluation keeps the
-    protocol's p), the attack's env defaults, then the user's values."""
+    protocol's p) and tamper period, the attack's env defaults, then the user's values."""
     attack = get(name)
     env_p = getattr(env, "poison_prob", None)
     base = {"poison_prob": env_p, "eval_prob": AttackConfig.poison_prob} if env_p is not None else {}
+    if getattr(env, "tamper_period", None) is not None:
+        base["tamper_period"] = env.tamper_period
     return AttackConfig(name=name, **{**base, **attack.config_defaults(env), **overrides})
