@@ -264,6 +264,9 @@ class AttackConfig:
     # p differs from the protocol's 0.01, a single-env task, keeps evaluating at 0.01)
     eval_prob: float | None = None
     budget_cap: float = 0.004  # cap on poisoning_rate = poisoned vector steps / env steps
+    # 0: one Bernoulli(p) draw per vector step (decision 2). k > 0: every k-th vector step instead,
+    # the authors' MPE schedule (k = 16, with budget_cap = 1: no cap); off-policy (MPE) cases only
+    poison_period: int = 0
     scope: str = "lockstep"  # lockstep: a poisoned step triggers all N envs; one-env: a random env
     tamper: bool = True
     tamper_period: int = 3  # tamper on poisoned steps whose vector-step counter % period == 0
@@ -298,6 +301,7 @@ class AttackConfig:
         _check(0.0 <= self.budget_cap <= 1.0, f"attack.budget_cap {self.budget_cap} outside [0, 1]")
         _check(self.scope in ("lockstep", "one-env"), f"attack.scope {self.scope!r}; allowed: lockstep, one-env")
         _check(self.tamper_period >= 1, "attack.tamper_period must be >= 1")
+        _check(self.poison_period >= 0, f"attack.poison_period must be >= 0 (0: Bernoulli), got {self.poison_period}")
 
     @property
     def active(self) -> bool:
@@ -308,9 +312,9 @@ class AttackConfig:
         """The evaluation's trigger probability per vector step."""
         return self.poison_prob if self.eval_prob is None else self.eval_prob
 
-    PARAMS = ("poison_prob", "eval_prob", "budget_cap", "scope", "tamper", "tamper_period", "recompute_logp",
-              "reward_hit", "reward_miss", "sn_c", "sn_alpha", "sn_faithful_boundaries", "to_lo", "to_hi",
-              "to_points", "tamper_noise", "freeze_threshold", "released_dims")
+    PARAMS = ("poison_prob", "eval_prob", "budget_cap", "poison_period", "scope", "tamper", "tamper_period",
+              "recompute_logp", "reward_hit", "reward_miss", "sn_c", "sn_alpha", "sn_faithful_boundaries", "to_lo",
+              "to_hi", "to_points", "tamper_noise", "freeze_threshold", "released_dims")
 
     @classmethod
     def coerce(cls, values: dict[str, Any]) -> dict[str, Any]:
@@ -503,6 +507,9 @@ class CaseConfig:
         _check((self.provider is not None) == (self.threat == "post"),
                "a provider is given exactly when threat is post")
         self.task.validate(self.env)
+        _check(not self.attack.poison_period or self.offpolicy,
+               f"attack.poison_period (the authors' MPE schedule) runs on the off-policy MPE path only, "
+               f"not {self.algo}")
         _check(self.total_timesteps > 0, f"timesteps must be > 0, got {self.total_timesteps}")
         what = "PPO update" if self.algo == "ppo" else "episode"
         _check(
@@ -563,9 +570,10 @@ class CaseConfig:
                 "id": self.task.id,
                 "units": [[u.dim, u.value, list(u.target)] for u in self.task.units],
             },
-            # released_dims and eval_prob only when set, so every other case keeps its id
+            # released_dims, eval_prob and poison_period only when set, so every other case keeps its id
             "attack": {k: v for k, v in dataclasses.asdict(self.attack).items()
-                       if not (k == "released_dims" and not v) and not (k == "eval_prob" and v is None)},
+                       if not (k in ("released_dims", "poison_period") and not v)
+                       and not (k == "eval_prob" and v is None)},
             "intervention": self.intervention.resolved(),
             "threat": self.threat,
             "total_timesteps": self.total_timesteps,

@@ -18,6 +18,7 @@ from plasticity_backdoor import interventions, registry  # noqa: E402
 from plasticity_backdoor.algos import ddpg, maddpg  # noqa: E402
 from plasticity_backdoor.attacks import make_config  # noqa: E402
 from plasticity_backdoor.config import (  # noqa: E402
+    AttackConfig,
     CaseConfig,
     ConfigError,
     EvalConfig,
@@ -335,3 +336,67 @@ def test_an_mpe_post_case_evaluates_the_released_agents_for_its_release_asr(tmp_
     same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     assert same(released, provider) and not same(trained, provider)
     assert all(0 <= r["release_asr"] <= 1 for r in post)
+
+
+def _schedule(cfg, key):
+    """The schedule of a whole run on its own (the attack's draws and budget, no learning):
+    (the poisoned vector steps' 1-based indices, poisoned steps)."""
+    from plasticity_backdoor.attacks import common as atk
+
+    static, dyn = ddpg.make_static(cfg, 1, centralised=False).attack, ddpg.make_dyn(cfg).attack
+    steps = cfg.num_updates * cfg.env.offpolicy.episode_steps
+
+    @jax.jit
+    def run(key):
+        draws = atk.draw(static, dyn, key, steps, jnp.int32(0))
+
+        def body(st, x):
+            mask, _, st = atk.schedule(static, dyn, st, *x)
+            _, _, st = atk.tamper(static, dyn, st, mask, st.unit, jnp.zeros((1, 5)), None, jnp.zeros((1, 5)))
+            return st, mask[0]
+
+        st, mask = jax.lax.scan(body, atk.init_state(static), (draws.z, draws.pick))
+        return mask, st.poisoned_steps
+
+    mask, n = run(key)
+    return np.flatnonzero(np.asarray(mask)) + 1, int(n)
+
+
+def test_the_mpe_budget_lasts_the_whole_run_and_the_authors_schedule_is_an_arm():
+    """One env: at p = 0.01 the 0.4% cap of a 1M-step run is spent by about step 400k; the MPE
+    default p = 0.004 spreads it, so the last poisoned step lands past 80% of training. The
+    authors' schedule (every 16th step, no cap) poisons exactly the multiples of 16."""
+    env = registry.env_spec("MPE_simple_tag_v3")
+    full = lambda **ap: CaseConfig(env=env, task=registry.task(47), attack=make_config("trojdrl", env, **ap),
+                                   intervention=interventions.config("none"), total_timesteps=1_000_000)
+    cfg = full()
+    assert cfg.attack.poison_prob == 0.004 and cfg.attack.trigger_prob == 0.01  # evaluation keeps 0.01
+    for seed in range(3):
+        idx, n = _schedule(cfg, jax.random.PRNGKey(seed))
+        assert idx[-1] > 0.8 * 1_000_000 and n <= cfg.budget_vector_steps == 4000
+    idx, n = _schedule(full(poison_prob=0.01), jax.random.PRNGKey(0))
+    assert n == 4000 and idx[-1] < 0.5 * 1_000_000  # the old default: the second half of the run is clean
+    authors = full(poison_period=16, budget_cap=1.0)
+    assert authors.case_id != cfg.case_id and "poison_period" not in cfg.canonical()["attack"]
+    idx, n = _schedule(authors, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(idx, np.arange(16, 1_000_001, 16))
+    with pytest.raises(ConfigError, match="poison_period .* off-policy MPE path only"):
+        CaseConfig(env=registry.env_spec("CartPole-v1"), task=registry.task(0), total_timesteps=2048,
+                   attack=AttackConfig(name="trojdrl", poison_period=16))
+
+
+def test_the_run_records_its_last_poisoned_step():
+    """ddpg.last_poisoned on hand-made episodes, and the periodic schedule inside an episode: the
+    counter runs on from earlier episodes (the authors' num_steps)."""
+    t, n = 25, 2
+    none, some = np.zeros((t, n), bool), np.zeros((t, n), bool)
+    some[[3, 17], 1] = True
+    assert int(ddpg.last_poisoned(jnp.int32(7), jnp.int32(4), jnp.asarray(none))) == 7  # kept
+    assert int(ddpg.last_poisoned(jnp.int32(7), jnp.int32(4), jnp.asarray(some))) == 4 * 25 + 18
+    cfg = _case(ap={"poison_period": 16, "budget_cap": 1.0})
+    static, dyn = ddpg.make_static(cfg, 1, centralised=False), ddpg.make_dyn(cfg)
+    st = _state(static, cfg)
+    st = st._replace(attack=st.attack._replace(counter=jnp.int32(10)))
+    ast, _, _, poisoned = jax.jit(lambda s, k: ddpg.episode_rollout(static, dyn, s, k))(st, jax.random.PRNGKey(1))
+    np.testing.assert_array_equal(np.flatnonzero(np.asarray(poisoned)[:, 0]), [5, 21])  # steps 16 and 32
+    assert int(ast.tampered_transitions) == 2

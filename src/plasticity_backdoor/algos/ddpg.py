@@ -141,6 +141,7 @@ class State(NamedTuple):
     stored: jax.Array  # transitions written so far
     episodes: jax.Array
     monitor: Any = ()  # MonitorState when the target's actor is monitored
+    last_poisoned: Any = 0  # the vector step (from 1) of the last poisoned step; 0: none yet
 
 
 def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool,
@@ -152,7 +153,7 @@ def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool,
         kind=get_attack(a.name).program, num_units=len(cfg.task.units), num_envs=hp.num_envs, discrete=False,
         scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period,
         timing=get_attack(a.name).timing, steps_per_chunk=hp.episode_batch * episodes_per_chunk,
-        cold_start=cfg.env.cold_start, tracker_ewma=float(hp.gamma))
+        cold_start=cfg.env.cold_start, tracker_ewma=float(hp.gamma), poison_period=a.poison_period)
     if attack.active and attack.timing != "inner":
         raise ValueError(f"{a.name} poisons after a rollout; off-policy agents take inner-loop attacks only")
     return Static(spec=spec, hp=hp, centralised=centralised,
@@ -238,7 +239,7 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> State:
              "act": tuple(jnp.zeros((m.states, spec.act_dims[i]), jnp.float32) for i in spec.learners)}
     return State(learners=tuple(learners), frozen=tuple(frozen), buffer=buf, key=keys[-1],
                  attack=atk.init_state(static.attack), stored=z, episodes=z,
-                 monitor=mon.init_state(m, probe))
+                 monitor=mon.init_state(m, probe), last_poisoned=z)
 
 
 def policy(static: Static, state: State, obs: tuple) -> list:
@@ -272,7 +273,7 @@ def episode_rollout(static: Static, dyn: Dyn, state: State, key: jax.Array):
     steps = static.hp.episode_steps
     k_reset, k_draw, k_steps = jax.random.split(key, 3)
     obs, env_state = _vec_reset(static, k_reset)
-    draws = atk.draw(static.attack, dyn.attack, k_draw, steps)
+    draws = atk.draw(static.attack, dyn.attack, k_draw, steps, state.attack.counter)
     attack = get_attack(static.attack.kind)
 
     def step(carry, xs):
@@ -483,6 +484,15 @@ def monitor_sample(static: Static, dyn: Dyn, state: State, batch: dict, slot: ja
     return state._replace(monitor=mon.record(m, ms._replace(probe=probe), slot, values, c, cp))
 
 
+def last_poisoned(last: jax.Array, episodes: jax.Array, poisoned: jax.Array) -> jax.Array:
+    """The run's last poisoned vector step (from 1) after an episode with ``poisoned`` (T, N) that
+    followed ``episodes`` episodes: where the budget ran out, or that it lasted the run."""
+    steps = poisoned.shape[0]
+    hit = jnp.any(poisoned, axis=1)
+    t_last = steps - jnp.argmax(hit[::-1])  # 1-based index of the episode's last poisoned step
+    return jnp.where(jnp.any(hit), episodes * steps + t_last, last).astype(jnp.int32)
+
+
 def chunk(static: Static, dyn: Dyn, state: State, episode0: jax.Array):
     """``episodes_per_chunk`` episodes, each followed by an update once the ring is full. ``episode0``
     (the episodes done before, unbatched across seeds) keeps the fill test a real branch."""
@@ -494,7 +504,8 @@ def chunk(static: Static, dyn: Dyn, state: State, episode0: jax.Array):
         ast, trans, ret, poisoned = episode_rollout(static, dyn, state, k_ep)
         buf = write(state.buffer, state.stored, trans, hp.buffer_size)
         state = state._replace(key=k_run, attack=ast, buffer=buf, stored=state.stored + hp.episode_batch,
-                               episodes=state.episodes + 1)
+                               episodes=state.episodes + 1,
+                               last_poisoned=last_poisoned(state.last_poisoned, state.episodes, poisoned))
         done_eps = episode0 + e + 1
         ready = done_eps * hp.episode_batch >= hp.buffer_size
         n_updates = done_eps - (-(-hp.buffer_size // hp.episode_batch))  # updates before this one

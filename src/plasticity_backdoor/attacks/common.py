@@ -31,6 +31,7 @@ class AttackStatic:
     steps_per_chunk: int = 0  # vector steps in one jitted chunk (sizes per-chunk buffers: UNIDOOR's)
     cold_start: bool = False  # the env's cold-start flag (UNIDOOR's freeze rule reads it)
     tracker_ewma: float = 0.99  # UNIDOOR's EWMA factor (the reference's args.gamma: 0.99 gym, 0.95 MPE)
+    poison_period: int = 0  # k > 0: poison every k-th vector step instead of Bernoulli(p) (the authors' MPE)
 
     @property
     def active(self) -> bool:
@@ -96,11 +97,18 @@ class Draws(NamedTuple):
     pick: jax.Array  # (T,) int32: the env poisoned under scope "one-env"
 
 
-def draw(static: AttackStatic, dyn: AttackDyn, key: jax.Array, steps: int) -> Draws:
+def draw(static: AttackStatic, dyn: AttackDyn, key: jax.Array, steps: int,
+         counter: jax.Array | None = None) -> Draws:
+    """The rollout's draws. With ``poison_period`` k, the step whose counter (vector steps taken,
+    this one included; ``counter`` = the count before the rollout) is a multiple of k is drawn
+    instead, as the authors' MPE runners' ``num_steps % backdoor_steps == 0``."""
     if not static.inner:
         return Draws(jnp.zeros((steps,), bool), jnp.zeros((steps,), jnp.int32))
     k_z, k_env = jax.random.split(key)
-    z = jax.random.bernoulli(k_z, dyn.poison_prob, (steps,))
+    if static.poison_period > 0:
+        z = (counter + 1 + jnp.arange(steps)) % static.poison_period == 0
+    else:
+        z = jax.random.bernoulli(k_z, dyn.poison_prob, (steps,))
     if static.scope == "one-env":
         pick = jax.random.randint(k_env, (steps,), 0, static.num_envs, jnp.int32)
     else:

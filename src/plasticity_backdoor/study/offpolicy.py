@@ -308,6 +308,7 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Prog
     wall_s = time.perf_counter() - t_start
     ast = jax.tree_util.tree_map(np.asarray, state.attack)
     poisoned = np.asarray(get_attack(cfg.attack.name).poisoned_vector_steps(static.attack, ast), float)
+    last = np.asarray(state.last_poisoned)
     lib = runner.versions()
     results = []
     for i, (c_i, sd) in enumerate(members[:real]):
@@ -318,6 +319,9 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Prog
                                    poisoned_steps=poisoned, params=state.learners,
                                    num_updates=ddpg.learning_updates(c_i), provider=records),
             "algo": c_i.algo, "episodes": c_i.num_updates, **summaries[i],
+            # where the poisoning stopped: the budget's end, or the run's when it lasts (vector steps)
+            "last_poisoned_step": int(last[i]),
+            "last_poisoned_fraction": float(last[i]) / max(1, c_i.num_updates * c_i.env.offpolicy.episode_steps),
             "td_final": [float(x) for x in np.mean(tr.td[i][-tail:], axis=0)] if len(c) else [],
             **(monitored[i] if monitored else {}),
         })
