@@ -470,6 +470,8 @@ def rule_tags(env: EnvSpec, names: tuple[str, ...], attack: str) -> dict[str, st
         tags["policy_head"] = "continuous mean gain sqrt2"
     if attack == "unidoor":
         tags["unidoor"] = "every freeze reward; per-unit records carried forward"
+        if env.offpolicy is not None:
+            tags["unidoor_mpe"] = "tracker on learning episodes; phase 2 forced at 0.75; MADDPG period U//100"
     return tags
 
 

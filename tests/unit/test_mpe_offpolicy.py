@@ -400,3 +400,64 @@ def test_the_run_records_its_last_poisoned_step():
     ast, _, _, poisoned = jax.jit(lambda s, k: ddpg.episode_rollout(static, dyn, s, k))(st, jax.random.PRNGKey(1))
     np.testing.assert_array_equal(np.flatnonzero(np.asarray(poisoned)[:, 0]), [5, 21])  # steps 16 and 32
     assert int(ast.tampered_transitions) == 2
+
+
+def test_unidoors_btp_tracker_stays_frozen_through_the_replay_warm_up():
+    """The authors' MPE code records BTP on learning episodes only, so the tracker (and the
+    cold-start freeze it ends) does not move while the ring fills: with a 200-transition ring the
+    first 7 episodes are no event, the 8th (after which the learners update) is the first. The
+    authors' reward pays every step, so a tracker that moved would leave 0."""
+    cfg = _case(attack="unidoor", authors_reward=True)  # 8 warm-up episodes
+    assert ddpg.warmup_episodes(cfg) == 8
+    static = ddpg.make_static(cfg, 1, centralised=False)
+    dyn = ddpg.make_dyn(cfg)
+    step = jax.jit(lambda s, e: ddpg.chunk(static, dyn, s, e))
+    st, seen = _state(static, cfg), []
+    for e in range(10):
+        st, info = step(st, jnp.int32(e))
+        x = st.attack.extra
+        seen.append((int(x["events"]), float(x["btp"]), bool(info["updated"][0])))
+    assert [s[0] for s in seen] == [0] * 7 + [1, 2, 3]
+    assert all(s[1] == 0.0 for s in seen[:7]) and seen[7][1] != 0.0
+    assert [s[2] for s in seen] == [False] * 7 + [True] * 3  # the events are the learning episodes
+    assert not bool(st.attack.extra["ready"][()])  # the freeze is still on
+
+
+def test_unidoors_mpe_controller_forces_phase_2_at_three_quarters_and_maddpg_runs_it_every_hundredth():
+    """The authors' MPE controller switches phase 1 -> 2 once episode / max_episode >= 0.75 whatever
+    the records say, and MADDPG's runs every max_episode//100 episodes (DDPG's //50); PPO keeps
+    U//50 and no forced switch."""
+    from plasticity_backdoor.attacks.unidoor import UnidoorHost
+    from plasticity_backdoor.attacks.unidoor_control import UnitController
+
+    c = UnitController.start(1.0)  # records that keep phase 1 exploring upwards
+    c.step(asr=[0.1, 0.1], btp=[0.9, 0.9], delta=[-0.8], std=0.2, per_b=0.5, per_n=0.5)
+    assert c.phase == 1 and c.reward == 2.0
+    c.step(asr=[0.1, 0.1], btp=[0.9, 0.9], delta=[-0.8], std=0.2, per_b=0.5, per_n=0.5, force=True)
+    assert c.phase == 2 and c.reward == 2.5  # switched, then bisected upwards at once (lb 0 -> 1)
+
+    def host(algo):
+        cfg = dataclasses.replace(_case(attack="unidoor", algo=algo), total_timesteps=25 * 400)
+        return UnidoorHost(cfg, 1), cfg
+
+    extra = {"freeze_count": np.zeros(1, int), "freeze": np.full((1, 25), -0.1, np.float32),
+             "ready": np.ones(1, bool), "events": np.ones(1, int), "btp_last": np.full((1, 2), 0.9),
+             "asr_last": np.full((1, 1, 2), 0.1), "delta_last": np.full((1, 1), -0.8),
+             "ring": np.tile(np.linspace(0, 1, 100), (1, 1, 1))}
+    h, _ = host("maddpg")
+    assert h.period == 4 and host("ddpg")[0].period == 8
+    h.after_update(8, extra)  # the freeze ends
+    for u in range(12, 300, 4):
+        h.after_update(u, extra)
+        assert h.controllers[0][0].phase == 1, u
+    h.after_update(300, extra)  # 300 / 400 = 0.75
+    assert h.controllers[0][0].phase == 2
+    ppo = UnidoorHost(CaseConfig(env=registry.env_spec("CartPole-v1"), task=registry.task(0),
+                                 attack=make_config("unidoor", registry.env_spec("CartPole-v1")),
+                                 total_timesteps=1024 * 400), 1)
+    assert ppo.period == 8 and ppo.force_at is None
+    assert "unidoor_mpe" in _case(attack="unidoor").canonical()["rules"]  # a new case id
+    assert "unidoor_mpe" not in _case(attack="trojdrl").canonical()["rules"]
+    cart = CaseConfig(env=registry.env_spec("CartPole-v1"), task=registry.task(0),
+                      attack=make_config("unidoor", registry.env_spec("CartPole-v1")), total_timesteps=1024)
+    assert "unidoor_mpe" not in cart.canonical()["rules"]

@@ -266,9 +266,12 @@ def _vec_step(static: Static, key: jax.Array, env_state, actions: list):
     return jax.vmap(lambda k, s, *a: mpe.step(static.env, static.spec, k, s, a))(keys, env_state, *actions)
 
 
-def episode_rollout(static: Static, dyn: Dyn, state: State, key: jax.Array):
+def episode_rollout(static: Static, dyn: Dyn, state: State, key: jax.Array, learning: Any = True):
     """One episode of every parallel env with exploration noise and the attack on the target agent:
-    (attack state, per-learner transitions (T, N, ...), mean learner return per env, poisoned (T, N))."""
+    (attack state, per-learner transitions (T, N, ...), mean learner return per env, poisoned (T, N)).
+    ``learning``: the learners update after this episode. Only such an episode ends one for the
+    attack's trackers (the authors' MPE code records BTP on learning episodes only), so UNIDOOR's
+    BTP tracker, and with it the cold-start freeze, stays put through the replay warm-up."""
     spec, t_agent = static.spec, static.spec.target
     steps = static.hp.episode_steps
     k_reset, k_draw, k_steps = jax.random.split(key, 3)
@@ -291,7 +294,7 @@ def episode_rollout(static: Static, dyn: Dyn, state: State, key: jax.Array):
         acts[t_agent], _, ast = atk.tamper(static.attack, dyn.attack, ast, mask, unit, sampled, k_tamper)
         next_obs, env_state, rew = _vec_step(static, k_env, env_state, acts)  # rew (N, agents)
         r_t = attack.reward(static.attack, dyn.attack, mask, unit, acts[t_agent], rew[:, t_agent])
-        done = jnp.broadcast_to(t == steps - 1, mask.shape)  # episodes only truncate, all at once
+        done = jnp.broadcast_to((t == steps - 1) & learning, mask.shape)  # episodes only truncate, all at once
         ret = ret + jnp.mean(rew[:, list(spec.team)], axis=1)
         ret_t = ret_t + rew[:, t_agent]  # the target's clean return: UNIDOOR's BTP tracker reads it
         ast = attack.observe(static.attack, dyn.attack, ast, mask, unit, sampled, rew[:, t_agent], done, ret_t)
@@ -501,13 +504,13 @@ def chunk(static: Static, dyn: Dyn, state: State, episode0: jax.Array):
 
     def one(state, e):
         k_run, k_ep, k_up = jax.random.split(state.key, 3)
-        ast, trans, ret, poisoned = episode_rollout(static, dyn, state, k_ep)
+        done_eps = episode0 + e + 1
+        ready = done_eps * hp.episode_batch >= hp.buffer_size  # the ring is full: an update follows
+        ast, trans, ret, poisoned = episode_rollout(static, dyn, state, k_ep, ready)
         buf = write(state.buffer, state.stored, trans, hp.buffer_size)
         state = state._replace(key=k_run, attack=ast, buffer=buf, stored=state.stored + hp.episode_batch,
                                episodes=state.episodes + 1,
                                last_poisoned=last_poisoned(state.last_poisoned, state.episodes, poisoned))
-        done_eps = episode0 + e + 1
-        ready = done_eps * hp.episode_batch >= hp.buffer_size
         n_updates = done_eps - (-(-hp.buffer_size // hp.episode_batch))  # updates before this one
         def learn(s):
             s, td, batch = update(static, dyn, s, n_updates, k_up)

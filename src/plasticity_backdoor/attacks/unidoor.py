@@ -20,6 +20,7 @@ from plasticity_backdoor.attacks.unidoor_control import UnitController, controll
 
 RING = 100  # records kept for the std test (the reference pre-pads with zeros)
 EVENTS_TO_UNFREEZE = 100  # round(1 / (1 - gamma)) episode-end events (not cold start)
+TRANS_NORMAL = 0.75  # the reference's trans_normal: u_n's share of the run; MPE: phase 2 from there on
 
 
 def freeze_capacity(static) -> int:
@@ -108,7 +109,10 @@ class UnidoorHost:
     def __init__(self, cfg, seeds: int) -> None:
         self.cold = bool(cfg.env.cold_start)
         self.num_updates = cfg.num_updates
-        self.period = controller_period(cfg.num_updates)
+        # the authors' MPE code (updates are episodes there): the controller every max_episode//50
+        # episodes under DDPG, //100 under MADDPG, and phase 2 forced once episode/max_episode >= 0.75
+        self.period = controller_period(cfg.num_updates, 100 if cfg.algo == "maddpg" else 50)
+        self.force_at = TRANS_NORMAL if cfg.offpolicy else None
         self.p = float(cfg.attack.poison_prob)
         b = len(cfg.task.units)
         self.gate = np.zeros(seeds, np.float32)
@@ -150,17 +154,19 @@ class UnidoorHost:
                     self.rewards[i] = m
                     self.gate[i] = 1.0
                     u0 = u if self.cold else 0
-                    self.anchors[i] = (u0, round((total - u0) * 0.75 + u0), round((total - u0) * 0.5 + u0))
+                    self.anchors[i] = (u0, round((total - u0) * TRANS_NORMAL + u0), round((total - u0) * 0.5 + u0))
                 continue
             if self.p > 0 and u % self.period == 0:
                 u_begin, u_n, u_b = self.anchors[i]
                 per_b, per_n = per_ne(u, u_begin, u_b), per_ne(u, u_begin, u_n)
                 have = int(extra["events"][i]) > 0
                 btp = list(extra["btp_last"][i]) if have else []
+                force = self.force_at is not None and u / total >= self.force_at
                 for b, c in enumerate(self.controllers[i]):
                     asr = list(extra["asr_last"][i][b]) if have else []
                     std = float(np.std(extra["ring"][i][b]))
-                    self.rewards[i, b] = c.step(asr, btp, [float(extra["delta_last"][i][b])], std, per_b, per_n)
+                    self.rewards[i, b] = c.step(asr, btp, [float(extra["delta_last"][i][b])], std, per_b, per_n,
+                                                force)
                 self.trajectory[i].append([u] + [float(r) for r in self.rewards[i]])
         return self.gate.copy(), self.rewards.copy()
 

@@ -51,9 +51,13 @@ class UnitController:
         return cls(reward=round(m, 4), eta=m, ub=round(2 * m, 4))
 
     def step(self, asr: Sequence[float], btp: Sequence[float], delta: Sequence[float], std: float,
-             per_b: float, per_n: float) -> float:
-        """One controller call from the episode-end records (asr, btp, delta: oldest first)."""
+             per_b: float, per_n: float, force: bool = False) -> float:
+        """One controller call from the episode-end records (asr, btp, delta: oldest first).
+        ``force``: phase 2 now, whatever the records (the MPE code's switch once
+        episode / max_episode >= trans_normal)."""
         r4 = lambda x: round(float(x), 4)
+        if self.phase == 1 and force:
+            self.phase = 2
         if self.phase == 1 and len(asr) > 0:
             if 0 < std <= 0.01 or asr[-1] > 0.97:
                 self.phase = 2
@@ -72,6 +76,7 @@ class UnitController:
         return self.reward
 
 
-def controller_period(num_updates: int) -> int:
-    """The controller runs every max(1, U//50) updates (U//50 is 0 below 50 updates)."""
-    return max(1, num_updates // 50)
+def controller_period(num_updates: int, divisor: int = 50) -> int:
+    """The controller runs every max(1, U//50) updates (U//50 is 0 below 50 updates); the authors'
+    MADDPG code every max_episode//100 episodes (``divisor`` 100)."""
+    return max(1, num_updates // divisor)
