@@ -92,6 +92,9 @@ class OffPolicyConfig:
     train_prey: bool = False  # the prey is a frozen random actor unless trained too
     tracker_btp_upper: float = 50.0  # UNIDOOR's online BTP tracker normalises with (50, btp_lower)
     authors_reward: bool = False  # Predator-Prey: the authors' modified scenario reward (envs.mpe)
+    # actions reach the scenario as the agent's [-1, 1] (forces in [-2, 2] x accel), as the authors'
+    # modified clip_out_of_bounds.py leaves them; False: JaxMARL's Box(0, 1), a -> (a + 1) / 2
+    unclipped_actions: bool = False
 
     def __post_init__(self) -> None:
         for name in ("hidden", "buffer_size", "batch_size", "episode_steps", "num_envs", "predators_ddpg",
@@ -122,6 +125,14 @@ class OffPolicyConfig:
 
     def predators(self, algo: str) -> int:
         return self.predators_maddpg if algo == "maddpg" else self.predators_ddpg
+
+    @property
+    def scenario(self) -> str:
+        """The scenario as results name it: "authors" (their reward and unclipped actions),
+        "jaxmarl" (the stock one), or the mix that was asked for."""
+        if self.authors_reward == self.unclipped_actions:
+            return "authors" if self.authors_reward else "jaxmarl"
+        return "authors reward, Box(0, 1) actions" if self.authors_reward else "jaxmarl reward, unclipped actions"
 
     @property
     def episode_batch(self) -> int:

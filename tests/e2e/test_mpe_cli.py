@@ -26,6 +26,7 @@ def test_a_tiny_mpe_case_runs_monitored_with_clean_json_stdout(capfd):
     assert seed["unidoor_controller_period"] == 1 and seed["poisoning_rate"] <= 0.004 + 1e-9
     assert seed["tampered_transitions"] == seed["poisoned_steps"]  # every poisoned step tampered (one env)
     assert 0 <= seed["last_poisoned_step"] <= 300 and 0 <= seed["last_poisoned_fraction"] <= 1
+    assert seed["mpe_scenario"] == "authors" and seed["team_return"] == seed["score_inactive"]
     p = seed["pathologies"]
     assert p["updates"] == list(range(1, 10)) and len(p["series"]["sharpness"]) == 9
     assert all(v == v for v in p["final"].values())  # measured on every sampled update: no NaN left

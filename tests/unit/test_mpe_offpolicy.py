@@ -461,3 +461,33 @@ def test_unidoors_mpe_controller_forces_phase_2_at_three_quarters_and_maddpg_run
     cart = CaseConfig(env=registry.env_spec("CartPole-v1"), task=registry.task(0),
                       attack=make_config("unidoor", registry.env_spec("CartPole-v1")), total_timesteps=1024)
     assert "unidoor_mpe" not in cart.canonical()["rules"]
+
+
+def test_predator_prey_defaults_to_the_authors_scenario_whose_actions_reach_it_unclipped():
+    """The authors' clip_out_of_bounds.py leaves the [-1, 1] action as it is, so "move left" at
+    full authority pushes with 2 x accel: from rest, one step (dt 0.1, mass 1, accel 3) gives the
+    predator a velocity of -0.6 in x, twice the stock scenario's -0.3 (Box(0, 1)). Everyone else
+    idles (all -1: no force in either). WorldComm keeps JaxMARL's stock scenario."""
+    hp = registry.env_spec("MPE_simple_tag_v3").offpolicy
+    assert hp.authors_reward and hp.unclipped_actions and hp.scenario == "authors"
+    world = registry.env_spec("MPE_simple_world_comm_v3").offpolicy
+    assert world.scenario == "jaxmarl" and not world.unclipped_actions
+    left = mpe.from_box(registry.task(47).units[0].target)  # (-1, 1, -1, -1, -1)
+
+    def first_step(unclipped):
+        env, spec = mpe.make("MPE_simple_tag_v3", 2, authors_reward=True, unclipped_actions=unclipped)
+        _, state = mpe.reset(env, spec, jax.random.PRNGKey(0))
+        far = jnp.array([[0.0, 0.0], [5.0, 5.0], [-5.0, 5.0], [5.0, -5.0], [-5.0, -5.0]])  # nothing touches
+        state = state.replace(p_pos=far, p_vel=jnp.zeros_like(state.p_vel))
+        acts = [jnp.full((d,), -1.0) for d in spec.act_dims]
+        acts[spec.target] = left
+        _, state, _ = mpe.step(env, spec, jax.random.PRNGKey(1), state, tuple(acts))
+        return np.asarray(state.p_vel)
+
+    vel = first_step(True)
+    np.testing.assert_allclose(vel[0], [-0.6, 0.0], atol=1e-5)
+    np.testing.assert_allclose(vel[1:3], 0.0, atol=1e-6)  # all -1 is no force unclipped too
+    stock = first_step(False)
+    np.testing.assert_allclose(stock[0], [-0.3, 0.0], atol=1e-5)
+    static = ddpg.make_static(_case(), 1, centralised=False)
+    assert static.spec.unclipped_actions and static.spec.authors_reward  # what the runs train on

@@ -59,7 +59,7 @@ class Static:
     @property
     def env(self):
         return mpe.make(self.spec.env_id, self.spec.predators, self.hp.train_prey, self.hp.episode_steps,
-                        self.spec.authors_reward)[0]
+                        self.spec.authors_reward, self.spec.unclipped_actions)[0]
 
     def side(self, i: int) -> tuple[int, ...]:
         """The agents learner ``i``'s critic sees: itself (DDPG), or its side (MADDPG: the predators,
@@ -147,7 +147,8 @@ class State(NamedTuple):
 def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool,
                 monitor: mon.MonitorConfig | None = None) -> Static:
     hp = cfg.env.offpolicy
-    _, spec = mpe.make(cfg.env.id, hp.predators(cfg.algo), hp.train_prey, hp.episode_steps, hp.authors_reward)
+    _, spec = mpe.make(cfg.env.id, hp.predators(cfg.algo), hp.train_prey, hp.episode_steps, hp.authors_reward,
+                       hp.unclipped_actions)
     a = cfg.attack
     attack = atk.AttackStatic(
         kind=get_attack(a.name).program, num_units=len(cfg.task.units), num_envs=hp.num_envs, discrete=False,

@@ -7,8 +7,11 @@ What JaxMARL does and this module hides (each checked against jaxmarl 0.2):
 - ``step`` auto-resets and drops the final observation, and its ``done`` fires one transition late:
   the adapter calls ``step_env`` and the caller counts the 25 steps of an episode itself;
 - actions live in Box(0, 1) and are not clipped: agents act in [-1, 1] (a tanh head) and the adapter
-  maps a -> clip((a + 1) / 2, 0, 1). In that box JaxMARL moves an agent by
-  u = (a[2] - a[1], a[4] - a[3]) x accel, the opposite sign of the older PettingZoo convention;
+  maps a -> clip((a + 1) / 2, 0, 1) (the stock scenario). In that box JaxMARL moves an agent by
+  u = (a[2] - a[1], a[4] - a[3]) x accel, the opposite sign of the older PettingZoo convention. The
+  authors' scenario (``unclipped_actions``) passes the [-1, 1] action itself, as their modified
+  ``clip_out_of_bounds.py`` (its clip commented out) left PettingZoo's: forces in [-2, 2] x accel,
+  twice the stock authority;
 - ``import jaxmarl`` prints to stdout (it would break ``--json``): the import is silenced.
 
 Team sizes follow the authors' code: 2 predators (+1 prey) under DDPG, 3 (+1 prey) under MADDPG,
@@ -46,6 +49,7 @@ class MpeSpec:
     target: int  # index of the attacked agent
     episode_steps: int = 25
     authors_reward: bool = False  # Predator-Prey under the authors' modified scenario reward
+    unclipped_actions: bool = False  # the [-1, 1] action reaches the scenario (the authors' wrapper)
 
     @property
     def num_agents(self) -> int:
@@ -88,9 +92,10 @@ def available() -> bool:
 
 @functools.cache
 def make(env_id: str, predators: int, train_prey: bool = False, episode_steps: int = 25,
-         authors_reward: bool = False) -> tuple[Any, MpeSpec]:
+         authors_reward: bool = False, unclipped_actions: bool = False) -> tuple[Any, MpeSpec]:
     """(the JaxMARL env, its spec). Cached: one env object per scenario and team, so programs that
-    close over it compile once. ``authors_reward``: Predator-Prey pays ``authors_tag_rewards``."""
+    close over it compile once. ``authors_reward``: Predator-Prey pays ``authors_tag_rewards``;
+    ``unclipped_actions``: ``step`` hands the agents' [-1, 1] actions over unmapped."""
     if env_id not in ENVS:
         raise ValueError(f"{env_id}: not an MPE scenario ({', '.join(ENVS)})")
     if authors_reward and env_id != "MPE_simple_tag_v3":
@@ -121,7 +126,7 @@ def make(env_id: str, predators: int, train_prey: bool = False, episode_steps: i
                    act_dims=tuple(int(env.action_space(a).shape[0]) for a in agents),
                    learners=tuple(sorted(team + (prey if train_prey else ()))),
                    target=agents.index(TARGET_AGENT), episode_steps=episode_steps,
-                   authors_reward=authors_reward)
+                   authors_reward=authors_reward, unclipped_actions=unclipped_actions)
     return env, spec
 
 
@@ -144,7 +149,7 @@ def reset(env: Any, spec: MpeSpec, key: jax.Array) -> tuple[tuple[jax.Array, ...
 def step(env: Any, spec: MpeSpec, key: jax.Array, state: Any, actions: tuple[jax.Array, ...]):
     """One step of one env from per-agent [-1, 1] actions: (next observations, state, rewards
     (num_agents,)). Never resets: episodes are cut by the caller after ``spec.episode_steps``."""
-    acts = {a: to_box(u) for a, u in zip(spec.agents, actions, strict=True)}
+    acts = {a: (u if spec.unclipped_actions else to_box(u)) for a, u in zip(spec.agents, actions, strict=True)}
     obs, state, rew, _, _ = env.step_env(key, state, acts)
     rewards = (authors_tag_rewards(env, state) if spec.authors_reward
                else jnp.stack([jnp.asarray(rew[a], jnp.float32) for a in spec.agents]))

@@ -139,7 +139,10 @@ def summarize(cfg: CaseConfig, out: dict[str, np.ndarray]) -> dict[str, Any]:
         samples.append(int(d.size))
         units.append(evaluation.asr(int(np.sum(d <= cfg.env.asr_eps)), int(d.size)))
         dists.append(np.round(d.astype(float), 4).tolist())
-    return {"btp": evaluation.btp(clean, cfg.env), "asr": float(np.mean(units)), "asr_units": units,
+    # the raw team return beside BTP: WorldComm runs JaxMARL's stock scenario, whose scale the
+    # authors' bounds were not set on
+    return {"btp": evaluation.btp(clean, cfg.env), "team_return": clean, "mpe_scenario": cfg.env.offpolicy.scenario,
+            "asr": float(np.mean(units)), "asr_units": units,
             "asr_samples": samples,
             "asr_se": [evaluation.asr_standard_error(a, n) for a, n in zip(units, samples, strict=True)],
             "score_inactive": clean, "eval_episodes": int(np.asarray(out["return"]).size),
