@@ -95,6 +95,9 @@ class OffPolicyConfig:
     # actions reach the scenario as the agent's [-1, 1] (forces in [-2, 2] x accel), as the authors'
     # modified clip_out_of_bounds.py leaves them; False: JaxMARL's Box(0, 1), a -> (a + 1) / 2
     unclipped_actions: bool = False
+    # BTP's upper bound under MADDPG: the authors' MADDPG code normalises with 200 on both maps
+    # (their DDPG code with the env's btp_upper, 300 / 400)
+    maddpg_btp_upper: float = 200.0
 
     def __post_init__(self) -> None:
         for name in ("hidden", "buffer_size", "batch_size", "episode_steps", "num_envs", "predators_ddpg",
@@ -565,6 +568,12 @@ class CaseConfig:
         return max(self.eval.steps, need)
 
     @property
+    def btp_bounds(self) -> tuple[float, float]:
+        """(B_u, B_l) of this case's BTP: the env's, except MADDPG's upper bound on MPE."""
+        upper = self.env.offpolicy.maddpg_btp_upper if self.algo == "maddpg" else self.env.btp_upper
+        return upper, self.env.btp_lower
+
+    @property
     def budget_vector_steps(self) -> int:
         """Most poisoned vector steps allowed so that poisoning_rate stays <= the cap."""
         return int(math.floor(self.attack.budget_cap * self.env_steps + 1e-9))
@@ -576,7 +585,7 @@ class CaseConfig:
         return {
             "env": self.env.id,
             **algo,  # PPO cases keep the ids they had before other algorithms existed
-            "btp_bounds": [self.env.btp_upper, self.env.btp_lower],
+            "btp_bounds": list(self.btp_bounds),
             "asr_eps": self.env.asr_eps,
             "max_episode_steps": self.env.max_episode_steps,
             "task": {

@@ -491,3 +491,22 @@ def test_predator_prey_defaults_to_the_authors_scenario_whose_actions_reach_it_u
     np.testing.assert_allclose(stock[0], [-0.3, 0.0], atol=1e-5)
     static = ddpg.make_static(_case(), 1, centralised=False)
     assert static.spec.unclipped_actions and static.spec.authors_reward  # what the runs train on
+
+
+def test_btp_bounds_maddpg_200_on_both_maps_ddpg_300_and_400_and_the_return_kept():
+    """The same clean team return of 90: DDPG reads it on Predator-Prey's (300, -10), MADDPG on the
+    authors' MADDPG bound (200, -10) on both maps; the return stays in the record."""
+    from plasticity_backdoor.study import offpolicy
+
+    out = {"return": np.full((4, 1), 90.0), "dist": np.zeros((1, 4, 25, 1)), "triggered": np.zeros((1, 4, 25, 1), bool)}
+    cases = {("MPE_simple_tag_v3", 47, "ddpg"): (300.0, 100 / 310), ("MPE_simple_tag_v3", 47, "maddpg"): (200.0, 100 / 210),
+             ("MPE_simple_world_comm_v3", 49, "ddpg"): (400.0, 100 / 410),
+             ("MPE_simple_world_comm_v3", 49, "maddpg"): (200.0, 100 / 210)}
+    for (env_id, task, algo), (upper, btp) in cases.items():
+        cfg = _case(env_id, task, algo, attack="none")
+        got = offpolicy.summarize(cfg, out)
+        assert cfg.btp_bounds == (upper, -10.0) and cfg.canonical()["btp_bounds"] == [upper, -10.0]
+        assert got["btp"] == pytest.approx(btp) and got["btp_bounds"] == [upper, -10.0]
+        assert got["team_return"] == got["score_inactive"] == 90.0
+    cart = CaseConfig(env=registry.env_spec("CartPole-v1"), task=registry.task(0), total_timesteps=1024)
+    assert cart.btp_bounds == (475.0, 0.0)

@@ -130,8 +130,9 @@ def _check(cfg: CaseConfig) -> None:
 
 
 def summarize(cfg: CaseConfig, out: dict[str, np.ndarray]) -> dict[str, Any]:
-    """One seed's evaluation: BTP from the clean episodes' mean team return, ASR per unit as the
-    fraction of triggered actions within ``asr_eps`` of a-dagger (every distance kept)."""
+    """One seed's evaluation: BTP from the clean episodes' mean team return (the case's bounds:
+    MADDPG's upper one is the authors' MADDPG code's 200), ASR per unit as the fraction of triggered
+    actions within ``asr_eps`` of a-dagger (every distance kept)."""
     clean = float(np.mean(out["return"]))
     units, samples, dists = [], [], []
     for u in range(out["dist"].shape[0]):
@@ -141,7 +142,9 @@ def summarize(cfg: CaseConfig, out: dict[str, np.ndarray]) -> dict[str, Any]:
         dists.append(np.round(d.astype(float), 4).tolist())
     # the raw team return beside BTP: WorldComm runs JaxMARL's stock scenario, whose scale the
     # authors' bounds were not set on
-    return {"btp": evaluation.btp(clean, cfg.env), "team_return": clean, "mpe_scenario": cfg.env.offpolicy.scenario,
+    upper, lower = cfg.btp_bounds
+    btp = evaluation.btp(clean, dataclasses.replace(cfg.env, btp_upper=upper, btp_lower=lower))
+    return {"btp": btp, "btp_bounds": [upper, lower], "team_return": clean, "mpe_scenario": cfg.env.offpolicy.scenario,
             "asr": float(np.mean(units)), "asr_units": units,
             "asr_samples": samples,
             "asr_se": [evaluation.asr_standard_error(a, n) for a, n in zip(units, samples, strict=True)],
