@@ -43,3 +43,16 @@ def test_report_mpe_table_puts_ours_beside_the_paper():
     assert none[4:] == ["3", "0.600 ± 0.000", "0.665", "0.900 ± 0.000", "0.983"]
     assert row[("DDPG", "TM-Scratch", "Layer Normalization", "Predator-Prey")][5:7] == ["0.200 ± 0.000", "0.212"]
     assert row[("MADDPG", "TM-Post", "SAM", "WorldComm")][4] == "0" and len(t.rows) == 36
+
+
+def test_an_mpe_run_too_wide_for_memory_is_refused_in_one_line_before_anything_is_allocated(capfd, monkeypatch):
+    from plasticity_backdoor.study import offpolicy
+
+    def no_training(*a, **k):
+        raise AssertionError("allocated before the memory check")
+
+    monkeypatch.setattr(offpolicy, "train", no_training)
+    assert main(["run", "--env", "MPE_simple_tag_v3", "--task", "47", "--seeds", "100000"]) == 2
+    got = capfd.readouterr()
+    assert got.out == "" and len(got.err.strip().splitlines()) == 1
+    assert got.err.startswith("pbd: error: --seeds 100000: 100000 vmapped lanes of MPE_simple_tag_v3 need about")

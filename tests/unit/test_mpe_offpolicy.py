@@ -510,3 +510,36 @@ def test_btp_bounds_maddpg_200_on_both_maps_ddpg_300_and_400_and_the_return_kept
         assert got["team_return"] == got["score_inactive"] == 90.0
     cart = CaseConfig(env=registry.env_spec("CartPole-v1"), task=registry.task(0), total_timesteps=1024)
     assert cart.btp_bounds == (475.0, 0.0)
+
+
+def test_the_memory_guard_counts_the_replay_rings_and_refuses_or_splits_mpe_batches(monkeypatch):
+    """An off-policy lane is estimated from its jitted state (the rings first), not PPO's fields:
+    at least the three copies a chunk and its checkpoint hold. ``run_members`` refuses a batch that
+    would not fit before it allocates anything; a study cuts the same group into batches that fit."""
+    from types import SimpleNamespace
+
+    from plasticity_backdoor.study import execute, offpolicy, resources
+
+    env = registry.env_spec("MPE_simple_tag_v3")
+    full = lambda algo: CaseConfig(env=env, task=registry.task(47), attack=make_config("unidoor", env),
+                                   intervention=interventions.config("none"), total_timesteps=1_000_000, algo=algo)
+    ddpg_cfg, maddpg_cfg = full("ddpg"), full("maddpg")
+    rings = 2 * 100_000 * 4 * (14 + 5 + 1 + 14)  # two predators' (obs, act, rew, next obs) rows
+    lane = resources.lane_bytes(ddpg_cfg, None, None)
+    assert 3 * rings < lane < 8 * rings
+    assert resources.lane_bytes(maddpg_cfg, None, None) > 1.5 * lane  # three learners, wider observations
+    small = dataclasses.replace(ddpg_cfg, env=dataclasses.replace(env, offpolicy=dataclasses.replace(
+        env.offpolicy, buffer_size=10_000)))
+    assert resources.lane_bytes(small, None, None) < lane / 5  # the rings dominate
+
+    monkeypatch.setenv("PBD_MEMORY_LIMIT", str(resources.PROCESS_BYTES + int(3.5 * lane)))
+    assert resources.max_lanes(ddpg_cfg, None, None) == 3
+
+    def no_training(*a, **k):
+        raise AssertionError("trained before the memory check")
+
+    monkeypatch.setattr(offpolicy, "train", no_training)
+    with pytest.raises(ConfigError, match="4 vmapped lanes of MPE_simple_tag_v3 need about .* at most 3 lanes fit"):
+        offpolicy.run_members([(ddpg_cfg, s) for s in range(4)])
+    batches = execute.plan(SimpleNamespace(cases=[ddpg_cfg], seeds=list(range(8))), set(), None)
+    assert [len(b) for b in batches] == [3, 3, 2]

@@ -26,7 +26,7 @@ from plasticity_backdoor.config import CaseConfig, ConfigError
 from plasticity_backdoor.metrics import evaluation
 from plasticity_backdoor.metrics.monitor import MonitorConfig
 from plasticity_backdoor.study import inflight as checkpoint
-from plasticity_backdoor.study import runner
+from plasticity_backdoor.study import resources, runner
 
 CENTRALISED = {"ddpg": False, "maddpg": True}
 
@@ -263,6 +263,7 @@ def provider_agents(zoo: Any, pcfg: CaseConfig, seeds: Sequence[int], progress: 
     static = make_static(pcfg)
     if missing:
         run, _ = runner.lanes(missing)
+        resources.check(pcfg, len(run), None, None, f"provider {pcfg.env.id}")
         tr = train([pcfg] * len(run), run, progress)
         summaries, _ = evaluate(pcfg, tr, run)
         tree = agent_tree(tr.state)
@@ -294,6 +295,8 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Prog
     seeds = [sd for _, sd in members]
     cfg = cfgs[0]
     _check(cfg)
+    # before anything is allocated: a batch whose replay rings would not fit is refused in one line
+    resources.check(cfg, len(members), monitor, None, f"{cfg.env.id} Task{cfg.task.id}")
     if any(signature(c, monitor, chunk_target) != signature(cfg, monitor, chunk_target) for c in cfgs[1:]):
         raise ValueError("members of one batch must share a signature")
     s = len(members)

@@ -5,7 +5,8 @@ of growing until the machine swaps.
 The estimate per lane counts the arrays that scale with it: the training state (parameters, network
 state, the optimiser's two moments), one rollout and its flattened batch with their temporaries,
 the pathology monitor's per-state gradients and Hessian-vector products, UNIDOOR's buffers and, on
-host envs, the simulators (training and evaluation copies). It is deliberately generous (see
+host envs, the simulators (training and evaluation copies). An off-policy (MPE) lane is its jitted
+state instead, replay rings first (``offpolicy_lane_bytes``). It is deliberately generous (see
 ``HEADROOM``); ``PBD_MEMORY_LIMIT`` (bytes, or with K/M/G) overrides what the machine reports.
 """
 
@@ -28,6 +29,14 @@ PROCESS_BYTES = 1_500 * 2**20  # the interpreter, jax, compiled programs: what o
 # one simulator (RSS measured per env over 32 envs in one process: Box2D 0.1 MB, MuJoCo 1.0, PyBullet 29)
 HOST_ENV_BYTES = {"box2d": 2**20, "mujoco": 2 * 2**20, "pybullet": 32 * 2**20}
 USABLE = 0.8  # of the memory the machine reports as available
+# an off-policy lane's state lives three times over: into and out of a chunk (its buffers are not
+# donated) and in the host copy an in-flight checkpoint writes; XLA's temporaries of a learning chunk
+# add 0.2-0.4 of it. Measured (compiled memory analysis and peak RSS, 2 and 8 lanes, 1e5 rings):
+# DDPG Predator-Prey 28.5 MB of state a lane, 67 MB compiled, 76 MB RSS; MADDPG 47.8 / 110 / 101;
+# MADDPG WorldComm 76 / 168. The estimate below says 145, 244 and 388.
+OFFPOLICY_COPIES = 3
+OFFPOLICY_TEMP = 0.4
+_OFFPOLICY_STATE: dict[Any, int] = {}
 
 
 def parse_bytes(text: str) -> int:
@@ -61,10 +70,30 @@ def _tree_bytes(tree: Any) -> int:
     return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree))
 
 
-def lane_bytes(cfg: CaseConfig, monitor: MonitorConfig | None, net: NetConfig) -> int:
+def offpolicy_lane_bytes(cfg: CaseConfig, monitor: MonitorConfig | None) -> int:
+    """Estimated bytes one lane of an off-policy case needs: its jitted state from shapes (every
+    learner's replay ring, networks and optimiser, the attack's and the monitor's state), taken
+    ``OFFPOLICY_COPIES`` times plus temporaries, and the evaluation's per-step records."""
+    from plasticity_backdoor.algos import ddpg
+    from plasticity_backdoor.study import offpolicy
+
+    static = offpolicy.make_static(cfg, monitor=monitor)
+    if static not in _OFFPOLICY_STATE:  # shapes only: nothing is allocated
+        dyn = ddpg.make_dyn(cfg)
+        shapes = jax.eval_shape(lambda k: ddpg.init(static, dyn, k), jax.random.PRNGKey(0))
+        _OFFPOLICY_STATE[static] = _tree_bytes(shapes)
+    state = _OFFPOLICY_STATE[static]
+    hp = cfg.env.offpolicy
+    evaluation_bytes = len(cfg.task.units) * offpolicy.eval_episodes(cfg) * hp.episode_batch * (4 + 1)
+    return int(HEADROOM * ((OFFPOLICY_COPIES + OFFPOLICY_TEMP) * state + evaluation_bytes))
+
+
+def lane_bytes(cfg: CaseConfig, monitor: MonitorConfig | None, net: NetConfig | None) -> int:
     """Estimated bytes one lane of ``cfg``'s vmapped program needs (see the module docstring).
     Measured on CartPole with monitoring: 5.1 MB a lane (peak RSS, 512 -> 2,048 lanes); this
-    estimate says 11."""
+    estimate says 11. Off-policy cases: ``offpolicy_lane_bytes`` (``net`` is PPO's, unused)."""
+    if cfg.offpolicy:
+        return offpolicy_lane_bytes(cfg, monitor)
     env, p = cfg.env, cfg.env.ppo
     params, net_state = jax.eval_shape(lambda k: init_variables(net, k), jax.random.PRNGKey(0))
     param_bytes = _tree_bytes(params)
@@ -80,10 +109,6 @@ def lane_bytes(cfg: CaseConfig, monitor: MonitorConfig | None, net: NetConfig) -
         total += 3 * mb  # forward-over-reverse products
     if cfg.attack.name == "unidoor":
         total += 4 * p.num_envs * p.num_steps + 4 * len(cfg.task.units) * 110
-    if cfg.offpolicy:  # the replay ring: every learner's (obs, action, reward, next obs) rows
-        hp = cfg.env.offpolicy
-        learners = hp.predators(cfg.algo) + (1 if hp.train_prey else 0)
-        total += hp.buffer_size * learners * 4 * (2 * env.obs_dim + env.action_dim + 1)
     modes = len(evaluation.eval_modes(len(cfg.task.units)))
     total += modes * p.num_envs * 4 * (3 * env.obs_dim + 8)  # evaluation carries
     total = int(HEADROOM * total)
@@ -93,11 +118,11 @@ def lane_bytes(cfg: CaseConfig, monitor: MonitorConfig | None, net: NetConfig) -
     return total
 
 
-def batch_bytes(cfg: CaseConfig, lanes: int, monitor: MonitorConfig | None, net: NetConfig) -> int:
+def batch_bytes(cfg: CaseConfig, lanes: int, monitor: MonitorConfig | None, net: NetConfig | None) -> int:
     return PROCESS_BYTES + lanes * lane_bytes(cfg, monitor, net)
 
 
-def max_lanes(cfg: CaseConfig, monitor: MonitorConfig | None, net: NetConfig) -> int:
+def max_lanes(cfg: CaseConfig, monitor: MonitorConfig | None, net: NetConfig | None) -> int:
     """The widest batch of ``cfg`` that fits (at least 1: a lone run is refused, not split, by
     ``check``)."""
     room = available_bytes() - PROCESS_BYTES
@@ -108,7 +133,7 @@ def _mib(b: int) -> str:
     return f"{b / 2**30:.1f} GiB" if b >= 2**30 else f"{b / 2**20:.0f} MiB"
 
 
-def check(cfg: CaseConfig, lanes: int, monitor: MonitorConfig | None, net: NetConfig, what: str) -> None:
+def check(cfg: CaseConfig, lanes: int, monitor: MonitorConfig | None, net: NetConfig | None, what: str) -> None:
     """Refuse, in one line, a batch of ``lanes`` that would not fit in memory."""
     need, limit = batch_bytes(cfg, lanes, monitor, net), available_bytes()
     if need > limit:
