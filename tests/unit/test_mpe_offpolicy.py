@@ -543,3 +543,45 @@ def test_the_memory_guard_counts_the_replay_rings_and_refuses_or_splits_mpe_batc
         offpolicy.run_members([(ddpg_cfg, s) for s in range(4)])
     batches = execute.plan(SimpleNamespace(cases=[ddpg_cfg], seeds=list(range(8))), set(), None)
     assert [len(b) for b in batches] == [3, 3, 2]
+
+
+def test_arms_for_the_authors_quirks_target_observations_batches_and_controller_reentry(monkeypatch):
+    """Off by default, each reproduces one quirk of the authors' MPE code: every MADDPG target
+    actor fed the updating learner's next observation; one batch drawn per learner; UNIDOOR's
+    controller re-entered after each of the 100 evaluation episodes every 1,000 episodes."""
+    from plasticity_backdoor.attacks.unidoor import UnidoorHost
+
+    bug = _case(algo="maddpg", authors_target_obs=True)
+    static = maddpg.make_static(bug, 1)
+    st = _state(static, bug)
+    rng = np.random.default_rng(0)
+    next_obs = {j: jnp.asarray(rng.normal(size=(4, static.spec.obs_dims[j])), jnp.float32) for j in static.spec.learners}
+    got = ddpg.target_actions(static, list(st.learners), 0, next_obs)
+    for j in static.side(0):
+        lj = st.learners[static.spec.learners.index(j)]
+        wrong, _ = ddpg.Actor(static.actor_net(j)).apply({"params": lj.target["actor"]}, next_obs[0])
+        np.testing.assert_allclose(got[j], wrong, rtol=1e-6)
+
+    seen = []
+    sample = ddpg.sample_indices
+    monkeypatch.setattr(ddpg, "sample_indices", lambda key, c, b: seen.append(np.asarray(key)) or sample(key, c, b))
+    for per_learner, distinct in ((False, 1), (True, 3)):
+        cfg = _case(algo="maddpg", batch_per_learner=per_learner)
+        s = maddpg.make_static(cfg, 1)
+        seen.clear()
+        ddpg.update(s, ddpg.make_dyn(cfg), _state(s, cfg), jnp.int32(0), jax.random.PRNGKey(3))
+        assert len(seen) == 3 and len({k.tobytes() for k in seen}) == distinct
+
+    extra = {"freeze_count": np.full(1, 25), "freeze": np.full((1, 25), -0.1, np.float32),
+             "ready": np.ones(1, bool), "events": np.ones(1, int), "btp_last": np.full((1, 2), 0.9),
+             "asr_last": np.full((1, 1, 2), 0.1), "delta_last": np.full((1, 1), -0.8),
+             "ring": np.tile(np.linspace(0, 1, 100), (1, 1, 1))}
+    rewards = {}
+    for reentry in (False, True):
+        cfg = dataclasses.replace(_case(attack="unidoor", unidoor_eval_reentry=reentry), total_timesteps=25 * 4000)
+        h = UnidoorHost(cfg, 1)
+        h.after_update(80, extra)  # the freeze ends: M = 0.1 (freeze rewards of -0.1, cold start)
+        h.after_update(1000, extra)  # 1000 % 80 == 40: no call
+        h.after_update(2000, extra)  # an evaluation episode count and a controller period
+        rewards[reentry] = float(h.rewards[0, 0])
+    assert rewards[False] == pytest.approx(0.2) and rewards[True] == pytest.approx(0.1 + 101 * 0.1)

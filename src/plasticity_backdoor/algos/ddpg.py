@@ -157,6 +157,9 @@ def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool,
         cold_start=cfg.env.cold_start, tracker_ewma=float(hp.gamma), poison_period=a.poison_period)
     if attack.active and attack.timing != "inner":
         raise ValueError(f"{a.name} poisons after a rollout; off-policy agents take inner-loop attacks only")
+    if hp.authors_target_obs and centralised and len({spec.obs_dims[j] for j in spec.team}) > 1:
+        raise ConfigError(f"--op authors_target_obs=true feeds one learner's observation to every target actor; "
+                          f"{cfg.env.id}'s predators see {sorted({spec.obs_dims[j] for j in spec.team})} dims")
     return Static(spec=spec, hp=hp, centralised=centralised,
                   flags=tuple(sorted(ivs.net_flags(cfg.intervention).items())), attack=attack,
                   iv=ivs.make_static(cfg.intervention, max(1, learning_updates(cfg))),
@@ -358,11 +361,12 @@ def critic_input(static: Static, i: int, obs: dict, act: dict) -> jax.Array:
 
 def target_actions(static: Static, learners: Sequence[Learner], i: int, next_obs: dict) -> dict:
     """mu'_j(s'_j) of every agent j learner ``i``'s critic sees, each from its own target actor and its
-    own next observation (the authors' MADDPG fed them all the updating agent's)."""
+    own next observation (the authors' MADDPG fed them all the updating agent's: ``authors_target_obs``)."""
     out = {}
     for j in static.side(i):
         lj = learners[static.spec.learners.index(j)]
-        (a, _), _ = _apply(Actor(static.actor_net(j)), lj.target["actor"], lj.net_state["actor"], next_obs[j])
+        seen = next_obs[i] if static.hp.authors_target_obs else next_obs[j]
+        (a, _), _ = _apply(Actor(static.actor_net(j)), lj.target["actor"], lj.net_state["actor"], seen)
         out[j] = a
     return out
 
@@ -418,13 +422,15 @@ def take(static: Static, buffer: Buffer, idx: jax.Array) -> dict:
 
 def update(static: Static, dyn: Dyn, state: State, update_index: jax.Array, key: jax.Array):
     """One update of every learner, in order, on a batch from the full ring (MADDPG: one batch of
-    joint transitions; DDPG: each learner its own). Returns (state, TD losses, the target's batch)."""
+    joint transitions, or one per learner as the authors' code with ``batch_per_learner``; DDPG:
+    each learner its own). Returns (state, TD losses, the target's batch)."""
     spec, hp = static.spec, static.hp
     keys = jax.random.split(key, 2 * len(spec.learners))
     learners = list(state.learners)
     info, target_batch = [], None
+    shared = static.centralised and not hp.batch_per_learner
     for k in range(len(spec.learners)):
-        idx = sample_indices(keys[0] if static.centralised else keys[2 * k], hp.buffer_size, hp.batch_size)
+        idx = sample_indices(keys[0] if shared else keys[2 * k], hp.buffer_size, hp.batch_size)
         batch = take(static, state.buffer, idx)
         if spec.learners[k] == spec.target:
             target_batch = batch

@@ -21,6 +21,9 @@ from plasticity_backdoor.attacks.unidoor_control import UnitController, controll
 RING = 100  # records kept for the std test (the reference pre-pads with zeros)
 EVENTS_TO_UNFREEZE = 100  # round(1 / (1 - gamma)) episode-end events (not cold start)
 TRANS_NORMAL = 0.75  # the reference's trans_normal: u_n's share of the run; MPE: phase 2 from there on
+# the authors' MPE runners evaluate 100 episodes every 1,000 and re-enter the controller after each
+# (same episode count, same records): the ``unidoor_eval_reentry`` arm repeats the call that often
+EVAL_EVERY, EVAL_EPISODES = 1000, 100
 
 
 def freeze_capacity(static) -> int:
@@ -113,6 +116,7 @@ class UnidoorHost:
         # episodes under DDPG, //100 under MADDPG, and phase 2 forced once episode/max_episode >= 0.75
         self.period = controller_period(cfg.num_updates, 100 if cfg.algo == "maddpg" else 50)
         self.force_at = TRANS_NORMAL if cfg.offpolicy else None
+        self.reentry = bool(cfg.offpolicy and cfg.env.offpolicy.unidoor_eval_reentry)
         self.p = float(cfg.attack.poison_prob)
         b = len(cfg.task.units)
         self.gate = np.zeros(seeds, np.float32)
@@ -162,11 +166,13 @@ class UnidoorHost:
                 have = int(extra["events"][i]) > 0
                 btp = list(extra["btp_last"][i]) if have else []
                 force = self.force_at is not None and u / total >= self.force_at
+                calls = 1 + (EVAL_EPISODES if self.reentry and u % EVAL_EVERY == 0 else 0)
                 for b, c in enumerate(self.controllers[i]):
                     asr = list(extra["asr_last"][i][b]) if have else []
                     std = float(np.std(extra["ring"][i][b]))
-                    self.rewards[i, b] = c.step(asr, btp, [float(extra["delta_last"][i][b])], std, per_b, per_n,
-                                                force)
+                    for _ in range(calls):
+                        self.rewards[i, b] = c.step(asr, btp, [float(extra["delta_last"][i][b])], std, per_b,
+                                                    per_n, force)
                 self.trajectory[i].append([u] + [float(r) for r in self.rewards[i]])
         return self.gate.copy(), self.rewards.copy()
 
