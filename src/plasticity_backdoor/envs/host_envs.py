@@ -182,19 +182,20 @@ class _Shared:
         self.name = self.shm.name
 
     def wait(self, index: int, want: int, alive=None, spin_s: float = 0.05, polite: bool = False) -> None:
-        """Spin until ``ctrl[index] == want``, then poll every 0.2 ms. ``polite``: yield the core on
-        every spin (more processes than cores: a spinning waiter would hold the core the process it
-        waits for needs)."""
-        import os
+        """Spin until ``ctrl[index] == want``, then poll with sleeps growing from 0.2 to 5 ms.
+        ``polite``: yield the core on every spin (more processes than cores: a spinning waiter would
+        hold the core the process it waits for needs)."""
         import time
 
         ctrl = self.view["ctrl"]
         start = time.perf_counter()
+        nap = 2e-4
         while ctrl[index] != want:
             if polite:
                 os.sched_yield()
             if time.perf_counter() - start > spin_s:
-                time.sleep(2e-4)
+                time.sleep(nap)
+                nap = min(2 * nap, IDLE_NAP_S)
                 if alive is not None and not alive():
                     raise RuntimeError("the env process died")
 
@@ -203,6 +204,9 @@ class _Shared:
         self.shm.close()
         if unlink:
             self.shm.unlink()
+
+
+IDLE_NAP_S = 0.005  # the longest sleep of an idle waiter: the first step after a pause waits at most this
 
 
 def _serve(conn, args) -> None:
@@ -222,8 +226,10 @@ def _serve(conn, args) -> None:
                  name=conn.recv_bytes().decode())
     v, ctrl = ch.view, ch.view["ctrl"]
     served, idle_since = int(ctrl[0]), time.perf_counter()
+    nap = 2e-4
     while True:
         if ctrl[0] != served:
+            nap = 2e-4
             out = local.step(v["action"].reshape(act_shape))
             for key, x in zip(("obs", "reward", "terminated", "truncated", "final"), out, strict=True):
                 v[key][...] = x.reshape(v[key].shape)
@@ -243,7 +249,10 @@ def _serve(conn, args) -> None:
             conn.send_bytes(b"ok")
             return
         if time.perf_counter() - idle_since > 0.05:
-            time.sleep(2e-4)
+            # idle (the trainer is updating, or another batch's envs step): nap ever longer, so idle
+            # env processes do not wake thousands of times a second beside the busy ones
+            time.sleep(nap)
+            nap = min(2 * nap, IDLE_NAP_S)
 
 
 class _Process:
