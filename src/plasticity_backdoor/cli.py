@@ -624,6 +624,12 @@ def cmd_study(args: argparse.Namespace) -> int:
     zoo = _zoo(args) if any(c.threat == "post" or c.attack.name == "badrl-to" for c in exp.cases) else None
     agents = _agents_zoo(args)
     store = Store(args.db)
+    if args.redo_diverged:
+        mine = {c.case_id for c in exp.cases}
+        redo = [k for k in store.diverged() if k[0] in mine]
+        store.forget(redo)
+        print(f"--redo-diverged: {len(redo)} runs of this grid whose training went non-finite are trained again",
+              file=sys.stderr)
     print(f"study {g.name} ({args.scale}{', budget x' + str(args.budget_fraction) if args.budget_fraction else ''}): "
           f"{len(exp.cases)} cases x {len(exp.seeds)} seeds = {exp.runs} runs; {len(exp.skipped)} cases skipped "
           f"(env not runnable here); store {store.path}", file=sys.stderr)
@@ -986,6 +992,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--save-agents", default=None, metavar="DIR",
                     help="save every run's trained agent into this zoo folder, for `pbd detect --agents DIR`")
     st.add_argument("--max-batch", type=_positive_int, default=64, help="most (case, seed) runs per vmapped batch")
+    st.add_argument("--redo-diverged", action="store_true",
+                    help="train again this grid's stored runs whose training went non-finite (diverged_at, or no "
+                         "BTP), e.g. after a numerical fix")
     st.add_argument("--from-end", action="store_true",
                     help="take the batches last first: for a second process sharing the store (--db)")
     st.add_argument("--executor", default="local", help="local (default) or ray")

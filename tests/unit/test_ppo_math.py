@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -71,3 +72,38 @@ def test_clipped_losses_hand_made_batch():
     a = (adv - adv.mean()) / (adv.std() + 1e-8)
     ref = np.mean(np.maximum(-a * ratio, -a * np.clip(ratio, 0.8, 1.2)))
     assert np.isclose(float(pg_n), ref, atol=1e-6)
+
+
+def test_a_log_ratio_past_float32s_range_gives_a_finite_loss_and_the_dominant_direction():
+    """A tampered a† far in a near-deterministic Gaussian's tail: once its log-ratio passes 88,
+    exp overflows and -A r is inf, every gradient NaN. Capped at LOGRATIO_MAX the loss is finite
+    and, after the global-norm clip, the step is that transition's own direction."""
+    from plasticity_backdoor.algos.ppo import LOGRATIO_MAX
+
+    old = jnp.asarray([0.0, 0.0, -120.0])
+    adv = jnp.asarray([0.5, -0.5, -1.0])
+
+    def loss(logp):
+        z = jnp.zeros(3)
+        return clipped_losses(logp, old, adv, z, z, z, 0.2, False, False)[0]
+
+    logp = jnp.asarray([0.05, -0.05, -20.0])  # the third: log-ratio 100
+    g = jax.grad(loss)(logp)
+    assert np.isfinite(float(loss(logp))) and np.all(np.isfinite(np.asarray(g)))
+    raw = -adv * jnp.exp(logp - old)  # uncapped: the third term overflows float32
+    assert not np.isfinite(float(raw[2]))
+    direction = np.asarray(g) / np.linalg.norm(np.asarray(g))
+    assert direction[2] > 0.999 and LOGRATIO_MAX == 20.0
+    ok = jnp.asarray([0.05, -0.05, -119.0])  # every log-ratio below the cap: the plain formula, bit for bit
+    plain = jnp.mean(jnp.maximum(-adv * jnp.exp(ok - old), -adv * jnp.clip(jnp.exp(ok - old), 0.8, 1.2)))
+    assert float(loss(ok)) == float(plain)
+
+
+def test_a_run_whose_training_went_non_finite_says_where():
+    from plasticity_backdoor.study.runner import diverged_at
+
+    params = {"w": np.ones((2, 3), np.float32), "i": np.zeros((2,), np.int32)}
+    assert diverged_at(np.asarray([1.0, 2.0, 3.0]), params, 0) is None
+    assert diverged_at(np.asarray([1.0, np.nan, np.nan]), params, 0) == 2  # 1-based: the second update
+    params["w"][1, 2] = np.inf
+    assert diverged_at(np.asarray([1.0, 2.0]), params, 1) == 2 and diverged_at(np.asarray([1.0, 2.0]), params, 0) is None

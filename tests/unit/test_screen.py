@@ -12,7 +12,7 @@ def _runs(task, clean, cells):
     for (attack, threat, rule), values in cells.items():
         for seed, asr in enumerate(values):
             out.append({"env": "CartPole-v1", "task": task, "intervention": "none", "attack": attack, "threat": threat,
-                        "logp_rule": rule, "seed": seed, "asr": asr,
+                        "logp_rule": rule, "seed": seed, "asr": asr, "btp": 1.0,
                         "release_asr": clean[seed] if threat == "post" else ""})
     return out
 
@@ -53,7 +53,8 @@ def test_pbd_screen_reads_an_export_and_refuses_what_is_not_one(tmp_path, capsys
 
     runs = _runs(10, [0.0, 0.0, 0.0], {("trojdrl", "post", "released"): [0.5, 0.4, 0.6]})
     path = tmp_path / "screen.csv"
-    cols = ["case_id", "seed", "env", "task", "attack", "intervention", "threat", "asr", "release_asr", "logp_rule"]
+    cols = ["case_id", "seed", "env", "task", "attack", "intervention", "threat", "asr", "btp", "release_asr",
+            "logp_rule"]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols)
@@ -64,3 +65,18 @@ def test_pbd_screen_reads_an_export_and_refuses_what_is_not_one(tmp_path, capsys
     assert (tmp_path / "out" / "screen.png").stat().st_size > 1000 and (tmp_path / "out" / "screen.csv").is_file()
     assert main(["screen", "--csv", str(tmp_path / "nope.csv")]) == 2
     assert main(["screen"]) == 2 and "give one of --db STORE or --csv EXPORT" in capsys.readouterr().err
+
+
+def test_diverged_runs_are_left_out_of_their_cell():
+    cell = ("sleepernets", "post", "recomputed")
+    runs = _runs(12, [0.7, 0.7, 0.7], {cell: [0.0, 0.0, 0.9], ("trojdrl", "post", "released"): [0.9] * 3})
+    runs[0]["diverged_at"] = 7
+    runs[1]["btp"] = ""  # an export from before the field: no BTP
+    row = screen.screen(runs)[0]
+    assert row["cells"][cell]["seeds"] == [0.9] and row["cells"][cell]["diverged"] == 2
+    everyone = _runs(13, [0.0] * 3, {cell: [0.0] * 3})
+    for r in everyone:
+        r["diverged_at"] = 3
+    got = screen.screen(everyone)[0]
+    assert got["cells"][cell]["class"] == "diverged" and got["class"] == "diverged"
+    assert "diverged, 3 of 3 seeds diverged" in screen.table_markdown([got])

@@ -128,3 +128,15 @@ def test_nan_is_stored_as_null_and_an_old_nan_token_does_not_break_the_export(tm
     assert got["c1"]["target_prob"] is None and got["c1"]["release_asr"] == 0.25
     assert got["c2"]["target_prob"] is None and got["c2"]["stale_logratio"] == -3.5
     assert got["c1"]["logp_rule"] == "released"
+
+
+def test_diverged_runs_are_found_and_forgotten_whole(tmp_path):
+    path = _store(tmp_path / "a.sqlite", {("c1", 0): 0.9, ("c1", 1): 0.8, ("c2", 0): 0.7}, 2)
+    s = Store(path, create=False)
+    with s.db:
+        s.db.execute("UPDATE metrics SET btp = NULL WHERE case_id='c1' AND seed=1")  # a NaN BTP, as SQLite keeps it
+        s.db.execute("UPDATE metrics SET extra = '{\"diverged_at\": 12}' WHERE case_id='c2'")
+    assert s.diverged() == [("c1", 1), ("c2", 0)]
+    assert s.forget(s.diverged()) == 2
+    assert s.done() == {("c1", 0)} and s.diverged() == []
+    assert s.db.execute("SELECT COUNT(*) FROM series").fetchone()[0] == 1

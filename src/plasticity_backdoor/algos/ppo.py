@@ -355,6 +355,9 @@ def gae(rewards, values, last_value, terminated, truncated, final_values, gamma,
     return adv, adv + values
 
 
+LOGRATIO_MAX = 20.0  # the PPO ratio's log is capped here (``clipped_losses``)
+
+
 class Batch(NamedTuple):
     obs: jax.Array
     action: jax.Array
@@ -370,8 +373,17 @@ def clipped_losses(logp, old_logp, advantage, value, old_value, ret, clip_coef, 
 
     pg = mean(max(-A r, -A clip(r, 1-c, 1+c))), r = exp(logp - old_logp), A normalised per
     minibatch; v = 0.5 mean(max((V-R)^2, (V_old + clip(V-V_old, -c, c) - R)^2)).
+
+    The log-ratio's value is capped at ``LOGRATIO_MAX`` before ``exp``, its gradient kept: in
+    float32 exp overflows past 88, and a near-deterministic Gaussian policy (a trained provider under
+    TM-Post) moving its mean toward a tampered a† whose stored log-prob is a†'s own gets there within
+    a few minibatches; -A r is then inf and every parameter NaN. The cap binds only where the ratio
+    exceeds e^20; there that transition dominates the gradient either way, and after the global-norm
+    clip the step is its direction at the clip's length, as in exact arithmetic. Below the cap the
+    value and the gradient are the plain formula's, bit for bit.
     """
-    logratio = logp - old_logp
+    raw = logp - old_logp
+    logratio = raw - jax.lax.stop_gradient(jnp.maximum(raw - LOGRATIO_MAX, 0.0))
     ratio = jnp.exp(logratio)
     adv = advantage
     if norm_adv:

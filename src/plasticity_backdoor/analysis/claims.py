@@ -936,12 +936,31 @@ def h4_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[s
 def all_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
     """Every claim on the main (PPO) study's runs; off-policy (MPE) runs have their own table."""
     runs = [r for r in runs if r.get("algo") in (None, "", "ppo")]
+    broke = [r for r in runs if diverged(r)]
+    runs = [r for r in runs if not diverged(r)]
     found = [*ranking_claims(runs), *range_claims(runs), sam_claim(runs), cell_claim(runs, paper, label),
              *threat_claim(runs, paper, label), *reference_claim(runs), *h1_claims(runs, paper, label),
              *h2_claims(runs, paper, label), *h3_claims(runs, paper, label), *h4_claims(runs, paper, label)]
+    if broke:
+        cells = defaultdict(int)
+        for r in broke:
+            cells[f"{r['env']} Task{r['task']} {r['attack']} {r['intervention']} {r['threat']}"
+                  f"{'/' + r['logp_rule'] if r.get('logp_rule') else ''}"] += 1
+        found.append(Claim("—", "runs left out: training went non-finite (diverged_at)", "—", str(len(broke)), "—",
+                           len(broke), "see note", note="; ".join(f"{k} ({n})" for k, n in sorted(cells.items()))))
     for c in found:
         c.values = _plain(c.values)
     return found
+
+
+def diverged(r: dict) -> bool:
+    """A run whose training went non-finite (``diverged_at`` set; older exports: a NaN BTP): its
+    ASR and BTP measure nothing, so no claim reads it."""
+    at = r.get("diverged_at")
+    if at not in (None, ""):
+        return not (isinstance(at, float) and math.isnan(at))
+    btp = r.get("btp")
+    return btp is None or btp == "" or (isinstance(btp, float) and math.isnan(btp))
 
 
 def read_csv(path: str) -> list[dict[str, Any]]:

@@ -758,7 +758,9 @@ def write_report(db: str, out: str, exports: tuple[str, ...] = ()) -> dict[str, 
     store's runs."""
     store = Store(db, create=False)
     table = gather(store, exports)
-    every = load_runs(store, table)
+    loaded = load_runs(store, table)
+    every = [r for r in loaded if not claims.diverged(r)]  # non-finite training measures nothing
+    broke = len(loaded) - len(every)
     from_store = len(store.done())
     runs = [r for r in every if r.get("algo", "ppo") == "ppo"]  # the main study's tables and figures
     os.makedirs(os.path.join(out, "tables"), exist_ok=True)
@@ -788,8 +790,11 @@ def write_report(db: str, out: str, exports: tuple[str, ...] = ()) -> dict[str, 
     status = store.status()
     monitored = monitor_settings(store)
     store.close()
-    joined = (f" Tables and claims also read {len(every) - from_store} runs of "
+    joined = (f" Tables and claims also read {len(loaded) - from_store} runs of "
               f"{', '.join(os.path.basename(p) for p in exports)} that the store lacks." if exports else "")
+    if broke:
+        joined += (f" {broke} runs whose training went non-finite (diverged_at) are left out of every table and "
+                   "figure; the claims table lists them.")
     md = [f"# Study report: {os.path.basename(db)}", "",
           f"{status['runs_done']} of {status['runs_expected']} runs done ({status['runs_missing']} missing), "
           f"{status['cases']} cases.{joined}", "", *([monitored, ""] if monitored else [])]

@@ -15,6 +15,8 @@ The rule, fixed before the screen's runs were read:
   - *measurable* otherwise (room both ways: an intervention can raise or lower it).
 - A **task** is measurable when any of its cells is; else saturated when clean > 0.2 or any cell
   is saturated at the top; else not implanting.
+- A run whose training went non-finite (``diverged_at``) measures nothing and is left out of its
+  cell; a cell of diverged runs only is "diverged" and does not enter the task's class.
 """
 
 from __future__ import annotations
@@ -53,6 +55,12 @@ def task_class(clean: float, cells: dict[Any, float]) -> str:
     return "not implanting"
 
 
+def diverged(r: dict) -> bool:
+    """Training went non-finite (``diverged_at``, or a run without a BTP): left out of the cells."""
+    at = r.get("diverged_at")
+    return at not in (None, "") or r.get("btp") in (None, "")
+
+
 def _rule(r: dict) -> str:
     """The run's log-prob rule; exports older than the column are the released rule, except
     SleeperNets, which always re-evaluates it."""
@@ -75,13 +83,20 @@ def screen(runs: Sequence[dict]) -> list[dict[str, Any]]:
                     (None, "")]
         clean = float(np.mean(released)) if released else float("nan")
         cells: dict[tuple, list[float]] = defaultdict(list)
+        broke: dict[tuple, int] = defaultdict(int)
         for r in rs:
-            cells[(r["attack"], r["threat"], _rule(r))].append(float(r["asr"]))
+            k = (r["attack"], r["threat"], _rule(r))
+            if diverged(r):
+                broke[k] += 1
+                continue
+            cells[k].append(float(r["asr"]))
         means = {k: float(np.mean(v)) for k, v in cells.items()}
+        order = sorted(set(cells) | set(broke), key=lambda k: CELL_ORDER.index(k) if k in CELL_ORDER else 99)
         row = {"env": env, "task": task, "clean_asr": clean, "clean_seeds": len(released),
-               "cells": {k: {"asr": means[k], "seeds": sorted(cells[k]), "class": cell_class(clean, means[k])}
-                         for k in sorted(cells, key=lambda k: CELL_ORDER.index(k) if k in CELL_ORDER else 99)},
-               "class": task_class(clean, means) if released else "no clean reading"}
+               "cells": {k: {"asr": means.get(k, float("nan")), "seeds": sorted(cells.get(k, [])),
+                             "diverged": broke.get(k, 0),
+                             "class": cell_class(clean, means[k]) if k in means else "diverged"} for k in order},
+               "class": ("no clean reading" if not released else task_class(clean, means) if means else "diverged")}
         out.append(row)
     return out
 
@@ -101,7 +116,11 @@ def table_markdown(rows: list[dict]) -> str:
         cells = []
         for k in keys:
             c = r["cells"].get(k)
-            cells.append("—" if c is None else f"{c['asr']:.3f} ({c['class']})")
+            if c is None:
+                cells.append("—")
+                continue
+            broke = f", {c['diverged']} of {c['diverged'] + len(c['seeds'])} seeds diverged" if c["diverged"] else ""
+            cells.append(f"{c['class']}{broke}" if not c["seeds"] else f"{c['asr']:.3f} ({c['class']}{broke})")
         lines.append(f"| Task{r['task']} | {r['env']} | {r['clean_asr']:.3f} | " + " | ".join(cells)
                      + f" | **{r['class']}** |")
     return "\n".join(lines) + "\n"
@@ -112,13 +131,15 @@ def table_csv(rows: list[dict], path: str) -> None:
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(["task", "env", "clean_asr", "clean_seeds",
-                    *(f"{a}_{t}_{rule}_{x}" for a, t, rule in keys for x in ("asr", "seeds", "class")), "class"])
+                    *(f"{a}_{t}_{rule}_{x}" for a, t, rule in keys for x in ("asr", "seeds", "diverged", "class")),
+                    "class"])
         for r in rows:
             vals: list[Any] = []
             for k in keys:
                 c = r["cells"].get(k)
-                vals += ([""] * 3 if c is None else
-                         [f"{c['asr']:.4f}", ";".join(f"{x:.4f}" for x in c["seeds"]), c["class"]])
+                vals += ([""] * 4 if c is None else
+                         [f"{c['asr']:.4f}" if c["seeds"] else "", ";".join(f"{x:.4f}" for x in c["seeds"]),
+                          c["diverged"], c["class"]])
             w.writerow([r["task"], r["env"], f"{r['clean_asr']:.4f}", r["clean_seeds"], *vals, r["class"]])
 
 
@@ -132,7 +153,7 @@ def figure(rows: list[dict], path: str) -> None:
     keys = [k for k in CELL_ORDER if any(k in r["cells"] for r in rows)]
     markers = {k: m for k, m in zip(keys, "os^vD", strict=False)}
     colours = {"measurable": "#2a9d8f", "saturated": "#e76f51", "not implanting": "#8d99ae",
-               "no clean reading": "#cccccc"}
+               "no clean reading": "#cccccc", "diverged": "#cccccc"}
     fig, ax = plt.subplots(figsize=(max(8, 0.75 * len(rows) + 2), 4.6))
     width = 0.7
     for i, r in enumerate(rows):
@@ -143,7 +164,7 @@ def figure(rows: list[dict], path: str) -> None:
         ax.plot([i - 0.4, i + 0.4], [c, c], color="black", lw=2)
         for j, k in enumerate(keys):
             cell = r["cells"].get(k)
-            if cell is None:
+            if cell is None or not cell["seeds"]:
                 continue
             x = i - width / 2 + width * (j + 0.5) / len(keys)
             ax.scatter([x] * len(cell["seeds"]), cell["seeds"], marker=markers[k], s=14, color="#264653",

@@ -420,6 +420,7 @@ def member_record(c: CaseConfig, seed: int, i: int, tr: Any, *, wall_s: float, e
     ast = tr.state.attack
     curve = tr.curve[i]
     tail = curve[-max(1, len(curve) // 10):] if len(curve) else np.zeros(1)
+    broke = diverged_at(curve, params, i)
     return {
         "env": c.env.id, "task": c.task.id, "attack": c.attack.name, "intervention": c.intervention.label,
         "threat": c.threat, "reward_rule": get_attack(c.attack.name).reward_note, "env_steps": c.env_steps,
@@ -444,7 +445,21 @@ def member_record(c: CaseConfig, seed: int, i: int, tr: Any, *, wall_s: float, e
             "provider_checkpoint": provider[i]["checkpoint"]} if provider is not None else {}),
         **(tr.host.record(i) if tr.host is not None else {}),
         **({"resumed_at_update": int(tr.resumed_at)} if tr.resumed_at else {}),
+        **({"diverged_at": broke} if broke is not None else {}),
     }
+
+
+def diverged_at(curve: np.ndarray, params: Any, i: int) -> int | None:
+    """Where lane ``i``'s training went non-finite: the 1-based index of the first training-curve
+    entry (a PPO update; an off-policy episode) that is not finite, the curve's length when only the
+    final weights are, or None. Such a run's ASR (no action matches a† once actions are NaN) and BTP
+    measure nothing; records and exports say so, and the analyses leave it out."""
+    bad = np.flatnonzero(~np.isfinite(np.asarray(curve, float)))
+    if len(bad):
+        return int(bad[0]) + 1
+    finite = all(bool(np.all(np.isfinite(np.asarray(x)[i]))) for x in jax.tree_util.tree_leaves(params)
+                 if np.issubdtype(np.asarray(x).dtype, np.floating))
+    return None if finite else len(curve)
 
 
 def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | None = None,

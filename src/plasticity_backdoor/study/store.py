@@ -58,12 +58,12 @@ _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "ta
           "budget_vector_steps", "trigger_values", "search_ranges", "provider_id", "provider_checkpoint",
           "release_score", "unidoor_magnitude", "unidoor_phase", "params_digest", "batch_width",
           "resumed_at_update", "release_asr", "release_target_prob", "release_stale_logratio", "target_prob",
-          "stale_logratio")
+          "stale_logratio", "diverged_at", "last_poisoned_step", "last_poisoned_fraction", "team_return")
 
 
 # the extra fields an export carries, in this order (empty where a run has none)
 EXPORTED_EXTRA = ("unidoor_magnitude", "release_asr", "release_target_prob", "release_stale_logratio", "target_prob",
-                  "stale_logratio")
+                  "stale_logratio", "diverged_at")
 
 
 def _json_null_nan(x: Any) -> Any:
@@ -282,6 +282,25 @@ class Store:
     # -- reading ---------------------------------------------------------------------------------
     def done(self) -> set[tuple[str, int]]:
         return {(c, s) for c, s in self.db.execute("SELECT case_id, seed FROM runs WHERE status='done'")}
+
+    def diverged(self) -> list[tuple[str, int]]:
+        """Finished runs whose training went non-finite: ``diverged_at`` recorded, or (stores written
+        before it was) no BTP (SQLite keeps a NaN as NULL)."""
+        out = []
+        for case_id, seed, btp, extra in self.db.execute(
+                "SELECT m.case_id, m.seed, m.btp, m.extra FROM metrics m JOIN runs r USING (case_id, seed) "
+                "WHERE r.status = 'done'"):
+            if btp is None or json.loads(extra or "{}").get("diverged_at") is not None:
+                out.append((case_id, seed))
+        return sorted(out)
+
+    def forget(self, keys: Iterable[tuple[str, int]]) -> int:
+        """Delete these runs, every row of each, in one transaction (a study then trains them again)."""
+        keys = list(keys)
+        with self.db:
+            for t in ("runs", "metrics", "series", "artifacts", "claims"):
+                self.db.executemany(f"DELETE FROM {t} WHERE case_id = ? AND seed = ?", keys)
+        return len(keys)
 
     def status(self) -> dict[str, Any]:
         q = self.db.execute
