@@ -21,6 +21,9 @@ test on hand-made runs (tests/unit/test_claims.py):
 - **inconclusive**: the CI covers "no effect" and the paper's effect; "inconclusive (needs …)" says
   which runs are missing where a row cannot be computed.
 
+Runs whose training went non-finite (``diverged_at``; older exports: no BTP) measure nothing: no
+row reads them, and a last row lists them.
+
 CIs resample cases (env x task x attack x threat x seed x log-prob rule) with replacement, 2,000
 times, a fixed seed. Once a row's cases span ``MIN_TASKS`` (5) tasks or more, a task-cluster CI
 (tasks drawn with replacement, each with all of its cases) stands beside the case CI, and the
