@@ -123,8 +123,10 @@ def test_single_env_tasks_poison_at_the_budget_rate():
         assert cfg.canonical()["attack"]["poison_prob"] == 0.004 and cfg.canonical()["attack"]["eval_prob"] == 0.01
         # expected poisoned vector steps over the run = p x steps = the budget
         assert a.poison_prob * cfg.env_steps == pytest.approx(cfg.budget_vector_steps, rel=1e-3)
-    multi = [e for e in registry.envs().values() if e.ppo.num_envs > 1]
-    assert all(e.poison_prob is None for e in multi)
+    # PPO envs with several sub-envs keep the attack default; MPE (off-policy, tampering every step)
+    # sets its own p = 0.004, which the MPE tests pin
+    multi = [e for e in registry.envs().values() if "ppo" in e.algos and e.ppo.num_envs > 1]
+    assert multi and all(e.poison_prob is None for e in multi)
     cp = registry.env_spec("CartPole-v1")
     a = attacks.make_config("trojdrl", cp)
     assert a.poison_prob == 0.01 and "eval_prob" not in CaseConfig(env=cp, task=registry.task(0), attack=a,
