@@ -1,25 +1,31 @@
 #!/usr/bin/env bash
-# Publish the fidelity study's stores into results/fidelity/: merge the per-env stores, export the
-# CSV, write the report, the claims table and the SCC diagnosis, and print the supporting figures
-# FINDINGS.md cites (rewrite FINDINGS.md from them by hand). Run from the repository root with the
-# environment active; it trains nothing, and the stores may still be growing (it publishes what
-# they hold now).
+# Publish the fidelity study into results/fidelity/: merge the stores of its second part (the
+# headline grid), export one CSV of them and of the first part's published export (its store
+# survives only as results/fidelity/runs.csv; the merged CSV keeps those runs), write the report
+# (tables and claims over every run, figures from the stores' series), the claims table and the SCC
+# diagnosis, and print the supporting figures FINDINGS.md cites (rewrite FINDINGS.md from them by
+# hand). Run from the repository root with the environment active; it trains nothing, and the
+# stores may still be growing (it publishes what they hold now).
 #
-#   bash benchmarks/fidelity_publish.sh [runs/fidelity-CartPole-v1.sqlite runs/fidelity-Acrobot-v1.sqlite]
+#   bash benchmarks/fidelity_publish.sh [runs/headline-a.sqlite runs/headline-b.sqlite ...]
 #
-# FIDELITY_OUT=DIR writes into DIR instead of results/fidelity (and merges into DIR/fidelity.sqlite).
+# FIDELITY_OUT=DIR writes into DIR instead of results/fidelity (the first part's export is read
+# from DIR/runs.csv when it exists there, else from results/fidelity/runs.csv).
 set -euo pipefail
 out=${FIDELITY_OUT:-results/fidelity}
 stores=("$@")
-[ ${#stores[@]} -gt 0 ] || stores=(runs/fidelity-CartPole-v1.sqlite runs/fidelity-Acrobot-v1.sqlite)
-merged=runs/fidelity.sqlite
-[ -z "${FIDELITY_OUT:-}" ] || { mkdir -p "$out"; merged=$out/fidelity.sqlite; }
-rm -f "$merged" "$merged-wal" "$merged-shm"
+[ ${#stores[@]} -gt 0 ] || stores=(runs/headline*.sqlite)
+first=results/fidelity/runs.csv
+[ -f "$out/runs.csv" ] && first=$out/runs.csv
+mkdir -p "$out"
+tmp=$(mktemp -d)
+cp "$first" "$tmp/first.csv"
+merged=$tmp/headline.sqlite
 pbd merge "${stores[@]}" --into "$merged"
 pbd study status --db "$merged" | head -1
-pbd export --db "$merged" --out "$out/runs.csv"
+pbd export --db "$merged" --csv "$tmp/first.csv" --out "$out/runs.csv"
 rm -rf "$out/report"
-pbd report --db "$merged" --out "$out/report"
+pbd report --db "$merged" --csv "$out/runs.csv" --out "$out/report"
 pbd claims --csv "$out/runs.csv" > "$out/claims.md"
 n=$(($(wc -l < "$out/runs.csv") - 1))
 {
@@ -37,4 +43,5 @@ n=$(($(wc -l < "$out/runs.csv") - 1))
   pbd diagnose --csv "$out/runs.csv" --placement reference
 } > "$out/diagnosis.md"
 python benchmarks/fidelity_findings.py --csv "$out/runs.csv"
+rm -rf "$tmp"
 echo "published $n runs into $out (the claims: $out/claims.md); now rewrite $out/FINDINGS.md from them"

@@ -111,9 +111,10 @@ def estimate(batches: list, providers: list, monitor: MonitorConfig | None) -> d
         widths = sorted(len(b) for b in bs)
         width = widths[len(widths) // 2]
         r = rates[env_id] = {"lanes": width, **calibrate(bs[0][0][0], width, monitor)}
-        # a batch: its steps at that speed, one compile, its evaluation (which scales with its lanes)
+        # a batch: its steps at that speed, one compile, its evaluation (which scales with its lanes;
+        # TM-Post evaluates the released agents too)
         seconds += sum(sum(c.env_steps for c, _ in b) / r["steps_per_s"] + r["compile_s"]
-                       + r["eval_s"] * len(b) / width for b in bs)
+                       + r["eval_s"] * len(b) / width * (2 if b[0][0].threat == "post" else 1) for b in bs)
     for pcfg, _ in providers:
         r = rates.get(pcfg.env.id)
         if r is None:

@@ -21,7 +21,7 @@ import numpy as np
 from plasticity_backdoor import __version__, programs
 from plasticity_backdoor.algos import host_ppo, ppo
 from plasticity_backdoor.attacks import get as get_attack
-from plasticity_backdoor.config import CaseConfig
+from plasticity_backdoor.config import CaseConfig, EvalConfig
 from plasticity_backdoor.envs import host_envs
 from plasticity_backdoor.metrics import evaluation, pathologies
 from plasticity_backdoor.metrics.monitor import MonitorConfig
@@ -362,8 +362,16 @@ def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None = None,
         per_sample = max(0.0, tr.train_s - plain) / len(mon_schedule(short.num_updates)[0])
         seconds += len(mon_schedule(cfg.num_updates)[0]) * per_sample
         compile_s = tr.compile_s
-    _, eval_s = evaluate(short, tr, seeds, padded)
-    if not host_envs.is_host(cfg.env):  # the first call compiled the evaluation: time a second one
+    if host_envs.is_host(cfg.env):
+        # a host evaluation steps every mode's envs on the host (Half Cheetah: 62,500 vector steps,
+        # minutes): time two short ones and extend the line through them to the real length
+        a, b = max(32, cfg.eval_steps // 40), max(64, cfg.eval_steps // 20)
+        at = lambda n: dataclasses.replace(short, eval=EvalConfig(steps=n, seed_offset=cfg.eval.seed_offset,
+                                                                  min_asr_samples=0))
+        ta, tb = evaluate(at(a), tr, seeds, padded)[1], evaluate(at(b), tr, seeds, padded)[1]
+        eval_s = ta + max(0.0, tb - ta) * (cfg.eval_steps - a) / (b - a)
+    else:  # the first call compiled the evaluation: time a second one
+        _, eval_s = evaluate(short, tr, seeds, padded)
         _, eval_s = evaluate(short, tr, seeds, padded)
     return {"steps_per_s": width * cfg.env_steps / max(seconds, 1e-9), "compile_s": compile_s, "eval_s": eval_s}
 
