@@ -644,6 +644,11 @@ def cmd_study(args: argparse.Namespace) -> int:
               f"{res['programs_compiled']} programs compiled in {res['compile_s']:,.0f} s); "
               f"{res['runs_skipped_done']} were already in the store"
               + (f", {res['runs_elsewhere']} taken by another process sharing it" if res.get("runs_elsewhere") else ""))
+    if res.get("runs_held_elsewhere"):
+        print(f"pbd study: {res['runs_held_elsewhere']} runs of this grid are still held by another live process "
+              f"sharing {args.db}; the grid is complete when it ends (if it dies, run this command again)",
+              file=sys.stderr)
+        return 3
     return 0
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -153,13 +152,13 @@ def test_batches_are_even_and_no_wider_than_memory_allows(tmp_path, monkeypatch)
 def test_batched_study_equals_cases_run_alone(tmp_path, capsys):
     from plasticity_backdoor.study.execute import run_study
     from plasticity_backdoor.study.runner import run_case
-    from plasticity_backdoor.study.store import Store
+    from plasticity_backdoor.study.store import Store, process_owner
 
     exp = grids.expand(grids.load(_grid_file(tmp_path)), "smoke", grids.Filters(tasks=(0, 2)), seeds=2,
                        budget_fraction=0.003)
     store = Store(str(tmp_path / "s.sqlite"))
     held = (exp.cases[1].case_id, 1)  # claimed by another live process sharing the store: left to it
-    store.claim([held], f"{socket.gethostname()}:{os.getppid()}")
+    store.claim([held], process_owner(os.getppid()))
     res = run_study(exp, store, progress=False)
     assert (res["runs_run"], res["runs_elsewhere"], res["batches"]) == (3, 1, 1)  # two tasks x two seeds, one program
     for cfg in exp.cases:
@@ -318,3 +317,70 @@ def test_ray_executor_gives_the_local_metrics(tmp_path):
     local = sqlite3.connect(tmp_path / "local.sqlite").execute(q).fetchall()
     ray_rows = sqlite3.connect(tmp_path / "ray.sqlite").execute(q).fetchall()
     assert len(local) == 2 and local == ray_rows
+
+
+def test_a_survivor_trains_the_runs_whose_claims_lapsed_and_reports_those_still_held(tmp_path, capsys):
+    """Another process holds the first batch, so this one skips it; that process then dies (here,
+    after this one's first batch): before stopping, this one plans the lapsed runs again and
+    finishes the grid. While the holder lives, the runs it holds are counted and the CLI exits 3."""
+    from plasticity_backdoor.study.execute import run_study
+    from plasticity_backdoor.study.store import Store, process_owner
+
+    exp = grids.expand(grids.load(_grid_file(tmp_path)), "smoke", grids.Filters(tasks=(0, 2)), seeds=2,
+                       budget_fraction=0.003)
+    first = [(exp.cases[0].case_id, sd) for sd in exp.seeds]
+    for db, dies in (("dies.sqlite", True), ("lives.sqlite", False)):
+        holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+        try:
+            store = Store(str(tmp_path / db))
+            assert store.claim(first, process_owner(holder.pid)) == first
+
+            def kill_holder(_results, holder=holder, dies=dies):
+                if dies and holder.poll() is None:
+                    holder.kill()
+                    holder.wait()
+
+            res = run_study(exp, store, progress=False, max_batch=2, on_batch=kill_holder)
+            if dies:
+                assert (res["runs_run"], res["runs_held_elsewhere"], res["batches"]) == (4, 0, 2)
+                assert store.db.execute("SELECT COUNT(*), COUNT(DISTINCT case_id || seed) FROM runs").fetchone() == (4, 4)
+            else:
+                assert (res["runs_run"], res["runs_elsewhere"], res["runs_held_elsewhere"]) == (2, 2, 2)
+                capsys.readouterr()
+                argv = ["study", "--grid", _grid_file(tmp_path), "--scale", "smoke", "--tasks", "0,2", "--seeds", "2",
+                        "--budget-fraction", "0.003", "--db", store.path, "--no-monitor", "--quiet"]
+                assert main(argv) == 3
+                err = capsys.readouterr().err
+                assert "2 runs of this grid are still held by another live process" in err
+        finally:
+            holder.kill()
+            holder.wait()
+
+
+def test_the_in_flight_checkpoint_outlives_a_kill_before_the_runs_are_stored(tmp_path, monkeypatch):
+    """A study killed after its batch trained but before its rows were written resumes the batch
+    from its checkpoint, not from update 0: the file goes only once the runs are in the store."""
+    from plasticity_backdoor.study import inflight
+    from plasticity_backdoor.study.execute import run_study
+    from plasticity_backdoor.study.store import Store
+
+    exp = grids.expand(grids.load(_grid_file(tmp_path)), "smoke", grids.Filters(tasks=(1,)), seeds=2,
+                       budget_fraction=0.003)
+    store = Store(str(tmp_path / "s.sqlite"))
+
+    class Killed(Exception):
+        pass
+
+    def die(*_a, **_k):
+        raise Killed
+
+    monkeypatch.setattr(Store, "write", die)
+    with pytest.raises(Killed):
+        run_study(exp, store, progress=False)
+    monkeypatch.undo()
+    folder = inflight.folder(store.path)
+    assert len(list(folder.glob("*.npz"))) == 1 and store.db.execute("SELECT COUNT(*) FROM runs").fetchone() == (0,)
+    assert run_study(exp, store, progress=False)["runs_run"] == 2
+    at = store.db.execute("SELECT json_extract(extra, '$.resumed_at_update') FROM metrics").fetchall()
+    assert at and all(a is not None and a > 0 for (a,) in at)
+    assert list(folder.glob("*.npz")) == []

@@ -34,12 +34,31 @@ def test_a_checkpoint_round_trips_its_state_logs_and_clock(tmp_path):
     assert not ck.path.exists()
 
 
-def test_another_batch_or_other_code_has_another_checkpoint(tmp_path, monkeypatch):
+def test_another_batch_has_another_checkpoint(tmp_path):
     a = inflight.InFlight(tmp_path, _members(("a" * 16, 0), ("b" * 16, 1)))
     assert inflight.InFlight(tmp_path, _members(("a" * 16, 0), ("b" * 16, 2))).path != a.path
     assert inflight.InFlight(tmp_path, _members(("a" * 16, 0), ("b" * 16, 1))).path == a.path
-    monkeypatch.setattr(inflight, "code_digest", lambda: "edited")
-    assert inflight.InFlight(tmp_path, _members(("a" * 16, 0), ("b" * 16, 1))).path != a.path
+
+
+@pytest.mark.parametrize("other", ["program", "cpu", "code"])
+def test_a_checkpoint_of_another_program_cpu_or_code_restarts_the_batch_saying_why(tmp_path, monkeypatch, capsys,
+                                                                                   other):
+    """The same members on another compiled program (a monitor turned on: other static settings),
+    another CPU (XLA compiled for its features) or edited code: the saved state would not go on the
+    same way, so the batch starts over, with one line naming which."""
+    members = _members(("a" * 16, 0), ("b" * 16, 1))
+    inflight.InFlight(tmp_path, members, program="ppo-a").save(_state(), {}, done=1, train_s=1.0)
+    assert inflight.InFlight(tmp_path, members, program="ppo-a").restore(_state()) is not None  # the same: resumed
+    if other == "cpu":
+        monkeypatch.setattr(inflight, "cpu_id", lambda: "cpu:cpu Another CPU 000000000000")
+    if other == "code":
+        monkeypatch.setattr(inflight, "code_digest", lambda: "edited")
+    ck = inflight.InFlight(tmp_path, members, program="ppo-b" if other == "program" else "ppo-a")
+    assert ck.restore(_state()) is None
+    err = capsys.readouterr().err.strip().splitlines()
+    said = {"program": "another compiled program", "cpu": "another CPU", "code": "other code"}[other]
+    assert len(err) == 1 and said in err[0] and "starts from update 0" in err[0]
+    assert not ck.path.exists()
 
 
 @pytest.mark.parametrize("damage", ["bytes", "shape", "truncated"])

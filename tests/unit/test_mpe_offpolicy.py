@@ -308,7 +308,7 @@ def test_an_offpolicy_batch_killed_mid_training_resumes_bit_for_bit(tmp_path, mo
     monkeypatch.undo()
     assert len(list((tmp_path / "b").glob("*.npz"))) == 1
     resumed = offpolicy.run_members(members, inflight=inflight.InFlight(tmp_path / "b", members))
-    assert list((tmp_path / "b").glob("*.npz")) == []
+    assert len(list((tmp_path / "b").glob("*.npz"))) == 1  # kept: the study removes it once the runs are stored
     for w, r in zip(whole, resumed, strict=True):
         assert r["resumed_at_update"] > 0 and "resumed_at_update" not in w
         for key in ("params_digest", "train_curve", "td_final", "asr", "btp", "score_inactive"):

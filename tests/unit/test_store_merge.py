@@ -61,7 +61,6 @@ def test_merge_refuses_bad_input_and_writes_nothing(tmp_path, capsys):
 
 def test_claims_split_runs_between_processes_sharing_a_store(tmp_path):
     import os
-    import socket
     import subprocess
     import sys
     import time
@@ -69,10 +68,9 @@ def test_claims_split_runs_between_processes_sharing_a_store(tmp_path):
     from plasticity_backdoor.study import store as st
 
     s = Store(str(tmp_path / "s.sqlite"))
-    here = socket.gethostname()
-    me, live = f"{here}:{os.getpid()}", f"{here}:{os.getppid()}"
+    me, live = st.process_owner(), st.process_owner(os.getppid())
     gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    dead = f"{here}:{int(gone.stdout)}"
+    dead = st.process_owner(int(gone.stdout))
     keys = [("c", i) for i in range(6)]
     assert s.claim(keys[:2], live) == keys[:2]  # another live process holds 0 and 1
     assert s.claim(keys[2:3], dead) == keys[2:3]  # a process that has exited held 2
@@ -90,15 +88,39 @@ def test_claims_split_runs_between_processes_sharing_a_store(tmp_path):
     assert s.db.execute("SELECT COUNT(*) FROM claims WHERE seed = 0").fetchone()[0] == 0  # written: unclaimed
 
 
+def test_a_pid_in_another_pid_namespace_is_judged_by_its_heartbeat(tmp_path):
+    """Two containers with one hostname (and even one kernel) have separate pid namespaces: a pid
+    this process cannot see there says nothing of that process, so its claim holds while it is
+    renewed; so does one written the old way (host:pid), whose namespace is unknown."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from plasticity_backdoor.study import store as st
+
+    gone = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                              text=True).stdout)
+    here, now = socket.gethostname(), time.time()
+    assert st.machine_id()  # Linux: boot id and pid namespace
+    assert not st.owner_alive(st.process_owner(gone), now, now)  # our namespace, pid gone: dead at once
+    for other in (f"{here}:{st.machine_id()[:-1]}x:{gone}", f"{here}:{gone}", f"{here}:-:{gone}"):
+        assert st.owner_alive(other, now, now), other
+        assert not st.owner_alive(other, now - st.CLAIM_STALE_S, now), other  # its heartbeat stopped
+    s = Store(str(tmp_path / "s.sqlite"))
+    with s.db:
+        s.db.execute("INSERT INTO claims VALUES ('c', 0, ?, ?)", (f"{here}:{st.machine_id()[:-1]}x:{gone}", now))
+    assert s.claim([("c", 0), ("c", 1)], st.process_owner()) == [("c", 1)]
+
+
 def test_a_claim_lapses_unless_its_process_renews_it(tmp_path):
     import os
-    import socket
     import time
 
     from plasticity_backdoor.study import store as st
 
     s = Store(str(tmp_path / "s.sqlite"))
-    live = f"{socket.gethostname()}:{os.getppid()}"  # a live pid whose claim is old: its host was reused
+    live = st.process_owner(os.getppid())  # a live pid whose claim is old: its host was reused
     with s.db:
         s.db.execute("INSERT INTO claims VALUES ('c', 0, ?, ?)", (live, time.time() - st.CLAIM_STALE_S - 1))
     me = st.process_owner()

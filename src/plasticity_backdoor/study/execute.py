@@ -45,13 +45,17 @@ def plan(exp: Expanded, done: set[tuple[str, int]], monitor: MonitorConfig | Non
     """Batches of pending (case, seed) members, largest groups first, the groups of one compiled
     program next to each other (the runner keeps it between them); each at most ``max_batch`` wide
     and no wider than fits in this machine's memory (``resources``)."""
+    pending = [(cfg, sd) for cfg in exp.cases for sd in exp.seeds if (cfg.case_id, sd) not in done]
+    return plan_members(pending, monitor, max_batch)
+
+
+def plan_members(pending: list[tuple[CaseConfig, int]], monitor: MonitorConfig | None,
+                 max_batch: int = 64) -> list[list[tuple[CaseConfig, int]]]:
+    """``plan`` of these (case, seed) members (in case order, as ``plan`` lists them)."""
     groups: dict[Any, list[tuple[CaseConfig, int]]] = {}
-    for cfg in exp.cases:
-        pending = [(cfg, sd) for sd in exp.seeds if (cfg.case_id, sd) not in done]
-        if not pending:
-            continue
+    for cfg, sd in pending:
         sig = algos.signature(cfg, monitor)
-        groups.setdefault(sig if sig is not None else ("own", cfg.case_id), []).extend(pending)
+        groups.setdefault(sig if sig is not None else ("own", cfg.case_id), []).append((cfg, sd))
     families: dict[Any, list[list[tuple[CaseConfig, int]]]] = {}  # groups of one compiled program
     for sig, members in groups.items():
         families.setdefault(sig if sig[0] == "own" else algos.program(sig), []).append(members)
@@ -274,7 +278,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
         algos.host_loop(pcfg.algo).provider_agents(
             zoo, pcfg, sorted(seeds), p_prog.stage(pcfg, missing) if p_prog is not None and missing else None)
     prog = StudyProgress(pending, steps_total) if progress and pending else None  # its clock starts after providers
-    written = elsewhere = 0
+    written = ran = held = 0
 
     def finished(members, results):
         nonlocal written
@@ -296,28 +300,51 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
         ckpts = inflight.folder(store.path)
         inflight.prune(ckpts, done)
         stop_beat = store.heartbeat(owner)
+        key = lambda m: (m[0].case_id, m[1])
         try:
-            for members in batches:
-                mine = set(store.claim([(c.case_id, sd) for c, sd in members], owner))
-                if len(mine) < len(members):  # done or claimed by another process sharing the store
-                    gone = [m for m in members if (m[0].case_id, m[1]) not in mine]
-                    elsewhere += len(gone)
-                    if prog is not None:
-                        prog.skip(len(gone), sum(c.env_steps for c, _ in gone))
-                    members = [m for m in members if (m[0].case_id, m[1]) in mine]
-                    if not members:
-                        continue
-                last = _run_batch(members, last, monitor, prog, zoo, agents, finished,
-                                  inflight.InFlight(ckpts, members))
+            skipped: list = []
+            while batches:
+                for members in batches:
+                    mine = set(store.claim([key(m) for m in members], owner))
+                    if len(mine) < len(members):  # done or claimed by another process sharing the store
+                        gone = [m for m in members if key(m) not in mine]
+                        skipped += gone
+                        if prog is not None:
+                            prog.skip(len(gone), sum(c.env_steps for c, _ in gone))
+                        members = [m for m in members if key(m) in mine]
+                        if not members:
+                            continue
+                    last = _run_batch(members, last, monitor, prog, zoo, agents, finished,
+                                      inflight.InFlight(ckpts, members, program_of(members, monitor)))
+                    ran += len(members)
+                # before stopping: the runs another process took and has since dropped (it died, its
+                # claims lapsed) are planned again, so a survivor finishes the grid
+                stored = store.done()
+                skipped = [m for m in skipped if key(m) not in stored]
+                free = set(store.unclaimed([key(m) for m in skipped], owner))
+                again = [m for m in skipped if key(m) in free]
+                skipped = [m for m in skipped if key(m) not in free]
+                batches = plan_members(again, monitor, max_batch)
+                if prog is not None and again:
+                    prog.skip(-len(again), -sum(c.env_steps for c, _ in again))
+            held = len(skipped)
         finally:
             stop_beat()
             store.release(owner)
     compiled = programs.compiles()
-    return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": pending - elsewhere,
-            "runs_skipped_done": exp.runs - pending, "runs_elsewhere": elsewhere,
+    if executor == "ray":
+        ran = pending
+    return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": ran,
+            "runs_skipped_done": exp.runs - pending, "runs_elsewhere": pending - ran, "runs_held_elsewhere": held,
             "batches": written, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0,
             "programs_compiled": compiled["programs"] - compiled0["programs"],
             "compile_s": round(compiled["compile_s"] - compiled0["compile_s"], 3)}
+
+
+def program_of(members: list, monitor: MonitorConfig | None) -> str:
+    """The compiled program a batch trains, as text for its in-flight checkpoint (a checkpoint of
+    other static settings, such as a monitor turned on, must not resume into it)."""
+    return repr(algos.program(algos.signature(members[0][0], monitor)) or ("own", members[0][0].case_id))
 
 
 def _run_batch(members: list, last: Any, monitor: MonitorConfig | None, prog: StudyProgress | None, zoo: Any,
@@ -329,4 +356,6 @@ def _run_batch(members: list, last: Any, monitor: MonitorConfig | None, prog: St
         runner.release_compiled()
     within = prog.within(sum(c.env_steps for c, _ in members)) if prog is not None else None
     finished(members, algos.run_members(members, within, zoo=zoo, monitor=monitor, agents=agents, inflight=ckpt))
+    if ckpt is not None:  # only now that every run of the batch is in the store
+        ckpt.discard()
     return program

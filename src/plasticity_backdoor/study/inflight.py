@@ -4,10 +4,12 @@ killed mid-batch resumes that batch at its last chunk instead of update 0 (a fid
 
 A checkpoint is one ``.npz`` beside the store (``<db>.inflight/``), written atomically, holding
 the batch's state leaves, its per-chunk logs (training curve, TD losses) and a JSON header. It
-resumes only the same batch under the same code: its name is a digest of the members
-(case id, seed), this package's source and the library versions, and every leaf must match the
-fresh state's shape and dtype and the header's sha256. Anything else, it is set aside with one
-line on stderr and the batch starts from update 0; nothing is ever unpickled. Resuming is exact:
+resumes only the same batch on the same program: its name is a digest of the members (case id,
+seed); its header names the compiled program (the static config), the CPU it was compiled for,
+this package's source and the library versions, and all four must be this process's; every leaf
+must match the fresh state's shape and dtype and the header's sha256. Anything else, it is set
+aside with one line on stderr saying why and the batch starts from update 0; nothing is ever
+unpickled. Resuming is exact:
 the chunk is a pure function of (dyn, state, update), so a resumed run's weights are the same bits
 as an uninterrupted one's (``tests/unit/test_inflight.py``). Batches whose attack acts from the
 host between chunks (UNIDOOR's controller) or whose env is a host env keep Python state outside
@@ -28,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-FORMAT = 1
+FORMAT = 2
 
 
 @functools.lru_cache(maxsize=1)
@@ -42,6 +44,28 @@ def code_digest() -> str:
             h.update(str(p.relative_to(root)).encode())
             h.update(p.read_bytes())
     return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_id() -> str:
+    """The processor XLA compiled for: its model and a digest of its feature flags (XLA's CPU code
+    uses the features it finds, so another CPU's program, or its rounding, need not be ours)."""
+    import platform
+
+    import jax
+
+    model, flags = platform.machine(), ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            k, _, v = (x.strip() for x in line.partition(":"))
+            if k == "model name" and model == platform.machine():
+                model = v
+            elif k in ("flags", "Features") and not flags:
+                flags = hashlib.sha256(" ".join(sorted(v.split())).encode()).hexdigest()[:12]
+    except OSError:
+        pass
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')} {model} {flags}".strip()
 
 
 def folder(db_path: str | os.PathLike) -> Path:
@@ -59,14 +83,16 @@ def _digest(arrays: Sequence[np.ndarray]) -> str:
 class InFlight:
     """The checkpoint of one batch (``members``: its real (case, seed) pairs, before padding)."""
 
-    def __init__(self, root: str | os.PathLike, members: Sequence[tuple[Any, int]]) -> None:
+    def __init__(self, root: str | os.PathLike, members: Sequence[tuple[Any, int]], program: str = "") -> None:
         from plasticity_backdoor.study.runner import versions
 
         self.root = Path(root)
         self.members = [[c.case_id, int(sd)] for c, sd in members]
-        ident = {"format": FORMAT, "members": self.members, "code": code_digest(), "versions": versions()}
-        self.key = hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:24]
+        self.key = hashlib.sha256(json.dumps({"format": FORMAT, "members": self.members}).encode()).hexdigest()[:24]
         self.path = self.root / f"{self.key}.npz"
+        # what must be this process's for the saved state to go on the same way
+        self.made_by = {"program": hashlib.sha256(program.encode()).hexdigest()[:16], "cpu": cpu_id(),
+                        "code": code_digest(), "versions": versions()}
 
     def save(self, state: Any, logs: dict[str, list[np.ndarray]], done: int, train_s: float, total: int = 0) -> None:
         """Write the state after ``done`` of ``total`` updates, with each log's chunks joined on axis 1."""
@@ -74,7 +100,7 @@ class InFlight:
 
         leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
         joined = {k: np.concatenate(v, axis=1) for k, v in logs.items() if v}
-        meta = {"format": FORMAT, "key": self.key, "members": self.members, "done": int(done),
+        meta = {"format": FORMAT, "key": self.key, "members": self.members, **self.made_by, "done": int(done),
                 "total": int(total), "train_s": float(train_s), "leaves": len(leaves), "logs": sorted(joined),
                 "sha256": _digest(leaves + [joined[k] for k in sorted(joined)]),
                 "written": time.strftime("%Y-%m-%dT%H:%M:%S")}
@@ -98,6 +124,12 @@ class InFlight:
                 meta = json.loads(str(z["meta"]))
                 if meta.get("format") != FORMAT or meta.get("key") != self.key or meta.get("members") != self.members:
                     raise ValueError("written for another batch")
+                for what, label in (("program", "another compiled program (other static settings)"),
+                                    ("cpu", "another CPU"), ("code", "other code"),
+                                    ("versions", "other library versions")):
+                    if meta.get(what) != self.made_by[what]:
+                        raise ValueError(f"written by {label}: {meta.get(what)!r}, here {self.made_by[what]!r}"
+                                         if what == "cpu" else f"written by {label}")
                 fresh, treedef = jax.tree_util.tree_flatten(template)
                 if meta["leaves"] != len(fresh):
                     raise ValueError(f"{meta['leaves']} arrays, the state has {len(fresh)}")

@@ -287,7 +287,7 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Prog
     """Train and evaluate (case, seed) members of one signature in one vmapped batch; TM-Post
     members start from their provider's released agents (trained into ``zoo`` on demand); with
     ``agents`` (a zoo) every member's trained agents are saved there; ``inflight``: the batch's
-    checkpoint (``runner.train``), removed once the batch is evaluated."""
+    checkpoint (``runner.train``), which the caller removes once the runs are stored."""
     t_start = time.perf_counter()
     real = len(members)
     members, _ = runner.lanes(members)
@@ -310,8 +310,6 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: runner.Prog
         eval_s += rel_s
         for rec, x in zip(records, released, strict=True):
             rec["release_asr"] = float(x["asr"])
-    if inflight is not None:
-        inflight.discard()
     monitored = pathology_records(tr) if tr.static.monitor.enabled else []
     static, state = tr.static, tr.state
     wall_s = time.perf_counter() - t_start

@@ -476,7 +476,8 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
     """Train and evaluate (case, seed) members in one vmapped batch: one case over its seeds, or
     several cases of one ``signature`` (the study's batching). Returns one result per member; with
     ``agents`` (a zoo) each member's trained agent is saved there too (`pbd detect --agents`);
-    ``inflight``: the batch's checkpoint (``train``), removed once the batch is evaluated."""
+    ``inflight``: the batch's checkpoint (``train``); the caller removes it once the runs are stored
+    (a kill between the two then resumes the batch at its end instead of retraining it)."""
     t_start = time.perf_counter()
     real = len(members)
     members, padded = lanes(members)
@@ -512,8 +513,6 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
         eval_s += rel_s
         for rec, a in zip(provided.records, rel, strict=True):
             rec.update(a)
-    if inflight is not None:
-        inflight.discard()
     monitored = pathology_records(tr) if tr.static.monitor.enabled else []
     wall_s = time.perf_counter() - t_start
     ast = jax.tree_util.tree_map(np.asarray, state.attack)

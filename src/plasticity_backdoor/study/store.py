@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import datetime
+import functools
 import json
 import os
 import socket
@@ -17,6 +18,7 @@ import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Any
 
 from plasticity_backdoor import attacks
@@ -85,20 +87,36 @@ CLAIM_STALE_S = 600.0  # a claim whose process has not renewed it for this long 
 HEARTBEAT_S = 60.0  # how often a study renews its claims
 
 
-def process_owner() -> str:
-    """This process as a claim's owner: host and pid."""
-    return f"{socket.gethostname()}:{os.getpid()}"
+@functools.lru_cache(maxsize=1)
+def machine_id() -> str:
+    """This kernel's boot and this process's pid namespace ("" where they cannot be read): two
+    processes can see each other's pids only when both agree. Two containers may share a hostname
+    and even a kernel, never a pid namespace."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip().replace("-", "")[:16]
+        ns = os.readlink("/proc/self/ns/pid").rpartition("[")[2].rstrip("]")
+    except OSError:
+        return ""
+    return f"{boot}.{ns}" if boot and ns else ""
+
+
+def process_owner(pid: int | None = None) -> str:
+    """This process (or process ``pid`` beside it) as a claim's owner: host, machine
+    (``machine_id``) and pid."""
+    return f"{socket.gethostname()}:{machine_id() or '-'}:{os.getpid() if pid is None else pid}"
 
 
 def owner_alive(owner: str, claimed: float, now: float) -> bool:
-    """A claim holds while its process renews it (``Store.heartbeat``) and, on this host, while
-    that pid lives: a process killed here frees its runs at once, one on another machine (or in a
-    container gone since) within ``CLAIM_STALE_S``."""
+    """A claim holds while its process renews it (``Store.heartbeat``) and, where this process can
+    see that pid (the same host, boot and pid namespace), while the pid lives: a process killed
+    here frees its runs at once; one on another machine, in another container or named the old way
+    (host:pid, no machine) frees them when its heartbeat stops, within ``CLAIM_STALE_S``."""
     if now - claimed >= CLAIM_STALE_S:
         return False
-    host, _, pid = owner.rpartition(":")
-    if host != socket.gethostname():
-        return True
+    rest, _, pid = owner.rpartition(":")
+    host, sep, machine = rest.rpartition(":")
+    if not sep or host != socket.gethostname() or not machine_id() or machine != machine_id():
+        return True  # its pids are not ours to see: the heartbeat decides
     try:
         os.kill(int(pid), 0)
     except ProcessLookupError:
@@ -164,21 +182,24 @@ class Store:
     def claim(self, keys: Iterable[tuple[str, int]], owner: str) -> list[tuple[str, int]]:
         """Claim for ``owner`` the (case, seed) runs of ``keys`` that are neither done nor claimed by
         another live process (in one write-locked transaction); returns those claimed, in order."""
-        keys = list(keys)
-        now = time.time()
         self.db.execute("BEGIN IMMEDIATE")
         try:
-            done = self.done()
-            rows = self.db.execute("SELECT case_id, seed, owner, claimed FROM claims")
-            held = {(c, s): (o, t) for c, s, o, t in rows}
-            mine = [k for k in keys if k not in done and not (
-                k in held and held[k][0] != owner and owner_alive(held[k][0], held[k][1], now))]
+            mine = self.unclaimed(keys, owner)
+            now = time.time()
             self.db.executemany("INSERT OR REPLACE INTO claims VALUES (?, ?, ?, ?)", [(*k, owner, now) for k in mine])
             self.db.commit()
         except BaseException:
             self.db.rollback()
             raise
         return mine
+
+    def unclaimed(self, keys: Iterable[tuple[str, int]], owner: str) -> list[tuple[str, int]]:
+        """The runs of ``keys`` that ``claim`` would give ``owner`` now (neither done nor held by
+        another live process), without claiming them."""
+        now, done = time.time(), self.done()
+        held = {(c, s): (o, t) for c, s, o, t in self.db.execute("SELECT case_id, seed, owner, claimed FROM claims")}
+        return [k for k in keys if k not in done and not (
+            k in held and held[k][0] != owner and owner_alive(held[k][0], held[k][1], now))]
 
     def heartbeat(self, owner: str, every: float = HEARTBEAT_S) -> Callable[[], None]:
         """Renew ``owner``'s claims every ``every`` seconds from a background thread (its own
