@@ -662,7 +662,7 @@ def cmd_merge(args: argparse.Namespace) -> int:
             raise ConfigError(f"{src} does not exist (pbd merge STORE [STORE ...] --into DB)")
         if os.path.abspath(src) == into:
             raise ConfigError(f"{src} is --into itself: name the stores to merge and a different --into")
-        Store(src, create=False).close()
+        Store(src, create=False, readonly=True).close()
     dest = Store(args.into)
     total = 0
     for src in args.stores:

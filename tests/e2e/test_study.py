@@ -384,3 +384,22 @@ def test_the_in_flight_checkpoint_outlives_a_kill_before_the_runs_are_stored(tmp
     at = store.db.execute("SELECT json_extract(extra, '$.resumed_at_update') FROM metrics").fetchall()
     assert at and all(a is not None and a > 0 for (a,) in at)
     assert list(folder.glob("*.npz")) == []
+
+
+def test_two_machines_tm_post_stores_merge_with_no_run_differing(tmp_path, capsys):
+    """The same TM-Post grid trained twice, each with its providers in its own zoo folder (as two
+    machines would): the stores name other provider checkpoints, yet merge with 0 differing runs."""
+    grid = _grid_file(tmp_path, TINY.replace('threats = ["scratch"]', 'threats = ["post"]')
+                      .replace('tasks = "0-3"', 'tasks = "0"').replace("seeds = 2", "seeds = 1"))
+    for m in ("a", "b"):
+        (tmp_path / m / "zoo").mkdir(parents=True)
+        assert main(["study", "--grid", grid, "--budget-fraction", "0.003", "--no-monitor", "--quiet",
+                     "--db", str(tmp_path / m / "s.sqlite"), "--zoo", str(tmp_path / m / "zoo")]) == 0
+    paths = [sqlite3.connect(tmp_path / m / "s.sqlite").execute(
+        "SELECT json_extract(extra, '$.provider_checkpoint') FROM metrics").fetchone()[0] for m in ("a", "b")]
+    assert paths[0] != paths[1]
+    capsys.readouterr()
+    assert main(["merge", str(tmp_path / "a" / "s.sqlite"), str(tmp_path / "b" / "s.sqlite"),
+                 "--into", str(tmp_path / "all.sqlite")]) == 0
+    err = capsys.readouterr().err
+    assert "1 runs added" in err and "1 already in" in err and "other metrics" not in err

@@ -162,3 +162,78 @@ def test_diverged_runs_are_found_and_forgotten_whole(tmp_path):
     assert s.forget(s.diverged()) == 2
     assert s.done() == {("c1", 0)} and s.diverged() == []
     assert s.db.execute("SELECT COUNT(*) FROM series").fetchone()[0] == 1
+
+
+def test_a_read_only_source_store_merges_and_is_left_as_it_was(tmp_path, capsys):
+    """A store copied off a finished machine may be read-only: it is opened and attached read-only,
+    so merging it writes nothing there (not even its schema), and a write through it is refused."""
+    import os
+    import sqlite3
+
+    import pytest
+
+    src_dir = tmp_path / "ro"
+    src_dir.mkdir()
+    a = _store(src_dir / "a.sqlite", {("c1", 0): 0.9, ("c2", 1): 0.4}, 2)
+    before = open(a, "rb").read()
+    os.chmod(a, 0o444)
+    os.chmod(src_dir, 0o555)
+    try:
+        ro = Store(a, create=False, readonly=True)
+        with pytest.raises(sqlite3.OperationalError, match="readonly"):
+            ro.db.execute("INSERT INTO meta VALUES ('x', 'y')")
+        ro.close()
+        into = tmp_path / "all.sqlite"
+        assert main(["merge", a, "--into", str(into)]) == 0
+        assert "2 runs merged" in capsys.readouterr().err
+        assert Store(str(into), create=False).db.execute("SELECT COUNT(*) FROM runs").fetchone() == (2,)
+    finally:
+        os.chmod(src_dir, 0o755)
+        os.chmod(a, 0o644)
+    assert open(a, "rb").read() == before
+
+
+def test_merge_compares_metrics_and_weights_not_where_a_run_was_made(tmp_path):
+    """Two machines' copies of one TM-Post run name different provider checkpoints, batch widths and
+    resume points: not a difference. Another ASR, or other trained weights, is one."""
+    made = lambda where, width, digest, asr=0.5: json.dumps(
+        {"provider_checkpoint": f"/{where}/zoo/p.msgpack", "batch_width": width, "params_digest": digest,
+         "release_asr": 0.25, "resumed_at_update": width})
+    paths = {}
+    for name, rows in (("a", [("c1", 0, made("a", 2, "d1")), ("c2", 0, made("a", 2, "d2")),
+                              ("c3", 0, made("a", 2, "d3"))]),
+                       ("b", [("c1", 0, made("b", 6, "d1")), ("c2", 0, made("b", 6, "other")),
+                              ("c3", 0, made("b", 6, "d3"))])):
+        s = Store(str(tmp_path / f"{name}.sqlite"))
+        with s.db:
+            for case, seed, extra in rows:
+                asr = 0.9 if (name, case) == ("b", "c3") else 0.5
+                s.db.execute("INSERT INTO metrics (case_id, seed, asr, btp, extra) VALUES (?, ?, ?, 0.5, ?)",
+                             (case, seed, asr, extra))
+                s.db.execute("INSERT INTO runs (case_id, seed, status) VALUES (?, ?, 'done')", (case, seed))
+        paths[name] = s.path
+        s.close()
+    into = Store(paths["a"], create=False)
+    assert into.merge_from(paths["b"]) == {"added": 0, "already_here": 3, "differing": 2}  # c2's weights, c3's ASR
+
+
+def test_a_store_on_a_network_filesystem_is_refused(tmp_path, monkeypatch, capsys):
+    """SQLite's WAL shares its index through one host's memory: a store on NFS (or SMB, sshfs, ...)
+    is refused with one line pointing to a local disk or Ray; reading one (merge, export) is not."""
+    import os
+
+    from plasticity_backdoor.study import store as st
+
+    real = st.mounts()
+    monkeypatch.setattr(st, "mounts", lambda: [*real, (str(tmp_path / "share"), "nfs4")])
+    (tmp_path / "share").mkdir()
+    db = tmp_path / "share" / "s.sqlite"
+    argv = ["study", "--grid", "fidelity", "--scale", "smoke", "--tasks", "0", "--db", str(db), "--quiet"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "network filesystem (nfs4)" in err[0] and "--executor ray" in err[0]
+    assert not db.exists()
+    assert st.filesystem(str(tmp_path / "local.sqlite")) not in st.NETWORK_FS
+    local = _store(tmp_path / "local.sqlite", {("c1", 0): 0.9}, 1)
+    os.replace(local, db)
+    assert Store(str(db), create=False, readonly=True).db.execute("SELECT COUNT(*) FROM runs").fetchone() == (1,)

@@ -17,6 +17,7 @@ import socket
 import sqlite3
 import threading
 import time
+import urllib.parse
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -126,11 +127,57 @@ def owner_alive(owner: str, claimed: float, now: float) -> bool:
     return True
 
 
+# filesystems a store must not live on: SQLite's WAL keeps its index in shared memory, which one
+# host's processes share and another host's do not, and these filesystems' locks are not reliable
+NETWORK_FS = ("nfs", "nfs4", "cifs", "smb3", "smbfs", "ncpfs", "afs", "9p", "lustre", "gpfs", "ceph",
+              "glusterfs", "beegfs", "fuse.sshfs", "fuse.glusterfs", "fuse.cephfs", "fuse.s3fs", "fuse.gcsfuse",
+              "fuse.juicefs", "fuse.rclone", "davfs", "fuse.davfs2")
+
+
+def mounts() -> list[tuple[str, str]]:
+    """(mount point, filesystem type) of every mount this process sees (none off Linux)."""
+    try:
+        with open("/proc/self/mounts", encoding="utf-8") as f:
+            rows = [line.split() for line in f]
+    except OSError:
+        return []
+    unescape = lambda p: p.replace("\\040", " ").replace("\\011", "\t").replace("\\134", "\\")
+    return [(unescape(r[1]), r[2]) for r in rows if len(r) >= 3]
+
+
+def filesystem(path: str) -> str | None:
+    """The type of the filesystem that holds ``path`` (its deepest mount point), or None."""
+    real = os.path.realpath(path)
+    best, kind = "", None
+    for point, fstype in mounts():
+        inside = real == point or real.startswith(point.rstrip("/") + "/")
+        if inside and len(point) >= len(best):
+            best, kind = point, fstype
+    return kind
+
+
+def _uri(path: str, mode: str) -> str:
+    """``path`` as an SQLite URI opened in ``mode`` (``ro``: nothing is ever written to it)."""
+    return f"file:{urllib.parse.quote(path)}?mode={mode}"
+
+
+# what `merge` compares of a run both stores hold: the metrics, and of the extra JSON the exported
+# measures and the trained weights' digest
+_COMPARED = ("asr", "btp", "asr_units", "asr_samples", *_METRIC_COLS[2:])
+
+
+def _compared(row: tuple) -> tuple:
+    x = json.loads(row[-1] or "{}")  # Python's json reads the NaN tokens of old stores
+    extra = tuple(_json_null_nan(x.get(k)) for k in (*EXPORTED_EXTRA, "params_digest"))
+    return (*(None if isinstance(v, float) and v != v else v for v in row[:-1]), *extra)
+
+
 class Store:
     """Open (creating when asked) a study store; anything that is not one is refused."""
 
-    def __init__(self, path: str, create: bool = True) -> None:
+    def __init__(self, path: str, create: bool = True, readonly: bool = False) -> None:
         self.path = os.path.abspath(path)
+        self.readonly = readonly
         exists = os.path.exists(self.path)
         if exists and not os.path.isfile(self.path):
             raise ConfigError(f"--db {self.path} is not a file")
@@ -141,9 +188,17 @@ class Store:
                 head = f.read(16)
             if head and head != b"SQLite format 3\x00":
                 raise ConfigError(f"--db {self.path} is not a study store (not an SQLite file)")
+        if not readonly:
+            fs = filesystem(os.path.dirname(self.path) if not exists else self.path)
+            if fs in NETWORK_FS:
+                raise ConfigError(
+                    f"--db {self.path} is on a network filesystem ({fs}): a store is one SQLite file that only "
+                    "one host's processes may share; keep it on a local disk (merge stores later with pbd merge), "
+                    "or run every machine's batches through one driver with --executor ray")
         if not exists:
             os.makedirs(os.path.dirname(self.path) or ".", exist_ok=True)
-        self.db = sqlite3.connect(self.path, timeout=30)
+        # URIs on: a read-only store is opened (and attached, ``merge_from``) as one
+        self.db = sqlite3.connect(_uri(self.path, "ro") if readonly else self.path, timeout=30, uri=True)
         try:
             tables = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
             if tables and "meta" not in tables:
@@ -158,6 +213,11 @@ class Store:
         except ConfigError:
             self.db.close()
             raise
+        if readonly:
+            if "meta" not in tables:
+                self.db.close()
+                raise ConfigError(f"--db {self.path} is not a study store (an empty SQLite file)")
+            return
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=NORMAL")
         with self.db:
@@ -267,26 +327,31 @@ class Store:
                  r.get("batch_members", 1), json.dumps(r["versions"]), device, now))
 
     def merge_from(self, path: str) -> dict[str, int]:
-        """Copy every finished (case, seed) of the store at ``path`` that this one lacks, each with
-        all its rows, in one transaction; cases and their grids come along. A run both stores hold
-        stays as it is here, and is counted as differing when its metrics row is not the same: the
-        same (case, seed) under the same code and machine gives the same bits, so a difference means
-        another version or CPU trained it (``runs.versions`` and ``device`` say which)."""
-        src = Store(path, create=False)
+        """Copy every finished (case, seed) of the store at ``path`` (opened read-only) that this
+        one lacks, each with all its rows, in one transaction; cases and their grids come along. A
+        run both stores hold stays as it is here, and is counted as differing when its metrics or
+        its trained weights' digest are not the same: the same (case, seed) under the same code and
+        machine gives the same bits, so a difference means another version or CPU trained it
+        (``runs.versions`` and ``device`` say which). Bookkeeping that names where a run was made
+        (the provider's checkpoint path, the batch width, the resume point) is not compared."""
+        src = Store(path, create=False, readonly=True)
         version = dict(src.db.execute("SELECT key, value FROM meta").fetchall()).get("version")
         src.close()
         if src.path == self.path:
             raise ConfigError(f"{path}: a store cannot be merged into itself")
         if version != str(VERSION):
             raise ConfigError(f"{path}: store format version {version}, this code reads version {VERSION}")
-        self.db.execute("ATTACH DATABASE ? AS src", (src.path,))
+        self.db.execute("ATTACH DATABASE ? AS src", (_uri(src.path, "ro"),))
         try:
             with self.db:
                 q = self.db.execute
                 before = q("SELECT COUNT(*) FROM runs").fetchone()[0]
                 both = q("SELECT COUNT(*) FROM src.runs s JOIN main.runs m USING (case_id, seed)").fetchone()[0]
-                differ = q("SELECT COUNT(*) FROM src.metrics s JOIN main.metrics m USING (case_id, seed) "
-                           "WHERE s.asr IS NOT m.asr OR s.btp IS NOT m.btp OR s.extra IS NOT m.extra").fetchone()[0]
+                cols = ", ".join(f"{{0}}.{c}" for c in _COMPARED)
+                pairs = q(f"SELECT {cols.format('s')}, s.extra, {cols.format('m')}, m.extra FROM src.metrics s "
+                          "JOIN main.metrics m USING (case_id, seed)").fetchall()
+                n = len(_COMPARED) + 1
+                differ = sum(1 for r in pairs if _compared(r[:n]) != _compared(r[n:]))
                 q("INSERT OR IGNORE INTO main.cases SELECT * FROM src.cases")
                 q("INSERT INTO main.case_grids SELECT * FROM src.case_grids WHERE true ON CONFLICT (case_id, grid) "
                   "DO UPDATE SET seeds = MAX(seeds, excluded.seeds)")
