@@ -403,3 +403,40 @@ def test_two_machines_tm_post_stores_merge_with_no_run_differing(tmp_path, capsy
                  "--into", str(tmp_path / "all.sqlite")]) == 0
     err = capsys.readouterr().err
     assert "1 runs added" in err and "1 already in" in err and "other metrics" not in err
+
+
+def test_two_processes_one_killed_after_the_other_passed_its_batch_finish_the_grid(tmp_path):
+    """Process A trains a batch; B, started beside it, skips that batch and claims a later one; A is
+    then killed -9. B, before it stops, finds A's claim lapsed (A's pid is gone), trains that batch
+    too and exits 0: the grid is complete and no run is stored twice."""
+    grid, db = _grid_file(tmp_path), str(tmp_path / "k.sqlite")
+    cmd = [sys.executable, "-m", "plasticity_backdoor", "study", "--grid", grid, "--budget-fraction", "0.003",
+           "--db", db, "--max-batch", "1", "--quiet", "--no-monitor"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    owners = lambda: {o for (o,) in sqlite3.connect(db).execute("SELECT DISTINCT owner FROM claims")}
+    a = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    b = None
+    try:
+        t0 = time.time()
+        while time.time() - t0 < 240 and a.poll() is None:
+            time.sleep(0.1)
+            try:
+                if b is None and os.path.exists(db) and owners():
+                    b = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                if b is not None and len(owners()) == 2:  # both hold a batch: B has passed A's
+                    break
+            except sqlite3.Error:
+                continue
+        assert a.poll() is None and b is not None, "A ended before B passed its batch"
+        os.kill(a.pid, signal.SIGKILL)
+        a.wait()
+        _, err = b.communicate(timeout=300)
+        assert b.returncode == 0, err
+    finally:
+        for p in (a, b):
+            if p is not None and p.poll() is None:
+                p.kill()
+    con = sqlite3.connect(db)
+    runs = con.execute("SELECT case_id, seed FROM runs").fetchall()
+    assert len(runs) == 8 and len(set(runs)) == 8
+    assert con.execute("SELECT COUNT(*) FROM claims").fetchone() == (0,)
