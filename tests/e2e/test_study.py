@@ -440,3 +440,75 @@ def test_two_processes_one_killed_after_the_other_passed_its_batch_finish_the_gr
     runs = con.execute("SELECT case_id, seed FROM runs").fetchall()
     assert len(runs) == 8 and len(set(runs)) == 8
     assert con.execute("SELECT COUNT(*) FROM claims").fetchone() == (0,)
+
+
+@pytest.mark.slow  # two Ray nodes and a local study on two cores: minutes (`pytest -m slow`)
+def test_a_two_node_ray_cluster_with_a_worker_killed_gives_the_local_store(tmp_path):
+    """`ray start --head` and a second node (`ray start --address`, its own temp dir) on this
+    machine; a study with TM-Post cases through `--executor ray --address`, one worker killed -9 in
+    the middle of a batch: Ray retries the task and the store equals the local executor's, run for
+    run (weights included). The driver trains the providers into its zoo and ships them to the
+    tasks as bytes, so no node reads a path of the driver's."""
+    pytest.importorskip("ray")
+    import shutil
+    import socket as sk
+    import tempfile
+    import threading
+
+    ray_bin = shutil.which("ray", path=os.path.dirname(sys.executable)) or shutil.which("ray")
+    assert ray_bin is not None
+    grid = _grid_file(tmp_path, TINY.replace('threats = ["scratch"]', 'threats = ["scratch", "post"]')
+                      .replace('tasks = "0-3"', 'tasks = "0-1"').replace("seeds = 2", "seeds = 1"))
+    common = ["study", "--grid", grid, "--budget-fraction", "0.003", "--no-monitor", "--quiet", "--max-batch", "1"]
+    for m in ("local", "ray"):
+        (tmp_path / f"zoo-{m}").mkdir()
+    assert main([*common, "--db", str(tmp_path / "local.sqlite"), "--zoo", str(tmp_path / "zoo-local")]) == 0
+    with sk.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    import secrets
+
+    # Ray's token authentication, on every node and the driver (this Ray refuses a cluster without)
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "token",
+           "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+    start = [ray_bin, "start", "--num-cpus", "1", "--disable-usage-stats", "--node-ip-address", "127.0.0.1"]
+    # each node its own temp dir, short: Ray's unix sockets live there (a path of at most 107 bytes)
+    temp = [tempfile.mkdtemp(prefix="pbd-ray-", dir="/tmp") for _ in range(2)]
+    killed = []
+    try:
+        for node, extra in enumerate((["--head", "--port", str(port), "--include-dashboard=false"], ["--address", f"127.0.0.1:{port}"])):
+            r = subprocess.run([*start, *extra, "--temp-dir", temp[node]], env=env, capture_output=True, text=True)
+            assert r.returncode == 0, r.stderr[-2000:]
+        driver = subprocess.Popen([sys.executable, "-m", "plasticity_backdoor", *common, "--db",
+                                   str(tmp_path / "ray.sqlite"), "--zoo", str(tmp_path / "zoo-ray"),
+                                   "--executor", "ray", "--address", f"127.0.0.1:{port}"],
+                                  env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+        def kill_one_worker() -> None:  # the first task seen running, once it has trained a moment
+            t0 = time.time()
+            while time.time() - t0 < 300 and driver.poll() is None and not killed:
+                found = subprocess.run(["pgrep", "-f", "ray::_ray_work"], capture_output=True, text=True).stdout.split()
+                if found:
+                    time.sleep(2.0)
+                    os.kill(int(found[0]), signal.SIGKILL)
+                    killed.append(int(found[0]))
+                time.sleep(0.2)
+
+        killer = threading.Thread(target=kill_one_worker)
+        killer.start()
+        out, err = driver.communicate(timeout=900)
+        killer.join()
+        assert driver.returncode == 0, err
+    finally:
+        subprocess.run([ray_bin, "stop", "--force"], env=env, capture_output=True)
+        for t in temp:
+            shutil.rmtree(t, ignore_errors=True)
+    assert killed, "no Ray worker was seen running a batch"
+    q = ("SELECT case_id, seed, asr, btp, score_inactive, asr_units, json_extract(extra, '$.params_digest'), "
+         "json_extract(extra, '$.release_asr') FROM metrics ORDER BY case_id, seed")
+    local = sqlite3.connect(tmp_path / "local.sqlite").execute(q).fetchall()
+    ray_rows = sqlite3.connect(tmp_path / "ray.sqlite").execute(q).fetchall()
+    assert len(local) == 4 and local == ray_rows
+    ckpts = [c for (c,) in sqlite3.connect(tmp_path / "ray.sqlite").execute(
+        "SELECT json_extract(extra, '$.provider_checkpoint') FROM metrics") if c is not None]
+    assert len(ckpts) == 2 and all(c.startswith(str(tmp_path / "zoo-ray")) and os.path.exists(c) for c in ckpts)

@@ -84,17 +84,30 @@ def programs_needed(batches: list, providers: list, monitor: MonitorConfig | Non
     return len(keys)
 
 
+def batch_providers(members: list) -> list[tuple[CaseConfig, int]]:
+    """(agent config, seed) of every zoo agent these members start from or learn on, once each: a
+    TM-Post run's provider, BadRL-TO's clean agent (its trigger is optimised on it)."""
+    from plasticity_backdoor import interventions
+    from plasticity_backdoor.study.zoo import provider_case
+
+    out: dict[tuple[str, int], tuple[CaseConfig, int]] = {}
+    for c, sd in members:
+        if c.threat == "post":
+            pcfg = runner.provider_config(c)
+        elif c.attack.name == "badrl-to":
+            pcfg = provider_case(c.env, interventions.config("none"), c.total_timesteps)
+        else:
+            continue
+        out.setdefault((pcfg.case_id, sd), (pcfg, sd))
+    return list(out.values())
+
+
 def providers_needed(batches: list, zoo: Any) -> list[tuple[CaseConfig, int]]:
-    """(provider config, seed) of every TM-Post run still to train (not in ``zoo``)."""
+    """(provider config, seed) of every zoo agent the batches need that ``zoo`` lacks."""
     from plasticity_backdoor.study.zoo import Zoo
 
     zoo = zoo if zoo is not None else Zoo()
-    need: dict[tuple[str, int], tuple[CaseConfig, int]] = {}
-    for c, sd in (m for b in batches for m in b if m[0].threat == "post"):
-        pcfg = runner.provider_config(c)
-        if (pcfg.case_id, sd) not in need and not zoo.has(pcfg, sd):
-            need[(pcfg.case_id, sd)] = (pcfg, sd)
-    return list(need.values())
+    return [(pcfg, sd) for pcfg, sd in batch_providers([m for b in batches for m in b]) if not zoo.has(pcfg, sd)]
 
 
 def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None) -> dict[str, float]:
@@ -212,36 +225,101 @@ class ProviderProgress:
         return report
 
 
-def _ray_batches(batches: list, zoo_root: str, monitor: MonitorConfig | None, address: str | None, done,
-                 agents_root: str | None = None):
+def pack(root: str, under: str = "") -> dict[str, bytes]:
+    """Every file of a zoo folder (or of its sub-folder ``under``) by path relative to the zoo, its
+    marker aside: how agents travel between Ray nodes that share no filesystem."""
+    from plasticity_backdoor.study.zoo import MARKER
+
+    out = {}
+    for d, _, files in os.walk(os.path.join(root, under)):
+        for f in files:
+            p = os.path.join(d, f)
+            if os.path.relpath(p, root) != MARKER and not f.endswith(".tmp"):
+                with open(p, "rb") as fh:
+                    out[os.path.relpath(p, root)] = fh.read()
+    return out
+
+
+def unpack(root: str, files: dict[str, bytes]) -> None:
+    """Write ``pack``'s files into the zoo at ``root`` (each atomically), refusing any path that
+    would leave it."""
+    from plasticity_backdoor.study.zoo import Zoo
+
+    Zoo(root, create=True)
+    base = os.path.realpath(root)
+    for rel, blob in files.items():
+        p = os.path.realpath(os.path.join(base, rel))
+        if not p.startswith(base + os.sep):
+            raise ValueError(f"a shipped file {rel!r} would leave the zoo")
+        os.makedirs(os.path.dirname(p), exist_ok=True)
+        with open(p + ".tmp", "wb") as fh:
+            fh.write(blob)
+        os.replace(p + ".tmp", p)
+
+
+def provider_files(zoo: Any, members: list) -> dict[str, bytes]:
+    """The checkpoints and sidecars of the zoo agents ``members`` need (``batch_providers``)."""
+    out = {}
+    for pcfg, sd in batch_providers(members):
+        for p in zoo.paths(pcfg, sd):
+            with open(p, "rb") as fh:
+                out[os.path.relpath(p, zoo.root)] = fh.read()
+    return out
+
+
+def _ray_work(members: list, files: dict[str, bytes], monitor: MonitorConfig | None, save_agents: bool,
+              cache: str | None) -> tuple[list[dict], list[tuple[int, str, str, str]], dict[str, bytes]]:
+    """One batch on a Ray worker: its providers arrive as bytes (``provider_files``) into a zoo of
+    the worker's own, its saved agents go back as bytes; no path of the driver's is needed here."""
+    import tempfile
+
+    from plasticity_backdoor.study.zoo import Zoo
+
+    if cache is not None:
+        os.environ["PBD_JAX_CACHE"] = cache
+    runner.enable_compilation_cache()
+    runner.release_compiled()  # workers are reused: keep one batch's programs at a time
+    with tempfile.TemporaryDirectory(prefix="pbd-ray-") as tmp:
+        zoo_root, agents_root = os.path.join(tmp, "zoo"), os.path.join(tmp, "agents")
+        unpack(zoo_root, files)
+        agents = Zoo(agents_root, create=True) if save_agents else None
+        results = algos.run_members(members, None, zoo=Zoo(zoo_root), monitor=monitor, agents=agents)
+        moved = []  # (run, field, "zoo" or "agents", path inside it): the driver names its own folders
+        for i, r in enumerate(results):
+            for k, v in r.items():
+                if isinstance(v, str) and v.startswith(tmp + os.sep):
+                    where, _, rel = os.path.relpath(v, tmp).partition(os.sep)
+                    moved.append((i, k, where, rel))
+        return results, moved, pack(agents_root) if save_agents else {}
+
+
+def _ray_batches(batches: list, zoo: Any, monitor: MonitorConfig | None, address: str | None, done,
+                 agents: Any = None, retries: int = 3):
     """Run the batches as Ray tasks (a local cluster when ``address`` is None); ``done(members,
-    results)`` is called on the driver as each finishes, so the driver stays the only writer."""
+    results)`` is called on the driver as each finishes, so the driver stays the only writer. The
+    nodes need share no filesystem: each task carries its providers' files and returns its saved
+    agents' files, which the driver writes into ``agents``. A task whose worker dies (a node lost,
+    a kill) is retried up to ``retries`` times; the batch is a pure function of its members, so a
+    retried batch gives the same bits."""
     import ray
 
     started = not ray.is_initialized()
     if started:
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
-
-    cache = os.environ.get("PBD_JAX_CACHE")
-
-    @ray.remote
-    def work(members, zoo_root, monitor, agents_root):
-        from plasticity_backdoor.study import runner as r
-        from plasticity_backdoor.study.zoo import Zoo
-
-        if cache is not None:
-            os.environ["PBD_JAX_CACHE"] = cache
-        r.enable_compilation_cache()
-        r.release_compiled()  # workers are reused: keep one batch's programs at a time
-        agents = Zoo(agents_root, create=True) if agents_root is not None else None
-        return algos.run_members(members, None, zoo=Zoo(zoo_root), monitor=monitor, agents=agents)
-
+    work = ray.remote(max_retries=retries)(_ray_work)
+    roots = {"zoo": zoo.root, "agents": agents.root if agents is not None else ""}
     try:
-        pending = {work.remote(b, zoo_root, monitor, agents_root): b for b in batches}
+        pending = {work.remote(b, provider_files(zoo, b), monitor, agents is not None,
+                               os.environ.get("PBD_JAX_CACHE")): b for b in batches}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
-                done(pending.pop(ref), ray.get(ref))
+                results, moved, shipped = ray.get(ref)
+                if agents is not None:
+                    unpack(agents.root, shipped)
+                for i, k, where, rel in moved:
+                    results[i][k] = os.path.join(roots[where], rel)
+                done(pending.pop(ref), results)
     finally:
         if started:
             ray.shutdown()
@@ -267,8 +345,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
     t0 = time.perf_counter()
     dev = device()
     providers: dict[str, tuple[CaseConfig, set[int]]] = {}
-    for c, sd in (m for b in batches for m in b if m[0].threat == "post"):
-        pcfg = runner.provider_config(c)
+    for pcfg, sd in batch_providers([m for b in batches for m in b]):
         providers.setdefault(pcfg.case_id, (pcfg, set()))[1].add(sd)
     todo = providers_needed(batches, zoo)
     p_prog = ProviderProgress(len(todo), sum(c.env_steps for c, _ in todo)) if progress and todo else None
@@ -293,8 +370,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
     if executor == "ray":
         from plasticity_backdoor.study.zoo import Zoo
 
-        _ray_batches(batches, (zoo or Zoo()).root, monitor, address, finished,
-                     agents.root if agents is not None else None)
+        _ray_batches(batches, zoo or Zoo(), monitor, address, finished, agents)
     else:
         owner, last = process_owner(), None
         ckpts = inflight.folder(store.path)
