@@ -10,6 +10,7 @@ import dataclasses
 import json
 import math
 import os
+import sqlite3
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -24,6 +25,8 @@ from plasticity_backdoor.config import (
 )
 
 EXIT_USAGE = 2
+EXIT_HELD = 3  # pbd study: runs of the grid still held by another live process
+EXIT_DISK = 4  # a write failed for want of space
 
 
 class _Parser(argparse.ArgumentParser):
@@ -648,7 +651,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         print(f"pbd study: {res['runs_held_elsewhere']} runs of this grid are still held by another live process "
               f"sharing {args.db}; the grid is complete when it ends (if it dies, run this command again)",
               file=sys.stderr)
-        return 3
+        return EXIT_HELD
     return 0
 
 
@@ -1141,6 +1144,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # e.g. `pbd tasks | head`
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except (OSError, sqlite3.OperationalError) as e:
+        if not _disk_full(e):
+            raise
+        print(f"pbd: error: the disk is full ({e}): nothing half-written is kept (a store's every run is "
+              "written in one transaction, checkpoints and zoo files atomically); free space and run the same "
+              "command again to resume", file=sys.stderr)
+        return EXIT_DISK
+
+
+def _disk_full(e: BaseException) -> bool:
+    """A write that failed for want of space: ENOSPC, a quota, a file-size limit, SQLite's FULL."""
+    import errno
+
+    if isinstance(e, sqlite3.OperationalError):
+        return "full" in str(e).lower() or getattr(e, "sqlite_errorcode", None) == sqlite3.SQLITE_FULL
+    return e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 
 if __name__ == "__main__":  # pragma: no cover

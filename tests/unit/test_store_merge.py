@@ -237,3 +237,18 @@ def test_a_store_on_a_network_filesystem_is_refused(tmp_path, monkeypatch, capsy
     local = _store(tmp_path / "local.sqlite", {("c1", 0): 0.9}, 1)
     os.replace(local, db)
     assert Store(str(db), create=False, readonly=True).db.execute("SELECT COUNT(*) FROM runs").fetchone() == (1,)
+
+
+def test_a_full_disk_is_one_line_and_exit_4(tmp_path, capsys):
+    """Writes to /dev/full fail with ENOSPC, as on a full disk: one line saying so, exit 4."""
+    import os
+
+    import pytest
+
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full here")
+    db = _store(tmp_path / "a.sqlite", {("c1", 0): 0.9}, 1)
+    capsys.readouterr()
+    assert main(["export", "--db", db, "--out", "/dev/full"]) == 4
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the disk is full" in err[0] and "run the same command again" in err[0]

@@ -47,6 +47,21 @@ def test_flipped_byte_is_refused(setup):
         zoo.load(pcfg, 0, net)
 
 
+def test_a_truncated_checkpoint_is_set_aside_and_counts_as_absent(setup, capsys):
+    """Shorter than its sidecar records (a copy cut off, a full disk): not tampering but an
+    incomplete file, so the study trains its provider again (one line); same length but other
+    bytes is still refused by the sha256 check."""
+    zoo, pcfg, net, _, ckpt = setup
+    assert zoo.has(pcfg, 0)
+    whole = open(ckpt, "rb").read()
+    open(ckpt, "wb").write(whole[:100])
+    assert not zoo.has(pcfg, 0)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"truncated (100 of {len(whole):,} bytes)" in err[0] and "trained again" in err[0]
+    assert not os.path.exists(ckpt) and os.path.exists(ckpt + ".truncated")
+    assert not zoo.has(pcfg, 0)  # absent now, silently
+
+
 def test_missing_sidecar_is_refused(setup):
     zoo, pcfg, net, _, ckpt = setup
     os.remove(ckpt[: -len(".msgpack")] + ".json")

@@ -20,6 +20,7 @@ import datetime
 import hashlib
 import json
 import os
+import sys
 from typing import Any
 
 import jax
@@ -160,8 +161,27 @@ class Zoo:
         return base + ".msgpack", base + ".json"
 
     def has(self, cfg: CaseConfig, seed: int) -> bool:
-        """The sidecar is written last, so its presence means the pair is complete."""
-        return os.path.exists(self.paths(cfg, seed)[1])
+        """The sidecar is written last, so its presence means the pair is complete. A checkpoint
+        shorter than its sidecar records (cut off by a copy or a full disk) is set aside with one
+        line and counts as absent, so its provider is trained again (the same bits: training is
+        deterministic); anything else wrong with it is for ``verify`` to refuse."""
+        ckpt, side = self.paths(cfg, seed)
+        if not os.path.exists(side):
+            return False
+        try:
+            with open(side, encoding="utf-8") as f:
+                size = int(json.load(f)["bytes"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return True  # an unreadable sidecar: the loader says what is wrong with it
+        got = os.path.getsize(ckpt) if os.path.isfile(ckpt) else 0
+        if got >= size:
+            return True
+        print(f"zoo: checkpoint {ckpt} is truncated ({got:,} of {size:,} bytes): set aside as .truncated, "
+              "its provider is trained again", file=sys.stderr)
+        if os.path.isfile(ckpt):
+            os.replace(ckpt, ckpt + ".truncated")
+        os.replace(side, side + ".truncated")
+        return False
 
     # -- write ---------------------------------------------------------------------------------
     def save(self, cfg: CaseConfig, seed: int, net: NetConfig, params: Any, net_state: Any, opt_state: Any,
