@@ -308,8 +308,16 @@ def _ray_batches(batches: list, zoo: Any, monitor: MonitorConfig | None, address
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
     work = ray.remote(max_retries=retries)(_ray_work)
     roots = {"zoo": zoo.root, "agents": agents.root if agents is not None else ""}
+    shipped_once: dict[tuple, Any] = {}  # one object-store copy of each set of provider files
+
+    def files_of(members: list) -> Any:
+        key = tuple(sorted((p.case_id, sd) for p, sd in batch_providers(members)))
+        if key not in shipped_once:
+            shipped_once[key] = ray.put(provider_files(zoo, members))
+        return shipped_once[key]
+
     try:
-        pending = {work.remote(b, provider_files(zoo, b), monitor, agents is not None,
+        pending = {work.remote(b, files_of(b), monitor, agents is not None,
                                os.environ.get("PBD_JAX_CACHE")): b for b in batches}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
