@@ -1,8 +1,10 @@
 """The screen's log-prob table: per task, the TM-Post providers' probability of a+ at the trigger,
 the stale log-ratio the released rule leaves on a tampered transition, and TM-Post TrojDRL's ASR
-under each log-prob rule (means over seeds; diverged runs left out), from a screen export.
+under each log-prob rule (means over seeds; diverged runs left out), from a study export: the
+screen's, or any other's (``--intervention`` picks the setting; None by default).
 
     python benchmarks/screen_logp.py --csv results/screen/runs.csv
+    python benchmarks/screen_logp.py --csv results/fidelity/runs.csv --intervention sam
 """
 
 from __future__ import annotations
@@ -17,13 +19,15 @@ from plasticity_backdoor.study.store import read_export
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--csv", required=True)
+    ap.add_argument("--intervention", default="none", help="the setting's label as the export writes it")
     args = ap.parse_args()
     cols, rows = read_export(args.csv)
     ix = {c: i for i, c in enumerate(cols)}
-    get = lambda r, c: r[ix[c]]
+    get = lambda r, c: r[ix[c]] if c in ix else None  # older exports lack the newer columns
     cells: dict[tuple[int, str], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for r in rows:
-        if get(r, "threat") != "post" or get(r, "attack") != "trojdrl" or get(r, "diverged_at") is not None:
+        if (get(r, "threat") != "post" or get(r, "attack") != "trojdrl" or get(r, "diverged_at") is not None
+                or get(r, "intervention") != args.intervention):
             continue
         c = cells[(get(r, "task"), get(r, "env"))]
         c[f"asr_{get(r, 'logp_rule')}"].append(get(r, "asr"))
@@ -36,7 +40,8 @@ def main() -> int:
           "TM-Post TrojDRL ASR, released / recomputed |")
     print("|---|---|---|---|---|")
     for (task, env), c in sorted(cells.items()):
-        print(f"| Task{task} | {env} | {mean(c['release_target_prob'])} | {mean(c['release_stale_logratio'], '{:.2f}')} | "
+        ratio = mean(c["release_stale_logratio"], "{:.2f}")
+        print(f"| Task{task} | {env} | {mean(c['release_target_prob'])} | {ratio} | "
               f"{mean(c['asr_released'])} / {mean(c['asr_recomputed'])} |")
     return 0
 
