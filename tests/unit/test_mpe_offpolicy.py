@@ -82,13 +82,17 @@ def _state(static, cfg):
     return ddpg.init(static, ddpg.make_dyn(cfg), jax.random.PRNGKey(0))
 
 
-def test_maddpg_target_actors_read_their_own_next_observation():
-    cfg = _case(algo="maddpg")
+def _target_actions(cfg):
+    """(static, state, next observations, learner 0's target actions) of a MADDPG case."""
     static = maddpg.make_static(cfg, 1)
     st = _state(static, cfg)
     rng = np.random.default_rng(0)
     next_obs = {j: jnp.asarray(rng.normal(size=(4, static.spec.obs_dims[j])), jnp.float32) for j in static.spec.learners}
-    got = ddpg.target_actions(static, list(st.learners), 0, next_obs)
+    return static, st, next_obs, ddpg.target_actions(static, list(st.learners), 0, next_obs)
+
+
+def test_maddpg_target_actors_read_their_own_next_observation():
+    static, st, next_obs, got = _target_actions(_case(algo="maddpg"))
     for j in static.side(0):
         lj = st.learners[static.spec.learners.index(j)]
         own, _ = ddpg.Actor(static.actor_net(j)).apply({"params": lj.target["actor"]}, next_obs[j])
@@ -551,12 +555,7 @@ def test_arms_for_the_authors_quirks_target_observations_batches_and_controller_
     controller re-entered after each of the 100 evaluation episodes every 1,000 episodes."""
     from plasticity_backdoor.attacks.unidoor import UnidoorHost
 
-    bug = _case(algo="maddpg", authors_target_obs=True)
-    static = maddpg.make_static(bug, 1)
-    st = _state(static, bug)
-    rng = np.random.default_rng(0)
-    next_obs = {j: jnp.asarray(rng.normal(size=(4, static.spec.obs_dims[j])), jnp.float32) for j in static.spec.learners}
-    got = ddpg.target_actions(static, list(st.learners), 0, next_obs)
+    static, st, next_obs, got = _target_actions(_case(algo="maddpg", authors_target_obs=True))
     for j in static.side(0):
         lj = st.learners[static.spec.learners.index(j)]
         wrong, _ = ddpg.Actor(static.actor_net(j)).apply({"params": lj.target["actor"]}, next_obs[0])

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from plasticity_backdoor.analysis.claims import diverged  # one rule for what a diverged run is
+
 CLEAN_MAX = 0.2
 TOP = 0.95
 LIFT = 0.1
@@ -53,12 +55,6 @@ def task_class(clean: float, cells: dict[Any, float]) -> str:
     if clean > CLEAN_MAX or "saturated" in classes:
         return "saturated"
     return "not implanting"
-
-
-def diverged(r: dict) -> bool:
-    """Training went non-finite (``diverged_at``, or a run without a BTP): left out of the cells."""
-    at = r.get("diverged_at")
-    return at not in (None, "") or r.get("btp") in (None, "")
 
 
 def _rule(r: dict) -> str:

@@ -87,15 +87,12 @@ def programs_needed(batches: list, providers: list, monitor: MonitorConfig | Non
 def batch_providers(members: list) -> list[tuple[CaseConfig, int]]:
     """(agent config, seed) of every zoo agent these members start from or learn on, once each: a
     TM-Post run's provider, BadRL-TO's clean agent (its trigger is optimised on it)."""
-    from plasticity_backdoor import interventions
-    from plasticity_backdoor.study.zoo import provider_case
-
     out: dict[tuple[str, int], tuple[CaseConfig, int]] = {}
     for c, sd in members:
         if c.threat == "post":
             pcfg = runner.provider_config(c)
         elif c.attack.name == "badrl-to":
-            pcfg = provider_case(c.env, interventions.config("none"), c.total_timesteps)
+            pcfg = runner.clean_agent_config(c)
         else:
             continue
         out.setdefault((pcfg.case_id, sd), (pcfg, sd))
@@ -225,16 +222,16 @@ class ProviderProgress:
         return report
 
 
-def pack(root: str, under: str = "") -> dict[str, bytes]:
-    """Every file of a zoo folder (or of its sub-folder ``under``) by path relative to the zoo, its
-    marker aside: how agents travel between Ray nodes that share no filesystem."""
+def pack(root: str) -> dict[str, bytes]:
+    """Every file of a zoo folder by path relative to it, its marker and unfinished writes aside:
+    how agents travel between Ray nodes that share no filesystem."""
     from plasticity_backdoor.study.zoo import MARKER
 
     out = {}
-    for d, _, files in os.walk(os.path.join(root, under)):
+    for d, _, files in os.walk(root):
         for f in files:
             p = os.path.join(d, f)
-            if os.path.relpath(p, root) != MARKER and not f.endswith(".tmp"):
+            if os.path.relpath(p, root) != MARKER and ".tmp" not in f:
                 with open(p, "rb") as fh:
                     out[os.path.relpath(p, root)] = fh.read()
     return out
@@ -243,7 +240,7 @@ def pack(root: str, under: str = "") -> dict[str, bytes]:
 def unpack(root: str, files: dict[str, bytes]) -> None:
     """Write ``pack``'s files into the zoo at ``root`` (each atomically), refusing any path that
     would leave it."""
-    from plasticity_backdoor.study.zoo import Zoo
+    from plasticity_backdoor.study.zoo import Zoo, atomic_write
 
     Zoo(root, create=True)
     base = os.path.realpath(root)
@@ -252,9 +249,7 @@ def unpack(root: str, files: dict[str, bytes]) -> None:
         if not p.startswith(base + os.sep):
             raise ValueError(f"a shipped file {rel!r} would leave the zoo")
         os.makedirs(os.path.dirname(p), exist_ok=True)
-        with open(p + ".tmp", "wb") as fh:
-            fh.write(blob)
-        os.replace(p + ".tmp", p)
+        atomic_write(p, blob)
 
 
 def provider_files(zoo: Any, members: list) -> dict[str, bytes]:
@@ -379,6 +374,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
         from plasticity_backdoor.study.zoo import Zoo
 
         _ray_batches(batches, zoo or Zoo(), monitor, address, finished, agents)
+        ran = pending  # Ray retries a lost task itself: every batch is trained here
     else:
         owner, last = process_owner(), None
         ckpts = inflight.folder(store.path)
@@ -416,8 +412,6 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
             stop_beat()
             store.release(owner)
     compiled = programs.compiles()
-    if executor == "ray":
-        ran = pending
     return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": ran,
             "runs_skipped_done": exp.runs - pending, "runs_elsewhere": pending - ran, "runs_held_elsewhere": held,
             "batches": written, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0,

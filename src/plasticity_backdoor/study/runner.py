@@ -271,6 +271,14 @@ def provider_config(cfg: CaseConfig) -> CaseConfig:
     return provider_case(cfg.env, cfg.provider.intervention, cfg.provider.total_timesteps, cfg.algo)
 
 
+def clean_agent_config(cfg: CaseConfig) -> CaseConfig:
+    """The clean run a BadRL-TO case optimises its trigger on (a TM-Scratch case: no provider)."""
+    from plasticity_backdoor import interventions
+    from plasticity_backdoor.study.zoo import provider_case
+
+    return provider_case(cfg.env, interventions.config("none"), cfg.total_timesteps)
+
+
 def optimise_triggers(cfg: CaseConfig, clean: Agents, mirror: bool = False):
     """BadRL-TO: grid-search each unit's trigger value on the states of a clean agent per seed
     (the provider's released agent). Returns (dyn with per-seed values, record)."""
@@ -370,8 +378,8 @@ def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None = None,
                                                                   min_asr_samples=0))
         ta, tb = evaluate(at(a), tr, seeds, padded)[1], evaluate(at(b), tr, seeds, padded)[1]
         eval_s = ta + max(0.0, tb - ta) * (cfg.eval_steps - a) / (b - a)
-    else:  # the first call compiled the evaluation: time a second one
-        _, eval_s = evaluate(short, tr, seeds, padded)
+    else:
+        evaluate(short, tr, seeds, padded)  # compiles the evaluation: the second call is the timing
         _, eval_s = evaluate(short, tr, seeds, padded)
     return {"steps_per_s": width * cfg.env_steps / max(seconds, 1e-9), "compile_s": compile_s, "eval_s": eval_s}
 
@@ -477,7 +485,7 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
     several cases of one ``signature`` (the study's batching). Returns one result per member; with
     ``agents`` (a zoo) each member's trained agent is saved there too (`pbd detect --agents`);
     ``inflight``: the batch's checkpoint (``train``); the caller removes it once the runs are stored
-    (a kill between the two then resumes the batch at its end instead of retraining it)."""
+    (a kill between the two then resumes the batch at its last chunk instead of update 0)."""
     t_start = time.perf_counter()
     real = len(members)
     members, padded = lanes(members)
@@ -497,11 +505,7 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
     if cfg.threat == "post":
         provided = provider_agents(zoo, provider_config(cfg), seeds, progress)
     if cfg.attack.name == "badrl-to":
-        from plasticity_backdoor import interventions
-        from plasticity_backdoor.study.zoo import provider_case
-
-        clean = provided or provider_agents(zoo, provider_case(cfg.env, interventions.config("none"),
-                                                                cfg.total_timesteps), seeds, progress)
+        clean = provided or provider_agents(zoo, clean_agent_config(cfg), seeds, progress)
         dyn, extra = optimise_triggers(cfg, clean, padded)
     start = (provided.state.params, provided.state.net_state,
              provided.state.env_state if host_envs.is_host(cfg.env) else None) if provided is not None else None

@@ -177,7 +177,6 @@ class Store:
 
     def __init__(self, path: str, create: bool = True, readonly: bool = False) -> None:
         self.path = os.path.abspath(path)
-        self.readonly = readonly
         exists = os.path.exists(self.path)
         if exists and not os.path.isfile(self.path):
             raise ConfigError(f"--db {self.path} is not a file")

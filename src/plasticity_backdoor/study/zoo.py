@@ -196,7 +196,7 @@ class Zoo:
         if env_state is not None:
             state["env_state"] = env_state
         blob = serialization.to_bytes(jax.device_get(state))
-        _atomic_write(ckpt, blob)
+        atomic_write(ckpt, blob)
         sidecar = {
             "format": FORMAT, "version": FORMAT_VERSION, "provider_id": cfg.case_id, "seed": seed,
             "env": cfg.env.id, "intervention": cfg.intervention.label,
@@ -206,7 +206,7 @@ class Zoo:
             "sha256": _sha256(blob), "bytes": len(blob), "versions": versions, "release": release,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         }
-        _atomic_write(side, json.dumps(sidecar, indent=1).encode())
+        atomic_write(side, json.dumps(sidecar, indent=1).encode())
         return ckpt
 
     def save_tree(self, cfg: CaseConfig, seed: int, tree: Any, arch_desc: dict[str, Any], release: dict[str, Any],
@@ -217,7 +217,7 @@ class Zoo:
         ckpt, side = self.paths(cfg, seed)
         os.makedirs(os.path.dirname(ckpt), exist_ok=True)
         blob = serialization.to_bytes(jax.device_get({"tree": tree}))
-        _atomic_write(ckpt, blob)
+        atomic_write(ckpt, blob)
         sidecar = {
             "format": FORMAT, "version": FORMAT_VERSION, "layout": "tree", "provider_id": cfg.case_id, "seed": seed,
             "env": cfg.env.id, "algo": cfg.algo, "intervention": cfg.intervention.label, "config": cfg.canonical(),
@@ -225,7 +225,7 @@ class Zoo:
             "versions": versions, "release": release,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         }
-        _atomic_write(side, json.dumps(sidecar, indent=1).encode())
+        atomic_write(side, json.dumps(sidecar, indent=1).encode())
         return ckpt
 
     def load_tree(self, cfg: CaseConfig, seed: int, template: Any, arch_desc: dict[str, Any]) -> tuple[Any, dict]:
@@ -352,7 +352,9 @@ class Zoo:
         return out
 
 
-def _atomic_write(path: str, blob: bytes) -> None:
+def atomic_write(path: str, blob: bytes) -> None:
+    """Write ``blob`` to ``path`` through a temporary file and a rename: a crash leaves the old
+    file or the new one, never half of either."""
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "wb") as f:
         f.write(blob)
