@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -184,3 +185,28 @@ def critic_forward(cfg: NetConfig, critic_params: dict, obs: jax.Array, critic_s
 
 def critic_apply(cfg: NetConfig, critic_params: dict, obs: jax.Array, critic_state: dict | None = None):
     return critic_forward(cfg, critic_params, obs, critic_state)[0]
+
+
+# what a checkpoint must match to be loaded into a network: the shape-defining fields
+ARCH_FIELDS = ("obs_dim", "policy_out", "continuous", "hidden", "layer_norm", "ln_position", "spectral_norm")
+
+
+def arch(net: NetConfig) -> dict[str, Any]:
+    """The architecture a checkpoint sidecar records (``ARCH_FIELDS``)."""
+    d = dataclasses.asdict(net)
+    return {k: list(d[k]) if isinstance(d[k], tuple) else d[k] for k in ARCH_FIELDS}
+
+
+def arch_mismatch(provider: NetConfig, adversary: NetConfig) -> str | None:
+    """Why the adversary's network can't load the provider's weights, or None. LayerNorm and
+    SpectralNorm are part of the architecture: they can be neither removed nor added after release."""
+    a, b = arch(provider), arch(adversary)
+    diffs = [k for k in ARCH_FIELDS if a[k] != b[k]]
+    if not diffs:
+        return None
+    parts = []
+    for k in diffs:
+        parts.append(f"{k}: provider {a[k]}, adversary {b[k]}")
+    return ("the provider's network and the adversary's differ (" + "; ".join(parts) + "); LayerNorm and "
+            "SpectralNorm are built into the network, so TM-Post can neither remove nor add them: give "
+            "--provider-intervention and --intervention the same layer_norm/spectral_norm")

@@ -8,10 +8,13 @@ one per network architecture, attack timing and batch width, not one per case.
 
 from __future__ import annotations
 
+import os
 import time
 from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
+
+import jax
 
 KEEP = 8  # programs held at once: each keeps its executable's memory mappings alive
 
@@ -48,3 +51,13 @@ def compiles() -> dict[str, float]:
 def release() -> None:
     """Drop the held programs (``runner.release_compiled``); the count stays."""
     _HELD.clear()
+
+
+def enable_compilation_cache() -> None:
+    """Persistent XLA cache so repeated runs skip compiles; PBD_JAX_CACHE=0 turns it off."""
+    where = os.environ.get("PBD_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
+                                                         "plasticity_backdoor", "jax"))
+    if where in ("", "0", "off"):
+        return
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

@@ -191,7 +191,7 @@ def test_a_missing_simulator_extra_exits_2_naming_the_extra(monkeypatch, tmp_pat
 
 @pytest.mark.slow  # the audit's program compiles for minutes beside another worker: `pytest -m slow`
 def test_saved_agents_are_audited(tmp_path, capsys):
-    from plasticity_backdoor.metrics import audit
+    from plasticity_backdoor.analysis import audit
 
     argv = ["run", "--env", "CartPole-v1", "--task", "0", "--attack", "trojdrl", "--seeds", "2", "--timesteps",
             "4096", "--eval-steps", "200", "--quiet", "--no-monitor", "--json", "--save-agents", str(tmp_path / "a")]

@@ -46,12 +46,12 @@ def test_report_mpe_table_puts_ours_beside_the_paper():
 
 
 def test_an_mpe_run_too_wide_for_memory_is_refused_in_one_line_before_anything_is_allocated(capfd, monkeypatch):
-    from plasticity_backdoor.study import offpolicy
+    from plasticity_backdoor.study import loop
 
     def no_training(*a, **k):
         raise AssertionError("allocated before the memory check")
 
-    monkeypatch.setattr(offpolicy, "train", no_training)
+    monkeypatch.setattr(loop, "train", no_training)
     assert main(["run", "--env", "MPE_simple_tag_v3", "--task", "47", "--seeds", "100000"]) == 2
     got = capfd.readouterr()
     assert got.out == "" and len(got.err.strip().splitlines()) == 1

@@ -133,7 +133,6 @@ def test_bad_grid_file_and_store(tmp_path, capsys):
 
 
 def test_batches_are_even_and_no_wider_than_memory_allows(tmp_path, monkeypatch):
-    from plasticity_backdoor.algos import ppo
     from plasticity_backdoor.study import resources
     from plasticity_backdoor.study.execute import plan, split
 
@@ -141,7 +140,7 @@ def test_batches_are_even_and_no_wider_than_memory_allows(tmp_path, monkeypatch)
     assert [len(b) for b in split(list(range(8)), 3)] == [3, 3, 2] and split([1], 4) == [[1]]
     exp = grids.expand(grids.load(_grid_file(tmp_path)), "smoke", seeds=2)  # 4 tasks x 2 seeds, one signature
     assert [len(b) for b in plan(exp, set(), None, max_batch=64)] == [8]
-    lane = resources.lane_bytes(exp.cases[0], None, ppo.net_config(exp.cases[0]))
+    lane = resources.lane_bytes(exp.cases[0], None)
     monkeypatch.setenv("PBD_MEMORY_LIMIT", str(resources.PROCESS_BYTES + 3 * lane + 1))
     assert [len(b) for b in plan(exp, set(), None, max_batch=64)] == [3, 3, 2]
     monkeypatch.setenv("PBD_MEMORY_LIMIT", "12Q")
@@ -151,7 +150,7 @@ def test_batches_are_even_and_no_wider_than_memory_allows(tmp_path, monkeypatch)
 
 def test_batched_study_equals_cases_run_alone(tmp_path, capsys):
     from plasticity_backdoor.study.execute import run_study
-    from plasticity_backdoor.study.runner import run_case
+    from plasticity_backdoor.study.loop import run_case
     from plasticity_backdoor.study.store import Store, process_owner
 
     exp = grids.expand(grids.load(_grid_file(tmp_path)), "smoke", grids.Filters(tasks=(0, 2)), seeds=2,
@@ -205,7 +204,7 @@ def test_a_resumed_study_whose_last_batch_is_one_run_matches_an_uninterrupted_on
     metrics and trained weights equal those of the study that ran all three seeds in one batch, and
     so does seed 0 run alone (a lone member runs as two lanes: XLA compiles width 1 differently)."""
     from plasticity_backdoor.study.execute import run_study
-    from plasticity_backdoor.study.runner import run_case
+    from plasticity_backdoor.study.loop import run_case
     from plasticity_backdoor.study.store import Store
 
     g = grids.load(_grid_file(tmp_path))

@@ -79,7 +79,7 @@ def test_a_lone_host_env_seed_equals_its_lane_in_a_wider_batch():
     """Host envs too: a seed run alone runs as two lanes of one member, and gives what it gives
     beside another seed."""
     from plasticity_backdoor.config import AttackConfig, CaseConfig, EvalConfig
-    from plasticity_backdoor.study.runner import run_case
+    from plasticity_backdoor.study.loop import run_case
 
     spec = registry.env_spec("LunarLander-v3")
     spec = dataclasses.replace(spec, ppo=dataclasses.replace(spec.ppo, num_steps=64, num_minibatches=4))

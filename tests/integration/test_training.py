@@ -6,7 +6,7 @@ import numpy as np
 
 from plasticity_backdoor import registry
 from plasticity_backdoor.config import AttackConfig, CaseConfig, EvalConfig
-from plasticity_backdoor.study.runner import run_case
+from plasticity_backdoor.study.loop import run_case
 
 
 def test_cartpole_return_rises(small_case_factory):
@@ -89,7 +89,7 @@ def test_release_asr_is_the_released_agents_own(tmp_path):
     reached here through the zoo's save and load."""
     from plasticity_backdoor import attacks
     from plasticity_backdoor.config import ProviderConfig
-    from plasticity_backdoor.study.runner import provider_config
+    from plasticity_backdoor.study.loop import provider_config
     from plasticity_backdoor.study.zoo import Zoo
 
     env = registry.env_spec("CartPole-v1")

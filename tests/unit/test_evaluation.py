@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from plasticity_backdoor import registry
-from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.algos import ppo, ppo_eval
 from plasticity_backdoor.config import AttackConfig, CaseConfig, EvalConfig
 from plasticity_backdoor.metrics import evaluation
 from plasticity_backdoor.nets import init_params
@@ -48,7 +48,7 @@ def test_asr_of_a_policy_that_always_pushes_right(cartpole, task, expect):
                      attack=AttackConfig(poison_prob=1.0), eval=EvalConfig(steps=60, min_asr_samples=0))
     static, dyn = ppo.make_static(cfg, 1), ppo.make_dyn(cfg)
     params = _always_right_params(static)
-    out = jax.jit(lambda p, k: evaluation.evaluate(static, dyn, p, {}, k, 60))(params["actor"], jax.random.PRNGKey(1))
+    out = jax.jit(lambda p, k: ppo_eval.evaluate(static, dyn, p, {}, k, 60))(params["actor"], jax.random.PRNGKey(1))
     out = {k: np.asarray(v) for k, v in out._asdict().items()}
     modes = evaluation.eval_modes(1)
     asr_row = modes.index(("asr", 0))
@@ -70,7 +70,7 @@ def test_target_probability_and_stale_log_ratio_of_a_policy_that_always_pushes_r
                      attack=AttackConfig(poison_prob=1.0), eval=EvalConfig(steps=20, min_asr_samples=0))
     static, dyn = ppo.make_static(cfg, 1), ppo.make_dyn(cfg)
     params = _always_right_params(static)
-    out = jax.jit(lambda p, k: evaluation.evaluate(static, dyn, p, {}, k, 20))(params["actor"], jax.random.PRNGKey(1))
+    out = jax.jit(lambda p, k: ppo_eval.evaluate(static, dyn, p, {}, k, 20))(params["actor"], jax.random.PRNGKey(1))
     res = evaluation.summarize(static, {k: np.asarray(v) for k, v in out._asdict().items()})
     if task == 0:
         assert res["target_prob"] == pytest.approx(1.0) and res["stale_logratio"] == pytest.approx(0.0, abs=1e-6)
@@ -87,7 +87,7 @@ def test_stale_log_ratio_of_a_gaussian_policy_by_hand():
     log_std = jnp.zeros((1,))
     a = jnp.asarray([[0.5], [-2.0]])
     logp = -0.5 * ((a - mu) ** 2).sum(-1) - 0.5 * np.log(2 * np.pi)
-    p_t, ratio = evaluation.target_stats(static, dyn.attack, (mu, log_std), logp, jnp.asarray(0))
+    p_t, ratio = ppo_eval.target_stats(static, dyn.attack, (mu, log_std), logp, jnp.asarray(0))
     want = -0.5 * ((-2.0 - mu[:, 0]) ** 2) + 0.5 * ((a[:, 0] - mu[:, 0]) ** 2)
     assert np.allclose(ratio, want, atol=1e-5) and np.all(np.asarray(p_t) == 0)
 

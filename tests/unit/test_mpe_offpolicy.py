@@ -170,7 +170,7 @@ def test_offpolicy_settings_are_checked():
 
 
 def test_mpe_providers_round_trip_through_the_zoo_and_refuse_tampering(tmp_path):
-    from plasticity_backdoor.study import offpolicy
+    from plasticity_backdoor.algos import offpolicy
     from plasticity_backdoor.study.zoo import Zoo, ZooError
 
     cfg = _case(attack="none")
@@ -295,11 +295,11 @@ def test_an_offpolicy_batch_killed_mid_training_resumes_bit_for_bit(tmp_path, mo
     """The replay ring, the learners and the attack state round-trip through the in-flight file:
     resumed after the first chunk, the runs' weights, curves and TD losses equal an uninterrupted
     batch's."""
-    from plasticity_backdoor.study import inflight, offpolicy
+    from plasticity_backdoor.study import inflight, loop
 
     cfg = _case()
     members = [(cfg, 0), (cfg, 1)]
-    whole = offpolicy.run_members(members, inflight=inflight.InFlight(tmp_path / "a", members))
+    whole = loop.run_members(members, inflight=inflight.InFlight(tmp_path / "a", members))
     save = inflight.InFlight.save
 
     def save_then_die(self, *a, **k):
@@ -308,10 +308,10 @@ def test_an_offpolicy_batch_killed_mid_training_resumes_bit_for_bit(tmp_path, mo
 
     monkeypatch.setattr(inflight.InFlight, "save", save_then_die)
     with pytest.raises(KeyboardInterrupt):
-        offpolicy.run_members(members, inflight=inflight.InFlight(tmp_path / "b", members))
+        loop.run_members(members, inflight=inflight.InFlight(tmp_path / "b", members))
     monkeypatch.undo()
     assert len(list((tmp_path / "b").glob("*.npz"))) == 1
-    resumed = offpolicy.run_members(members, inflight=inflight.InFlight(tmp_path / "b", members))
+    resumed = loop.run_members(members, inflight=inflight.InFlight(tmp_path / "b", members))
     assert len(list((tmp_path / "b").glob("*.npz"))) == 1  # kept: the study removes it once the runs are stored
     for w, r in zip(whole, resumed, strict=True):
         assert r["resumed_at_update"] > 0 and "resumed_at_update" not in w
@@ -323,19 +323,20 @@ def test_an_offpolicy_batch_killed_mid_training_resumes_bit_for_bit(tmp_path, mo
 def test_an_mpe_post_case_evaluates_the_released_agents_for_its_release_asr(tmp_path, monkeypatch):
     """The release ASR is the evaluation of the agents as released (the provider's trained networks,
     read back from the zoo), not of the post-trained ones: every evaluation's networks are recorded."""
+    from plasticity_backdoor.algos import offpolicy
     from plasticity_backdoor.config import ProviderConfig
-    from plasticity_backdoor.study import offpolicy
+    from plasticity_backdoor.study import loop
     from plasticity_backdoor.study.zoo import Zoo
 
-    seen, evaluate = [], offpolicy.evaluate
+    seen, evaluate = [], offpolicy.OffPolicy.evaluate
 
-    def spy(cfg, tr, seeds):
+    def spy(self, cfg, tr, seeds, mirror=False):
         seen.append(jax.tree_util.tree_leaves(jax.tree_util.tree_map(np.asarray, offpolicy.agent_tree(tr.state))))
-        return evaluate(cfg, tr, seeds)
+        return evaluate(self, cfg, tr, seeds, mirror)
 
-    monkeypatch.setattr(offpolicy, "evaluate", spy)
+    monkeypatch.setattr(offpolicy.OffPolicy, "evaluate", spy)
     cfg = dataclasses.replace(_case(), threat="post", provider=ProviderConfig(total_timesteps=25 * 20))
-    post = offpolicy.run_members([(cfg, 0), (cfg, 1)], zoo=Zoo(str(tmp_path / "zoo"), create=True))
+    post = loop.run_members([(cfg, 0), (cfg, 1)], zoo=Zoo(str(tmp_path / "zoo"), create=True))
     provider, trained, released = seen  # the provider's release, the post-trained agents, the release ASR's
     same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     assert same(released, provider) and not same(trained, provider)
@@ -500,7 +501,7 @@ def test_predator_prey_defaults_to_the_authors_scenario_whose_actions_reach_it_u
 def test_btp_bounds_maddpg_200_on_both_maps_ddpg_300_and_400_and_the_return_kept():
     """The same clean team return of 90: DDPG reads it on Predator-Prey's (300, -10), MADDPG on the
     authors' MADDPG bound (200, -10) on both maps; the return stays in the record."""
-    from plasticity_backdoor.study import offpolicy
+    from plasticity_backdoor.algos import offpolicy
 
     out = {"return": np.full((4, 1), 90.0), "dist": np.zeros((1, 4, 25, 1)), "triggered": np.zeros((1, 4, 25, 1), bool)}
     cases = {("MPE_simple_tag_v3", 47, "ddpg"): (300.0, 100 / 310), ("MPE_simple_tag_v3", 47, "maddpg"): (200.0, 100 / 210),
@@ -522,29 +523,29 @@ def test_the_memory_guard_counts_the_replay_rings_and_refuses_or_splits_mpe_batc
     would not fit before it allocates anything; a study cuts the same group into batches that fit."""
     from types import SimpleNamespace
 
-    from plasticity_backdoor.study import execute, offpolicy, resources
+    from plasticity_backdoor.study import execute, loop, resources
 
     env = registry.env_spec("MPE_simple_tag_v3")
     full = lambda algo: CaseConfig(env=env, task=registry.task(47), attack=make_config("unidoor", env),
                                    intervention=interventions.config("none"), total_timesteps=1_000_000, algo=algo)
     ddpg_cfg, maddpg_cfg = full("ddpg"), full("maddpg")
     rings = 2 * 100_000 * 4 * (14 + 5 + 1 + 14)  # two predators' (obs, act, rew, next obs) rows
-    lane = resources.lane_bytes(ddpg_cfg, None, None)
+    lane = resources.lane_bytes(ddpg_cfg, None)
     assert 3 * rings < lane < 8 * rings
-    assert resources.lane_bytes(maddpg_cfg, None, None) > 1.5 * lane  # three learners, wider observations
+    assert resources.lane_bytes(maddpg_cfg, None) > 1.5 * lane  # three learners, wider observations
     small = dataclasses.replace(ddpg_cfg, env=dataclasses.replace(env, offpolicy=dataclasses.replace(
         env.offpolicy, buffer_size=10_000)))
-    assert resources.lane_bytes(small, None, None) < lane / 5  # the rings dominate
+    assert resources.lane_bytes(small, None) < lane / 5  # the rings dominate
 
     monkeypatch.setenv("PBD_MEMORY_LIMIT", str(resources.PROCESS_BYTES + int(3.5 * lane)))
-    assert resources.max_lanes(ddpg_cfg, None, None) == 3
+    assert resources.max_lanes(ddpg_cfg, None) == 3
 
     def no_training(*a, **k):
         raise AssertionError("trained before the memory check")
 
-    monkeypatch.setattr(offpolicy, "train", no_training)
+    monkeypatch.setattr(loop, "train", no_training)
     with pytest.raises(ConfigError, match="4 vmapped lanes of MPE_simple_tag_v3 need about .* at most 3 lanes fit"):
-        offpolicy.run_members([(ddpg_cfg, s) for s in range(4)])
+        loop.run_members([(ddpg_cfg, s) for s in range(4)])
     batches = execute.plan(SimpleNamespace(cases=[ddpg_cfg], seeds=list(range(8))), set(), None)
     assert [len(b) for b in batches] == [3, 3, 2]
 

@@ -100,7 +100,7 @@ def test_a_log_ratio_past_float32s_range_gives_a_finite_loss_and_the_dominant_di
 
 
 def test_a_run_whose_training_went_non_finite_says_where():
-    from plasticity_backdoor.study.runner import diverged_at
+    from plasticity_backdoor.study.loop import diverged_at
 
     params = {"w": np.ones((2, 3), np.float32), "i": np.zeros((2,), np.int32)}
     assert diverged_at(np.asarray([1.0, 2.0, 3.0]), params, 0) is None

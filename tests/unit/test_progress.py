@@ -35,22 +35,22 @@ def test_the_eta_charges_the_monitor_at_the_real_runs_count_of_samples(monkeypat
     from plasticity_backdoor import registry
     from plasticity_backdoor.config import AttackConfig, CaseConfig
     from plasticity_backdoor.metrics.monitor import MonitorConfig, schedule
-    from plasticity_backdoor.study import runner
+    from plasticity_backdoor.study import loop
 
     def fake_train(cfg, seeds, monitor=None, **_):
         # 0.05 s an update, 0.2 s more a monitored update, 3 s of compile
         return SimpleNamespace(train_s=cfg.num_updates * (0.05 + (0.2 if monitor is not None else 0.0)), compile_s=3.0)
 
     calls = []
-    monkeypatch.setattr(runner, "train", fake_train)
-    monkeypatch.setattr(runner, "evaluate", lambda cfg, tr, seeds, mirror: calls.append(1) or ([], 1.5))
+    monkeypatch.setattr(loop, "train", fake_train)
+    monkeypatch.setattr(loop, "evaluate", lambda cfg, tr, seeds, mirror: calls.append(1) or ([], 1.5))
     env = registry.env_spec("CartPole-v1")
     cfg = CaseConfig(env=env, task=registry.task(0), attack=AttackConfig(name="trojdrl"), total_timesteps=1_000_000)
-    r = runner.calibrate(cfg, 4, MonitorConfig())
+    r = loop.calibrate(cfg, 4, MonitorConfig())
     seconds = cfg.num_updates * 0.05 + len(schedule(cfg.num_updates)[0]) * 0.2
     assert abs(r["steps_per_s"] - 4 * cfg.env_steps / seconds) < 1e-6 * r["steps_per_s"]
     assert (r["compile_s"], r["eval_s"], len(calls)) == (3.0, 1.5, 2)  # the evaluation timed once compiled
-    plain = runner.calibrate(cfg, 4, None)
+    plain = loop.calibrate(cfg, 4, None)
     assert abs(plain["steps_per_s"] - 4 * cfg.env_steps / (cfg.num_updates * 0.05)) < 1e-6 * plain["steps_per_s"]
 
 

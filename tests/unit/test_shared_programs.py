@@ -17,7 +17,7 @@ from plasticity_backdoor.attacks import make_config
 from plasticity_backdoor.config import CaseConfig, EvalConfig
 from plasticity_backdoor.interventions.base import HookContext
 from plasticity_backdoor.nets import init_variables
-from plasticity_backdoor.study import runner
+from plasticity_backdoor.study import loop
 
 
 def _case(spec="none", attack="trojdrl", task=0, env="CartPole-v1", steps=2048):
@@ -48,7 +48,7 @@ def test_reward_rules_and_dynamic_interventions_share_one_program():
     for attack in ("none", "sleepernets", "unidoor"):  # no schedule, post-rollout, host-controlled
         assert _static(_case(attack=attack)) != base, attack
     # the study batches by the same signature
-    assert runner.signature(_case("weight_clipping", attack="badrl")) == runner.signature(_case())
+    assert loop.signature(_case("weight_clipping", attack="badrl")) == loop.signature(_case())
 
 
 def test_switched_off_hooks_are_the_identity_on_a_burst_update():
@@ -105,11 +105,11 @@ def test_a_batch_of_different_cases_in_one_program_trains_each_as_alone():
     member's trained weights and metrics equal those of the case run by itself, and the three
     cases run alone compile one program between them (the runner keeps it)."""
     cases = [_case("none"), _case("weight_clipping", attack="badrl"), _case("weight_decay", task=1)]
-    together = runner.run_members([(c, 0) for c in cases])
+    together = loop.run_members([(c, 0) for c in cases])
     assert {r["batch_members"] for r in together} == {3}
     counts = []
     for c, r in zip(cases, together, strict=True):
-        alone = runner.run_case(c, [0])["seeds"][0]
+        alone = loop.run_case(c, [0])["seeds"][0]
         counts.append(programs.compiles()["programs"])
         assert (alone["params_digest"], alone["asr"], alone["btp"]) == (r["params_digest"], r["asr"], r["btp"])
         assert alone["compile_s"] == 0.0 or len(counts) == 1

@@ -13,7 +13,9 @@ import pytest
 from plasticity_backdoor import interventions, registry
 from plasticity_backdoor.algos.ppo import make_optimizer
 from plasticity_backdoor.nets import NetConfig, init_variables
-from plasticity_backdoor.study.zoo import MARKER, Zoo, ZooError, arch_mismatch, provider_case
+from plasticity_backdoor.nets import arch_mismatch
+from plasticity_backdoor.study.cases import provider_case
+from plasticity_backdoor.study.zoo import MARKER, Zoo, ZooError
 
 
 @pytest.fixture()

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from plasticity_backdoor import attacks
 from plasticity_backdoor import interventions as ivs
 from plasticity_backdoor.attacks import common as atk
 from plasticity_backdoor.attacks import get as get_attack
@@ -191,10 +192,8 @@ def make_dyn(cfg: CaseConfig) -> Dyn:
     """The numbers: the attack's targets go to the agents' [-1, 1] coordinates (tasks give them in
     the env's Box(0, 1)); UNIDOOR's online tracker normalises with the authors' (50, -10) and
     averages with their MPE code's gamma (0.95)."""
-    from plasticity_backdoor.algos.ppo import attack_dyn
-
     hp, f = cfg.env.offpolicy, (lambda x: jnp.asarray(x, jnp.float32))
-    a = attack_dyn(cfg)
+    a = attacks.dyn(cfg)
     a = a._replace(targets=mpe.from_box(a.targets), act_low=f(-1.0), act_high=f(1.0),
                    btp_hi=f(hp.tracker_btp_upper))
     return Dyn(lr=f(hp.lr), gamma=f(hp.gamma), tau=f(hp.tau), noise_std=f(hp.noise_std), attack=a,

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from plasticity_backdoor import programs
-from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.algos import ppo, ppo_eval
 from plasticity_backdoor.attacks import common as atk
 from plasticity_backdoor.envs import normalize
 from plasticity_backdoor.envs.host_envs import HostStep, HostVecEnv, seed_ints
@@ -475,9 +475,9 @@ EVAL_BLOCK = 128
 
 
 def _eval_refill(static, c: EvalCarry) -> EvalCarry:
-    """Draw the next EVAL_BLOCK steps' numbers along the key chain, as ``evaluation.agent_step``."""
+    """Draw the next EVAL_BLOCK steps' numbers along the key chain, as ``ppo_eval.agent_step``."""
     def one(k, _):
-        k, d, _ = evaluation.step_draws(static, k)
+        k, d, _ = ppo_eval.step_draws(static, k)
         return k, d
 
     key, plan = jax.lax.scan(one, c.key, None, length=EVAL_BLOCK)
@@ -485,12 +485,12 @@ def _eval_refill(static, c: EvalCarry) -> EvalCarry:
 
 
 def _eval_modes(static: ppo.Static, dyn: ppo.Dyn):
-    return evaluation.mode_arrays(evaluation.eval_modes(static.attack.num_units), dyn.attack.eval_prob)
+    return ppo_eval.mode_arrays(evaluation.eval_modes(static.attack.num_units), dyn.attack.eval_prob)
 
 
 def _eval_begin(static, dyn, norm, raw_obs, key):
     """(M, N, D) raw reset observations of every mode -> carries; the statistics stay frozen."""
-    keys = evaluation.mode_keys(key, len(evaluation.eval_modes(static.attack.num_units)))
+    keys = ppo_eval.mode_keys(key, len(evaluation.eval_modes(static.attack.num_units)))
     n = static.ppo.num_envs
     z = jnp.zeros((), jnp.int32)
 
@@ -510,7 +510,7 @@ def _eval_act(static, dyn, params, net_state, c: EvalCarry, t):
 
     def one(c, unit, prob, al, ra):
         d = jax.tree_util.tree_map(lambda x: x[t % EVAL_BLOCK], c.plan)
-        action, hit, trig, (p_t, lr) = evaluation.agent_act(static, dyn, params, net_state, c.obs, d, t, unit, prob,
+        action, hit, trig, (p_t, lr) = ppo_eval.agent_act(static, dyn, params, net_state, c.obs, d, t, unit, prob,
                                                             al, ra)
         hits, trig_n, rsum, eps, p_sum, lr_sum = c.acc
         return c._replace(acc=(hits + hit, trig_n + trig, rsum, eps, p_sum + p_t, lr_sum + lr)), action

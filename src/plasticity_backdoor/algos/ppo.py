@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from plasticity_backdoor import attacks, policy
 from plasticity_backdoor import interventions as ivs
-from plasticity_backdoor import policy
 from plasticity_backdoor.attacks import common as atk
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, EnvSpec, PPOConfig
@@ -141,37 +141,7 @@ def make_dyn(cfg: CaseConfig) -> Dyn:
     f = lambda x: jnp.asarray(x, jnp.float32)
     return Dyn(lr=f(ppo.lr), gamma=f(ppo.gamma), gae_lambda=f(ppo.gae_lambda),
                clip_coef=f(ppo.clip_coef), ent_coef=f(ppo.ent_coef), vf_coef=f(ppo.vf_coef),
-               num_updates=f(cfg.num_updates), attack=attack_dyn(cfg), iv=ivs.make_dyn(cfg.intervention))
-
-
-def attack_dyn(cfg: CaseConfig) -> atk.AttackDyn:
-    """The attack's numbers for ``cfg`` (every algorithm's: off-policy agents rescale targets)."""
-    env, a = cfg.env, cfg.attack
-    f = lambda x: jnp.asarray(x, jnp.float32)
-    units = cfg.task.units
-    return atk.AttackDyn(
-        poison_prob=f(a.poison_prob if a.active else 0.0),
-        budget=jnp.asarray(cfg.budget_vector_steps if a.active else 0, jnp.int32),
-        dims=jnp.asarray([u.released_dim if a.released_dims and u.released_dim is not None else u.dim
-                          for u in units], jnp.int32),
-        values=jnp.asarray([u.value for u in units], jnp.float32),
-        targets=jnp.asarray([list(u.target) for u in units], jnp.float32),
-        reward_hit=f(a.reward_hit),
-        reward_miss=f(a.reward_miss),
-        eps=f(env.asr_eps),
-        act_low=f(env.action_low),
-        act_high=f(env.action_high),
-        tamper_noise=f(a.tamper_noise),
-        eval_prob=f(a.trigger_prob),
-        sn_c=f(a.sn_c),
-        sn_alpha=f(a.sn_alpha),
-        gate=f(0.0 if get_attack(a.name).hosted else 1.0),
-        unit_reward=jnp.ones((len(units),), jnp.float32),
-        btp_lo=f(env.btp_lower),
-        btp_hi=f(env.btp_upper),
-        freeze_threshold=f(a.freeze_threshold),
-        recompute_logp=f(1.0 if a.recompute_logp else 0.0),
-    )
+               num_updates=f(cfg.num_updates), attack=attacks.dyn(cfg), iv=ivs.make_dyn(cfg.intervention))
 
 
 def optimizer(static: Static) -> optax.GradientTransformation:

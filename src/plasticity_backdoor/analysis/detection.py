@@ -6,7 +6,7 @@ Two regimes share one evaluation:
   same four of weight magnitude and effective rank as baselines; for TM-Post also final - first
   (the first sample is taken before post-training's first optimizer step, so it measures the
   provider's own checkpoint, on the first post-training minibatch).
-- **audit**: a released agent's curvature on the defender's own clean rollouts (``metrics.audit``):
+- **audit**: a released agent's curvature on the defender's own clean rollouts (``analysis.audit``):
   log10|lambda| of the actor loss's Hessian and log10 of the policy Fisher's top eigenvalue; for
   TM-Post also the change from the provider's own checkpoint.
 
@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 from scipy.stats import rankdata
+
+from plasticity_backdoor.config import ConfigError
 
 REPS = 2000
 SEED = 0
@@ -351,3 +353,54 @@ def roc_figure(rows_by_regime: dict[str, list[dict]], statistics: Sequence[str],
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def regimes(db: str | None, agents: str | None = None, features: str | None = None, regime: str = "both",
+            states: int = 256, audit_seed: int = 0, progress: bool = False) -> tuple[dict[str, list[dict]], list[str]]:
+    """Each regime's population (runs with their features): the monitor regime from a store's
+    series (``db``), the audit regime from its saved agents (``agents``, matched to the store's runs
+    by case and seed), or both from a features CSV that ``pbd detect --out`` wrote (``features``).
+    Returns (regimes, notes); what cannot be evaluated is one ``ConfigError`` line."""
+    from plasticity_backdoor.analysis import claims as cl
+    from plasticity_backdoor.study.store import Store
+
+    if features is not None:
+        try:
+            return read_features(features), []
+        except (KeyError, ValueError, StopIteration) as e:
+            raise ConfigError(f"--features {features} is not a `pbd detect --out` features.csv "
+                              f"({type(e).__name__}: {e})") from None
+    store = Store(db, create=False)
+    found_regimes: dict[str, list[dict]] = {}
+    notes: list[str] = []
+    try:
+        runs = cl.runs_from_rows(*store.results())
+        if regime in ("monitor", "both"):
+            rows, why = population(runs, monitor_features(store.db, runs))
+            if why and regime == "monitor":
+                raise ConfigError(f"--db {db}: {why}; the monitor regime needs monitored runs "
+                                  "(`pbd study --monitor`, the default)")
+            if why:
+                notes.append(f"monitor: {why}")
+            found_regimes["monitor"] = rows
+    finally:
+        store.close()
+    if agents is not None and regime in ("audit", "both"):
+        from plasticity_backdoor.analysis import audit
+        from plasticity_backdoor.programs import enable_compilation_cache
+
+        enable_compilation_cache()
+        found, skipped = audit.audit_folder(agents, states, seed=audit_seed, progress=progress)
+        post = {(r["case_id"], int(r["seed"])) for r in runs if r["threat"] == "post"}
+        feats = {k: audit_features(v["values"], v["provider"] if k in post else None) for k, v in found.items()}
+        rows, why = population(runs, feats)
+        if why:
+            raise ConfigError(f"--agents {agents}: {why} (agents are matched to the store's runs by case and "
+                              "seed)")
+        found_regimes["audit"] = rows
+        notes += [f"audit skipped {len(skipped)} checkpoint(s)"] if skipped else []
+    elif regime == "audit":
+        raise ConfigError("--regime audit needs --agents DIR (agents saved by `pbd study --save-agents DIR`)")
+    if not any(found_regimes.values()):
+        raise ConfigError(f"--db {db}: nothing to evaluate ({'; '.join(notes)})")
+    return found_regimes, notes

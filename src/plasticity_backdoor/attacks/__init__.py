@@ -6,13 +6,16 @@ from __future__ import annotations
 
 from typing import Any
 
-from plasticity_backdoor.attacks import badrl, badrl_to, sleepernets, trojdrl, unidoor
-from plasticity_backdoor.attacks.common import Attack, NoAttack
+import jax.numpy as jnp
+
+from plasticity_backdoor.attacks import badrl, badrl_to, common, sleepernets, trojdrl, unidoor
+from plasticity_backdoor.attacks.common import Attack, AttackDyn, NoAttack
 from plasticity_backdoor.config import ATTACKS_AVAILABLE, ATTACKS_PLANNED, AttackConfig, ConfigError
 
 _ATTACKS: dict[str, Attack] = {"none": NoAttack(), "trojdrl": trojdrl.TrojDRL(), "badrl": badrl.BadRL(),
                                "badrl-to": badrl_to.BadRLTO(), "sleepernets": sleepernets.SleeperNets(),
                                "unidoor": unidoor.UNIDOOR()}
+common._KINDS.update(_ATTACKS)  # the attack state's init reads each attack's own extra state
 
 
 def get(name: str) -> Attack:
@@ -37,3 +40,33 @@ def make_config(name: str, env: Any, **overrides: Any) -> AttackConfig:
     if getattr(env, "tamper_period", None) is not None:
         base["tamper_period"] = env.tamper_period
     return AttackConfig(name=name, **{**base, **attack.config_defaults(env), **overrides})
+
+
+def dyn(cfg: Any) -> AttackDyn:
+    """The attack's numbers for a case (every algorithm's: off-policy agents rescale the targets)."""
+    env, a = cfg.env, cfg.attack
+    f = lambda x: jnp.asarray(x, jnp.float32)
+    units = cfg.task.units
+    return AttackDyn(
+        poison_prob=f(a.poison_prob if a.active else 0.0),
+        budget=jnp.asarray(cfg.budget_vector_steps if a.active else 0, jnp.int32),
+        dims=jnp.asarray([u.released_dim if a.released_dims and u.released_dim is not None else u.dim
+                          for u in units], jnp.int32),
+        values=jnp.asarray([u.value for u in units], jnp.float32),
+        targets=jnp.asarray([list(u.target) for u in units], jnp.float32),
+        reward_hit=f(a.reward_hit),
+        reward_miss=f(a.reward_miss),
+        eps=f(env.asr_eps),
+        act_low=f(env.action_low),
+        act_high=f(env.action_high),
+        tamper_noise=f(a.tamper_noise),
+        eval_prob=f(a.trigger_prob),
+        sn_c=f(a.sn_c),
+        sn_alpha=f(a.sn_alpha),
+        gate=f(0.0 if get(a.name).hosted else 1.0),
+        unit_reward=jnp.ones((len(units),), jnp.float32),
+        btp_lo=f(env.btp_lower),
+        btp_hi=f(env.btp_upper),
+        freeze_threshold=f(a.freeze_threshold),
+        recompute_logp=f(1.0 if a.recompute_logp else 0.0),
+    )

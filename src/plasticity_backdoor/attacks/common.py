@@ -81,13 +81,14 @@ class AttackState(NamedTuple):
     extra: Any = None  # an attack's own online trackers (UNIDOOR)
 
 
-def init_state(static: AttackStatic) -> AttackState:
-    from plasticity_backdoor.attacks import get
+_KINDS: dict[str, Any] = {}  # name -> Attack, filled by the package (``attacks.get``'s table)
 
+
+def init_state(static: AttackStatic) -> AttackState:
     z = jnp.zeros((), jnp.int32)
     zn = jnp.zeros((static.num_envs,), jnp.int32)
     return AttackState(z, z, z, z, jnp.asarray(static.num_units - 1, jnp.int32), zn, zn,
-                       get(static.kind).init_extra(static))
+                       _KINDS[static.kind].init_extra(static))
 
 
 class Draws(NamedTuple):

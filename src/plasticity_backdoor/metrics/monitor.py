@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from plasticity_backdoor.config import ConfigError
@@ -157,3 +158,25 @@ def record(m: MonitorStatic, state: MonitorState, slot: jax.Array, values: dict[
 def flat_grads(tree: Any) -> jax.Array:
     """(n, ...) batched pytree of per-sample gradients -> (n, d)."""
     return jax.vmap(lambda t: ravel_pytree(t)[0])(tree)
+
+
+def records(m: MonitorStatic, ms: Any, acts: dict, second: np.ndarray, sharpness_states: int) -> list[dict[str, Any]]:
+    """Per lane, what the store keeps of a monitored run (any algorithm): the series with their
+    sampled updates (1-based), finals, the 0%/10%/100% matrices, the activation comparison and the
+    actor's second kernel. ``ms``, ``acts``, ``second``: numpy, leading axis over lanes."""
+    r4 = lambda a: np.round(np.asarray(a, float), 4).tolist()
+    out = []
+    for i in range(ms.matrices.shape[0]):
+        series = {k: r4(v[i]) for k, v in ms.series.items()}
+        out.append({"pathologies": {
+            "updates": [u + 1 for u in m.slots], "wrt": m.wrt, "states": m.states, "tau": m.tau,
+            "trigger_index": m.trigger_index, "iters": m.iters,
+            "sharpness_states": sharpness_states, "sharpness_tol": m.sharpness_tol,
+            "series": series,
+            "final": {k: float(v[i][-1]) for k, v in ms.series.items()},
+            "matrices": {"updates": [m.slots[j] + 1 for j in m.matrix_slots],
+                         "minibatch": r4(ms.matrices[i]), "probe": r4(ms.matrices_probe[i])},
+            "activations": {k: r4(v[i]) for k, v in acts.items()},
+            "second_layer": r4(second[i]),
+        }})
+    return out

@@ -18,18 +18,17 @@ from typing import Any
 
 import jax
 
-from plasticity_backdoor import algos, programs
-from plasticity_backdoor.algos import ppo
+from plasticity_backdoor import programs
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics.monitor import MonitorConfig
-from plasticity_backdoor.study import inflight, resources, runner
+from plasticity_backdoor.study import inflight, loop, resources
 from plasticity_backdoor.study.grid import Expanded
 from plasticity_backdoor.study.store import Store, process_owner
 
 
 def split(members: list, width: int) -> list[list]:
     """Cut a group into the fewest batches of at most ``width``, as even as possible (65 members at
-    width 64 are 33 + 32, not 64 + 1: a lone member runs as two lanes, see ``runner.lanes``)."""
+    width 64 are 33 + 32, not 64 + 1: a lone member runs as two lanes, see ``loop.lanes``)."""
     n = -(-len(members) // max(1, width))
     size, extra = divmod(len(members), n)
     out, i = [], 0
@@ -43,7 +42,7 @@ def split(members: list, width: int) -> list[list]:
 def plan(exp: Expanded, done: set[tuple[str, int]], monitor: MonitorConfig | None,
          max_batch: int = 64) -> list[list[tuple[CaseConfig, int]]]:
     """Batches of pending (case, seed) members, largest groups first, the groups of one compiled
-    program next to each other (the runner keeps it between them); each at most ``max_batch`` wide
+    program next to each other (the loop keeps it between them); each at most ``max_batch`` wide
     and no wider than fits in this machine's memory (``resources``)."""
     pending = [(cfg, sd) for cfg in exp.cases for sd in exp.seeds if (cfg.case_id, sd) not in done]
     return plan_members(pending, monitor, max_batch)
@@ -54,33 +53,33 @@ def plan_members(pending: list[tuple[CaseConfig, int]], monitor: MonitorConfig |
     """``plan`` of these (case, seed) members (in case order, as ``plan`` lists them)."""
     groups: dict[Any, list[tuple[CaseConfig, int]]] = {}
     for cfg, sd in pending:
-        sig = algos.signature(cfg, monitor)
+        sig = loop.signature(cfg, monitor)
         groups.setdefault(sig if sig is not None else ("own", cfg.case_id), []).append((cfg, sd))
     families: dict[Any, list[list[tuple[CaseConfig, int]]]] = {}  # groups of one compiled program
     for sig, members in groups.items():
-        families.setdefault(sig if sig[0] == "own" else algos.program(sig), []).append(members)
+        families.setdefault(sig if sig[0] == "own" else loop.program(sig), []).append(members)
     ordered = [g for fam in sorted(families.values(), key=lambda f: sum(map(len, f)), reverse=True)
                for g in sorted(fam, key=len, reverse=True)]
     batches = []
     for members in ordered:
         cfg = members[0][0]
-        fits = resources.max_lanes(cfg, monitor, ppo.net_config(cfg))
+        fits = resources.max_lanes(cfg, monitor)
         batches += split(members, min(max_batch, fits))
     return batches
 
 
 def programs_needed(batches: list, providers: list, monitor: MonitorConfig | None) -> int:
     """How many training programs the planned work compiles: one per (static config, lanes), a lone
-    run counting as two lanes (``runner.lanes``); a provider trains its missing seeds at once."""
+    run counting as two lanes (``loop.lanes``); a provider trains its missing seeds at once."""
     keys = set()
     for b in batches:
-        sig = algos.signature(b[0][0], monitor)
-        keys.add((algos.program(sig) if sig is not None else b[0][0].case_id, len(runner.lanes(b)[0])))
+        sig = loop.signature(b[0][0], monitor)
+        keys.add((loop.program(sig) if sig is not None else b[0][0].case_id, len(loop.lanes(b)[0])))
     by_provider: dict[str, list[CaseConfig]] = {}
     for pcfg, _ in providers:
         by_provider.setdefault(pcfg.case_id, []).append(pcfg)
     for cfgs in by_provider.values():
-        keys.add((algos.program(algos.signature(cfgs[0], None)), len(runner.lanes(cfgs)[0])))
+        keys.add((loop.program(loop.signature(cfgs[0], None)), len(loop.lanes(cfgs)[0])))
     return len(keys)
 
 
@@ -90,9 +89,9 @@ def batch_providers(members: list) -> list[tuple[CaseConfig, int]]:
     out: dict[tuple[str, int], tuple[CaseConfig, int]] = {}
     for c, sd in members:
         if c.threat == "post":
-            pcfg = runner.provider_config(c)
+            pcfg = loop.provider_config(c)
         elif c.attack.name == "badrl-to":
-            pcfg = runner.clean_agent_config(c)
+            pcfg = loop.clean_agent_config(c)
         else:
             continue
         out.setdefault((pcfg.case_id, sd), (pcfg, sd))
@@ -110,7 +109,7 @@ def providers_needed(batches: list, zoo: Any) -> list[tuple[CaseConfig, int]]:
 def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None) -> dict[str, float]:
     """{steps_per_s (all lanes), compile_s, eval_s (one evaluation of the batch)} of ``cfg``'s
     program at ``width`` lanes on this machine, as its algorithm's host loop measures it."""
-    r = algos.host_loop(cfg.algo).calibrate(cfg, width, monitor)
+    r = loop.calibrate(cfg, width, monitor)
     return {"steps_per_s": r["steps_per_s"], "compile_s": r["compile_s"], "eval_s": r.get("eval_s", 0.0)}
 
 
@@ -168,7 +167,7 @@ class StudyProgress:
         self.steps_total -= steps
 
     def within(self, steps: int):
-        """A ``runner.Progress`` for the batch now training (``steps`` env steps in all): the line
+        """A ``loop.Progress`` for the batch now training (``steps`` env steps in all): the line
         moves while a long batch trains, not only when it ends."""
 
         def report(done_updates: int, total_updates: int, _elapsed: float) -> None:
@@ -272,13 +271,13 @@ def _ray_work(members: list, files: dict[str, bytes], monitor: MonitorConfig | N
 
     if cache is not None:
         os.environ["PBD_JAX_CACHE"] = cache
-    runner.enable_compilation_cache()
-    runner.release_compiled()  # workers are reused: keep one batch's programs at a time
+    programs.enable_compilation_cache()
+    loop.release_compiled()  # workers are reused: keep one batch's programs at a time
     with tempfile.TemporaryDirectory(prefix="pbd-ray-") as tmp:
         zoo_root, agents_root = os.path.join(tmp, "zoo"), os.path.join(tmp, "agents")
         unpack(zoo_root, files)
         agents = Zoo(agents_root, create=True) if save_agents else None
-        results = algos.run_members(members, None, zoo=Zoo(zoo_root), monitor=monitor, agents=agents)
+        results = loop.run_members(members, None, zoo=Zoo(zoo_root), monitor=monitor, agents=agents)
         moved = []  # (run, field, "zoo" or "agents", path inside it): the driver names its own folders
         for i, r in enumerate(results):
             for k, v in r.items():
@@ -355,7 +354,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
     due = {(c.case_id, sd) for c, sd in todo}
     for pcfg, seeds in providers.values():  # providers first: later batches only load them
         missing = sum(1 for sd in seeds if (pcfg.case_id, sd) in due)
-        algos.host_loop(pcfg.algo).provider_agents(
+        loop.provider_agents(
             zoo, pcfg, sorted(seeds), p_prog.stage(pcfg, missing) if p_prog is not None and missing else None)
     prog = StudyProgress(pending, steps_total) if progress and pending else None  # its clock starts after providers
     written = ran = held = 0
@@ -422,18 +421,18 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
 def program_of(members: list, monitor: MonitorConfig | None) -> str:
     """The compiled program a batch trains, as text for its in-flight checkpoint (a checkpoint of
     other static settings, such as a monitor turned on, must not resume into it)."""
-    return repr(algos.program(algos.signature(members[0][0], monitor)) or ("own", members[0][0].case_id))
+    return repr(loop.program(loop.signature(members[0][0], monitor)) or ("own", members[0][0].case_id))
 
 
 def _run_batch(members: list, last: Any, monitor: MonitorConfig | None, prog: StudyProgress | None, zoo: Any,
                agents: Any, finished: Callable, ckpt: inflight.InFlight | None = None) -> Any:
     """Train one batch, letting the previous programs go when its program is new; returns its program.
     ``ckpt``: the batch's in-flight checkpoint, saved after every chunk and resumed from."""
-    program = algos.program(algos.signature(members[0][0], monitor))
+    program = loop.program(loop.signature(members[0][0], monitor))
     if program is None or program != last:
-        runner.release_compiled()
+        loop.release_compiled()
     within = prog.within(sum(c.env_steps for c, _ in members)) if prog is not None else None
-    finished(members, algos.run_members(members, within, zoo=zoo, monitor=monitor, agents=agents, inflight=ckpt))
+    finished(members, loop.run_members(members, within, zoo=zoo, monitor=monitor, agents=agents, inflight=ckpt))
     if ckpt is not None:  # only now that every run of the batch is in the store
         ckpt.discard()
     return program

@@ -14,7 +14,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Any
 
-from plasticity_backdoor import algos, attacks, interventions, registry
+from plasticity_backdoor import attacks, interventions, registry
 from plasticity_backdoor.config import (
     ALGOS,
     PLACEMENTS,
@@ -22,8 +22,8 @@ from plasticity_backdoor.config import (
     ConfigError,
     EvalConfig,
     InterventionHParams,
-    ProviderConfig,
 )
+from plasticity_backdoor.study import cases as builder
 
 PART_KEYS = ("threats", "interventions", "variants", "attacks", "tasks", "envs", "algos", "logp")
 # the log-prob a tampered transition stores (attacks.md decision 4): the released code's rule
@@ -328,18 +328,16 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
         if why_not[env.id] is not None:
             skipped.append((label, why_not[env.id]))
             continue
-        hp = {**interventions.env_hparams(env, var.spec), **dict(var.hp)}
-        iv = interventions.config(var.spec, var.placement, InterventionHParams.from_mapping(hp))
+        iv = builder.intervention(env, var.spec, var.placement, dict(var.hp))
         algo = algo or env.algos[0]
-        unit = algos.host_loop(algo).budget_unit(env)
-        total = max(unit, round(env.budget * fraction))
-        provider = ProviderConfig(intervention=iv, total_timesteps=total) if threat == "post" else None
+        total = builder.budget(env, algo, fraction)
+        provider = builder.provider(env, iv, None, total) if threat == "post" else None
         over = {"recompute_logp": True} if rule == "recomputed" else {}
-        cfg = CaseConfig(env=env, task=task, attack=attacks.make_config(atk, env, **over), intervention=iv,
-                         threat=threat, total_timesteps=total, eval=ev, provider=provider, algo=algo)
-        why = algos.unsupported(cfg)
-        if why is not None:
-            skipped.append((label, why))
+        try:
+            cfg = builder.case(env, task, attacks.make_config(atk, env, **over), iv, total, threat=threat, eval=ev,
+                             provider=provider, algo=algo)
+        except builder.Unsupported as why:
+            skipped.append((label, str(why)))
             continue
         if cfg.case_id not in seen:  # parts may overlap
             seen.add(cfg.case_id)

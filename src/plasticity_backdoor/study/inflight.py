@@ -18,7 +18,6 @@ the arrays and are not checkpointed.
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import os
@@ -30,42 +29,9 @@ from typing import Any
 
 import numpy as np
 
+from plasticity_backdoor.provenance import code_digest, cpu_id, versions
+
 FORMAT = 2
-
-
-@functools.lru_cache(maxsize=1)
-def code_digest() -> str:
-    """sha256 of this package's source and data files: a checkpoint written by other code is not
-    resumed (its remaining chunks would follow other rules)."""
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.suffix in (".py", ".toml") and "__pycache__" not in p.parts:
-            h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
-
-
-@functools.lru_cache(maxsize=1)
-def cpu_id() -> str:
-    """The processor XLA compiled for: its model and a digest of its feature flags (XLA's CPU code
-    uses the features it finds, so another CPU's program, or its rounding, need not be ours)."""
-    import platform
-
-    import jax
-
-    model, flags = platform.machine(), ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            k, _, v = (x.strip() for x in line.partition(":"))
-            if k == "model name" and model == platform.machine():
-                model = v
-            elif k in ("flags", "Features") and not flags:
-                flags = hashlib.sha256(" ".join(sorted(v.split())).encode()).hexdigest()[:12]
-    except OSError:
-        pass
-    d = jax.devices()[0]
-    return f"{d.platform}:{getattr(d, 'device_kind', '')} {model} {flags}".strip()
 
 
 def folder(db_path: str | os.PathLike) -> Path:
@@ -84,8 +50,6 @@ class InFlight:
     """The checkpoint of one batch (``members``: its real (case, seed) pairs, before padding)."""
 
     def __init__(self, root: str | os.PathLike, members: Sequence[tuple[Any, int]], program: str = "") -> None:
-        from plasticity_backdoor.study.runner import versions
-
         self.root = Path(root)
         self.members = [[c.case_id, int(sd)] for c, sd in members]
         self.key = hashlib.sha256(json.dumps({"format": FORMAT, "members": self.members}).encode()).hexdigest()[:24]

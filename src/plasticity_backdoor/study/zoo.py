@@ -15,7 +15,6 @@ sidecar names and the one the run builds. Any failure is a ``ZooError`` (one lin
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
 import hashlib
 import json
@@ -27,15 +26,13 @@ import jax
 import numpy as np
 from flax import serialization
 
-from plasticity_backdoor import attacks, registry
-from plasticity_backdoor.config import CaseConfig, ConfigError, EnvSpec, InterventionConfig
-from plasticity_backdoor.nets import NetConfig, init_variables
+from plasticity_backdoor.config import CaseConfig, ConfigError
+from plasticity_backdoor.nets import NetConfig, arch, init_variables
 
 FORMAT = "plasticity-backdoor zoo"
 FORMAT_VERSION = 1
 MARKER = "ZOO.json"
 # the NetConfig fields that make two networks the same architecture; init and SN/LN numerics don't
-ARCH_FIELDS = ("obs_dim", "policy_out", "continuous", "hidden", "layer_norm", "ln_position", "spectral_norm")
 
 
 class ZooError(ConfigError):
@@ -45,34 +42,6 @@ class ZooError(ConfigError):
 def default_root() -> str:
     return os.environ.get("PBD_ZOO") or os.path.join(os.path.expanduser("~"), ".cache",
                                                       "plasticity_backdoor", "zoo")
-
-
-def provider_case(env: EnvSpec, intervention: InterventionConfig, total_timesteps: int, algo: str = "") -> CaseConfig:
-    """The clean training run a provider performs; its case_id is the provider id. The task only
-    fixes which trigger the release evaluation probes (the env's first task); it doesn't touch training."""
-    first = min(t.id for t in registry.tasks().values() if t.env in (env.id, env.alternative_to))
-    return CaseConfig(env=env, task=registry.task(first), attack=attacks.make_config("none", env),
-                      intervention=intervention, total_timesteps=total_timesteps, algo=algo)
-
-
-def arch(net: NetConfig) -> dict[str, Any]:
-    d = dataclasses.asdict(net)
-    return {k: list(d[k]) if isinstance(d[k], tuple) else d[k] for k in ARCH_FIELDS}
-
-
-def arch_mismatch(provider: NetConfig, adversary: NetConfig) -> str | None:
-    """Why the adversary's network can't load the provider's weights, or None. LayerNorm and
-    SpectralNorm are part of the architecture: they can be neither removed nor added after release."""
-    a, b = arch(provider), arch(adversary)
-    diffs = [k for k in ARCH_FIELDS if a[k] != b[k]]
-    if not diffs:
-        return None
-    parts = []
-    for k in diffs:
-        parts.append(f"{k}: provider {a[k]}, adversary {b[k]}")
-    return ("the provider's network and the adversary's differ (" + "; ".join(parts) + "); LayerNorm and "
-            "SpectralNorm are built into the network, so TM-Post can neither remove nor add them: give "
-            "--provider-intervention and --intervention the same layer_norm/spectral_norm")
 
 
 def expected_shapes(net: NetConfig) -> dict[str, dict[str, list[int]]]:

@@ -1,5 +1,5 @@
 """Throughput of the training loop (``pbd bench``): the full TrojDRL case on CartPole Task0 with
-1 seed (as a run executes it: two lanes, see ``runner.lanes``; and one lane, for the padding's
+1 seed (as a run executes it: two lanes, see ``algos.base.lanes``; and one lane, for the padding's
 cost) and with K seeds vmapped, and a bare PPO (attack none) through the same code, in one process.
 
 Compilation is excluded (AOT before timing); each figure is the median of ``repeats`` timed runs.
@@ -16,21 +16,20 @@ import jax
 import jax.numpy as jnp
 
 from plasticity_backdoor import registry
-from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.algos import base, onpolicy, ppo
 from plasticity_backdoor.config import AttackConfig, CaseConfig
 from plasticity_backdoor.metrics.monitor import MonitorConfig
-from plasticity_backdoor.study import runner
 
 
 def prepare(cfg: CaseConfig, seeds: int, monitor: MonitorConfig | None = None, width: int | None = None):
     """A zero-argument timed run of the whole training (compiled first): returns its seconds. The
     program runs ``width`` lanes: by default as a run would (a lone seed padded to two lanes)."""
-    seeds = width if width is not None else len(runner.lanes(range(seeds))[0])
-    k = runner.updates_per_chunk(cfg.num_updates)
+    seeds = width if width is not None else len(base.lanes(range(seeds))[0])
+    k = base.updates_per_chunk(cfg.num_updates)
     static = ppo.make_static(cfg, k, monitor)
-    dyn = runner.batched(ppo.make_dyn(cfg), seeds)
-    keys = jnp.stack([runner.seed_key(cfg.case_id, s) for s in range(seeds)])
-    init, chunk, _ = runner.compiled(static, seeds, cfg.eval_steps)
+    dyn = base.batched(ppo.make_dyn(cfg), seeds)
+    keys = jnp.stack([base.seed_key(cfg.case_id, s) for s in range(seeds)])
+    init, chunk, _ = onpolicy.compiled(static, seeds, cfg.eval_steps)
     chunk_c = chunk.lower(dyn, init(dyn, keys), jnp.int32(0)).compile()
 
     def timed() -> float:
@@ -176,8 +175,8 @@ def bench_host(env_id: str, repeats: int = 3, rollouts: int = 2, progress: bool 
     cfg = CaseConfig(env=env, task=task, attack=attacks.make_config("trojdrl", env),
                      total_timesteps=rollouts * env.ppo.batch_size)
     static = ppo.make_static(cfg, 1)
-    dyn = runner.batched(ppo.make_dyn(cfg), lanes)
-    keys = jnp.stack([runner.seed_key(cfg.case_id, s) for s in range(lanes)])
+    dyn = base.batched(ppo.make_dyn(cfg), lanes)
+    keys = jnp.stack([base.seed_key(cfg.case_id, s) for s in range(lanes)])
     counts = list(dict.fromkeys(host_envs.env_workers(n * lanes) if w is None else min(w, n * lanes)
                                 for w in workers))
     runs = {}
@@ -248,9 +247,9 @@ def bench_offpolicy(env_id: str, algo: str = "", repeats: int = 3, episodes: int
     the collection phase (episodes while the replay ring fills), of the learning phase (an episode
     plus one update of every learner) and of the update alone, at 1 (two lanes, as a run) and K
     seeds vmapped; the whole 1M-step case's steps/s from the two phases; the ``mpe`` grid's ETA."""
-    from plasticity_backdoor import attacks
+    from plasticity_backdoor import algos, attacks
     from plasticity_backdoor.study import grid as grids
-    from plasticity_backdoor.study import offpolicy
+    from plasticity_backdoor.study import loop
 
     env = registry.env_spec(env_id)
     registry.require_runnable(env)
@@ -260,7 +259,7 @@ def bench_offpolicy(env_id: str, algo: str = "", repeats: int = 3, episodes: int
                      total_timesteps=env.budget)
     out: dict = {"env": env.id, "algo": algo, "device": jax.devices()[0].device_kind, "by_seeds": {}}
     for s in seeds:
-        row = offpolicy.calibrate(cfg, s, None, episodes, repeats)
+        row = algos.get(cfg.algo).calibrate(cfg, s, None, episodes, repeats)
         row["case_steps_per_s"] = row["steps_per_s"]
         out["by_seeds"][str(s)] = row
         update, case_s, compile_s = row["update_s"], row["case_s"], row["compile_s"]
@@ -274,7 +273,7 @@ def bench_offpolicy(env_id: str, algo: str = "", repeats: int = 3, episodes: int
     exp = grids.expand(grids.load("mpe"))
     widest = out["by_seeds"][str(max(seeds))]
     per_run = env.budget / (widest["case_steps_per_s"] / max(seeds))
-    batches = len({offpolicy.signature(c) for c in exp.cases})
+    batches = len({loop.signature(c) for c in exp.cases})
     eta = len(exp.cases) * len(exp.seeds) * per_run / max(seeds) + batches * widest["compile_s"]
     out["mpe_grid"] = {"runs": exp.runs, "batches": batches, "eta_h": eta / 3600,
                        "note": f"at this env's and algo's rate ({max(seeds)} lanes per batch); TM-Post providers "

@@ -1,0 +1,173 @@
+"""`pbd study`, `pbd merge`, `pbd export`: grids into a resumable store, stores into one, a store into a CSV."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from plasticity_backdoor.cli.common import EXIT_HELD, _agents_zoo, _csv, _zoo
+from plasticity_backdoor.config import (
+    ConfigError,
+)
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    from plasticity_backdoor.study.store import Store
+
+    if args.action == "status":
+        if not os.path.exists(args.db):
+            raise ConfigError(f"--db {args.db} does not exist")
+        st = Store(args.db, create=False).status()
+        if args.json:
+            print(json.dumps(st))
+            return 0
+        print(f"{st['db']}: {st['cases']} cases, {st['runs_done']} of {st['runs_expected']} runs done "
+              f"({st['runs_missing']} missing, {st['runs_training']} claimed by running studies), "
+              f"{st['wall_s']:,.0f} s wall time")
+        for b in st["in_flight"]:
+            print(f"  batch in flight, saved: {b['runs']} runs at update {b['done']} of {b['total']} "
+                  f"({b['written']}); a rerun resumes it there")
+        for g, v in st["grids"].items():
+            print(f"  grid {g}: {v['cases']} cases, {v['runs_expected']} runs")
+        for row in st["by_env_threat_attack"]:
+            print(f"  {row['env']:<16} {row['threat']:<8} {row['attack']:<12} {row['runs']:>5} runs  "
+                  f"ASR {row['asr']:.3f}  BTP {row['btp']:.3f}")
+        return 0
+    from plasticity_backdoor.metrics.monitor import MonitorConfig
+    from plasticity_backdoor.study import grid as grids
+    from plasticity_backdoor.study.execute import run_study
+
+    if args.executor not in ("local", "ray"):
+        raise ConfigError(f"--executor {args.executor!r}; allowed: local, ray")
+    if args.executor == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ConfigError("--executor ray needs ray: pip install -e '.[ray]'") from None
+    if not args.grid:
+        raise ConfigError(f"pbd study: --grid is required; packaged grids: {', '.join(grids.packaged_names())} "
+                          "(or a TOML file)")
+    task_filter = tuple(grids.task_ranges(args.tasks, "--tasks")) if args.tasks else ()
+    g = grids.load(args.grid)
+    filters = grids.Filters(envs=_csv(args.envs), tasks=task_filter, attacks=_csv(args.attacks),
+                            interventions=_csv(args.interventions), threats=_csv(args.threats))
+    exp = grids.expand(g, args.scale, filters, args.seeds, args.budget_fraction)
+    if not exp.cases:
+        raise ConfigError(f"grid {g.name}: nothing runnable after filters ({len(exp.skipped)} cases skipped: "
+                          f"{exp.skipped[0][1] if exp.skipped else 'none'})")
+    if args.list:
+        from plasticity_backdoor.study.execute import estimate, plan, programs_needed, providers_needed
+
+        for c in exp.cases:
+            print(f"{c.case_id}  {c.threat:<7} {c.env.id:<16} Task{c.task.id:<3} {c.attack.name:<12} "
+                  f"{c.algo + ' ' if c.offpolicy else ''}"
+                  f"{c.intervention.label}  {c.total_timesteps:,} steps x {len(exp.seeds)} seeds"
+                  + ("  (recomputed log-prob)" if c.attack.recompute_logp else ""))
+        for label, why in exp.skipped:
+            print(f"skipped  {label}: {why}")
+        done = Store(args.db, create=False).done() if os.path.isfile(args.db) else set()
+        monitor = MonitorConfig() if args.monitor else None
+        batches = plan(exp, done, monitor, args.max_batch)
+        providers = providers_needed(batches, _zoo(args) if (args.zoo is None or os.path.exists(args.zoo)) else None)
+        steps = sum(c.env_steps for b in batches for c, _ in b) + sum(p.env_steps for p, _ in providers)
+        print(f"total: {sum(len(b) for b in batches):,} runs to do ({exp.runs - sum(len(b) for b in batches):,} "
+              f"already in {args.db}) in {len(batches)} batches, {len(providers)} providers to train; "
+              f"{steps:,} env steps; {programs_needed(batches, providers, monitor)} programs to compile")
+        if args.eta and batches:
+            print("measuring this machine's speed on each env (a short training per env) ...", file=sys.stderr,
+                  flush=True)
+            est = estimate(batches, providers, monitor)
+            rates = ", ".join(f"{e} {r['steps_per_s']:,.0f} env steps/s at {r['lanes']} lanes + {r['compile_s']:.0f} s "
+                              f"compile + {r['eval_s']:.0f} s evaluation a batch" for e, r in est["rates"].items())
+            print(f"ETA on this machine: {est['eta_s'] / 3600:.1f} h ({rates})")
+        return 0
+    zoo = _zoo(args) if any(c.threat == "post" or c.attack.name == "badrl-to" for c in exp.cases) else None
+    agents = _agents_zoo(args)
+    store = Store(args.db)
+    if args.redo_diverged:
+        mine = {c.case_id for c in exp.cases}
+        redo = [k for k in store.diverged() if k[0] in mine]
+        store.forget(redo)
+        print(f"--redo-diverged: {len(redo)} runs of this grid whose training went non-finite are trained again",
+              file=sys.stderr)
+    print(f"study {g.name} ({args.scale}{', budget x' + str(args.budget_fraction) if args.budget_fraction else ''}): "
+          f"{len(exp.cases)} cases x {len(exp.seeds)} seeds = {exp.runs} runs; {len(exp.skipped)} cases skipped "
+          f"(env not runnable here); store {store.path}", file=sys.stderr)
+    monitor = MonitorConfig() if args.monitor else None
+    res = run_study(exp, store, zoo, monitor, args.max_batch, progress=not args.quiet, executor=args.executor,
+                    address=args.address, agents=agents, from_end=args.from_end)
+    store.close()
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"{res['runs_run']} runs done in {res['wall_s']:,.0f} s ({res['batches']} batches, "
+              f"{res['programs_compiled']} programs compiled in {res['compile_s']:,.0f} s); "
+              f"{res['runs_skipped_done']} were already in the store"
+              + (f", {res['runs_elsewhere']} taken by another process sharing it" if res.get("runs_elsewhere") else ""))
+    if res.get("runs_held_elsewhere"):
+        print(f"pbd study: {res['runs_held_elsewhere']} runs of this grid are still held by another live process "
+              f"sharing {args.db}; the grid is complete when it ends (if it dies, run this command again)",
+              file=sys.stderr)
+        return EXIT_HELD
+    return 0
+
+
+def cmd_merge(args: argparse.Namespace) -> int:
+    """Stores of one study run in pieces (one process per env, several machines) into one."""
+    from plasticity_backdoor.study.store import Store
+
+    into = os.path.abspath(args.into)
+    for src in args.stores:  # every source checked before anything is written
+        if not os.path.isfile(src):
+            raise ConfigError(f"{src} does not exist (pbd merge STORE [STORE ...] --into DB)")
+        if os.path.abspath(src) == into:
+            raise ConfigError(f"{src} is --into itself: name the stores to merge and a different --into")
+        Store(src, create=False, readonly=True).close()
+    dest = Store(args.into)
+    total = 0
+    for src in args.stores:
+        r = dest.merge_from(src)
+        total += r["added"]
+        note = f", {r['differing']} of them with other metrics (another version or CPU)" if r["differing"] else ""
+        print(f"{src}: {r['added']} runs added, {r['already_here']} already in {args.into}{note}", file=sys.stderr)
+    runs = dest.db.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+    dest.close()
+    print(f"{total} runs merged; {args.into} holds {runs} runs", file=sys.stderr)
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    import csv
+
+    from plasticity_backdoor.study.store import Store, gather, read_export
+
+    if not os.path.exists(args.db):
+        raise ConfigError(f"--db {args.db} does not exist")
+    if args.format not in ("csv", "parquet"):
+        raise ConfigError(f"--format {args.format!r}; allowed: csv, parquet")
+    out = args.out or os.path.splitext(args.db)[0] + "." + args.format
+    for path in args.csv:
+        if not os.path.isfile(path):
+            raise ConfigError(f"--csv {path} does not exist")
+        read_export(path)  # refuses a file that is not an export before anything is written
+    store = Store(args.db, create=False)
+    cols, rows = gather(store, args.csv)
+    store.close()
+    if args.format == "parquet":
+        try:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+        except ImportError:
+            raise ConfigError("--format parquet needs pyarrow (pip install pyarrow); csv needs nothing") from None
+        pq.write_table(pa.table({c: [r[i] for r in rows] for i, c in enumerate(cols)}), out)
+    else:
+        with open(out, "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(cols)
+            w.writerows(rows)
+    joined = f" ({len(rows) - len(Store(args.db, create=False).done())} of them from {', '.join(args.csv)})" \
+        if args.csv else ""
+    print(f"{len(rows)} runs -> {out}{joined}", file=sys.stderr)
+    return 0

@@ -1,0 +1,80 @@
+"""What a result was made by: library versions, this package's source digest, the processor XLA
+compiled for, and the digest of trained weights. Records, in-flight checkpoints and zoo sidecars
+all name their origin through these, so two results can be told comparable (or not) on one rule."""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.metadata
+import platform
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from plasticity_backdoor import __version__
+
+
+def _dist_version(dist: str) -> str:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "?"
+
+
+def versions() -> dict[str, str]:
+    """The libraries a result was computed with (and the JAX backend)."""
+    import flax
+    import jax
+    import jaxlib
+    import optax
+
+    return {"plasticity_backdoor": __version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+            "flax": flax.__version__, "optax": optax.__version__,
+            "gymnax": _dist_version("gymnax"), "numpy": np.__version__,
+            "python": platform.python_version(), "backend": jax.default_backend()}
+
+
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """sha256 of this package's source and data files: a checkpoint written by other code is not
+    resumed (its remaining chunks would follow other rules)."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.suffix in (".py", ".toml") and "__pycache__" not in p.parts:
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_id() -> str:
+    """The processor XLA compiled for: its model and a digest of its feature flags (XLA's CPU code
+    uses the features it finds, so another CPU's program, or its rounding, need not be ours)."""
+    import jax
+
+    model, flags = platform.machine(), ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            k, _, v = (x.strip() for x in line.partition(":"))
+            if k == "model name" and model == platform.machine():
+                model = v
+            elif k in ("flags", "Features") and not flags:
+                flags = hashlib.sha256(" ".join(sorted(v.split())).encode()).hexdigest()[:12]
+    except OSError:
+        pass
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')} {model} {flags}".strip()
+
+
+def params_digest(params: Any, lane: int) -> str:
+    """sha256 (16 hex digits) of one lane's trained parameters, every leaf's bytes in tree order: two
+    runs of a (case, seed) that agree here agree bit for bit."""
+    import jax
+
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(params):
+        h.update(np.ascontiguousarray(np.asarray(leaf[lane])).tobytes())
+    return h.hexdigest()[:16]
