@@ -68,7 +68,6 @@ class PPOConfig:
         return self.batch_size // self.num_minibatches
 
 
-ALGOS = ("ppo", "ddpg", "maddpg")
 
 
 @dataclass(frozen=True)
@@ -531,7 +530,7 @@ class CaseConfig:
                f"attack.poison_period (the authors' MPE schedule) runs on the off-policy MPE path only, "
                f"not {self.algo}")
         _check(self.total_timesteps > 0, f"timesteps must be > 0, got {self.total_timesteps}")
-        what = "PPO update" if self.algo == "ppo" else "episode"
+        what = "episode" if self.offpolicy else f"{self.algo.upper()} update"
         _check(
             self.total_timesteps >= self.update_steps,
             f"timesteps {self.total_timesteps} is less than one {what} on {self.env.id} "
@@ -540,14 +539,15 @@ class CaseConfig:
 
     @property
     def offpolicy(self) -> bool:
-        return self.algo != "ppo"
+        """The env trains off-policy learners (its ``offpolicy`` settings: the MPE envs); every other
+        env's algorithms learn from PPO-style rollouts (``ppo`` settings)."""
+        return self.env.offpolicy is not None
 
     @property
     def update_steps(self) -> int:
-        """Env steps per update: PPO's rollout (num_envs x num_steps), or an episode of every
-        parallel env for the off-policy algorithms (one update per episode)."""
+        """Env steps per update: a rollout (num_envs x num_steps) on the rollout envs, an episode of
+        every parallel env for the off-policy ones (one update per episode)."""
         if self.offpolicy:
-            _check(self.env.offpolicy is not None, f"{self.env.id} has no off-policy settings")
             return self.env.offpolicy.episode_batch
         return self.env.ppo.batch_size
 

@@ -10,8 +10,8 @@ from typing import Any
 
 import tomllib
 
+from plasticity_backdoor.algos import ALGORITHMS
 from plasticity_backdoor.config import (
-    ALGOS,
     BackdoorTask,
     BackdoorUnit,
     ConfigError,
@@ -79,8 +79,8 @@ def envs() -> dict[str, EnvSpec]:
         known = {k: v for k, v in body.items() if k in _ENV_KEYS}
         if "algos" in known:
             known["algos"] = tuple(known["algos"])
-            if not known["algos"] or set(known["algos"]) - set(ALGOS):
-                raise ConfigError(f"envs.toml {env_id}: algos must be some of {', '.join(ALGOS)}")
+            if not known["algos"] or set(known["algos"]) - set(ALGORITHMS):
+                raise ConfigError(f"envs.toml {env_id}: algos must be some of {', '.join(ALGORITHMS)}")
         extra = tuple(sorted((k, v if not isinstance(v, list) else tuple(v))
                              for k, v in body.items() if k not in _ENV_KEYS))
         for key in ("action_labels", "badrl_reward"):

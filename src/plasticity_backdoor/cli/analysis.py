@@ -126,9 +126,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
         raise ConfigError(f"--asr-min {args.asr_min}: must lie in [0, 1]")
     if args.features is not None and args.agents is not None:
         raise ConfigError("--features replaces --db and --agents; give one or the other")
-    for opt, path in (("--features", args.features), ("--db", args.db)):
-        if path is not None and not os.path.isfile(path):
-            raise ConfigError(f"{opt} {path} does not exist")
+    if args.features is not None and not os.path.isfile(args.features):
+        raise ConfigError(f"--features {args.features} does not exist")
     regimes, notes = det.regimes(db=args.db, agents=args.agents, features=args.features, regime=args.regime,
                                  states=args.states, audit_seed=args.audit_seed, progress=not args.json)
     if args.regime != "both":

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from plasticity_backdoor import algos, attacks, interventions, registry
+from plasticity_backdoor.algos import ALGORITHMS
 from plasticity_backdoor.config import (
-    ALGOS,
     ATTACKS_AVAILABLE,
     ATTACKS_PLANNED,
     THREATS,
@@ -146,8 +146,8 @@ def budget(env: EnvSpec, algo: str, fraction: float) -> int:
 def build(req: CaseRequest) -> CaseConfig:
     """Validate a request and build its case, before anything runs or is written."""
     env = registry.env_spec(req.env)
-    if req.algo and req.algo not in ALGOS:
-        raise ConfigError(f"unknown algo {req.algo!r}; known: {', '.join(ALGOS)} "
+    if req.algo and req.algo not in ALGORITHMS:
+        raise ConfigError(f"unknown algo {req.algo!r}; known: {', '.join(ALGORITHMS)} "
                           f"({env.id} runs {', '.join(env.algos)})")
     if req.offpolicy:
         if env.offpolicy is None:

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from plasticity_backdoor import attacks, interventions, registry
+from plasticity_backdoor.algos import ALGORITHMS
 from plasticity_backdoor.config import (
-    ALGOS,
     PLACEMENTS,
     CaseConfig,
     ConfigError,
@@ -189,8 +189,8 @@ def _part(body: dict, w: str) -> Part:
                 raise ConfigError(f"{w}: unknown task {t}")
     algos = [str(a) for a in body.get("algos", [""])]
     for a in algos:
-        if a and a not in ALGOS:
-            raise ConfigError(f"{w}: algo {a!r} unknown; allowed: {', '.join(ALGOS)}")
+        if a and a not in ALGORITHMS:
+            raise ConfigError(f"{w}: algo {a!r} unknown; allowed: {', '.join(ALGORITHMS)}")
     logp = [str(x) for x in (_list(body, "logp", w) if "logp" in body else ["released"])]
     for x in logp:
         if x not in LOGP_RULES:
