@@ -12,8 +12,7 @@ import pytest
 
 from plasticity_backdoor import interventions, registry
 from plasticity_backdoor.algos.ppo import make_optimizer
-from plasticity_backdoor.nets import NetConfig, init_variables
-from plasticity_backdoor.nets import arch_mismatch
+from plasticity_backdoor.nets import NetConfig, arch_mismatch, init_variables
 from plasticity_backdoor.study.cases import provider_case
 from plasticity_backdoor.study.zoo import MARKER, Zoo, ZooError
 
