@@ -97,7 +97,7 @@ class OffPolicyConfig:
     # BTP's upper bound under MADDPG: the authors' MADDPG code normalises with 200 on both maps
     # (their DDPG code with the env's btp_upper, 300 / 400)
     maddpg_btp_upper: float = 200.0
-    # arms for the authors' MPE code's quirks (README, the MPE section), all off by default:
+    # arms for the authors' MPE code's quirks (docs/mpe.md), all off by default:
     batch_per_learner: bool = False  # MADDPG: each learner draws its own batch (ours: one joint batch)
     authors_target_obs: bool = False  # MADDPG: every target actor reads the updating learner's next obs
     unidoor_eval_reentry: bool = False  # UNIDOOR's controller also runs once per evaluation episode

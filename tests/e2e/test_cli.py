@@ -204,3 +204,12 @@ def test_saved_agents_are_audited(tmp_path, capsys):
         assert np.isfinite(v["values"]["hessian"]) and v["values"]["fisher"] > 0
     again, _ = audit.audit_folder(str(tmp_path / "a"), states=64, steps=5)  # from the cache
     assert again == found
+
+
+def test_the_study_help_names_every_packaged_grid():
+    from plasticity_backdoor.cli import build_parser
+    from plasticity_backdoor.study.grid import packaged_names
+
+    study = build_parser()._subparsers._group_actions[0].choices["study"]
+    text = next(a.help for a in study._actions if "--grid" in a.option_strings)
+    assert [g for g in packaged_names() if g not in text] == []

@@ -78,7 +78,7 @@ def _add_case_args(p: argparse.ArgumentParser) -> None:
                         "ssw, all) or a set joined by '+', e.g. layer_norm+sam")
     p.add_argument("--placement", default=None, help="paper (default) or reference: where LN/SN sit")
     p.add_argument("--hp", action="append", default=[], metavar="KEY=VALUE",
-                   help="intervention hyperparameter, e.g. sam_rho=0.02 (repeatable; see README)")
+                   help="intervention hyperparameter, e.g. sam_rho=0.02 (repeatable; see docs/interventions.md)")
     p.add_argument("--config", default=None, metavar="F.toml",
                    help="TOML with an [intervention] table (name, placement, [intervention.hparams])")
     p.add_argument("--algo", default=None,
@@ -107,7 +107,7 @@ def _add_case_args(p: argparse.ArgumentParser) -> None:
                    help="cap on poisoning_rate (default 0.004)")
     p.add_argument("--scope", choices=None, default=None, help="lockstep (default) or one-env")
     p.add_argument("--ap", action="append", default=[], metavar="KEY=VALUE",
-                   help="attack parameter, e.g. sn_c=5 sn_alpha=0.5 (repeatable; see README)")
+                   help="attack parameter, e.g. sn_c=5 sn_alpha=0.5 (repeatable; see docs/cli.md)")
     p.add_argument("--recompute-logp", action="store_true",
                    help="store the tampered action's log-prob (reference keeps the sampled one)")
     p.add_argument("--eval-steps", type=_positive_int, default=None,

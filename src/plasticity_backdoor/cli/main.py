@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     st = sub.add_parser("study", help="run a grid of cases into a SQLite store (resumable); `status` summarises")
     st.add_argument("action", nargs="?", default="run", choices=("run", "status"))
     st.add_argument("--grid", default=None, help="a packaged grid (rq1, rq3, conventional, ablation-hparams, "
-                                                 "ablation-to, fidelity, mpe, detect) or F.toml")
+                                                 "ablation-to, fidelity, mpe, detect, screen, headline) or F.toml")
     st.add_argument("--scale", default="paper", help="smoke (2%% budget, 1 seed), reduced (25%%), paper (default)")
     st.add_argument("--budget-fraction", type=_arg(float, lambda v: 0 < v <= 1, "a number in (0, 1]"), default=None)
     st.add_argument("--seeds", type=_positive_int, default=None, help="seeds per case (default: the scale's)")
