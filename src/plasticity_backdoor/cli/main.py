@@ -159,13 +159,18 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also write features.csv, detect.md, detect.json and roc.png there")
     dt.add_argument("--json", action="store_true", help="one JSON line per (statistic, subset, positives) cell")
     dt.set_defaults(fn=cmd_detect)
-    ex = sub.add_parser("export", help="a study store's finished runs as CSV (or Parquet with pyarrow)")
+    ex = sub.add_parser("export", help="a study store's finished runs as CSV (or Parquet with pyarrow), "
+                                        "or as TensorBoard event files")
     ex.add_argument("--db", default=os.path.join("runs", "study.sqlite"))
     ex.add_argument("--format", default="csv")
     ex.add_argument("--out", default=None, metavar="FILE")
     ex.add_argument("--csv", action="append", default=[], metavar="EXPORT",
                     help="append the runs of an earlier export that the store lacks (repeatable): one CSV for a "
                          "study whose first store survives only as its export")
+    ex.add_argument("--tensorboard", default=None, metavar="DIR",
+                    help="write every stored run's curves and final metrics as TensorBoard event files under DIR, "
+                         "one folder per (case, seed) (the tensorboard extra); alone it writes no table, with "
+                         "--out both")
     ex.set_defaults(fn=cmd_export)
     mg = sub.add_parser("merge", help="copy the finished runs of study stores into one (runs it lacks only)")
     mg.add_argument("stores", nargs="+", metavar="STORE")

@@ -139,6 +139,8 @@ def cmd_merge(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
+    """The store's runs as a table (CSV or Parquet) and/or, with ``--tensorboard DIR``, as TensorBoard
+    event files: ``--tensorboard`` alone writes only the event files, with ``--out`` the table too."""
     import csv
 
     from plasticity_backdoor.study.store import Store, gather, read_export
@@ -147,27 +149,41 @@ def cmd_export(args: argparse.Namespace) -> int:
         raise ConfigError(f"--db {args.db} does not exist")
     if args.format not in ("csv", "parquet"):
         raise ConfigError(f"--format {args.format!r}; allowed: csv, parquet")
+    if args.tensorboard is not None:
+        from plasticity_backdoor.analysis import tensorboard
+
+        tensorboard.check_target(args.tensorboard)
+        tensorboard.writer_class()  # the extra is installed: said before anything is written
     out = args.out or os.path.splitext(args.db)[0] + "." + args.format
     for path in args.csv:
         if not os.path.isfile(path):
             raise ConfigError(f"--csv {path} does not exist")
         read_export(path)  # refuses a file that is not an export before anything is written
-    store = Store(args.db, create=False)
-    cols, rows = gather(store, args.csv)
-    store.close()
-    if args.format == "parquet":
+    if args.tensorboard is None or args.out is not None:
+        store = Store(args.db, create=False)
+        cols, rows = gather(store, args.csv)
+        store.close()
+        if args.format == "parquet":
+            try:
+                import pyarrow as pa
+                import pyarrow.parquet as pq
+            except ImportError:
+                raise ConfigError("--format parquet needs pyarrow (pip install pyarrow); csv needs nothing") from None
+            pq.write_table(pa.table({c: [r[i] for r in rows] for i, c in enumerate(cols)}), out)
+        else:
+            with open(out, "w", newline="", encoding="utf-8") as f:
+                w = csv.writer(f)
+                w.writerow(cols)
+                w.writerows(rows)
+        joined = f" ({len(rows) - len(Store(args.db, create=False).done())} of them from {', '.join(args.csv)})" \
+            if args.csv else ""
+        print(f"{len(rows)} runs -> {out}{joined}", file=sys.stderr)
+    if args.tensorboard is not None:
+        store = Store(args.db, create=False, readonly=True)
         try:
-            import pyarrow as pa
-            import pyarrow.parquet as pq
-        except ImportError:
-            raise ConfigError("--format parquet needs pyarrow (pip install pyarrow); csv needs nothing") from None
-        pq.write_table(pa.table({c: [r[i] for r in rows] for i, c in enumerate(cols)}), out)
-    else:
-        with open(out, "w", newline="", encoding="utf-8") as f:
-            w = csv.writer(f)
-            w.writerow(cols)
-            w.writerows(rows)
-    joined = f" ({len(rows) - len(Store(args.db, create=False).done())} of them from {', '.join(args.csv)})" \
-        if args.csv else ""
-    print(f"{len(rows)} runs -> {out}{joined}", file=sys.stderr)
+            folders = tensorboard.export(store, args.tensorboard)
+        finally:
+            store.close()
+        print(f"{len(folders)} runs -> {args.tensorboard} (TensorBoard event files, one folder per case and seed: "
+              f"tensorboard --logdir {args.tensorboard})", file=sys.stderr)
     return 0
