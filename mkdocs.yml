@@ -79,3 +79,5 @@ nav:
       - metrics: api/metrics.md
       - analysis: api/analysis.md
       - envs: api/envs.md
+      - algos: api/algos.md
+      - study: api/study.md
