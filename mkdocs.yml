@@ -49,6 +49,7 @@ nav:
   - Home: index.md
   - Guide:
       - Command line: cli.md
+      - Python API: python-api.md
       - Studies and stores: studies.md
       - Report and claims: report.md
       - Attacks: attacks.md

@@ -74,8 +74,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--out: {out_path} exists and is not a file")
         if os.path.exists(parent) and not os.path.isdir(parent):
             raise ConfigError(f"--out: {parent} is not a directory")
+    from plasticity_backdoor import api
     from plasticity_backdoor.study import resources
-    from plasticity_backdoor.study.loop import lanes, run_case
+    from plasticity_backdoor.study.loop import lanes
 
     resources.check(cfg, len(lanes(range(args.seeds))[0]), monitor, f"--seeds {args.seeds}")
     zoo = _zoo(args) if (cfg.threat == "post" or cfg.attack.name == "badrl-to") else None
@@ -83,7 +84,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if cfg.threat == "post":
         label += f" (TM-Post on provider {cfg.provider.intervention.label})"
     prog = None if args.quiet else _ProgressLine(label, cfg.env_steps * args.seeds)
-    result = run_case(cfg, range(args.seeds), progress=prog, zoo=zoo, monitor=monitor, agents=_agents_zoo(args))
+    result = api.run(cfg, seeds=args.seeds, zoo=zoo, monitor=monitor, progress=prog, save_agents=_agents_zoo(args))
     lines = [json.dumps(r) for r in result["seeds"]] + [json.dumps(result["aggregate"])]
     if args.json:
         print("\n".join(lines), flush=True)

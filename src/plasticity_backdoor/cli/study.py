@@ -37,7 +37,6 @@ def cmd_study(args: argparse.Namespace) -> int:
         return 0
     from plasticity_backdoor.metrics.monitor import MonitorConfig
     from plasticity_backdoor.study import grid as grids
-    from plasticity_backdoor.study.execute import run_study
 
     if args.executor not in ("local", "ray"):
         raise ConfigError(f"--executor {args.executor!r}; allowed: local, ray")
@@ -83,22 +82,25 @@ def cmd_study(args: argparse.Namespace) -> int:
                               f"compile + {r['eval_s']:.0f} s evaluation a batch" for e, r in est["rates"].items())
             print(f"ETA on this machine: {est['eta_s'] / 3600:.1f} h ({rates})")
         return 0
+    from plasticity_backdoor import api
+
     zoo = _zoo(args) if any(c.threat == "post" or c.attack.name == "badrl-to" for c in exp.cases) else None
-    agents = _agents_zoo(args)
-    store = Store(args.db)
+
+    def started(exp, store) -> None:
+        budget = f", budget x{args.budget_fraction}" if args.budget_fraction else ""
+        print(f"study {g.name} ({args.scale}{budget}): "
+              f"{len(exp.cases)} cases x {len(exp.seeds)} seeds = {exp.runs} runs; {len(exp.skipped)} cases skipped "
+              f"(env not runnable here); store {store.path}", file=sys.stderr)
+
+    res = api.run_grid(args.grid, args.db, scale=args.scale, seeds=args.seeds, budget_fraction=args.budget_fraction,
+                    envs=filters.envs, tasks=filters.tasks, attacks=filters.attacks,
+                    interventions=filters.interventions, threats=filters.threats, zoo=zoo, monitor=args.monitor,
+                    max_batch=args.max_batch, progress=not args.quiet, executor=args.executor, address=args.address,
+                    save_agents=_agents_zoo(args), from_end=args.from_end, redo_diverged=args.redo_diverged,
+                    on_start=started)
     if args.redo_diverged:
-        mine = {c.case_id for c in exp.cases}
-        redo = [k for k in store.diverged() if k[0] in mine]
-        store.forget(redo)
-        print(f"--redo-diverged: {len(redo)} runs of this grid whose training went non-finite are trained again",
+        print(f"--redo-diverged: {res['redone']} runs of this grid whose training went non-finite are trained again",
               file=sys.stderr)
-    print(f"study {g.name} ({args.scale}{', budget x' + str(args.budget_fraction) if args.budget_fraction else ''}): "
-          f"{len(exp.cases)} cases x {len(exp.seeds)} seeds = {exp.runs} runs; {len(exp.skipped)} cases skipped "
-          f"(env not runnable here); store {store.path}", file=sys.stderr)
-    monitor = MonitorConfig() if args.monitor else None
-    res = run_study(exp, store, zoo, monitor, args.max_batch, progress=not args.quiet, executor=args.executor,
-                    address=args.address, agents=agents, from_end=args.from_end)
-    store.close()
     if args.json:
         print(json.dumps(res))
     else:
