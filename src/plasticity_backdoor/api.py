@@ -50,13 +50,13 @@ def run(case: CaseConfig | CaseRequest | None = None, *, seeds: int | Sequence[i
     return loop.run_case(cfg, seed_list, progress=progress, zoo=zoo, monitor=mon, agents=save_agents)
 
 
-def run_grid(grid: str, db: str, *, scale: str = "paper", seeds: int | None = None, budget_fraction: float | None = None,
-          envs: Iterable[str] = (), tasks: Iterable[int] = (), attacks: Iterable[str] = (),
-          interventions: Iterable[str] = (), threats: Iterable[str] = (), zoo: Any = None,
-          monitor: bool | MonitorConfig | None = True, max_batch: int = 64, progress: bool = True,
-          executor: str = "local", address: str | None = None, save_agents: Any = None,
-          from_end: bool = False, redo_diverged: bool = False,
-          on_start: Callable[[Any, Any], None] | None = None) -> dict[str, Any]:
+def run_grid(grid: str, db: str, *, scale: str = "paper", seeds: int | None = None,
+             budget_fraction: float | None = None, envs: Iterable[str] = (), tasks: Iterable[int] = (),
+             attacks: Iterable[str] = (), interventions: Iterable[str] = (), threats: Iterable[str] = (),
+             zoo: Any = None, monitor: bool | MonitorConfig | None = True, max_batch: int = 64,
+             progress: bool = True, executor: str = "local", address: str | None = None, save_agents: Any = None,
+             from_end: bool = False, redo_diverged: bool = False,
+             on_start: Callable[[Any, Any], None] | None = None) -> dict[str, Any]:
     """Run a grid (a packaged name or a TOML file) into the resumable store ``db``: every run not
     yet in it, batched by compiled program; finished runs survive a kill, and calling it again
     resumes. The filters keep what they name; ``redo_diverged`` trains again the grid's stored runs
