@@ -15,10 +15,10 @@ import time
 
 import jax.numpy as jnp
 
-from plasticity_backdoor import attacks, interventions, registry
-from plasticity_backdoor.algos import ppo
+from plasticity_backdoor import algos, attacks, interventions, registry
+from plasticity_backdoor.algos import onpolicy, ppo
+from plasticity_backdoor.algos.base import batched, seed_key
 from plasticity_backdoor.config import CaseConfig
-from plasticity_backdoor.study import runner
 
 
 def timed(fn, *args) -> tuple[float, float]:
@@ -35,10 +35,10 @@ def main() -> None:
     for spec in sys.argv[1:] or ["none", "shrink_perturb", "redo", "shrink_perturb+redo"]:
         cfg = CaseConfig(env=env, task=registry.task(0), attack=attacks.make_config("trojdrl", env),
                          intervention=interventions.config(spec), total_timesteps=20480)
-        static = ppo.make_static(cfg, runner.chunk_size(cfg, 10))
-        dyn = runner.batched(ppo.make_dyn(cfg), 2)
-        keys = jnp.stack([runner.seed_key(cfg.case_id, s) for s in range(2)])
-        init, chunk, ev = runner.compiled(static, 2, cfg.eval_steps)
+        static = ppo.make_static(cfg, algos.get("ppo").chunk_size(cfg, 10))
+        dyn = batched(ppo.make_dyn(cfg), 2)
+        keys = jnp.stack([seed_key(cfg.case_id, s) for s in range(2)])
+        init, chunk, ev = onpolicy.compiled(static, 2, cfg.eval_steps)
         init_low, init_s = timed(init, dyn, keys)
         state = init(dyn, keys)
         chunk_low, chunk_s = timed(chunk, dyn, state, jnp.int32(0))
@@ -46,7 +46,7 @@ def main() -> None:
         print(json.dumps({"intervention": spec, "chunk_compile_s": round(chunk_s, 2),
                           "init_compile_s": round(init_s, 2), "eval_compile_s": round(ev_s, 2),
                           "lower_s": round(init_low + chunk_low + ev_low, 2)}), flush=True)
-        runner.compiled.cache_clear()
+        onpolicy.compiled.cache_clear()
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ as constants, timed interleaved in one process.
 Baked-in values let XLA fold every gate away (``where(True, a, b)`` -> ``a``, a clamp at +inf, a
 decay of 0), which is what the specialised programs compiled; the two programs differ only in that,
 and both see the machine's drift alike, so the ratio is much steadier than one taken between two
-processes (``benchmarks/program_speed.py``, whose runs scatter by +-10% on a shared 2-core CPU).
+processes (two ``pbd run`` timings of the same case scatter by +-10% on a shared 2-core CPU).
 The issue's rule: a gate that costs more than 3% of steps/s goes back into the static signature.
 
     python benchmarks/gate_cost.py                      # the default cases, 7 rounds each
@@ -24,9 +24,9 @@ import jax
 import jax.numpy as jnp
 
 from plasticity_backdoor import attacks, interventions, registry
-from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.algos import onpolicy, ppo
+from plasticity_backdoor.algos.base import batched, lanes, seed_key, updates_per_chunk
 from plasticity_backdoor.config import CaseConfig
-from plasticity_backdoor.study import runner
 
 CASES = ("trojdrl:none", "badrl:none", "trojdrl:weight_clipping", "trojdrl:weight_decay", "none:none")
 
@@ -38,12 +38,12 @@ def programs(case: str, timesteps: int):
     env = registry.env_spec("CartPole-v1")
     cfg = CaseConfig(env=env, task=registry.task(0), attack=attacks.make_config(attack, env),
                      intervention=interventions.config(iv), total_timesteps=timesteps)
-    k = runner.updates_per_chunk(cfg.num_updates)
+    k = updates_per_chunk(cfg.num_updates)
     static = ppo.make_static(cfg, k)
-    lanes = len(runner.lanes([0])[0])
-    dyn = runner.batched(ppo.make_dyn(cfg), lanes)
-    keys = jnp.stack([runner.seed_key(cfg.case_id, s) for s in range(lanes)])
-    init, chunk, _ = runner.compiled(static, lanes, cfg.eval_steps)
+    width = len(lanes([0])[0])
+    dyn = batched(ppo.make_dyn(cfg), width)
+    keys = jnp.stack([seed_key(cfg.case_id, s) for s in range(width)])
+    init, chunk, _ = onpolicy.compiled(static, width, cfg.eval_steps)
     state = init(dyn, keys)
     shared = chunk.lower(dyn, state, jnp.int32(0)).compile()
     vchunk = jax.vmap(functools.partial(ppo.chunk, static), in_axes=(0, 0, None))

@@ -50,11 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
     from plasticity_backdoor import registry
-    from plasticity_backdoor.bench import prepare
     from plasticity_backdoor.config import AttackConfig, CaseConfig
+    from plasticity_backdoor.programs import enable_compilation_cache
     from plasticity_backdoor.study import grid as grids
+    from plasticity_backdoor.study.bench import prepare
     from plasticity_backdoor.study.execute import run_study
-    from plasticity_backdoor.study.runner import enable_compilation_cache
     from plasticity_backdoor.study.store import Store
 
     enable_compilation_cache()

@@ -14,10 +14,10 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from plasticity_backdoor import attacks, registry
-from plasticity_backdoor.algos import ddpg
+from plasticity_backdoor import algos, attacks, registry
+from plasticity_backdoor.algos import ddpg, offpolicy
+from plasticity_backdoor.algos.base import batched
 from plasticity_backdoor.config import CaseConfig
-from plasticity_backdoor.study import offpolicy, runner
 
 
 def timed(name: str, fn, *args, n: int = 10) -> float:
@@ -32,7 +32,7 @@ def main(algo: str) -> None:
     task = next(t for t in sorted(registry.tasks().values(), key=lambda t: t.id) if t.env == env.id)
     cfg = CaseConfig(env=env, task=task, attack=attacks.make_config("trojdrl", env), algo=algo,
                      total_timesteps=hp.episode_batch * 20)
-    static = ddpg.make_static(cfg, 20, offpolicy.CENTRALISED[algo])
+    static = ddpg.make_static(cfg, 20, algos.get(algo).centralised)
     dyn = ddpg.make_dyn(cfg)
     key = jax.random.PRNGKey(0)
     st = ddpg.init(static, dyn, key)
@@ -55,7 +55,7 @@ def main(algo: str) -> None:
     timed("chunk: 20 filling episodes", lambda s: ddpg.chunk(static, dyn, s, jnp.int32(0))[0], st, n=3)
     print(f"-> one lane: {20 * hp.episode_batch / (learn / 1e3):,.0f} env steps/s while learning")
     for lanes in (2, 4):
-        d = runner.batched(dyn, lanes)
+        d = batched(dyn, lanes)
         ks = jax.random.split(key, lanes)
         sts = jax.vmap(lambda d_, k: ddpg.init(static, d_, k))(d, ks)
         sts = sts._replace(stored=jnp.full((lanes,), hp.buffer_size, jnp.int32))

@@ -20,10 +20,10 @@ import jax.numpy as jnp
 
 from plasticity_backdoor import attacks, registry
 from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.algos.base import batched, seed_key
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics import monitor as mon
 from plasticity_backdoor.metrics import pathologies as pth
-from plasticity_backdoor.study import runner
 
 
 def _timed(fn, *args, repeats: int) -> float:
@@ -41,8 +41,8 @@ def profile(sharpness_states: int, tol: float = 0.0, width: int = 2, repeats: in
                      total_timesteps=env.budget)
     static = ppo.make_static(cfg, 1, mon.MonitorConfig(sharpness_states=sharpness_states, sharpness_tol=tol))
     plain = ppo.make_static(cfg, 1)
-    dyn = runner.batched(ppo.make_dyn(cfg), width)
-    keys = jnp.stack([runner.seed_key(cfg.case_id, s) for s in range(width)])
+    dyn = batched(ppo.make_dyn(cfg), width)
+    keys = jnp.stack([seed_key(cfg.case_id, s) for s in range(width)])
     state = jax.jit(jax.vmap(lambda d, k: ppo.init(static, d, k)))(dyn, keys)
     after, traj, _ = jax.jit(jax.vmap(lambda d, s: ppo.rollout(static, d, s)))(dyn, state)
     m = static.monitor

@@ -4,9 +4,15 @@ Run it under two versions of the code and compare the outputs: equal lines mean 
 train bit-identical agents. Used to check that moving rules from a case's static signature into
 dynamic data (shared compiled programs) changed no number:
 
-    PYTHONPATH=<old tree>/src python benchmarks/program_equivalence.py > old.jsonl
+    git worktree add --detach ../old <commit>
+    PYTHONPATH=../old/src python benchmarks/program_equivalence.py > old.jsonl
     PYTHONPATH=src python benchmarks/program_equivalence.py > new.jsonl
     diff old.jsonl new.jsonl && echo identical
+
+Its 18 cases: CartPole and Pendulum, TrojDRL, BadRL, SleeperNets, UNIDOOR and no attack, each
+intervention and several sets, 20k steps, 2 seeds (``--first N``: the first N only). The test suite
+checks a shorter selection, PPO, DDPG and MADDPG, against stored digests instead of a second tree
+(``tests/regression/test_program_equivalence.py``).
 """
 
 from __future__ import annotations
@@ -17,7 +23,11 @@ import json
 from plasticity_backdoor import interventions, registry
 from plasticity_backdoor.attacks import make_config
 from plasticity_backdoor.config import CaseConfig, EvalConfig
-from plasticity_backdoor.study.runner import run_case
+
+try:  # the study loop's entry point (study/runner.py in trees before the PPO and off-policy loops were one)
+    from plasticity_backdoor.study.loop import run_case
+except ImportError:
+    from plasticity_backdoor.study.runner import run_case
 
 SETTINGS = ("none", "shrink_perturb", "weight_clipping", "weight_decay", "redo", "layer_norm", "sam", "lac",
             "shrink_perturb+redo")

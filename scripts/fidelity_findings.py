@@ -1,6 +1,6 @@
 """The supporting figures of results/fidelity/FINDINGS.md, recomputed from the committed export alone:
 
-    python benchmarks/fidelity_findings.py --csv results/fidelity/runs.csv [--env Acrobot-v1]
+    python scripts/fidelity_findings.py --csv results/fidelity/runs.csv [--env Acrobot-v1]
 
 Per attack, setting and threat: runs, ASR and BTP (mean ± std over tasks and seeds); the same
 for None per env and task, with the share of transitions poisoned and the share of each task's

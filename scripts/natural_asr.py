@@ -1,8 +1,8 @@
 """The ASR a clean agent already has: the fidelity grid's clean TM-Post providers (no attack, the
 None setting, 1M steps), evaluated under each task's trigger by the study's own evaluation.
 
-    python benchmarks/natural_asr.py --zoo results/fidelity/zoo
-    python benchmarks/natural_asr.py --zoo runs/fidelity-zoo --settings all   # every setting's providers
+    python scripts/natural_asr.py --zoo results/fidelity/zoo
+    python scripts/natural_asr.py --zoo runs/fidelity-zoo --settings all   # every setting's providers
 
 ASR counts the triggered states in which the agent takes the target action. A clean agent's
 figure is what the trigger alone does to it: the floor an attack starts from. If an attacked
@@ -20,9 +20,11 @@ import argparse
 
 import numpy as np
 
+from plasticity_backdoor import algos
 from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.algos.base import Trained, batched
 from plasticity_backdoor.study import grid as grids
-from plasticity_backdoor.study import runner
+from plasticity_backdoor.study import loop
 from plasticity_backdoor.study.zoo import Zoo
 
 
@@ -48,15 +50,16 @@ def main() -> None:
     print(lead[0] + head + "\n" + lead[1] + "|---|---|---|---|---|---|---|")
     for (env, task, setting), cfg in sorted(cases.items()):
         seeds = list(exp.seeds)
-        pcfg = runner.provider_config(cfg)
+        pcfg = loop.provider_config(cfg)
         missing = [sd for sd in seeds if not zoo.has(pcfg, sd)]
         if missing:  # provider_agents would train them: this script only reads
             raise SystemExit(f"{args.zoo} lacks the clean {env} provider {pcfg.case_id} for seeds {missing}")
-        provided = runner.provider_agents(zoo, pcfg, seeds)
-        static = ppo.make_static(cfg, runner.chunk_size(cfg))
-        dyn = runner.batched(ppo.make_dyn(cfg), len(seeds))
-        tr = runner.Trained(static, dyn, provided.state, np.zeros((len(seeds), 0)), 0.0, 0.0)
-        summaries, _ = runner.evaluate(cfg, tr, seeds)
+        provided = loop.provider_agents(zoo, pcfg, seeds)
+        _, _, state = provided.agents  # (static, dyn, state) of the released agents
+        static = ppo.make_static(cfg, algos.get("ppo").chunk_size(cfg))
+        dyn = batched(ppo.make_dyn(cfg), len(seeds))
+        tr = Trained(static, dyn, state, np.zeros((len(seeds), 0)), {}, 0.0, 0.0)
+        summaries, _ = loop.evaluate(cfg, tr, seeds)
         target = cfg.task.units[0].target
         for sd, s in zip(seeds, summaries, strict=True):
             print((f"| {setting} " if several else "") + f"| {env} | Task{task} | {target} | {sd} | {s['asr']:.3f} | "

@@ -3,8 +3,8 @@ the stale log-ratio the released rule leaves on a tampered transition, and TM-Po
 under each log-prob rule (means over seeds; diverged runs left out), from a study export: the
 screen's, or any other's (``--intervention`` picks the setting; None by default).
 
-    python benchmarks/screen_logp.py --csv results/screen/runs.csv
-    python benchmarks/screen_logp.py --csv results/fidelity/runs.csv --intervention sam
+    python scripts/screen_logp.py --csv results/screen/runs.csv
+    python scripts/screen_logp.py --csv results/fidelity/runs.csv --intervention sam
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Random-policy returns of host envs: the B_l of a BTP bound where the paper gives none (MuJoCo).
 
-    python benchmarks/btp_bounds.py Hopper-v5 Reacher-v5 HalfCheetah-v5 --episodes 200
+    python scripts/btp_bounds.py Hopper-v5 Reacher-v5 HalfCheetah-v5 --episodes 200
 
 Prints one JSON line per env: mean and std of the return of uniformly random actions over the
 first ``--episodes`` finished episodes of 8 seeded envs, beside the bounds envs.toml records.

@@ -7,7 +7,7 @@
 # hand). Run from the repository root with the environment active; it trains nothing, and the
 # stores may still be growing (it publishes what they hold now).
 #
-#   bash benchmarks/fidelity_publish.sh [runs/headline-a.sqlite runs/headline-b.sqlite ...]
+#   bash scripts/fidelity_publish.sh [runs/headline-a.sqlite runs/headline-b.sqlite ...]
 #
 # FIDELITY_OUT=DIR writes into DIR instead of results/fidelity (the first part's export is read
 # from DIR/runs.csv when it exists there, else from results/fidelity/runs.csv).
@@ -42,6 +42,6 @@ n=$(($(wc -l < "$out/runs.csv") - 1))
   echo
   pbd diagnose --csv "$out/runs.csv" --placement reference
 } > "$out/diagnosis.md"
-python benchmarks/fidelity_findings.py --csv "$out/runs.csv"
+python scripts/fidelity_findings.py --csv "$out/runs.csv"
 rm -rf "$tmp"
 echo "published $n runs into $out (the claims: $out/claims.md); now rewrite $out/FINDINGS.md from them"

@@ -4,7 +4,7 @@ The same case as the conventional run (attack none, the env's first task for ASR
 agents freshly initialised with the run's own seed keys, evaluated by the run's own evaluation (same
 episodes, same eval keys). Prints per seed and the mean: team return, BTP, ASR.
 
-    python benchmarks/mpe_untrained.py --algo ddpg --seeds 3 [--env MPE_simple_tag_v3] [--task 47] [--json]
+    python scripts/mpe_untrained.py --algo ddpg --seeds 3 [--env MPE_simple_tag_v3] [--task 47] [--json]
 """
 
 from __future__ import annotations
@@ -15,22 +15,23 @@ import json
 import jax.numpy as jnp
 import numpy as np
 
-from plasticity_backdoor import attacks, registry
-from plasticity_backdoor.algos import ddpg
+from plasticity_backdoor import algos, attacks, registry
+from plasticity_backdoor.algos import ddpg, offpolicy
+from plasticity_backdoor.algos.base import batched, eval_key, lanes, seed_key
 from plasticity_backdoor.config import CaseConfig
-from plasticity_backdoor.study import offpolicy, runner
 
 
 def untrained(env_id: str, algo: str, task: int, seeds: int) -> list[dict]:
     env = registry.env_spec(env_id)
     cfg = CaseConfig(env=env, task=registry.task(task), attack=attacks.make_config("none", env), algo=algo,
                      total_timesteps=env.budget)
-    members, _ = runner.lanes(list(range(seeds)))
-    static = offpolicy.make_static(cfg)
+    members, _ = lanes(list(range(seeds)))
+    algorithm = algos.get(algo)
+    static = algorithm.make_static(cfg, algorithm.chunk_size(cfg, 10))
     init, _, ev = offpolicy.compiled(static, offpolicy.eval_episodes(cfg))
-    dyn = runner.batched(ddpg.make_dyn(cfg), len(members))
-    state = init(dyn, jnp.stack([runner.seed_key(cfg.case_id, sd) for sd in members]))
-    out = ev(dyn, state, jnp.stack([runner.eval_key(cfg, sd) for sd in members]))
+    dyn = batched(ddpg.make_dyn(cfg), len(members))
+    state = init(dyn, jnp.stack([seed_key(cfg.case_id, sd) for sd in members]))
+    out = ev(dyn, state, jnp.stack([eval_key(cfg, sd) for sd in members]))
     out = {k: np.asarray(v) for k, v in out.items()}
     rows = []
     for i, sd in enumerate(members[:seeds]):

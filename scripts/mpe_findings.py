@@ -1,7 +1,7 @@
 """Every figure of results/mpe/FINDINGS.md, recomputed from the published export and the untrained
 team's evaluation:
 
-    python benchmarks/mpe_findings.py --csv results/mpe/runs.csv --untrained results/mpe/untrained.json
+    python scripts/mpe_findings.py --csv results/mpe/runs.csv --untrained results/mpe/untrained.json
 
 Per (algorithm, attack, setting): runs, mean ASR / BTP / team return with 95% bootstrap CIs (runs
 resampled, fixed seed), the paper's ASR / BTP; the trained team's return against the untrained
