@@ -6,7 +6,7 @@ Baked-in values let XLA fold every gate away (``where(True, a, b)`` -> ``a``, a 
 decay of 0), which is what the specialised programs compiled; the two programs differ only in that,
 and both see the machine's drift alike, so the ratio is much steadier than one taken between two
 processes (two ``pbd run`` timings of the same case scatter by +-10% on a shared 2-core CPU).
-The issue's rule: a gate that costs more than 3% of steps/s goes back into the static signature.
+The shared-program rule: a gate that costs more than 3% of steps/s goes back into the static signature.
 
     python benchmarks/gate_cost.py                      # the default cases, 7 rounds each
     python benchmarks/gate_cost.py trojdrl:weight_clipping --rounds 11 --json
