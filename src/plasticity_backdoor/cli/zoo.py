@@ -12,8 +12,8 @@ from plasticity_backdoor.cli.common import EXIT_USAGE, _ProgressLine, _zoo, buil
 
 def cmd_zoo_train(args: argparse.Namespace) -> int:
     from plasticity_backdoor import registry
+    from plasticity_backdoor.study.cases import provider_case
     from plasticity_backdoor.study.loop import provider_agents
-    from plasticity_backdoor.study.zoo import provider_case
 
     env = registry.env_spec(args.env)
     registry.require_runnable(env)

@@ -99,7 +99,7 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
 
 def provider_config(cfg: CaseConfig) -> CaseConfig:
     """The clean run behind a TM-Post case's released agent."""
-    from plasticity_backdoor.study.zoo import provider_case
+    from plasticity_backdoor.study.cases import provider_case
 
     assert cfg.provider is not None
     return provider_case(cfg.env, cfg.provider.intervention, cfg.provider.total_timesteps, cfg.algo)
@@ -108,7 +108,7 @@ def provider_config(cfg: CaseConfig) -> CaseConfig:
 def clean_agent_config(cfg: CaseConfig) -> CaseConfig:
     """The clean run a BadRL-TO case optimises its trigger on (a TM-Scratch case: no provider)."""
     from plasticity_backdoor import interventions
-    from plasticity_backdoor.study.zoo import provider_case
+    from plasticity_backdoor.study.cases import provider_case
 
     return provider_case(cfg.env, interventions.config("none"), cfg.total_timesteps)
 
