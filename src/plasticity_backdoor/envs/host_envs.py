@@ -347,7 +347,7 @@ class _Workers:
 def env_workers(total: int) -> int:
     """How many env processes step ``total`` envs: PBD_ENV_WORKERS, else one per core (at most one
     per env). With as many env processes as cores the trainer's own work shares a core with one of
-    them; ``benchmarks/host_workers.py`` measures the choice."""
+    them; ``pbd bench --env LunarLander-v3 --env-workers 1,2,auto`` measures the choice."""
     flag = os.environ.get("PBD_ENV_WORKERS", "")
     if flag:
         try:
