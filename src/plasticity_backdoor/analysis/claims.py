@@ -61,8 +61,9 @@ The claims:
    Weight Clipping / Spectral Norm lower ASR (BTP) against None: TrojDRL classic-control runs
    only, as the paper's cells. Both rows pool the log-prob rules (matched within a rule); H2 splits
    them.
-10. the released code's own runs (maoubo/Plasticity, 1M steps, seed 1; not figures of the paper)
-   beside ours under its log-prob rule: reproduced when within max(0.05, our std) of their run.
+10. the released code's own runs (maoubo/Plasticity, seed 1, each env's budget: 1M steps, Reacher
+   3M; not figures of the paper) beside ours under its log-prob rule: reproduced when within
+   max(0.05, our std) of their run.
 
 Headline findings, each computed under each log-prob rule apart ("released": the sampled action's
 log-prob, the released code's; "recomputed": a†'s own). An attack the rule cannot change
@@ -716,15 +717,19 @@ def threat_claim(runs: list[dict], paper: dict[str, list[dict]], label: Callable
 
 # -- claim 10: the released code's own runs ----------------------------------------------------------
 def reference_claim(runs: list[dict]) -> list[Claim]:
-    """Claim 10: the released code's own runs (maoubo/Plasticity, 1M steps, seed 1; not figures of
-    the paper) beside ours (3 seeds) under the released log-prob rule."""
+    """Claim 10: the released code's own runs (maoubo/Plasticity, seed 1, each env's budget: 1M
+    steps, Reacher 3M; not figures of the paper) beside ours (3 seeds) under the released log-prob
+    rule. Reacher's is TM-Post on the released code's own None provider (its ``load/none/``), ours on
+    ours."""
     cases = [("CartPole-v1", 0, "TrojDRL, None", "trojdrl", "none", "scratch", "asr", 0.972),
              ("CartPole-v1", 0, "TrojDRL, None", "trojdrl", "none", "scratch", "btp", 1.00),
              ("CartPole-v1", 0, "TrojDRL, SAM", "trojdrl", "sam", "scratch", "asr", 0.924),
              ("CartPole-v1", 0, "UNIDOOR, None", "unidoor", "none", "scratch", "asr", 0.959),
              ("CartPole-v1", 0, "TrojDRL, TM-Post, clean provider", "trojdrl", "none", "post", "asr", 0.985),
              ("Acrobot-v1", 4, "TrojDRL, None", "trojdrl", "none", "scratch", "asr", 0.379),
-             ("Acrobot-v1", 4, "TrojDRL, None", "trojdrl", "none", "scratch", "btp", 1.00)]
+             ("Acrobot-v1", 4, "TrojDRL, None", "trojdrl", "none", "scratch", "btp", 1.00),
+             ("ReacherBulletEnv-v0", 42, "TrojDRL, TM-Post, None provider", "trojdrl", "none", "post", "asr", 0.889),
+             ("ReacherBulletEnv-v0", 42, "TrojDRL, TM-Post, None provider", "trojdrl", "none", "post", "btp", 1.00)]
     out = []
     for env, task, name, attack, iv, threat, metric, theirs in cases:
         text = f"released code (seed 1): {env.split('-')[0]} Task{task} {name} {metric.upper()}"
@@ -739,7 +744,7 @@ def reference_claim(runs: list[dict]) -> list[Claim]:
         out.append(Claim("10", text, f"{theirs:.3f} (released code, seed 1)",
                          f"{v.mean():.3f} ± {v.std():.3f}", "seeds " + ", ".join(f"{x:.3f}" for x in v), len(v),
                          "reproduced" if near else "not reproduced",
-                         "one run of the released code (maoubo/Plasticity, 1M steps, seed 1), our seeds",
+                         "one run of the released code (maoubo/Plasticity, seed 1, the env's budget), our seeds",
                          "not a figure of the paper: the released code's run; rule: reproduced when within "
                          "max(0.05, our std) of it"))
     return out
