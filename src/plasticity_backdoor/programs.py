@@ -49,7 +49,7 @@ def compiles() -> dict[str, float]:
 
 
 def release() -> None:
-    """Drop the held programs (``runner.release_compiled``); the count stays."""
+    """Drop the held programs (``study.loop.release_compiled``); the count stays."""
     _HELD.clear()
 
 

@@ -10,7 +10,7 @@ learners update in order, each critic then actor then its targets (the reference
 
 Everything is pure and lives in one ``State``: the replay ring (fixed capacity, modular index
 arithmetic), the attack's state, all networks. ``chunk`` scans ``episodes_per_chunk`` episodes;
-seeds are vmapped by the runner; one compile per ``Static``.
+seeds are vmapped by the study loop; one compile per ``Static``.
 
 The attack acts on the target agent's transitions through ``attacks.common`` (schedule, trigger in
 its observation, tampering of its action, its reward rule), exactly the functions PPO calls. The

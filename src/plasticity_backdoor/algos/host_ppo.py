@@ -367,7 +367,7 @@ class Runner:
     def __init__(self, static: ppo.Static, keys: jax.Array, mirror: bool = False, workers: int | None = None) -> None:
         self.static = static
         self.seeds = seed_ints(keys)
-        # mirror: two lanes of one padded member (runner.lanes); its envs step once
+        # mirror: two lanes of one padded member (algos.base.lanes); its envs step once
         self.env = HostVecEnv(static.env, static.ppo.num_envs, self.seeds[:1] if mirror else self.seeds,
                               copies=2 if mirror else 1, workers=workers)
         self.fns: dict[str, Any] = {}

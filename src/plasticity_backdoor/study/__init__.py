@@ -1,2 +1,3 @@
-"""Running cases and studies: the host loop over jitted chunks (runner), grids, the resumable store,
-the executor, the provider zoo and the memory a batch needs (resources)."""
+"""Running cases and studies: the one case builder (cases), the host loop over jitted chunks for
+every algorithm (loop), grids, the resumable store, the executor, the provider zoo, the in-flight
+checkpoint and the memory a batch needs (resources)."""
