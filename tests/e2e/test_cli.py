@@ -213,3 +213,17 @@ def test_the_study_help_names_every_packaged_grid():
     study = build_parser()._subparsers._group_actions[0].choices["study"]
     text = next(a.help for a in study._actions if "--grid" in a.option_strings)
     assert [g for g in packaged_names() if g not in text] == []
+
+
+def test_bench_monitor_times_the_lanes_seeds_names(monkeypatch, capsys):
+    """`pbd bench --monitor --seeds 12` times the monitor at 12 lanes (the fidelity grid's batches);
+    without --seeds the monitor keeps its one seed and the plain bench its 8."""
+    from plasticity_backdoor.study import bench
+
+    seen = []
+    monkeypatch.setattr(bench, "run_bench", lambda **kw: seen.append(kw) or {})
+    assert main(["bench", "--monitor", "--seeds", "12", "--json"]) == 0
+    assert main(["bench", "--monitor", "--json"]) == 0
+    assert main(["bench", "--json"]) == 0
+    assert [(k["monitor"], k["intervention_seeds"], k["seeds_vmapped"]) for k in seen] == \
+        [(True, 12, 12), (True, 1, 8), (False, 1, 8)]

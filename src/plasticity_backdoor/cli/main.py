@@ -57,7 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="throughput: TrojDRL case (1 and K seeds) vs bare PPO, CartPole")
     b.add_argument("--timesteps", type=_timesteps, default=None,
                    help="env steps (default 300,000; with --monitor, CartPole's budget)")
-    b.add_argument("--seeds", type=_positive_int, default=8, help="vmapped seeds figure")
+    b.add_argument("--seeds", type=_positive_int, default=None,
+                   help="vmapped seeds figure (default 8); with --monitor, the lanes the monitor is timed at "
+                        "(default 1; the fidelity grid's batches are 12)")
     b.add_argument("--repeats", type=_positive_int, default=3)
     b.add_argument("--intervention", default=None,
                    help="instead: the TrojDRL case with this intervention vs none (time ratio)")

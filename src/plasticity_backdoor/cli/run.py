@@ -144,7 +144,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if env.offpolicy is not None:
             from plasticity_backdoor.study.bench import bench_offpolicy
 
-            res = bench_offpolicy(env.id, args.algo or "", repeats=args.repeats, seeds=(1, args.seeds),
+            res = bench_offpolicy(env.id, args.algo or "", repeats=args.repeats, seeds=(1, args.seeds or 8),
                                   progress=not args.json)
             if args.json:
                 print(json.dumps(res))
@@ -161,9 +161,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(res))
         return 0
-    res = run_bench(timesteps=args.timesteps, seeds_vmapped=args.seeds, repeats=args.repeats,
+    monitor_lanes = args.seeds if args.monitor and args.seeds is not None else args.intervention_seeds
+    res = run_bench(timesteps=args.timesteps, seeds_vmapped=args.seeds or 8, repeats=args.repeats,
                     progress=not args.json, intervention=args.intervention,
-                    intervention_seeds=args.intervention_seeds, monitor=args.monitor,
+                    intervention_seeds=monitor_lanes, monitor=args.monitor,
                     sharpness_states=args.monitor_sharpness_states, sharpness_tol=args.monitor_sharpness_tol)
     if args.json:
         print(json.dumps(res))
