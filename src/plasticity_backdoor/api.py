@@ -50,14 +50,15 @@ def run(case: CaseConfig | CaseRequest | None = None, *, seeds: int | Sequence[i
     return loop.run_case(cfg, seed_list, progress=progress, zoo=zoo, monitor=mon, agents=save_agents)
 
 
-def run_grid(grid: str, db: str, *, scale: str = "paper", seeds: int | None = None,
+def run_grid(grid: Any, db: str, *, scale: str = "paper", seeds: int | None = None,
              budget_fraction: float | None = None, envs: Iterable[str] = (), tasks: Iterable[int] = (),
              attacks: Iterable[str] = (), interventions: Iterable[str] = (), threats: Iterable[str] = (),
              zoo: Any = None, monitor: bool | MonitorConfig | None = True, max_batch: int = 64,
              progress: bool = True, executor: str = "local", address: str | None = None, save_agents: Any = None,
              from_end: bool = False, redo_diverged: bool = False,
              on_start: Callable[[Any, Any], None] | None = None) -> dict[str, Any]:
-    """Run a grid (a packaged name or a TOML file) into the resumable store ``db``: every run not
+    """Run a grid (a packaged name, a TOML file, or a grid ``study.grid.expand`` has expanded: the
+    filters and scale then are its own) into the resumable store ``db``: every run not
     yet in it, batched by compiled program; finished runs survive a kill, and calling it again
     resumes. The filters keep what they name; ``redo_diverged`` trains again the grid's stored runs
     whose training went non-finite. ``on_start(expanded grid, store)`` is called once the store is
@@ -68,12 +69,14 @@ def run_grid(grid: str, db: str, *, scale: str = "paper", seeds: int | None = No
     from plasticity_backdoor.study.store import Store
     from plasticity_backdoor.study.zoo import Zoo
 
-    g = grids.load(grid)
-    filters = grids.Filters(envs=tuple(envs), tasks=tuple(int(t) for t in tasks), attacks=tuple(attacks),
-                            interventions=tuple(interventions), threats=tuple(threats))
-    exp = grids.expand(g, scale, filters, seeds, budget_fraction)
+    if isinstance(grid, grids.Expanded):
+        exp = grid
+    else:
+        filters = grids.Filters(envs=tuple(envs), tasks=tuple(int(t) for t in tasks), attacks=tuple(attacks),
+                                interventions=tuple(interventions), threats=tuple(threats))
+        exp = grids.expand(grids.load(grid), scale, filters, seeds, budget_fraction)
     if not exp.cases:
-        raise ConfigError(f"grid {g.name}: nothing runnable after filters ({len(exp.skipped)} cases skipped)")
+        raise ConfigError(f"grid {exp.grid.name}: nothing runnable after filters ({len(exp.skipped)} cases skipped)")
     if isinstance(zoo, str):
         zoo = Zoo(zoo, create=True)
     if isinstance(save_agents, str):

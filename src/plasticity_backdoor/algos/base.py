@@ -58,6 +58,11 @@ def stacked(trees: Sequence[Any]) -> Any:
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
 
 
+def tree_bytes(tree: Any) -> int:
+    """Bytes of a tree's arrays (or of ``jax.eval_shape``'s shapes)."""
+    return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree))
+
+
 def lane(tree: Any, i: int) -> Any:
     """Lane ``i`` of a batched tree, as numpy (what a checkpoint saves)."""
     return jax.tree_util.tree_map(lambda x: np.asarray(x[i]), tree)
@@ -105,6 +110,19 @@ class Program(Protocol):
     def close(self) -> None: ...
 
     def profile(self, train_s: float) -> dict | None: ...
+
+
+class JitProgram:
+    """A ``Program`` whose chunk is one compiled XLA program: all its state is in the arrays, and
+    there is nothing to close or profile."""
+
+    checkpointable = True
+
+    def close(self) -> None:
+        pass
+
+    def profile(self, train_s: float) -> dict | None:
+        return None
 
 
 class Algorithm(Protocol):

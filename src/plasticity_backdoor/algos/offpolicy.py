@@ -21,7 +21,19 @@ import numpy as np
 
 from plasticity_backdoor import programs
 from plasticity_backdoor.algos import ddpg
-from plasticity_backdoor.algos.base import HEADROOM, Released, Trained, batched, eval_key, lane, lanes, seed_key
+from plasticity_backdoor.algos.base import (
+    HEADROOM,
+    JitProgram,
+    Released,
+    Trained,
+    batched,
+    eval_key,
+    lane,
+    lanes,
+    seed_key,
+    stacked,
+    tree_bytes,
+)
 from plasticity_backdoor.algos.base import updates_per_chunk as _even_chunks
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig
@@ -109,9 +121,7 @@ def arch(static: ddpg.Static) -> dict[str, Any]:
             "hidden": static.hp.hidden, **flags}
 
 
-class _Program:
-    checkpointable = True
-
+class _Program(JitProgram):
     def __init__(self, cfg: CaseConfig, static: ddpg.Static, dyn: ddpg.Dyn, keys: jax.Array, start: Any) -> None:
         init, chunk, _ = compiled(static, eval_episodes(cfg))
         state = init(dyn, keys)
@@ -121,12 +131,6 @@ class _Program:
         self.state = state
         self.chunk, self.compile_s = programs.get((cfg.algo, static, keys.shape[0], eval_episodes(cfg)),
                                                   lambda: chunk.lower(dyn, state, jnp.int32(0)).compile())
-
-    def close(self) -> None:
-        pass
-
-    def profile(self, train_s: float) -> dict | None:
-        return None
 
 
 class OffPolicy:
@@ -227,8 +231,7 @@ class OffPolicy:
         static = self.make_static(cfg, self.chunk_size(cfg))
         template = agent_tree(ddpg.init(static, ddpg.make_dyn(cfg), jax.random.PRNGKey(0)))
         loaded = [zoo.load_tree(cfg, sd, template, arch(static)) for sd in seeds]
-        tree = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *[t for t, _ in loaded])
-        return tree, [m for _, m in loaded], None
+        return stacked([t for t, _ in loaded]), [m for _, m in loaded], None
 
     def lane_bytes(self, cfg: CaseConfig, monitor: MonitorConfig | None) -> int:
         """One lane's jitted state from shapes (every learner's replay ring, networks and optimiser,
@@ -238,8 +241,7 @@ class OffPolicy:
         if static not in _STATE_BYTES:  # shapes only: nothing is allocated
             dyn = ddpg.make_dyn(cfg)
             shapes = jax.eval_shape(lambda k: ddpg.init(static, dyn, k), jax.random.PRNGKey(0))
-            _STATE_BYTES[static] = sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize
-                                       for x in jax.tree_util.tree_leaves(shapes))
+            _STATE_BYTES[static] = tree_bytes(shapes)
         hp = cfg.env.offpolicy
         evaluation_bytes = len(cfg.task.units) * eval_episodes(cfg) * hp.episode_batch * (4 + 1)
         return int(HEADROOM * ((COPIES + TEMP) * _STATE_BYTES[static] + evaluation_bytes))

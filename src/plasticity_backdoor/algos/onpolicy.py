@@ -17,7 +17,18 @@ import numpy as np
 
 from plasticity_backdoor import programs
 from plasticity_backdoor.algos import host_ppo, ppo, ppo_eval
-from plasticity_backdoor.algos.base import HEADROOM, Released, Trained, batched, eval_key, lane, seed_key, stacked
+from plasticity_backdoor.algos.base import (
+    HEADROOM,
+    JitProgram,
+    Released,
+    Trained,
+    batched,
+    eval_key,
+    lane,
+    seed_key,
+    stacked,
+    tree_bytes,
+)
 from plasticity_backdoor.algos.base import updates_per_chunk as _even_chunks
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig
@@ -39,10 +50,8 @@ def compiled(static: ppo.Static, num_seeds: int, eval_steps: int):
     return init, chunk, ev
 
 
-class _JaxProgram:
+class _JaxProgram(JitProgram):
     """A batch on the JAX envs: the whole chunk is one compiled program."""
-
-    checkpointable = True
 
     def __init__(self, cfg: CaseConfig, static: ppo.Static, dyn: ppo.Dyn, keys: jax.Array, start: Any) -> None:
         s = keys.shape[0]
@@ -54,12 +63,6 @@ class _JaxProgram:
         self.state = state
         self.chunk, self.compile_s = programs.get(("ppo", static, s, cfg.eval_steps),
                                                   lambda: chunk.lower(dyn, state, jnp.int32(0)).compile())
-
-    def close(self) -> None:
-        pass
-
-    def profile(self, train_s: float) -> dict | None:
-        return None
 
 
 class _HostProgram:
@@ -250,8 +253,8 @@ class PPO:
         monitoring: 5.1 MB a lane (peak RSS, 512 -> 2,048 lanes); this estimate says 11."""
         env, p, net = cfg.env, cfg.env.ppo, ppo.net_config(cfg)
         params, net_state = jax.eval_shape(lambda k: init_variables(net, k), jax.random.PRNGKey(0))
-        param_bytes = _tree_bytes(params)
-        state = 4 * param_bytes + _tree_bytes(net_state)  # params, two moments, a gradient
+        param_bytes = tree_bytes(params)
+        state = 4 * param_bytes + tree_bytes(net_state)  # params, two moments, a gradient
         act = 4 * (1 if env.discrete else env.action_dim)
         step = 4 * (2 * env.obs_dim + 8) + 2 * act  # obs, final obs, action, logp, value, reward, flags
         rollout = p.batch_size * step * 3  # the rollout, its flattened batch, one epoch's shuffle
@@ -278,6 +281,3 @@ class PPO:
         compiled.cache_clear()
         host_ppo.clear_compiled()
 
-
-def _tree_bytes(tree: Any) -> int:
-    return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree))

@@ -92,12 +92,10 @@ def cmd_study(args: argparse.Namespace) -> int:
               f"{len(exp.cases)} cases x {len(exp.seeds)} seeds = {exp.runs} runs; {len(exp.skipped)} cases skipped "
               f"(env not runnable here); store {store.path}", file=sys.stderr)
 
-    res = api.run_grid(args.grid, args.db, scale=args.scale, seeds=args.seeds, budget_fraction=args.budget_fraction,
-                    envs=filters.envs, tasks=filters.tasks, attacks=filters.attacks,
-                    interventions=filters.interventions, threats=filters.threats, zoo=zoo, monitor=args.monitor,
-                    max_batch=args.max_batch, progress=not args.quiet, executor=args.executor, address=args.address,
-                    save_agents=_agents_zoo(args), from_end=args.from_end, redo_diverged=args.redo_diverged,
-                    on_start=started)
+    res = api.run_grid(exp, args.db, zoo=zoo, monitor=args.monitor, max_batch=args.max_batch,
+                       progress=not args.quiet, executor=args.executor, address=args.address,
+                       save_agents=_agents_zoo(args), from_end=args.from_end, redo_diverged=args.redo_diverged,
+                       on_start=started)
     if args.redo_diverged:
         print(f"--redo-diverged: {res['redone']} runs of this grid whose training went non-finite are trained again",
               file=sys.stderr)

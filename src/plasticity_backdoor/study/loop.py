@@ -186,11 +186,6 @@ def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None = None,
     return {"steps_per_s": width * cfg.env_steps / max(seconds, 1e-9), "compile_s": compile_s, "eval_s": eval_s}
 
 
-def budget_unit(algo: str, env: Any) -> int:
-    """Env steps one update of ``algo`` consumes on ``env`` (budgets round to it)."""
-    return algos.get(algo).budget_unit(env)
-
-
 def signature(cfg: CaseConfig, monitor: MonitorConfig | None = None, chunk_target: int = 10) -> Any:
     """Cases with equal signatures compile to the same program and can share one vmapped batch:
     same algorithm and static config, budget and evaluation, and for TM-Post the same provider, for
