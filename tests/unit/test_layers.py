@@ -49,7 +49,8 @@ def _cycles(graph) -> list[list[str]]:
 
 
 def test_no_module_of_the_package_imports_itself_back_through_a_cycle():
-    assert _cycles(grimp.build_graph("plasticity_backdoor")) == []
+    # No cache: a .grimp_cache written into the tree would race the tour test's "nothing written" check.
+    assert _cycles(grimp.build_graph("plasticity_backdoor", cache_dir=None)) == []
 
 
 def test_the_cycle_finder_finds_a_hand_made_cycle():
