@@ -8,6 +8,11 @@ estimate from a fresh agent (power iterations converge at another pace later in 
     python benchmarks/profile_monitor.py            # the whole minibatch, all 20 iterations (default)
     python benchmarks/profile_monitor.py 64         # on its first 64 states
     python benchmarks/profile_monitor.py 0 0.01     # the whole minibatch, stopping at residual 0.01
+    python benchmarks/profile_monitor.py 0 0 12     # at 12 lanes (the fidelity grid's CartPole batches)
+
+The floor: a Hessian-vector product costs at least the gradient it differentiates, so ``iters`` plain
+gradients of the same loss on the same states (``gradients_*``) bound what any exact power iteration
+can cost; the last line is the monitor's share with both sharpness iterations at that bound.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
 
 from plasticity_backdoor import attacks, registry
 from plasticity_backdoor.algos import ppo
@@ -61,6 +67,12 @@ def profile(sharpness_states: int, tol: float = 0.0, width: int = 2, repeats: in
         pr = ppo.pathology_probes(static, d, st.params, st.net_state, b)
         return pth.sharpness(pr.actor_loss, st.params["actor"]["mlp"], key, m.iters, m.sharpness_tol).value
 
+    def gradients(d, st, b):  # the floor of `iters` exact HVPs: `iters` gradients of the same loss
+        pr = ppo.pathology_probes(static, d, st.params, st.net_state, b)
+        flat, unravel = ravel_pytree(st.params["actor"]["mlp"])
+        g = jax.grad(lambda x: pr.actor_loss(unravel(x)))
+        return jax.lax.fori_loop(0, m.iters, lambda i, acc: acc + g(flat + 1e-9 * acc), jnp.zeros_like(flat))
+
     def grads(d, st, b, p):
         pr, pp = (ppo.pathology_probes(static, d, st.params, st.net_state, x) for x in (b, p))
         both = jax.tree_util.tree_map(lambda a, c: jnp.concatenate([a, c]), pr.states, pp.states)
@@ -76,6 +88,8 @@ def profile(sharpness_states: int, tol: float = 0.0, width: int = 2, repeats: in
         "sample": _timed(v(sample), dyn, after, mb, probe, repeats=repeats),
         "sharpness_minibatch": _timed(v(sharp), dyn, after, mb, repeats=repeats),
         "sharpness_probe": _timed(v(sharp), dyn, after, probe, repeats=repeats),
+        "gradients_minibatch": _timed(v(gradients), dyn, after, mb, repeats=repeats),
+        "gradients_probe": _timed(v(gradients), dyn, after, probe, repeats=repeats),
         "per_state_grads": _timed(v(grads), dyn, after, mb, probe, repeats=repeats),
         "param_metrics": _timed(v(lambda st: mon.measure_params(static.net, st.params["actor"],
                                                                 st.net_state["actor"])), after, repeats=repeats),
@@ -86,11 +100,19 @@ def profile(sharpness_states: int, tol: float = 0.0, width: int = 2, repeats: in
 if __name__ == "__main__":
     k = int(sys.argv[1]) if len(sys.argv) > 1 else 0
     tol = float(sys.argv[2]) if len(sys.argv) > 2 else 0.0
-    r = profile(k, tol)
-    for name in ("rollout", "update", "sample", "sharpness_minibatch", "sharpness_probe", "per_state_grads",
-                 "param_metrics"):
+    width = int(sys.argv[3]) if len(sys.argv) > 3 else 2
+    r = profile(k, tol, width)
+    for name in ("rollout", "update", "sample", "sharpness_minibatch", "sharpness_probe", "gradients_minibatch",
+                 "gradients_probe", "per_state_grads", "param_metrics"):
         print(f"{name:20s} {r[name]:8.2f} ms")
-    share = r["samples"] * r["sample"] / (r["updates"] * (r["rollout"] + r["update"]))
-    print(f"estimated monitoring cost: {100 * share / (1 + share):.1f}% of steps/s "
+
+    def cost(sample: float) -> float:
+        share = r["samples"] * sample / (r["updates"] * (r["rollout"] + r["update"]))
+        return 100 * share / (1 + share)
+
+    floor = r["sample"] - (r["sharpness_minibatch"] + r["sharpness_probe"]) + (r["gradients_minibatch"]
+                                                                                + r["gradients_probe"])
+    print(f"estimated monitoring cost: {cost(r['sample']):.1f}% of steps/s at {width} lanes "
           f"({r['samples']} samples over {r['updates']} updates, sharpness on "
           f"{k or 'the whole minibatch of'} {'states' if k else '256 states'}, tol {tol})")
+    print(f"with the sharpness at its floor (each HVP costed as one plain gradient): {cost(floor):.1f}%")

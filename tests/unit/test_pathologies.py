@@ -79,6 +79,18 @@ def test_cosine_matrix_properties():
     assert float(s["grad_dot_offdiag"]) == pytest.approx((c.sum() - np.trace(c)) / (64 * 63), abs=1e-6)
 
 
+def test_cosine_matrix_of_a_gradient_tree_is_that_of_its_flattened_rows():
+    """Per-sample gradients as vmap(grad) gives them (a pytree, leading axis n) are compared leaf
+    by leaf through their Gram matrix, never flattened: the same matrix as the flat rows'."""
+    k1, k2 = jax.random.split(jax.random.PRNGKey(3))
+    tree = {"kernel": jax.random.normal(k1, (6, 4, 5)), "bias": jax.random.normal(k2, (6, 5))}
+    flat = jnp.concatenate([tree["bias"], tree["kernel"].reshape(6, -1)], axis=1)
+    assert np.allclose(pth.cosine_matrix(tree), pth.cosine_matrix(flat), atol=1e-6)
+    g = jnp.array([[3.0, 4.0], [0.0, 2.0], [0.0, 0.0]])  # by hand: cos(g0, g1) = 8 / (5 * 2); a zero row gives 0
+    assert np.allclose(pth.gram(g), [[25, 8, 0], [8, 4, 0], [0, 0, 0]])
+    assert np.allclose(pth.cosine_matrix(g), [[1, 0.8, 0], [0.8, 1, 0], [0, 0, 0]], atol=1e-7)
+
+
 def test_spectral_norm_effective_kernel_has_unit_sigma():
     net = NetConfig(obs_dim=4, policy_out=2, continuous=False, spectral_norm=("actor",), sn_iters=50)
     params, state = init_variables(net, jax.random.PRNGKey(0))

@@ -468,7 +468,7 @@ def _measure(static: Static, dyn: Dyn, state: State, batch: dict, key: jax.Array
         add = lambda d: {j: v[None] for j, v in d.items()}
         return jax.grad(lambda b: -_q_of_actor(static, state, b, add(obs), add(act))[0][0])(body)
 
-    c = pth.cosine_matrix(mon.flat_grads(jax.vmap(one)(sub["obs"], sub["act"])))
+    c = pth.cosine_matrix(jax.vmap(one)(sub["obs"], sub["act"]))
     return {"sharpness": sharp.value, "sharpness_residual": sharp.residual, "sharpness_iters": sharp.iterations,
             "dormant_ratio": pth.dormant_ratio(hiddens, m.tau), **pth.matrix_summary(c, m.trigger_index)}, c
 

@@ -436,9 +436,10 @@ def pathology_probes(static: Static, dyn: Dyn, params, net_state, mb: Batch, fre
     return mon.Probes(actor_loss, sub, hiddens)
 
 
-def per_state_grads(static: Static, dyn: Dyn, params, net_state, states: Batch) -> jax.Array:
-    """(n, d) gradients of each transition's own total loss (advantages already normalised): w.r.t.
-    the actor's body (default) or w.r.t. its observation (``wrt="input"``, the reference code)."""
+def per_state_grads(static: Static, dyn: Dyn, params, net_state, states: Batch) -> Any:
+    """The gradients of each transition's own total loss (advantages already normalised), leading
+    axis n: w.r.t. the actor's body (default; a pytree like the body) or w.r.t. its observation
+    (``wrt="input"``, the reference code; (n, obs_dim))."""
     plain = dataclasses.replace(static.ppo, norm_adv=False)
     one = lambda s: jax.tree_util.tree_map(lambda x: x[None], s)
 
@@ -448,8 +449,7 @@ def per_state_grads(static: Static, dyn: Dyn, params, net_state, states: Batch) 
     if static.monitor.wrt == "input":
         return jax.vmap(jax.grad(lambda o, s: loss(params, s._replace(obs=o))))(states.obs, states)
     with_body = lambda b: {**params, "actor": {**params["actor"], "mlp": b}}
-    g = jax.vmap(jax.grad(lambda b, s: loss(with_body(b), s)), in_axes=(None, 0))(params["actor"]["mlp"], states)
-    return mon.flat_grads(g)
+    return jax.vmap(jax.grad(lambda b, s: loss(with_body(b), s)), in_axes=(None, 0))(params["actor"]["mlp"], states)
 
 
 def monitor_sample(static: Static, dyn: Dyn, params, net_state, mb: Batch, probe: Batch, key):
@@ -462,8 +462,9 @@ def monitor_sample(static: Static, dyn: Dyn, params, net_state, mb: Batch, probe
     both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), pr.states, pp.states)
     g = per_state_grads(static, dyn, params, net_state, both)
     body = params["actor"]["mlp"]
-    batch_vals, c = mon.measure_batch(m, pr, body, k1, g[: m.states])
-    probe_vals, c_p = mon.measure_batch(m, pp, body, k2, g[m.states:])
+    rows = lambda sl: jax.tree_util.tree_map(lambda x: x[sl], g)
+    batch_vals, c = mon.measure_batch(m, pr, body, k1, rows(slice(None, m.states)))
+    probe_vals, c_p = mon.measure_batch(m, pp, body, k2, rows(slice(m.states, None)))
     values = {**mon.measure_params(static.net, params["actor"], net_state["actor"]), **batch_vals,
               **{f"{k}_probe": v for k, v in probe_vals.items()}}
     return {k: v.astype(jnp.float32) for k, v in values.items()}, c, c_p

@@ -17,7 +17,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.flatten_util import ravel_pytree
 
 from plasticity_backdoor.config import ConfigError
 from plasticity_backdoor.metrics import pathologies as pth
@@ -127,8 +126,9 @@ class Probes(NamedTuple):
     hiddens: tuple[jax.Array, ...]  # actor post-activations on the batch
 
 
-def measure_batch(m: MonitorStatic, probes: Probes, actor_body: Any, key: jax.Array, grads: jax.Array):
-    """The batch-dependent metrics and the alignment matrix of the per-state gradients ``grads``."""
+def measure_batch(m: MonitorStatic, probes: Probes, actor_body: Any, key: jax.Array, grads: Any):
+    """The batch-dependent metrics and the alignment matrix of the per-state gradients ``grads``
+    (per-sample rows: an array or a pytree, see ``pathologies.gram``)."""
     sharp = pth.sharpness(probes.actor_loss, actor_body, key, m.iters, m.sharpness_tol)
     c = pth.cosine_matrix(grads)
     return {"sharpness": sharp.value, "sharpness_residual": sharp.residual, "sharpness_iters": sharp.iterations,
@@ -153,11 +153,6 @@ def record(m: MonitorStatic, state: MonitorState, slot: jax.Array, values: dict[
         mats = mats.at[j].set(c, mode="drop")
         mats_p = mats_p.at[j].set(c_probe, mode="drop")
     return state._replace(series=series, matrices=mats, matrices_probe=mats_p)
-
-
-def flat_grads(tree: Any) -> jax.Array:
-    """(n, ...) batched pytree of per-sample gradients -> (n, d)."""
-    return jax.vmap(lambda t: ravel_pytree(t)[0])(tree)
 
 
 def records(m: MonitorStatic, ms: Any, acts: dict, second: np.ndarray, sharpness_states: int) -> list[dict[str, Any]]:

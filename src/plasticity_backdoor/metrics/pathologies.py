@@ -110,12 +110,24 @@ def dormant_ratio(hiddens: tuple[jax.Array, ...], tau: float = 0.2) -> jax.Array
     return jnp.mean(jnp.concatenate(dead).astype(jnp.float32))
 
 
-def cosine_matrix(g: jax.Array) -> jax.Array:
-    """C_ij = g_i·g_j / (‖g_i‖‖g_j‖) for rows of ``g`` (n, d). Rows are normalised first (norms
-    clamped at 1e-12) rather than adding 1e-8 to the product as the reference does, so that the
-    diagonal is exactly 1 and rank(C) ≤ d even for the tiny input gradients of a confident policy."""
-    u = g / jnp.maximum(jnp.linalg.norm(g, axis=1, keepdims=True), 1e-12)
-    return u @ u.T
+def gram(g: Any) -> jax.Array:
+    """G_ij = g_i·g_j for per-sample rows ``g``: an (n, d) array, or a pytree whose leaves share the
+    leading axis n (per-sample gradients as ``vmap(grad)`` gives them), summed leaf by leaf so they
+    are never flattened into one (n, d) copy: at 12 lanes that copy cost as much as a PPO update."""
+    leaves = [x.reshape(x.shape[0], -1) for x in jax.tree_util.tree_leaves(g)]
+    out = leaves[0] @ leaves[0].T
+    for x in leaves[1:]:
+        out = out + x @ x.T
+    return out
+
+
+def cosine_matrix(g: Any) -> jax.Array:
+    """C_ij = g_i·g_j / (‖g_i‖‖g_j‖) for per-sample rows ``g`` (see ``gram``). The norms are clamped
+    at 1e-12 rather than adding 1e-8 to the product as the reference does, so that the diagonal is 1
+    and rank(C) ≤ d even for the tiny input gradients of a confident policy."""
+    G = gram(g)
+    n = jnp.maximum(jnp.sqrt(jnp.diagonal(G)), 1e-12)
+    return G / n[:, None] / n[None, :]
 
 
 def matrix_summary(c: jax.Array, trigger_index: int) -> dict[str, jax.Array]:
