@@ -65,8 +65,11 @@ _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "ta
 
 
 # the extra fields an export carries, in this order (empty where a run has none)
+# (the poisoning counts and the last poisoned step show a budget lasting the run; team_return is the
+# raw return behind an MPE BTP, whose bounds differ by algorithm)
 EXPORTED_EXTRA = ("unidoor_magnitude", "release_asr", "release_target_prob", "release_stale_logratio", "target_prob",
-                  "stale_logratio", "diverged_at")
+                  "stale_logratio", "diverged_at", "poisoned_steps", "tampered_transitions", "last_poisoned_fraction",
+                  "team_return")
 
 
 def _json_null_nan(x: Any) -> Any:
