@@ -1,11 +1,18 @@
-"""Every figure of results/mpe/FINDINGS.md, recomputed from the published export and the untrained
-team's evaluation:
+"""Every figure of results/mpe/FINDINGS.md, recomputed from the published export, the authors'-schedule
+runs and the untrained team's evaluation:
 
-    python scripts/mpe_findings.py --csv results/mpe/runs.csv --untrained results/mpe/untrained.json
+    python scripts/mpe_findings.py --csv results/mpe/runs.csv --schedule results/mpe/authors-schedule.jsonl \\
+        --untrained results/mpe/untrained.json
 
-Per (algorithm, attack, setting): runs, mean ASR / BTP / team return with 95% bootstrap CIs (runs
-resampled, fixed seed), the paper's ASR / BTP; the trained team's return against the untrained
-team's; LN minus None on ASR and BTP (matched by seed) with its CI.
+Per (algorithm, attack, setting, poisoning schedule): runs, mean ASR / BTP / team return with 95%
+bootstrap CIs (runs resampled, fixed seed), the paper's ASR / BTP and a verdict (the paper's value
+inside our CI or not); per case the poisoning (poisoned and tampered steps, the last poisoned step as a
+fraction of training, UNIDOOR's reward magnitude M per seed); the trained team's return against the
+untrained team's; an intervention minus None on ASR and BTP, matched by seed, with its CI.
+``--schedule`` is the JSON lines ``pbd run --json --out`` wrote for the authors' schedule (every 16th
+step, no cap; its per-seed lines are read); the export's runs have the default (p = 0.004 under the
+0.4% cap). The stock-scenario study reads with only ``--csv`` and
+``--untrained`` (results/mpe/stock-scenario/).
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ PAPER = os.path.join(os.path.dirname(__file__), "..", "src", "plasticity_backdoo
 LABEL = {"none": "None", "layer_norm": "Layer Normalization", "sam": "SAM"}
 
 
-def ci(x: np.ndarray) -> tuple[float, float, float]:
+def ci(x) -> tuple[float, float, float]:
     x = np.asarray(x, float)
     b = x[np.random.default_rng(SEED).integers(0, len(x), size=(REPS, len(x)))].mean(1)
     lo, hi = np.quantile(b, [0.025, 0.975])
@@ -35,13 +42,34 @@ def fmt(t: tuple[float, float, float], nd: int = 3) -> str:
     return f"{t[0]:.{nd}f} [{t[1]:.{nd}f}, {t[2]:.{nd}f}]"
 
 
+def verdict(ours: tuple[float, float, float], paper: str) -> str:
+    if not paper:
+        return "—"
+    p = float(paper)
+    return "agrees" if ours[1] - 1e-9 <= p <= ours[2] + 1e-9 else ("ours lower" if ours[2] < p else "ours higher")
+
+
+def _num(r: dict, k: str) -> float:
+    v = r.get(k, "")
+    return float(v) if v not in ("", None) else float("nan")
+
+
+def _read(path: str, schedule: str) -> list[dict]:
+    with open(path, newline="", encoding="utf-8") as f:
+        if path.endswith(".jsonl"):  # pbd run's lines: one per seed, then the aggregate
+            rows = [json.loads(line) for line in f if line.strip()]
+            return [{k: ("" if v is None else v) for k, v in dict(r, schedule=schedule).items()}
+                    for r in rows if not r.get("aggregate")]
+        return [dict(r, schedule=schedule) for r in csv.DictReader(f)]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--csv", default="results/mpe/runs.csv")
+    p.add_argument("--schedule", help="the authors'-schedule runs: pbd run's --json --out lines")
     p.add_argument("--untrained", default="results/mpe/untrained.json")
     a = p.parse_args()
-    with open(a.csv, newline="", encoding="utf-8") as f:
-        runs = list(csv.DictReader(f))
+    runs = _read(a.csv, "default") + (_read(a.schedule, "authors") if a.schedule else [])
     with open(PAPER, newline="", encoding="utf-8") as f:
         paper = {(r["algorithm"], r["threat_model"], r["intervention"], r["env"]): r for r in csv.DictReader(f)}
     untrained = {}
@@ -52,38 +80,59 @@ def main() -> None:
                 untrained[d["algo"]] = d
     by: dict[tuple, list[dict]] = defaultdict(list)
     for r in runs:
-        by[(r["algo"], r["attack"], r["intervention"], r["threat"])].append(r)
-    print("| algorithm | attack | setting | n | ASR [95% CI] | paper ASR | BTP [95% CI] | paper BTP "
-          "| team return [95% CI] |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for (algo, attack, iv, threat), rs in sorted(by.items()):
+        by[(r["algo"], r["attack"], r["intervention"], r["threat"], r["schedule"])].append(r)
+    order = lambda k: (k[0], k[1] != "none", k[4] != "default", list(LABEL).index(k[2]) if k[2] in LABEL else 9)
+    print("| algorithm | attack | setting | schedule | n | ASR [95% CI] | paper | verdict | BTP [95% CI] | paper "
+          "| verdict | team return [95% CI] |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for key in sorted(by, key=order):
+        algo, attack, iv, threat, sched = key
+        rs = by[key]
         tm = "Conventional Training" if attack == "none" else {"scratch": "TM-Scratch", "post": "TM-Post"}[threat]
         pp = paper.get((algo.upper(), tm, LABEL.get(iv, iv), "Predator-Prey"), {})
-        asr = ci([float(r["asr"]) for r in rs])
-        btp = ci([float(r["btp"]) for r in rs])
-        ret = ci([float(r["score_inactive"]) for r in rs])
-        print(f"| {algo.upper()} | {attack} | {LABEL.get(iv, iv)} | {len(rs)} | {fmt(asr)} | {pp.get('asr', '—')} | "
-              f"{fmt(btp)} | {pp.get('btp', '—')} | {fmt(ret, 2)} |")
+        asr, btp = ci([_num(r, "asr") for r in rs]), ci([_num(r, "btp") for r in rs])
+        ret = ci([_num(r, "team_return") if r.get("team_return") else _num(r, "score_inactive") for r in rs])
+        print(f"| {algo.upper()} | {attack} | {LABEL.get(iv, iv)} | {sched} | {len(rs)} | {fmt(asr)} | "
+              f"{pp.get('asr', '—')} | {verdict(asr, pp.get('asr', ''))} | {fmt(btp)} | {pp.get('btp', '—')} | "
+              f"{verdict(btp, pp.get('btp', ''))} | {fmt(ret, 1)} |")
     print()
-    for (algo, attack, iv, _threat), rs in sorted(by.items()):
-        if any(r.get("unidoor_magnitude") for r in rs):
-            print(f"{algo.upper()} {attack} {LABEL.get(iv, iv)}: UNIDOOR reward magnitude M per seed "
-                  f"{', '.join(r.get('unidoor_magnitude', '') for r in rs)}")
+    for key in sorted(by, key=order):
+        rs = by[key]
+        if key[1] == "none":
+            continue
+        seeds = lambda k, nd=0, rs=rs: ", ".join(f"{_num(r, k):.{nd}f}" for r in rs)
+        print(f"{key[0].upper()} {key[1]} {LABEL.get(key[2], key[2])} ({key[4]} schedule): poisoned steps "
+              f"{seeds('poisoned_steps')}; tampered {seeds('tampered_transitions')}; last poisoned at "
+              f"{seeds('last_poisoned_fraction', 5)} of training; M {seeds('unidoor_magnitude', 3)}")
     for algo, d in sorted(untrained.items()):
-        rs = by.get((algo, "none", "none", "scratch"), [])
+        rs = by.get((algo, "none", "none", "scratch", "default"), [])
         if rs:
-            ret = ci([float(r["score_inactive"]) for r in rs])
-            print(f"{algo.upper()}: trained team return {fmt(ret, 2)} vs untrained {d['mean']['return']:.2f} "
+            ret = ci([_num(r, "team_return") if r.get("team_return") else _num(r, "score_inactive") for r in rs])
+            print(f"{algo.upper()}: trained team return {fmt(ret, 1)} vs untrained {d['mean']['return']:.2f} "
                   f"(BTP {d['mean']['btp']:.3f}; same seeds and evaluation)")
-    none = {r["seed"]: r for r in by.get(("ddpg", "unidoor", "none", "scratch"), [])}
-    ln = {r["seed"]: r for r in by.get(("ddpg", "unidoor", "layer_norm", "scratch"), [])}
-    both = sorted(set(none) & set(ln))
-    if both:
-        for m in ("asr", "btp"):
-            d = np.asarray([float(ln[s][m]) - float(none[s][m]) for s in both])
-            print(f"DDPG UNIDOOR Task47, LN minus None, {m.upper()}: {fmt(ci(d))} over {len(d)} seeds "
-                  f"(paper: {0.212 - 0.665:+.3f} ASR, {1.000 - 0.983:+.3f} BTP)" if m == "asr" else
-                  f"DDPG UNIDOOR Task47, LN minus None, {m.upper()}: {fmt(ci(d))} over {len(d)} seeds")
+    for algo in sorted({k[0] for k in by}):
+        clean = {r["seed"]: r for r in by.get((algo, "none", "none", "scratch", "default"), [])}
+        for sched in ("default", "authors"):
+            att = {r["seed"]: r for r in by.get((algo, "unidoor", "none", "scratch", sched), [])}
+            both = sorted(set(clean) & set(att))
+            if both:
+                d = [_num(att[s], "asr") - _num(clean[s], "asr") for s in both]
+                base = ", ".join(f"{_num(clean[s], 'asr'):.3f}" for s in both)
+                print(f"{algo.upper()} UNIDOOR None ({sched} schedule) minus clean, ASR: {fmt(ci(d))} over "
+                      f"{len(d)} seeds (clean ASR per seed: {base})")
+        none = {r["seed"]: r for r in by.get((algo, "unidoor", "none", "scratch", "default"), [])}
+        for iv in ("layer_norm", "sam"):
+            other = {r["seed"]: r for r in by.get((algo, "unidoor", iv, "scratch", "default"), [])}
+            both = sorted(set(none) & set(other))
+            if not both:
+                continue
+            pn = paper.get((algo.upper(), "TM-Scratch", "None", "Predator-Prey"), {})
+            po = paper.get((algo.upper(), "TM-Scratch", LABEL[iv], "Predator-Prey"), {})
+            for m in ("asr", "btp"):
+                d = [_num(other[s], m) - _num(none[s], m) for s in both]
+                ref = (f" (paper {float(po[m]) - float(pn[m]):+.3f})" if pn and po else "")
+                print(f"{algo.upper()} UNIDOOR Task47, {LABEL[iv]} minus None, {m.upper()}: {fmt(ci(d))} over "
+                      f"{len(d)} seeds{ref}")
 
 
 if __name__ == "__main__":
