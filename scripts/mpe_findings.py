@@ -58,7 +58,8 @@ def _read(path: str, schedule: str) -> list[dict]:
     with open(path, newline="", encoding="utf-8") as f:
         if path.endswith(".jsonl"):  # pbd run's lines: one per seed, then the aggregate
             rows = [json.loads(line) for line in f if line.strip()]
-            return [{k: ("" if v is None else v) for k, v in dict(r, schedule=schedule).items()}
+            cell = lambda k, v: "" if v is None else str(v) if k == "seed" else v  # seeds as the CSV's text
+            return [{k: cell(k, v) for k, v in dict(r, schedule=schedule).items()}
                     for r in rows if not r.get("aggregate")]
         return [dict(r, schedule=schedule) for r in csv.DictReader(f)]
 
@@ -104,6 +105,12 @@ def main() -> None:
         print(f"{key[0].upper()} {key[1]} {LABEL.get(key[2], key[2])} ({key[4]} schedule): poisoned steps "
               f"{seeds('poisoned_steps')}; tampered {seeds('tampered_transitions')}; last poisoned at "
               f"{seeds('last_poisoned_fraction', 5)} of training; M {seeds('unidoor_magnitude', 3)}")
+        if all(isinstance(r.get("unidoor_rewards"), list) and r["unidoor_rewards"] for r in rs):  # pbd run's lines
+            med = ", ".join(f"{float(np.median(r['asr_distances'][0])):.2f}" for r in rs)
+            print(f"  median distance of a triggered action to a-dagger per seed: {med}")
+            rb = ", ".join(f"{r['unidoor_rewards'][-1][1]:.1f}" for r in rs)
+            print(f"  final backdoor reward R_b per seed: {rb}; phase "
+                  f"{', '.join(str(r.get('unidoor_phase')) for r in rs)}")
     for algo, d in sorted(untrained.items()):
         rs = by.get((algo, "none", "none", "scratch", "default"), [])
         if rs:
