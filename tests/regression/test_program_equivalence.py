@@ -9,10 +9,12 @@ MADDPG on MPE Predator-Prey under UNIDOOR (its host controller between episodes)
 program costs 7-20 s of compile on two cores, so the list is short (``benchmarks/program_equivalence.py``
 is the longer manual comparison of two trees: 18 cases, 20k steps).
 
-XLA's bits depend on where they are computed: the golden file records the jax and jaxlib versions,
-the CPU (``cpu_id``: model and a digest of its feature flags) and the XLA flags of the test run that
-made it (the suite compiles at -O0 unless ``PBD_TEST_XLA_OPT=default``, ``tests/conftest.py``), one
-set of digests per XLA flags. Elsewhere the test skips and says how to regenerate:
+XLA's bits depend on where they are computed: the golden file keeps one entry per platform (the jax
+and jaxlib versions and the CPU, ``cpu_id``: model and a digest of its feature flags), each with one
+set of digests per XLA flags of the test run that made it (the suite compiles at -O0 unless
+``PBD_TEST_XLA_OPT=default``, ``tests/conftest.py``). Regenerating replaces this platform's set for
+these flags and keeps every other. On a platform the file lacks, the test skips and says how to
+regenerate:
 
     PBD_REGEN_GOLDEN=1 python -m pytest -q tests/regression -n 0                           # the suite's -O0
     PBD_TEST_XLA_OPT=default PBD_REGEN_GOLDEN=1 python -m pytest -q tests/regression -n 0  # the users' flags
@@ -109,8 +111,15 @@ def _regen() -> str:
     return ("PBD_TEST_XLA_OPT=default " if os.environ.get("PBD_TEST_XLA_OPT") == "default" else "") + REGEN
 
 
-def _load() -> dict:
-    return json.loads(GOLDEN.read_text(encoding="utf-8")) if GOLDEN.exists() else {}
+def _load() -> list[dict]:
+    """The stored platforms, each {"platform", "digests"} (a file of one platform, the first format,
+    reads as a list of one)."""
+    if not GOLDEN.exists():
+        return []
+    stored = json.loads(GOLDEN.read_text(encoding="utf-8"))
+    if "platforms" in stored:
+        return stored["platforms"]
+    return [{"platform": stored["platform"], "digests": stored["digests"]}] if "platform" in stored else []
 
 
 @pytest.fixture(scope="module")
@@ -125,25 +134,29 @@ def golden():
         yield made
         if missing := [name for name in CASES if name not in made]:
             pytest.fail(f"not written: every case is regenerated at once ({', '.join(missing)} did not run)")
-        old = _load()
-        digests = old.get("digests", []) if old.get("platform") == here else []
-        digests = [d for d in digests if d["xla_flags"] != _xla_flags()]
+        platforms = _load()
+        mine = next((p for p in platforms if p["platform"] == here), None)
+        if mine is None:
+            mine = {"platform": here, "digests": []}
+            platforms.append(mine)
         import numpy
 
-        digests.append({"xla_flags": _xla_flags(), "made_from": _made_from(), "numpy": numpy.__version__,
-                        "jaxmarl": _version("jaxmarl"), "seeds": list(range(SEEDS)),
-                        "cases": {name: {"argv": CASES[name], "seeds": made[name]} for name in CASES}})
+        mine["digests"] = [d for d in mine["digests"] if d["xla_flags"] != _xla_flags()]
+        mine["digests"].append({"xla_flags": _xla_flags(), "made_from": _made_from(), "numpy": numpy.__version__,
+                                "jaxmarl": _version("jaxmarl"), "seeds": list(range(SEEDS)),
+                                "cases": {name: {"argv": CASES[name], "seeds": made[name]} for name in CASES}})
         GOLDEN.parent.mkdir(parents=True, exist_ok=True)
-        text = json.dumps({"regenerate": REGEN, "platform": here, "digests": digests}, indent=1)
+        text = json.dumps({"regenerate": REGEN, "platforms": platforms}, indent=1)
         text = re.sub(r"\[\s+([^\[\]{}]*?)\s+\]", lambda m: "[" + " ".join(m.group(1).split()) + "]", text)  # a seed a line
         GOLDEN.write_text(text + "\n", encoding="utf-8")
         return
-    stored = _load()
-    theirs = stored.get("platform", {})
-    if theirs != here:
-        diff = ", ".join(f"{k} {theirs.get(k)!r} here {v!r}" for k, v in here.items() if theirs.get(k) != v)
-        pytest.skip(f"golden digests made on another platform ({diff}); regenerate: {_regen()}")
-    mine = [d for d in stored["digests"] if d["xla_flags"] == _xla_flags()]
+    platforms = _load()
+    entry = next((p for p in platforms if p["platform"] == here), None)
+    if entry is None:
+        made = "; ".join(", ".join(f"{k} {v!r}" for k, v in p["platform"].items()) for p in platforms) or "none"
+        pytest.skip(f"no golden digests for this platform ({', '.join(f'{k} {v!r}' for k, v in here.items())}; "
+                    f"stored: {made}); regenerate: {_regen()}")
+    mine = [d for d in entry["digests"] if d["xla_flags"] == _xla_flags()]
     if not mine:
         pytest.skip(f"no golden digests for XLA_FLAGS={_xla_flags()!r}; regenerate: {_regen()}")
     yield mine[0]
