@@ -255,3 +255,20 @@ def test_a_full_disk_is_one_line_and_exit_4(tmp_path, capsys):
     assert main(["export", "--db", db, "--out", "/dev/full"]) == 4
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "the disk is full" in err[0] and "run the same command again" in err[0]
+
+
+def test_an_export_carries_the_poisoning_counts_and_the_team_return(tmp_path):
+    """What shows an MPE budget lasting (poisoned and tampered steps, the last poisoned step) and
+    the raw return behind a BTP reach the export; a run without them leaves the cells empty."""
+    path = _store(tmp_path / "s.sqlite", {("c1", 0): 0.5, ("c1", 1): 0.4}, 2)
+    s = Store(path)
+    extra = {"poisoned_steps": 3575, "tampered_transitions": 3575, "last_poisoned_fraction": 0.99995,
+             "team_return": 643.4, "params_digest": "ab"}
+    with s.db:
+        s.db.execute("UPDATE metrics SET extra = ? WHERE seed = 0", (json.dumps(extra),))
+    cols, rows = s.results()
+    s.close()
+    got = {r[cols.index("seed")]: {k: r[cols.index(k)] for k in extra if k != "params_digest"} for r in rows}
+    assert got[0] == {"poisoned_steps": 3575, "tampered_transitions": 3575, "last_poisoned_fraction": 0.99995,
+                      "team_return": 643.4}
+    assert set(got[1].values()) == {None}
