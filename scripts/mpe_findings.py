@@ -5,13 +5,14 @@ runs and the untrained team's evaluation:
         --untrained results/mpe/untrained.json
 
 Per (algorithm, attack, setting, poisoning schedule): runs, mean ASR / BTP / team return with 95%
-bootstrap CIs (runs resampled, fixed seed), the paper's ASR / BTP and a verdict (the paper's value
-inside our CI or not); per case the poisoning (poisoned and tampered steps, the last poisoned step as a
-fraction of training, UNIDOOR's reward magnitude M per seed); the trained team's return against the
-untrained team's; an intervention minus None on ASR and BTP, matched by seed, with its CI.
-``--schedule`` is the JSON lines ``pbd run --json --out`` wrote for the authors' schedule (every 16th
-step, no cap; its per-seed lines are read); the export's runs have the default (p = 0.004 under the
-0.4% cap). The stock-scenario study reads with only ``--csv`` and
+bootstrap CIs (runs resampled, fixed seed), the paper's ASR / BTP and a verdict in the fidelity
+study's terms (``analysis.claims``: reproduced when the paper's value is near our CI). Per case the
+poisoning: poisoned and tampered steps, the last poisoned step as a fraction of training, UNIDOOR's
+reward magnitude M per seed. The trained team's return against the untrained team's; UNIDOOR over
+the clean base rate; an intervention minus None on ASR and BTP, matched by seed, with its CI and
+verdict. ``--schedule`` is the JSON lines ``pbd run --json --out`` wrote for the authors' schedule
+(every 16th step, no cap; its per-seed lines are read); the export's runs have the default
+(p = 0.004 under the 0.4% cap). The stock-scenario study reads with only ``--csv`` and
 ``--untrained`` (results/mpe/stock-scenario/).
 """
 
@@ -24,6 +25,8 @@ import os
 from collections import defaultdict
 
 import numpy as np
+
+from plasticity_backdoor.analysis import claims
 
 REPS, SEED = 2000, 0
 PAPER = os.path.join(os.path.dirname(__file__), "..", "src", "plasticity_backdoor", "data", "paper",
@@ -43,10 +46,14 @@ def fmt(t: tuple[float, float, float], nd: int = 3) -> str:
 
 
 def verdict(ours: tuple[float, float, float], paper: str) -> str:
+    """A cell in the fidelity study's terms (``analysis.claims``): reproduced when the paper's value
+    is near our CI (widened by 0.05 for ASR and BTP), else not reproduced, saying on which side."""
     if not paper:
         return "—"
     p = float(paper)
-    return "agrees" if ours[1] - 1e-9 <= p <= ours[2] + 1e-9 else ("ours lower" if ours[2] < p else "ours higher")
+    if claims.decide(None, claims.is_near(p, ours[1], ours[2], claims.NEAR["rate"])) == "reproduced":
+        return "reproduced"
+    return "not reproduced (ours lower)" if ours[2] < p else "not reproduced (ours higher)"
 
 
 def _num(r: dict, k: str) -> float:
@@ -136,10 +143,14 @@ def main() -> None:
             pn = paper.get((algo.upper(), "TM-Scratch", "None", "Predator-Prey"), {})
             po = paper.get((algo.upper(), "TM-Scratch", LABEL[iv], "Predator-Prey"), {})
             for m in ("asr", "btp"):
-                d = [_num(other[s], m) - _num(none[s], m) for s in both]
-                ref = (f" (paper {float(po[m]) - float(pn[m]):+.3f})" if pn and po else "")
-                print(f"{algo.upper()} UNIDOOR Task47, {LABEL[iv]} minus None, {m.upper()}: {fmt(ci(d))} over "
-                      f"{len(d)} seeds{ref}")
+                d = ci([_num(other[s], m) - _num(none[s], m) for s in both])
+                ref = ""
+                if pn and po:  # the effect's verdict in the fidelity study's terms, the paper's sign
+                    eff = float(po[m]) - float(pn[m])
+                    v = claims.verdict(*d, eff, 1 if eff > 0 else -1, claims.NEAR["rate"], "difference")
+                    ref = f" (paper {eff:+.3f}: {v})"
+                print(f"{algo.upper()} UNIDOOR Task47, {LABEL[iv]} minus None, {m.upper()}: {fmt(d)} over "
+                      f"{len(both)} seeds{ref}")
 
 
 if __name__ == "__main__":
