@@ -286,7 +286,8 @@ def mpe_table(runs: list[dict]) -> Table:
                                  f"{float(p['asr']):.3f}" if p else "—", _ms([g["btp"] for g in got]),
                                  f"{float(p['btp']):.3f}" if p else "—"])
     note = ("BTP normalises the predators' mean episode return with (300, -10) on Predator-Prey and (400, -10) on "
-            "WorldComm; ASR counts triggered actions within 0.1 of a-dagger in [-1, 1]." if mine else
+            "WorldComm under DDPG, and (200, -10) on both under MADDPG (the authors' MADDPG code); ASR counts "
+            "triggered actions within 0.1 of a-dagger in [-1, 1]." if mine else
             "No MPE runs in the store yet: run `pbd study --grid mpe`; the paper's values are shown alone.")
     return Table("mpe", "Multi-agent (MPE): UNIDOOR against one predator under DDPG and MADDPG",
                  ["algorithm", "threat", "setting", "env", "n", "ASR (ours)", "ASR (paper)", "BTP (ours)",
