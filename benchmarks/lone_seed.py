@@ -58,16 +58,20 @@ def _child(timesteps: int, rounds: int, sequential: bool, widths: tuple[int, ...
     static = ppo.make_static(cfg, k)
     chunks = cfg.num_updates // k
 
+    built: dict[tuple[int, bool], object] = {}  # one compile per (width, layout): the digests and timers share it
+
     def program(seeds: list[int], seq: bool):
         width = len(seeds)
         dyn = batched(ppo.make_dyn(cfg), width)
         keys = jnp.stack([seed_key(cfg.case_id, s) for s in seeds])
         init, chunk, _ = onpolicy.compiled(static, width, cfg.eval_steps)
         state = init(dyn, keys)
-        if seq:  # the lanes one after another: each is the unbatched chunk
-            one = functools.partial(ppo.chunk, static)
-            chunk = jax.jit(lambda d, s, u: jax.lax.map(lambda ds: one(ds[0], ds[1], u), (d, s)))
-        return chunk.lower(dyn, state, jnp.int32(0)).compile(), dyn, state
+        if (width, seq) not in built:
+            if seq:  # the lanes one after another: each is the unbatched chunk
+                one = functools.partial(ppo.chunk, static)
+                chunk = jax.jit(lambda d, s, u: jax.lax.map(lambda ds: one(ds[0], ds[1], u), (d, s)))
+            built[width, seq] = chunk.lower(dyn, state, jnp.int32(0)).compile()
+        return built[width, seq], dyn, state
 
     def digests(seeds: list[int], seq: bool = False) -> list[str]:
         run, dyn, state = program(seeds, seq)

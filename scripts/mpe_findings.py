@@ -61,6 +61,11 @@ def _num(r: dict, k: str) -> float:
     return float(v) if v not in ("", None) else float("nan")
 
 
+def _return(r: dict) -> float:
+    """The team's return (older exports: score_inactive, the same number)."""
+    return _num(r, "team_return") if r.get("team_return") else _num(r, "score_inactive")
+
+
 def _read(path: str, schedule: str) -> list[dict]:
     with open(path, newline="", encoding="utf-8") as f:
         if path.endswith(".jsonl"):  # pbd run's lines: one per seed, then the aggregate
@@ -99,7 +104,7 @@ def main() -> None:
         tm = "Conventional Training" if attack == "none" else {"scratch": "TM-Scratch", "post": "TM-Post"}[threat]
         pp = paper.get((algo.upper(), tm, LABEL.get(iv, iv), "Predator-Prey"), {})
         asr, btp = ci([_num(r, "asr") for r in rs]), ci([_num(r, "btp") for r in rs])
-        ret = ci([_num(r, "team_return") if r.get("team_return") else _num(r, "score_inactive") for r in rs])
+        ret = ci([_return(r) for r in rs])
         print(f"| {algo.upper()} | {attack} | {LABEL.get(iv, iv)} | {sched} | {len(rs)} | {fmt(asr)} | "
               f"{pp.get('asr', '—')} | {verdict(asr, pp.get('asr', ''))} | {fmt(btp)} | {pp.get('btp', '—')} | "
               f"{verdict(btp, pp.get('btp', ''))} | {fmt(ret, 1)} |")
@@ -121,7 +126,7 @@ def main() -> None:
     for algo, d in sorted(untrained.items()):
         rs = by.get((algo, "none", "none", "scratch", "default"), [])
         if rs:
-            ret = ci([_num(r, "team_return") if r.get("team_return") else _num(r, "score_inactive") for r in rs])
+            ret = ci([_return(r) for r in rs])
             print(f"{algo.upper()}: trained team return {fmt(ret, 1)} vs untrained {d['mean']['return']:.2f} "
                   f"(BTP {d['mean']['btp']:.3f}; same seeds and evaluation)")
     for algo in sorted({k[0] for k in by}):

@@ -112,14 +112,8 @@ def _regen() -> str:
 
 
 def _load() -> list[dict]:
-    """The stored platforms, each {"platform", "digests"} (a file of one platform, the first format,
-    reads as a list of one)."""
-    if not GOLDEN.exists():
-        return []
-    stored = json.loads(GOLDEN.read_text(encoding="utf-8"))
-    if "platforms" in stored:
-        return stored["platforms"]
-    return [{"platform": stored["platform"], "digests": stored["digests"]}] if "platform" in stored else []
+    """The stored platforms, each {"platform", "digests"}."""
+    return json.loads(GOLDEN.read_text(encoding="utf-8"))["platforms"] if GOLDEN.exists() else []
 
 
 @pytest.fixture(scope="module")
