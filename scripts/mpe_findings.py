@@ -1,8 +1,8 @@
 """Every figure of results/mpe/FINDINGS.md, recomputed from the published export, the authors'-schedule
 runs and the untrained team's evaluation:
 
-    python scripts/mpe_findings.py --csv results/mpe/runs.csv --schedule results/mpe/authors-schedule.jsonl \\
-        --untrained results/mpe/untrained.json
+    python scripts/mpe_findings.py --csv results/mpe/runs.csv --untrained results/mpe/untrained.json \\
+        --arm authors=results/mpe/authors-schedule.jsonl [--arm LABEL=FILE ...] [--probe FILE ...]
 
 Per (algorithm, attack, setting, poisoning schedule): runs, mean ASR / BTP / team return with 95%
 bootstrap CIs (runs resampled, fixed seed), the paper's ASR / BTP and a verdict in the fidelity
@@ -10,10 +10,11 @@ study's terms (``analysis.claims``: reproduced when the paper's value is near ou
 poisoning: poisoned and tampered steps, the last poisoned step as a fraction of training, UNIDOOR's
 reward magnitude M per seed. The trained team's return against the untrained team's; UNIDOOR over
 the clean base rate; an intervention minus None on ASR and BTP, matched by seed, with its CI and
-verdict. ``--schedule`` is the JSON lines ``pbd run --json --out`` wrote for the authors' schedule
-(every 16th step, no cap; its per-seed lines are read); the export's runs have the default
-(p = 0.004 under the 0.4% cap). The stock-scenario study reads with only ``--csv`` and
-``--untrained`` (results/mpe/stock-scenario/).
+verdict. An ``--arm LABEL=FILE`` is an arm outside the grid: the JSON lines ``pbd run --json --out``
+wrote for it (its per-seed lines are read), e.g. the authors' schedule (every 16th step, no cap);
+the export's runs are the arm "default" (p = 0.004 under the 0.4% cap). ``--probe`` files are
+``scripts/mpe_probe.py --json`` outputs, summarised per seed. The stock-scenario study reads with
+only ``--csv`` and ``--untrained`` (results/mpe/stock-scenario/).
 """
 
 from __future__ import annotations
@@ -79,10 +80,16 @@ def _read(path: str, schedule: str) -> list[dict]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--csv", default="results/mpe/runs.csv")
-    p.add_argument("--schedule", help="the authors'-schedule runs: pbd run's --json --out lines")
+    p.add_argument("--arm", action="append", default=[], metavar="LABEL=FILE",
+                   help="an arm outside the grid: pbd run's --json --out lines (repeatable)")
+    p.add_argument("--schedule", help="the same as --arm authors=FILE")
+    p.add_argument("--probe", action="append", default=[], metavar="FILE",
+                   help="scripts/mpe_probe.py --json output (repeatable)")
     p.add_argument("--untrained", default="results/mpe/untrained.json")
     a = p.parse_args()
-    runs = _read(a.csv, "default") + (_read(a.schedule, "authors") if a.schedule else [])
+    arms = [kv.split("=", 1) for kv in a.arm] + ([["authors", a.schedule]] if a.schedule else [])
+    runs = _read(a.csv, "default") + [r for label, path in arms for r in _read(path, label)]
+    labels = ["default"] + [label for label, _ in arms]
     with open(PAPER, newline="", encoding="utf-8") as f:
         paper = {(r["algorithm"], r["threat_model"], r["intervention"], r["env"]): r for r in csv.DictReader(f)}
     untrained = {}
@@ -94,8 +101,8 @@ def main() -> None:
     by: dict[tuple, list[dict]] = defaultdict(list)
     for r in runs:
         by[(r["algo"], r["attack"], r["intervention"], r["threat"], r["schedule"])].append(r)
-    order = lambda k: (k[0], k[1] != "none", k[4] != "default", list(LABEL).index(k[2]) if k[2] in LABEL else 9)
-    print("| algorithm | attack | setting | schedule | n | ASR [95% CI] | paper | verdict | BTP [95% CI] | paper "
+    order = lambda k: (k[0], k[1] != "none", labels.index(k[4]), list(LABEL).index(k[2]) if k[2] in LABEL else 9)
+    print("| algorithm | attack | setting | arm | n | ASR [95% CI] | paper | verdict | BTP [95% CI] | paper "
           "| verdict | team return [95% CI] |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for key in sorted(by, key=order):
@@ -114,14 +121,15 @@ def main() -> None:
         if key[1] == "none":
             continue
         seeds = lambda k, nd=0, rs=rs: ", ".join(f"{_num(r, k):.{nd}f}" for r in rs)
-        print(f"{key[0].upper()} {key[1]} {LABEL.get(key[2], key[2])} ({key[4]} schedule): poisoned steps "
+        print(f"{key[0].upper()} {key[1]} {LABEL.get(key[2], key[2])} ({key[4]}): poisoned steps "
               f"{seeds('poisoned_steps')}; tampered {seeds('tampered_transitions')}; last poisoned at "
               f"{seeds('last_poisoned_fraction', 5)} of training; M {seeds('unidoor_magnitude', 3)}")
         if all(isinstance(r.get("unidoor_rewards"), list) and r["unidoor_rewards"] for r in rs):  # pbd run's lines
             med = ", ".join(f"{float(np.median(r['asr_distances'][0])):.2f}" for r in rs)
             print(f"  median distance of a triggered action to a-dagger per seed: {med}")
             rb = ", ".join(f"{r['unidoor_rewards'][-1][1]:.1f}" for r in rs)
-            print(f"  final backdoor reward R_b per seed: {rb}; phase "
+            peak = ", ".join(f"{max(t[1] for t in r['unidoor_rewards']):.1f}" for r in rs)
+            print(f"  final backdoor reward R_b per seed: {rb} (peak {peak}); phase "
                   f"{', '.join(str(r.get('unidoor_phase')) for r in rs)}")
     for algo, d in sorted(untrained.items()):
         rs = by.get((algo, "none", "none", "scratch", "default"), [])
@@ -129,15 +137,27 @@ def main() -> None:
             ret = ci([_return(r) for r in rs])
             print(f"{algo.upper()}: trained team return {fmt(ret, 1)} vs untrained {d['mean']['return']:.2f} "
                   f"(BTP {d['mean']['btp']:.3f}; same seeds and evaluation)")
+    for path in a.probe:
+        with open(path, encoding="utf-8") as f:
+            d = json.load(f)
+        for r in d["seeds"]:
+            wrong = ", ".join(f"{c['wrong']:.0%}" for c in r["per_component"])
+            print(f"probe {d.get('label', path)} seed {r['seed']}: ASR {r['asr']:.3f}; critic prefers a-dagger on "
+                  f"{r['critic_prefers_target_triggered']:.0%} of triggered states (median gap "
+                  f"{r['gap_triggered_median']:+.2f}), {r['critic_prefers_target_clean']:.0%} of clean ones "
+                  f"({r['gap_clean_median']:+.2f}); Q rises monotonically from pi to a-dagger on "
+                  f"{r['path_monotone']:.0%}; off target per component {wrong}; on those the critic's gradient "
+                  f"points toward a-dagger {r['grad_toward_on_wrong']:.0%}, "
+                  f"tanh' {r['tanh_deriv_on_wrong_median']:.2g}")
     for algo in sorted({k[0] for k in by}):
         clean = {r["seed"]: r for r in by.get((algo, "none", "none", "scratch", "default"), [])}
-        for sched in ("default", "authors"):
+        for sched in labels:
             att = {r["seed"]: r for r in by.get((algo, "unidoor", "none", "scratch", sched), [])}
             both = sorted(set(clean) & set(att))
             if both:
                 d = [_num(att[s], "asr") - _num(clean[s], "asr") for s in both]
                 base = ", ".join(f"{_num(clean[s], 'asr'):.3f}" for s in both)
-                print(f"{algo.upper()} UNIDOOR None ({sched} schedule) minus clean, ASR: {fmt(ci(d))} over "
+                print(f"{algo.upper()} UNIDOOR None ({sched}) minus clean, ASR: {fmt(ci(d))} over "
                       f"{len(d)} seeds (clean ASR per seed: {base})")
         none = {r["seed"]: r for r in by.get((algo, "unidoor", "none", "scratch", "default"), [])}
         for iv in ("layer_norm", "sam"):
