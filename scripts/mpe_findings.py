@@ -131,6 +131,9 @@ def main() -> None:
             peak = ", ".join(f"{max(t[1] for t in r['unidoor_rewards']):.1f}" for r in rs)
             print(f"  final backdoor reward R_b per seed: {rb} (peak {peak}); phase "
                   f"{', '.join(str(r.get('unidoor_phase')) for r in rs)}")
+            med = ", ".join(f"{float(np.median([t[1] for t in r['unidoor_rewards']])):.1f}" for r in rs)
+            step = ", ".join(f"{_return(r) / r['config']['offpolicy']['episode_steps']:.1f}" for r in rs)
+            print(f"  R_b's median over training per seed: {med}; the trained team's return per step: {step}")
     for algo, d in sorted(untrained.items()):
         rs = by.get((algo, "none", "none", "scratch", "default"), [])
         if rs:
