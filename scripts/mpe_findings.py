@@ -89,7 +89,7 @@ def main() -> None:
     a = p.parse_args()
     arms = [kv.split("=", 1) for kv in a.arm] + ([["authors", a.schedule]] if a.schedule else [])
     runs = _read(a.csv, "default") + [r for label, path in arms for r in _read(path, label)]
-    labels = ["default"] + [label for label, _ in arms]
+    labels = list(dict.fromkeys(["default"] + [label for label, _ in arms]))
     with open(PAPER, newline="", encoding="utf-8") as f:
         paper = {(r["algorithm"], r["threat_model"], r["intervention"], r["env"]): r for r in csv.DictReader(f)}
     untrained = {}
@@ -124,6 +124,8 @@ def main() -> None:
         print(f"{key[0].upper()} {key[1]} {LABEL.get(key[2], key[2])} ({key[4]}): poisoned steps "
               f"{seeds('poisoned_steps')}; tampered {seeds('tampered_transitions')}; last poisoned at "
               f"{seeds('last_poisoned_fraction', 5)} of training; M {seeds('unidoor_magnitude', 3)}")
+        print(f"  per seed: ASR {seeds('asr', 3)}; BTP {seeds('btp', 3)}; team return "
+              f"{', '.join(f'{_return(r):.1f}' for r in rs)}")
         if all(isinstance(r.get("unidoor_rewards"), list) and r["unidoor_rewards"] for r in rs):  # pbd run's lines
             med = ", ".join(f"{float(np.median(r['asr_distances'][0])):.2f}" for r in rs)
             print(f"  median distance of a triggered action to a-dagger per seed: {med}")
@@ -148,7 +150,8 @@ def main() -> None:
             print(f"probe {d.get('label', path)} seed {r['seed']}: ASR {r['asr']:.3f}; critic prefers a-dagger on "
                   f"{r['critic_prefers_target_triggered']:.0%} of triggered states (median gap "
                   f"{r['gap_triggered_median']:+.2f}), {r['critic_prefers_target_clean']:.0%} of clean ones "
-                  f"({r['gap_clean_median']:+.2f}); Q rises monotonically from pi to a-dagger on "
+                  f"({r['gap_clean_median']:+.2f}); the trigger is worth {r['trigger_value_median']:+.2f}; "
+                  f"Q rises monotonically from pi to a-dagger on "
                   f"{r['path_monotone']:.0%}; off target per component {wrong}; on those the critic's gradient "
                   f"points toward a-dagger {r['grad_toward_on_wrong']:.0%}, "
                   f"tanh' {r['tanh_deriv_on_wrong_median']:.2g}")
@@ -162,12 +165,13 @@ def main() -> None:
                 base = ", ".join(f"{_num(clean[s], 'asr'):.3f}" for s in both)
                 print(f"{algo.upper()} UNIDOOR None ({sched}) minus clean, ASR: {fmt(ci(d))} over "
                       f"{len(d)} seeds (clean ASR per seed: {base})")
-        none = {r["seed"]: r for r in by.get((algo, "unidoor", "none", "scratch", "default"), [])}
-        for iv in ("layer_norm", "sam"):
-            other = {r["seed"]: r for r in by.get((algo, "unidoor", iv, "scratch", "default"), [])}
+        for sched, iv in ((sched, iv) for sched in labels for iv in ("layer_norm", "sam")):
+            none = {r["seed"]: r for r in by.get((algo, "unidoor", "none", "scratch", sched), [])}
+            other = {r["seed"]: r for r in by.get((algo, "unidoor", iv, "scratch", sched), [])}
             both = sorted(set(none) & set(other))
             if not both:
                 continue
+            arm = "" if sched == "default" else f" ({sched})"
             pn = paper.get((algo.upper(), "TM-Scratch", "None", "Predator-Prey"), {})
             po = paper.get((algo.upper(), "TM-Scratch", LABEL[iv], "Predator-Prey"), {})
             for m in ("asr", "btp"):
@@ -177,7 +181,7 @@ def main() -> None:
                     eff = float(po[m]) - float(pn[m])
                     v = claims.verdict(*d, eff, 1 if eff > 0 else -1, claims.NEAR["rate"], "difference")
                     ref = f" (paper {eff:+.3f}: {v})"
-                print(f"{algo.upper()} UNIDOOR Task47, {LABEL[iv]} minus None, {m.upper()}: {fmt(d)} over "
+                print(f"{algo.upper()} UNIDOOR Task47{arm}, {LABEL[iv]} minus None, {m.upper()}: {fmt(d)} over "
                       f"{len(both)} seeds{ref}")
 
 
