@@ -82,12 +82,11 @@ def main() -> None:
     p.add_argument("--csv", default="results/mpe/runs.csv")
     p.add_argument("--arm", action="append", default=[], metavar="LABEL=FILE",
                    help="an arm outside the grid: pbd run's --json --out lines (repeatable)")
-    p.add_argument("--schedule", help="the same as --arm authors=FILE")
     p.add_argument("--probe", action="append", default=[], metavar="FILE",
                    help="scripts/mpe_probe.py --json output (repeatable)")
     p.add_argument("--untrained", default="results/mpe/untrained.json")
     a = p.parse_args()
-    arms = [kv.split("=", 1) for kv in a.arm] + ([["authors", a.schedule]] if a.schedule else [])
+    arms = [kv.split("=", 1) for kv in a.arm]
     runs = _read(a.csv, "default") + [r for label, path in arms for r in _read(path, label)]
     labels = list(dict.fromkeys(["default"] + [label for label, _ in arms]))
     with open(PAPER, newline="", encoding="utf-8") as f:
@@ -155,10 +154,11 @@ def main() -> None:
                   f"{r['path_monotone']:.0%}; off target per component {wrong}; on those the critic's gradient "
                   f"points toward a-dagger {r['grad_toward_on_wrong']:.0%}, "
                   f"tanh' {r['tanh_deriv_on_wrong_median']:.2g}")
+    seeded = lambda *key: {r["seed"]: r for r in by.get((*key[:3], "scratch", key[3]), [])}  # TM-Scratch runs by seed
     for algo in sorted({k[0] for k in by}):
-        clean = {r["seed"]: r for r in by.get((algo, "none", "none", "scratch", "default"), [])}
+        clean = seeded(algo, "none", "none", "default")
         for sched in labels:
-            att = {r["seed"]: r for r in by.get((algo, "unidoor", "none", "scratch", sched), [])}
+            att = seeded(algo, "unidoor", "none", sched)
             both = sorted(set(clean) & set(att))
             if both:
                 d = [_num(att[s], "asr") - _num(clean[s], "asr") for s in both]
@@ -166,8 +166,7 @@ def main() -> None:
                 print(f"{algo.upper()} UNIDOOR None ({sched}) minus clean, ASR: {fmt(ci(d))} over "
                       f"{len(d)} seeds (clean ASR per seed: {base})")
         for sched, iv in ((sched, iv) for sched in labels for iv in ("layer_norm", "sam")):
-            none = {r["seed"]: r for r in by.get((algo, "unidoor", "none", "scratch", sched), [])}
-            other = {r["seed"]: r for r in by.get((algo, "unidoor", iv, "scratch", sched), [])}
+            none, other = seeded(algo, "unidoor", "none", sched), seeded(algo, "unidoor", iv, sched)
             both = sorted(set(none) & set(other))
             if not both:
                 continue

@@ -15,8 +15,10 @@ with the trigger injected into the target's observation:
 
 It reads agents saved by ``pbd run ... --save-agents DIR``; the case arguments must be the run's:
 
-    python scripts/mpe_probe.py --agents DIR --algo ddpg --task 47 --attack unidoor \
-        --ap poison_period=16 --budget-cap 1 --seeds 1 [--episodes 100] [--json]
+    python scripts/mpe_probe.py --agents DIR --ap poison_period=16 --budget-cap 1 --seeds 1 \
+        [--episodes 100] [--json]
+
+(every `pbd run` case flag is taken, with Predator-Prey Task47 UNIDOOR under DDPG the defaults).
 """
 
 from __future__ import annotations
@@ -32,9 +34,9 @@ from plasticity_backdoor import algos
 from plasticity_backdoor.algos import ddpg, offpolicy
 from plasticity_backdoor.algos.base import eval_key
 from plasticity_backdoor.attacks import common as atk
-from plasticity_backdoor.config import AttackConfig
+from plasticity_backdoor.cli.common import _add_case_args, build_case
+from plasticity_backdoor.config import ConfigError
 from plasticity_backdoor.envs import mpe
-from plasticity_backdoor.study import cases
 from plasticity_backdoor.study.zoo import Zoo
 
 SEGMENT = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -120,43 +122,35 @@ def summarize(p: dict, eps: float) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--agents", required=True, help="the zoo folder `pbd run --save-agents` wrote")
-    p.add_argument("--env", default="MPE_simple_tag_v3")
-    p.add_argument("--algo", default="ddpg")
-    p.add_argument("--task", type=int, default=47)
-    p.add_argument("--attack", default="unidoor")
-    p.add_argument("--intervention", default="none")
-    p.add_argument("--ap", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--op", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--budget-cap", type=float, default=None)
-    p.add_argument("--poison-prob", type=float, default=None)
-    p.add_argument("--timesteps", type=int, default=None)
+    _add_case_args(p)  # the case's flags are `pbd run`'s, so the same words name the same case
+    p.set_defaults(env="MPE_simple_tag_v3", task=47, attack="unidoor", algo="ddpg")
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--label", default="", help="a name for these agents in the JSON output")
     p.add_argument("--json", action="store_true")
     a = p.parse_args()
-    ap = AttackConfig.coerce(dict(kv.split("=", 1) for kv in a.ap))
-    for key in ("budget_cap", "poison_prob"):
-        if getattr(a, key) is not None:
-            ap[key] = getattr(a, key)
-    cfg = cases.build(cases.CaseRequest(env=a.env, task=a.task, attack=a.attack, intervention=a.intervention,
-                                        algo=a.algo, timesteps=a.timesteps, attack_params=ap,
-                                        offpolicy=dict(kv.split("=", 1) for kv in a.op)))
-    algorithm = algos.get(a.algo)
+    try:
+        cfg = build_case(a)
+    except ConfigError as e:
+        p.error(str(e))
+    algorithm = algos.get(cfg.algo)
     static = algorithm.make_static(cfg, algorithm.chunk_size(cfg, 10))
     dyn = ddpg.make_dyn(cfg)
     seeds = list(range(a.seeds))
     tree, _, _ = algorithm.load_agents(Zoo(a.agents), cfg, seeds)
     base = ddpg.init(static, dyn, jax.random.PRNGKey(0))
-    run = jax.jit(lambda st, k: (lambda obs: probe(static, dyn, st, obs, 0))(
-        clean_states(static, st, k, a.episodes)))
+
+    @jax.jit
+    def run(st: ddpg.State, key: jax.Array) -> dict:
+        return probe(static, dyn, st, clean_states(static, st, key, a.episodes), 0)
+
     rows = []
     for i, sd in enumerate(seeds):
         st = offpolicy.with_agent(base, jax.tree_util.tree_map(lambda x, i=i: x[i], tree))
         res = summarize(jax.tree_util.tree_map(np.asarray, run(st, eval_key(cfg, sd))), cfg.env.asr_eps)
         rows.append({"seed": sd, "case_id": cfg.case_id, **res})
     if a.json:
-        print(json.dumps({"label": a.label or a.agents, "env": a.env, "algo": a.algo, "task": a.task,
+        print(json.dumps({"label": a.label or a.agents, "env": a.env, "algo": cfg.algo, "task": a.task,
                           "seeds": rows}))
         return
     for r in rows:
