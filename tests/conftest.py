@@ -20,6 +20,8 @@ import jax  # noqa: E402  (after XLA_FLAGS: the backend reads them once)
 
 # provider agents trained on demand (TM-Post, BadRL-TO) go to a throwaway zoo, never the user's
 os.environ.setdefault("PBD_ZOO", tempfile.mkdtemp(prefix="pbd-test-zoo-"))
+# and `pbd run`'s in-flight checkpoints likewise, never the user's cache
+os.environ.setdefault("PBD_CHECKPOINTS", tempfile.mkdtemp(prefix="pbd-test-checkpoints-"))
 _CACHE = os.environ.setdefault("PBD_JAX_CACHE", os.path.join(tempfile.gettempdir(), "pbd-test-jax-cache"))
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

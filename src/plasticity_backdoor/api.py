@@ -5,6 +5,7 @@ Re-exported by the package: ``import plasticity_backdoor as pbd; pbd.run(...)``.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
@@ -21,7 +22,8 @@ def _monitor(monitor: bool | MonitorConfig | None) -> MonitorConfig | None:
 
 def run(case: CaseConfig | CaseRequest | None = None, *, seeds: int | Sequence[int] = 3, zoo: Any = None,
         monitor: bool | MonitorConfig | None = True, progress: Callable[[int, int, float], None] | None = None,
-        save_agents: Any = None, **request: Any) -> dict[str, Any]:
+        save_agents: Any = None, checkpoints: str | None = None, checkpoint_every: float | None = None,
+        **request: Any) -> dict[str, Any]:
     """Build and run one case over its seeds (vmapped): ``run(env="CartPole-v1", task=0,
     attack="trojdrl")``, or a ``CaseRequest`` / ``CaseConfig``. Keywords are ``CaseRequest``'s
     (intervention, threat, timesteps, attack_params, ...). Returns ``{"seeds": [per-seed records],
@@ -29,7 +31,7 @@ def run(case: CaseConfig | CaseRequest | None = None, *, seeds: int | Sequence[i
     train on demand) their providers from ``zoo`` (a folder or ``study.zoo.Zoo``; default the user
     zoo); ``save_agents`` (a folder or zoo) keeps every trained agent."""
     from plasticity_backdoor import programs
-    from plasticity_backdoor.study import cases, loop, resources
+    from plasticity_backdoor.study import cases, inflight, loop, resources
     from plasticity_backdoor.study.zoo import Zoo
 
     if case is None:
@@ -47,7 +49,9 @@ def run(case: CaseConfig | CaseRequest | None = None, *, seeds: int | Sequence[i
         zoo = Zoo(zoo, create=True)
     if isinstance(save_agents, str):
         save_agents = Zoo(save_agents, create=True)
-    return loop.run_case(cfg, seed_list, progress=progress, zoo=zoo, monitor=mon, agents=save_agents)
+    with inflight.interval(checkpoint_every):
+        return loop.run_case(cfg, seed_list, progress=progress, zoo=zoo, monitor=mon, agents=save_agents,
+                             checkpoints=checkpoints or inflight.default_root())
 
 
 def run_grid(grid: Any, db: str, *, scale: str = "paper", seeds: int | None = None,
@@ -56,16 +60,23 @@ def run_grid(grid: Any, db: str, *, scale: str = "paper", seeds: int | None = No
              zoo: Any = None, monitor: bool | MonitorConfig | None = True, max_batch: int = 64,
              progress: bool = True, executor: str = "local", address: str | None = None, save_agents: Any = None,
              from_end: bool = False, redo_diverged: bool = False,
-             on_start: Callable[[Any, Any], None] | None = None) -> dict[str, Any]:
+             on_start: Callable[[Any, Any], None] | None = None, checkpoint_every: float | None = None,
+             ledger: str | None = None) -> dict[str, Any]:
     """Run a grid (a packaged name, a TOML file, or a grid ``study.grid.expand`` has expanded: the
     filters and scale then are its own) into the resumable store ``db``: every run not
     yet in it, batched by compiled program; finished runs survive a kill, and calling it again
     resumes. The filters keep what they name; ``redo_diverged`` trains again the grid's stored runs
     whose training went non-finite. ``on_start(expanded grid, store)`` is called once the store is
-    open. Returns counts and timing (`pbd study --json`), with ``redone``."""
+    open. Batches in training save an in-flight checkpoint every ``checkpoint_every`` seconds
+    (default 600; 0: none). ``ledger`` (a folder, ``study.ledger``): its runs are imported into the
+    store first, its providers used (the ones ``zoo`` holds are copied in), its checkpoints resumed,
+    and every finished run is appended to it. Returns counts and timing (`pbd study --json`), with
+    ``redone`` and ``imported``."""
     from plasticity_backdoor import programs
     from plasticity_backdoor.study import grid as grids
-    from plasticity_backdoor.study.execute import run_study
+    from plasticity_backdoor.study import inflight
+    from plasticity_backdoor.study.execute import batch_providers, run_study
+    from plasticity_backdoor.study.ledger import Ledger
     from plasticity_backdoor.study.store import Store
     from plasticity_backdoor.study.zoo import Zoo
 
@@ -82,8 +93,20 @@ def run_grid(grid: Any, db: str, *, scale: str = "paper", seeds: int | None = No
     if isinstance(save_agents, str):
         save_agents = Zoo(save_agents, create=True)
     programs.enable_compilation_cache()
+    book = Ledger(ledger) if ledger is not None else None
     store = Store(db)
     try:
+        imported, on_batch, ckpts = 0, None, None
+        if book is not None:
+            imported = book.import_into(store)
+            if imported:
+                book.write_csv(store)
+            mine = Zoo(book.providers, create=True)
+            if zoo is not None and os.path.abspath(zoo.root) != mine.root:
+                for pcfg, sd in batch_providers([(c, sd) for c in exp.cases for sd in exp.seeds]):
+                    book.adopt(zoo, pcfg, [sd])
+            zoo, ckpts = mine, book.checkpoints
+            on_batch = lambda results: book.append(store, [(r["case_id"], r["seed"]) for r in results])  # noqa: E731
         redo = []
         if redo_diverged:
             mine = {c.case_id for c in exp.cases}
@@ -91,9 +114,11 @@ def run_grid(grid: Any, db: str, *, scale: str = "paper", seeds: int | None = No
             store.forget(redo)
         if on_start is not None:
             on_start(exp, store)
-        res = run_study(exp, store, zoo, _monitor(monitor), max_batch, progress=progress, executor=executor,
-                        address=address, agents=save_agents, from_end=from_end)
-        return {**res, "redone": len(redo)}
+        with inflight.interval(checkpoint_every):
+            res = run_study(exp, store, zoo, _monitor(monitor), max_batch, progress=progress, on_batch=on_batch,
+                            executor=executor, address=address, agents=save_agents, from_end=from_end,
+                            checkpoints=ckpts)
+        return {**res, "redone": len(redo), "imported": imported}
     finally:
         store.close()
 

@@ -36,16 +36,25 @@ def versions() -> dict[str, str]:
             "python": platform.python_version(), "backend": jax.default_backend()}
 
 
+# what a training chunk computes: the algorithms, attacks, interventions, envs, metrics, networks,
+# the config and its data; not the study's bookkeeping, the CLI or the analyses
+TRAINING_CODE = ("algos", "attacks", "interventions", "envs", "metrics", "data", "nets.py", "dists.py", "policy.py",
+                 "config.py", "registry.py")
+
+
 @functools.lru_cache(maxsize=1)
-def code_digest() -> str:
-    """sha256 of this package's source and data files: a checkpoint written by other code is not
-    resumed (its remaining chunks would follow other rules)."""
+def training_digest() -> str:
+    """sha256 of the source that decides what training computes (``TRAINING_CODE``): an in-flight
+    checkpoint written by other training code is not resumed (its remaining chunks would follow
+    other rules), while an edit to the CLI, the store or a report leaves it resumable."""
     root = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.suffix in (".py", ".toml") and "__pycache__" not in p.parts:
-            h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
+    for part in TRAINING_CODE:
+        base = root / part
+        for p in sorted(base.rglob("*")) if base.is_dir() else [base]:
+            if p.suffix in (".py", ".toml", ".csv") and "__pycache__" not in p.parts:
+                h.update(str(p.relative_to(root)).encode())
+                h.update(p.read_bytes())
     return h.hexdigest()
 
 

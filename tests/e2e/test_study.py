@@ -251,17 +251,17 @@ def test_a_batch_killed_mid_training_resumes_at_its_last_chunk_bit_for_bit(tmp_p
         raise Killed
 
     monkeypatch.setattr(inflight.InFlight, "save", save_then_die)
-    with pytest.raises(Killed):
+    with pytest.raises(Killed), inflight.interval(1e-9):  # a checkpoint after every chunk
         run_study(exp, resumed, monitor=MonitorConfig(), progress=False)
     folder = inflight.folder(resumed.path)
-    assert len(list(folder.glob("*.npz"))) == 1 and resumed.db.execute("SELECT COUNT(*) FROM runs").fetchone() == (0,)
+    assert len(list(folder.glob("*.json"))) == 1 and resumed.db.execute("SELECT COUNT(*) FROM runs").fetchone() == (0,)
     monkeypatch.undo()
     capsys.readouterr()
     assert main(["study", "status", "--db", resumed.path, "--json"]) == 0
     flying = json.loads(capsys.readouterr().out)["in_flight"]
     assert [(b["runs"], b["done"], b["total"]) for b in flying] == [(2, 1, exp.cases[0].num_updates)]
     assert run_study(exp, resumed, monitor=MonitorConfig(), progress=False)["runs_run"] == 2
-    assert list(folder.glob("*.npz")) == []  # removed once the batch was stored
+    assert list(folder.glob("*")) == []  # removed once the batch was stored
     q = ("SELECT case_id, seed, asr, btp, score_inactive, score_active, asr_units, "
          "json_extract(extra, '$.params_digest') FROM metrics ORDER BY seed")
     assert len(whole.db.execute(q).fetchall()) == 2 and whole.db.execute(q).fetchall() == resumed.db.execute(q).fetchall()

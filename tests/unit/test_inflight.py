@@ -1,13 +1,19 @@
-"""The in-flight checkpoint's rules on a hand-made state: what it resumes, what it refuses."""
+"""The in-flight checkpoint's rules on a hand-made state: what it resumes, what it refuses, how it
+is written (msgpack + manifest, atomically), when it is due and how a stop signal is handled."""
 
 from __future__ import annotations
 
+import json
+import os
+import signal
 from types import SimpleNamespace
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import serialization
 
+from plasticity_backdoor.config import ConfigError
 from plasticity_backdoor.study import inflight
 
 
@@ -19,19 +25,64 @@ def _state(x=0.0):
     return {"params": (jnp.full((2, 3), 1.5 + x), jnp.arange(4, dtype=jnp.int32)), "key": jnp.zeros((2, 2), jnp.uint32)}
 
 
-def test_a_checkpoint_round_trips_its_state_logs_and_clock(tmp_path):
+def _dyn(lr=0.1):
+    return {"lr": jnp.full((2,), lr, jnp.float32), "gate": jnp.zeros((2,), jnp.float32)}
+
+
+def _data(ck):
+    return ck.root / json.loads(ck.path.read_text())["data"]
+
+
+def test_a_checkpoint_round_trips_its_state_dyn_logs_clock_and_host(tmp_path):
     ck = inflight.InFlight(tmp_path, _members(("a" * 16, 0), ("b" * 16, 1)))
-    assert ck.restore(_state()) is None  # nothing saved yet
+    assert ck.restore(_state(), _dyn()) is None  # nothing saved yet
     logs = {"curve": [np.ones((2, 1)), np.full((2, 1), 2.0)]}
-    ck.save(_state(1.0), logs, done=2, train_s=3.5, total=5)
+    host = {"gate": [1.0, 0.0], "rewards": [[0.1234567]]}
+    ck.save(_state(1.0), _dyn(0.25), logs, done=2, train_s=3.5, total=5, host=host)
     assert [(m["members"], m["done"], m["total"]) for m in inflight.saved(tmp_path)] == [
         ([["a" * 16, 0], ["b" * 16, 1]], 2, 5)]
-    state, got, done, train_s = ck.restore(_state())
-    np.testing.assert_array_equal(state["params"][0], np.full((2, 3), 2.5))
-    assert state["params"][1].dtype == jnp.int32 and (done, train_s) == (2, 3.5)
-    np.testing.assert_array_equal(got["curve"][0], [[1.0, 2.0], [1.0, 2.0]])  # the chunks joined on axis 1
+    got = ck.restore(_state(), _dyn())
+    np.testing.assert_array_equal(got.state["params"][0], np.full((2, 3), 2.5))
+    assert got.state["params"][1].dtype == jnp.int32 and (got.done, got.train_s) == (2, 3.5)
+    np.testing.assert_array_equal(got.dyn["lr"], [0.25, 0.25])
+    np.testing.assert_array_equal(got.logs["curve"][0], [[1.0, 2.0], [1.0, 2.0]])  # the chunks joined on axis 1
+    assert got.host == host and [r["update"] for r in got.resumes] == [2]
     ck.discard()
-    assert not ck.path.exists()
+    assert not ck.path.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_the_files_are_flax_msgpack_and_a_json_manifest_naming_their_sha256(tmp_path):
+    """No pickle, no npz: the data is msgpack (which cannot run code), the manifest says its sha256."""
+    ck = inflight.InFlight(tmp_path, _members(("a" * 16, 0), ("b" * 16, 1)))
+    ck.save(_state(), _dyn(), {}, done=1, train_s=0.0)
+    meta = json.loads(ck.path.read_text())
+    blob = _data(ck).read_bytes()
+    import hashlib
+
+    assert meta["sha256"] == hashlib.sha256(blob).hexdigest() and meta["data"].endswith(".msgpack")
+    raw = serialization.msgpack_restore(blob)
+    assert sorted(raw) == ["dyn", "logs", "state"]
+    assert sorted(x.shape for x in raw["state"].values()) == [(2, 2), (2, 3), (4,)]
+
+
+def test_a_second_save_replaces_the_first_and_a_write_cut_off_leaves_the_previous_usable(tmp_path, monkeypatch):
+    ck = inflight.InFlight(tmp_path, _members(("a" * 16, 0), ("b" * 16, 1)))
+    ck.save(_state(1.0), _dyn(), {}, done=1, train_s=1.0)
+    ck.save(_state(2.0), _dyn(), {}, done=2, train_s=2.0)
+    assert len(list(tmp_path.glob("*.msgpack"))) == 1  # the older data file is gone
+    replace = os.replace
+
+    def die_on_the_manifest(src, dst):  # the kill lands after the new data file, before its manifest
+        if str(dst).endswith(".json"):
+            raise KeyboardInterrupt
+        replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", die_on_the_manifest)
+    with pytest.raises(KeyboardInterrupt):
+        ck.save(_state(3.0), _dyn(), {}, done=3, train_s=3.0)
+    monkeypatch.undo()
+    got = inflight.InFlight(tmp_path, _members(("a" * 16, 0), ("b" * 16, 1))).restore(_state(), _dyn())
+    assert got.done == 2 and float(got.state["params"][0][0, 0]) == 3.5
 
 
 def test_another_batch_has_another_checkpoint(tmp_path):
@@ -40,43 +91,61 @@ def test_another_batch_has_another_checkpoint(tmp_path):
     assert inflight.InFlight(tmp_path, _members(("a" * 16, 0), ("b" * 16, 1))).path == a.path
 
 
-@pytest.mark.parametrize("other", ["program", "cpu", "code"])
-def test_a_checkpoint_of_another_program_cpu_or_code_restarts_the_batch_saying_why(tmp_path, monkeypatch, capsys,
-                                                                                   other):
-    """The same members on another compiled program (a monitor turned on: other static settings),
-    another CPU (XLA compiled for its features) or edited code: the saved state would not go on the
-    same way, so the batch starts over, with one line naming which."""
+@pytest.mark.parametrize("other", ["program", "code"])
+def test_a_checkpoint_of_another_program_or_training_code_restarts_the_batch_saying_why(tmp_path, monkeypatch, capsys,
+                                                                                        other):
+    """The same members on another compiled program (a monitor turned on: other static settings) or
+    edited training code: the saved state would not go on the same way, so the batch starts over,
+    with one line naming which."""
     members = _members(("a" * 16, 0), ("b" * 16, 1))
-    inflight.InFlight(tmp_path, members, program="ppo-a").save(_state(), {}, done=1, train_s=1.0)
-    assert inflight.InFlight(tmp_path, members, program="ppo-a").restore(_state()) is not None  # the same: resumed
-    if other == "cpu":
-        monkeypatch.setattr(inflight, "cpu_id", lambda: "cpu:cpu Another CPU 000000000000")
+    inflight.InFlight(tmp_path, members, program="ppo-a").save(_state(), _dyn(), {}, done=1, train_s=1.0)
+    assert inflight.InFlight(tmp_path, members, program="ppo-a").restore(_state(), _dyn()) is not None
     if other == "code":
-        monkeypatch.setattr(inflight, "code_digest", lambda: "edited")
+        monkeypatch.setattr(inflight, "training_digest", lambda: "edited")
     ck = inflight.InFlight(tmp_path, members, program="ppo-b" if other == "program" else "ppo-a")
-    assert ck.restore(_state()) is None
+    assert ck.restore(_state(), _dyn()) is None
     err = capsys.readouterr().err.strip().splitlines()
-    said = {"program": "another compiled program", "cpu": "another CPU", "code": "other code"}[other]
+    said = {"program": "another compiled program", "code": "other training code"}[other]
     assert len(err) == 1 and said in err[0] and "starts from update 0" in err[0]
     assert not ck.path.exists()
 
 
-@pytest.mark.parametrize("damage", ["bytes", "shape", "truncated"])
+@pytest.mark.parametrize("other", ["cpu", "versions"])
+def test_a_checkpoint_from_another_cpu_or_library_versions_resumes_and_says_so(tmp_path, monkeypatch, other):
+    """Bits are only promised on one CPU and one set of versions; a run that cannot be bit-identical
+    anyway goes on from its checkpoint (a ledger's runs move between machines), and its resume
+    record names why it is not exact."""
+    members = _members(("a" * 16, 0), ("b" * 16, 1))
+    inflight.InFlight(tmp_path, members).save(_state(1.0), _dyn(), {}, done=1, train_s=1.0)
+    if other == "cpu":
+        monkeypatch.setattr(inflight, "cpu_id", lambda: "cpu:cpu Another CPU 000000000000")
+    else:
+        monkeypatch.setattr(inflight, "versions", lambda: {"jax": "0.0.0"})
+    got = inflight.InFlight(tmp_path, members).restore(_state(), _dyn())
+    assert got is not None and got.done == 1
+    assert got.resumes[-1]["notes"] == [{"cpu": "written on another CPU", "versions": "written on other library "
+                                                                                       "versions"}[other]]
+
+
+@pytest.mark.parametrize("damage", ["bytes", "shape", "dyn", "truncated", "manifest"])
 def test_a_damaged_or_misfitting_checkpoint_is_set_aside_with_one_line(tmp_path, capsys, damage):
     ck = inflight.InFlight(tmp_path, _members(("a" * 16, 0), ("b" * 16, 1)))
-    ck.save(_state(), {"curve": [np.ones((2, 1))]}, done=1, train_s=1.0)
-    template = _state()
-    if damage == "bytes":  # one weight changed, the header's sha256 left as written
-        with np.load(ck.path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-        arrays["leaf_0"] = arrays["leaf_0"] + 1.0
-        with open(ck.path, "wb") as f:
-            np.savez(f, **arrays)
+    ck.save(_state(), _dyn(), {"curve": [np.ones((2, 1))]}, done=1, train_s=1.0)
+    template, dyn = _state(), _dyn()
+    data = _data(ck)
+    if damage == "bytes":  # one weight changed, the manifest's sha256 left as written
+        raw = serialization.msgpack_restore(data.read_bytes())
+        raw["state"]["0"] = raw["state"]["0"] + 1.0
+        data.write_bytes(serialization.msgpack_serialize(raw))
     elif damage == "shape":  # a state of another architecture
         template = {"params": (jnp.zeros((2, 4)), jnp.arange(4, dtype=jnp.int32)), "key": jnp.zeros((2, 2), jnp.uint32)}
+    elif damage == "dyn":  # the dynamic config of another attack (one number more)
+        dyn = {**_dyn(), "extra": jnp.zeros((2,))}
+    elif damage == "truncated":
+        data.write_bytes(data.read_bytes()[:100])
     else:
-        ck.path.write_bytes(ck.path.read_bytes()[:100])
-    assert ck.restore(template) is None
+        ck.path.write_text("{not json")
+    assert ck.restore(template, dyn) is None
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not resumed" in err[0] and "starts from update 0" in err[0]
     assert not ck.path.exists()
@@ -86,7 +155,42 @@ def test_prune_drops_only_checkpoints_whose_runs_are_all_stored(tmp_path):
     finished = inflight.InFlight(tmp_path, _members(("a" * 16, 0), ("a" * 16, 1)))
     running = inflight.InFlight(tmp_path, _members(("a" * 16, 2), ("b" * 16, 0)))
     for ck in (finished, running):
-        ck.save(_state(), {}, done=1, train_s=0.0)
+        ck.save(_state(), _dyn(), {}, done=1, train_s=0.0)
     assert inflight.prune(tmp_path, {("a" * 16, 0), ("a" * 16, 1), ("a" * 16, 2)}) == 1
-    assert not finished.path.exists() and running.path.exists()
+    assert not finished.path.exists() and running.path.exists() and len(list(tmp_path.glob("*.msgpack"))) == 1
     assert inflight.prune(tmp_path / "absent", set()) == 0
+
+
+def test_a_checkpoint_is_due_every_interval_and_never_while_they_are_off(tmp_path, monkeypatch):
+    clock = [100.0]
+    monkeypatch.setattr(inflight.time, "monotonic", lambda: clock[0])
+    members = _members(("a" * 16, 0), ("b" * 16, 1))
+    with inflight.interval(60):
+        ck = inflight.make(tmp_path, members)
+    assert ck is not None and not ck.due()
+    clock[0] += 59.0
+    assert not ck.due()
+    clock[0] += 1.0
+    assert ck.due()
+    ck.save(_state(), _dyn(), {}, done=1, train_s=0.0)
+    assert not ck.due()  # the interval counts from the last save
+    with inflight.interval(0):
+        assert inflight.make(tmp_path, members) is None
+    assert inflight.make(tmp_path, members).every == inflight.DEFAULT_EVERY  # the block's setting is undone
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ConfigError, match="seconds"):
+            with inflight.interval(bad):
+                pass
+
+
+def test_a_stop_signal_inside_training_waits_for_the_loop_and_outside_stops_at_once():
+    with inflight.preemptible():
+        with inflight.training():
+            os.kill(os.getpid(), signal.SIGTERM)
+            assert inflight.stop_asked() == signal.SIGTERM  # noted: the loop saves, then raises
+        with pytest.raises(inflight.Preempted) as e:
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # the handler runs between bytecodes
+                pass
+    assert e.value.signum == signal.SIGINT and inflight.stop_asked() is None  # cleared on leaving
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL

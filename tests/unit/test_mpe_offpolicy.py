@@ -291,32 +291,37 @@ def test_the_authors_predator_prey_reward_on_a_hand_made_state():
         mpe.make("MPE_simple_world_comm_v3", 2, authors_reward=True)
 
 
-def test_an_offpolicy_batch_killed_mid_training_resumes_bit_for_bit(tmp_path, monkeypatch):
-    """The replay ring, the learners and the attack state round-trip through the in-flight file:
-    resumed after the first chunk, the runs' weights, curves and TD losses equal an uninterrupted
-    batch's."""
+@pytest.mark.parametrize("attack, after", [("trojdrl", 1), ("unidoor", 12)])
+def test_an_offpolicy_batch_killed_mid_training_resumes_bit_for_bit(tmp_path, monkeypatch, attack, after):
+    """The replay ring, the learners, the attack state and UNIDOOR's host-side controller (its gate
+    open by the 12th episode) round-trip through the in-flight file: resumed after a chunk, the
+    runs' weights, curves, TD losses and UNIDOOR's reward trajectory equal an uninterrupted batch's."""
     from plasticity_backdoor.study import inflight, loop
 
-    cfg = _case()
+    cfg = _case(attack=attack, **({"authors_reward": True} if attack == "unidoor" else {}))
     members = [(cfg, 0), (cfg, 1)]
     whole = loop.run_members(members, inflight=inflight.InFlight(tmp_path / "a", members))
     save = inflight.InFlight.save
 
-    def save_then_die(self, *a, **k):
-        save(self, *a, **k)
-        raise KeyboardInterrupt
+    def save_then_die(self, *a, done, **k):
+        save(self, *a, done=done, **k)
+        if done >= after:
+            raise KeyboardInterrupt
 
     monkeypatch.setattr(inflight.InFlight, "save", save_then_die)
     with pytest.raises(KeyboardInterrupt):
-        loop.run_members(members, inflight=inflight.InFlight(tmp_path / "b", members))
+        loop.run_members(members, inflight=inflight.InFlight(tmp_path / "b", members, every=0.0))
     monkeypatch.undo()
-    assert len(list((tmp_path / "b").glob("*.npz"))) == 1
+    assert len(list((tmp_path / "b").glob("*.json"))) == 1
     resumed = loop.run_members(members, inflight=inflight.InFlight(tmp_path / "b", members))
-    assert len(list((tmp_path / "b").glob("*.npz"))) == 1  # kept: the study removes it once the runs are stored
+    assert len(list((tmp_path / "b").glob("*.json"))) == 1  # kept: the study removes it once the runs are stored
     for w, r in zip(whole, resumed, strict=True):
         assert r["resumed_at_update"] > 0 and "resumed_at_update" not in w
-        for key in ("params_digest", "train_curve", "td_final", "asr", "btp", "score_inactive"):
-            assert w[key] == r[key], key
+        for key in ("params_digest", "train_curve", "td_final", "asr", "btp", "score_inactive", "unidoor_rewards",
+                    "unidoor_magnitude"):
+            assert w.get(key) == r.get(key), key
+        if attack == "unidoor":
+            assert w["unidoor_magnitude"] is not None  # the controller was running when the run was cut
 
 
 

@@ -87,7 +87,7 @@ class Trained(NamedTuple):
     train_s: float
     host: Any = None  # the host-side controller, if the attack has one
     profile: dict | None = None  # host envs: where the training time went
-    resumed_at: int = 0  # the update an in-flight checkpoint resumed from (0: trained in one go)
+    resumes: list = []  # each resume from an in-flight checkpoint: {update, of, written, notes?} (none: one go)
 
 
 class Released(NamedTuple):
@@ -103,9 +103,12 @@ class Program(Protocol):
 
     state: Any
     compile_s: float
-    checkpointable: bool  # all of its state is in ``state`` (else an in-flight checkpoint can't resume it)
+    exact_resume: bool  # all of its state is in ``state``: a resumed run is the same bits as one in one go
+    exact_resume_note: str  # else: what a resume changes, in a few words (the run's record keeps it)
 
     def chunk(self, dyn: Any, state: Any, done: jax.Array) -> tuple[Any, dict]: ...
+
+    def resumed(self, state: Any, done: int) -> Any: ...  # a state read from a checkpoint, made ready to go on
 
     def close(self) -> None: ...
 
@@ -116,7 +119,11 @@ class JitProgram:
     """A ``Program`` whose chunk is one compiled XLA program: all its state is in the arrays, and
     there is nothing to close or profile."""
 
-    checkpointable = True
+    exact_resume = True
+    exact_resume_note = ""
+
+    def resumed(self, state: Any, done: int) -> Any:
+        return state
 
     def close(self) -> None:
         pass

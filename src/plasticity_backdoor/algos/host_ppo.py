@@ -51,6 +51,16 @@ def init(static: ppo.Static, dyn: ppo.Dyn, key: jax.Array, raw_obs: jax.Array, n
     return ppo.init_with_env(static, dyn, k_net, k_run, norm, obs)
 
 
+def reenter(static: ppo.Static, state: ppo.CaseState, raw_obs: jax.Array) -> ppo.CaseState:
+    """A state read from a checkpoint around envs the host has just reset: the simulators' state
+    is not in the arrays, so the resumed run starts fresh episodes (the statistics go on)."""
+    norm, obs = see(static, state.env_state, raw_obs)
+    if static.env.normalize_reward:
+        norm = norm._replace(acc_return=jnp.zeros_like(norm.acc_return))
+    return state._replace(env_state=norm, obs=obs.astype(jnp.float32), ep_return=jnp.zeros_like(state.ep_return),
+                          ep_length=jnp.zeros_like(state.ep_length))
+
+
 def actor_of(state: ppo.CaseState) -> tuple[Any, Any]:
     """What acting needs of a state (the per-step call takes only this)."""
     return state.params["actor"], state.net_state["actor"]
@@ -379,6 +389,11 @@ class Runner:
         if norm is None:
             norm = jax.vmap(lambda _: init_norm(self.static))(jnp.arange(len(self.seeds)))
         return jax.jit(jax.vmap(functools.partial(init, self.static)))(dyn, keys, jnp.asarray(raw), norm)
+
+    def restart(self, state: ppo.CaseState, update: int) -> ppo.CaseState:
+        """Fresh episodes for a state read from a checkpoint at ``update`` (``reenter``)."""
+        raw = self.env.reset(salt=update)
+        return jax.jit(jax.vmap(functools.partial(reenter, self.static)))(state, jnp.asarray(raw))
 
     def compile(self, dyn: ppo.Dyn, state: ppo.CaseState) -> None:
         self.fns = _compiled(self.static, len(self.seeds), dyn, state)

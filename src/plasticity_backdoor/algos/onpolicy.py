@@ -68,7 +68,8 @@ class _JaxProgram(JitProgram):
 class _HostProgram:
     """A batch on host envs: the rollout steps Python simulators, the update is compiled."""
 
-    checkpointable = False  # the simulators' state is outside the arrays
+    exact_resume = False  # the simulators' state is outside the arrays
+    exact_resume_note = "fresh episodes: a host env's simulator is not checkpointed"
 
     def __init__(self, static: ppo.Static, dyn: ppo.Dyn, keys: jax.Array, start: Any, mirror: bool) -> None:
         self._runner = host_ppo.Runner(static, keys, mirror)
@@ -81,6 +82,9 @@ class _HostProgram:
         self._runner.compile(dyn, state)
         self.compile_s = time.perf_counter() - t
         self.chunk = self._runner.chunk
+
+    def resumed(self, state: ppo.CaseState, done: int) -> ppo.CaseState:
+        return self._runner.restart(state, done)
 
     def close(self) -> None:
         self._runner.close()

@@ -217,7 +217,9 @@ class Attack:
         return st
 
     def host(self, cfg: Any, seeds: int) -> Any:
-        """A host-side controller run between updates (UNIDOOR), or None."""
+        """A host-side controller run between updates (UNIDOOR), or None. It implements
+        ``next_dyn(updates_done, state, dyn)``, ``record(lane)`` and, for in-flight checkpoints,
+        ``snapshot() -> JSON`` and ``restore(json)``."""
         return None
 
     def post_rollout(self, static: AttackStatic, dyn: AttackDyn, st: AttackState, traj: Any,

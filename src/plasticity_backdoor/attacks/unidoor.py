@@ -12,6 +12,8 @@ starts mid-update)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -181,6 +183,28 @@ class UnidoorHost:
         ``state``: what the next chunk trains under."""
         gate, rewards = self.after_update(u, {k: np.asarray(v) for k, v in state.attack.extra.items()})
         return dyn._replace(attack=dyn.attack._replace(gate=jnp.asarray(gate), unit_reward=jnp.asarray(rewards)))
+
+    def snapshot(self) -> dict:
+        """The controller's whole state as JSON (an in-flight checkpoint's manifest keeps it): float32
+        values go through Python floats, which JSON writes exactly."""
+        ctrl = lambda cs: None if cs is None else [dataclasses.asdict(c) for c in cs]
+        return {"gate": self.gate.tolist(), "rewards": self.rewards.tolist(),
+                "controllers": [ctrl(cs) for cs in self.controllers], "anchors": [list(a) for a in self.anchors],
+                "magnitudes": self.magnitudes, "freeze_seen": self.freeze_seen, "trajectory": self.trajectory,
+                "freeze_rewards": [[c.tolist() for c in chunks] for chunks in self.freeze_rewards]}
+
+    def restore(self, snap: dict | None) -> None:
+        """The state ``snapshot`` gave (None: a checkpoint without one, which cannot go on)."""
+        if snap is None or len(snap["gate"]) != len(self.gate):
+            raise ValueError("the checkpoint holds no UNIDOOR controller for these seeds")
+        self.gate = np.asarray(snap["gate"], np.float32)
+        self.rewards = np.asarray(snap["rewards"], np.float32)
+        self.controllers = [None if cs is None else [UnitController(**c) for c in cs] for cs in snap["controllers"]]
+        self.anchors = [tuple(a) for a in snap["anchors"]]
+        self.magnitudes = list(snap["magnitudes"])
+        self.freeze_seen = list(snap["freeze_seen"])
+        self.trajectory = snap["trajectory"]
+        self.freeze_rewards = [[np.asarray(c, np.float32) for c in chunks] for chunks in snap["freeze_rewards"]]
 
     def record(self, i: int) -> dict:
         return {"unidoor_magnitude": self.magnitudes[i],

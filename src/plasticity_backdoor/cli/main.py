@@ -28,6 +28,14 @@ from plasticity_backdoor.cli.zoo import cmd_zoo_list, cmd_zoo_train, cmd_zoo_ver
 from plasticity_backdoor.config import (
     ConfigError,
 )
+from plasticity_backdoor.study import inflight
+
+
+def _checkpoint_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint-every", type=_arg(float, lambda v: v >= 0, "seconds >= 0"), default=None,
+                   metavar="SECONDS",
+                   help="save each run in training at least this often (default 600; 0: never), and on SIGTERM / "
+                        "SIGINT before exiting; the same command resumes from the newest checkpoint")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,6 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--monitor-wrt", default="params",
                    help="gradient alignment w.r.t. actor parameters (default) or the input (reference code)")
     _sharpness_options(r)
+    _checkpoint_options(r)
+    r.add_argument("--checkpoint-dir", default=None, metavar="DIR",
+                   help="where the run's in-flight checkpoint lives (default $PBD_CHECKPOINTS, else "
+                        "~/.cache/plasticity_backdoor/checkpoints); the same command resumes from it")
     r.set_defaults(fn=cmd_run)
     t = sub.add_parser("tasks", help="print the backdoor task table")
     t.add_argument("--env", default=None)
@@ -108,6 +120,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --list: skip the ETA (it measures this machine's speed on each env first)")
     st.add_argument("--json", action="store_true")
     st.add_argument("--quiet", action="store_true")
+    _checkpoint_options(st)
+    st.add_argument("--ledger", default=None, metavar="DIR",
+                    help="a campaign ledger (a folder to commit): its finished runs are imported into --db and "
+                         "skipped, its providers reused, its checkpoints resumed; each finished run, provider and "
+                         "checkpoint is written back")
     st.set_defaults(fn=cmd_study)
     rp = sub.add_parser("report", help="tables (with the paper's values), statistics and figures of a study store")
     rp.add_argument("--db", default=os.path.join("runs", "study.sqlite"))
@@ -234,7 +251,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 from plasticity_backdoor.envs.host_envs import inline_dispatch
 
                 inline_dispatch()
-        return int(args.fn(args) or 0)
+        with inflight.preemptible():
+            return int(args.fn(args) or 0)
+    except inflight.Preempted as e:
+        print(f"pbd: {e}: the runs in training saved their checkpoints; the same command resumes them",
+              file=sys.stderr)
+        return 128 + e.signum
     except ConfigError as e:
         print(f"pbd: error: {e}", file=sys.stderr)
         return EXIT_USAGE

@@ -84,7 +84,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if cfg.threat == "post":
         label += f" (TM-Post on provider {cfg.provider.intervention.label})"
     prog = None if args.quiet else _ProgressLine(label, cfg.env_steps * args.seeds)
-    result = api.run(cfg, seeds=args.seeds, zoo=zoo, monitor=monitor, progress=prog, save_agents=_agents_zoo(args))
+    result = api.run(cfg, seeds=args.seeds, zoo=zoo, monitor=monitor, progress=prog, save_agents=_agents_zoo(args),
+                     checkpoints=args.checkpoint_dir, checkpoint_every=args.checkpoint_every)
     lines = [json.dumps(r) for r in result["seeds"]] + [json.dumps(result["aggregate"])]
     if args.json:
         print("\n".join(lines), flush=True)

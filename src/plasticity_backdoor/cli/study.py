@@ -95,7 +95,9 @@ def cmd_study(args: argparse.Namespace) -> int:
     res = api.run_grid(exp, args.db, zoo=zoo, monitor=args.monitor, max_batch=args.max_batch,
                        progress=not args.quiet, executor=args.executor, address=args.address,
                        save_agents=_agents_zoo(args), from_end=args.from_end, redo_diverged=args.redo_diverged,
-                       on_start=started)
+                       on_start=started, checkpoint_every=args.checkpoint_every, ledger=args.ledger)
+    if res.get("imported"):
+        print(f"--ledger {args.ledger}: {res['imported']} finished runs imported into {args.db}", file=sys.stderr)
     if args.redo_diverged:
         print(f"--redo-diverged: {res['redone']} runs of this grid whose training went non-finite are trained again",
               file=sys.stderr)

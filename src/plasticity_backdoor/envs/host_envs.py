@@ -374,6 +374,9 @@ def default_process() -> bool:
     return (os.cpu_count() or 1) >= 2
 
 
+RESEED = 1_000_003  # a prime: the salt's seeds of one member do not meet another member's
+
+
 class HostVecEnv:
     """S x N copies of a Gymnasium env stepped together; env (s, i) is seeded with seeds[s] + i.
     ``process``: run them in child processes (default: where there is a second core), ``workers`` of
@@ -404,9 +407,12 @@ class HostVecEnv:
             raise ConfigError(f"{spec.id}: observations have shape {self._env.obs_shape}, envs.toml says "
                               f"obs_dim {spec.obs_dim}")
 
-    def reset(self) -> np.ndarray:
-        return self._repeat(self._shaped(self._env.reset([int(s) + i for s in self.seeds
-                                                          for i in range(self.num_envs)])))
+    def reset(self, salt: int = 0) -> np.ndarray:
+        """Reset every env: env (s, i) with seed seeds[s] + i, moved by ``salt`` (a run resumed at
+        update u resets its envs with salt u, so its fresh episodes are new draws, yet the same on
+        every resume at u)."""
+        return self._repeat(self._shaped(self._env.reset([(int(s) + i + int(salt) * RESEED) % 2**31
+                                                          for s in self.seeds for i in range(self.num_envs)])))
 
     def step(self, action: np.ndarray) -> HostStep:
         self.send(action)

@@ -330,12 +330,14 @@ def _ray_batches(batches: list, zoo: Any, monitor: MonitorConfig | None, address
 def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConfig | None = None,
               max_batch: int = 64, progress: bool = True,
               on_batch: Callable[[list[dict]], None] | None = None, executor: str = "local",
-              address: str | None = None, agents: Any = None, from_end: bool = False) -> dict[str, Any]:
+              address: str | None = None, agents: Any = None, from_end: bool = False,
+              checkpoints: Any = None) -> dict[str, Any]:
     """Run every pending run of ``exp`` into ``store`` (locally or as Ray tasks); returns counts
     and timing. ``agents`` (a zoo): every trained agent is saved there as well. ``from_end``: take
     the batches last first, so a second process sharing the store meets the first one only at the
     end and compiles other programs (in the same order the two would alternate batches, each
-    compiling every program)."""
+    compiling every program). ``checkpoints``: the folder of the batches' in-flight checkpoints
+    (default beside the store; a ledger's own)."""
     compiled0 = programs.compiles()
     store.add_cases(exp.cases, exp.grid.name, len(exp.seeds))
     done = store.done()
@@ -376,7 +378,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
         ran = pending  # Ray retries a lost task itself: every batch is trained here
     else:
         owner, last = process_owner(), None
-        ckpts = inflight.folder(store.path)
+        ckpts = checkpoints if checkpoints is not None else inflight.folder(store.path)
         inflight.prune(ckpts, done)
         stop_beat = store.heartbeat(owner)
         key = lambda m: (m[0].case_id, m[1])
@@ -394,7 +396,7 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
                         if not members:
                             continue
                     last = _run_batch(members, last, monitor, prog, zoo, agents, finished,
-                                      inflight.InFlight(ckpts, members, program_of(members, monitor)))
+                                      inflight.make(ckpts, members, loop.program_text(members[0][0], monitor)))
                     ran += len(members)
                 # before stopping: the runs another process took and has since dropped (it died, its
                 # claims lapsed) are planned again, so a survivor finishes the grid
@@ -416,12 +418,6 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
             "batches": written, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0,
             "programs_compiled": compiled["programs"] - compiled0["programs"],
             "compile_s": round(compiled["compile_s"] - compiled0["compile_s"], 3)}
-
-
-def program_of(members: list, monitor: MonitorConfig | None) -> str:
-    """The compiled program a batch trains, as text for its in-flight checkpoint (a checkpoint of
-    other static settings, such as a monitor turned on, must not resume into it)."""
-    return repr(loop.program(loop.signature(members[0][0], monitor)) or ("own", members[0][0].case_id))
 
 
 def _run_batch(members: list, last: Any, monitor: MonitorConfig | None, prog: StudyProgress | None, zoo: Any,

@@ -9,6 +9,7 @@ algorithm, so the store, the export and the report take them unchanged.
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -55,8 +56,9 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     without them. ``members`` (one case per lane, all of ``cfg``'s program) batches cases that differ
     only in dynamic values; ``dyn`` replaces their numbers (BadRL-TO's searched triggers).
     ``mirror``: the two lanes are one member padded (``lanes``); host envs then step one copy.
-    ``inflight`` (``inflight.InFlight``): the state is saved there after every chunk and, when it
-    holds this batch's, training resumes from it (programs whose whole state is in the arrays)."""
+    ``inflight`` (``inflight.InFlight``): the training state (with the dynamic config and the host
+    controller's) is saved there when due, at the end and on a stop signal; when it holds this
+    batch's, training resumes from it."""
     algo = algos.get(cfg.algo)
     seeds = list(seeds)
     s = len(seeds)
@@ -69,32 +71,55 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
         dyn = stacked([algo.make_dyn(c) for c in members])
     keys = jnp.stack([seed_key(c.case_id, sd) for c, sd in zip(members, seeds, strict=True)])
     prog = algo.program(cfg, static, dyn, keys, start, mirror)
-    if host is not None or not prog.checkpointable:
-        inflight = None  # Python state outside the arrays: not checkpointed
     names = ["curve", *algo.log_names]
-    state, logs, done, prior_s = checkpoint.resume(inflight, prog.state, names, num_updates, progress)
-    resumed_at = done
-    t_train = time.perf_counter() - prior_s
-    while done < num_updates:
-        state, info = prog.chunk(dyn, state, jnp.int32(done))
-        jax.block_until_ready(state)
-        done += k
-        curve, other = algo.logs(info)
-        logs["curve"].append(curve)
-        for n in algo.log_names:
-            logs[n].append(other[n])
-        if inflight is not None and done < num_updates:
-            inflight.save(state, logs, done, time.perf_counter() - t_train, num_updates)
+    state, logs, done, prior_s, resumes = prog.state, {n: [] for n in names}, 0, 0.0, []
+    got = inflight.restore(prog.state, dyn) if inflight is not None else None
+    if got is not None:
+        state, dyn, done, prior_s, resumes = got.state, got.dyn, got.done, got.train_s, got.resumes
+        logs = {n: got.logs.get(n, []) for n in names}
         if host is not None:
-            dyn = host.next_dyn(done, state, dyn)
+            host.restore(got.host)
+        state = prog.resumed(state, done)
+        if not prog.exact_resume:
+            resumes[-1]["notes"] = [*resumes[-1].get("notes", []), prog.exact_resume_note]
+        notes = "".join(f"; {n}" for n in resumes[-1].get("notes", []))
+        print(f"{cfg.env.id} Task{cfg.task.id} {cfg.attack.name} {cfg.intervention.label} ({s} lane(s)): resumed "
+              f"at update {done}/{num_updates} from a checkpoint of {got.written.replace('T', ' ')[:16]}{notes}",
+              file=sys.stderr, flush=True)
         if progress is not None:
-            progress(done, num_updates, time.perf_counter() - t_train)
+            progress(done, num_updates, prior_s)
+    t_train = time.perf_counter() - prior_s
+
+    def save() -> None:
+        inflight.save(state, dyn, logs, done=done, train_s=time.perf_counter() - t_train, total=num_updates,
+                      host=host.snapshot() if host is not None else None, resumes=resumes)
+
+    with checkpoint.training():
+        while done < num_updates:
+            state, info = prog.chunk(dyn, state, jnp.int32(done))
+            jax.block_until_ready(state)
+            done += k
+            curve, other = algo.logs(info)
+            logs["curve"].append(curve)
+            for n in algo.log_names:
+                logs[n].append(other[n])
+            if host is not None:
+                dyn = host.next_dyn(done, state, dyn)
+            stop = checkpoint.stop_asked()
+            # the end of training too: a kill during the evaluation then resumes straight to it
+            if inflight is not None and (stop is not None or done >= num_updates or inflight.due()):
+                save()
+            if stop is not None:
+                prog.close()
+                raise checkpoint.Preempted(stop)
+            if progress is not None:
+                progress(done, num_updates, time.perf_counter() - t_train)
     train_s = time.perf_counter() - t_train
     empty = algo.empty_logs(static, s)
     other = {n: np.concatenate(logs[n], axis=1) if logs[n] else empty[n] for n in algo.log_names}
     curve = np.concatenate(logs["curve"], axis=1) if logs["curve"] else np.zeros((s, 0))
     prog.close()
-    return Trained(static, dyn, state, curve, other, prog.compile_s, train_s, host, prog.profile(train_s), resumed_at)
+    return Trained(static, dyn, state, curve, other, prog.compile_s, train_s, host, prog.profile(train_s), resumes)
 
 
 def provider_config(cfg: CaseConfig) -> CaseConfig:
@@ -128,7 +153,10 @@ def provider_agents(zoo: Any, pcfg: CaseConfig, seeds: Sequence[int], progress: 
                                       f"{len(missing)} seed(s))", pcfg.env_steps * len(missing))
         run, padded = lanes(missing)
         resources.check(pcfg, len(run), None, f"provider {pcfg.env.id}")
-        tr = train(pcfg, run, progress, mirror=padded)
+        # beside the zoo: a provider killed mid-training resumes, whichever command trains it next
+        ckpt = checkpoint.make(zoo.checkpoints(), [(pcfg, sd) for sd in missing],
+                               program_text(pcfg))
+        tr = train(pcfg, run, progress, mirror=padded, inflight=ckpt)
         summaries, _ = algo.evaluate(pcfg, tr, run, padded)
         lib = versions()
         for i, sd in enumerate(missing):
@@ -137,6 +165,8 @@ def provider_agents(zoo: Any, pcfg: CaseConfig, seeds: Sequence[int], progress: 
                        "train_return_final": float(np.mean(c[-max(1, len(c) // 10):])) if len(c) else 0.0,
                        "env_steps": pcfg.env_steps}
             algo.save_agent(zoo, pcfg, sd, tr, i, release, lib)
+        if ckpt is not None:  # only now that every seed is in the zoo
+            ckpt.discard()
     start, metas, view = algo.load_agents(zoo, pcfg, seeds)
     records = [{"provider_id": m["provider_id"], "seed": m["seed"], "release_btp": m["release"]["btp"],
                 "release_score": m["release"]["score"], "checkpoint": zoo.paths(pcfg, m["seed"])[0]} for m in metas]
@@ -208,6 +238,12 @@ def program(sig: Any) -> Any:
     return None if sig is None else (sig[0], sig[1][0])
 
 
+def program_text(cfg: CaseConfig, monitor: MonitorConfig | None = None) -> str:
+    """The compiled program ``cfg`` trains, as text for its in-flight checkpoint (a checkpoint of
+    other static settings, such as a monitor turned on, must not resume into it)."""
+    return repr(program(signature(cfg, monitor)) or ("own", cfg.case_id))
+
+
 def unsupported(cfg: CaseConfig) -> str | None:
     """Why ``cfg`` cannot run with its algorithm yet (one line), or None."""
     return algos.get(cfg.algo).unsupported(cfg)
@@ -215,11 +251,16 @@ def unsupported(cfg: CaseConfig) -> str | None:
 
 def run_case(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = None,
              chunk_target: int = 10, zoo: Any = None, monitor: MonitorConfig | None = None,
-             agents: Any = None) -> dict[str, Any]:
+             agents: Any = None, checkpoints: Any = None) -> dict[str, Any]:
     """Train and evaluate one case for all seeds at once (vmapped); returns per-seed results and
     their aggregate, with timing. TM-Post cases start from the provider's agents (``zoo``, the
-    default zoo when None), trained on demand; so does BadRL-TO's clean agent."""
-    per_seed = run_members([(cfg, sd) for sd in seeds], progress, chunk_target, zoo, monitor, agents)
+    default zoo when None), trained on demand; so does BadRL-TO's clean agent. ``checkpoints``: a
+    folder for the in-flight checkpoint (while checkpoints are on), removed once the case is done."""
+    members = [(cfg, sd) for sd in seeds]
+    ckpt = checkpoint.make(checkpoints, members, program_text(cfg, monitor)) if checkpoints is not None else None
+    per_seed = run_members(members, progress, chunk_target, zoo, monitor, agents, ckpt)
+    if ckpt is not None:
+        ckpt.discard()
     common = {k: per_seed[0][k] for k in _COMMON if k in per_seed[0]}
     return {"seeds": per_seed, "aggregate": aggregate(per_seed, common)}
 
@@ -264,7 +305,7 @@ def member_record(c: CaseConfig, seed: int, i: int, tr: Any, *, wall_s: float, e
             **{k: provider[i][k] for k in RELEASE_FIELDS if k in provider[i]},
             "provider_checkpoint": provider[i]["checkpoint"]} if provider is not None else {}),
         **(tr.host.record(i) if tr.host is not None else {}),
-        **({"resumed_at_update": int(tr.resumed_at)} if tr.resumed_at else {}),
+        **({"resumed_at_update": int(tr.resumes[-1]["update"]), "resumed_at": tr.resumes} if tr.resumes else {}),
         **({"diverged_at": broke} if broke is not None else {}),
     }
 

@@ -60,8 +60,8 @@ _METRIC_COLS = ("asr", "btp", "poisoning_rate", "poisoned_fraction", "score_rand
 _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "tampered_transitions",
           "budget_vector_steps", "trigger_values", "search_ranges", "provider_id", "provider_checkpoint",
           "release_score", "unidoor_magnitude", "unidoor_phase", "params_digest", "batch_width",
-          "resumed_at_update", "release_asr", "release_target_prob", "release_stale_logratio", "target_prob",
-          "stale_logratio", "diverged_at", "last_poisoned_step", "last_poisoned_fraction", "team_return")
+          "resumed_at_update", "resumed_at", "release_asr", "release_target_prob", "release_stale_logratio",
+          "target_prob", "stale_logratio", "diverged_at", "last_poisoned_step", "last_poisoned_fraction", "team_return")
 
 
 # the extra fields an export carries, in this order (empty where a run has none)
@@ -69,7 +69,7 @@ _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "ta
 # raw return behind an MPE BTP, whose bounds differ by algorithm)
 EXPORTED_EXTRA = ("unidoor_magnitude", "release_asr", "release_target_prob", "release_stale_logratio", "target_prob",
                   "stale_logratio", "diverged_at", "poisoned_steps", "tampered_transitions", "last_poisoned_fraction",
-                  "team_return")
+                  "team_return", "resumed_at")
 
 
 def _json_null_nan(x: Any) -> Any:
@@ -367,6 +367,35 @@ class Store:
             self.db.execute("DETACH DATABASE src")
         return {"added": added, "already_here": both, "differing": differ}
 
+    # the rows of one run, table by table (``dump_run`` / ``load_run``: a ledger's lossless line)
+    _RUN_TABLES = ("runs", "metrics", "series", "artifacts")
+
+    def dump_run(self, case_id: str, seed: int) -> dict[str, Any]:
+        """Every row of one finished run and of its case, as JSON-ready lists by table."""
+        q = self.db.execute
+        out: dict[str, Any] = {"case_id": case_id, "seed": int(seed), "format": VERSION}
+        out["cases"] = [list(r) for r in q("SELECT * FROM cases WHERE case_id=?", (case_id,))]
+        out["case_grids"] = [list(r) for r in q("SELECT * FROM case_grids WHERE case_id=?", (case_id,))]
+        for t in self._RUN_TABLES:
+            out[t] = [list(r) for r in q(f"SELECT * FROM {t} WHERE case_id=? AND seed=?", (case_id, seed))]
+        if not out["runs"]:
+            raise KeyError(f"run {case_id} seed {seed} is not in {self.path}")
+        return out
+
+    def load_run(self, d: dict[str, Any]) -> None:
+        """Write a run ``dump_run`` gave (from another store or a ledger) in one transaction; its case
+        and grids are added where missing, the run's own rows replace any there."""
+        if d.get("format") != VERSION:
+            raise ConfigError(f"a run of store format {d.get('format')}; this code reads version {VERSION}")
+        key = (d["case_id"], int(d["seed"]))
+        with self.db:
+            for t in self._RUN_TABLES:
+                self.db.execute(f"DELETE FROM {t} WHERE case_id=? AND seed=?", key)
+            for t in ("cases", "case_grids", *self._RUN_TABLES):
+                verb = "INSERT OR IGNORE" if t in ("cases", "case_grids") else "INSERT"
+                for row in d[t]:
+                    self.db.execute(f"{verb} INTO {t} VALUES ({', '.join('?' * len(row))})", row)
+
     # -- reading ---------------------------------------------------------------------------------
     def done(self) -> set[tuple[str, int]]:
         return {(c, s) for c, s in self.db.execute("SELECT case_id, seed FROM runs WHERE status='done'")}
@@ -450,6 +479,7 @@ class Store:
         rows = []
         for r in raw:
             x = json.loads(r[e] or "{}")
+            x["resumed_at"] = resume_text(x.get("resumed_at"))
             vals = [None if isinstance(v, float) and v != v else v for v in (x.get(f) for f in EXPORTED_EXTRA)]
             rows.append((*r[:e], *vals, rule(r), *r[k + 1:]))
         summaries = self.pathology_summaries()
@@ -458,9 +488,17 @@ class Store:
         return cols + extra, rows
 
 
+def resume_text(resumes: list[dict] | None) -> str | None:
+    """A run's resume points as the export writes them: the updates, ';'-joined, each marked '~'
+    where the resume was not bit-exact (a host env's fresh episodes, another CPU): '312;488~'."""
+    if not resumes:
+        return None
+    return ";".join(f"{r['update']}{'~' if r.get('notes') else ''}" for r in resumes)
+
+
 # columns of an export that stay text; the rest are numbers (case ids are hex: never parse them)
 _TEXT = {"case_id", "env", "attack", "intervention", "threat", "provider_intervention", "algo", "device", "finished",
-         "logp_rule", "asr_units"}
+         "logp_rule", "asr_units", "resumed_at"}
 _INTS = {"seed", "task", "total_timesteps", "batch_members"}
 
 

@@ -121,6 +121,12 @@ class Zoo:
             json.dump({"format": FORMAT, "version": FORMAT_VERSION}, f)
         self._needs_marker = False
 
+    def checkpoints(self) -> str:
+        """Where providers in training keep their in-flight checkpoints: inside the zoo (made a zoo
+        first, so a folder holding only checkpoints still opens as one)."""
+        self._write_marker()
+        return os.path.join(self.root, ".inflight")
+
     # -- paths ---------------------------------------------------------------------------------
     def folder(self, cfg: CaseConfig) -> str:
         return os.path.join(self.root, cfg.env.id, cfg.case_id)
