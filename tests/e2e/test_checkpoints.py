@@ -93,34 +93,26 @@ def test_tm_post_provider_then_post_training_killed_resume_bit_for_bit(tmp_path,
         assert r["resumed_at_update"] == m["done"]
 
 
-def test_sigterm_saves_a_checkpoint_exits_143_and_the_rerun_resumes(tmp_path, capsys, monkeypatch):
-    args = [*CARTPOLE[:CARTPOLE.index("--timesteps") + 1], "262144",
-            *CARTPOLE[CARTPOLE.index("--timesteps") + 2:-2], "--checkpoint-every", "600"]
+def test_sigterm_saves_a_checkpoint_exits_143_and_the_rerun_resumes(tmp_path):
+    """SIGTERM in training: the chunk ends, the run saves (the 600-s interval has not come) and the
+    process exits with 128 + 15, as a scheduler's requeue expects."""
+    args = ["run", *CARTPOLE[1:CARTPOLE.index("--timesteps") + 1], "262144", "--eval-steps", "200", "--no-monitor",
+            "--checkpoint-every", "600"]
     env = {**os.environ, "PBD_CHECKPOINTS": str(tmp_path / "c")}
-    p = subprocess.Popen([sys.executable, "-m", "plasticity_backdoor", *args], env=env, stdout=subprocess.DEVNULL,
-                         stderr=subprocess.PIPE, text=True)
-    t0 = time.time()
-    while time.time() - t0 < 300:  # the first chunk has run once its progress line moves
-        time.sleep(0.2)
-        if p.poll() is not None or _started(tmp_path / "c", p):
-            break
-    p.send_signal(signal.SIGTERM)
-    err = p.communicate(timeout=300)[1]
-    assert p.returncode == 128 + signal.SIGTERM, err[-2000:]
-    assert "stopped by SIGTERM" in err and "the same command resumes them" in err
+    log = tmp_path / "err.txt"
+    with open(log, "w") as err:
+        p = subprocess.Popen([sys.executable, "-m", "plasticity_backdoor", *args], env=env, stdout=subprocess.DEVNULL,
+                             stderr=err)
+        t0 = time.time()
+        while time.time() - t0 < 300 and p.poll() is None and ": update " not in log.read_text():
+            time.sleep(0.1)  # the progress line's first 10%: training has begun
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=300)
+    text = log.read_text()
+    assert p.returncode == 128 + signal.SIGTERM, text[-2000:]
+    assert "stopped by SIGTERM" in text and "the same command resumes them" in text
     (m,) = _manifests(tmp_path / "c")
-    assert 0 < m["done"] < m["total"]  # the 600-s interval never came: the signal made it
-
-
-def _started(root, p) -> bool:
-    # the run is in its training loop once XLA's compile is done; a checkpoint folder doesn't exist
-    # before then, so wait on the process's CPU time instead (simple and safe): 8 s of it
-    try:
-        with open(f"/proc/{p.pid}/stat") as f:
-            fields = f.read().split()
-        return (int(fields[13]) + int(fields[14])) / os.sysconf("SC_CLK_TCK") > 8.0
-    except OSError:
-        return False
+    assert 0 < m["done"] < m["total"]
 
 
 @pytest.mark.parametrize("env_id, task", [("LunarLander-v3", 28),
