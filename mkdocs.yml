@@ -51,6 +51,7 @@ nav:
       - Command line: cli.md
       - Python API: python-api.md
       - Studies and stores: studies.md
+      - "Long studies: checkpoints, ledgers, preemption": long-studies.md
       - Report and claims: report.md
       - Attacks: attacks.md
       - Interventions: interventions.md

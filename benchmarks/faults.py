@@ -50,7 +50,7 @@ PHASES = ("provider", "compile", "chunk", "write")
 
 def study_argv(work: str, db: str, zoo: str) -> list[str]:
     return ["study", "--grid", os.path.join(work, "faults.toml"), "--budget-fraction", "0.02", "--max-batch", "1",
-            "--no-monitor", "--db", db, "--zoo", zoo]
+            "--no-monitor", "--db", db, "--zoo", zoo, "--checkpoint-every", "1e-9"]  # a checkpoint every chunk
 
 
 def die_after(seconds: float) -> None:
@@ -243,7 +243,7 @@ def main() -> int:
             break
         if truncate_next:  # the newest in-flight checkpoint cut short, as a crash mid-copy would leave it
             files = sorted((os.path.join(db + ".inflight", f) for f in os.listdir(db + ".inflight")
-                            if f.endswith(".npz")), key=os.path.getmtime) if os.path.isdir(db + ".inflight") else []
+                            if f.endswith(".msgpack")), key=os.path.getmtime) if os.path.isdir(db + ".inflight") else []
             if files:
                 with open(files[-1], "r+b") as f:
                     f.truncate(os.path.getsize(files[-1]) // 2)

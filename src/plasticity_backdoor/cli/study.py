@@ -14,6 +14,7 @@ from plasticity_backdoor.config import (
 
 
 def cmd_study(args: argparse.Namespace) -> int:
+    from plasticity_backdoor.study.ledger import Ledger
     from plasticity_backdoor.study.store import Store
 
     if args.action == "status":
@@ -66,14 +67,34 @@ def cmd_study(args: argparse.Namespace) -> int:
                   + ("  (recomputed log-prob)" if c.attack.recompute_logp else ""))
         for label, why in exp.skipped:
             print(f"skipped  {label}: {why}")
+        from plasticity_backdoor.study import inflight
+
         done = Store(args.db, create=False).done() if os.path.isfile(args.db) else set()
+        book = Ledger(args.ledger) if args.ledger is not None and os.path.isdir(args.ledger) else None
+        done |= book.keys() if book is not None else set()
         monitor = MonitorConfig() if args.monitor else None
         batches = plan(exp, done, monitor, args.max_batch)
-        providers = providers_needed(batches, _zoo(args) if (args.zoo is None or os.path.exists(args.zoo)) else None)
+        zoo = _zoo(args) if (args.zoo is None or os.path.exists(args.zoo)) else None
+        if book is not None:
+            from plasticity_backdoor.study.zoo import Zoo
+
+            zoo = Zoo(book.providers)
+        providers = providers_needed(batches, zoo)
         steps = sum(c.env_steps for b in batches for c, _ in b) + sum(p.env_steps for p, _ in providers)
-        print(f"total: {sum(len(b) for b in batches):,} runs to do ({exp.runs - sum(len(b) for b in batches):,} "
-              f"already in {args.db}) in {len(batches)} batches, {len(providers)} providers to train; "
-              f"{steps:,} env steps; {programs_needed(batches, providers, monitor)} programs to compile")
+        mine = {(c.case_id, sd) for c in exp.cases for sd in exp.seeds}
+        flying = inflight.in_flight(book.checkpoints if book is not None else inflight.folder(args.db))
+        if zoo is not None:
+            flying.update(inflight.in_flight(os.path.join(zoo.root, ".inflight")))
+        runs_flying = {k: m for k, m in flying.items() if k in mine}
+        where = f"{args.db}" + (f" and the ledger {args.ledger}" if book is not None else "")
+        todo = sum(len(b) for b in batches)
+        print(f"total: {len(mine & done):,} runs finished (in {where}), {len(runs_flying):,} in flight, "
+              f"{todo - len(runs_flying):,} to do from update 0; {todo:,} runs in {len(batches)} batches, "
+              f"{len(providers)} providers to train; {steps:,} env steps; "
+              f"{programs_needed(batches, providers, monitor)} programs to compile")
+        for m in {m["key"]: m for m in flying.values()}.values():
+            print(f"  in flight: {len(m['members'])} run(s) at update {m['done']}/{m['total']}, checkpoint of "
+                  f"{m['written'].replace('T', ' ')}")
         if args.eta and batches:
             print("measuring this machine's speed on each env (a short training per env) ...", file=sys.stderr,
                   flush=True)
