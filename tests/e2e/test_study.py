@@ -358,7 +358,8 @@ def test_a_survivor_trains_the_runs_whose_claims_lapsed_and_reports_those_still_
 
 def test_the_in_flight_checkpoint_outlives_a_kill_before_the_runs_are_stored(tmp_path, monkeypatch):
     """A study killed after its batch trained but before its rows were written resumes the batch
-    from its checkpoint, not from update 0: the file goes only once the runs are in the store."""
+    from its checkpoint (written at the end of training, whatever the interval), not from update 0:
+    the file goes only once the runs are in the store."""
     from plasticity_backdoor.study import inflight
     from plasticity_backdoor.study.execute import run_study
     from plasticity_backdoor.study.store import Store
@@ -378,11 +379,11 @@ def test_the_in_flight_checkpoint_outlives_a_kill_before_the_runs_are_stored(tmp
         run_study(exp, store, progress=False)
     monkeypatch.undo()
     folder = inflight.folder(store.path)
-    assert len(list(folder.glob("*.npz"))) == 1 and store.db.execute("SELECT COUNT(*) FROM runs").fetchone() == (0,)
+    assert len(list(folder.glob("*.json"))) == 1 and store.db.execute("SELECT COUNT(*) FROM runs").fetchone() == (0,)
     assert run_study(exp, store, progress=False)["runs_run"] == 2
     at = store.db.execute("SELECT json_extract(extra, '$.resumed_at_update') FROM metrics").fetchall()
     assert at and all(a is not None and a > 0 for (a,) in at)
-    assert list(folder.glob("*.npz")) == []
+    assert list(folder.glob("*")) == []
 
 
 def test_two_machines_tm_post_stores_merge_with_no_run_differing(tmp_path, capsys):

@@ -67,4 +67,5 @@ def test_the_cycle_finder_finds_a_hand_made_cycle():
 def test_the_layer_contract_holds():
     from importlinter.cli import lint_imports
 
-    assert lint_imports() == 0
+    # no cache either: an .import_linter_cache written meanwhile fails the tour's "nothing written" check
+    assert lint_imports(no_cache=True) == 0

@@ -209,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--scale", type=_positive_float, default=None)
     zt.add_argument("--json", action="store_true")
     zt.add_argument("--quiet", action="store_true")
+    _checkpoint_options(zt)
     zt.set_defaults(fn=cmd_zoo_train)
     zl = zsub.add_parser("list", help="what the zoo holds (env, intervention, seed, release BTP, size, date)")
     zl.add_argument("--env", default=None)

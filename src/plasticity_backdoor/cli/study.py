@@ -88,13 +88,17 @@ def cmd_study(args: argparse.Namespace) -> int:
         runs_flying = {k: m for k, m in flying.items() if k in mine}
         where = f"{args.db}" + (f" and the ledger {args.ledger}" if book is not None else "")
         todo = sum(len(b) for b in batches)
-        print(f"total: {len(mine & done):,} runs finished (in {where}), {len(runs_flying):,} in flight, "
-              f"{todo - len(runs_flying):,} to do from update 0; {todo:,} runs in {len(batches)} batches, "
-              f"{len(providers)} providers to train; {steps:,} env steps; "
-              f"{programs_needed(batches, providers, monitor)} programs to compile")
+        print(f"total: {todo:,} runs to do ({len(mine & done):,} already in {where}; {len(runs_flying):,} of those "
+              f"to do in flight) in {len(batches)} batches, {len(providers)} providers to train; {steps:,} env "
+              f"steps; {programs_needed(batches, providers, monitor)} programs to compile")
+        from plasticity_backdoor.provenance import training_digest
+
         for m in {m["key"]: m for m in flying.values()}.values():
-            print(f"  in flight: {len(m['members'])} run(s) at update {m['done']}/{m['total']}, checkpoint of "
-                  f"{m['written'].replace('T', ' ')}")
+            stale = "; written by other training code: it would start from update 0" \
+                if m.get("code") != training_digest() else ""
+            what = "run(s)" if any(tuple(x) in mine for x in m["members"]) else "provider seed(s)"
+            print(f"  in flight: {len(m['members'])} {what} at update {m['done']}/{m['total']}, checkpoint of "
+                  f"{m['written'].replace('T', ' ')}{stale}")
         if args.eta and batches:
             print("measuring this machine's speed on each env (a short training per env) ...", file=sys.stderr,
                   flush=True)

@@ -12,6 +12,7 @@ from plasticity_backdoor.cli.common import EXIT_USAGE, _ProgressLine, _zoo, buil
 
 def cmd_zoo_train(args: argparse.Namespace) -> int:
     from plasticity_backdoor import registry
+    from plasticity_backdoor.study import inflight
     from plasticity_backdoor.study.cases import provider_case
     from plasticity_backdoor.study.loop import provider_agents
 
@@ -22,7 +23,8 @@ def cmd_zoo_train(args: argparse.Namespace) -> int:
     pcfg = provider_case(env, iv, total)
     zoo = _zoo(args, new=True)
     prog = None if args.quiet else _ProgressLine(f"provider {env.id} {iv.label}", pcfg.env_steps * args.seeds)
-    agents = provider_agents(zoo, pcfg, range(args.seeds), prog)
+    with inflight.interval(args.checkpoint_every):  # a provider killed mid-training resumes (<zoo>/.inflight)
+        agents = provider_agents(zoo, pcfg, range(args.seeds), prog)
     for r in agents.records:
         if args.json:
             print(json.dumps({"env": env.id, "intervention": iv.label, **r}))
