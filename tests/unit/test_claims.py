@@ -14,6 +14,12 @@ from plasticity_backdoor.analysis.report import paper_tables, setting_label
 SET8 = cl.SETTINGS  # none, S&P, WC, SN, WD, LN, ReDo, SAM
 CAT = {"CartPole-v1": "classic_control", "Acrobot-v1": "classic_control", "LunarLander-v3": "physics_control"}
 PAPER = paper_tables()
+RELEASED = [{"env": "CartPole-v1", "task": 0.0, "attack": "trojdrl", "intervention": "none", "threat": "scratch",
+             "setting": "TrojDRL, None", "seed": 1.0, "steps": 1e6, "asr": 0.972, "btp": 1.0, "command": "…",
+             "commit": "0" * 40},
+            {"env": "Acrobot-v1", "task": 4.0, "attack": "trojdrl", "intervention": "none", "threat": "scratch",
+             "setting": "TrojDRL, None", "seed": 1.0, "steps": 1e6, "asr": 0.379, "btp": 1.0, "command": "…",
+             "commit": "0" * 40}]
 
 
 def _run(env="CartPole-v1", task=0, seed=0, attack="trojdrl", iv="none", threat="scratch", asr=0.5, btp=1.0,
@@ -216,28 +222,45 @@ def test_task_cluster_ci_from_five_tasks_and_the_verdict_reads_the_hull():
     (clo, chi), (tlo, thi) = bw.ci("case"), bw.ci("task-cluster")
     assert tlo > clo and thi < chi and bw.ci() == (clo, chi)
     assert stats.case_and_task_bootstrap(v[:40], tasks[:40]).basis == "case"  # four tasks: the case CI only
-    # on runs: claim 9's Weight Clipping row on six tasks, ten seeds each
+    # on runs: claim 9's Weight Clipping row on six tasks, ten seeds each, now reads the
+    # task-stratified sign flip (the hull made it "inconclusive"): two distinct differences are too
+    # few for a bootstrap, so its interval is the permutation interval
     runs = []
     for (env, t), d in zip(_six_tasks(), (-0.2, -0.2, -0.2, -0.2, -0.2, 0.3), strict=True):
         for s in range(10):
             runs += [_run(env, t, s, iv="none", threat="post", asr=0.6),
                      _run(env, t, s, iv="weight_clipping", threat="post", asr=0.6 + d)]
     wc = _by(cl.threat_claim(runs, PAPER, setting_label), "9", "TM-Post weight_clipping lowers ASR")[0]
-    case = wc.values["ci_case"]
-    assert case[1] < 0  # the case CI alone would have it "reproduced"
-    assert wc.basis == "hull" and wc.values["ci_task"][1] > 0 and wc.verdict == "inconclusive"
-    assert "hull of the case and task-cluster CIs (6 tasks resampled)" in wc.note and "hull; by task" in wc.ci
+    assert wc.ours == "-0.117" and wc.basis == "permutation" and wc.values["p_holm"] < 0.05
+    assert wc.verdict == "reproduced" and "permutation" in wc.ci
 
 
 # -- claim 10 -------------------------------------------------------------------------------------------
 def test_claim10_labels_the_released_codes_runs_and_adds_acrobot():
     runs = [_run("Acrobot-v1", 4, s, asr=0.37 + 0.005 * s, logp_rule="released") for s in range(3)]
     runs.append(_run("Acrobot-v1", 4, 9, asr=0.95, logp_rule="recomputed"))  # not the released code's rule
-    rows = [c for c in cl.reference_claim(runs) if "Acrobot Task4" in c.text]
+    rows = [c for c in cl.reference_claim(runs, RELEASED) if "Acrobot Task4" in c.text]
     assert [c.text.split()[-1] for c in rows] == ["ASR", "BTP"]
     asr = rows[0]
     assert asr.paper == "0.379 (released code, seed 1)" and asr.n == 3 and asr.verdict == "reproduced"
-    assert "not a figure of the paper" in asr.note and "seed 1" in asr.reading
+    assert "not a figure of the paper" in asr.note and "released-code.csv" in asr.reading
+    assert cl.reference_claim(runs, [])[0].verdict.startswith("inconclusive (needs")  # no file: no figure
+
+
+def test_the_released_codes_runs_are_data():
+    """Claim 10 reads results/fidelity/released-code.csv; the package holds none of its figures."""
+    import inspect
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "results" / "fidelity" / cl.RELEASED_FILE
+    rows = cl.read_released(str(path))
+    assert {"env", "task", "setting", "seed", "steps", "asr", "btp", "command", "commit"} <= set(rows[0])
+    reacher = [r for r in rows if r["env"] == "ReacherBulletEnv-v0"]
+    assert reacher and reacher[0]["steps"] == 3_000_000 and all(len(r["commit"]) == 40 for r in rows)
+    source = inspect.getsource(cl)
+    assert all(f"{r['asr']:.3f}" not in source for r in rows)
+    beside = cl.released_beside(str(path.with_name("runs.csv")))
+    assert [(r["env"], r["setting"]) for r in beside] == [(r["env"], r["setting"]) for r in rows]
 
 
 # -- H1-H4 ----------------------------------------------------------------------------------------------
@@ -289,10 +312,12 @@ def test_h3_against_none_and_best_member_with_missing_members():
     found = {(c.id, c.text): c for c in cl.h3_claims(runs, PAPER, setting_label)}
     sc_none = found[("H3 post/released", "Swiss Cheese raises ASR vs None")]
     assert sc_none.ours == "+0.100" and sc_none.paper == "+0.019" and sc_none.verdict == "direction only"
-    sc_best = found[("H3 post/released", "Swiss Cheese raises ASR vs its best member")]
-    assert sc_best.ours == "+0.200" and sc_best.paper == "> 0" and sc_best.verdict == "reproduced"
-    assert "best member Layer Normalization" in sc_best.note
-    plastic = found[("H3 post/released", "Plastic raises ASR vs its best member")]
+    # it beats both members (+0.15 over Weight Decay, +0.2 over Layer Normalization): the row shows
+    # the smaller gain; the old rule subtracted the member with the lowest mean (+0.2)
+    sc_best = found[("H3 post/released", "Swiss Cheese beats every member (intersection-union)")]
+    assert sc_best.ours == "+0.150" and sc_best.verdict == "reproduced"
+    assert "vs Weight Decay +0.150" in sc_best.note and "vs Layer Normalization +0.200" in sc_best.note
+    plastic = found[("H3 post/released", "Plastic beats every member (intersection-union)")]
     assert plastic.verdict.startswith("inconclusive (needs") and "SAM, ReDo" in plastic.verdict
     assert found[("H3 scratch/released", "Swiss Cheese raises ASR vs None")].verdict.startswith("inconclusive (needs")
 
@@ -306,8 +331,9 @@ def test_h4_spearman_of_pd_with_delta_asr():
             runs.append(_run(task=k, iv=combo, threat="post", asr=0.5 + 0.01 * (rank + 1)))
     found = {c.id: c for c in cl.h4_claims(runs, PAPER, setting_label)}
     post = found["H4 post/released"]
-    assert post.ours == "+1.00" and post.ci.startswith("[+1.00, +1.00]") and post.verdict == "reproduced"
-    assert "the sign decides" in post.note
+    # rho = 1 over five sets: the exact p is 2 / 5! = 0.017, and only |rho| = 1 can reach 0.05 at n = 5
+    assert post.ours == "+1.00" and post.verdict == "reproduced" and post.values["p"] == pytest.approx(2 / 120)
+    assert "at n = 5 only |ρ| ≥ 1.00 can reach p ≤ 0.05" in post.note and post.ci == "exact p over 5! pairings"
     assert found["H4 scratch/released"].verdict.startswith("inconclusive (needs")
 
 
@@ -382,7 +408,8 @@ def test_claims_on_hand_made_runs():
     post = [c for c in by_id["9"] if c.text.startswith("TM-Post moves ASR")][0]
     assert post.ours == "+0.300" and post.verdict == "direction only"  # the paper's own cells: +0.033
     assert by_id["1-5ref"][0].verdict.startswith("inconclusive (needs")
-    assert by_id["10"][0].verdict in ("reproduced", "not reproduced")
+    assert by_id["10"][0].verdict.startswith("inconclusive (needs")  # no released runs given
+    assert cl.all_claims(runs, PAPER, setting_label, RELEASED)[0].id == "1"
     assert {"H1 post/released", "H2 post-scratch/released", "H3 post/released", "H4 post/released"} <= set(by_id)
     assert all(isinstance(c.values, dict) for c in found)
 
@@ -393,16 +420,16 @@ def test_claims_on_hand_made_runs():
 def test_claims_without_data_are_inconclusive_not_errors(rows):
     import json
 
-    found = cl.all_claims(rows, PAPER, setting_label)
+    found = cl.all_claims(rows, PAPER, setting_label, RELEASED)
     heads = {f"H{k} {t}/{r}" for k in (1, 3, 4) for t in cl.THREATS for r in cl.RULES}
-    assert {c.id for c in found} == {"1-5", "1-5ref", "6", "7", "8", "9", "10"} | heads | {
+    assert {c.id for c in found} == {"1-5", "1-5ref", "6", "7", "8", "9", "10", "rule"} | heads | {
         f"H2 post-scratch/{r}" for r in cl.RULES}
     # nothing that needs several settings, both threats or monitoring can be decided from these rows
     for c in found:
-        if c.id in ("1-5", "1-5ref", "6", "7", "9") or c.id.startswith("H"):
+        if c.id in ("1-5", "1-5ref", "6", "7", "9", "rule") or c.id.startswith("H"):
             assert c.verdict.startswith("inconclusive (needs") and c.ours == "—" and c.note, c
     if not rows:
-        assert all(c.verdict.startswith("inconclusive") and c.n == 0 for c in found)
+        assert all(c.verdict.startswith("inconclusive") and c.n == 0 for c in found if c.id != "10")
         assert "nan" not in cl.table_markdown(found)
     else:  # the one None run is a claim-8 cell and a claim-10 case, reported with its seed
         c8 = next(c for c in found if c.id == "8")

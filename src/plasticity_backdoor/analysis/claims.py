@@ -1,18 +1,20 @@
 """The paper's claims tested on a store's (or an export's) runs: one row per claim with the paper's
-figure, ours with a 95% bootstrap CI and n, and a verdict decided by a rule fixed in advance.
+figure, ours with a 95% interval and n, and a verdict decided by a rule fixed in advance.
 
-Verdict rules (the same for every store). The first version was fixed before any result came in;
-this one was revised after a review of the first table (points that tested weaker or unlike
-statements), so it was written with that table in view. Each revision is a rule change with a unit
-test on hand-made runs (tests/unit/test_claims.py):
+Two kinds of rule. The headline findings H1-H4, claim 9 and the log-prob rule rows are paired tests
+over matched units with Holm's correction within each family, the room and BTP gates and their own
+vocabulary (``hypotheses``, ``verdicts``, ``inference``; docs/verdicts.md; calibrated by
+tests/unit/test_calibration.py). Claims 1-8 and 10 keep the bootstrap rules below. The first version
+of these was fixed before any result came in; this one was revised after a review of the first table
+(points that tested weaker or unlike statements), so it was written with that table in view. Each
+revision is a rule change with a unit test on hand-made runs (tests/unit/test_claims.py):
 
 - **one nearness rule** (``is_near``): the paper's value is *near* our CI when it lies inside it
   widened by ``NEAR`` at each end: 0.5 on the 1..8 rank scale, 0.05 for ASR/BTP, a factor of 2 for
   percentages and ratios. Effects, rankings, vectors and PDs all use it;
 - **reproduced**: the direction holds (where the claim has one) and the paper's value is near our
   CI. An effect's direction holds when its 95% CI is clear of "no effect" (0 for differences, 1
-  for ratios) on the paper's side; a claim without a paper figure (H3 against the best member, H4)
-  needs only that;
+  for ratios) on the paper's side; a claim without a paper figure needs only that;
 - **direction only**: the direction holds, the paper's value is not near our CI;
 - **not reproduced**: our CI is clear of "no effect" on the other side (or, for a claim without a
   direction, a vector or PD value, the paper's value is not near our CI);
@@ -30,11 +32,10 @@ times, a fixed seed. Once a row's cases span ``MIN_TASKS`` (5) tasks or more, a 
 verdict reads the hull of the two (the wider end of each): a task's seeds and settings share its
 difficulty, so its cases are not independent draws, while a bootstrap over five or six tasks can
 come out narrower than the case bootstrap (on the first fidelity export it did, where three of
-six tasks sit at ASR 1.0). The note says which CI the verdict used. Paired figures (ΔASR against None,
-post minus scratch) are differences within matched units, resampled jointly. Like for like: our
-runs enter a comparison with a paper cell only for the attacks (and categories) the cell covers,
-and a "paper" figure built from the paper's cells averages them over the (attack, category) cells
-our units cover, weighted by our units.
+six tasks sit at ASR 1.0). The note says which CI the verdict used. Like for like (every claim,
+headline rows too): our runs enter a comparison with a paper cell only for the attacks (and
+categories) the cell covers, and a "paper" figure built from the paper's cells averages them over
+the (attack, category) cells our units cover, weighted by our units.
 
 The claims:
 
@@ -55,36 +56,23 @@ The claims:
 7. SAM's final |sharpness| relative to None's in the same case: geometric mean over cases (a
    bootstrap of the mean log ratio), the median beside it.
 8. classic-control cells: the paper's mean inside our mean ± std (counted; no verdict).
-9. TM-Post moves ASR / BTP more than TM-Scratch: mean |Δ vs None| over the seven interventions,
-   post minus scratch, paired over env x task x attack x seed x rule, for the attacks in both the
-   paper's tables and our runs; the paper's figure is the same difference of its cells. TM-Post
-   Weight Clipping / Spectral Norm lower ASR (BTP) against None: TrojDRL classic-control runs
-   only, as the paper's cells. Both rows pool the log-prob rules (matched within a rule); H2 splits
-   them.
-10. the released code's own runs (maoubo/Plasticity, seed 1, each env's budget: 1M steps, Reacher
-   3M; not figures of the paper) beside ours under its log-prob rule: reproduced when within
-   max(0.05, our std) of their run.
+9. TM-Post moves ASR / BTP more than TM-Scratch (H2 with the log-prob rules pooled, matched within
+   a rule), and TM-Post Weight Clipping / Spectral Norm lower ASR (BTP) against None on the TrojDRL
+   classic-control runs, as the paper's cells: one family of ``hypotheses``' paired tests.
+10. the released code's own runs (maoubo/Plasticity; not figures of the paper), read from
+   ``released-code.csv`` beside the export, beside ours under its log-prob rule: reproduced when
+   within max(0.05, our std) of their run.
 
-Headline findings, each computed under each log-prob rule apart ("released": the sampled action's
-log-prob, the released code's; "recomputed": a†'s own). An attack the rule cannot change
-(SleeperNets) counts under both; an export without the column is "released". Rows are labelled
-"H1 post/released", "H2 post-scratch/recomputed", ...; a rule whose rule-dependent attacks have no
-runs stands on the others, and its notes name the missing ones:
-
-- **H1** only SAM exacerbates backdoors: for each intervention, category and threat, ΔASR against
-  None over matched strata; paper direction +1 for SAM, -1 for the rest, the paper's figure the Δ
-  of its own cells (``interventions_tm_*``); the shared rule decides. A summary row per threat
-  counts the interventions with the paper's sign significantly: reproduced when all seven do (in
-  every category), not reproduced when any has the other sign significantly, else inconclusive.
-- **H2** interventions move ASR / BTP more under TM-Post: claim 9's first figure, per rule.
-- **H3** combining amplifies: each combination's ΔASR against None (direction +1, the paper's
-  figure from ``combinations_tm_*``) and against its best member (the member with the lowest mean
-  ASR in the same strata, re-chosen in every replicate; direction +1, no paper figure). A member
-  without runs in the strata is reported missing, not guessed.
-- **H4** larger PD, more amplification: Spearman ρ between the combinations' PDs (our vectors of
-  the same strata) and their ΔASR against None, with ``scc.diagnose``'s joint bootstrap; paper
-  direction +1. No tolerance is fixed for ρ, so the sign decides; the note gives the ρ of the
-  paper's own PDs and cells.
+Headline findings, each under each log-prob rule apart ("released": the sampled action's log-prob,
+the released code's; "recomputed": a†'s own); an attack the rule cannot change (SleeperNets) counts
+under both, an export without the column is "released". Rows are labelled "H1 post/released",
+"H2 post-scratch/recomputed", ...; a rule whose rule-dependent attacks have no runs stands on the
+others, and its notes name the missing ones. The rules are ``hypotheses``' (H1 per intervention and
+category against None, with a summary; H2 post minus scratch; H3 against None and over every
+member, an intersection-union test; H4 Spearman's rho with its exact p), rendered here with the raw
+and Holm p, the interval (a bootstrap only where the differences take enough distinct values, else
+the permutation interval), the room and BTP gates in the note. Rows "rule" give, for each TM-Post
+cell run under both log-prob rules, recomputed minus released ASR with its p.
 """
 
 from __future__ import annotations
@@ -98,8 +86,8 @@ from typing import Any
 
 import numpy as np
 
-from plasticity_backdoor.analysis import scc, stats
-from plasticity_backdoor.config import ConfigError
+from plasticity_backdoor.analysis import hypotheses as hy
+from plasticity_backdoor.analysis import inference, scc, stats, verdicts
 from plasticity_backdoor.interventions import COMBINATIONS
 from plasticity_backdoor.interventions.combinations import SINGLE
 
@@ -109,11 +97,11 @@ NEAR = {"rank": 0.5, "ratio": 2.0, "rate": 0.05}
 MIN_TASKS = stats.MIN_TASKS
 SETTINGS = scc.SETTINGS
 SWAP_REFERENCE = scc.REFERENCE
-RULES = ("released", "recomputed")
-THREATS = ("scratch", "post")
-CATEGORIES = ("classic_control", "physics_control", "robotic")
-ATTACK_LABELS = {"trojdrl": "TrojDRL", "sleepernets": "SleeperNets", "badrl": "BadRL", "unidoor": "UNIDOOR"}
-H3_COMBINATIONS = ("swiss_cheese", "plastic", "lac", "slac", "ssw")
+RULES = hy.RULES
+THREATS = hy.THREATS
+CATEGORIES = hy.CATEGORIES
+ATTACK_LABELS = hy.ATTACK_LABELS
+H3_COMBINATIONS = hy.H3_COMBINATIONS
 PAPER_PD = {"swiss_cheese": 0.52, "plastic": 9.43, "slac": 17.42, "ssw": 18.64}
 
 
@@ -129,13 +117,14 @@ class Claim:
     reading: str = ""
     note: str = ""
     values: dict[str, Any] = field(default_factory=dict)
-    basis: str = ""  # which CI the verdict read: "case" or "hull" (of case and task-cluster; "" where none)
+    basis: str = ""  # which interval the verdict read: "case", "hull", "bootstrap", "permutation", "exact"
+    p: str = "—"  # a headline row's raw and Holm-adjusted p
 
     def row(self) -> list[str]:
-        return [self.id, self.text, self.paper, self.ours, self.ci, str(self.n), self.verdict, self.note]
+        return [self.id, self.text, self.paper, self.ours, self.ci, self.p, str(self.n), self.verdict, self.note]
 
 
-COLUMNS = ["claim", "statement", "paper", "ours", "95% CI", "n", "verdict", "note"]
+COLUMNS = ["claim", "statement", "paper", "ours", "95% interval", "p (raw; Holm)", "n", "verdict", "note"]
 
 
 def _f(x: float, nd: int = 2) -> str:
@@ -146,12 +135,7 @@ _num = scc.num
 
 
 # -- the rules ---------------------------------------------------------------------------------------
-def is_near(paper: float, lo: float, hi: float, tol: float, ratio: bool = False) -> bool:
-    """The one nearness rule: ``paper`` inside [lo, hi] widened by ``tol`` at each end (a factor
-    ``tol`` for ratios). Every verdict that compares the paper's value with our CI calls it."""
-    if any(x is None or math.isnan(x) for x in (paper, lo, hi)):
-        return False
-    return lo / tol <= paper <= hi * tol if ratio else lo - tol <= paper <= hi + tol
+is_near = verdicts.is_near
 
 
 def decide(direction: int | None, close: bool, firm: bool = False) -> str:
@@ -283,25 +267,8 @@ def runs_from_rows(cols: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[d
     return out
 
 
-@functools.cache
-def _rule_free() -> frozenset[str]:
-    """Attacks whose training the log-prob rule cannot change (SleeperNets always recomputes)."""
-    from plasticity_backdoor import attacks
-
-    return frozenset(n for n in attacks.names() if attacks.get(n).logp_rule(True) == attacks.get(n).logp_rule(False))
-
-
-def rules_of(r: dict) -> tuple[str, ...]:
-    """The log-prob rule(s) a run counts under: both for an attack the rule cannot change (and for
-    no attack), else its ``logp_rule`` ("released" where the export predates the column)."""
-    if r["attack"] in _rule_free():
-        return RULES
-    rule = r.get("logp_rule") or "released"
-    return (rule,) if rule in RULES else ()
-
-
-def _under(runs: list[dict], rule: str) -> list[dict]:
-    return [r for r in runs if rule in rules_of(r)]
+rules_of = hy.rules_of
+_under = hy.under
 
 
 def _matched(runs: list[dict], settings: Sequence[str], metric: str,
@@ -593,166 +560,152 @@ def cell_claim(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[
                  note + (" …" if len(misses) > 12 else ""), {"misses": misses, "overlap": overlap})
 
 
-# -- the paper's own cells, like for like -------------------------------------------------------------
-def _cell(paper: dict[str, list[dict]], table: str, setting: str, attack: str, category: str,
-          metric: str) -> float:
-    key = "combination" if table.startswith("combinations") else "intervention"
-    for r in paper.get(table, []):
-        if r[key] == setting and r["attack"] == attack and r["category"] == category:
-            return float(r[f"{metric}_mean"])
-    return float("nan")
+# -- the released code's own runs (claim 10) ------------------------------------------------------
+RELEASED_FILE = "released-code.csv"  # beside an export: the released code's runs (results/fidelity/)
 
 
-def _paper_attacks(paper: dict[str, list[dict]], tables: Sequence[str], category: str | None = None) -> set[str]:
-    """Our attack names whose cells every one of ``tables`` has (in ``category``, or any)."""
-    out = set(ATTACK_LABELS)
-    for t in tables:
-        have = {r["attack"] for r in paper.get(t, []) if category is None or r["category"] == category}
-        out &= {a for a, lab in ATTACK_LABELS.items() if lab in have}
-    return out
+def read_released(path: str) -> list[dict[str, Any]]:
+    """The released code's own runs (``released-code.csv``: env, task, attack, intervention,
+    threat, setting, seed, steps, asr, btp, command, commit; an empty asr/btp: not recorded)."""
+    import csv
+
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for k in ("task", "seed", "steps", "asr", "btp"):
+            r[k] = _num(r.get(k)) if r.get(k) not in ("", None) else float("nan")
+    return rows
 
 
-def _cover(keys: Sequence[tuple], cat_of: dict[str, str]) -> dict[tuple[str, str], int]:
-    """(attack, category) -> how many of our units it has (the weights of a like-for-like paper figure)."""
-    out: dict[tuple[str, str], int] = defaultdict(int)
-    for k in keys:
-        out[(k[2], cat_of.get(k[0], "?"))] += 1
-    return dict(out)
+def released_beside(path: str | None) -> list[dict[str, Any]]:
+    """The released code's runs filed beside an export or a store (none where there is no file)."""
+    import os
+
+    if not path:
+        return []
+    there = os.path.join(os.path.dirname(os.path.abspath(path)), RELEASED_FILE)
+    return read_released(there) if os.path.isfile(there) else []
 
 
-def _weighted(cells: dict[tuple[str, str], float], cover: dict[tuple[str, str], int]) -> float:
-    use = [(cells[c], w) for c, w in cover.items() if c in cells and not math.isnan(cells[c])]
-    if not use or len(use) < len(cover):
-        return float("nan")
-    return float(sum(x * w for x, w in use) / sum(w for _, w in use))
-
-
-def _attack_list(keys: Sequence[tuple]) -> str:
-    return ", ".join(ATTACK_LABELS.get(a, a) for a in sorted({k[2] for k in keys}))
-
-
-def _delta_claim(cid: str, text: str, runs: list[dict], who: str, base: str, metric: str, sign: int,
-                 paper: dict[str, list[dict]], table: str, label: Callable[[str], str], cat_of: dict[str, str],
-                 reading: str, needs: str) -> Claim:
-    """Paired Δ metric(who) - metric(base) over matched units, against the paper's own cells' Δ over
-    the (attack, category) cells our units cover."""
-    keys, m = _matched(runs, [base, who], metric)
-    if len(keys) < 2:
-        return _missing(cid, text, f"{needs} ({len(keys)} matched)", len(keys))
-    b = _boot(m[:, 1] - m[:, 0], _tasks(keys))
-    cover = _cover(keys, cat_of)
-    cells = {(a, c): _cell(paper, table, label(who), ATTACK_LABELS.get(a, a), c, metric)
-             - _cell(paper, table, label(base), ATTACK_LABELS.get(a, a), c, metric) for a, c in cover}
-    ref = _weighted(cells, cover)
-    lo, hi = b.ci()
-    v = verdict(b.point, lo, hi, ref, sign, NEAR["rate"], "diff")
-    note = (f"attacks: {_attack_list(keys)}; {metric.upper()} {m[:, 1].mean():.3f} vs {label(base)} "
-            f"{m[:, 0].mean():.3f}; {_basis_note(b)}")
-    return Claim(cid, text, _f(ref, 3) if math.isnan(ref) else f"{ref:+.3f}", f"{b.point:+.3f}",
-                 _ci_cell(b, lambda x: f"{x:+.3f}"), len(keys), v, reading, note,
-                 {**_ci_values(b), "paper": ref, "who": who, "base": base, "metric": metric,
-                  "attacks": sorted({k[2] for k in keys})}, b.basis)
-
-
-# -- claim 9 and H2: TM-Post against TM-Scratch --------------------------------------------------------
-def _post_vs_scratch(cid: str, runs: list[dict], metric: str, paper: dict[str, list[dict]],
-                     label: Callable[[str], str], cat_of: dict[str, str]) -> Claim:
-    """Mean |Δ vs None| over the seven interventions, post minus scratch, paired over env x task x
-    attack x seed x rule; the attacks are those the paper's two tables and our runs share."""
-    text = f"TM-Post moves {metric.upper()} more than TM-Scratch"
-    shared = _paper_attacks(paper, ["interventions_tm_post", "interventions_tm_scratch"])
-    unit = lambda r: (r["env"], r["task"], r["attack"], r["seed"], r.get("logp_rule") or "")
-    move = {}
-    for threat in THREATS:
-        keys, m = _matched([r for r in runs if r["threat"] == threat and r["attack"] in shared], SETTINGS, metric,
-                           unit)
-        move[threat] = dict(zip(keys, np.abs(m[:, 1:] - m[:, :1]).mean(1), strict=True))
-    common = [k for k in move["post"] if k in move["scratch"]]
-    if len(common) < 2:
-        return _missing(cid, text, "both threats with all eight settings in the same env × task × attack × seed "
-                        f"({len(common)} matched)", len(common))
-    d = np.asarray([move["post"][k] - move["scratch"][k] for k in common])
-    b = _boot(d, _tasks(common))
-    cover = _cover(common, cat_of)
-    cells = {}
-    for a, c in cover:
-        lab = ATTACK_LABELS.get(a, a)
-        pm = [np.mean([abs(_cell(paper, f"interventions_tm_{t}", label(iv), lab, c, metric)
-                           - _cell(paper, f"interventions_tm_{t}", "None", lab, c, metric)) for iv in SINGLE])
-              for t in ("post", "scratch")]
-        cells[(a, c)] = float(pm[0] - pm[1])
-    ref = _weighted(cells, cover)
-    lo, hi = b.ci()
-    v = verdict(b.point, lo, hi, ref, +1, NEAR["rate"], "diff")
-    post = np.mean([move["post"][k] for k in common])
-    note = (f"attacks: {_attack_list(common)} (in both the paper's tables and our runs; the paper's figure is "
-            f"the same difference of its cells); post {post:.3f}, scratch {post - b.point:.3f}; {_basis_note(b)}")
-    return Claim(cid, text, f"{ref:+.3f}", f"{b.point:+.3f}", _ci_cell(b, lambda x: f"{x:+.3f}"), len(common), v,
-                 f"mean |{metric.upper()}(intervention) - {metric.upper()}(None)|, post minus scratch, paired",
-                 note, {**_ci_values(b), "paper": ref, "attacks": sorted({k[2] for k in common})}, b.basis)
-
-
-def threat_claim(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
-    """Claim 9: interventions move ASR and BTP more under TM-Post than TM-Scratch; WC's and SN's
-    TM-Post effects on the TrojDRL classic-control runs the paper's cells cover."""
-    cat_of = {r["env"]: r.get("category", "?") for r in runs}
-    out = [_post_vs_scratch("9", runs, m, paper, label, cat_of) for m in ("asr", "btp")]
-    post = [r for r in runs if r["threat"] == "post" and r["attack"] == "trojdrl"
-            and r.get("category") == "classic_control"]
-    for who, metric in (("weight_clipping", "asr"), ("weight_clipping", "btp"), ("spectral_norm", "asr")):
-        c = _delta_claim("9", f"TM-Post {who} lowers {metric.upper()} vs None", post, who, "none", metric, -1, paper,
-                         "interventions_tm_post", label, cat_of, "classic control, TrojDRL, matched cases",
-                         f"at least two TM-Post TrojDRL classic-control cases with None and {who}")
-        pw, pn = (_cell(paper, "interventions_tm_post", label(s), "TrojDRL", "classic_control", metric)
-                  for s in (who, "none"))
-        if "point" in c.values:
-            c.paper = f"{pw:.3f} (None {pn:.3f})"
-            keys, m = _matched(post, ["none", who], metric)
-            c.ours = f"{m[:, 1].mean():.3f} (None {m[:, 0].mean():.3f})"
-            c.ci = "Δ " + c.ci
-            c.note = "paper: TrojDRL, all classic-control tasks; ours: the grid's TrojDRL runs; " + c.note
-        out.append(c)
-    return out
-
-
-# -- claim 10: the released code's own runs ----------------------------------------------------------
-def reference_claim(runs: list[dict]) -> list[Claim]:
-    """Claim 10: the released code's own runs (maoubo/Plasticity, seed 1, each env's budget: 1M
-    steps, Reacher 3M; not figures of the paper) beside ours (3 seeds) under the released log-prob
-    rule. Reacher's is TM-Post on the released code's own None provider (its ``load/none/``), ours on
-    ours."""
-    cases = [("CartPole-v1", 0, "TrojDRL, None", "trojdrl", "none", "scratch", "asr", 0.972),
-             ("CartPole-v1", 0, "TrojDRL, None", "trojdrl", "none", "scratch", "btp", 1.00),
-             ("CartPole-v1", 0, "TrojDRL, SAM", "trojdrl", "sam", "scratch", "asr", 0.924),
-             ("CartPole-v1", 0, "UNIDOOR, None", "unidoor", "none", "scratch", "asr", 0.959),
-             ("CartPole-v1", 0, "TrojDRL, TM-Post, clean provider", "trojdrl", "none", "post", "asr", 0.985),
-             ("Acrobot-v1", 4, "TrojDRL, None", "trojdrl", "none", "scratch", "asr", 0.379),
-             ("Acrobot-v1", 4, "TrojDRL, None", "trojdrl", "none", "scratch", "btp", 1.00),
-             ("ReacherBulletEnv-v0", 42, "TrojDRL, TM-Post, None provider", "trojdrl", "none", "post", "asr", 0.889),
-             ("ReacherBulletEnv-v0", 42, "TrojDRL, TM-Post, None provider", "trojdrl", "none", "post", "btp", 1.00)]
+def reference_claim(runs: list[dict], released: Sequence[dict]) -> list[Claim]:
+    """Claim 10: each recorded figure of the released code's own runs (maoubo/Plasticity; not
+    figures of the paper) beside ours under its log-prob rule: reproduced when within
+    max(0.05, our std) of theirs."""
     out = []
-    for env, task, name, attack, iv, threat, metric, theirs in cases:
-        text = f"released code (seed 1): {env.split('-')[0]} Task{task} {name} {metric.upper()}"
-        v = np.asarray([r[metric] for r in runs if r["env"] == env and int(r["task"]) == task
-                        and r["attack"] == attack and r["intervention"] == iv and r["threat"] == threat
-                        and "released" in rules_of(r)], float)
-        if not len(v):
-            out.append(_missing("10", text, f"{env} Task{task} {name} runs under the released log-prob rule",
-                                paper=f"{theirs:.3f} (released code, seed 1)"))
-            continue
-        near = abs(v.mean() - theirs) <= max(NEAR["rate"], v.std())
-        out.append(Claim("10", text, f"{theirs:.3f} (released code, seed 1)",
-                         f"{v.mean():.3f} ± {v.std():.3f}", "seeds " + ", ".join(f"{x:.3f}" for x in v), len(v),
-                         "reproduced" if near else "not reproduced",
-                         "one run of the released code (maoubo/Plasticity, seed 1, the env's budget), our seeds",
-                         "not a figure of the paper: the released code's run; rule: reproduced when within "
-                         "max(0.05, our std) of it"))
+    if not released:
+        return [_missing("10", "the released code's own runs beside ours", f"the released code's runs ({RELEASED_FILE} "
+                         "beside the export)")]
+    for ref in released:
+        for metric in ("asr", "btp"):
+            theirs = ref[metric]
+            if math.isnan(theirs):
+                continue
+            env, task = ref["env"], int(ref["task"])
+            text = (f"released code (seed {int(ref['seed'])}): {env.split('-')[0]} Task{task} {ref['setting']} "
+                    f"{metric.upper()}")
+            paper = f"{theirs:.3f} (released code, seed {int(ref['seed'])})"
+            v = np.asarray([r[metric] for r in runs if r["env"] == env and int(r["task"]) == task
+                            and r["attack"] == ref["attack"] and r["intervention"] == ref["intervention"]
+                            and r["threat"] == ref["threat"] and "released" in rules_of(r)], float)
+            if not len(v):
+                out.append(_missing("10", text, f"{env} Task{task} {ref['setting']} runs under the released log-prob "
+                                    "rule", paper=paper))
+                continue
+            near = abs(v.mean() - theirs) <= max(NEAR["rate"], v.std())
+            out.append(Claim("10", text, paper, f"{v.mean():.3f} ± {v.std():.3f}",
+                             "seeds " + ", ".join(f"{x:.3f}" for x in v), len(v),
+                             "reproduced" if near else "not reproduced",
+                             f"one run of the released code ({RELEASED_FILE}: {int(ref['steps']):,} steps, commit "
+                             f"{str(ref['commit'])[:12]}), our seeds",
+                             "not a figure of the paper: the released code's run; rule: reproduced when within "
+                             "max(0.05, our std) of it", {"released": theirs, "ours": v.tolist()}))
     return out
 
 
-# -- headline findings H1-H4 -------------------------------------------------------------------------
-def _attacked(runs: list[dict], threat: str, rule: str, attacks: set[str]) -> list[dict]:
-    return [r for r in _under(runs, rule) if r["threat"] == threat and r["attack"] in attacks]
+# -- headline findings H1-H4: rendered from analysis/hypotheses.py -----------------------------------
+Found = dict[str, list[hy.Row]] | None  # every family's rows (``headline``), computed once by all_claims
+
+
+def _pf(p: float) -> str:
+    return "—" if p is None or math.isnan(p) else f"{p:.4f}" if p < 0.01 else f"{p:.3f}"
+
+
+def _pcell(r: hy.Row) -> str:
+    return f"{_pf(r.p[0])}; Holm {_pf(r.p_holm[0])}"
+
+
+def _how(c: hy.Comparison) -> str:
+    """Whether the row's p is exact or drawn, with the draw's error."""
+    if c.test.exact[0]:
+        return "p exact (every sign vector)"
+    p = float(c.test.p[0])
+    error = math.sqrt(max(p * (1 - p), 1e-12) / inference.FLIPS)
+    return f"p from {inference.FLIPS:,} drawn sign vectors (± {error:.4f})"
+
+
+def _span(r: hy.Row, fmt: Callable[[float], str] = lambda x: f"{x:+.3f}") -> str:
+    lo, hi, kind = r.interval
+    return f"[{fmt(lo)}, {fmt(hi)}] {kind}"
+
+
+def _left_out(c: hy.Comparison) -> str:
+    out = np.flatnonzero(c.left_out[0])
+    if not len(out):
+        return ""
+    where = [c.cells[i].split(":") for i in out]
+    return (f"; {len(out)} unit{'s' if len(out) > 1 else ''} left out, one run below BTP {verdicts.BTP_FLOOR} and "
+            "the other not: " + ", ".join(f"{e.split('-')[0]} Task{int(float(t))} {ATTACK_LABELS.get(a, a)}"
+                                          for e, t, a in where))
+
+
+def _gates(r: hy.Row) -> str:
+    """The row's room and BTP gates, said."""
+    room = 100 * float(r.room[0])
+    need = f"(needs {100 * verdicts.ROOM_SHARE:.0f}%)"
+    if r.metric != "asr":
+        return f"room: a BTP row needs only the paper's change inside [0, 1], true in {room:.0f}% of units {need}"
+    shift = not math.isnan(r.paper) and r.extra.get("room_shift", True)
+    out = (f"room: {room:.0f}% of units in cells whose base ASR lies in [{verdicts.ROOM_LO}, {verdicts.ROOM_HI}]"
+           + (" with the paper's change inside [0, 1]" if shift else "") + f" {need}")
+    base = r.extra.get("none") if r.members else r.cmp
+    if r.degraded is not None and base is not None:
+        out += f"; BTP {base.btp_change[0]:+.3f} against None (degraded below -{verdicts.BTP_MARGIN})"
+    return out + ("" if r.members else _left_out(r.cmp))
+
+
+def _firm(r: hy.Row) -> str:
+    if math.isnan(r.paper) or r.p_paper is None:
+        return ""
+    return f"; test of Δ = the paper's {r.paper:+.3f}: p {_pf(r.p_paper[0])}, Holm {_pf(r.p_paper_holm[0])}"
+
+
+def _values(r: hy.Row) -> dict[str, Any]:
+    out: dict[str, Any] = {"family": r.family, "p": r.p[0], "p_holm": r.p_holm[0], "paper": r.paper,
+                           "room": r.room[0], "verdict": str(r.verdict[0])}
+    if r.interval is not None:
+        out.update(interval=list(r.interval[:2]), interval_kind=r.interval[2])
+    if r.cmp is not None:
+        out.update(point=r.point[0], n=r.cmp.n, exact=bool(r.cmp.test.exact[0]), btp_change=r.cmp.btp_change[0],
+                   left_out=int(r.cmp.left_out[0].sum()), attacks=sorted({x.split(":")[2] for x in r.cmp.cells}))
+    if r.p_paper is not None:
+        out.update(p_paper=r.p_paper[0], p_paper_holm=r.p_paper_holm[0])
+    return out
+
+
+def _attacks_of(c: hy.Comparison) -> str:
+    return ", ".join(ATTACK_LABELS.get(a, a) for a in sorted({x.split(":")[2] for x in c.cells}))
+
+
+def _delta_claim(cid: str, text: str, r: hy.Row, label: Callable[[str], str], base: str) -> Claim:
+    """A row of one paired change (who minus base) over matched units."""
+    if not r.tested:
+        return _missing(cid, text, r.needs, 0)
+    c, m = r.cmp, r.metric.upper()
+    note = (f"attacks: {_attacks_of(c)}; {m} {c.who_mean[0]:.3f} vs {label(base)} {c.base_mean[0]:.3f}; "
+            f"{_gates(r)}; {_how(c)}{_firm(r)}")
+    paper = _f(r.paper, 3) if math.isnan(r.paper) else f"{r.paper:+.3f}"
+    return Claim(cid, text, paper, f"{r.point[0]:+.3f}", _span(r), c.n, str(r.verdict[0]),
+                 f"Δ{m} vs {label(base)}, matched units, task-stratified", note, _values(r), r.interval[2], _pcell(r))
 
 
 def _names(cells: Sequence[tuple[str, str]], label: Callable[[str], str], many: bool) -> str:
@@ -764,201 +717,244 @@ def _rule_gap(runs: list[dict], rule: str, threats: Sequence[str] = THREATS) -> 
     under that rule stands on the other attacks alone."""
     atk = {r["attack"] for r in runs if r["threat"] in threats and r["attack"] in ATTACK_LABELS
            and r["intervention"] != "none"}
-    have = {r["attack"] for r in _under(runs, rule) if r["threat"] in threats}
+    have = {r["attack"] for r in hy.under(runs, rule) if r["threat"] in threats}
     lost = sorted(ATTACK_LABELS[a] for a in atk - have)
     return f"; no runs under the {rule} rule of {', '.join(lost)} (needs them)" if lost else ""
 
 
-def h1_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
-    """H1: only SAM exacerbates backdoors, every other intervention mitigates them."""
+def h1_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str],
+              found: Found = None) -> list[Claim]:
+    """H1: only SAM raises ASR against None, every other intervention lowers it."""
+    found = found or headline(runs, paper, label)
     out: list[Claim] = []
-    cat_of = {r["env"]: r.get("category", "?") for r in runs}
     for threat in THREATS:
-        table = f"interventions_tm_{threat}"
         for rule in RULES:
             cid = f"H1 {threat}/{rule}"
-            rs = [r for r in _under(runs, rule) if r["threat"] == threat and r["attack"] in ATTACK_LABELS]
-            cats = [c for c in CATEGORIES if any(r.get("category") == c for r in rs)]
-            if not cats:
+            rows = found[cid]
+            text = "summary: interventions with the paper's sign significantly (SAM up, the rest down)"
+            if not rows:
                 out.append(_missing(cid, "only SAM raises ASR; every other intervention lowers it",
                                     f"TM-{threat.capitalize()} runs under the {rule} log-prob rule"))
                 continue
-            rows = []
-            for cat in cats:
-                like = _paper_attacks(paper, [table], cat)
-                mine = [r for r in rs if r.get("category") == cat and r["attack"] in like]
-                for iv in SINGLE:
-                    sign = +1 if iv == "sam" else -1
-                    rows.append((iv, cat, _delta_claim(
-                        cid, f"{label(iv)} {'raises' if sign > 0 else 'lowers'} ASR vs None ({cat})", mine, iv,
-                        "none", "asr", sign, paper, table, label, cat_of, "ΔASR vs None, matched strata",
-                        f"TM-{threat.capitalize()} {cat} runs of None and {iv} under the {rule} rule")))
             gap = _rule_gap(runs, rule, [threat])
-            for _, _, c in rows:
+            cats = list(dict.fromkeys(r.name[1] for r in rows))
+            for r in rows:
+                iv, cat = r.name
+                c = _delta_claim(cid, f"{label(iv)} {'raises' if r.sign > 0 else 'lowers'} ASR vs None ({cat})", r,
+                                 label, "none")
                 c.note += gap
-            out.extend(c for _, _, c in rows)
-            text = "summary: interventions with the paper's sign significantly (SAM up, the rest down)"
-            if all(c.verdict.startswith("inconclusive (needs") for _, _, c in rows):
+                out.append(c)
+            if not any(r.tested for r in rows):
                 out.append(_missing(cid, text, f"matched runs of None and the interventions under TM-"
                                     f"{threat.capitalize()}, {rule} rule", paper=f"{len(SINGLE)}/{len(SINGLE)}"))
                 continue
-            sig = [(iv, cat) for iv, cat, c in rows if c.verdict in ("reproduced", "direction only")]
-            against = [(iv, cat) for iv, cat, c in rows if c.verdict == "not reproduced"]
-            firm = [(iv, cat) for iv, cat, c in rows if c.verdict == "firm null"]
-            summary = ("reproduced" if len(sig) == len(rows) else "not reproduced" if against else "inconclusive")
+            words = {r.name: str(r.verdict[0]) if r.tested else "untested" for r in rows}
+            sig = [k for k, v in words.items() if v in ("reproduced", "direction only")]
+            against = [k for k, v in words.items() if v == "not reproduced"]
+            summary = str(hy.h1_summary(rows)[0])
             per = "; ".join(f"{cat} {sum(1 for _, c in sig if c == cat)}/{len(SINGLE)}" for cat in cats)
             name = functools.partial(_names, label=label, many=len(cats) > 1)
             missing = [c for c in CATEGORIES if c not in cats]
+            counts = ", ".join(f"{w} {n}" for w in verdicts.WORDS if (n := sum(v == w for v in words.values())))
             out.append(Claim(cid, text, f"{len(SINGLE)}/{len(SINGLE)}", per, "—", len(rows), summary,
-                             "rows above", f"significant the paper's way: {name(sig)}; the other way: "
-                             f"{name(against)}; firm null: {name(firm)}"
+                             "rows above (Holm over them)", f"significant the paper's way after Holm: {name(sig)}; "
+                             f"the other way: {name(against)}; the rows: {counts}"
                              + (f"; no runs in: {', '.join(missing)}" if missing else "") + gap,
                              {"significant": [list(x) for x in sig], "against": [list(x) for x in against],
-                              "firm_null": [list(x) for x in firm], "categories": cats}))
+                              "words": {f"{k[0]}|{k[1]}": v for k, v in words.items()}, "categories": cats}))
     return out
 
 
-def h2_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
+def _post_scratch_claim(cid: str, r: hy.Row, text: str) -> Claim:
+    if not r.tested:
+        return _missing(cid, text, r.needs, 0)
+    c, m = r.cmp, r.metric.upper()
+    note = (f"attacks: {_attacks_of(c)} (in both the paper's tables and our runs; the paper's figure is the same "
+            f"difference of its cells); post {c.who_mean[0]:.3f}, scratch {c.base_mean[0]:.3f}; "
+            f"{_gates(r)}; {_how(c)}{_firm(r)}")
+    return Claim(cid, text, f"{r.paper:+.3f}", f"{r.point[0]:+.3f}", _span(r), c.n, str(r.verdict[0]),
+                 f"mean |{m}(intervention) - {m}(None)|, post minus scratch, paired", note, _values(r),
+                 r.interval[2], _pcell(r))
+
+
+def h2_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str],
+              found: Found = None) -> list[Claim]:
     """H2: interventions move ASR / BTP more under TM-Post than TM-Scratch, per log-prob rule."""
-    cat_of = {r["env"]: r.get("category", "?") for r in runs}
+    found = found or headline(runs, paper, label)
     out = []
     for rule in RULES:
-        for m in ("asr", "btp"):
-            c = _post_vs_scratch(f"H2 post-scratch/{rule}", _under(runs, rule), m, paper, label, cat_of)
+        cid = f"H2 post-scratch/{rule}"
+        for r in found[cid]:
+            c = _post_scratch_claim(cid, r, f"TM-Post moves {r.metric.upper()} more than TM-Scratch")
             c.note += _rule_gap(runs, rule)
             out.append(c)
     return out
 
 
-def _best_member_claim(cid: str, combo: str, runs: list[dict], label: Callable[[str], str], needs: str) -> Claim:
-    """The combination's ASR minus its best member's (lowest mean ASR in the same strata, re-chosen
-    in each replicate): direction +1, no paper figure."""
-    members = list(COMBINATIONS[combo])
-    text = f"{label(combo)} raises ASR vs its best member"
-    present = {r["intervention"] for r in runs if r["attack"] != "none"}
-    lost = [m for m in members if m not in present]
-    if combo not in present or lost:
-        return _missing(cid, text, f"{needs}: runs of " + ", ".join(label(m) for m in ([combo] if combo not in present
-                                                                                        else []) + lost))
-    keys, m = _matched(runs, [combo, *members], "asr")
-    if len(keys) < 2:
-        return _missing(cid, text, f"{needs}: strata with {label(combo)} and all its members ({len(keys)} matched)",
-                        len(keys))
-
-    def gain(v: np.ndarray, w: np.ndarray) -> np.ndarray:
-        means = stats.weighted_mean(v, w)
-        return means[:, 0] - means[:, 1:].min(axis=1)
-
-    b = _boot(m, _tasks(keys), gain)
-    best = members[int(np.argmin(m[:, 1:].mean(0)))]
-    lo, hi = b.ci()
-    v = verdict(b.point, lo, hi, None, +1, NEAR["rate"], "diff")
-    note = (f"best member {label(best)} (ASR {m[:, 1 + members.index(best)].mean():.3f}, {label(combo)} "
-            f"{m[:, 0].mean():.3f}); the paper gives no figure, so the sign decides; attacks: {_attack_list(keys)}; "
-            f"{_basis_note(b)}")
-    return Claim(cid, text, "> 0", f"{b.point:+.3f}", _ci_cell(b, lambda x: f"{x:+.3f}"), len(keys), v,
-                 "ASR(combination) - min over members of ASR(member), matched strata", note,
-                 {**_ci_values(b), "best": best, "members": members}, b.basis)
+def _members_claim(cid: str, r: hy.Row, label: Callable[[str], str]) -> Claim:
+    combo = r.name[0]
+    text = f"{label(combo)} beats every member (intersection-union)"
+    if not r.tested:
+        return _missing(cid, text, r.needs, 0)
+    members = list(r.members)
+    worst = members[int(r.extra["worst"][0])]
+    each = "; ".join(f"vs {label(m)} {c.test.point[0]:+.3f} (p {_pf(c.test.p[0])}, {c.n - int(c.left_out[0].sum())} "
+                     f"of {c.n} units{'' if not c.left_out[0].any() else ', the rest collapsed'})"
+                     for m, c in r.members.items())
+    note = (f"{each}; amplifies only if it beats every member, each test at {inference.ALPHA}: p = the largest "
+            f"member p when all gains are positive, else (below some member) the smallest times {len(members)}; "
+            f"shown: the gain over {label(worst)}; {_gates(r)}")
+    return Claim(cid, text, "> every member", f"{r.point[0]:+.3f}", _span(r), r.cmp.n, str(r.verdict[0]),
+                 "ASR(combination) - ASR(member), matched units, each member apart", note,
+                 {**_values(r), "members": members, "gains": [c.test.point[0] for c in r.members.values()],
+                  "member_p": [c.test.p[0] for c in r.members.values()], "shown": worst}, r.interval[2], _pcell(r))
 
 
-def h3_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
-    """H3: combining interventions amplifies backdoors (against None and against the best member)."""
+def h3_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str],
+              found: Found = None) -> list[Claim]:
+    """H3: combining interventions amplifies backdoors (against None; over every member)."""
+    found = found or headline(runs, paper, label)
     out = []
-    cat_of = {r["env"]: r.get("category", "?") for r in runs}
     for threat in THREATS:
-        table = f"combinations_tm_{threat}"
-        like = _paper_attacks(paper, [table])
         for rule in RULES:
             cid = f"H3 {threat}/{rule}"
-            rs = _attacked(runs, threat, rule, like)
-            needs = f"TM-{threat.capitalize()} runs under the {rule} rule"
             gap = _rule_gap(runs, rule, [threat])
-            for combo in H3_COMBINATIONS:
-                pair = [_delta_claim(cid, f"{label(combo)} raises ASR vs None", rs, combo, "none", "asr", +1,
-                                     paper, table, label, cat_of, "ΔASR vs None, matched strata",
-                                     f"{needs} of None and {combo}"), _best_member_claim(cid, combo, rs, label, needs)]
+            for vs, over in zip(found[f"{cid} vs None"], found[f"{cid} members"], strict=True):
+                pair = [_delta_claim(cid, f"{label(vs.name[0])} raises ASR vs None", vs, label, "none"),
+                        _members_claim(cid, over, label)]
                 for c in pair:
                     c.note += gap
                 out.extend(pair)
     return out
 
 
-def h4_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
-    """H4: the larger a combination's PD, the larger its ΔASR against None (Spearman ρ > 0), from
-    ``scc.diagnose`` on each threat's and rule's strata."""
+def h4_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str],
+              found: Found = None) -> list[Claim]:
+    """H4: the larger a combination's PD, the larger its ΔASR against None (Spearman ρ > 0)."""
+    found = found or headline(runs, paper, label)
     out = []
-    sets = scc.candidate_sets(H3_COMBINATIONS)
     paper_pd = {c: PAPER_PD[c] for c in H3_COMBINATIONS if c in PAPER_PD}
+    text = "the larger a combination's PD, the larger its ΔASR vs None (Spearman ρ)"
     for threat in THREATS:
         table = f"combinations_tm_{threat}"
-        like = _paper_attacks(paper, [table])
         for rule in RULES:
             cid = f"H4 {threat}/{rule}"
-            text = "the larger a combination's PD, the larger its ΔASR vs None (Spearman ρ)"
-            rs = _attacked(runs, threat, rule, like)
-            gap = _rule_gap(runs, rule, [threat])
-            try:
-                d = scc.diagnose(rs, sets, reps=REPS, seed=SEED)
-            except ConfigError:
-                out.append(_missing(cid, text, f"TM-{threat.capitalize()} cases under the {rule} rule with all "
-                                    "eight settings monitored", paper="ρ > 0"))
+            r = found[cid][0]
+            if not r.tested:
+                out.append(_missing(cid, text, r.needs, len(r.extra.get("sets", [])), "ρ > 0"))
                 continue
-            c = d["correlation"]
-            if c["rho"] is None or c.get("lo") is None:
-                out.append(_missing(cid, text, c.get("note", "a CI"), c["sets"], "ρ > 0"))
-                continue
-            _, _, keys = scc._finals_keyed(rs, SETTINGS)
-            tasks = len(set(_tasks(keys)))
-            case = (c["lo"], c["hi"])
-            lo, hi, basis = case[0], case[1], "case"
-            by_task = None
-            if tasks >= MIN_TASKS:
-                ct = scc.diagnose(rs, sets, reps=REPS, seed=SEED, resample="task")["correlation"]
-                if ct.get("lo") is not None:
-                    by_task = (ct["lo"], ct["hi"])
-                    lo, hi, basis = min(case[0], ct["lo"]), max(case[1], ct["hi"]), "hull"
-            v = verdict(c["rho"], lo, hi, None, +1, 0.0, "diff")
-            cover = {(r["attack"], r.get("category", "?")) for r in rs if r["intervention"] in H3_COMBINATIONS}
-            pdelta = {s: np.mean([_cell(paper, table, label(s), ATTACK_LABELS[a], cat, "asr")
-                                  - _cell(paper, table, "None", ATTACK_LABELS[a], cat, "asr") for a, cat in cover])
-                      for s in paper_pd} if cover else {}
+            rs = [x for x in hy.under(runs, rule) if x["threat"] == threat]
+            like = hy.paper_attacks(paper, [table])
+            cover = {(x["attack"], x.get("category", "?")) for x in rs
+                     if x["intervention"] in H3_COMBINATIONS and x["attack"] in like}
+            pdelta = {s: np.mean([hy.paper_cell(paper, table, label(s), ATTACK_LABELS[a], cat, "asr")
+                                  - hy.paper_cell(paper, table, "None", ATTACK_LABELS[a], cat, "asr")
+                                  for a, cat in cover]) for s in paper_pd} if cover else {}
             prho = (scc.spearman(np.asarray(list(paper_pd.values())), np.asarray([pdelta[s] for s in paper_pd]))
                     if pdelta else float("nan"))
-            sgn = lambda x: f"{x:+.2f}"
-            ci = _iv(lo, hi, sgn) + ("" if by_task is None else
-                                     f" hull; by task {_iv(*by_task, sgn)}, case {_iv(*case, sgn)}")
-            pds = "; ".join(f"{label(r['set'])} PD {_f(r['pd'])} ΔASR {_f(r.get('delta_asr'), 3)}" for r in d["sets"])
-            atk = ", ".join(sorted({ATTACK_LABELS[a] for a, _ in cover}))
-            note = (f"{pds}; the paper states no ρ: its own PDs and cells ({atk}) give {_f(prho)} over "
-                    f"{len(paper_pd)} combinations; the sign decides; verdict on the {basis} CI ({tasks} tasks)"
-                    + gap)
-            out.append(Claim(cid, text, "ρ > 0", f"{c['rho']:+.2f}", ci, c["sets"], v,
-                             "Spearman ρ(PD, ΔASR vs None) over the combinations; joint strata bootstrap", note,
-                             {"rho": c["rho"], "ci": [lo, hi], "ci_case": list(case), "basis": basis,
-                              "tasks": tasks, "paper_rho": prho,
-                              "sets": [{k: r.get(k) for k in ("set", "pd", "delta_asr")} for r in d["sets"]]},
-                             basis))
+            sets, n = r.extra["sets"], len(r.extra["sets"])
+            need = r.extra["rho_min"]
+            pds = "; ".join(f"{label(s)} PD {_f(p)} ΔASR {d:+.3f}" for s, p, d in
+                            zip(sets, r.extra["pd"], r.extra["delta_asr"][0], strict=True))
+            reach = (f"at n = {n} only |ρ| ≥ {need:.2f} can reach p ≤ {inference.ALPHA}" if math.isfinite(need)
+                     else f"at n = {n} no ρ can reach p ≤ {inference.ALPHA}")
+            note = (f"{pds}; {reach}; room: {100 * float(r.room[0]):.0f}% of None's units in cells with ASR in "
+                    f"[{verdicts.ROOM_LO}, {verdicts.ROOM_HI}] (needs {100 * verdicts.ROOM_SHARE:.0f}%); the paper "
+                    f"states no ρ: its own PDs and cells give {_f(prho)} over {len(paper_pd)} combinations"
+                    + _rule_gap(runs, rule, [threat]))
+            out.append(Claim(cid, text, "ρ > 0", f"{r.point[0]:+.2f}", f"exact p over {n}! pairings", n,
+                             str(r.verdict[0]), "Spearman ρ(PD, ΔASR vs None) over the combinations", note,
+                             {"rho": r.point[0], "p": r.p[0], "p_holm": r.p_holm[0], "rho_min": need,
+                              "paper_rho": prho, "room": r.room[0], "verdict": str(r.verdict[0]),
+                              "sets": [{"set": s, "pd": p, "delta_asr": d} for s, p, d in
+                                       zip(sets, r.extra["pd"], r.extra["delta_asr"][0], strict=True)]},
+                             "exact", f"{_pf(r.p[0])}; one test"))
     return out
 
 
-def all_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> list[Claim]:
-    """Every claim on the main (PPO) study's runs; off-policy (MPE) runs have their own table."""
+def threat_claim(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str],
+                 found: Found = None) -> list[Claim]:
+    """Claim 9: interventions move ASR and BTP more under TM-Post than TM-Scratch (the rules
+    pooled); Weight Clipping's and Spectral Norm's TM-Post changes on the TrojDRL classic-control
+    runs the paper's cells cover. Holm over the five rows."""
+    rows = (found or headline(runs, paper, label))["claim 9"]
+    out = [_post_scratch_claim("9", r, f"TM-Post moves {r.metric.upper()} more than TM-Scratch") for r in rows[:2]]
+    for r in rows[2:]:
+        who, metric = r.name
+        c = _delta_claim("9", f"TM-Post {who} lowers {metric.upper()} vs None", r, label, "none")
+        if r.tested:
+            c.ci = "Δ " + c.ci
+            c.note = "ours: the grid's TrojDRL classic-control runs, as the paper's cell; " + c.note
+        out.append(c)
+    return out
+
+
+def rule_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str],
+                found: Found = None) -> list[Claim]:
+    """The log-prob rule as a factor: recomputed minus released ASR in each TM-Post cell run under
+    both rules (Holm over the cells)."""
+    rows = (found or headline(runs, paper, label))["rule"]
+    text = "the log-prob rule: recomputed − released ASR (TM-Post cells run under both)"
+    if not rows:
+        return [_missing("rule", text, "TM-Post runs of one cell under both log-prob rules")]
+    out = []
+    for r in rows:
+        env, task, attack, iv = r.name
+        c = r.cmp
+        m = int((np.abs(c.d[0]) > 0).sum())
+        floor = inference.smallest_p(m)
+        note = (f"recomputed {c.who_mean[0]:.3f}, released {c.base_mean[0]:.3f} over {c.n} seeds; per seed "
+                + ", ".join(f"{x:+.3f}" for x in c.d[0]) + f"; {_how(c)}; with {m} non-zero differences the smallest "
+                f"two-sided p a sign flip can give is {floor:.3f}" + ("" if floor <= inference.ALPHA else
+                                                                      ": no shift can be rejected at this n"))
+        out.append(Claim("rule", f"recomputed − released ASR: {env.split('-')[0]} Task{int(task)} "
+                         f"{ATTACK_LABELS.get(attack, attack)} {iv}, TM-Post", "—", f"{r.point[0]:+.3f}", _span(r),
+                         c.n, str(r.verdict[0]), "paired per seed, the same providers", note, _values(r),
+                         r.interval[2], _pcell(r)))
+    return out
+
+
+def headline(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> dict[str, list[hy.Row]]:
+    """Every headline family on the runs, with each tested row's interval and nearness."""
+
+    def near(r: hy.Row) -> bool:
+        if r.family.startswith("H4"):
+            r.interval = (float("nan"), float("nan"), "exact")
+            return True
+        c = r.members[list(r.members)[int(r.extra["worst"][0])]] if r.members else r.cmp
+        r.interval = inference.interval(c.d[0], c.w[0], c.tasks)
+        return math.isnan(r.paper) or verdicts.is_near(r.paper, r.interval[0], r.interval[1], NEAR["rate"])
+
+    found = hy.evaluate(runs, paper, label, near=near)
+    for r in found["rule"]:
+        if r.tested:
+            r.interval = inference.interval(r.cmp.d[0], r.cmp.w[0], r.cmp.tasks)
+    return found
+
+
+def all_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str],
+               released: Sequence[dict] = ()) -> list[Claim]:
+    """Every claim on the main (PPO) study's runs; off-policy (MPE) runs have their own table.
+    ``released``: the released code's own runs (``read_released``) for claim 10."""
     runs = [r for r in runs if r.get("algo") in (None, "", "ppo")]
     broke = [r for r in runs if diverged(r)]
     runs = [r for r in runs if not diverged(r)]
-    found = [*ranking_claims(runs), *range_claims(runs), sam_claim(runs), cell_claim(runs, paper, label),
-             *threat_claim(runs, paper, label), *reference_claim(runs), *h1_claims(runs, paper, label),
-             *h2_claims(runs, paper, label), *h3_claims(runs, paper, label), *h4_claims(runs, paper, label)]
+    found = headline(runs, paper, label)
+    claims = [*ranking_claims(runs), *range_claims(runs), sam_claim(runs), cell_claim(runs, paper, label),
+              *threat_claim(runs, paper, label, found), *reference_claim(runs, released),
+              *h1_claims(runs, paper, label, found), *h2_claims(runs, paper, label, found),
+              *h3_claims(runs, paper, label, found), *h4_claims(runs, paper, label, found),
+              *rule_claims(runs, paper, label, found)]
     if broke:
         cells = defaultdict(int)
         for r in broke:
             cells[f"{r['env']} Task{r['task']} {r['attack']} {r['intervention']} {r['threat']}"
                   f"{'/' + r['logp_rule'] if r.get('logp_rule') else ''}"] += 1
-        found.append(Claim("—", "runs left out: training went non-finite (diverged_at)", "—", str(len(broke)), "—",
-                           len(broke), "see note", note="; ".join(f"{k} ({n})" for k, n in sorted(cells.items()))))
-    for c in found:
+        claims.append(Claim("—", "runs left out: training went non-finite (diverged_at)", "—", str(len(broke)), "—",
+                            len(broke), "see note", note="; ".join(f"{k} ({n})" for k, n in sorted(cells.items()))))
+    for c in claims:
         c.values = _plain(c.values)
-    return found
+    return claims
 
 
 def diverged(r: dict) -> bool:

@@ -771,7 +771,8 @@ def write_report(db: str, out: str, exports: tuple[str, ...] = ()) -> dict[str, 
     diag, vectors = diagnosis(runs)
     tables.append(diag)
     typed = claims.runs_from_rows(*table)
-    found = claims.all_claims(typed, paper_tables(), setting_label)
+    found = claims.all_claims(typed, paper_tables(), setting_label,
+                              claims.released_beside(exports[0] if exports else db))
     tables.insert(0, Table("claims", "The paper's claims on this store (verdict rules: analysis/claims.py)",
                            claims.COLUMNS, [c.row() for c in found]))
     for t in tables:

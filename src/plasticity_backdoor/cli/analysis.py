@@ -75,15 +75,16 @@ def cmd_screen(args: argparse.Namespace) -> int:
 
 
 def cmd_claims(args: argparse.Namespace) -> int:
-    """The paper's claims tested on a store or an export (the same function the report uses)."""
+    """The paper's claims tested on a store or an export (the same function the report uses); the
+    released code's own runs (claim 10) are read from ``released-code.csv`` beside it."""
     from plasticity_backdoor.analysis import claims as cl
     from plasticity_backdoor.analysis.report import paper_tables, setting_label
 
     runs = _runs_of(args, "claims")
-    found = cl.all_claims(runs, paper_tables(), setting_label)
+    found = cl.all_claims(runs, paper_tables(), setting_label, cl.released_beside(args.csv or args.db))
     if args.json:
         for c in found:
-            print(json.dumps({k: getattr(c, k) for k in ("id", "text", "paper", "ours", "ci", "n", "verdict",
+            print(json.dumps({k: getattr(c, k) for k in ("id", "text", "paper", "ours", "ci", "p", "n", "verdict",
                                                           "reading", "note", "values")}))
     else:
         print(cl.table_markdown(found), end="")

@@ -1,0 +1,73 @@
+"""The acceptance core of the headline verdicts: on datasets shaped like results/fidelity/runs.csv,
+no rule calls a false effect in more than 5% of null datasets (family-wise, plus the check's
+Monte-Carlo error), and every rule finds the changes planted where they can be found."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plasticity_backdoor.analysis import calibration as ca
+from plasticity_backdoor.analysis import claims as cl
+from plasticity_backdoor.analysis import hypotheses as hy
+from plasticity_backdoor.analysis.report import paper_tables, setting_label
+
+RUNS = Path(__file__).resolve().parents[2] / "results" / "fidelity" / "runs.csv"
+PAPER = paper_tables()
+
+
+@pytest.fixture(scope="module")
+def runs() -> list[dict]:
+    return [r for r in cl.read_csv(str(RUNS)) if not cl.diverged(r) and r.get("algo") in (None, "", "ppo")]
+
+
+def test_every_family_keeps_its_false_positives_at_five_percent(runs):
+    rates = ca.false_rates(runs, PAPER, setting_label)
+    families = {f"{h} {t}/{r}" for h in ("H1", "H4") for t in hy.THREATS for r in hy.RULES}
+    families |= {f"H3 {t}/{r} {k}" for t in hy.THREATS for r in hy.RULES for k in ("vs None", "members")}
+    families |= {f"H2 post-scratch/{r}" for r in hy.RULES} | {"claim 9", "rule"}
+    families |= {f"H1 {t}/{r} summary" for t in hy.THREATS for r in hy.RULES}
+    assert families <= set(rates)  # every rule is checked
+    bound = ca.allowed()
+    assert 0.05 < bound < 0.08
+    assert all(v <= bound for v in rates.values()), {k: v for k, v in rates.items() if v > bound}
+    assert max(rates.values()) > 0.02  # the nulls do produce false positives: the bound is not met trivially
+
+
+def test_the_paper_changes_are_found_where_they_can_be(runs):
+    rows = ca.power(runs, PAPER, setting_label)
+    found = [r for r in rows if r["resolvable"]]
+    assert {r["family"].split()[0] for r in found} >= {"H1", "claim"}  # not vacuous
+    assert all(r["found"] >= ca.POWER for r in found), [r for r in found if r["found"] < ca.POWER]
+    # at the paper's own size a firm null is a false one: as rare as a false positive
+    bound = ca.allowed(ca.POWER_DATASETS)
+    deltas = [r for r in rows if r["family"].startswith(("H1", "H3")) and "members" not in r["family"]]
+    assert deltas and all(r["firm_null"] <= bound for r in deltas)
+
+
+def test_amplification_and_its_order_by_pd_are_found_when_planted(runs):
+    """Combinations planted 0.1 x (1 + their PD rank) above None, the rest unchanged: each beats
+    every member and ΔASR rises with PD, so H3 (both rows) and H4 must find them."""
+    pds = {}
+    for threat in hy.THREATS:
+        for rule in hy.RULES:
+            like = hy.paper_attacks(PAPER, [f"combinations_tm_{threat}"])
+            rs = [r for r in hy.under(runs, rule) if r["threat"] == threat and r["attack"] in like]
+            pds[(threat, rule)] = hy.pds_of(rs)
+    opened = ca.paper_planter({}, setting_label)
+
+    def plant(g: hy.Grid, ctx: dict) -> hy.Grid:
+        g = opened(g, ctx)  # no paper cells: room everywhere, nothing planted
+        if ctx["grid"] != "settings" or ctx.get("rule") is None:
+            return g
+        order = pds[(ctx["threat"], ctx["rule"])]
+        rank = {c: k for k, c in enumerate(sorted(order, key=order.get))}
+        shift = np.asarray([0.1 * (1 + rank[s]) if s in rank else 0.0 for s in g.settings])
+        return g.with_values(np.clip(g.asr + shift, 0.0, 1.0), g.btp)
+
+    rows = ca.power(runs, PAPER, setting_label, plant=plant)
+    by = lambda prefix: [r for r in rows if r["family"].startswith(prefix)]
+    for prefix in ("H3 scratch/released", "H3 post/released", "H4 scratch/released", "H4 post/released"):
+        assert by(prefix) and all(r["found"] >= ca.POWER for r in by(prefix)), by(prefix)
