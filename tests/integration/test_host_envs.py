@@ -10,6 +10,7 @@ import pytest
 
 from plasticity_backdoor import registry
 from plasticity_backdoor.cli import main
+from plasticity_backdoor.config import ConfigError
 from plasticity_backdoor.envs.host_envs import HostVecEnv
 
 
@@ -59,9 +60,12 @@ def test_mirrored_copies_step_once_and_repeat_the_outputs():
     two.close()
 
 
-def test_env_processes_split_the_envs_and_give_what_one_process_gives():
+@pytest.mark.parametrize("handoff", ["blocking", "spin"])
+def test_env_processes_split_the_envs_and_give_what_one_process_gives(handoff, monkeypatch):
     """Three env processes, each stepping a contiguous slice of the 2 x 3 envs, reset and step
-    them exactly as one process stepping all (same seeds, same places), episode ends included."""
+    them exactly as one process stepping all (same seeds, same places), episode ends included,
+    whether the processes wait for each other on the pipe or spinning."""
+    monkeypatch.setenv("PBD_ENV_HANDOFF", handoff)
     spec = dataclasses.replace(registry.env_spec("LunarLander-v3"), max_episode_steps=7)
     one, three = HostVecEnv(spec, 3, [11, 40], workers=1), HostVecEnv(spec, 3, [11, 40], workers=3)
     assert (one.workers, three.workers) == (1, 3)
@@ -91,3 +95,14 @@ def test_a_lone_host_env_seed_equals_its_lane_in_a_wider_batch():
     for k in ("asr", "btp", "score_inactive", "score_active", "train_return_final", "poisoned_steps",
               "params_digest"):
         assert alone[k] == pair[k], k
+
+
+def test_env_workers_give_each_process_a_slice_worth_its_hand_off(monkeypatch):
+    from plasticity_backdoor.envs import host_envs
+
+    monkeypatch.delenv("PBD_ENV_WORKERS", raising=False)
+    monkeypatch.setattr(host_envs.os, "cpu_count", lambda: 4)
+    assert [host_envs.env_workers(n) for n in (1, 6, 8, 16, 24, 100)] == [1, 1, 1, 2, 3, 4]
+    monkeypatch.setenv("PBD_ENV_HANDOFF", "sideways")
+    with pytest.raises(ConfigError, match="PBD_ENV_HANDOFF"):
+        host_envs.handoff()

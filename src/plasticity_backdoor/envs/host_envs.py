@@ -181,18 +181,14 @@ class _Shared:
             off += (-off) % 8
         self.name = self.shm.name
 
-    def wait(self, index: int, want: int, alive=None, spin_s: float = 0.05, polite: bool = False) -> None:
-        """Spin until ``ctrl[index] == want``, then poll with sleeps growing from 0.2 to 5 ms.
-        ``polite``: yield the core on every spin (more processes than cores: a spinning waiter would
-        hold the core the process it waits for needs)."""
+    def wait(self, index: int, want: int, alive=None, spin_s: float = 0.05) -> None:
+        """Spin until ``ctrl[index] == want``, then poll with sleeps growing from 0.2 to 5 ms."""
         import time
 
         ctrl = self.view["ctrl"]
         start = time.perf_counter()
         nap = 2e-4
         while ctrl[index] != want:
-            if polite:
-                os.sched_yield()
             if time.perf_counter() - start > spin_s:
                 time.sleep(nap)
                 nap = min(2 * nap, IDLE_NAP_S)
@@ -212,11 +208,13 @@ IDLE_NAP_S = 0.005  # the longest sleep of an idle waiter: the first step after 
 def _serve(conn, args) -> None:
     """The env process: owns the simulators, steps them on request through the shared block and
     answers reset/close on the pipe (no pickles cross after start-up), so the simulator keeps a core
-    and its caches to itself."""
+    and its caches to itself. ``blocking``: each step is asked and answered on the pipe as well, and
+    both sides sleep in the kernel while they wait (more processes than cores: a spinning waiter
+    would hold the core the process it waits for needs)."""
     import os
     import time
 
-    env_id, family, max_steps, total, act_dtype, act_shape, polite = args
+    env_id, family, max_steps, total, act_dtype, act_shape, blocking = args
     quiet = os.open(os.devnull, os.O_WRONLY)  # PyBullet's C code prints a line per env it builds
     os.dup2(quiet, 1)
     local = _Local(env_id, family, max_steps, total)
@@ -227,18 +225,33 @@ def _serve(conn, args) -> None:
     v, ctrl = ch.view, ch.view["ctrl"]
     served, idle_since = int(ctrl[0]), time.perf_counter()
     nap = 2e-4
+
+    def step() -> None:
+        nonlocal served
+        out = local.step(v["action"].reshape(act_shape))
+        for key, x in zip(("obs", "reward", "terminated", "truncated", "final"), out, strict=True):
+            v[key][...] = x.reshape(v[key].shape)
+        served += 1
+        ctrl[1] = served
+
+    while blocking:
+        msg = conn.recv_bytes()
+        if msg == b"S":
+            step()
+            conn.send_bytes(b"D")
+        elif msg[:1] == b"R":
+            conn.send_bytes(local.reset(np.frombuffer(msg[1:], np.int64).tolist()).tobytes())
+        else:
+            local.close()
+            ch.close(unlink=False)
+            conn.send_bytes(b"ok")
+            return
     while True:
         if ctrl[0] != served:
             nap = 2e-4
-            out = local.step(v["action"].reshape(act_shape))
-            for key, x in zip(("obs", "reward", "terminated", "truncated", "final"), out, strict=True):
-                v[key][...] = x.reshape(v[key].shape)
-            served += 1
-            ctrl[1] = served
+            step()
             idle_since = time.perf_counter()
             continue
-        if polite:
-            os.sched_yield()
         if conn.poll(0):
             msg = conn.recv_bytes()
             if msg[:1] == b"R":
@@ -256,18 +269,19 @@ def _serve(conn, args) -> None:
 
 
 class _Process:
-    """The same envs in a child process, stepped through shared memory. ``polite``: its waits yield
-    the core (set when env processes and the trainer outnumber the cores)."""
+    """The same envs in a child process, stepped through shared memory. ``blocking``: each step is
+    also signalled on the pipe and both sides wait in the kernel (set when env processes and the
+    trainer outnumber the cores: spinning there starves the process being waited for)."""
 
     def __init__(self, env_id: str, family: str, max_steps: int, total: int, act_dtype, act_shape,
-                 polite: bool = False) -> None:
+                 blocking: bool = False) -> None:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")  # never fork a process that runs XLA threads
         self.conn, child = ctx.Pipe()
-        self.polite = polite
+        self.blocking = blocking
         self.proc = ctx.Process(target=_serve, args=(child, (env_id, family, max_steps, total,
-                                                             np.dtype(act_dtype).str, act_shape, polite)),
+                                                             np.dtype(act_dtype).str, act_shape, blocking)),
                                 daemon=True)
         self.proc.start()
         child.close()
@@ -290,9 +304,17 @@ class _Process:
         v["action"][...] = np.asarray(flat).reshape(v["action"].shape)
         self.asked += 1
         v["ctrl"][0] = self.asked
+        if self.blocking:
+            self.conn.send_bytes(b"S")
 
     def receive(self) -> tuple[np.ndarray, ...]:
-        self.ch.wait(1, self.asked, self.proc.is_alive, polite=self.polite)
+        if self.blocking:
+            try:
+                self.conn.recv_bytes()
+            except (EOFError, OSError):
+                raise RuntimeError("the env process died") from None
+        else:
+            self.ch.wait(1, self.asked, self.proc.is_alive)
         v = self.ch.view
         return tuple(v[k].copy() for k in ("obs", "reward", "terminated", "truncated", "final"))
 
@@ -317,12 +339,12 @@ class _Workers:
                  workers: int) -> None:
         bounds = np.linspace(0, total, workers + 1).round().astype(int)
         self.slices = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
-        polite = len(self.slices) + 1 > (os.cpu_count() or 1)
+        blocking = handoff() == "blocking"
         self.procs: list[_Process] = []
         try:
             for a, b in self.slices:
                 self.procs.append(_Process(env_id, family, max_steps, b - a, act_dtype, (b - a,) + act_shape[1:],
-                                           polite))
+                                           blocking))
         except BaseException:
             self.close()
             raise
@@ -344,10 +366,29 @@ class _Workers:
             p.close()
 
 
+def handoff() -> str:
+    """How the trainer and its env processes wait for each other: "blocking" (default) on the pipe,
+    each side asleep in the kernel, or "spin" on the shared counters. Spinning, even yielding the
+    core, starves the process being waited for whenever the trainer's XLA threads and the env
+    processes want the same cores; measured on 2 cores (`pbd bench --env E --lanes 3 --env-workers
+    1,2`, docs/performance.md), blocking was as fast or faster in every case: Half Cheetah 2,005
+    against 1,849 env steps/s with one env process and 1,740 against 414 with two, Lunar Lander
+    20,610 against 18,201 and 23,810 against 3,570. PBD_ENV_HANDOFF=spin|blocking forces the choice."""
+    flag = os.environ.get("PBD_ENV_HANDOFF", "blocking")
+    if flag not in ("spin", "blocking"):
+        raise ConfigError(f"PBD_ENV_HANDOFF={flag!r}: give blocking (default) or spin")
+    return flag
+
+
+MIN_SLICE = 8  # fewer envs than this per env process don't pay for its hand-off (see env_workers)
+
+
 def env_workers(total: int) -> int:
-    """How many env processes step ``total`` envs: PBD_ENV_WORKERS, else one per core (at most one
-    per env). With as many env processes as cores the trainer's own work shares a core with one of
-    them; ``pbd bench --env LunarLander-v3 --env-workers 1,2,auto`` measures the choice."""
+    """How many env processes step ``total`` envs: PBD_ENV_WORKERS, else one per core, each with at
+    least ``MIN_SLICE`` envs (one process for fewer). Measured on 2 cores with blocking hand-offs:
+    Lunar Lander's 24 envs ran 23,810 env steps/s in two processes against 20,610 in one, Half
+    Cheetah's 6 envs 2,524 in two against 2,710 in one; ``pbd bench --env E --env-workers 1,2,auto``
+    measures the choice on another machine."""
     flag = os.environ.get("PBD_ENV_WORKERS", "")
     if flag:
         try:
@@ -357,7 +398,7 @@ def env_workers(total: int) -> int:
         if n < 1:
             raise ConfigError(f"PBD_ENV_WORKERS={flag!r}: give a whole number >= 1")
         return min(n, total)
-    return max(1, min(os.cpu_count() or 1, total))
+    return max(1, min(os.cpu_count() or 1, total // MIN_SLICE))
 
 
 def default_process() -> bool:
@@ -401,7 +442,7 @@ class HostVecEnv:
         elif workers > 1:
             self._env = _Workers(*args, self._act_dtype, self._act_shape, workers)
         else:
-            self._env = _Process(*args, self._act_dtype, self._act_shape)
+            self._env = _Process(*args, self._act_dtype, self._act_shape, handoff() == "blocking")
         if tuple(self._env.obs_shape) != (spec.obs_dim,):
             self.close()
             raise ConfigError(f"{spec.id}: observations have shape {self._env.obs_shape}, envs.toml says "
