@@ -53,6 +53,7 @@ nav:
       - Studies and stores: studies.md
       - "Long studies: checkpoints, ledgers, preemption": long-studies.md
       - Report and claims: report.md
+      - How verdicts are reached: verdicts.md
       - Attacks: attacks.md
       - Interventions: interventions.md
       - What is measured: metrics.md

@@ -3,8 +3,9 @@
 # headline grid), export one CSV of them and of the first part's published export (its store
 # survives only as results/fidelity/runs.csv; the merged CSV keeps those runs), write the report
 # (tables and claims over every run, figures from the stores' series), the claims table and the SCC
-# diagnosis, and print the supporting figures FINDINGS.md cites (rewrite FINDINGS.md from them by
-# hand). Run from the repository root with the environment active; it trains nothing, and the
+# diagnosis, regenerate FINDINGS.md's generated parts (the headline table and its prose, the robotic
+# TM-Post table, the log-prob rule: scripts/findings_headline.py) and print the supporting figures
+# the rest of FINDINGS.md cites (rewrite that rest from them by hand). Run from the repository root with the environment active; it trains nothing, and the
 # stores may still be growing (it publishes what they hold now).
 #
 #   bash scripts/fidelity_publish.sh [runs/headline-a.sqlite runs/headline-b.sqlite ...]
@@ -24,6 +25,7 @@ merged=$tmp/headline.sqlite
 pbd merge "${stores[@]}" --into "$merged"
 pbd study status --db "$merged" | head -1
 pbd export --db "$merged" --csv "$tmp/first.csv" --out "$out/runs.csv"
+[ -f "$out/released-code.csv" ] || cp results/fidelity/released-code.csv "$out/"  # claim 10 reads it
 rm -rf "$out/report"
 pbd report --db "$merged" --csv "$out/runs.csv" --out "$out/report"
 pbd claims --csv "$out/runs.csv" > "$out/claims.md"
@@ -42,6 +44,10 @@ n=$(($(wc -l < "$out/runs.csv") - 1))
   echo
   pbd diagnose --csv "$out/runs.csv" --placement reference
 } > "$out/diagnosis.md"
+if [ -f "$out/FINDINGS.md" ]; then
+  python scripts/findings_headline.py --csv "$out/runs.csv" --findings "$out/FINDINGS.md" --write
+fi
 python scripts/fidelity_findings.py --csv "$out/runs.csv"
 rm -rf "$tmp"
-echo "published $n runs into $out (the claims: $out/claims.md); now rewrite $out/FINDINGS.md from them"
+echo "published $n runs into $out (the claims: $out/claims.md; FINDINGS.md's generated parts rewritten);" \
+     "now rewrite the rest of $out/FINDINGS.md from them"

@@ -1,0 +1,306 @@
+"""The generated parts of results/fidelity/FINDINGS.md: the headline table with its prose, the
+robotic TM-Post table and the log-prob rule, every number from the computation `pbd claims` makes
+(analysis/claims.py over analysis/hypotheses.py) on the committed export and the released code's
+runs beside it:
+
+    python scripts/findings_headline.py --write   # rewrite the parts between the markers
+    python scripts/findings_headline.py --check   # exit 1 where FINDINGS.md differs (the test runs this)
+
+A part sits between ``<!-- generated: NAME -->`` and ``<!-- end generated: NAME -->``; the text
+outside the markers is written by hand and carries no figure of these parts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from collections import defaultdict
+from collections.abc import Callable
+
+import numpy as np
+
+from plasticity_backdoor.analysis import claims as cl
+from plasticity_backdoor.analysis import inference, verdicts
+from plasticity_backdoor.analysis.report import paper_tables, setting_label
+
+CSV = "results/fidelity/runs.csv"
+FINDINGS = "results/fidelity/FINDINGS.md"
+MARK = re.compile(r"(<!-- generated: (\w+) -->\n)(.*?)(<!-- end generated: \2 -->)", re.S)
+THREAT = {"scratch": "TM-Scratch", "post": "TM-Post"}
+ROBOTIC_COLUMNS = ["seed", "ASR, released rule", "ASR, recomputed rule", "BTP (both)",
+                   "clean provider's ASR under the trigger (`release_asr`)",
+                   "provider's stale log-ratio at release (`release_stale_logratio`)",
+                   "stale log-ratio at the end of training (`stale_logratio`), released / recomputed"]
+RULE_COLUMNS = ["cell", "recomputed − released ASR", "interval", "p (raw; Holm)", "seeds", "verdict"]
+SIGNIFICANT = ("reproduced", "direction only", "not reproduced")
+
+HEADLINE = """\
+The H rows of `pbd claims --csv {csv}`, family by family (each row of a family in `claims.md`). A
+row is a paired test over matched units (env × task × attack × threat × seed × log-prob rule), its
+p Holm-adjusted within the family; the words and their gates are those of `docs/verdicts.md`.
+
+| | family | paper | ours (significant rows: change, raw p; Holm p) | units | verdict | why |
+|---|---|---|---|---|---|---|
+{table}
+
+{tested} H1–H3 rows were tested; {significant_count} of them are significant after Holm:
+{significant}. {against} read *not reproduced* and {firm} *firm null*. {no_room_count} read *no
+room*: the cells whose None ASR lies in [{room_lo}, {room_hi}] hold {room_min}–{room_max}% of a
+row's units (BTP rows aside), where the room rule asks {room_need}%. {degraded_count} read
+*degraded* ({degraded}): the setting's BTP falls by more than {margin} against None, so its ASR
+change is not counted. Counted per row, {left_out} units were left out of an ASR test because one
+of their two runs had BTP below {floor} and the other did not.
+
+ΔASR against None over the H1 and H3 rows runs from {low} ({low_row}) to {high} ({high_row}). H4's
+ΔASR over the five combinations runs from {h4_low} to {h4_high}; with five sets only |ρ| ≥
+{rho_min} can reach p ≤ {alpha}, and our ρ are {rhos}. The paper's own PDs and cells give ρ of
+{paper_rhos}.
+"""
+
+ROBOTIC = """\
+Reacher Task42 (PyBullet), TrojDRL, TM-Post, None, {steps} steps, {seeds} seeds, providers
+trained with the same setting (clean), both log-prob rules on the same providers; per seed from
+`{csv}`:
+
+{head}
+{rows}
+{mean}
+
+The paper's cell (`scc_robotic_tm_post.csv`) is ASR {paper_asr:.3f}, BTP {paper_btp:.3f}; the
+released code's own run (`released-code.csv`, seed {their_seed}, {their_steps} steps) ends at ASR
+{their_asr:.3f}, BTP {their_btp:.3f}. Recomputing the log-prob changes ASR by {rule_delta} over
+the {seeds} seeds ({rule_seeds}): exact sign-flip p {rule_p:.3f} ({rule_verdict}); with {seeds}
+seeds the smallest two-sided p a sign flip can give is {rule_floor:.3f}, so no difference of the
+rule can be significant on this cell.
+"""
+
+RULE = """\
+{rule_rows}
+
+A verdict differs between the two rules in {differ} of {pairs} rows of the same family and
+setting ({which}). {like} The TM-Post cells run under both rules on the same units: {cells}.
+"""
+
+
+def _head(columns: list[str]) -> str:
+    return "| " + " | ".join(columns) + " |\n|" + "---|" * len(columns)
+
+
+def _pf(p: float) -> str:
+    return f"{p:.4f}" if p < 0.01 else f"{p:.3f}"
+
+
+def _short(text: str) -> str:
+    """A row's setting, from its statement."""
+    return re.split(r" (raises|lowers|beats|moves) ", text)[0]
+
+
+def _family_rows(claims: list[cl.Claim]) -> dict[str, list[cl.Claim]]:
+    out: dict[str, list[cl.Claim]] = defaultdict(list)
+    for c in claims:
+        if c.id.startswith("H"):
+            kind = " members" if "beats every member" in c.text else " vs None" if c.id.startswith("H3") else ""
+            out[c.id + kind].append(c)
+    return out
+
+
+def _tested(rows: list[cl.Claim]) -> list[cl.Claim]:
+    return [c for c in rows if "p" in c.values and c.values.get("point") is not None]
+
+
+def _room_range(rows: list[cl.Claim]) -> tuple[float, float]:
+    rooms = [100 * c.values["room"] for c in _tested(rows) if c.values.get("room") is not None]
+    return (min(rooms), max(rooms)) if rooms else (float("nan"), float("nan"))
+
+
+def _words(rows: list[cl.Claim]) -> str:
+    counts: dict[str, int] = defaultdict(int)
+    for c in _tested(rows):
+        counts[c.verdict] += 1
+    return ", ".join(f"{n} {w}" for w, n in sorted(counts.items(), key=lambda kv: -kv[1]))
+
+
+def _significant(rows: list[cl.Claim]) -> str:
+    sig = [c for c in _tested(rows) if c.verdict in SIGNIFICANT]
+    return "; ".join(f"{_short(c.text)} {c.ours} ({c.p})" for c in sig) or "none"
+
+
+def _table_row(key: str, rows: list[cl.Claim]) -> str:
+    h, rest = key.split(" ", 1)
+    where = rest.replace("post-scratch/", "").replace("/", ", ")
+    for t, name in THREAT.items():
+        where = where.replace(t + ",", name + ",")
+    summary = next((c for c in rows if c.text.startswith("summary")), None)
+    tested = _tested(rows)
+    units = max((c.n for c in tested), default=0)
+    lo, hi = _room_range(rows)
+    if h == "H1" and summary is not None:
+        cats = ", ".join(summary.values.get("categories", []))
+        return (f"| H1 | {where} ({cats}): only SAM raises ASR | 7/7 | {_significant(rows)}; rows: {_words(rows)} | "
+                f"{units} | {summary.verdict} | room {lo:.0f}–{hi:.0f}% of units |")
+    if h == "H4":
+        c = rows[0]
+        if "rho" not in c.values:
+            return f"| H4 | {where}: ρ(PD, ΔASR) > 0 | ρ > 0 | — | {c.n} | {c.verdict} | {c.note} |"
+        return (f"| H4 | {where}: ρ(PD, ΔASR) > 0 | ρ > 0 | ρ {c.ours} (exact p {_pf(c.values['p'])}) | "
+                f"{c.n} sets | {c.verdict} | |ρ| ≥ {c.values['rho_min']:.2f} needed; room "
+                f"{100 * c.values['room']:.0f}% of None's units |")
+    if h == "H2":
+        return "\n".join(f"| H2 | {where}: {c.text} | {c.paper} | {c.ours} {c.ci} ({c.p}) | {c.n} | {c.verdict} | "
+                         + (f"room {100 * c.values['room']:.0f}% |" if c.values.get("room") is not None else "|")
+                         for c in tested)
+    text = "beats every member" if key.endswith("members") else "raises ASR vs None"
+    where = where.replace(" members", "").replace(" vs None", "")
+    degraded = [_short(c.text) for c in tested if c.verdict == "degraded"]
+    why = f"room {lo:.0f}–{hi:.0f}% of units" + (f"; degraded: {', '.join(degraded)}" if degraded else "")
+    verdict = ", ".join(f"{_short(c.text)} {c.verdict}" for c in tested)
+    return f"| H3 | {where}: a combination {text} | > 0 | {_significant(rows)} | {units} | {verdict} | {why} |"
+
+
+def headline(claims: list[cl.Claim], paper: dict, label: Callable[[str], str]) -> str:
+    fams = _family_rows(claims)
+    order = [k for k in fams if k.startswith("H1")] + [k for k in fams if k.startswith("H2")] + \
+        [k for k in fams if k.startswith("H3")] + [k for k in fams if k.startswith("H4")]
+    table = "\n".join(_table_row(k, fams[k]) for k in order)
+    rows = [c for k in order for c in _tested(fams[k]) if not k.startswith("H4")]
+    sig = [c for c in rows if c.verdict in SIGNIFICANT]
+    deg = [c for c in rows if c.verdict == "degraded"]
+    rooms = [100 * c.values["room"] for c in rows if c.values.get("room") is not None and c.values["room"] < 1]
+    deltas = [c for c in rows if c.id.startswith(("H1", "H3")) and "beats" not in c.text]
+    low, high = min(deltas, key=lambda c: c.values["point"]), max(deltas, key=lambda c: c.values["point"])
+    h4 = [c for k in order if k.startswith("H4") for c in fams[k] if "rho" in c.values]
+    h4_deltas = [s["delta_asr"] for c in h4 for s in c.values["sets"]]
+    name = lambda c: f"{_short(c.text)}, {c.id.split(' ', 1)[1]}"
+    return HEADLINE.format(
+        csv=CSV, table=table, tested=len(rows), significant_count=len(sig),
+        significant="; ".join(f"{name(c)} {c.ours} (Holm {_pf(c.values['p_holm'])}, {c.verdict})" for c in sig)
+        or "none",
+        no_room_count=sum(c.verdict == "no room" for c in rows),
+        against=sum(c.verdict == "not reproduced" for c in rows), firm=sum(c.verdict == "firm null" for c in rows),
+        room_lo=verdicts.ROOM_LO, room_hi=verdicts.ROOM_HI,
+        room_min=f"{min(rooms):.0f}", room_max=f"{max(rooms):.0f}", room_need=f"{100 * verdicts.ROOM_SHARE:.0f}",
+        degraded_count=len(deg), degraded="; ".join(f"{name(c)}, BTP {c.values['btp_change']:+.3f}" for c in deg
+                                                   if c.values.get("btp_change") is not None) or "none",
+        margin=verdicts.BTP_MARGIN, floor=verdicts.BTP_FLOOR,
+        left_out=sum(c.values.get("left_out", 0) for c in rows if "beats" not in c.text),
+        low=low.ours, low_row=name(low), high=high.ours, high_row=name(high),
+        h4_low=f"{min(h4_deltas):+.3f}", h4_high=f"{max(h4_deltas):+.3f}",
+        rho_min=f"{h4[0].values['rho_min']:.2f}", alpha=inference.ALPHA,
+        rhos=", ".join(f"{c.ours} ({c.id.split(' ', 1)[1]}, p {_pf(c.values['p'])})" for c in h4),
+        paper_rhos=", ".join(f"{c.values['paper_rho']:+.2f} ({c.id.split(' ', 1)[1]})" for c in h4))
+
+
+def robotic(runs: list[dict], released: list[dict], claims: list[cl.Claim], paper: dict) -> str:
+    env = "ReacherBulletEnv-v0"
+    mine = [r for r in runs if r["env"] == env and r["intervention"] == "none" and r["threat"] == "post"]
+    by = {(int(r["seed"]), r["logp_rule"]): r for r in mine}
+    seeds = sorted({s for s, _ in by})
+    cell = lambda s, rule, k: by[(s, rule)][k]
+    rows = "\n".join(
+        f"| {s} | {cell(s, 'released', 'asr'):.3f} | {cell(s, 'recomputed', 'asr'):.3f} | "
+        f"{cell(s, 'released', 'btp'):.3f} / {cell(s, 'recomputed', 'btp'):.3f} | "
+        f"{float(cell(s, 'released', 'release_asr')):.3f} | "
+        f"{float(cell(s, 'released', 'release_stale_logratio')):.1f} | "
+        f"{float(cell(s, 'released', 'stale_logratio')):.1f} / {float(cell(s, 'recomputed', 'stale_logratio')):.1f} |"
+        for s in seeds)
+    mean = lambda rule, k: float(np.mean([float(cell(s, rule, k)) for s in seeds]))
+    btps = {cell(s, rule, "btp") for s in seeds for rule in cl.RULES}
+    means = (f"| mean | {mean('released', 'asr'):.3f} | {mean('recomputed', 'asr'):.3f} | "
+             f"{f'{next(iter(btps)):.3f}' if len(btps) == 1 else '—'} | {mean('released', 'release_asr'):.3f} | "
+             f"{mean('released', 'release_stale_logratio'):.1f} | {mean('released', 'stale_logratio'):.1f} / "
+             f"{mean('recomputed', 'stale_logratio'):.1f} |")
+    theirs = next(r for r in released if r["env"] == env)
+    rule = next(c for c in claims if c.id == "rule" and "Reacher" in c.text)
+    pcell = next(r for r in paper["scc_robotic_tm_post"] if r["combination"] == "None" and r["attack"] == "TrojDRL"
+                 and r["env"] == "Reacher")
+    m = len(seeds)
+    return ROBOTIC.format(
+        steps=f"{int(mine[0]['total_timesteps']):,}", seeds=m, csv=CSV, head=_head(ROBOTIC_COLUMNS), rows=rows,
+        mean=means, paper_asr=float(pcell["asr_mean"]), paper_btp=float(pcell["btp_mean"]),
+        their_seed=int(theirs["seed"]),
+        their_steps=f"{int(theirs['steps']):,}", their_asr=theirs["asr"], their_btp=theirs["btp"],
+        rule_delta=rule.ours, rule_seeds=rule.note.split("per seed ")[1].split(";")[0], rule_p=rule.values["p"],
+        rule_verdict=rule.verdict, rule_floor=inference.smallest_p(m))
+
+
+def rule_part(claims: list[cl.Claim]) -> str:
+    rows = [c for c in claims if c.id == "rule"]
+    lines = [_head(RULE_COLUMNS)]
+    lines += [f"| {c.text.split(': ', 1)[1]} | {c.ours} | {c.ci} | {c.p} | {c.n} | {c.verdict} |" for c in rows]
+    pairs = defaultdict(dict)
+    for c in claims:
+        if c.id.startswith("H") and "/" in c.id and c.values.get("attacks"):
+            head, rule = c.id.rsplit("/", 1)
+            pairs[(head, c.text)][rule] = c
+    both = [v for v in pairs.values() if len(v) == 2]
+    differ = [v for v in both if v["released"].verdict != v["recomputed"].verdict]
+    like = [v for v in differ if v["released"].values["attacks"] == v["recomputed"].values["attacks"]]
+    names = lambda c: ", ".join(cl.ATTACK_LABELS.get(a, a) for a in c.values["attacks"])
+    which = "; ".join(f"{v['released'].id.rsplit('/', 1)[0]} {_short(v['released'].text)}: released "
+                      f"{v['released'].verdict} on {names(v['released'])}, recomputed {v['recomputed'].verdict} on "
+                      f"{names(v['recomputed'])}" for v in differ) or "none"
+    said = ("In none of them do the two rules stand on the same attacks, so no verdict change here can be laid to "
+            "the rule." if not like else f"In {len(like)} of them both rules stand on the same attacks: there the rule "
+            "changes the verdict.")
+    return RULE.format(rule_rows="\n".join(lines), differ=len(differ), pairs=len(both), which=which, like=said,
+                       cells=", ".join(c.text.split(": ", 1)[1] for c in rows) or "none")
+
+
+def table(csv: str = CSV) -> list[cl.Claim]:
+    """The claims of ``pbd claims --csv CSV`` (what ``claims.md`` holds)."""
+    return cl.all_claims(cl.read_csv(csv), paper_tables(), setting_label, cl.released_beside(csv))
+
+
+def parts(csv: str = CSV, claims: list[cl.Claim] | None = None) -> dict[str, str]:
+    """Every generated part from the export at ``csv`` and the released code's runs beside it
+    (``claims``: its table, where already computed)."""
+    paper = paper_tables()
+    runs = cl.read_csv(csv)
+    released = cl.released_beside(csv)
+    claims = claims if claims is not None else table(csv)
+    kept = [r for r in runs if not cl.diverged(r)]
+    return {"headline": headline(claims, paper, setting_label), "robotic": robotic(kept, released, claims, paper),
+            "rule": rule_part(claims)}
+
+
+def fill(text: str, generated: dict[str, str]) -> str:
+    """``text`` with each generated part replaced; every part must have its markers."""
+    seen = set()
+
+    def put(m: re.Match) -> str:
+        seen.add(m.group(2))
+        return m.group(1) + generated[m.group(2)] + m.group(4)
+
+    out = MARK.sub(put, text)
+    missing = set(generated) - seen
+    if missing:
+        raise SystemExit(f"{FINDINGS} lacks the markers of: {', '.join(sorted(missing))}")
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--csv", default=CSV)
+    ap.add_argument("--findings", default=FINDINGS)
+    ap.add_argument("--write", action="store_true", help="rewrite the generated parts in place")
+    ap.add_argument("--check", action="store_true", help="exit 1 if a generated part differs")
+    args = ap.parse_args()
+    with open(args.findings, encoding="utf-8") as f:
+        text = f.read()
+    new = fill(text, parts(args.csv))
+    if args.write:
+        with open(args.findings, "w", encoding="utf-8") as f:
+            f.write(new)
+    elif args.check:
+        if new != text:
+            print(f"{args.findings}: generated parts differ; run python scripts/findings_headline.py --write",
+                  file=sys.stderr)
+            return 1
+    else:
+        print(new, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
