@@ -19,11 +19,13 @@ disappears costs at most the time since the last commit.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import json
 import os
 import shutil
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -92,34 +94,55 @@ class Ledger:
     def keys(self) -> set[tuple[str, int]]:
         return {(e["case_id"], int(e["seed"])) for e in self.entries()}
 
+    @contextlib.contextmanager
+    def locked(self) -> Iterator[None]:
+        """The ledger's files to this process alone (several studies may share a ledger, as they
+        share a store: each appends its own runs)."""
+        with open(self.root / ".lock", "a") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
     def import_into(self, store: Store) -> int:
         """Every ledger run the store lacks, written into it; returns how many."""
         have = store.done()
         n = 0
-        for e in self.entries():
+        with self.locked():
+            entries = self.entries()
+        for e in entries:
             if (e["case_id"], int(e["seed"])) not in have:
                 store.load_run(e)
                 n += 1
         return n
 
     def append(self, store: Store, keys: Iterable[tuple[str, int]]) -> None:
-        """These finished runs, read back from the store, appended (each line whole, then synced),
-        and the compact export rewritten."""
-        have = self.keys()
-        lines = [json.dumps(_compact(store.dump_run(c, sd)), sort_keys=True) for c, sd in keys if (c, sd) not in have]
-        if lines:
-            with open(self.runs_path, "a", encoding="utf-8") as f:
-                f.write("\n".join(lines) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-        self.write_csv(store)
+        """These finished runs, read back from the store, appended (in one write, then synced), and
+        the compact export rewritten."""
+        with self.locked():
+            have = self.keys()
+            lines = [json.dumps(_compact(store.dump_run(c, sd)), sort_keys=True) for c, sd in keys
+                     if (c, sd) not in have]
+            if lines:
+                fd = os.open(self.runs_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+                try:
+                    os.write(fd, ("\n".join(lines) + "\n").encode())
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
+            self._write_csv(store)
 
     def write_csv(self, store: Store) -> None:
         """``runs.csv``: the ledger's runs in the export's columns (atomically)."""
+        with self.locked():
+            self._write_csv(store)
+
+    def _write_csv(self, store: Store) -> None:
         mine = self.keys()
         cols, rows = store.results()
         rows = [r for r in rows if (r[0], r[1]) in mine]
-        tmp = self.csv_path.with_name(self.csv_path.name + ".tmp")
+        tmp = self.csv_path.with_name(f"{self.csv_path.name}.tmp{os.getpid()}")
         with open(tmp, "w", newline="", encoding="utf-8") as f:
             w = csv.writer(f)
             w.writerow(cols)
