@@ -255,8 +255,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         with inflight.preemptible():
             return int(args.fn(args) or 0)
     except inflight.Preempted as e:
-        print(f"pbd: {e}: the runs in training saved their checkpoints; the same command resumes them",
-              file=sys.stderr)
+        print(f"pbd: {e}: the runs in training saved their checkpoints (unless --checkpoint-every 0); the same "
+              "command resumes them", file=sys.stderr)
         return 128 + e.signum
     except ConfigError as e:
         print(f"pbd: error: {e}", file=sys.stderr)
