@@ -12,11 +12,11 @@ flip, so the test enumerates every sign vector of the others when there are at m
 ``EXACT_MAX`` of them (exact p) and draws ``FLIPS`` sign vectors otherwise (Monte-Carlo p, the
 (k + 1) / (R + 1) estimate, never 0).
 
-``scipy.stats.permutation_test`` computes the same p (tests/unit/test_inference.py checks the exact
-case against it) but draws its sign vectors per call and per row; the claims evaluate a family's
-rows (and the calibration test 500 null datasets of them) against one fixed set of vectors with a
-matrix product, which is what this module adds. Spearman's test is scipy's, exact over all n!
-pairings.
+``scipy.stats.permutation_test`` computes the same p-values (tests/unit/test_inference.py checks
+the sign flip and Spearman's exact pairing test against it) but draws or enumerates per call and
+per row; the claims evaluate a family's rows, and the calibration test a thousand null datasets of
+them, against one fixed set of sign vectors (or pairings) with a matrix product, which is what this
+module adds.
 """
 
 from __future__ import annotations
