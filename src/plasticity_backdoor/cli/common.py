@@ -59,18 +59,31 @@ def _int_like(text: str) -> int:
 _positive_int = _arg(int, lambda v: v >= 1, "an integer >= 1")
 
 
-_positive_float = _arg(float, lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
-
-
 _timesteps = _arg(_int_like, lambda v: v > 0, "a positive integer")
 
 
 _rate = _arg(float, lambda v: 0.0 <= v <= 1.0, "a number in [0, 1]")
 
 
+def _fraction(text: str) -> float:
+    """A budget fraction (``pbd run --scale``, ``pbd zoo train --scale``, ``pbd study
+    --budget-fraction``): one rule, ``cases.check_fraction``'s, for every command."""
+    from plasticity_backdoor.study.cases import check_fraction
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = None
+    try:
+        return check_fraction(value if value is not None else text)
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def _add_case_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env", default="CartPole-v1", help="env id (see `pbd tasks`); default CartPole-v1")
-    p.add_argument("--task", type=int, default=None, help="backdoor task index (Task0..Task50 or user)")
+    p.add_argument("--task", type=int, default=None,
+                   help="backdoor task index (Task0..Task50 or user; default: the env's first task)")
     p.add_argument("--attack", default="trojdrl",
                    help=f"one of {', '.join(ATTACKS_AVAILABLE)}; default trojdrl")
     p.add_argument("--intervention", default=None,
@@ -78,13 +91,15 @@ def _add_case_args(p: argparse.ArgumentParser) -> None:
                         "ssw, all) or a set joined by '+', e.g. layer_norm+sam")
     p.add_argument("--placement", default=None, help="paper (default) or reference: where LN/SN sit")
     p.add_argument("--hp", action="append", default=[], metavar="KEY=VALUE",
-                   help="intervention hyperparameter, e.g. sam_rho=0.02 (repeatable; see docs/interventions.md)")
+                   help="intervention hyperparameter, e.g. sam_rho=0.02 (repeatable; default: the env's; see "
+                        "docs/interventions.md)")
     p.add_argument("--config", default=None, metavar="F.toml",
-                   help="TOML with an [intervention] table (name, placement, [intervention.hparams])")
+                   help="TOML with an [intervention] table (name, placement, [intervention.hparams]; default: none)")
     p.add_argument("--algo", default=None,
                    help="learning algorithm (default: the env's first; MPE: ddpg or maddpg)")
     p.add_argument("--op", action="append", default=[], metavar="KEY=VALUE",
-                   help="off-policy (DDPG/MADDPG) setting, e.g. train_prey=true, buffer_size=20000")
+                   help="off-policy (DDPG/MADDPG) setting, e.g. train_prey=true, buffer_size=20000 (repeatable; "
+                        "default: the env's)")
     p.add_argument("--threat", default="scratch",
                    help="scratch (TM-Scratch, default) or post (TM-Post: post-train a provider's released agent)")
     p.add_argument("--provider-intervention", default=None, metavar="P",
@@ -96,18 +111,20 @@ def _add_case_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zoo", default=None, metavar="DIR",
                    help="provider zoo folder (default $PBD_ZOO or ~/.cache/plasticity_backdoor/zoo)")
     p.add_argument("--tasks-file", action="append", default=[], metavar="F.toml",
-                   help="add user backdoor tasks from a TOML file (repeatable)")
+                   help="add user backdoor tasks from a TOML file (repeatable; default: the packaged tasks only)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--timesteps", type=_timesteps, default=None, help="env steps per seed")
-    g.add_argument("--scale", type=_positive_float, default=None,
-                   help="fraction of the env's default budget (e.g. 0.1)")
+    g.add_argument("--timesteps", type=_timesteps, default=None,
+                   help="env steps per seed (default: the env's budget; more than it is allowed here)")
+    g.add_argument("--scale", type=_fraction, default=None,
+                   help="fraction of the env's budget, in (0, 1] (default 1; a bigger budget is --timesteps)")
     p.add_argument("--poison-prob", type=_rate, default=None,
                    help="Bernoulli p per vector step (default 0.01)")
     p.add_argument("--budget-cap", type=_rate, default=None,
                    help="cap on poisoning_rate (default 0.004)")
     p.add_argument("--scope", choices=None, default=None, help="lockstep (default) or one-env")
     p.add_argument("--ap", action="append", default=[], metavar="KEY=VALUE",
-                   help="attack parameter, e.g. sn_c=5 sn_alpha=0.5 (repeatable; see docs/cli.md)")
+                   help="attack parameter, e.g. sn_c=5 sn_alpha=0.5 (repeatable; default: the attack's; see "
+                        "docs/cli.md)")
     p.add_argument("--recompute-logp", action="store_true",
                    help="store the tampered action's log-prob (reference keeps the sampled one)")
     p.add_argument("--eval-steps", type=_positive_int, default=None,

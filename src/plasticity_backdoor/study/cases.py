@@ -64,6 +64,19 @@ class CaseRequest:
     tasks_files: tuple[str, ...] = ()
 
 
+FRACTION_ALLOWED = "a number in (0, 1]: the share of the env's paper budget; a bigger budget is --timesteps N"
+
+
+def check_fraction(value: Any) -> float:
+    """A budget fraction in (0, 1], or one line saying what is allowed: the one rule of ``pbd run
+    --scale``, ``pbd zoo train --scale``, ``pbd study --budget-fraction``, the grids and the API (a
+    budget above the paper's is named as timesteps, never as a scale above 1)."""
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and 0 < value <= 1
+    if not ok:
+        raise ConfigError(f"must be {FRACTION_ALLOWED}, got {value!r}")
+    return float(value)
+
+
 def check_choice(kind: str, value: str, available: tuple[str, ...] | list[str],
                  planned: tuple[str, ...] | list[str] = ()) -> None:
     """Refuse a name that is not one of ``available`` in one line (saying which are coming)."""
@@ -169,6 +182,11 @@ def build(req: CaseRequest) -> CaseConfig:
     task = registry.task(req.task, tuple(req.tasks_files))
     if task.env not in own:
         raise ConfigError(f"task {task.id} is a {task.env} task, not {env.id}; tasks for {env.id}: {mine()}")
+    if req.timesteps is None:
+        try:
+            check_fraction(req.fraction)
+        except ConfigError as e:
+            raise ConfigError(f"fraction {e}") from None
     total = req.timesteps if req.timesteps is not None else max(1, round(env.budget * req.fraction))
     attack = attacks.make_config(req.attack, env, **dict(req.attack_params))
     # an explicit evaluation length is taken as given (the reported asr_se says what it bought)

@@ -230,9 +230,11 @@ def parse(name: str, body: Any, where: str) -> Grid:
     if not isinstance(seeds, int) or seeds < 1:
         raise ConfigError(f"{w}: seeds must be an integer >= 1")
     fraction = body.get("budget_fraction", 1.0)
-    if isinstance(fraction, bool) or not isinstance(fraction, (int, float)) or not 0 < fraction <= 1:
-        raise ConfigError(f"{w}: budget_fraction must be a number in (0, 1]")
-    return Grid(name, str(body.get("description", "")), parts, seeds, float(fraction))
+    try:
+        fraction = builder.check_fraction(fraction)
+    except ConfigError as e:
+        raise ConfigError(f"{w}: budget_fraction {e}") from None
+    return Grid(name, str(body.get("description", "")), parts, seeds, fraction)
 
 
 def load(name_or_path: str) -> Grid:
@@ -312,8 +314,10 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
         raise ConfigError(f"unknown scale {scale!r}; allowed: {', '.join(SCALES)}")
     sc = SCALES[scale]
     fraction = budget_fraction if budget_fraction is not None else sc.fraction * grid.budget_fraction
-    if not 0 < fraction <= 1:
-        raise ConfigError(f"budget fraction must be in (0, 1], got {fraction}")
+    try:
+        builder.check_fraction(fraction)
+    except ConfigError as e:
+        raise ConfigError(f"budget fraction {e}") from None
     table = registry.tasks()
     n_seeds = seeds or sc.seeds or grid.seeds
     ev = EvalConfig(steps=sc.eval_steps, min_asr_samples=0) if sc.eval_steps else EvalConfig()
