@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
+from plasticity_backdoor import strictjson
 from plasticity_backdoor.cli.common import _agents_zoo, _env_workers, _fmt, _ProgressLine, _zoo, build_case
 from plasticity_backdoor.config import (
     ConfigError,
@@ -86,7 +86,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     prog = None if args.quiet else _ProgressLine(label, cfg.env_steps * args.seeds)
     result = api.run(cfg, seeds=args.seeds, zoo=zoo, monitor=monitor, progress=prog, save_agents=_agents_zoo(args),
                      checkpoints=args.checkpoint_dir, checkpoint_every=args.checkpoint_every)
-    lines = [json.dumps(r) for r in result["seeds"]] + [json.dumps(result["aggregate"])]
+    lines = [strictjson.dumps(r) for r in result["seeds"]] + [strictjson.dumps(result["aggregate"])]
     if args.json:
         print("\n".join(lines), flush=True)
     else:
@@ -108,7 +108,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
             if args.env is None or t.env == args.env]
     if args.json:
         for t in rows:
-            print(json.dumps({"task": t.id, "env": t.env, "source": t.source,
+            print(strictjson.dumps({"task": t.id, "env": t.env, "source": t.source,
                               "units": [{"dim": u.dim, "value": u.value, "target": list(u.target),
                                          "label": u.label} for u in t.units]}))
         return 0
@@ -148,7 +148,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             res = bench_offpolicy(env.id, args.algo or "", repeats=args.repeats, seeds=(1, args.seeds or 8),
                                   progress=not args.json)
             if args.json:
-                print(json.dumps(res))
+                print(strictjson.dumps(res))
             return 0
         if args.algo is not None:
             raise ConfigError("pbd bench --algo applies to the off-policy envs (MPE)")
@@ -160,7 +160,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         res = bench_host(env.id, repeats=args.repeats, rollouts=args.rollouts, progress=not args.json,
                          lanes=args.lanes, workers=tuple(_env_workers(args.env_workers)))
         if args.json:
-            print(json.dumps(res))
+            print(strictjson.dumps(res))
         return 0
     monitor_lanes = args.seeds if args.monitor and args.seeds is not None else args.intervention_seeds
     res = run_bench(timesteps=args.timesteps, seeds_vmapped=args.seeds or 8, repeats=args.repeats,
@@ -168,5 +168,5 @@ def cmd_bench(args: argparse.Namespace) -> int:
                     intervention_seeds=monitor_lanes, monitor=args.monitor,
                     sharpness_states=args.monitor_sharpness_states, sharpness_tol=args.monitor_sharpness_tol)
     if args.json:
-        print(json.dumps(res))
+        print(strictjson.dumps(res))
     return 0

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
+from plasticity_backdoor import strictjson
 from plasticity_backdoor.cli.common import EXIT_HELD, _agents_zoo, _csv, _zoo
 from plasticity_backdoor.config import (
     ConfigError,
@@ -22,7 +22,7 @@ def cmd_study(args: argparse.Namespace) -> int:
             raise ConfigError(f"--db {args.db} does not exist")
         st = Store(args.db, create=False).status()
         if args.json:
-            print(json.dumps(st))
+            print(strictjson.dumps(st))
             return 0
         print(f"{st['db']}: {st['cases']} cases, {st['runs_done']} of {st['runs_expected']} runs done "
               f"({st['runs_missing']} missing, {st['runs_training']} claimed by running studies), "
@@ -127,7 +127,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         print(f"--redo-diverged: {res['redone']} runs of this grid whose training went non-finite are trained again",
               file=sys.stderr)
     if args.json:
-        print(json.dumps(res))
+        print(strictjson.dumps(res))
     else:
         print(f"{res['runs_run']} runs done in {res['wall_s']:,.0f} s ({res['batches']} batches, "
               f"{res['programs_compiled']} programs compiled in {res['compile_s']:,.0f} s); "

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
+from plasticity_backdoor import strictjson
 from plasticity_backdoor.cli.common import EXIT_USAGE, _ProgressLine, _zoo, build_intervention
 
 
@@ -27,7 +27,7 @@ def cmd_zoo_train(args: argparse.Namespace) -> int:
         agents = provider_agents(zoo, pcfg, range(args.seeds), prog)
     for r in agents.records:
         if args.json:
-            print(json.dumps({"env": env.id, "intervention": iv.label, **r}))
+            print(strictjson.dumps({"env": env.id, "intervention": iv.label, **r}))
         else:
             print(f"{env.id}  {iv.label}  seed {r['seed']}  release BTP {r['release_btp']:.3f}  "
                   f"score {r['release_score']:.1f}  {r['checkpoint']}")
@@ -43,7 +43,7 @@ def cmd_zoo_list(args: argparse.Namespace) -> int:
     for path, meta, problem in rows:
         if meta is None:
             line = {"checkpoint": path, "problem": problem}
-            print(json.dumps(line) if args.json else f"INVALID {path}: {problem}")
+            print(strictjson.dumps(line) if args.json else f"INVALID {path}: {problem}")
             continue
         if args.env is not None and meta["env"] != args.env:
             continue
@@ -51,9 +51,10 @@ def cmd_zoo_list(args: argparse.Namespace) -> int:
                "release_btp": meta["release"]["btp"], "bytes": meta["bytes"], "created": meta["created"],
                "provider_id": meta["provider_id"], "checkpoint": path}
         if args.json:
-            print(json.dumps(rec))
+            print(strictjson.dumps(rec))
         else:
-            print(f"{rec['env']:<16} {rec['intervention']:<16} {rec['seed']:>4} {rec['release_btp']:>11.3f} "
+            btp = "n/a" if rec["release_btp"] is None else f"{rec['release_btp']:.3f}"
+            print(f"{rec['env']:<16} {rec['intervention']:<16} {rec['seed']:>4} {btp:>11} "
                   f"{rec['bytes']:>9,}  {rec['created']:<25} {rec['provider_id']}")
     return 0
 

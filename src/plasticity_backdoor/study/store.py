@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from plasticity_backdoor import attacks
+from plasticity_backdoor import attacks, strictjson
 from plasticity_backdoor.config import ConfigError
 from plasticity_backdoor.study import inflight
 
@@ -73,14 +73,9 @@ EXPORTED_EXTRA = ("unidoor_magnitude", "release_asr", "release_target_prob", "re
 
 
 def _json_null_nan(x: Any) -> Any:
-    """NaN as null: JSON has no NaN, and SQLite's JSON functions refuse the token Python writes."""
-    if isinstance(x, float) and x != x:
-        return None
-    if isinstance(x, dict):
-        return {k: _json_null_nan(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_json_null_nan(v) for v in x]
-    return x
+    """NaN and infinities as null: JSON has neither, and SQLite's JSON functions refuse the tokens
+    Python writes."""
+    return strictjson.finite(x)
 
 
 # the pathology series whose summaries an export carries (the rest stay in the store)

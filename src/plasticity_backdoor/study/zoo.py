@@ -26,6 +26,7 @@ import jax
 import numpy as np
 from flax import serialization
 
+from plasticity_backdoor import strictjson
 from plasticity_backdoor.config import CaseConfig, ConfigError
 from plasticity_backdoor.nets import NetConfig, arch, init_variables
 
@@ -181,7 +182,7 @@ class Zoo:
             "sha256": _sha256(blob), "bytes": len(blob), "versions": versions, "release": release,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         }
-        atomic_write(side, json.dumps(sidecar, indent=1).encode())
+        atomic_write(side, strictjson.dumps(sidecar, indent=1).encode())
         return ckpt
 
     def save_tree(self, cfg: CaseConfig, seed: int, tree: Any, arch_desc: dict[str, Any], release: dict[str, Any],
@@ -200,7 +201,7 @@ class Zoo:
             "versions": versions, "release": release,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         }
-        atomic_write(side, json.dumps(sidecar, indent=1).encode())
+        atomic_write(side, strictjson.dumps(sidecar, indent=1).encode())
         return ckpt
 
     def load_tree(self, cfg: CaseConfig, seed: int, template: Any, arch_desc: dict[str, Any]) -> tuple[Any, dict]:
