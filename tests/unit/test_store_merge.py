@@ -272,3 +272,60 @@ def test_an_export_carries_the_poisoning_counts_and_the_team_return(tmp_path):
     assert got[0] == {"poisoned_steps": 3575, "tampered_transitions": 3575, "last_poisoned_fraction": 0.99995,
                       "team_return": 643.4}
     assert set(got[1].values()) == {None}
+
+
+def _immutable(*paths) -> bool:
+    """Make ``paths`` immutable (``chattr +i``: not even root may write them), if this system can."""
+    import subprocess
+
+    try:
+        return subprocess.run(["chattr", "+i", *map(str, paths)], capture_output=True).returncode == 0
+    except OSError:
+        return False
+
+
+def _mutable(*paths) -> None:
+    import subprocess
+
+    subprocess.run(["chattr", "-i", *map(str, paths)], capture_output=True)
+
+
+def test_a_store_in_an_immutable_folder_merges_and_is_left_untouched(tmp_path, capsys):
+    """SQLite cannot create a WAL store's -shm file beside a store whose folder may not be written
+    (a read-only mount, an archive): such a source is opened immutable, or read through a temporary
+    copy where it still has a WAL to replay; either way nothing is written beside it."""
+    import shutil
+    import sqlite3
+
+    import pytest
+
+    plain, live = tmp_path / "plain", tmp_path / "live"
+    plain.mkdir()
+    live.mkdir()
+    a = _store(plain / "a.sqlite", {("c1", 0): 0.9, ("c2", 1): 0.4}, 2)
+    b = _store(tmp_path / "b.sqlite", {("c3", 0): 0.3}, 1)
+    writer = sqlite3.connect(b)  # an archive of a store in use: its last run still in the WAL
+    writer.execute("PRAGMA wal_autocheckpoint=0")
+    with writer:
+        writer.execute("INSERT INTO runs (case_id, seed, status, batch_members) VALUES ('c3', 1, 'done', 1)")
+        writer.execute("INSERT INTO metrics (case_id, seed, asr, btp, extra) VALUES ('c3', 1, 0.2, 0.5, '{}')")
+    for suffix in ("", "-wal"):
+        shutil.copyfile(b + suffix, live / f"b.sqlite{suffix}")
+    writer.close()
+    frozen = [plain, plain / "a.sqlite", live, live / "b.sqlite", live / "b.sqlite-wal"]
+    before = {p: p.read_bytes() for p in frozen if p.is_file()}
+    if not _immutable(*frozen):
+        pytest.skip("chattr +i is not available here")
+    try:
+        into = tmp_path / "mine.sqlite"
+        assert main(["merge", str(plain / "a.sqlite"), str(live / "b.sqlite"), "--into", str(into)]) == 0, \
+            capsys.readouterr().err
+        assert "4 runs merged" in capsys.readouterr().err
+        with Store(str(into), create=False) as mine:  # the WAL's run too
+            assert mine.db.execute("SELECT case_id, seed FROM runs ORDER BY case_id, seed").fetchall() == [
+                ("c1", 0), ("c2", 1), ("c3", 0), ("c3", 1)]
+        assert sorted(p.name for p in plain.iterdir()) == ["a.sqlite"]
+        assert sorted(p.name for p in live.iterdir()) == ["b.sqlite", "b.sqlite-wal"]
+        assert {p: p.read_bytes() for p in before} == before
+    finally:
+        _mutable(*frozen)

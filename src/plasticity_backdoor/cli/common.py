@@ -284,11 +284,8 @@ def _runs_of(args: argparse.Namespace, cmd: str) -> list[dict]:
             raise ConfigError(f"--csv {args.csv} is not a `pbd export` CSV ({type(e).__name__})") from None
     from plasticity_backdoor.study.store import Store
 
-    store = Store(args.db, create=False)
-    try:
+    with Store(args.db, create=False) as store:
         return cl.runs_from_rows(*store.results())
-    finally:
-        store.close()
 
 
 def _sharpness_options(p: argparse.ArgumentParser) -> None:

@@ -20,7 +20,8 @@ def cmd_study(args: argparse.Namespace) -> int:
     if args.action == "status":
         if not os.path.exists(args.db):
             raise ConfigError(f"--db {args.db} does not exist")
-        st = Store(args.db, create=False).status()
+        with Store(args.db, create=False) as store:
+            st = store.status()
         if args.json:
             print(strictjson.dumps(st))
             return 0
@@ -69,7 +70,10 @@ def cmd_study(args: argparse.Namespace) -> int:
             print(f"skipped  {label}: {why}")
         from plasticity_backdoor.study import inflight
 
-        done = Store(args.db, create=False).done() if os.path.isfile(args.db) else set()
+        done: set = set()
+        if os.path.isfile(args.db):
+            with Store(args.db, create=False, readonly=True) as store:
+                done = store.done()
         book = Ledger(args.ledger) if args.ledger is not None and os.path.isdir(args.ledger) else None
         done |= book.keys() if book is not None else set()
         monitor = MonitorConfig() if args.monitor else None
@@ -152,15 +156,14 @@ def cmd_merge(args: argparse.Namespace) -> int:
         if os.path.abspath(src) == into:
             raise ConfigError(f"{src} is --into itself: name the stores to merge and a different --into")
         Store(src, create=False, readonly=True).close()
-    dest = Store(args.into)
     total = 0
-    for src in args.stores:
-        r = dest.merge_from(src)
-        total += r["added"]
-        note = f", {r['differing']} of them with other metrics (another version or CPU)" if r["differing"] else ""
-        print(f"{src}: {r['added']} runs added, {r['already_here']} already in {args.into}{note}", file=sys.stderr)
-    runs = dest.db.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
-    dest.close()
+    with Store(args.into) as dest:
+        for src in args.stores:
+            r = dest.merge_from(src)
+            total += r["added"]
+            note = f", {r['differing']} of them with other metrics (another version or CPU)" if r["differing"] else ""
+            print(f"{src}: {r['added']} runs added, {r['already_here']} already in {args.into}{note}", file=sys.stderr)
+        runs = dest.db.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
     print(f"{total} runs merged; {args.into} holds {runs} runs", file=sys.stderr)
     return 0
 
@@ -187,9 +190,9 @@ def cmd_export(args: argparse.Namespace) -> int:
             raise ConfigError(f"--csv {path} does not exist")
         read_export(path)  # refuses a file that is not an export before anything is written
     if args.tensorboard is None or args.out is not None:
-        store = Store(args.db, create=False)
-        cols, rows = gather(store, args.csv)
-        store.close()
+        with Store(args.db, create=False) as store:
+            cols, rows = gather(store, args.csv)
+            stored = len(store.done())
         if args.format == "parquet":
             try:
                 import pyarrow as pa
@@ -202,15 +205,12 @@ def cmd_export(args: argparse.Namespace) -> int:
                 w = csv.writer(f)
                 w.writerow(cols)
                 w.writerows(rows)
-        joined = f" ({len(rows) - len(Store(args.db, create=False).done())} of them from {', '.join(args.csv)})" \
+        joined = f" ({len(rows) - stored} of them from {', '.join(args.csv)})" \
             if args.csv else ""
         print(f"{len(rows)} runs -> {out}{joined}", file=sys.stderr)
     if args.tensorboard is not None:
-        store = Store(args.db, create=False, readonly=True)
-        try:
+        with Store(args.db, create=False, readonly=True) as store:
             folders = tensorboard.export(store, args.tensorboard)
-        finally:
-            store.close()
         print(f"{len(folders)} runs -> {args.tensorboard} (TensorBoard event files, one folder per case and seed: "
               f"tensorboard --logdir {args.tensorboard})", file=sys.stderr)
     return 0

@@ -159,6 +159,31 @@ def _uri(path: str, mode: str) -> str:
     return f"file:{urllib.parse.quote(path)}?mode={mode}"
 
 
+def _writable(folder: str) -> bool:
+    return os.access(folder, os.W_OK | os.X_OK)
+
+
+def source_uri(path: str) -> tuple[str, str | None]:
+    """(URI, temporary folder or None) to read the store at ``path`` without writing anything
+    beside it. SQLite reads a WAL store through a ``-shm`` file it creates in the store's folder;
+    where that folder may not be written (a read-only mount, an archive, ``chattr +i``) the store is
+    opened ``immutable=1`` when it has no WAL to replay, else read through a temporary copy of the
+    file and its WAL (the caller removes the folder)."""
+    if _writable(os.path.dirname(path)):
+        return _uri(path, "ro"), None
+    wal = path + "-wal"
+    if not (os.path.isfile(wal) and os.path.getsize(wal) > 0):
+        return _uri(path, "ro") + "&immutable=1", None
+    import shutil
+    import tempfile
+
+    tmp = tempfile.mkdtemp(prefix="pbd-store-")
+    copy = os.path.join(tmp, os.path.basename(path))
+    shutil.copyfile(path, copy)
+    shutil.copyfile(wal, copy + "-wal")
+    return _uri(copy, "ro"), tmp
+
+
 # what `merge` compares of a run both stores hold: the metrics, and of the extra JSON the exported
 # measures and the trained weights' digest
 _COMPARED = ("asr", "btp", "asr_units", "asr_samples", *_METRIC_COLS[2:])
@@ -194,8 +219,10 @@ class Store:
                     "or run every machine's batches through one driver with --executor ray")
         if not exists:
             os.makedirs(os.path.dirname(self.path) or ".", exist_ok=True)
-        # URIs on: a read-only store is opened (and attached, ``merge_from``) as one
-        self.db = sqlite3.connect(_uri(self.path, "ro") if readonly else self.path, timeout=30, uri=True)
+        # URIs on: a read-only store is opened (and attached, ``merge_from``) as one, where its folder
+        # may not be written without writing there (``source_uri``)
+        self.uri, self._tmp = source_uri(self.path) if readonly else (self.path, None)
+        self.db = sqlite3.connect(self.uri, timeout=30, uri=True)
         try:
             tables = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
             if tables and "meta" not in tables:
@@ -205,14 +232,19 @@ class Store:
                 if fmt.get("format") != FORMAT:
                     raise ConfigError(f"--db {self.path} is not a study store")
         except sqlite3.DatabaseError as e:
-            self.db.close()
+            self.close()
+            if isinstance(e, sqlite3.OperationalError) and "unable to open" in str(e):
+                where = "" if _writable(os.path.dirname(self.path)) else \
+                    " (its folder may not be written: it was opened read-only and immutable)"
+                raise ConfigError(f"--db {self.path} cannot be read: SQLite could not open it{where}; "
+                                  f"check its permissions, or copy it somewhere readable ({e})") from None
             raise ConfigError(f"--db {self.path} is not a study store ({e})") from None
         except ConfigError:
-            self.db.close()
+            self.close()
             raise
         if readonly:
             if "meta" not in tables:
-                self.db.close()
+                self.close()
                 raise ConfigError(f"--db {self.path} is not a study store (an empty SQLite file)")
             return
         self.db.execute("PRAGMA journal_mode=WAL")
@@ -223,6 +255,17 @@ class Store:
 
     def close(self) -> None:
         self.db.close()
+        if getattr(self, "_tmp", None):
+            import shutil
+
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._tmp = None
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     # -- writing ---------------------------------------------------------------------------------
     def add_cases(self, cases: Iterable[Any], grid: str, seeds: int) -> None:
@@ -331,14 +374,18 @@ class Store:
         machine gives the same bits, so a difference means another version or CPU trained it
         (``runs.versions`` and ``device`` say which). Bookkeeping that names where a run was made
         (the provider's checkpoint path, the batch width, the resume point) is not compared."""
-        src = Store(path, create=False, readonly=True)
-        version = dict(src.db.execute("SELECT key, value FROM meta").fetchall()).get("version")
-        src.close()
-        if src.path == self.path:
-            raise ConfigError(f"{path}: a store cannot be merged into itself")
-        if version != str(VERSION):
-            raise ConfigError(f"{path}: store format version {version}, this code reads version {VERSION}")
-        self.db.execute("ATTACH DATABASE ? AS src", (_uri(src.path, "ro"),))
+        with Store(path, create=False, readonly=True) as src:
+            version = dict(src.db.execute("SELECT key, value FROM meta").fetchall()).get("version")
+            if src.path == self.path:
+                raise ConfigError(f"{path}: a store cannot be merged into itself")
+            if version != str(VERSION):
+                raise ConfigError(f"{path}: store format version {version}, this code reads version {VERSION}")
+            src.db.close()  # the attached copy reads it from here on (a temporary copy lives until the end)
+            return self._merge_attached(src.uri)
+
+    def _merge_attached(self, uri: str) -> dict[str, int]:
+        """``merge_from``'s copy, from the store at ``uri`` (read-only)."""
+        self.db.execute("ATTACH DATABASE ? AS src", (uri,))
         try:
             with self.db:
                 q = self.db.execute
