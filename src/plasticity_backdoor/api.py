@@ -5,6 +5,7 @@ Re-exported by the package: ``import plasticity_backdoor as pbd; pbd.run(...)``.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
@@ -18,6 +19,18 @@ def _monitor(monitor: bool | MonitorConfig | None) -> MonitorConfig | None:
     if isinstance(monitor, MonitorConfig) or monitor is None:
         return monitor
     return MonitorConfig() if monitor else None
+
+
+def _refuse_unknown(fn: Callable[..., Any], given: Iterable[str], fields: Iterable[str] = ()) -> None:
+    """One line naming an unknown keyword and the allowed ones (the docs' ``ConfigError``, not
+    Python's ``TypeError``), before anything runs or is written."""
+    import inspect
+
+    own = [p.name for p in inspect.signature(fn).parameters.values() if p.kind is p.KEYWORD_ONLY]
+    allowed = [*fields, *own]
+    unknown = sorted(set(given) - set(allowed))
+    if unknown:
+        raise ConfigError(f"{fn.__name__}: unknown keyword {unknown[0]!r}; allowed: {', '.join(allowed)}")
 
 
 def run(case: CaseConfig | CaseRequest | None = None, *, seeds: int | Sequence[int] = 3, zoo: Any = None,
@@ -34,6 +47,7 @@ def run(case: CaseConfig | CaseRequest | None = None, *, seeds: int | Sequence[i
     from plasticity_backdoor.study import cases, inflight, loop, resources
     from plasticity_backdoor.study.zoo import Zoo
 
+    _refuse_unknown(run, request, [f.name for f in dataclasses.fields(CaseRequest)])
     if case is None:
         case = CaseRequest(**request)
     elif request:
@@ -61,7 +75,7 @@ def run_grid(grid: Any, db: str, *, scale: str = "paper", seeds: int | None = No
              progress: bool = True, executor: str = "local", address: str | None = None, save_agents: Any = None,
              from_end: bool = False, redo_diverged: bool = False,
              on_start: Callable[[Any, Any], None] | None = None, checkpoint_every: float | None = None,
-             ledger: str | None = None) -> dict[str, Any]:
+             ledger: str | None = None, **unknown: Any) -> dict[str, Any]:
     """Run a grid (a packaged name, a TOML file, or a grid ``study.grid.expand`` has expanded: the
     filters and scale then are its own) into the resumable store ``db``: every run not
     yet in it, batched by compiled program; finished runs survive a kill, and calling it again
@@ -80,6 +94,7 @@ def run_grid(grid: Any, db: str, *, scale: str = "paper", seeds: int | None = No
     from plasticity_backdoor.study.store import Store
     from plasticity_backdoor.study.zoo import Zoo
 
+    _refuse_unknown(run_grid, unknown)
     if isinstance(grid, grids.Expanded):
         exp = grid
     else:
@@ -94,8 +109,7 @@ def run_grid(grid: Any, db: str, *, scale: str = "paper", seeds: int | None = No
         save_agents = Zoo(save_agents, create=True)
     programs.enable_compilation_cache()
     book = Ledger(ledger) if ledger is not None else None
-    store = Store(db)
-    try:
+    with Store(db) as store:
         imported, on_batch, ckpts = 0, None, None
         if book is not None:
             imported = book.import_into(store)
@@ -119,8 +133,6 @@ def run_grid(grid: Any, db: str, *, scale: str = "paper", seeds: int | None = No
                             executor=executor, address=address, agents=save_agents, from_end=from_end,
                             checkpoints=ckpts)
         return {**res, "redone": len(redo), "imported": imported}
-    finally:
-        store.close()
 
 
 def runs(*paths: str) -> Any:
@@ -139,11 +151,8 @@ def runs(*paths: str) -> Any:
         if path.endswith(".csv"):
             cols, rows = read_export(path)
         else:
-            store = Store(path, create=False, readonly=True)
-            try:
+            with Store(path, create=False, readonly=True) as store:
                 cols, rows = gather(store)
-            finally:
-                store.close()
         frames.append(pd.DataFrame(rows, columns=cols))
     out = pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]
     return out.drop_duplicates(subset=["case_id", "seed"], keep="first").reset_index(drop=True)

@@ -25,6 +25,8 @@ def test_the_documented_example_runs_as_written(tmp_path, monkeypatch, capsys):
     df = pbd.runs("notebook.sqlite")
     assert len(df) == 2 and set(df["intervention"]) == {"none", "weight_clipping"}
     assert df["asr"].between(0, 1).all()
+    # every store closed, its WAL files gone; the study's emptied in-flight folder removed
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notebook.sqlite"]
 
 
 def test_run_is_the_cli_path(capsys):
@@ -48,6 +50,8 @@ def test_bad_fields_are_one_line_before_anything_runs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(ConfigError, match="unknown attack"):
         pbd.run(env="CartPole-v1", task=0, attack="nope")
-    with pytest.raises(TypeError):
+    with pytest.raises(ConfigError, match=r"^run: unknown keyword 'colour'; allowed: env, task, attack, .*seeds"):
         pbd.run(env="CartPole-v1", task=0, colour="red")
+    with pytest.raises(ConfigError, match=r"^run_grid: unknown keyword 'foo'; allowed: scale, seeds"):
+        pbd.run_grid("rq1", str(tmp_path / "s.sqlite"), foo=1)
     assert list(tmp_path.iterdir()) == []

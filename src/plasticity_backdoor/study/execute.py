@@ -23,7 +23,7 @@ from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics.monitor import MonitorConfig
 from plasticity_backdoor.study import inflight, loop, resources
 from plasticity_backdoor.study.grid import Expanded
-from plasticity_backdoor.study.store import Store, process_owner
+from plasticity_backdoor.study.store import Store, owner_alive, process_owner
 
 
 def split(members: list, width: int) -> list[list]:
@@ -412,12 +412,26 @@ def run_study(exp: Expanded, store: Store, zoo: Any = None, monitor: MonitorConf
         finally:
             stop_beat()
             store.release(owner)
+            if checkpoints is None:
+                _drop_empty(ckpts, store)
     compiled = programs.compiles()
     return {"grid": exp.grid.name, "runs_total": exp.runs, "runs_run": ran,
             "runs_skipped_done": exp.runs - pending, "runs_elsewhere": pending - ran, "runs_held_elsewhere": held,
             "batches": written, "cases_not_runnable": len(exp.skipped), "wall_s": time.perf_counter() - t0,
             "programs_compiled": compiled["programs"] - compiled0["programs"],
             "compile_s": round(compiled["compile_s"] - compiled0["compile_s"], 3)}
+
+
+def _drop_empty(folder: Any, store: Store) -> None:
+    """Remove the store's in-flight folder when the study leaves it empty and no other live process
+    holds runs of the store (one that starts later makes it again before its first save)."""
+    now = time.time()
+    others = [o for o, t in store.db.execute("SELECT owner, claimed FROM claims") if owner_alive(o, t, now)]
+    if not others:
+        try:
+            os.rmdir(folder)
+        except OSError:  # not empty (a checkpoint to resume), or already gone
+            pass
 
 
 def _run_batch(members: list, last: Any, monitor: MonitorConfig | None, prog: StudyProgress | None, zoo: Any,

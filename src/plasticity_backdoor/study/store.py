@@ -163,6 +163,23 @@ def _writable(folder: str) -> bool:
     return os.access(folder, os.W_OK | os.X_OK)
 
 
+def _tidy(path: str) -> None:
+    """Remove the empty -wal and the -shm a read-only reader left beside the store at ``path``: a
+    connection that may write opens and closes it, and SQLite removes them only if it is the last
+    connection (another process reading or writing the store keeps them). The store's bytes are not
+    touched: an empty WAL has nothing to copy back."""
+    wal = path + "-wal"
+    if os.path.isfile(wal) and os.path.getsize(wal) == 0 and os.access(path, os.W_OK):
+        db = sqlite3.connect(path, timeout=1)
+        try:
+            db.execute("PRAGMA query_only=ON")
+            db.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+        except sqlite3.Error:
+            pass  # busy: the other connection's close removes them
+        finally:
+            db.close()
+
+
 def source_uri(path: str) -> tuple[str, str | None]:
     """(URI, temporary folder or None) to read the store at ``path`` without writing anything
     beside it. SQLite reads a WAL store through a ``-shm`` file it creates in the store's folder;
@@ -222,6 +239,9 @@ class Store:
         # URIs on: a read-only store is opened (and attached, ``merge_from``) as one, where its folder
         # may not be written without writing there (``source_uri``)
         self.uri, self._tmp = source_uri(self.path) if readonly else (self.path, None)
+        # a read-only connection cannot remove the -wal / -shm it makes beside a closed store: tidied on close
+        self._tidy = readonly and self._tmp is None and "immutable=1" not in self.uri and not any(
+            os.path.exists(self.path + x) for x in ("-wal", "-shm"))
         self.db = sqlite3.connect(self.uri, timeout=30, uri=True)
         try:
             tables = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
@@ -255,6 +275,9 @@ class Store:
 
     def close(self) -> None:
         self.db.close()
+        if getattr(self, "_tidy", False):
+            _tidy(self.path)
+            self._tidy = False
         if getattr(self, "_tmp", None):
             import shutil
 
@@ -381,7 +404,7 @@ class Store:
             if version != str(VERSION):
                 raise ConfigError(f"{path}: store format version {version}, this code reads version {VERSION}")
             src.db.close()  # the attached copy reads it from here on (a temporary copy lives until the end)
-            return self._merge_attached(src.uri)
+            return self._merge_attached(src.uri)  # leaving ``with`` tidies what the attached copy left
 
     def _merge_attached(self, uri: str) -> dict[str, int]:
         """``merge_from``'s copy, from the store at ``uri`` (read-only)."""
