@@ -186,3 +186,78 @@ def test_a_zoo_folder_that_does_not_exist_is_refused(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "does not exist" in err[0], err
     assert not os.path.exists(missing)
+
+
+def _swap(src: str, dst: str) -> None:
+    """Copy checkpoint ``src`` over ``dst`` and forge ``dst``'s sidecar hash and size to match."""
+    import hashlib
+
+    blob = open(src, "rb").read()
+    open(dst, "wb").write(blob)
+    side = dst[: -len(".msgpack")] + ".json"
+    meta = json.load(open(side))
+    meta["sha256"], meta["bytes"] = hashlib.sha256(blob).hexdigest(), len(blob)
+    json.dump(meta, open(side, "w"))
+
+
+def test_another_providers_checkpoint_in_place_is_refused_with_exit_2(setup, capsys):
+    """The checkpoint says whose it is: seed 1's valid checkpoint copied over seed 0's, its sidecar's
+    hash forged to match, is refused on load, by `pbd zoo verify` and by a TM-Post run."""
+    from plasticity_backdoor.cli import main
+
+    zoo, pcfg, net, params, ckpt = setup
+    state = init_variables(net, jax.random.PRNGKey(4))[1]
+    other = zoo.save(pcfg, 1, net, params, state, make_optimizer(0.5, 1e-5).init(params), {"btp": 0.4, "score": 2.0},
+                     {"jax": jax.__version__})
+    assert zoo.load(pcfg, 0, net)[2]["identity"] == {"provider_id": pcfg.case_id, "seed": 0, "steps": 2048}
+    _swap(other, ckpt)
+    with pytest.raises(ZooError, match="holds .*'seed': 1.* but its sidecar describes .*'seed': 0.*another provider"):
+        zoo.load(pcfg, 0, net)
+    assert main(["zoo", "verify", "--zoo", zoo.root]) == 2
+    assert "another provider's checkpoint in its place" in capsys.readouterr().out
+    run = ["run", "--threat", "post", "--task", "0", "--timesteps", "2048", "--seeds", "1", "--zoo", zoo.root]
+    assert main(run) == 2
+    assert "another provider's checkpoint in its place" in capsys.readouterr().err
+
+
+def test_a_small_pickle_is_refused_and_only_a_cut_off_checkpoint_is_trained_again(setup, capsys):
+    """Smaller than its sidecar records: a file whose bytes start the msgpack document was cut off
+    (set aside, retrained); a pickle (or anything else) is refused with exit 2, nothing moved."""
+    from plasticity_backdoor.cli import main
+    from plasticity_backdoor.study.zoo import is_cut_off
+
+    zoo, pcfg, net, _, ckpt = setup
+    whole = open(ckpt, "rb").read()
+    assert all(is_cut_off(whole[:n]) for n in (0, 1, 100, len(whole) - 1)) and not is_cut_off(whole)
+    assert not is_cut_off(pickle.dumps({"params": [1.0] * 10})) and not is_cut_off(b"hello")
+    open(ckpt, "wb").write(pickle.dumps({"params": [1.0] * 10}))
+    with pytest.raises(ZooError, match="not a cut-off checkpoint"):
+        zoo.has(pcfg, 0)
+    run = ["run", "--threat", "post", "--task", "0", "--timesteps", "2048", "--seeds", "1", "--zoo", zoo.root]
+    assert main(run) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not a cut-off checkpoint" in err[0]
+    assert os.path.exists(ckpt) and not os.path.exists(ckpt + ".truncated")
+
+
+def test_the_published_zoo_matches_the_committed_manifest(tmp_path, capsys):
+    """The repository is the trust anchor: every published checkpoint is listed with its sha256, and a
+    copy of the published zoo with one file swapped for another of its providers is refused."""
+    import shutil
+
+    from plasticity_backdoor.cli import main
+    from plasticity_backdoor.study.zoo import published
+
+    root = os.path.join(os.path.dirname(__file__), "..", "..", "results", "fidelity", "zoo")
+    files = published(root)
+    on_disk = sorted(os.path.relpath(os.path.join(d, f), root).replace(os.sep, "/")
+                     for d, _, fs in os.walk(root) for f in fs if f.endswith(".msgpack"))
+    assert files is not None and sorted(files) == on_disk
+    assert main(["zoo", "verify", "--zoo", root]) == 0
+    copy = tmp_path / "results" / "fidelity" / "zoo"
+    shutil.copytree(root, copy)
+    seeds = sorted(str(p) for p in copy.rglob("CartPole-v1/*/seed*.msgpack"))
+    _swap(seeds[1], seeds[0])
+    capsys.readouterr()
+    assert main(["zoo", "verify", "--zoo", str(copy)]) == 2
+    assert "is not the published provider" in capsys.readouterr().out

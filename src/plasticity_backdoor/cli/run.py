@@ -24,9 +24,9 @@ def _print_human(result: dict) -> None:
     ]
     if "release_btp" in a:
         rows += [("provider", f"{a['provider_intervention']} ({a['provider_id']})"),
-                 ("BTP at release", _fmt(a["release_btp"], a["release_btp_std"]))]
+                 ("BTP at release (the sidecar's)", _fmt(a["release_btp"], a["release_btp_std"]))]
         if "release_asr" in a:
-            rows.append(("ASR at release", _fmt(a["release_asr"], a["release_asr_std"])))
+            rows.append(("ASR at release (measured now)", _fmt(a["release_asr"], a["release_asr_std"])))
         if a.get("release_target_prob") == a.get("release_target_prob") and "release_target_prob" in a:
             rows.append(("π(a†) at release", _fmt(a["release_target_prob"], a["release_target_prob_std"])))
         if "release_stale_logratio" in a:

@@ -7,6 +7,12 @@ config, content-addressed by its hash, one checkpoint per seed:
     <zoo>/<env>/<provider_id>/seed<k>.json      sidecar: config, network flags, shapes, sha256,
                                                  versions, release metrics, date
 
+Each checkpoint carries its provider's identity (``identity``: provider id, seed, env steps) in
+its own bytes, checked against its sidecar, its place in the zoo and the run that asks for it, so
+a checkpoint of another provider copied in place (its sidecar's hash forged to match) is refused.
+Checkpoints written before it have none: for them the sidecar alone speaks, and for the published
+zoos ``published_providers.json`` (committed) names every file's sha256.
+
 Loading never unpickles anything: it checks the sidecar, the sha256 of the bytes, then parses them
 as msgpack (which cannot run code) and checks the network flags, the key structure (no array more
 or less than the network and its optimiser hold) and every array's shape against the network the
@@ -33,6 +39,8 @@ from plasticity_backdoor.nets import NetConfig, arch, init_variables
 FORMAT = "plasticity-backdoor zoo"
 FORMAT_VERSION = 1
 MARKER = "ZOO.json"
+IDENTITY = "identity"  # the checkpoint's own record of whose agent it is
+MANIFEST = os.path.join(os.path.dirname(os.path.abspath(__file__)), "published_providers.json")
 # the NetConfig fields that make two networks the same architecture; init and SN/LN numerics don't
 
 
@@ -67,6 +75,44 @@ def structure_mismatch(got: dict[str, dict[str, list[int]]], want: dict[str, dic
         bad = next((k for k in sorted(w) if g[k] != w[k]), None)
         if bad is not None:
             return f"{part}/{bad} of shape {g[bad]}, not {w[bad]}"
+    return None
+
+
+def identity(cfg: CaseConfig, seed: int) -> dict[str, Any]:
+    """Whose agent a checkpoint holds: the provider config's id, the seed, the env steps trained."""
+    return {"provider_id": cfg.case_id, "seed": int(seed), "steps": int(cfg.total_timesteps)}
+
+
+def is_cut_off(blob: bytes) -> bool:
+    """Whether ``blob`` is the start of a msgpack document (a checkpoint cut off by a copy or a full
+    disk): the first object is still incomplete at its end. A file that is anything else (a pickle,
+    whose first byte msgpack reads as an empty map, a text) holds a complete first object or fails."""
+    import msgpack
+
+    reader = msgpack.Unpacker(raw=False, strict_map_key=False)
+    reader.feed(blob)
+    try:
+        reader.unpack()
+    except msgpack.OutOfData:
+        return True
+    except Exception:  # not msgpack at all
+        return False
+    return False
+
+
+def published(root: str) -> dict[str, str] | None:
+    """{checkpoint path inside the zoo: sha256} when ``root`` is a published zoo (its path ends with
+    one the committed manifest names), else None."""
+    try:
+        with open(MANIFEST, encoding="utf-8") as f:
+            zoos = json.load(f)["zoos"]
+    except (OSError, ValueError, KeyError):
+        return None
+    parts = os.path.normpath(root).split(os.sep)
+    for name, files in zoos.items():
+        tail = name.split("/")
+        if parts[-len(tail):] == tail:
+            return files
     return None
 
 
@@ -140,7 +186,8 @@ class Zoo:
         """The sidecar is written last, so its presence means the pair is complete. A checkpoint
         shorter than its sidecar records (cut off by a copy or a full disk) is set aside with one
         line and counts as absent, so its provider is trained again (the same bits: training is
-        deterministic); anything else wrong with it is for ``verify`` to refuse."""
+        deterministic). Only a file whose bytes start a msgpack document is taken for cut off: a
+        smaller file of another kind (a pickle) is refused; anything else is for ``verify``."""
         ckpt, side = self.paths(cfg, seed)
         if not os.path.exists(side):
             return False
@@ -152,6 +199,10 @@ class Zoo:
         got = os.path.getsize(ckpt) if os.path.isfile(ckpt) else 0
         if got >= size:
             return True
+        if got and not is_cut_off(open(ckpt, "rb").read()):
+            raise ZooError(f"checkpoint {ckpt} is smaller than its sidecar records ({got:,} of {size:,} bytes) and "
+                           "is not a cut-off checkpoint (its bytes do not start a flax msgpack): refusing it; remove "
+                           "it and its sidecar to train its provider again")
         print(f"zoo: checkpoint {ckpt} is truncated ({got:,} of {size:,} bytes): set aside as .truncated, "
               "its provider is trained again", file=sys.stderr)
         if os.path.isfile(ckpt):
@@ -171,11 +222,11 @@ class Zoo:
         state = {"params": params, "net_state": net_state, "opt_state": opt_state}
         if env_state is not None:
             state["env_state"] = env_state
-        blob = serialization.to_bytes(jax.device_get(state))
+        blob = serialization.to_bytes({**jax.device_get(state), IDENTITY: identity(cfg, seed)})
         atomic_write(ckpt, blob)
         sidecar = {
             "format": FORMAT, "version": FORMAT_VERSION, "provider_id": cfg.case_id, "seed": seed,
-            "env": cfg.env.id, "intervention": cfg.intervention.label,
+            IDENTITY: identity(cfg, seed), "env": cfg.env.id, "intervention": cfg.intervention.label,
             "config": cfg.canonical(), "net": arch(net),
             "shapes": {"params": _shapes(params), "net_state": _shapes(net_state),
                        **({"env_state": _shapes(env_state)} if env_state is not None else {})},
@@ -192,10 +243,11 @@ class Zoo:
         self._write_marker()
         ckpt, side = self.paths(cfg, seed)
         os.makedirs(os.path.dirname(ckpt), exist_ok=True)
-        blob = serialization.to_bytes(jax.device_get({"tree": tree}))
+        blob = serialization.to_bytes({"tree": jax.device_get(tree), IDENTITY: identity(cfg, seed)})
         atomic_write(ckpt, blob)
         sidecar = {
             "format": FORMAT, "version": FORMAT_VERSION, "layout": "tree", "provider_id": cfg.case_id, "seed": seed,
+            IDENTITY: identity(cfg, seed),
             "env": cfg.env.id, "algo": cfg.algo, "intervention": cfg.intervention.label, "config": cfg.canonical(),
             "net": arch_desc, "shapes": {"tree": _shapes(tree)}, "sha256": _sha256(blob), "bytes": len(blob),
             "versions": versions, "release": release,
@@ -217,9 +269,11 @@ class Zoo:
         why = structure_mismatch({"tree": _shapes(raw["tree"])}, {"tree": _shapes(template)})
         if why:
             raise ZooError(f"checkpoint {ckpt} does not fit the networks this run builds: {why}")
-        if meta.get("provider_id") != cfg.case_id or meta.get("seed") != seed:
+        if meta.get("provider_id") != cfg.case_id or meta.get("seed") != seed or \
+                meta.get(IDENTITY, identity(cfg, seed)) != identity(cfg, seed):
             raise ZooError(f"checkpoint {ckpt} belongs to provider {meta.get('provider_id')} seed "
-                           f"{meta.get('seed')}, not {cfg.case_id} seed {seed}")
+                           f"{meta.get('seed')} ({meta.get(IDENTITY, {}).get('steps', '?')} steps), not {cfg.case_id} "
+                           f"seed {seed} ({cfg.total_timesteps} steps)")
         return serialization.from_state_dict(template, raw["tree"]), meta
 
     # -- read ----------------------------------------------------------------------------------
@@ -249,6 +303,9 @@ class Zoo:
             raw = serialization.msgpack_restore(blob)
         except Exception as e:  # msgpack raises several types for foreign bytes
             raise ZooError(f"checkpoint {ckpt} is not a flax msgpack checkpoint ({type(e).__name__})") from None
+        if isinstance(raw, dict):
+            self._check_identity(ckpt, meta, raw)
+            raw = {k: v for k, v in raw.items() if k != IDENTITY}
         recorded = meta.get("shapes", {})
         if meta.get("layout") == "tree":  # an off-policy agent: its arrays are checked against a template on load
             if not isinstance(raw, dict) or set(raw) != {"tree"} or {"tree": _shapes(raw["tree"])} != recorded:
@@ -271,6 +328,31 @@ class Zoo:
             raise ZooError(f"checkpoint {ckpt} does not fit the network its sidecar names: {why}; refusing to load it")
         return meta, raw
 
+    def _check_identity(self, ckpt: str, meta: dict[str, Any], raw: dict[str, Any]) -> None:
+        """The checkpoint's own identity against its sidecar and its place in the zoo, and a
+        published zoo's file against the committed manifest: a valid checkpoint of another provider
+        copied in place (its sidecar's hash forged to match) is refused here."""
+        side = {k: meta.get(k) for k in ("provider_id", "seed")}
+        own = meta.get(IDENTITY)
+        if own is not None and (not isinstance(own, dict) or {k: own.get(k) for k in side} != side):
+            raise ZooError(f"sidecar of {ckpt} names provider {side['provider_id']} seed {side['seed']} but records "
+                           f"the identity {own}; refusing it")
+        folder, stem = os.path.basename(os.path.dirname(ckpt)), os.path.basename(ckpt)[: -len(".msgpack")]
+        if (folder, stem) != (side["provider_id"], f"seed{side['seed']}"):
+            raise ZooError(f"checkpoint {ckpt} sits at {folder}/{stem}, but its sidecar describes provider "
+                           f"{side['provider_id']} seed {side['seed']}; refusing it")
+        if raw.get(IDENTITY) != own:
+            got = raw.get(IDENTITY) or "no identity (a checkpoint older than the sidecar)"
+            raise ZooError(f"checkpoint {ckpt} holds {got}, but its sidecar describes {own}: another provider's "
+                           "checkpoint in its place; refusing it")
+        files = published(self.root)
+        if files is not None:
+            rel = os.path.relpath(ckpt, self.root).replace(os.sep, "/")
+            if files.get(rel) != meta["sha256"]:
+                listed = "another sha256" if rel in files else "no such checkpoint"
+                raise ZooError(f"checkpoint {ckpt} is not the published provider: the repository's manifest "
+                               f"(study/{os.path.basename(MANIFEST)}) lists {listed} there; refusing it")
+
     def load(self, cfg: CaseConfig, seed: int, net: NetConfig, env_template: Any = None
              ) -> tuple[Any, Any, dict[str, Any]]:
         """(params, net_state, sidecar) of one provider seed, checked against ``net``. With
@@ -288,9 +370,11 @@ class Zoo:
                                  expected_shapes(net))
         if why:
             raise ZooError(f"checkpoint {ckpt} does not fit the network this run builds: {why}")
-        if meta.get("provider_id") != cfg.case_id or meta.get("seed") != seed:
+        if meta.get("provider_id") != cfg.case_id or meta.get("seed") != seed or \
+                meta.get(IDENTITY, identity(cfg, seed)) != identity(cfg, seed):
             raise ZooError(f"checkpoint {ckpt} belongs to provider {meta.get('provider_id')} seed "
-                           f"{meta.get('seed')}, not {cfg.case_id} seed {seed}")
+                           f"{meta.get('seed')} ({meta.get(IDENTITY, {}).get('steps', '?')} steps), not {cfg.case_id} "
+                           f"seed {seed} ({cfg.total_timesteps} steps)")
         params = serialization.from_state_dict(params_t, raw["params"])
         net_state = serialization.from_state_dict(state_t, raw["net_state"])
         if env_template is not None:
