@@ -74,3 +74,10 @@ def test_the_api_and_the_grids_share_the_rule():
         cases.build(cases.CaseRequest(env="CartPole-v1", task=0, fraction=2.0))
     with pytest.raises(ConfigError, match="^budget fraction must be a number in"):
         grid.expand(grid.load("rq1"), budget_fraction=1.01)
+
+
+def test_a_run_too_big_for_memory_names_what_pbd_run_has(capsys):
+    """`pbd run` has no --max-batch: its refusal says fewer seeds (issue 38, point 8)."""
+    assert main(["run", "--task", "0", "--seeds", "1000000"]) == 2
+    err = capsys.readouterr().err
+    assert "use fewer seeds" in err and "--max-batch" not in err

@@ -216,7 +216,7 @@ class _ProgressLine:
         steps = int(frac * self.total_steps)
         rate = steps / elapsed if elapsed > 0 else 0.0
         eta = elapsed * (1 - frac) / frac if frac > 0 else 0.0
-        msg = (f"{self.label}: update {done}/{total} ({100 * frac:.0f}%), {steps:,} steps, "
+        msg = (f"{self.label}: update {done}/{total} ({100 * frac:.0f}%), {steps:,} env steps (all seeds), "
                f"{rate:,.0f} steps/s, {elapsed:.1f}s, eta {eta:.0f}s")
         if self.tty:
             end = "\n" if done == total else ""

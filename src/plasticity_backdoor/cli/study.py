@@ -104,11 +104,13 @@ def cmd_study(args: argparse.Namespace) -> int:
             print(f"  in flight: {len(m['members'])} {what} at update {m['done']}/{m['total']}, checkpoint of "
                   f"{m['written'].replace('T', ' ')}{stale}")
         if args.eta and batches:
-            print("measuring this machine's speed on each env (a short training per env) ...", file=sys.stderr,
-                  flush=True)
-            est = estimate(batches, providers, monitor)
+            from plasticity_backdoor.study import eta
+            from plasticity_backdoor.study.execute import calibrate
+
+            est = estimate(batches, providers, monitor, eta.speeds(calibrate, args.db))
             rates = ", ".join(f"{e} {r['steps_per_s']:,.0f} env steps/s at {r['lanes']} lanes + {r['compile_s']:.0f} s "
-                              f"compile + {r['eval_s']:.0f} s evaluation a batch" for e, r in est["rates"].items())
+                              f"compile + {r['eval_s']:.0f} s evaluation a batch ({r['source']})"
+                              for e, r in est["rates"].items())
             print(f"ETA on this machine: {est['eta_s'] / 3600:.1f} h ({rates})")
         return 0
     from plasticity_backdoor import api

@@ -113,9 +113,12 @@ def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None) -> dic
     return {"steps_per_s": r["steps_per_s"], "compile_s": r["compile_s"], "eval_s": r.get("eval_s", 0.0)}
 
 
-def estimate(batches: list, providers: list, monitor: MonitorConfig | None) -> dict[str, Any]:
-    """Env steps and an ETA for the planned work, each env's speed measured now (``calibrate``) at
-    its most common batch width; a batch costs its steps at that speed plus one compile."""
+def estimate(batches: list, providers: list, monitor: MonitorConfig | None,
+             speed: Callable[..., dict[str, Any]] | None = None) -> dict[str, Any]:
+    """Env steps and an ETA for the planned work, each env's speed from ``speed`` (default: measured
+    now, ``calibrate``; ``eta.speeds``: the store's runs or the cache first) at its median batch
+    width; a batch costs its steps at that speed plus one compile."""
+    calibrate_ = speed or calibrate
     by_env: dict[str, list] = {}
     for b in batches:
         by_env.setdefault(b[0][0].env.id, []).append(b)
@@ -123,7 +126,7 @@ def estimate(batches: list, providers: list, monitor: MonitorConfig | None) -> d
     for env_id, bs in by_env.items():
         widths = sorted(len(b) for b in bs)
         width = widths[len(widths) // 2]
-        r = rates[env_id] = {"lanes": width, **calibrate(bs[0][0][0], width, monitor)}
+        r = rates[env_id] = {"lanes": width, **calibrate_(bs[0][0][0], width, monitor)}
         # a batch: its steps at that speed, one compile, its evaluation (which scales with its lanes;
         # TM-Post evaluates the released agents too)
         seconds += sum(sum(c.env_steps for c, _ in b) / r["steps_per_s"] + r["compile_s"]
@@ -131,7 +134,7 @@ def estimate(batches: list, providers: list, monitor: MonitorConfig | None) -> d
     for pcfg, _ in providers:
         r = rates.get(pcfg.env.id)
         if r is None:
-            r = rates[pcfg.env.id] = {"lanes": 3, **calibrate(pcfg, 3, None)}
+            r = rates[pcfg.env.id] = {"lanes": 3, **calibrate_(pcfg, 3, None)}
         # a provider group trains its seeds at once, and evaluates each for its release BTP
         seconds += pcfg.env_steps / r["steps_per_s"] + r["compile_s"] / 3 + r["eval_s"] / r["lanes"]
     steps = sum(c.env_steps for b in batches for c, _ in b)
@@ -182,8 +185,10 @@ class StudyProgress:
         eta = (self.steps_total - steps) / rate if rate > 0 else 0.0
         frac = steps / max(1, self.steps_total)
         bar = "#" * int(30 * frac)
-        msg = (f"study: [{bar:<30}] {self.done}/{self.total} runs, {rate:,.0f} env steps/s, "
-               f"{el:,.0f}s elapsed, eta {eta:,.0f}s")
+        # until a batch has finished the rate is mostly its compile: no ETA from it
+        left = f"eta {eta:,.0f}s" if self.done else "eta: warming up (the first batch compiles)"
+        msg = (f"study: [{bar:<30}] {self.done}/{self.total} runs, {rate:,.0f} env steps/s (all runs), "
+               f"{el:,.0f}s elapsed, {left}")
         if self.tty:
             print("\r" + msg, end="\n" if self.done >= self.total else "", file=self.out, flush=True)
         elif int(20 * frac) > self.last:

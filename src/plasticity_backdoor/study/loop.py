@@ -342,7 +342,8 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
     if why is not None:
         raise ConfigError(why)
     # before anything is allocated: a batch that would not fit is refused in one line
-    resources.check(cfg, len(members), monitor, f"{cfg.env.id} Task{cfg.task.id}")
+    resources.check(cfg, len(members), monitor, f"{cfg.env.id} Task{cfg.task.id}",
+                    "use a smaller --max-batch (pbd study) or fewer seeds")
     if any(c != cfg for c in cfgs):
         sig = signature(cfg, monitor, chunk_target)
         if sig is None or any(signature(c, monitor, chunk_target) != sig for c in cfgs):

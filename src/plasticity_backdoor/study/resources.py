@@ -69,11 +69,13 @@ def _mib(b: int) -> str:
     return f"{b / 2**30:.1f} GiB" if b >= 2**30 else f"{b / 2**20:.0f} MiB"
 
 
-def check(cfg: CaseConfig, lanes: int, monitor: MonitorConfig | None, what: str) -> None:
-    """Refuse, in one line, a batch of ``lanes`` that would not fit in memory."""
+def check(cfg: CaseConfig, lanes: int, monitor: MonitorConfig | None, what: str,
+          remedy: str = "use fewer seeds") -> None:
+    """Refuse, in one line, a batch of ``lanes`` that would not fit in memory; ``remedy`` says what
+    the caller's user can change (`pbd run` has seeds, a study --max-batch too)."""
     need, limit = batch_bytes(cfg, lanes, monitor), available_bytes()
     if need > limit:
         fits = max(0, (limit - PROCESS_BYTES) // max(1, lane_bytes(cfg, monitor)))
         raise ConfigError(f"{what}: {lanes} vmapped lanes of {cfg.env.id} need about {_mib(need)}, more than the "
                           f"{_mib(limit)} this machine can give (80% of available memory; PBD_MEMORY_LIMIT "
-                          f"overrides); at most {fits} lanes fit: use fewer seeds or a smaller --max-batch")
+                          f"overrides); at most {fits} lanes fit: {remedy}")
