@@ -442,6 +442,47 @@ def test_two_processes_one_killed_after_the_other_passed_its_batch_finish_the_gr
     assert con.execute("SELECT COUNT(*) FROM claims").fetchone() == (0,)
 
 
+def _stop_processes_naming(folders: list[str], grace: float = 10.0) -> list[int]:
+    """End, by pid, the processes whose command line names one of ``folders`` (each Ray node's own
+    temp dir appears in the arguments of the processes it starts): SIGTERM, then SIGKILL."""
+    from pathlib import Path
+
+    mine = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit() and int(proc.name) != os.getpid():
+            try:
+                args = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if any(f in args for f in folders):
+                mine.append(int(proc.name))
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for pid in mine:
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.time() + grace
+        while sig == signal.SIGTERM and time.time() < deadline and any(os.path.exists(f"/proc/{p}") for p in mine):
+            time.sleep(0.2)
+    return mine
+
+
+def test_the_ray_cleanup_ends_only_the_processes_naming_its_folders(tmp_path):
+    ours = subprocess.Popen(["sleep", "60", str(tmp_path / "node")])
+    theirs = subprocess.Popen(["sleep", "60"])
+    for _ in range(50):  # until both have exec'd
+        if all(b"sleep" in open(f"/proc/{p.pid}/cmdline", "rb").read() for p in (ours, theirs)):
+            break
+        time.sleep(0.05)
+    try:
+        assert _stop_processes_naming([str(tmp_path / "node")], grace=5.0) == [ours.pid]
+        assert ours.wait(timeout=5) != 0 and theirs.poll() is None
+    finally:
+        theirs.kill()
+        theirs.wait()
+
+
 @pytest.mark.slow  # two Ray nodes and a local study on two cores: minutes (`pytest -m slow`)
 def test_a_two_node_ray_cluster_with_a_worker_killed_gives_the_local_store(tmp_path):
     """`ray start --head` and a second node (`ray start --address`, its own temp dir) on this
@@ -500,7 +541,7 @@ def test_a_two_node_ray_cluster_with_a_worker_killed_gives_the_local_store(tmp_p
         killer.join()
         assert driver.returncode == 0, err
     finally:
-        subprocess.run([ray_bin, "stop", "--force"], env=env, capture_output=True)
+        _stop_processes_naming(temp)  # this test's nodes only: `ray stop` would end every Ray on the machine
         for t in temp:
             shutil.rmtree(t, ignore_errors=True)
     assert killed, "no Ray worker was seen running a batch"

@@ -304,6 +304,9 @@ def _ray_batches(batches: list, zoo: Any, monitor: MonitorConfig | None, address
 
     started = not ray.is_initialized()
     if started:
+        # Ray starts its workers at nice 15, where they starve beside any other job; a cluster this
+        # driver starts runs them at the driver's priority (a cluster of --address is its own)
+        os.environ.setdefault("RAY_worker_niceness", "0")
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
     work = ray.remote(max_retries=retries)(_ray_work)
     roots = {"zoo": zoo.root, "agents": agents.root if agents is not None else ""}
