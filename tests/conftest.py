@@ -22,6 +22,10 @@ import jax  # noqa: E402  (after XLA_FLAGS: the backend reads them once)
 os.environ.setdefault("PBD_ZOO", tempfile.mkdtemp(prefix="pbd-test-zoo-"))
 # and `pbd run`'s in-flight checkpoints likewise, never the user's cache
 os.environ.setdefault("PBD_CHECKPOINTS", tempfile.mkdtemp(prefix="pbd-test-checkpoints-"))
+# host envs take the rule-of-thumb layout (no per-machine measurement on each worker's first case;
+# test_host_layout measures), so a test's layout does not depend on the load of the moment
+os.environ.setdefault("PBD_ENV_LAYOUT", "rule")
+os.environ.setdefault("PBD_LAYOUT_CACHE", os.path.join(tempfile.mkdtemp(prefix="pbd-test-layout-"), "layout.json"))
 _CACHE = os.environ.setdefault("PBD_JAX_CACHE", os.path.join(tempfile.gettempdir(), "pbd-test-jax-cache"))
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

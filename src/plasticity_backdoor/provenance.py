@@ -58,6 +58,22 @@ def training_digest() -> str:
     return h.hexdigest()
 
 
+# Training digests of earlier source that computes what today's does, bit for bit (a refactor, a
+# docstring, process plumbing; shown so by the golden digests and bit-identity tests passing
+# unchanged), each with why. A checkpoint they wrote resumes under today's code. Empty this table
+# in the change that makes training compute something else.
+SAME_TRAINING: dict[str, str] = {
+    "8ddb749c782ae655a851accf1d176a94f3eecd7fc65beaa386a4cc24978ca388":
+        "before the host envs' layout was measured per machine (which process steps an env changes no bits)",
+}
+
+
+def same_training(digest: str | None, today: str | None = None) -> bool:
+    """Whether checkpoints written by training code ``digest`` go on as ``today``'s code (default:
+    this source, ``training_digest``) would."""
+    return digest == (today or training_digest()) or digest in SAME_TRAINING
+
+
 @functools.lru_cache(maxsize=1)
 def cpu_id() -> str:
     """The processor XLA compiled for: its model and a digest of its feature flags (XLA's CPU code

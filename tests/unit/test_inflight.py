@@ -110,6 +110,33 @@ def test_a_checkpoint_of_another_program_or_training_code_restarts_the_batch_say
     assert not ck.path.exists()
 
 
+def test_a_checkpoint_of_training_code_declared_the_same_resumes_and_says_so(tmp_path, monkeypatch):
+    """Training code edited without changing what it computes (a refactor the golden digests pass
+    unchanged) is declared in provenance.SAME_TRAINING: its checkpoints go on, and the resume
+    record says whose they were; an undeclared digest still starts over."""
+    from plasticity_backdoor import provenance
+
+    members = _members(("a" * 16, 0), ("b" * 16, 1))
+    monkeypatch.setattr(inflight, "training_digest", lambda: "old" * 16)
+    inflight.InFlight(tmp_path, members).save(_state(2.0), _dyn(), {}, done=1, train_s=1.0)
+    monkeypatch.setattr(inflight, "training_digest", lambda: "new" * 16)
+    monkeypatch.setattr(provenance, "SAME_TRAINING", {"old" * 16: "a refactor"})
+    got = inflight.InFlight(tmp_path, members).restore(_state(), _dyn())
+    assert got is not None and got.done == 1 and float(got.state["params"][0][0, 0]) == 3.5
+    assert any("declared the same" in n for n in got.resumes[-1]["notes"])
+    monkeypatch.setattr(provenance, "SAME_TRAINING", {})
+    assert inflight.InFlight(tmp_path, members).restore(_state(), _dyn()) is None
+
+
+def test_the_declared_digests_are_not_todays():
+    """A digest declared the same as today's is an earlier one: today's needs no declaration, and a
+    table naming it was not emptied when training changed what it computes."""
+    from plasticity_backdoor import provenance
+
+    assert provenance.training_digest() not in provenance.SAME_TRAINING
+    assert all(len(d) == 64 and why for d, why in provenance.SAME_TRAINING.items())
+
+
 @pytest.mark.parametrize("other", ["cpu", "versions"])
 def test_a_checkpoint_from_another_cpu_or_library_versions_resumes_and_says_so(tmp_path, monkeypatch, other):
     """Bits are only promised on one CPU and one set of versions; a run that cannot be bit-identical

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from plasticity_backdoor import programs
-from plasticity_backdoor.algos import ppo, ppo_eval
+from plasticity_backdoor.algos import host_layout, ppo, ppo_eval
 from plasticity_backdoor.attacks import common as atk
 from plasticity_backdoor.envs import normalize
 from plasticity_backdoor.envs.host_envs import HostStep, HostVecEnv, seed_ints
@@ -375,20 +375,65 @@ class Runner:
     pieces above (compiled ahead of time once per static signature and seed count)."""
 
     def __init__(self, static: ppo.Static, keys: jax.Array, mirror: bool = False, workers: int | None = None) -> None:
+        """``workers``: 0 steps the envs in this process, N in N env processes; None: the layout
+        ``host_layout`` measured on this machine (measured at ``init`` when nothing is cached)."""
         self.static = static
         self.seeds = seed_ints(keys)
         # mirror: two lanes of one padded member (algos.base.lanes); its envs step once
-        self.env = HostVecEnv(static.env, static.ppo.num_envs, self.seeds[:1] if mirror else self.seeds,
-                              copies=2 if mirror else 1, workers=workers)
+        self.env_seeds, self.copies = (self.seeds[:1], 2) if mirror else (self.seeds, 1)
+        self.workers = workers
+        self.env: HostVecEnv | None = None
+        if workers is None:
+            total = len(self.env_seeds) * static.ppo.num_envs
+            self.workers = host_layout.forced(total)
+            if self.workers is None:
+                self.workers = host_layout.cached(static.env, total, self.copies)
+        if self.workers is not None:
+            self.env = self._vec_env(self.workers)
         self.fns: dict[str, Any] = {}
         self.clock: dict[str, float] = {}
 
+    def _vec_env(self, workers: int) -> HostVecEnv:
+        return HostVecEnv(self.static.env, self.static.ppo.num_envs, self.env_seeds, process=workers > 0,
+                          copies=self.copies, workers=max(1, workers))
+
     def init(self, dyn: ppo.Dyn, keys: jax.Array, norm: Any = None) -> ppo.CaseState:
         """Reset the envs and build the seeds' states; ``norm`` carries statistics over (TM-Post)."""
-        raw = self.env.reset()
         if norm is None:
             norm = jax.vmap(lambda _: init_norm(self.static))(jnp.arange(len(self.seeds)))
-        return jax.jit(jax.vmap(functools.partial(init, self.static)))(dyn, keys, jnp.asarray(raw), norm)
+        start = jax.jit(jax.vmap(functools.partial(init, self.static)))
+        if self.env is None:
+            total = len(self.env_seeds) * self.static.ppo.num_envs
+            self.workers = host_layout.choose(self.static.env, total, self.copies,
+                                              lambda layouts: self._time_layouts(layouts, dyn, keys, norm, start))
+            self.env = self._vec_env(self.workers)
+        return start(dyn, keys, jnp.asarray(self.env.reset()), norm)
+
+    def _time_layouts(self, layouts: list[int], dyn, keys, norm, start) -> dict[int, float]:
+        """Vector steps per second of a short stretch of this case's rollout loop in each layout,
+        on envs of their own (the run's envs are built afterwards, untouched by the timing)."""
+        steps = min(host_layout.STEPS, self.static.ppo.num_steps)
+        envs = {w: self._vec_env(w) for w in layouts}
+        try:
+            runs = {}
+            for w, env in envs.items():
+                state = start(dyn, keys, jnp.asarray(env.reset()), norm)
+                fns = _compiled(self.static, len(self.seeds), dyn, state)
+                collect(fns, fns["layouts"], env, dyn, state, min(host_layout.WARMUP, steps),
+                        Records(self.static, len(self.seeds)))
+                runs[w] = (fns, state)
+            best = dict.fromkeys(envs, 0.0)
+            for _ in range(host_layout.ROUNDS):
+                for w, env in envs.items():
+                    fns, state = runs[w]
+                    recs = Records(self.static, len(self.seeds))
+                    t = time.perf_counter()
+                    collect(fns, fns["layouts"], env, dyn, state, steps, recs)
+                    best[w] = max(best[w], steps / (time.perf_counter() - t))
+            return best
+        finally:
+            for env in envs.values():
+                env.close()
 
     def restart(self, state: ppo.CaseState, update: int) -> ppo.CaseState:
         """Fresh episodes for a state read from a checkpoint at ``update`` (``reenter``)."""
@@ -421,7 +466,8 @@ class Runner:
                 "other_s": round(train_s - roll - upd, 3)}
 
     def close(self) -> None:
-        self.env.close()
+        if self.env is not None:
+            self.env.close()
 
 
 def _env_out_shape(static: ppo.Static, s: int) -> HostStep:

@@ -240,9 +240,10 @@ def _env_workers(text: str) -> list[int | None]:
         try:
             n = int(part)
         except ValueError:
-            n = 0
-        if n < 1:
-            raise ConfigError(f"--env-workers {text!r}: give whole numbers >= 1 or auto, comma-separated")
+            n = -1
+        if n < 0:
+            raise ConfigError(f"--env-workers {text!r}: give whole numbers >= 0 (0: in the trainer's process) "
+                              "or auto, comma-separated")
         out.append(n)
     return out
 

@@ -89,9 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--lanes", type=_positive_int, default=1,
                    help="with a host --env: seeds vmapped, their envs stepped together (a study batch's width; "
                         "default 1)")
-    b.add_argument("--env-workers", default="1,auto",
-                   help="with a host --env: env process counts to compare (comma-separated; auto: the default, "
-                        "one per core)")
+    b.add_argument("--env-workers", default="0,1,auto",
+                   help="with a host --env: layouts to compare, comma-separated: 0 steps the envs in the trainer's "
+                        "process, N in N env processes, auto the layout a run takes here (measured once per "
+                        "machine; default 0,1,auto)")
     b.add_argument("--algo", default=None, help="with an MPE --env: ddpg (default) or maddpg")
     b.add_argument("--json", action="store_true", help="one JSON line of the measurements")
     b.set_defaults(fn=cmd_bench)

@@ -95,11 +95,11 @@ def cmd_study(args: argparse.Namespace) -> int:
         print(f"total: {todo:,} runs to do ({len(mine & done):,} already in {where}; {len(runs_flying):,} of those "
               f"to do in flight) in {len(batches)} batches, {len(providers)} providers to train; {steps:,} env "
               f"steps; {programs_needed(batches, providers, monitor)} programs to compile")
-        from plasticity_backdoor.provenance import training_digest
+        from plasticity_backdoor.provenance import same_training
 
         for m in {m["key"]: m for m in flying.values()}.values():
             stale = "; written by other training code: it would start from update 0" \
-                if m.get("code") != training_digest() else ""
+                if not same_training(m.get("code")) else ""
             what = "run(s)" if any(tuple(x) in mine for x in m["members"]) else "provider seed(s)"
             print(f"  in flight: {len(m['members'])} {what} at update {m['done']}/{m['total']}, checkpoint of "
                   f"{m['written'].replace('T', ' ')}{stale}")

@@ -160,11 +160,12 @@ def bench_host(env_id: str, repeats: int = 3, rollouts: int = 2, progress: bool 
     vmapped: the raw Gymnasium vector env of all lanes' envs stepped with random actions in this
     process vs PPO's rollout collection (the jitted agent call per vector step, attack included)
     and the whole case (rollout + update), with the envs in each of ``workers`` env processes
-    (None: the default, ``host_envs.env_workers``), all interleaved over ``repeats``."""
+    (0: in the trainer's process; None: the layout a run takes here, ``host_layout``), all
+    interleaved over ``repeats``."""
     import gymnasium as gym
 
     from plasticity_backdoor import attacks
-    from plasticity_backdoor.algos import host_ppo
+    from plasticity_backdoor.algos import host_layout, host_ppo
     from plasticity_backdoor.envs import host_envs
 
     env = registry.env_spec(env_id)
@@ -177,14 +178,18 @@ def bench_host(env_id: str, repeats: int = 3, rollouts: int = 2, progress: bool 
     static = ppo.make_static(cfg, 1)
     dyn = base.batched(ppo.make_dyn(cfg), lanes)
     keys = jnp.stack([base.seed_key(cfg.case_id, s) for s in range(lanes)])
-    counts = list(dict.fromkeys(host_envs.env_workers(n * lanes) if w is None else min(w, n * lanes)
-                                for w in workers))
-    runs = {}
+    counts = list(dict.fromkeys(None if w is None else min(w, n * lanes) for w in workers))
+    runs, default = {}, None
     for w in counts:
         run = host_ppo.Runner(static, keys, workers=w)
         state = run.init(dyn, keys)
         run.compile(dyn, state)
-        runs[w] = [run, state, [], []]
+        if w is None:  # the layout a run takes here (forced, cached or measured just now)
+            default = run.workers
+            if default in counts:
+                run.close()
+                continue
+        runs[run.workers] = [run, state, [], []]
     raw_env = gym.vector.SyncVectorEnv([host_envs._make_one(env.id, env.family, env.max_episode_steps)
                                         for _ in range(n * lanes)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     raw_env.reset(seed=list(range(n * lanes)))
@@ -193,8 +198,8 @@ def bench_host(env_id: str, repeats: int = 3, rollouts: int = 2, progress: bool 
     actions = [space.sample() for _ in range(t_steps)]
     if progress:
         print(f"bench {env.id}: raw vector env vs rollout vs case, {lanes} lane(s) x {n} envs x {t_steps} steps x "
-              f"{rollouts} rollouts x {repeats}, env processes {', '.join(map(str, counts))} ...", file=sys.stderr,
-              flush=True)
+              f"{rollouts} rollouts x {repeats}, layouts {', '.join(host_layout.label(w) for w in runs)} ...",
+              file=sys.stderr, flush=True)
     raw_t = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -221,18 +226,17 @@ def bench_host(env_id: str, repeats: int = 3, rollouts: int = 2, progress: bool 
         roll_sps = steps / statistics.median(roll_t)
         by[w] = {"rollout_steps_per_s": roll_sps, "rollout_ratio": roll_sps / raw_sps,
                  "case_steps_per_s": steps / statistics.median(case_t), "profile_s": profile}
-    default = host_envs.env_workers(n * lanes)
     main = by.get(default, next(iter(by.values())))
     res = {"env": env.id, "task": task.id, "num_envs": n, "lanes": lanes, "num_steps": t_steps, "rollouts": rollouts,
            "repeats": repeats, "raw_env_steps_per_s": raw_sps, **{k: main[k] for k in main},
-           "env_workers": default if default in by else next(iter(by)),
+           "env_workers": default,
            "by_env_workers": {str(w): v for w, v in by.items()}, "cpus": os.cpu_count(),
            "backend": jax.default_backend()}
     if progress:
         print(f"raw Gymnasium vector env ({n * lanes} envs, this process) : {raw_sps:>10,.0f} env steps/s")
         for w, r in by.items():
-            mark = " (the default here)" if w == res["env_workers"] else ""
-            print(f"{w} env process(es){mark}:")
+            mark = " (the default here)" if w == default else ""
+            print(f"{host_layout.label(w)}{mark}:")
             print(f"  PPO rollout collection (TrojDRL) : {r['rollout_steps_per_s']:>10,.0f} env steps/s "
                   f"({100 * r['rollout_ratio']:.0f}% of raw)")
             print(f"  whole case (rollout + update)    : {r['case_steps_per_s']:>10,.0f} env steps/s")

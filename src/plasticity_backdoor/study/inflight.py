@@ -13,7 +13,8 @@ Nothing is ever unpickled: msgpack cannot run code, and every leaf must match th
 shape and dtype and the manifest's sha256.
 
 What must hold for a resume: the same members (the key is their digest), the same compiled program
-(the static config) and the same training code (``provenance.training_digest``); otherwise the
+(the static config) and the same training code (``provenance.training_digest``, or a digest
+``provenance.SAME_TRAINING`` declares computes the same); otherwise the
 checkpoint is set aside with one line on stderr saying why. Resuming on another CPU or other library
 versions is allowed and recorded: bit-identity is only promised on the same CPU and versions (XLA
 compiles for the CPU it finds), and a run that cannot be bit-identical anyway loses nothing by
@@ -37,7 +38,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from plasticity_backdoor.provenance import cpu_id, training_digest, versions
+from plasticity_backdoor.provenance import cpu_id, same_training, training_digest, versions
 
 FORMAT = 3
 DEFAULT_EVERY = 600.0  # seconds between checkpoints (``--checkpoint-every``)
@@ -230,10 +231,12 @@ class InFlight:
             meta = json.loads(self.path.read_text())
             if meta.get("format") != FORMAT or meta.get("key") != self.key or meta.get("members") != self.members:
                 raise ValueError("written for another batch, or by another version of this tool")
-            for what, label in (("program", "another compiled program (other static settings)"),
-                                ("code", "other training code")):
-                if meta.get(what) != self.made_by[what]:
-                    raise ValueError(f"written by {label}")
+            if meta.get("program") != self.made_by["program"]:
+                raise ValueError("written by another compiled program (other static settings)")
+            if meta.get("code") != self.made_by["code"]:
+                if not same_training(meta.get("code"), self.made_by["code"]):
+                    raise ValueError("written by other training code")
+                notes.append(f"written by training code {str(meta.get('code'))[:12]}, declared the same as today's")
             for what, label in (("cpu", "another CPU"), ("versions", "other library versions")):
                 if meta.get(what) != self.made_by[what]:
                     notes.append(f"written on {label}")
