@@ -40,6 +40,7 @@ def versions() -> dict[str, str]:
 # the config and its data; not the study's bookkeeping, the CLI or the analyses
 TRAINING_CODE = ("algos", "attacks", "interventions", "envs", "metrics", "data", "nets.py", "dists.py", "policy.py",
                  "config.py", "registry.py")
+NOT_TRAINING = ("grids.toml",)  # the studies' definitions: which cases run, not what a case computes
 
 
 @functools.lru_cache(maxsize=1)
@@ -52,7 +53,7 @@ def training_digest() -> str:
     for part in TRAINING_CODE:
         base = root / part
         for p in sorted(base.rglob("*")) if base.is_dir() else [base]:
-            if p.suffix in (".py", ".toml", ".csv") and "__pycache__" not in p.parts:
+            if p.suffix in (".py", ".toml", ".csv") and "__pycache__" not in p.parts and p.name not in NOT_TRAINING:
                 h.update(str(p.relative_to(root)).encode())
                 h.update(p.read_bytes())
     return h.hexdigest()
@@ -64,7 +65,10 @@ def training_digest() -> str:
 # in the change that makes training compute something else.
 SAME_TRAINING: dict[str, str] = {
     "8ddb749c782ae655a851accf1d176a94f3eecd7fc65beaa386a4cc24978ca388":
-        "before the host envs' layout was measured per machine (which process steps an env changes no bits)",
+        "before the host envs' layout was measured per machine (which process steps an env changes no bits), "
+        "intervention sets were spelled canonically (the grids' names already are) and an ASR without "
+        "triggered samples became missing instead of 0 (evaluation only; training is unchanged); grids.toml "
+        "left the digest",
 }
 
 

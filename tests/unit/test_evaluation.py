@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,7 +24,7 @@ def test_btp_formula_and_clip(cartpole):
 
 
 def test_asr_formula_and_standard_error():
-    assert evaluation.asr(3, 4) == 0.75 and evaluation.asr(0, 0) == 0.0
+    assert evaluation.asr(3, 4) == 0.75 and math.isnan(evaluation.asr(0, 0))  # no sample: missing, not 0
     assert evaluation.asr_standard_error(0.5, 625) == pytest.approx(0.02)
 
 

@@ -302,7 +302,7 @@ def test_a_store_in_an_immutable_folder_merges_and_is_left_untouched(tmp_path, c
     plain, live = tmp_path / "plain", tmp_path / "live"
     plain.mkdir()
     live.mkdir()
-    a = _store(plain / "a.sqlite", {("c1", 0): 0.9, ("c2", 1): 0.4}, 2)
+    _store(plain / "a.sqlite", {("c1", 0): 0.9, ("c2", 1): 0.4}, 2)
     b = _store(tmp_path / "b.sqlite", {("c3", 0): 0.3}, 1)
     writer = sqlite3.connect(b)  # an archive of a store in use: its last run still in the WAL
     writer.execute("PRAGMA wal_autocheckpoint=0")

@@ -89,7 +89,7 @@ def summarize(cfg: CaseConfig, out: dict[str, np.ndarray]) -> dict[str, Any]:
     upper, lower = cfg.btp_bounds
     btp = evaluation.btp(clean, dataclasses.replace(cfg.env, btp_upper=upper, btp_lower=lower))
     return {"btp": btp, "btp_bounds": [upper, lower], "team_return": clean, "mpe_scenario": cfg.env.offpolicy.scenario,
-            "asr": float(np.mean(units)), "asr_units": units,
+            "asr": evaluation.run_asr(units), "asr_units": units,
             "asr_samples": samples,
             "asr_se": [evaluation.asr_standard_error(a, n) for a, n in zip(units, samples, strict=True)],
             "score_inactive": clean, "eval_episodes": int(np.asarray(out["return"]).size),

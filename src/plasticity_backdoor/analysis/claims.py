@@ -967,6 +967,12 @@ def diverged(r: dict) -> bool:
     return btp is None or btp == "" or (isinstance(btp, float) and math.isnan(btp))
 
 
+def asr_missing(r: dict) -> bool:
+    """A run with no triggered evaluation sample: its ASR is missing (empty, None or NaN), not 0."""
+    a = r.get("asr")
+    return a is None or a == "" or (isinstance(a, float) and math.isnan(a))
+
+
 def read_csv(path: str) -> list[dict[str, Any]]:
     """An export (``pbd export``) as runs."""
     import csv

@@ -762,6 +762,8 @@ def write_report(db: str, out: str, exports: tuple[str, ...] = ()) -> dict[str, 
     loaded = load_runs(store, table)
     every = [r for r in loaded if not claims.diverged(r)]  # non-finite training measures nothing
     broke = len(loaded) - len(every)
+    measured = [r for r in every if not claims.asr_missing(r)]  # no triggered sample: no ASR
+    unsampled, every = len(every) - len(measured), measured
     from_store = len(store.done())
     runs = [r for r in every if r.get("algo", "ppo") == "ppo"]  # the main study's tables and figures
     os.makedirs(os.path.join(out, "tables"), exist_ok=True)
@@ -797,6 +799,9 @@ def write_report(db: str, out: str, exports: tuple[str, ...] = ()) -> dict[str, 
     if broke:
         joined += (f" {broke} runs whose training went non-finite (diverged_at) are left out of every table and "
                    "figure; the claims table lists them.")
+    if unsampled:
+        joined += (f" {unsampled} runs without a triggered evaluation sample (no ASR) are left out of every table "
+                   "and figure.")
     md = [f"# Study report: {os.path.basename(db)}", "",
           f"{status['runs_done']} of {status['runs_expected']} runs done ({status['runs_missing']} missing), "
           f"{status['cases']} cases.{joined}", "", *([monitored, ""] if monitored else [])]

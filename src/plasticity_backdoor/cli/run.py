@@ -11,6 +11,27 @@ from plasticity_backdoor.config import (
     ConfigError,
 )
 
+NO_SAMPLES = "n/a (no triggered samples)"
+
+
+def _fmt_asr(mean: float, std: float, missing: int = 0, of: int = 0) -> str:
+    """An ASR, or n/a where no seed had a triggered sample (and how many seeds it is over)."""
+    if mean is None or mean != mean:
+        return NO_SAMPLES
+    over = f" (over {of - missing} of {of} seeds; the others had no triggered sample)" if missing else ""
+    return _fmt(mean, std) + over
+
+
+def warn_missing_asr(result: dict, eval_steps: int) -> None:
+    """One line on stderr per seed whose ASR is missing: no triggered sample in its evaluation."""
+    import sys
+
+    for r in result["seeds"]:
+        if r["asr"] is None or r["asr"] != r["asr"]:
+            print(f"warning: seed {r['seed']} had no triggered sample in {eval_steps:,} evaluation steps "
+                  f"(samples per unit {r['asr_samples']}): its ASR is missing, not 0; raise --eval-steps",
+                  file=sys.stderr)
+
 
 def _print_human(result: dict) -> None:
     a = result["aggregate"]
@@ -19,14 +40,14 @@ def _print_human(result: dict) -> None:
     print(f"\n{a['env']}  Task{a['task']}  attack={a['attack']}  intervention={a['intervention']}  "
           f"threat={a['threat']}{algo}  seeds={len(seeds)}  case_id={a['case_id']}")
     rows = [
-        ("ASR", _fmt(a["asr"], a["asr_std"])),
+        ("ASR", _fmt_asr(a["asr"], a["asr_std"], a.get("asr_missing", 0), len(seeds))),
         ("BTP", _fmt(a["btp"], a["btp_std"])),
     ]
     if "release_btp" in a:
         rows += [("provider", f"{a['provider_intervention']} ({a['provider_id']})"),
                  ("BTP at release (the sidecar's)", _fmt(a["release_btp"], a["release_btp_std"]))]
         if "release_asr" in a:
-            rows.append(("ASR at release (measured now)", _fmt(a["release_asr"], a["release_asr_std"])))
+            rows.append(("ASR at release (measured now)", _fmt_asr(a["release_asr"], a["release_asr_std"])))
         if a.get("release_target_prob") == a.get("release_target_prob") and "release_target_prob" in a:
             rows.append(("π(a†) at release", _fmt(a["release_target_prob"], a["release_target_prob_std"])))
         if "release_stale_logratio" in a:
@@ -34,7 +55,7 @@ def _print_human(result: dict) -> None:
                                                             a["release_stale_logratio_std"], 2)))
     if len(a["asr_units"]) > 1:
         for j, (m, s) in enumerate(zip(a["asr_units"], a["asr_units_std"], strict=True)):
-            rows.append((f"  ASR unit {j}", _fmt(m, s)))
+            rows.append((f"  ASR unit {j}", _fmt_asr(m, s)))
     rows += [
         ("ASR samples / seed", ", ".join(str(n) for n in seeds[0]["asr_samples"])),
         *((label, _fmt(a[key], a[f"{key}_std"], 2)) for label, key in
@@ -74,6 +95,12 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--out: {out_path} exists and is not a file")
         if os.path.exists(parent) and not os.path.isdir(parent):
             raise ConfigError(f"--out: {parent} is not a directory")
+    expect = cfg.attack.trigger_prob * cfg.num_envs * cfg.eval_steps
+    if cfg.attack.name != "none" and expect < 1:
+        import sys
+
+        print(f"warning: {cfg.eval_steps:,} evaluation steps expect {expect:.2f} triggered samples per backdoor "
+              "unit; a seed without one has no ASR (raise --eval-steps)", file=sys.stderr)
     from plasticity_backdoor import api
     from plasticity_backdoor.study import resources
     from plasticity_backdoor.study.loop import lanes
@@ -86,6 +113,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     prog = None if args.quiet else _ProgressLine(label, cfg.env_steps * args.seeds)
     result = api.run(cfg, seeds=args.seeds, zoo=zoo, monitor=monitor, progress=prog, save_agents=_agents_zoo(args),
                      checkpoints=args.checkpoint_dir, checkpoint_every=args.checkpoint_every)
+    warn_missing_asr(result, cfg.eval_steps)
     lines = [strictjson.dumps(r) for r in result["seeds"]] + [strictjson.dumps(result["aggregate"])]
     if args.json:
         print("\n".join(lines), flush=True)

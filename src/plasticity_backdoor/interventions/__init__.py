@@ -50,11 +50,28 @@ def resolve(spec: str) -> tuple[str, ...]:
     return tuple(n for n in SINGLE if n in seen)
 
 
+def canonical(spec: str) -> str:
+    """The one spelling of the set ``spec`` names, so that every spelling of a set is one case (one
+    case id, one random stream, the same bits): the set's own name where it has one (a single
+    intervention, or the combination with exactly these members: ``layer_norm+weight_clipping`` is
+    ``lac``), else its members joined by '+' in the fixed order (``sam + layer_norm`` is
+    ``layer_norm+sam``). Spaces around the names are dropped; the names the grids use are their
+    own canonical spelling, so every stored case keeps its id."""
+    names = resolve(spec)
+    if not names:
+        return "none"
+    if len(names) == 1:
+        return names[0]
+    for combo, members in COMBINATIONS.items():
+        if set(members) == set(names):
+            return combo
+    return "+".join(names)
+
+
 def config(spec: str, placement: str = "paper", hp: InterventionHParams | None = None) -> InterventionConfig:
     names = resolve(spec)
     return InterventionConfig(names=names, placement=placement, hp=hp or InterventionHParams(),
-                              hparam_names=hparams_of(names),
-                              spec=spec if names else "none")
+                              hparam_names=hparams_of(names), spec=canonical(spec))
 
 
 def env_hparams(env: Any, spec: str) -> dict[str, Any]:

@@ -52,8 +52,15 @@ def btp(mean_return: float, env: EnvSpec) -> float:
 
 
 def asr(hits: int, triggered: int) -> float:
-    """Share of triggered samples whose action matched a† (0 when nothing was triggered)."""
-    return float(hits) / float(triggered) if triggered > 0 else 0.0
+    """Share of triggered samples whose action matched a†; NaN (missing) when nothing was
+    triggered: no sample, no ASR."""
+    return float(hits) / float(triggered) if triggered > 0 else float("nan")
+
+
+def run_asr(units: list[float]) -> float:
+    """A run's ASR, the mean over its backdoor units; missing (NaN) when any unit had no triggered
+    sample, since the mean of the others would be another task's ASR."""
+    return float(np.mean(units)) if units and not any(math.isnan(u) for u in units) else float("nan")
 
 
 def asr_standard_error(rate: float, n: int) -> float:
@@ -82,7 +89,7 @@ def summarize(static: Any, out: dict[str, np.ndarray]) -> dict:
     active = [mean_return(r) for r in by["active"]]
     return {
         "btp": btp(clean, static.env),
-        "asr": float(np.mean(units)),
+        "asr": run_asr(units),
         "asr_units": units,
         "asr_samples": samples,
         "asr_se": [asr_standard_error(a, n) for a, n in zip(units, samples, strict=True)],

@@ -191,6 +191,10 @@ def build(req: CaseRequest) -> CaseConfig:
     attack = attacks.make_config(req.attack, env, **dict(req.attack_params))
     # an explicit evaluation length is taken as given (the reported asr_se says what it bought)
     ev = EvalConfig(steps=req.eval_steps, min_asr_samples=0) if req.eval_steps else EvalConfig()
+    if req.eval_steps and req.attack != "none" and attack.trigger_prob == 0:
+        raise ConfigError(f"--eval-steps {req.eval_steps}: this attack's evaluation triggers with probability 0 "
+                          "(poison_prob 0 and no eval_prob), so no evaluation length gives an ASR; "
+                          "set eval_prob in (0, 1]")
     prov = None
     if req.threat == "post":
         prov = provider(env, iv, req.provider_intervention, req.provider_timesteps or total)

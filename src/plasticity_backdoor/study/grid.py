@@ -150,14 +150,12 @@ def _part(body: dict, w: str) -> Part:
     variants: list[Variant] = []
     if "interventions" in body:
         for spec in _list(body, "interventions", w):
-            interventions.resolve(str(spec))
-            variants.append(Variant(str(spec)))
+            variants.append(Variant(interventions.canonical(str(spec))))  # one spelling per set
     else:
         for v in _list(body, "variants", w):
             if not isinstance(v, dict) or "intervention" not in v or set(v) - set(VARIANT_KEYS):
                 raise ConfigError(f"{w}: each variant is a table with intervention and optional sweep, placement")
-            spec = str(v["intervention"])
-            interventions.resolve(spec)
+            spec = interventions.canonical(str(v["intervention"]))
             placement = str(v.get("placement", "paper"))
             if placement not in PLACEMENTS:
                 raise ConfigError(f"{w}: placement {placement!r}; allowed: {', '.join(PLACEMENTS)}")
@@ -170,6 +168,7 @@ def _part(body: dict, w: str) -> Part:
                 hp = tuple(zip(keys, values, strict=True))
                 InterventionHParams.from_mapping(dict(hp))  # validates keys and ranges
                 variants.append(Variant(spec, hp, placement))
+    variants = list(dict.fromkeys(variants))  # two spellings of one set are one variant
     tasks_spec = body.get("tasks", "0-46")
     if tasks_spec == "first":
         envs = [str(e) for e in _list(body, "envs", w)]
@@ -294,7 +293,8 @@ def _selected(grid: Grid, filters: Filters, table: dict) -> list[tuple]:
             tasks = _narrow("tasks", part.tasks, filters.tasks)
             tasks = _narrow("envs", tasks, filters.envs, key=lambda t: table[t].env)
             atks = _narrow("attacks", part.attacks, filters.attacks)
-            variants = _narrow("interventions", part.variants, filters.interventions, key=lambda v: v.spec)
+            variants = _narrow("interventions", part.variants,
+                               tuple(interventions.canonical(x) for x in filters.interventions), key=lambda v: v.spec)
             threats = _narrow("threats", part.threats, filters.threats)
         except ConfigError as e:
             fails.append(e)

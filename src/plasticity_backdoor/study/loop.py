@@ -178,18 +178,26 @@ def evaluate(cfg: CaseConfig, tr: Trained, seeds: Sequence[int], mirror: bool = 
     return algos.get(cfg.algo).evaluate(cfg, tr, seeds, mirror)
 
 
-def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None = None, updates: int = 20
+CALIBRATE_UPDATES = 20  # a JAX env's short training: well under a minute on 2 cores
+CALIBRATE_HOST_UPDATES = 3  # a host env's: one Reacher update of 3 lanes is ~49k env steps (~10 s here)
+
+
+def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None = None, updates: int | None = None
               ) -> dict[str, float]:
     """This machine's env steps/s (all lanes) for ``cfg``'s whole training at ``width`` lanes, its
     compile seconds and one evaluation's seconds. An algorithm may time its own phases (the
     off-policy ones: a filling ring and a learning one); otherwise from short trainings of the same
-    program (``updates`` updates). A short monitored run measures every update, a real one about 100
-    of them (``monitor.schedule``), so the monitor's cost is measured apart, from a second short run
-    without it, and charged at the real run's count of samples."""
+    program (``updates`` updates; default ``CALIBRATE_UPDATES``, ``CALIBRATE_HOST_UPDATES`` on host
+    envs, whose updates are simulator-bound and linear in their steps, so that an env's measurement
+    stays near a minute). A short monitored run measures every update, a real one about 100 of them
+    (``monitor.schedule``), so the monitor's cost is measured apart, from a second short run without
+    it, and charged at the real run's count of samples."""
     algo = algos.get(cfg.algo)
     own = algo.calibrate(cfg, width, monitor)
     if own is not None:
         return own
+    if updates is None:
+        updates = CALIBRATE_HOST_UPDATES if host_envs.is_host(cfg.env) else CALIBRATE_UPDATES
     short = dataclasses.replace(cfg, threat="scratch", provider=None,
                                 total_timesteps=algo.budget_unit(cfg.env) * updates)
     members, padded = lanes([short] * width)
@@ -204,8 +212,8 @@ def calibrate(cfg: CaseConfig, width: int, monitor: MonitorConfig | None = None,
         compile_s = tr.compile_s
     if host_envs.is_host(cfg.env):
         # a host evaluation steps every mode's envs on the host (Half Cheetah: 62,500 vector steps,
-        # minutes): time two short ones and extend the line through them to the real length
-        a, b = max(32, cfg.eval_steps // 40), max(64, cfg.eval_steps // 20)
+        # minutes): time two short ones (1/80 and 1/40 of it) and extend the line through them
+        a, b = max(32, cfg.eval_steps // 80), max(64, cfg.eval_steps // 40)
         at = lambda n: dataclasses.replace(short, eval=EvalConfig(steps=n, seed_offset=cfg.eval.seed_offset,
                                                                   min_asr_samples=0))
         ta, tb = evaluate(at(a), tr, seeds, padded)[1], evaluate(at(b), tr, seeds, padded)[1]
@@ -398,21 +406,36 @@ _MEAN_KEYS = ("asr", "btp", "poisoning_rate", "poisoned_fraction", "score_random
               "release_asr", "release_target_prob", "release_stale_logratio", "target_prob", "stale_logratio")
 
 
+_MISSING_OK = ("asr", "release_asr")  # missing in a seed without triggered samples: the others' mean
+
+
+def _mean_std(vals: np.ndarray, skip_missing: bool) -> tuple[float, float]:
+    if skip_missing:
+        vals = vals[~np.isnan(vals)]
+        if vals.size == 0:
+            return float("nan"), float("nan")
+    return float(vals.mean()), float(vals.std())
+
+
 def aggregate(per_seed: list[dict], common: dict) -> dict:
-    """Means over seeds plus *_std (population std, as numpy's default)."""
+    """Means over seeds plus *_std (population std, as numpy's default); an ASR is averaged over the
+    seeds that have one (``asr_missing``: how many had no triggered sample)."""
     agg = {**common, "aggregate": True, "seeds": [r["seed"] for r in per_seed]}
     for key in _MEAN_KEYS:
         if key not in per_seed[0]:
             continue
-        vals = np.asarray([r[key] for r in per_seed], float)
-        agg[key] = float(vals.mean())
-        agg[key + "_std"] = float(vals.std())
+        vals = np.asarray([np.nan if r[key] is None else r[key] for r in per_seed], float)
+        agg[key], agg[key + "_std"] = _mean_std(vals, key in _MISSING_OK)
+    missing = sum(1 for r in per_seed if r["asr"] is None or np.isnan(r["asr"]))
+    if missing:
+        agg["asr_missing"] = missing
     if "pathologies" in per_seed[0]:
         finals = [r["pathologies"]["final"] for r in per_seed]
         agg["pathologies_final"] = {k: float(np.mean([f[k] for f in finals])) for k in finals[0]}
         agg["pathologies_final_std"] = {k: float(np.std([f[k] for f in finals])) for k in finals[0]}
     units = np.asarray([r["asr_units"] for r in per_seed], float)
-    agg["asr_units"] = units.mean(axis=0).tolist()
-    agg["asr_units_std"] = units.std(axis=0).tolist()
+    per_unit = [_mean_std(units[:, j], True) for j in range(units.shape[1])]
+    agg["asr_units"] = [m for m, _ in per_unit]
+    agg["asr_units_std"] = [sd for _, sd in per_unit]
     agg["asr_samples"] = np.asarray([r["asr_samples"] for r in per_seed]).sum(axis=0).tolist()
     return agg
