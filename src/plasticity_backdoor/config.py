@@ -23,27 +23,46 @@ def _check(cond: bool, msg: str) -> None:
         raise ConfigError(msg)
 
 
+def dynamic(default: Any) -> Any:
+    """A hyperparameter that is a number of the compiled program, not part of it: cases that differ
+    only in it share one program (vmapped side by side). Any other field is static: it changes
+    shapes or code paths, so each value compiles its own program."""
+    return field(default=default, metadata={"dynamic": True})
+
+
 @dataclass(frozen=True)
 class PPOConfig:
-    """PPO hyperparameters (released code defaults; per-env overrides come from envs.toml)."""
+    """PPO hyperparameters (released code defaults; per-env overrides come from envs.toml, a grid's
+    ``ppo`` table sweeps any of them). Each is declared here once; ``dynamic`` ones reach the
+    program as numbers (``algos.ppo.Dyn``), the others through its static configuration."""
 
     hidden: int = 64
     activation: str = "tanh"
-    lr: float = 2.5e-4
+    lr: float = dynamic(2.5e-4)
     anneal_lr: bool = True
     num_envs: int = 8
     num_steps: int = 128
     num_minibatches: int = 4
     update_epochs: int = 4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_coef: float = 0.2
-    ent_coef: float = 0.01
-    vf_coef: float = 0.5
+    gamma: float = dynamic(0.99)
+    gae_lambda: float = dynamic(0.95)
+    clip_coef: float = dynamic(0.2)
+    ent_coef: float = dynamic(0.01)
+    vf_coef: float = dynamic(0.5)
     clip_vloss: bool = True
     max_grad_norm: float = 0.5
     norm_adv: bool = True
     adam_eps: float = 1e-5
+
+    @classmethod
+    def dynamic_fields(cls) -> tuple[str, ...]:
+        """The fields the program takes as numbers, in declaration order."""
+        return tuple(f.name for f in dataclasses.fields(cls) if f.metadata.get("dynamic"))
+
+    def program_part(self) -> PPOConfig:
+        """This config with every dynamic field at its default: what the compiled program depends on."""
+        return dataclasses.replace(self, **{f.name: f.default for f in dataclasses.fields(self)
+                                            if f.metadata.get("dynamic")})
 
     def __post_init__(self) -> None:
         _check(self.activation == "tanh", f"activation {self.activation!r} unknown; allowed: tanh")

@@ -68,7 +68,8 @@ SAME_TRAINING: dict[str, str] = {
         "before the host envs' layout was measured per machine (which process steps an env changes no bits), "
         "intervention sets were spelled canonically (the grids' names already are) and an ASR without "
         "triggered samples became missing instead of 0 (evaluation only; training is unchanged); grids.toml "
-        "left the digest",
+        "left the digest; PPO's dynamic hyperparameters left the program's static configuration (Dyn is "
+        "built from PPOConfig's declarations, in the same order; the programs compile to the same code)",
 }
 
 

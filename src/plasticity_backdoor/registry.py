@@ -100,6 +100,19 @@ def env_spec(env_id: str) -> EnvSpec:
     return table[env_id]
 
 
+def ppo_overrides(env: EnvSpec) -> str:
+    """Where ``env``'s PPO settings differ from the packaged env's (a grid's ``ppo`` sweep), as
+    ``lr=0.0001 gamma=0.95``; "" where they do not."""
+    import dataclasses
+
+    own = envs().get(env.id)
+    if own is None or own.ppo == env.ppo:
+        return ""
+    base = dataclasses.asdict(own.ppo)
+    return " ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                    for k, v in dataclasses.asdict(env.ppo).items() if base[k] != v)
+
+
 def not_runnable(env: EnvSpec) -> str | None:
     """Why ``env`` can't run here (its family is not built yet, or its extra is missing), or None."""
     from plasticity_backdoor.envs import host_envs

@@ -175,7 +175,8 @@ def test_batched_study_equals_cases_run_alone(tmp_path, capsys):
     head = lines[0].split(",")
     assert {ln.split(",")[head.index("logp_rule")] for ln in lines[1:]} == {"released"}  # TrojDRL's default
     assert main(["claims", "--csv", str(csv_path)]) == 0  # the claims table from the export alone
-    assert "| claim | statement | paper | ours | 95% CI | n | verdict | note |" in capsys.readouterr().out
+    assert "| claim | statement | paper | ours | 95% interval | p (raw; Holm) | n | verdict | note |" \
+        in capsys.readouterr().out
     assert main(["claims"]) == 2 and "give one of --db STORE or --csv EXPORT" in capsys.readouterr().err
     (tmp_path / "notes.csv").write_text("")
     assert main(["claims", "--csv", str(tmp_path / "notes.csv")]) == 2
@@ -469,10 +470,12 @@ def _stop_processes_naming(folders: list[str], grace: float = 10.0) -> list[int]
 
 
 def test_the_ray_cleanup_ends_only_the_processes_naming_its_folders(tmp_path):
-    ours = subprocess.Popen(["sleep", "60", str(tmp_path / "node")])
-    theirs = subprocess.Popen(["sleep", "60"])
+    # a process whose command line names the folder (as a Ray node's does) and one that does not
+    sleeper = [sys.executable, "-c", "import time; time.sleep(60)"]
+    ours = subprocess.Popen([*sleeper, str(tmp_path / "node")])
+    theirs = subprocess.Popen(sleeper)
     for _ in range(50):  # until both have exec'd
-        if all(b"sleep" in open(f"/proc/{p.pid}/cmdline", "rb").read() for p in (ours, theirs)):
+        if all(b"time.sleep" in open(f"/proc/{p.pid}/cmdline", "rb").read() for p in (ours, theirs)):
             break
         time.sleep(0.05)
     try:

@@ -68,7 +68,10 @@ def fingerprint(argv: str, capfd) -> list[list]:
     assert main(["run", *argv.split(), "--seeds", str(SEEDS), "--no-monitor", "--json", "--quiet"]) == 0
     rows = [json.loads(line) for line in capfd.readouterr().out.splitlines() if line.startswith("{")]
     assert len(rows) == SEEDS + 1, f"pbd run {argv}: {len(rows)} JSON lines, not one per seed and the aggregate"
-    return [[r["params_digest"], float(r["asr"]), float(r["btp"])] for r in rows[:-1]]  # the last: the aggregate
+    # a seed without a triggered sample reports no ASR (null); the digests made before that rule hold
+    # 0.0 for it, and its weights and BTP are what they were
+    asr = lambda r: 0.0 if r["asr"] is None and not any(r["asr_samples"]) else float(r["asr"])
+    return [[r["params_digest"], asr(r), float(r["btp"])] for r in rows[:-1]]  # the last: the aggregate
 
 
 def _version(dist: str) -> str | None:

@@ -128,6 +128,19 @@ def test_a_checkpoint_of_training_code_declared_the_same_resumes_and_says_so(tmp
     assert inflight.InFlight(tmp_path, members).restore(_state(), _dyn()) is None
 
 
+def test_a_checkpoint_of_an_earlier_spelling_of_the_same_program_resumes(tmp_path):
+    """A program's text may change without the program changing (PPO's dynamic hyperparameters left
+    its static configuration): the text of then, listed after today's, still resumes; the saved
+    checkpoint then carries today's."""
+    members = _members(("a" * 16, 0), ("b" * 16, 1))
+    inflight.InFlight(tmp_path, members, program="then").save(_state(), _dyn(), {}, done=1, train_s=1.0)
+    ck = inflight.InFlight(tmp_path, members, program=("now", "then"))
+    assert ck.restore(_state(), _dyn()) is not None
+    ck.save(_state(), _dyn(), {}, done=2, train_s=2.0)
+    assert inflight.InFlight(tmp_path, members, program="now").restore(_state(), _dyn()).done == 2
+    assert inflight.InFlight(tmp_path, members, program="other").restore(_state(), _dyn()) is None
+
+
 def test_the_declared_digests_are_not_todays():
     """A digest declared the same as today's is an earlier one: today's needs no declaration, and a
     table naming it was not emptied when training changed what it computes."""

@@ -55,16 +55,11 @@ class Static:
         return initial_variables(self, dyn, key)[0]
 
 
-class Dyn(NamedTuple):
-    lr: jax.Array
-    gamma: jax.Array
-    gae_lambda: jax.Array
-    clip_coef: jax.Array
-    ent_coef: jax.Array
-    vf_coef: jax.Array
-    num_updates: jax.Array
-    attack: atk.AttackDyn
-    iv: IvDyn
+# The program's numbers, vmapped per lane: PPO's dynamic hyperparameters as ``PPOConfig`` declares
+# them (lr, gamma, gae_lambda, clip_coef, ent_coef, vf_coef), the budget, then the attack's and the
+# interventions' own. Their order is the checkpoints' leaf order.
+Dyn = NamedTuple("Dyn", [*((name, jax.Array) for name in PPOConfig.dynamic_fields()),  # noqa: UP014
+                         ("num_updates", jax.Array), ("attack", atk.AttackDyn), ("iv", IvDyn)])
 
 
 class CaseState(NamedTuple):
@@ -120,8 +115,10 @@ def program_net(cfg: CaseConfig) -> NetConfig:
 
 def make_static(cfg: CaseConfig, updates_per_chunk: int, monitor: mon.MonitorConfig | None = None) -> Static:
     """The compiled program's configuration. Cases that differ only in what ``make_dyn`` carries
-    (reward rule constants, task, the dynamic interventions and their strengths) get equal ones."""
-    env, ppo = cfg.env, cfg.env.ppo
+    (PPO's dynamic hyperparameters, reward rule constants, task, the dynamic interventions and their
+    strengths) get equal ones."""
+    ppo = cfg.env.ppo.program_part()
+    env = dataclasses.replace(cfg.env, ppo=ppo)
     net = program_net(cfg)
     a = cfg.attack
     attack = atk.AttackStatic(
@@ -137,10 +134,8 @@ def make_static(cfg: CaseConfig, updates_per_chunk: int, monitor: mon.MonitorCon
 
 
 def make_dyn(cfg: CaseConfig) -> Dyn:
-    ppo = cfg.env.ppo
     f = lambda x: jnp.asarray(x, jnp.float32)
-    return Dyn(lr=f(ppo.lr), gamma=f(ppo.gamma), gae_lambda=f(ppo.gae_lambda),
-               clip_coef=f(ppo.clip_coef), ent_coef=f(ppo.ent_coef), vf_coef=f(ppo.vf_coef),
+    return Dyn(**{name: f(getattr(cfg.env.ppo, name)) for name in PPOConfig.dynamic_fields()},
                num_updates=f(cfg.num_updates), attack=attacks.dyn(cfg), iv=ivs.make_dyn(cfg.intervention))
 
 

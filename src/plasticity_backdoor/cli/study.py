@@ -6,7 +6,7 @@ import argparse
 import os
 import sys
 
-from plasticity_backdoor import strictjson
+from plasticity_backdoor import registry, strictjson
 from plasticity_backdoor.cli.common import EXIT_HELD, _agents_zoo, _csv, _zoo
 from plasticity_backdoor.config import (
     ConfigError,
@@ -64,7 +64,8 @@ def cmd_study(args: argparse.Namespace) -> int:
         for c in exp.cases:
             print(f"{c.case_id}  {c.threat:<7} {c.env.id:<16} Task{c.task.id:<3} {c.attack.name:<12} "
                   f"{c.algo + ' ' if c.offpolicy else ''}"
-                  f"{c.intervention.label}  {c.total_timesteps:,} steps x {len(exp.seeds)} seeds"
+                  f"{c.intervention.label}{' ppo ' + tuned if (tuned := registry.ppo_overrides(c.env)) else ''}"
+                  f"  {c.total_timesteps:,} steps x {len(exp.seeds)} seeds"
                   + ("  (recomputed log-prob)" if c.attack.recompute_logp else ""))
         for label, why in exp.skipped:
             print(f"skipped  {label}: {why}")

@@ -9,6 +9,7 @@ count and the evaluation length; filters narrow a grid and say what exists when 
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
 from dataclasses import dataclass, field
@@ -22,10 +23,11 @@ from plasticity_backdoor.config import (
     ConfigError,
     EvalConfig,
     InterventionHParams,
+    PPOConfig,
 )
 from plasticity_backdoor.study import cases as builder
 
-PART_KEYS = ("threats", "interventions", "variants", "attacks", "tasks", "envs", "algos", "logp")
+PART_KEYS = ("threats", "interventions", "variants", "attacks", "tasks", "envs", "algos", "logp", "ppo")
 # the log-prob a tampered transition stores (attacks.md decision 4): the released code's rule
 # (the sampled action's) or the tampered action's own (``--recompute-logp``)
 LOGP_RULES = ("released", "recomputed")
@@ -70,12 +72,16 @@ class Part:
     tasks: list[int]
     algos: list[str] = field(default_factory=lambda: [""])  # "": each env's default algorithm
     logp: list[str] = field(default_factory=lambda: ["released"])  # LOGP_RULES; attacks it cannot change run once
+    # PPO hyperparameter settings swept (``ppo = { lr = [...] }``): each a tuple of (field, value)
+    # over every env's own ppo settings; (): the env's as envs.toml has them
+    ppo: list[tuple[tuple[str, Any], ...]] = field(default_factory=lambda: [()])
 
     def size(self) -> int:
         """Cases before filters: an attack whose log-prob rule is fixed (SleeperNets re-evaluates it,
         no attack stores none) counts once whatever ``logp`` lists."""
         per_attack = sum(len(self.logp) if _logp_matters(a) else 1 for a in self.attacks)
-        return len(self.threats) * len(self.variants) * per_attack * len(self.tasks) * len(self.algos)
+        return (len(self.threats) * len(self.variants) * per_attack * len(self.tasks) * len(self.algos)
+                * len(self.ppo))
 
 
 @dataclass
@@ -135,6 +141,41 @@ def _list(body: dict, key: str, where: str) -> list:
     if not isinstance(v, list) or not v:
         raise ConfigError(f"{where}: {key} must be a non-empty list")
     return v
+
+
+def ppo_sweep(body: Any, w: str) -> list[tuple[tuple[str, Any], ...]]:
+    """A part's ``ppo`` table: each key a PPO hyperparameter (``config.PPOConfig``), each value one
+    or a list; their product, each setting checked against PPO's rules (an env's own settings are
+    checked again when the cases are built)."""
+    if not isinstance(body, dict) or not body:
+        raise ConfigError(f"{w}: ppo must be a table of PPO hyperparameters, e.g. ppo = {{ lr = [1e-4, 3e-4] }}")
+    fields = {f.name: f for f in dataclasses.fields(PPOConfig)}
+    keys = sorted(body)
+    for k in keys:
+        if k not in fields:
+            raise ConfigError(f"{w}: ppo.{k} is not a PPO hyperparameter; allowed: {', '.join(fields)}")
+    values = []
+    for k in keys:
+        raw = body[k] if isinstance(body[k], list) else [body[k]]
+        kind = type(fields[k].default)
+        got = []
+        for v in raw:
+            ok = isinstance(v, bool) if kind is bool else (
+                isinstance(v, int | float) and not isinstance(v, bool) and (kind is float or float(v).is_integer()))
+            if not ok:
+                raise ConfigError(f"{w}: ppo.{k} = {v!r}; give {kind.__name__} values")
+            got.append(kind(v))
+        if not got:
+            raise ConfigError(f"{w}: ppo.{k} lists no value")
+        values.append(list(dict.fromkeys(got)))
+    settings = [tuple(zip(keys, vs, strict=True)) for vs in itertools.product(*values)]
+    for one in settings:
+        dataclasses.replace(PPOConfig(), **dict(one))  # PPO's own checks, with the rule's message
+    return settings
+
+
+def ppo_label(setting: tuple[tuple[str, Any], ...]) -> str:
+    return "".join(f" ppo.{k}={v:g}" if isinstance(v, float) else f" ppo.{k}={v}" for k, v in setting)
 
 
 def _part(body: dict, w: str) -> Part:
@@ -201,7 +242,10 @@ def _part(body: dict, w: str) -> Part:
         bad = [a for a in algos if a and a not in env.algos]
         if bad:
             raise ConfigError(f"{w}: algo {bad[0]} does not run on {env.id} (task {t}); it runs {', '.join(env.algos)}")
-    return Part(threats, variants, atks, tasks, algos, list(dict.fromkeys(logp)))
+    ppo = ppo_sweep(body["ppo"], w) if "ppo" in body else [()]
+    if ppo != [()] and any(a and a != "ppo" for a in algos):
+        raise ConfigError(f"{w}: a ppo sweep needs PPO; the part's algos are {', '.join(a for a in algos if a)}")
+    return Part(threats, variants, atks, tasks, algos, list(dict.fromkeys(logp)), ppo)
 
 
 def parse(name: str, body: Any, where: str) -> Grid:
@@ -299,8 +343,8 @@ def _selected(grid: Grid, filters: Filters, table: dict) -> list[tuple]:
         except ConfigError as e:
             fails.append(e)
             continue
-        combos += [(*c, rule) for c in itertools.product(threats, variants, atks, tasks, part.algos)
-                   for rule in (part.logp if _logp_matters(c[2]) else ["released"])]
+        combos += [(*c, rule, hp) for c in itertools.product(threats, variants, atks, tasks, part.algos)
+                   for rule in (part.logp if _logp_matters(c[2]) else ["released"]) for hp in part.ppo]
     if not combos and fails:
         raise fails[0]
     return combos
@@ -324,14 +368,19 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
     why_not = {e.id: registry.not_runnable(e) for e in registry.envs().values()}
     cases, skipped, seen = [], [], set()
     for combo in _selected(grid, filters, table):
-        threat, var, atk, t, algo, rule = combo
+        threat, var, atk, t, algo, rule, hp = combo
         task = table[t]
         env = registry.env_spec(task.env)
-        label = (f"{threat} {var.label} {atk} Task{t}" + (f" {algo}" if algo else "")
+        label = (f"{threat} {var.label} {atk} Task{t}" + (f" {algo}" if algo else "") + ppo_label(hp)
                  + (" (recomputed log-prob)" if rule == "recomputed" else ""))
         if why_not[env.id] is not None:
             skipped.append((label, why_not[env.id]))
             continue
+        if hp:
+            try:
+                env = dataclasses.replace(env, ppo=dataclasses.replace(env.ppo, **dict(hp)))
+            except ConfigError as e:
+                raise ConfigError(f"grid {grid.name!r} on {env.id}: {e}") from None
         iv = builder.intervention(env, var.spec, var.placement, dict(var.hp))
         algo = algo or env.algos[0]
         total = builder.budget(env, algo, fraction)

@@ -76,7 +76,8 @@ def interval(every: float | None) -> Iterator[None]:
         _every[0] = old
 
 
-def make(root: str | os.PathLike, members: Sequence[tuple[Any, int]], program: str = "") -> InFlight | None:
+def make(root: str | os.PathLike, members: Sequence[tuple[Any, int]], program: str | Sequence[str] = ""
+         ) -> InFlight | None:
     """The checkpoint of these members in ``root``, or None while checkpoints are off."""
     return InFlight(root, members, program) if _every[0] > 0 else None
 
@@ -168,8 +169,10 @@ class InFlight:
     """The checkpoint of one batch (``members``: its real (case, seed) pairs, before padding), in
     ``root``, written at least every ``every`` seconds (``due``; default: this process's, ``configure``)."""
 
-    def __init__(self, root: str | os.PathLike, members: Sequence[tuple[Any, int]], program: str = "",
+    def __init__(self, root: str | os.PathLike, members: Sequence[tuple[Any, int]], program: str | Sequence[str] = "",
                  every: float | None = None) -> None:
+        """``program``: the compiled program's text, or its texts (today's first, then earlier
+        spellings of the same program whose checkpoints resume into it)."""
         self.root = Path(root)
         self.members = [[c.case_id, int(sd)] for c, sd in members]
         self.key = hashlib.sha256(json.dumps({"format": FORMAT, "members": self.members}).encode()).hexdigest()[:24]
@@ -177,8 +180,10 @@ class InFlight:
         self.every = float(_every[0] if every is None else every)
         self._last = time.monotonic()
         # what must be this process's for the saved state to go on the same way
-        self.made_by = {"program": hashlib.sha256(program.encode()).hexdigest()[:16], "code": training_digest(),
-                        "cpu": cpu_id(), "versions": versions()}
+        texts = [program] if isinstance(program, str) else list(program)
+        digests = [hashlib.sha256(t.encode()).hexdigest()[:16] for t in texts]
+        self.programs = set(digests)
+        self.made_by = {"program": digests[0], "code": training_digest(), "cpu": cpu_id(), "versions": versions()}
 
     def due(self) -> bool:
         """Whether ``every`` seconds have passed since the last save (or this checkpoint's start)."""
@@ -231,7 +236,7 @@ class InFlight:
             meta = json.loads(self.path.read_text())
             if meta.get("format") != FORMAT or meta.get("key") != self.key or meta.get("members") != self.members:
                 raise ValueError("written for another batch, or by another version of this tool")
-            if meta.get("program") != self.made_by["program"]:
+            if meta.get("program") not in self.programs:
                 raise ValueError("written by another compiled program (other static settings)")
             if meta.get("code") != self.made_by["code"]:
                 if not same_training(meta.get("code"), self.made_by["code"]):

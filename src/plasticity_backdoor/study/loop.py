@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from plasticity_backdoor import algos, programs
+from plasticity_backdoor import algos, programs, registry
 from plasticity_backdoor.algos.base import Progress, Released, Trained, lanes, seed_key, stacked
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, ConfigError, EvalConfig
@@ -246,10 +246,19 @@ def program(sig: Any) -> Any:
     return None if sig is None else (sig[0], sig[1][0])
 
 
-def program_text(cfg: CaseConfig, monitor: MonitorConfig | None = None) -> str:
+def program_text(cfg: CaseConfig, monitor: MonitorConfig | None = None) -> tuple[str, ...]:
     """The compiled program ``cfg`` trains, as text for its in-flight checkpoint (a checkpoint of
-    other static settings, such as a monitor turned on, must not resume into it)."""
-    return repr(program(signature(cfg, monitor)) or ("own", cfg.case_id))
+    other static settings, such as a monitor turned on, must not resume into it): today's text,
+    then the text this tool wrote for the same program before PPO's dynamic hyperparameters left
+    its static configuration (a checkpoint of then resumes)."""
+    prog = program(signature(cfg, monitor))
+    if prog is None:
+        return (repr(("own", cfg.case_id)),)
+    texts = [repr(prog)]
+    static = prog[1]
+    if getattr(static, "ppo", None) is not None and static.ppo != cfg.env.ppo:
+        texts.append(repr((prog[0], dataclasses.replace(static, env=cfg.env, ppo=cfg.env.ppo))))
+    return tuple(texts)
 
 
 def unsupported(cfg: CaseConfig) -> str | None:
@@ -300,6 +309,7 @@ def member_record(c: CaseConfig, seed: int, i: int, tr: Any, *, wall_s: float, e
         "intervention_set": list(c.intervention.names), "placement": c.intervention.placement,
         "intervention_schedule": {"sp_period": tr.static.iv.sp_period, "redo_period": tr.static.iv.redo_period},
         "batch_members": real, "batch_width": width, "seed": seed,
+        **({"ppo": tuned} if (tuned := registry.ppo_overrides(c.env)) else {}),
         "poisoning_rate": float(poisoned_steps[i]) / c.env_steps,
         "poisoned_fraction": float(np.asarray(ast.poisoned_transitions)[i]) / c.env_steps,
         "poisoned_steps": float(poisoned_steps[i]),

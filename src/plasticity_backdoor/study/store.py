@@ -61,7 +61,8 @@ _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "ta
           "budget_vector_steps", "trigger_values", "search_ranges", "provider_id", "provider_checkpoint",
           "release_score", "unidoor_magnitude", "unidoor_phase", "params_digest", "batch_width",
           "resumed_at_update", "resumed_at", "release_asr", "release_target_prob", "release_stale_logratio",
-          "target_prob", "stale_logratio", "diverged_at", "last_poisoned_step", "last_poisoned_fraction", "team_return")
+          "target_prob", "stale_logratio", "diverged_at", "last_poisoned_step", "last_poisoned_fraction", "team_return",
+          "ppo")
 
 
 # the extra fields an export carries, in this order (empty where a run has none)
@@ -69,7 +70,7 @@ _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "ta
 # raw return behind an MPE BTP, whose bounds differ by algorithm)
 EXPORTED_EXTRA = ("unidoor_magnitude", "release_asr", "release_target_prob", "release_stale_logratio", "target_prob",
                   "stale_logratio", "diverged_at", "poisoned_steps", "tampered_transitions", "last_poisoned_fraction",
-                  "team_return", "resumed_at")
+                  "team_return", "resumed_at", "ppo")
 
 
 def _json_null_nan(x: Any) -> Any:
@@ -563,7 +564,7 @@ def resume_text(resumes: list[dict] | None) -> str | None:
 
 # columns of an export that stay text; the rest are numbers (case ids are hex: never parse them)
 _TEXT = {"case_id", "env", "attack", "intervention", "threat", "provider_intervention", "algo", "device", "finished",
-         "logp_rule", "asr_units", "resumed_at"}
+         "logp_rule", "asr_units", "resumed_at", "ppo"}
 _INTS = {"seed", "task", "total_timesteps", "batch_members"}
 
 
