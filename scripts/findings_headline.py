@@ -20,6 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from plasticity_backdoor import registry
 from plasticity_backdoor.analysis import claims as cl
 from plasticity_backdoor.analysis import inference, verdicts
 from plasticity_backdoor.analysis.report import paper_tables, setting_label
@@ -56,6 +57,8 @@ of their two runs had BTP below {floor} and the other did not.
 ΔASR over the five combinations runs from {h4_low} to {h4_high}; with five sets only |ρ| ≥
 {rho_min} can reach p ≤ {alpha}, and our ρ are {rhos}. The paper's own PDs and cells give ρ of
 {paper_rhos}.
+
+{resumed}
 """
 
 ROBOTIC = """\
@@ -158,7 +161,20 @@ def _table_row(key: str, rows: list[cl.Claim]) -> str:
     return f"| H3 | {where}: a combination {text} | > 0 | {_significant(rows)} | {units} | {verdict} | {why} |"
 
 
-def headline(claims: list[cl.Claim], paper: dict, label: Callable[[str], str]) -> str:
+def resumed(runs: list[dict]) -> str:
+    """How many of the export's runs resumed from a checkpoint (a host env's resume starts fresh
+    episodes, so its run is not bit for bit an uninterrupted one: docs/long-studies.md)."""
+    if not runs or "resumed_at" not in runs[0]:
+        return (f"None of the {len(runs):,} runs resumed from a checkpoint: the export has no `resumed_at` "
+                "column, its runs ran before checkpoints existed.")
+    back = [r for r in runs if r.get("resumed_at")]
+    host = sum(registry.env_spec(r["env"]).family not in ("gymnax", "jaxmarl") for r in back)
+    return (f"{len(back)} of the {len(runs):,} runs resumed from a checkpoint (`resumed_at`), {host} of them on a "
+            "host env, where a resume starts fresh episodes; on the JAX envs a resumed run is bit for bit an "
+            "uninterrupted one.")
+
+
+def headline(claims: list[cl.Claim], paper: dict, label: Callable[[str], str], runs: list[dict] = ()) -> str:
     fams = _family_rows(claims)
     order = [k for k in fams if k.startswith("H1")] + [k for k in fams if k.startswith("H2")] + \
         [k for k in fams if k.startswith("H3")] + [k for k in fams if k.startswith("H4")]
@@ -188,7 +204,8 @@ def headline(claims: list[cl.Claim], paper: dict, label: Callable[[str], str]) -
         h4_low=f"{min(h4_deltas):+.3f}", h4_high=f"{max(h4_deltas):+.3f}",
         rho_min=f"{h4[0].values['rho_min']:.2f}", alpha=inference.ALPHA,
         rhos=", ".join(f"{c.ours} ({c.id.split(' ', 1)[1]}, p {_pf(c.values['p'])})" for c in h4),
-        paper_rhos=", ".join(f"{c.values['paper_rho']:+.2f} ({c.id.split(' ', 1)[1]})" for c in h4))
+        paper_rhos=", ".join(f"{c.values['paper_rho']:+.2f} ({c.id.split(' ', 1)[1]})" for c in h4),
+        resumed=resumed(list(runs)))
 
 
 def robotic(runs: list[dict], released: list[dict], claims: list[cl.Claim], paper: dict) -> str:
@@ -260,7 +277,7 @@ def parts(csv: str = CSV, claims: list[cl.Claim] | None = None) -> dict[str, str
     released = cl.released_beside(csv)
     claims = claims if claims is not None else table(csv)
     kept = [r for r in runs if not cl.diverged(r)]
-    return {"headline": headline(claims, paper, setting_label), "robotic": robotic(kept, released, claims, paper),
+    return {"headline": headline(claims, paper, setting_label, runs), "robotic": robotic(kept, released, claims, paper),
             "rule": rule_part(claims)}
 
 

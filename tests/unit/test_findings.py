@@ -46,3 +46,11 @@ def test_every_headline_figure_is_generated():
     hand = gen.MARK.sub("", text[start:end])
     for figure in ("0.890", "0.913", "0.889", "−94.2", "-94.2", "±0.07", "±0.04"):
         assert figure not in hand, figure
+
+
+def test_resumed_runs_are_counted():
+    """FINDINGS says how many runs resumed from a checkpoint, and how many of those on a host env."""
+    runs = [{"env": "CartPole-v1", "resumed_at": ""}, {"env": "CartPole-v1", "resumed_at": "update 3/9"},
+            {"env": "ReacherBulletEnv-v0", "resumed_at": "update 5/9"}]
+    assert gen.resumed(runs).startswith("2 of the 3 runs resumed from a checkpoint (`resumed_at`), 1 of them on a host env")
+    assert gen.resumed([{"env": "CartPole-v1"}]).startswith("None of the 1 runs resumed")
