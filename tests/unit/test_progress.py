@@ -13,18 +13,45 @@ def test_study_line_moves_within_a_batch_and_counts_runs_when_it_ends():
     out = io.StringIO()
     prog = StudyProgress(total=4, steps_total=4_000, out=out)
     report = prog.within(2_000)  # a batch of two runs, 1,000 steps each
-    for done in range(1, 10):
+    for done in range(0, 10):  # the first call says where training starts (0: fresh)
         report(done, 10, 0.0)
     prog.advance(2, 2_000)
     lines = out.getvalue().splitlines()
     runs = [int(re.search(r"(\d+)/4 runs", x).group(1)) for x in lines]
     bars = [len(re.search(r"\[(#*) *\]", x).group(1)) for x in lines]
-    assert len(lines) == 10  # 9 points inside the batch (5%, 10%, ... 45% of the study), then its end
-    assert runs[:-1] == [0] * 9 and runs[-1] == 2
+    assert len(lines) == 11  # the start, 9 points inside the batch (5%, 10%, ... 45% of the study), then its end
+    assert runs[:-1] == [0] * 10 and runs[-1] == 2
     assert bars == sorted(bars) and bars[-1] == 15  # half the steps: half the bar
     report2 = prog.within(2_000)
     report2(10, 10, 0.0)  # the end of a batch is counted by advance, not twice
-    assert len(out.getvalue().splitlines()) == 10
+    assert len(out.getvalue().splitlines()) == 11
+
+
+def test_a_resumed_batch_counts_only_this_process_s_work():
+    """A batch resumed at 60% of its updates: those steps are an earlier process's, so they leave the
+    line's total and its rate, and the ETA is the time the remaining 40% takes."""
+    from plasticity_backdoor.study.execute import ProviderProgress
+
+    out = io.StringIO()
+    prog = StudyProgress(total=2, steps_total=2_000, out=out)
+    report = prog.within(2_000)
+    report(6, 10, 100.0)
+    assert prog.steps_total == 800
+    report(8, 10, 110.0)
+    assert re.search(r"0/2 runs", out.getvalue())
+    prov = ProviderProgress(total=3, steps_total=3_000, out=out)
+
+    class Cfg:
+        env_steps = 1_000
+        env = type("E", (), {"id": "X"})
+        intervention = type("I", (), {"label": "none"})
+
+    stage = prov.stage(Cfg, 3)
+    stage(5, 10, 50.0)  # resumed at half: 1,500 of the 3,000 steps are not this process's
+    assert (prov.steps, prov.steps_total) == (0, 1_500)
+    stage(10, 10, 60.0)
+    assert prov.steps == 1_500 and prov.done == 3
+    assert "eta 0s" in out.getvalue().splitlines()[-1]
 
 
 def test_the_eta_charges_the_monitor_at_the_real_runs_count_of_samples(monkeypatch):

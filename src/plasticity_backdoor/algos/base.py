@@ -21,7 +21,9 @@ import numpy as np
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics.monitor import MonitorConfig
 
-Progress = Callable[[int, int, float], None]  # (updates done, of total, training seconds so far)
+# (updates done, of total, training seconds so far); the first call, before any update of this process,
+# says where it starts: 0, or the updates a resumed checkpoint had done (an earlier process's work)
+Progress = Callable[[int, int, float], None]
 
 HEADROOM = 1.5  # memory estimates: XLA temporaries, copies between chunks, allocator slack
 

@@ -212,6 +212,8 @@ class _ProgressLine:
         return _ProgressLine(label, total_steps)
 
     def __call__(self, done: int, total: int, elapsed: float) -> None:
+        if done == 0:  # the start of a fresh run: nothing to show yet
+            return
         frac = done / total
         steps = int(frac * self.total_steps)
         rate = steps / elapsed if elapsed > 0 else 0.0

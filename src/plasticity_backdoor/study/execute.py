@@ -173,9 +173,15 @@ class StudyProgress:
         """A ``loop.Progress`` for the batch now training (``steps`` env steps in all): the line
         moves while a long batch trains, not only when it ends."""
 
+        before: list[int] = []  # updates a checkpoint had done: work of an earlier process
+
         def report(done_updates: int, total_updates: int, _elapsed: float) -> None:
+            if not before:
+                before.append(done_updates)
+                self.steps_total -= steps * done_updates // max(1, total_updates)
+            part = steps * done_updates // max(1, total_updates) - steps * before[0] // max(1, total_updates)
             if done_updates < total_updates:
-                self._show(self.steps + steps * done_updates // max(1, total_updates))
+                self._show(self.steps + part)
 
         return report
 
@@ -210,10 +216,14 @@ class ProviderProgress:
         label = f"{pcfg.env.id} {pcfg.intervention.label}"
         base, start = self.steps, self.done
         print(f"providers: training {label} ({seeds} seed(s)), {start}/{self.total} done", file=self.out, flush=True)
+        before: list[float] = []  # the share a checkpoint had done: an earlier process's work, not this one's rate
 
         def report(done_updates: int, total_updates: int, _elapsed: float) -> None:
             frac = done_updates / max(1, total_updates)
-            self.steps = base + int(frac * seeds * pcfg.env_steps)
+            if not before:
+                before.append(frac)
+                self.steps_total -= int(frac * seeds * pcfg.env_steps)
+            self.steps = base + int((frac - before[0]) * seeds * pcfg.env_steps)
             if done_updates >= total_updates:
                 self.done = start + seeds
             el = time.perf_counter() - self.t0

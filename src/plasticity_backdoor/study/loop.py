@@ -86,8 +86,8 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
         print(f"{cfg.env.id} Task{cfg.task.id} {cfg.attack.name} {cfg.intervention.label} ({s} lane(s)): resumed "
               f"at update {done}/{num_updates} from a checkpoint of {got.written.replace('T', ' ')[:16]}{notes}",
               file=sys.stderr, flush=True)
-        if progress is not None:
-            progress(done, num_updates, prior_s)
+    if progress is not None:  # where this process starts: 0, or the checkpoint's updates (not its own work)
+        progress(done, num_updates, prior_s)
     t_train = time.perf_counter() - prior_s
 
     def save() -> None:
