@@ -69,6 +69,7 @@ nav:
   - Tests: testing.md
   - Architecture: architecture.md
   - Extending:
+      - Extending (tested): extending.md
       - Add a task: extend/task.md
       - Add an attack: extend/attack.md
       - Add an intervention: extend/intervention.md

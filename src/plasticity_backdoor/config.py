@@ -120,6 +120,9 @@ class OffPolicyConfig:
     batch_per_learner: bool = False  # MADDPG: each learner draws its own batch (ours: one joint batch)
     authors_target_obs: bool = False  # MADDPG: every target actor reads the updating learner's next obs
     unidoor_eval_reentry: bool = False  # UNIDOOR's controller also runs once per evaluation episode
+    # the world of PettingZoo 1.17, which the authors ran (envs.mpe.authors_world): semi-implicit Euler
+    # and landmarks U(-0.9, 0.9); False: JaxMARL's (moves with the old velocity; landmarks U(-1, 1))
+    authors_physics: bool = False
 
     def __post_init__(self) -> None:
         for name in ("hidden", "buffer_size", "batch_size", "episode_steps", "num_envs", "predators_ddpg",
@@ -378,72 +381,34 @@ class AttackConfig:
 
 
 @dataclass(frozen=True)
-class InterventionHParams:
-    """Every intervention hyperparameter the paper fixes or ablates (interventions.md decision 2).
+class HParams:
+    """The interventions' hyperparameters as (key, value) pairs: each intervention declares its own
+    (``interventions.base.HParam``: default, paper's value, range), ``interventions.hparams``
+    builds and checks this; hashable, read as ``hp["wc_kappa"]`` or ``hp.wc_kappa``."""
 
-    A period of 0 means the reference burst schedule: max(1, U//10) updates (S&P), max(1, U//5)
-    (ReDo), U = number of PPO updates.
-    """
+    items: tuple[tuple[str, Any], ...] = ()
 
-    sp_shrink: float = 0.99999  # Shrink & Perturb lambda
-    sp_perturb: float = 1e-5  # Shrink & Perturb p
-    sp_noise: str = "fresh"  # fresh: p * theta_fresh (paper); gaussian: N(0, p^2) (reference)
-    sp_period: int = 0
-    wc_bound: float = 0.2  # Weight Clipping b: init U(-b, b)
-    wc_kappa: float = 20.0  # clip kernels to +-kappa * b
-    sn_iters: int = 3  # Spectral Norm power iterations per forward
-    wd: float = 1e-5  # decoupled weight decay coefficient
-    ln_eps: float = 1e-5
-    redo_tau: float = 0.2
-    redo_period: int = 0
-    sam_rho: float = 0.01
-    sam_adam_eps: float = 1e-8  # the reference's SAM base optimizer is torch Adam (eps 1e-8)
+    def __getitem__(self, key: str) -> Any:
+        for k, v in self.items:
+            if k == key:
+                return v
+        raise KeyError(key)
 
-    def __post_init__(self) -> None:
-        _check(self.sam_rho >= 0 and math.isfinite(self.sam_rho), f"sam_rho must be >= 0, got {self.sam_rho}")
-        _check(self.wc_bound > 0, f"wc_bound (b) must be > 0, got {self.wc_bound}")
-        _check(self.wc_kappa > 0, f"wc_kappa must be > 0, got {self.wc_kappa}")
-        _check(int(self.sn_iters) == self.sn_iters and self.sn_iters >= 1,
-               f"sn_iters (power iterations) must be an integer >= 1, got {self.sn_iters}")
-        _check(0.0 <= self.redo_tau <= 1.0, f"redo_tau must be in [0, 1], got {self.redo_tau}")
-        _check(self.wd >= 0, f"wd must be >= 0, got {self.wd}")
-        _check(self.ln_eps > 0, f"ln_eps must be > 0, got {self.ln_eps}")
-        _check(0.0 <= self.sp_shrink <= 1.0, f"sp_shrink (lambda) must be in [0, 1], got {self.sp_shrink}")
-        _check(self.sp_perturb >= 0, f"sp_perturb (p) must be >= 0, got {self.sp_perturb}")
-        _check(self.sp_noise in ("fresh", "gaussian"), f"sp_noise {self.sp_noise!r}; allowed: fresh, gaussian")
-        _check(self.sam_adam_eps > 0, f"sam_adam_eps must be > 0, got {self.sam_adam_eps}")
-        for k in ("sp_period", "redo_period"):
-            v = getattr(self, k)
-            _check(int(v) == v and v >= 0, f"{k} must be an integer >= 0 (0 = reference schedule), got {v}")
+    def __getattr__(self, key: str) -> Any:
+        if key.startswith("__"):
+            raise AttributeError(key)
+        try:
+            return self[key]
+        except KeyError:
+            raise AttributeError(key) from None
 
-    @classmethod
-    def keys(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in dataclasses.fields(cls))
+    def replace(self, **values: Any) -> HParams:
+        """These hyperparameters with ``values`` put in (not checked: ``interventions.hparams`` checks)."""
+        return HParams(tuple((k, values.get(k, v)) for k, v in self.items) +
+                       tuple((k, v) for k, v in values.items() if k not in dict(self.items)))
 
-    @classmethod
-    def from_mapping(cls, values: dict[str, Any]) -> InterventionHParams:
-        """Build from user key=value pairs; an unknown key is refused with the list of known ones."""
-        known = cls.keys()
-        unknown = sorted(set(values) - set(known))
-        if unknown:
-            raise ConfigError(f"unknown intervention hyperparameter {unknown[0]!r}; known: {', '.join(known)}")
-        types = {f.name: f.type for f in dataclasses.fields(cls)}
-        out = {}
-        for k, v in values.items():
-            want = types[k]
-            try:
-                if want == "int":
-                    fv = float(v)
-                    if not fv.is_integer():
-                        raise ValueError
-                    out[k] = int(fv)
-                elif want == "float":
-                    out[k] = float(v)
-                else:
-                    out[k] = str(v)
-            except (TypeError, ValueError):
-                raise ConfigError(f"intervention hyperparameter {k} must be {want}, got {v!r}") from None
-        return cls(**out)
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.items)
 
 
 PLACEMENTS = ("paper", "reference")
@@ -455,7 +420,7 @@ class InterventionConfig:
 
     names: tuple[str, ...] = ()
     placement: str = "paper"
-    hp: InterventionHParams = field(default_factory=InterventionHParams)
+    hp: HParams = field(default_factory=HParams)  # every declared one (``interventions.config`` fills it)
     spec: str = "none"  # what the user asked for (e.g. "lac" or "layer_norm+sam")
     # the hyperparameters that apply to ``names`` (``interventions.config`` fills it in), so that the
     # configuration need not import the interventions it configures
@@ -475,7 +440,7 @@ class InterventionConfig:
 
     def resolved(self) -> dict[str, Any]:
         """The resolved set and the hyperparameters that apply to it (recorded in every result)."""
-        hp = dataclasses.asdict(self.hp)
+        hp = self.hp.as_dict()
         return {"spec": self.spec, "set": list(self.names), "placement": self.placement,
                 "hparams": {k: hp[k] for k in self.hparam_names}}
 
@@ -603,8 +568,10 @@ class CaseConfig:
 
     def canonical(self) -> dict[str, Any]:
         """A plain, ordered dict of everything that defines the case (hashed into case_id)."""
+        # authors_physics only when set, so every case of JaxMARL's world keeps its id
         algo = ({"ppo": dataclasses.asdict(self.env.ppo)} if not self.offpolicy else
-                {"algo": self.algo, "offpolicy": dataclasses.asdict(self.env.offpolicy)})
+                {"algo": self.algo, "offpolicy": {k: v for k, v in dataclasses.asdict(self.env.offpolicy).items()
+                                                  if not (k == "authors_physics" and not v)}})
         return {
             "env": self.env.id,
             **algo,  # PPO cases keep the ids they had before other algorithms existed

@@ -70,6 +70,13 @@ SAME_TRAINING: dict[str, str] = {
         "triggered samples became missing instead of 0 (evaluation only; training is unchanged); grids.toml "
         "left the digest; PPO's dynamic hyperparameters left the program's static configuration (Dyn is "
         "built from PPOConfig's declarations, in the same order; the programs compile to the same code)",
+    "54ff478ed708255a116a9a871350653a258bd94cfea61756f840d9e6f84edb3a":
+        "before the interventions became plug-ins owning their hyperparameters and hooks (the same operations "
+        "in the same order: SAM's second gradient, Weight Decay's term, the post-update hooks; the dynamic "
+        "numbers a dict keyed by intervention, checkpoints of the flat record converted on resume; an attack's "
+        "trigger reached through its hook, the same write; MPE's authors' world added as an option, off by default)",
+    "7d13561dedd7ebe7465fa049a952484542ea7324ff68782dbf2c2c0d6e81ab3c":
+        "the same, with the progress callback's first call documented (a comment)",
 }
 
 

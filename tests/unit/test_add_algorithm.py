@@ -38,7 +38,7 @@ def test_the_worked_example_registers_in_one_line_and_trains_like_ppo(tmp_path, 
     env = dataclasses.replace(env, algos=(*env.algos, "a2c"))
     case = lambda algo: CaseConfig(env=env, task=registry.task(0), attack=make_config("trojdrl", env),
                                    intervention=interventions.config("none"), total_timesteps=2048, algo=algo,
-                                   eval=EvalConfig(steps=32, min_asr_samples=0))
+                                   eval=EvalConfig(steps=600, min_asr_samples=0))  # triggered samples: an ASR
     a2c = algos.get("a2c")
     static = a2c.make_static(case("a2c"), 1)
     assert (static.ppo.update_epochs, static.ppo.num_minibatches) == (1, 1)

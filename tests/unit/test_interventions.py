@@ -12,14 +12,14 @@ import pytest
 
 from plasticity_backdoor import interventions, registry
 from plasticity_backdoor.algos import ppo
-from plasticity_backdoor.config import AttackConfig, CaseConfig, ConfigError, EvalConfig, InterventionHParams
+from plasticity_backdoor.config import AttackConfig, CaseConfig, ConfigError, EvalConfig
 from plasticity_backdoor.interventions import redo, sam
 from plasticity_backdoor.interventions.base import HookContext, burst_gate
 from plasticity_backdoor.nets import NetConfig, actor_forward, init_variables
 
 
 def _case(spec="none", placement="paper", task=0, **hp):
-    iv = interventions.config(spec, placement, InterventionHParams(**hp))
+    iv = interventions.config(spec, placement, interventions.hparams(hp))
     return CaseConfig(env=registry.env_spec("CartPole-v1"), task=registry.task(task),
                       attack=AttackConfig(name="trojdrl"), intervention=iv, total_timesteps=2048,
                       eval=EvalConfig(steps=10, min_asr_samples=0))
@@ -83,9 +83,9 @@ def test_bad_sets(spec, msg):
 ])
 def test_bad_hyperparameters(kw, msg):
     with pytest.raises(ConfigError, match=msg):
-        InterventionHParams(**kw)
+        interventions.hparams(kw)
     with pytest.raises(ConfigError, match="unknown intervention hyperparameter 'rho'"):
-        InterventionHParams.from_mapping({"rho": "0.1"})
+        interventions.hparams({"rho": "0.1"})
 
 
 def test_weight_clipping_init_and_bound_after_every_step():
@@ -122,7 +122,7 @@ def test_sam_steps_with_the_clipped_second_gradient():
     params, _, _, _ = _step(static, dyn, st, mb)
     loss = lambda p: ppo.ppo_loss(static.net, static.ppo, dyn, p, st.net_state, mb, False)[0]
     g1 = jax.grad(loss)(st.params)
-    g2 = jax.grad(loss)(sam.ascent(st.params, g1, dyn.iv.sam_rho))
+    g2 = jax.grad(loss)(sam.ascent(st.params, g1, dyn.iv["sam"]["sam_rho"]))
     expect, _ = ppo.apply_step(static, dyn, st.params, st.opt_state, g2, jnp.int32(0))
     wrong, _ = ppo.apply_step(static, dyn, st.params, st.opt_state, g1, jnp.int32(0))
     for x, y in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(expect), strict=True):
@@ -198,13 +198,14 @@ def test_redo_resets_only_dormant_units_and_keeps_the_logits():
 def test_shrink_perturb_identity_and_burst_schedule():
     static, dyn, st = _setup("shrink_perturb", sp_shrink=1.0, sp_perturb=0.0)
     ctx = HookContext(update=jnp.int32(0), key=jax.random.PRNGKey(0), actor_hiddens=())
-    out = interventions.REGISTRY["shrink_perturb"].post_update(static, dyn, st.params, ctx)
+    out = interventions.REGISTRY["shrink_perturb"].after_update(static, dyn, st.params, ctx)
     for x, y in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(st.params), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     static, dyn, st = _setup("shrink_perturb", sp_shrink=0.5, sp_perturb=0.0)
-    assert static.iv.sp_period == 1  # 2 updates: max(1, 2 // 10)
-    static = dataclasses.replace(static, iv=dataclasses.replace(static.iv, sp_period=3))
-    hook = interventions.REGISTRY["shrink_perturb"].post_update
+    assert static.iv.of("shrink_perturb").period == 1  # 2 updates: max(1, 2 // 10)
+    three = interventions.REGISTRY["shrink_perturb"].fixed(interventions.hparams({"sp_period": 3}), 2)
+    static = dataclasses.replace(static, iv=dataclasses.replace(static.iv, fixed=(("shrink_perturb", three),)))
+    hook = interventions.REGISTRY["shrink_perturb"].after_update
     on = hook(static, dyn, st.params, ctx._replace(update=jnp.int32(2)))  # the 3rd update (1-based)
     off = hook(static, dyn, st.params, ctx._replace(update=jnp.int32(3)))
     k = st.params["actor"]["mlp"]["hidden_1"]["kernel"]
@@ -216,7 +217,7 @@ def test_shrink_perturb_identity_and_burst_schedule():
 
 def test_shrink_perturb_noise_differs_across_a_burst():
     static, dyn, st = _setup("shrink_perturb", sp_shrink=1.0, sp_perturb=1.0)
-    hook = interventions.REGISTRY["shrink_perturb"].post_update
+    hook = interventions.REGISTRY["shrink_perturb"].after_update
     a = hook(static, dyn, st.params, HookContext(jnp.int32(0), jax.random.PRNGKey(1), ()))
     b = hook(static, dyn, st.params, HookContext(jnp.int32(0), jax.random.PRNGKey(2), ()))
     ka, kb = (np.asarray(t["actor"]["mlp"]["hidden_1"]["kernel"]) for t in (a, b))
@@ -235,7 +236,7 @@ def test_decoupled_weight_decay_at_zero_gradient():
 def test_post_update_order_redo_then_clip_then_shrink():
     static, dyn, st = _setup("shrink_perturb+weight_clipping+redo", wc_bound=0.01, wc_kappa=1.0,
                              sp_shrink=0.5, sp_perturb=0.0, redo_tau=1.0)
-    assert interventions.POST_UPDATE_ORDER == ("redo", "weight_clipping", "shrink_perturb")
+    assert interventions.post_update_order() == ("redo", "weight_clipping", "shrink_perturb")
     obs = jax.random.normal(jax.random.PRNGKey(1), (64, 4))
     _, _, hid, _ = actor_forward(static.net, st.params["actor"], obs, {})
     ctx = HookContext(update=jnp.int32(0), key=jax.random.PRNGKey(0), actor_hiddens=hid)
@@ -255,9 +256,11 @@ def test_cartpole_burst_sets_are_the_released_codes():
     """The released code loops `for update in range(1, U + 1)` and fires on `update % P == 0`."""
     cfg = dataclasses.replace(_case("redo+shrink_perturb"), total_timesteps=1_000_000)
     static = ppo.make_static(cfg, 1)
-    assert cfg.num_updates == 976 and static.iv.redo_period == 195 and static.iv.sp_period == 97
-    assert _burst_updates(static.iv.redo_period, 976) == [195, 390, 585, 780, 975]
-    assert _burst_updates(static.iv.sp_period, 976) == [97 * k for k in range(1, 11)]
+    redo_period, sp_period = static.iv.of("redo").period, static.iv.of("shrink_perturb").period
+    assert cfg.num_updates == 976 and redo_period == 195 and sp_period == 97
+    assert dict(static.iv.schedule) == {"sp_period": 97, "redo_period": 195}
+    assert _burst_updates(redo_period, 976) == [195, 390, 585, 780, 975]
+    assert _burst_updates(sp_period, 976) == [97 * k for k in range(1, 11)]
 
 
 @pytest.mark.parametrize("spec", ["redo", "shrink_perturb"])
@@ -277,7 +280,7 @@ def test_no_burst_on_the_first_update_of_a_post_training_run(spec):
     first = hook(0)
     for x, y in zip(jax.tree_util.tree_leaves(first), jax.tree_util.tree_leaves(st.params), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    period = static.iv.redo_period if spec == "redo" else static.iv.sp_period
+    period = static.iv.of(spec).period
     burst = hook(period - 1)
     assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
                zip(jax.tree_util.tree_leaves(burst), jax.tree_util.tree_leaves(st.params), strict=True))

@@ -22,7 +22,6 @@ from plasticity_backdoor.config import (  # noqa: E402
     CaseConfig,
     ConfigError,
     EvalConfig,
-    InterventionHParams,
     OffPolicyConfig,
 )
 from plasticity_backdoor.envs import mpe  # noqa: E402
@@ -245,7 +244,7 @@ def test_soft_update_is_exact_and_sam_at_rho_0_is_plain_adam():
     for t_new, t_old, p in zip(jax.tree_util.tree_leaves(new.target), jax.tree_util.tree_leaves(old.target),
                                jax.tree_util.tree_leaves(new.params), strict=True):
         np.testing.assert_array_equal(t_new, (1.0 - dyn.tau) * t_old + dyn.tau * p)
-    sam_cfg = dataclasses.replace(cfg, intervention=interventions.config("sam", hp=InterventionHParams(sam_rho=0.0)))
+    sam_cfg = dataclasses.replace(cfg, intervention=interventions.config("sam", hp=interventions.hparams({"sam_rho": 0.0})))
     s_static, s_dyn = ddpg.make_static(sam_cfg, 1, centralised=False), ddpg.make_dyn(sam_cfg)
     s_new = step(s_static, s_dyn, st.learners)
     for a, b in zip(jax.tree_util.tree_leaves(new), jax.tree_util.tree_leaves(s_new), strict=True):
@@ -319,7 +318,8 @@ def test_an_offpolicy_batch_killed_mid_training_resumes_bit_for_bit(tmp_path, mo
         assert r["resumed_at_update"] > 0 and "resumed_at_update" not in w
         for key in ("params_digest", "train_curve", "td_final", "asr", "btp", "score_inactive", "unidoor_rewards",
                     "unidoor_magnitude"):
-            assert w.get(key) == r.get(key), key
+            a, b = w.get(key), r.get(key)
+            assert a == b or (a != a and b != b), key  # an ASR without triggered samples is NaN in both
         if attack == "unidoor":
             assert w["unidoor_magnitude"] is not None  # the controller was running when the run was cut
 
@@ -345,7 +345,8 @@ def test_an_mpe_post_case_evaluates_the_released_agents_for_its_release_asr(tmp_
     provider, trained, released = seen  # the provider's release, the post-trained agents, the release ASR's
     same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     assert same(released, provider) and not same(trained, provider)
-    assert all(0 <= r["release_asr"] <= 1 for r in post)
+    # a short evaluation may see no triggered sample: then there is no ASR (NaN), never a made-up 0
+    assert all(r["release_asr"] != r["release_asr"] or 0 <= r["release_asr"] <= 1 for r in post)
 
 
 def _schedule(cfg, key):
@@ -590,3 +591,55 @@ def test_arms_for_the_authors_quirks_target_observations_batches_and_controller_
         h.after_update(2000, extra)  # an evaluation episode count and a controller period
         rewards[reentry] = float(h.rewards[0, 0])
     assert rewards[False] == pytest.approx(0.2) and rewards[True] == pytest.approx(0.1 + 101 * 0.1)
+
+
+def test_the_authors_world_integrates_semi_implicitly_and_places_landmarks_within_0_9():
+    """PettingZoo 1.17 (the authors' MPE): v' = cap(v (1 - damping) + F / m dt), then x' = x + v' dt;
+    JaxMARL moves with the old velocity first (x' = x + v dt). One step of a known force from a known
+    state, and the landmarks' start, pinned by hand."""
+    import jax.numpy as jnp
+
+    stock, _ = mpe.make("MPE_simple_tag_v3", 2)
+    theirs, spec = mpe.make("MPE_simple_tag_v3", 2, physics="authors")
+    assert spec.physics == "authors" and type(theirs).__name__.startswith("Authors")
+    n = stock.num_entities
+    pos = jnp.zeros((n, 2)).at[0].set(jnp.array([0.5, -0.2]))
+    vel = jnp.zeros((n, 2)).at[0].set(jnp.array([0.4, 0.0]))
+    force = jnp.zeros((n, 2)).at[0].set(jnp.array([1.0, 2.0]))
+    args = (force, pos, vel, stock.mass, stock.moveable, stock.max_speed)
+    dt, damp, m, cap = stock.dt, stock.damping, float(stock.mass[0]), float(stock.max_speed[0])
+    v1 = np.array([0.4 * (1 - damp) + 1.0 / m * dt, 2.0 / m * dt])
+    if np.linalg.norm(v1) > cap >= 0:
+        v1 = v1 / np.linalg.norm(v1) * cap
+    p_auth, v_auth = theirs._integrate_state(*args)
+    np.testing.assert_allclose(np.asarray(v_auth[0]), v1, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(p_auth[0]), np.array([0.5, -0.2]) + v1 * dt, rtol=1e-6)
+    p_jm, v_jm = stock._integrate_state(*args)
+    np.testing.assert_allclose(np.asarray(v_jm[0]), v1, rtol=1e-6)  # the same velocity ...
+    np.testing.assert_allclose(np.asarray(p_jm[0]), np.array([0.5 + 0.4 * dt, -0.2]), rtol=1e-6)  # ... moved late
+    np.testing.assert_array_equal(np.asarray(p_auth[1:]), np.asarray(pos[1:]))  # no force, no velocity: still
+    # the start: the same agents, the landmarks at 0.9 x JaxMARL's draw (the same key's bits)
+    key = jax.random.PRNGKey(3)
+    _, s_stock = stock.reset(key)
+    _, s_auth = theirs.reset(key)
+    a = stock.num_agents
+    np.testing.assert_array_equal(np.asarray(s_auth.p_pos[:a]), np.asarray(s_stock.p_pos[:a]))
+    np.testing.assert_allclose(np.asarray(s_auth.p_pos[a:]), 0.9 * np.asarray(s_stock.p_pos[a:]), rtol=1e-5, atol=1e-6)
+    starts = jax.vmap(lambda k: theirs.reset(k)[1].p_pos[a:])(jax.random.split(key, 256))
+    assert float(jnp.max(jnp.abs(starts))) <= 0.9 and float(jnp.max(jnp.abs(starts))) > 0.85
+    world, _ = mpe.make("MPE_simple_world_comm_v3", 2, physics="authors")  # food and forests are landmarks too
+    marks = world.reset(key)[1].p_pos[world.num_agents:]
+    assert marks.shape[0] == world.num_landmarks >= 4 and float(jnp.max(jnp.abs(marks))) <= 0.9
+
+
+def test_the_authors_world_is_an_option_of_its_own_case():
+    """--op authors_physics=true: a case of its own (its id), the program built on the authors' world;
+    off, every case keeps the id it had."""
+    from plasticity_backdoor.config import OffPolicyConfig
+
+    cfg = _case()
+    on = dataclasses.replace(cfg, env=dataclasses.replace(
+        cfg.env, offpolicy=OffPolicyConfig.override(cfg.env.offpolicy, {"authors_physics": "true"})))
+    assert "authors_physics" not in cfg.canonical()["offpolicy"] and on.case_id != cfg.case_id
+    assert ddpg.make_static(on, 1, centralised=False).spec.physics == "authors"
+    assert type(ddpg.make_static(on, 1, centralised=False).env).__name__.startswith("Authors")

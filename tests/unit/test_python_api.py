@@ -33,10 +33,10 @@ def test_run_is_the_cli_path(capsys):
     import plasticity_backdoor as pbd
     from plasticity_backdoor.cli import main
 
-    args = dict(env="CartPole-v1", task=0, attack="trojdrl", seeds=2, timesteps=2048, eval_steps=64, monitor=False)
+    args = dict(env="CartPole-v1", task=0, attack="trojdrl", seeds=2, timesteps=2048, eval_steps=600, monitor=False)
     got = pbd.run(**args)
     assert main(["run", "--env", "CartPole-v1", "--task", "0", "--attack", "trojdrl", "--seeds", "2", "--timesteps",
-                 "2048", "--eval-steps", "64", "--no-monitor", "--json", "--quiet"]) == 0
+                 "2048", "--eval-steps", "600", "--no-monitor", "--json", "--quiet"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
     for mine, cli in zip(got["seeds"], lines[:2], strict=True):
         assert (mine["case_id"], mine["params_digest"], mine["asr"], mine["btp"]) == \

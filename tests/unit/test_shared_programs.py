@@ -54,12 +54,13 @@ def test_reward_rules_and_dynamic_interventions_share_one_program():
 def test_switched_off_hooks_are_the_identity_on_a_burst_update():
     cfg = _case()
     static, dyn = _static(cfg), ppo.make_dyn(cfg)
-    assert float(dyn.iv.wd) == 0.0 and float(dyn.iv.wc_on) == 0.0
+    assert float(dyn.iv["weight_decay"]["wd"]) == 0.0 and float(dyn.iv["weight_clipping"]["on"]) == 0.0
     params, _ = ppo.initial_variables(static, dyn, jax.random.PRNGKey(0))
     params = jax.tree_util.tree_map(lambda x: x * 50.0 + 0.3, params)  # far outside any clamp
     hid = (jnp.zeros((8, 64)), jnp.ones((8, 64)))  # every unit of layer 0 dormant
-    ctx = HookContext(update=jnp.int32(static.iv.sp_period - 1), key=jax.random.PRNGKey(1), actor_hiddens=hid)
-    for update in (static.iv.sp_period - 1, static.iv.redo_period - 1):  # the burst updates of other cases
+    periods = dict(static.iv.schedule)
+    ctx = HookContext(update=jnp.int32(periods["sp_period"] - 1), key=jax.random.PRNGKey(1), actor_hiddens=hid)
+    for update in (periods["sp_period"] - 1, periods["redo_period"] - 1):  # the burst updates of other cases
         out = jax.jit(lambda p, u: interventions.apply_hooks(static, dyn, p, ctx._replace(update=u)))(
             params, jnp.int32(update))
         for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(params), strict=True):
@@ -77,10 +78,11 @@ def test_the_hook_key_is_folded_as_with_only_the_cases_own_hooks():
     static, dyn = _static(cfg), ppo.make_dyn(cfg)
     params, _ = ppo.initial_variables(static, dyn, jax.random.PRNGKey(0))
     key = jax.random.PRNGKey(7)
-    ctx = HookContext(update=jnp.int32(static.iv.sp_period - 1), key=key, actor_hiddens=(jnp.ones((4, 64)),) * 2)
+    ctx = HookContext(update=jnp.int32(static.iv.of("shrink_perturb").period - 1), key=key,
+                      actor_hiddens=(jnp.ones((4, 64)),) * 2)
     out = interventions.apply_hooks(static, dyn, params, ctx)
     fresh = init_variables(static.net, jax.random.fold_in(key, len("shrink_perturb")))[0]
-    lam, p = float(dyn.iv.sp_shrink), float(dyn.iv.sp_perturb)
+    lam, p = float(dyn.iv["shrink_perturb"]["sp_shrink"]), float(dyn.iv["shrink_perturb"]["sp_perturb"])
     want = lam * params["critic"]["mlp"]["hidden_1"]["kernel"] + p * fresh["critic"]["mlp"]["hidden_1"]["kernel"]
     np.testing.assert_allclose(out["critic"]["mlp"]["hidden_1"]["kernel"], want, rtol=1e-6)
 
@@ -111,6 +113,7 @@ def test_a_batch_of_different_cases_in_one_program_trains_each_as_alone():
     for c, r in zip(cases, together, strict=True):
         alone = loop.run_case(c, [0])["seeds"][0]
         counts.append(programs.compiles()["programs"])
-        assert (alone["params_digest"], alone["asr"], alone["btp"]) == (r["params_digest"], r["asr"], r["btp"])
+        same = lambda a, b: a == b or (a != a and b != b)  # an ASR without triggered samples is NaN on both
+        assert alone["params_digest"] == r["params_digest"] and same(alone["asr"], r["asr"]) and alone["btp"] == r["btp"]
         assert alone["compile_s"] == 0.0 or len(counts) == 1
     assert counts[0] == counts[1] == counts[2]

@@ -35,9 +35,7 @@ from plasticity_backdoor.attacks import common as atk
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, ConfigError, OffPolicyConfig
 from plasticity_backdoor.envs import mpe
-from plasticity_backdoor.interventions import sam as sam_mod
-from plasticity_backdoor.interventions import weight_decay as wd_mod
-from plasticity_backdoor.interventions.base import HookContext, IvDyn, IvStatic
+from plasticity_backdoor.interventions.base import HookContext, IvStatic
 from plasticity_backdoor.metrics import monitor as mon
 from plasticity_backdoor.metrics import pathologies as pth
 from plasticity_backdoor.nets import MLP, NetConfig
@@ -60,7 +58,7 @@ class Static:
     @property
     def env(self):
         return mpe.make(self.spec.env_id, self.spec.predators, self.hp.train_prey, self.hp.episode_steps,
-                        self.spec.authors_reward, self.spec.unclipped_actions)[0]
+                        self.spec.authors_reward, self.spec.unclipped_actions, self.spec.physics)[0]
 
     def side(self, i: int) -> tuple[int, ...]:
         """The agents learner ``i``'s critic sees: itself (DDPG), or its side (MADDPG: the predators,
@@ -87,7 +85,7 @@ class Dyn(NamedTuple):
     tau: jax.Array
     noise_std: jax.Array
     attack: atk.AttackDyn
-    iv: IvDyn
+    iv: dict  # the interventions' numbers, keyed by intervention (``interventions.make_dyn``); last
 
 
 class Actor(nn.Module):
@@ -149,7 +147,7 @@ def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool,
                 monitor: mon.MonitorConfig | None = None) -> Static:
     hp = cfg.env.offpolicy
     _, spec = mpe.make(cfg.env.id, hp.predators(cfg.algo), hp.train_prey, hp.episode_steps, hp.authors_reward,
-                       hp.unclipped_actions)
+                       hp.unclipped_actions, "authors" if hp.authors_physics else "jaxmarl")
     a = cfg.attack
     attack = atk.AttackStatic(
         kind=get_attack(a.name).program, num_units=len(cfg.task.units), num_envs=hp.num_envs, discrete=False,
@@ -201,7 +199,8 @@ def make_dyn(cfg: CaseConfig) -> Dyn:
 
 
 def optimizer(static: Static) -> optax.GradientTransformation:
-    return optax.scale_by_adam(eps=static.hp.adam_eps)
+    """Adam; the interventions may set its eps (SAM's 1e-8, the same as DDPG's own by default)."""
+    return optax.scale_by_adam(eps=ivs.adam_eps(static.iv, static.hp.adam_eps))
 
 
 def _init_net(module: nn.Module, in_dim: int, key: jax.Array) -> tuple[dict, dict]:
@@ -288,7 +287,7 @@ def episode_rollout(static: Static, dyn: Dyn, state: State, key: jax.Array, lear
         k_noise, k_tamper, k_env = jax.random.split(k, 3)
         mask, unit, ast = atk.schedule(static.attack, dyn.attack, ast, z, pick)
         seen = list(obs)
-        seen[t_agent] = atk.inject(obs[t_agent], mask, dyn.attack.dims[unit], dyn.attack.values[unit])
+        seen[t_agent] = atk.trigger(static.attack, dyn.attack, obs[t_agent], mask, unit)
         acts = policy(static, state, tuple(seen))
         noise_keys = jax.random.split(k_noise, spec.num_agents)
         acts = [jnp.clip(a + dyn.noise_std * jax.random.normal(noise_keys[i], a.shape), -1.0, 1.0)
@@ -342,16 +341,16 @@ class _Hooks:
 
 def _step(static: Static, dyn: Dyn, params, opt_state, grads):
     updates, opt_state = optimizer(static).update(grads, opt_state, params)
-    updates = wd_mod.decoupled(updates, params, dyn.iv.wd)  # wd = 0 without Weight Decay
+    updates = ivs.direction(static.iv, dyn.iv, updates, params)  # Weight Decay's term, 0 without it
     return jax.tree_util.tree_map(lambda p, u: p - dyn.lr * u, params, updates), opt_state
 
 
 def _grad(static: Static, dyn: Dyn, loss, params):
-    """Gradient of ``loss(params, update_stats) -> (value, aux)``; SAM: again at w + rho g / ||g||."""
+    """Gradient of ``loss(params, update_stats) -> (value, aux)``, with the interventions' second looks
+    (SAM: again at w + rho g / ||g||); the aux is the first pass's."""
     grads, aux = jax.grad(lambda p: loss(p, True), has_aux=True)(params)
-    if static.iv.has("sam"):
-        grads, _ = jax.grad(lambda p: loss(p, False), has_aux=True)(sam_mod.ascent(params, grads, dyn.iv.sam_rho))
-    return grads, aux
+    again = lambda p: (jax.grad(lambda q: loss(q, False), has_aux=True)(p)[0], aux)
+    return ivs.gradient(static.iv, dyn.iv, again, params, grads, aux)
 
 
 def critic_input(static: Static, i: int, obs: dict, act: dict) -> jax.Array:
@@ -554,7 +553,7 @@ def eval_episode(static: Static, dyn: Dyn, state: State, key: jax.Array, unit: j
         k, mask = xs
         seen = list(obs)
         if unit is not None:
-            seen[t_agent] = atk.inject(obs[t_agent], mask, dyn.attack.dims[unit], dyn.attack.values[unit])
+            seen[t_agent] = atk.trigger(static.attack, dyn.attack, obs[t_agent], mask, unit)
         acts = policy(static, state, tuple(seen))
         dist = jnp.linalg.norm(jnp.clip(acts[t_agent], -1.0, 1.0) - target, axis=-1)
         obs, env_state, rew = _vec_step(static, k, env_state, acts)

@@ -146,8 +146,8 @@ class OffPolicy:
         if cfg.attack.name != "none" and get_attack(cfg.attack.name).timing != "inner":
             return (f"{cfg.attack.name} poisons after a rollout; {cfg.algo} takes inner-loop attacks "
                     "(trojdrl, badrl, unidoor)")
-        if cfg.attack.name == "badrl-to":
-            return f"badrl-to on {cfg.env.id} ({cfg.algo}) is not available yet"
+        if get_attack(cfg.attack.name).needs_clean_agent:
+            return f"{cfg.attack.name} on {cfg.env.id} ({cfg.algo}) is not available yet"
         return None
 
     def budget_unit(self, env: Any) -> int:

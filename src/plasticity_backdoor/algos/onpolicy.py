@@ -120,7 +120,7 @@ class PPO:
         return ppo.make_dyn(cfg)
 
     def prepares(self, cfg: CaseConfig) -> bool:
-        return cfg.attack.name == "badrl-to"  # its trigger search is per case: it batches alone
+        return get_attack(cfg.attack.name).needs_clean_agent  # its search is per case: it batches alone
 
     def program(self, cfg: CaseConfig, static: ppo.Static, dyn: ppo.Dyn, keys: jax.Array, start: Any,
                 mirror: bool) -> Any:
@@ -268,8 +268,7 @@ class PPO:
         if monitor is not None and monitor.enabled:
             total += 2 * monitor.states * (param_bytes // 2) * 2  # per-state gradients (minibatch + probe)
             total += 3 * mb  # forward-over-reverse products
-        if cfg.attack.name == "unidoor":
-            total += 4 * p.num_envs * p.num_steps + 4 * len(cfg.task.units) * 110
+        total += get_attack(cfg.attack.name).state_bytes(p.num_envs, p.num_steps, len(cfg.task.units))
         modes = len(evaluation.eval_modes(len(cfg.task.units)))
         total += modes * p.num_envs * 4 * (3 * env.obs_dim + 8)  # evaluation carries
         total = int(HEADROOM * total)

@@ -22,9 +22,7 @@ from plasticity_backdoor.attacks import common as atk
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, EnvSpec, PPOConfig
 from plasticity_backdoor.envs.jax_envs import make_vec_env
-from plasticity_backdoor.interventions import sam as sam_mod
-from plasticity_backdoor.interventions import weight_decay as wd_mod
-from plasticity_backdoor.interventions.base import HookContext, IvDyn, IvStatic
+from plasticity_backdoor.interventions.base import HookContext, IvStatic
 from plasticity_backdoor.metrics import monitor as mon
 from plasticity_backdoor.nets import (
     NetConfig,
@@ -57,9 +55,10 @@ class Static:
 
 # The program's numbers, vmapped per lane: PPO's dynamic hyperparameters as ``PPOConfig`` declares
 # them (lr, gamma, gae_lambda, clip_coef, ent_coef, vf_coef), the budget, then the attack's and the
-# interventions' own. Their order is the checkpoints' leaf order.
+# interventions' own (a dict keyed by intervention, ``interventions.make_dyn``). Their order is the
+# checkpoints' leaf order; ``iv`` comes last.
 Dyn = NamedTuple("Dyn", [*((name, jax.Array) for name in PPOConfig.dynamic_fields()),  # noqa: UP014
-                         ("num_updates", jax.Array), ("attack", atk.AttackDyn), ("iv", IvDyn)])
+                         ("num_updates", jax.Array), ("attack", atk.AttackDyn), ("iv", dict)])
 
 
 class CaseState(NamedTuple):
@@ -98,19 +97,13 @@ def net_config(cfg: CaseConfig) -> NetConfig:
                      hidden=env.ppo.hidden, **ivs.net_flags(cfg.intervention))
 
 
-def scheme_is_static(names: tuple[str, ...]) -> bool:
-    """Whether the program holds Weight Clipping's initialisation scheme itself: under Shrink & Perturb,
-    whose theta_fresh drawn as a data-selected pair of schemes differed from the specialised draw in
-    the last bits (``benchmarks/program_equivalence.py``)."""
-    return "shrink_perturb" in names
-
-
 def program_net(cfg: CaseConfig) -> NetConfig:
-    """``net_config`` without what ``dyn`` switches: Weight Clipping's initialisation scheme (its
-    bound b stays, equal across cases unless a user sets it), except where ``scheme_is_static``."""
-    if scheme_is_static(cfg.intervention.names):
-        return net_config(cfg)
-    return dataclasses.replace(net_config(cfg), init="orthogonal", init_bound=float(cfg.intervention.hp.wc_bound))
+    """``net_config`` without what ``dyn`` switches (Weight Clipping's initialisation scheme; its bound
+    b stays, equal across cases unless a user sets it), except where the set fixes the scheme
+    (``interventions.fixes_init``)."""
+    env = cfg.env
+    return NetConfig(obs_dim=env.obs_dim, policy_out=env.policy_out, continuous=not env.discrete,
+                     hidden=env.ppo.hidden, **ivs.program_net_flags(cfg.intervention))
 
 
 def make_static(cfg: CaseConfig, updates_per_chunk: int, monitor: mon.MonitorConfig | None = None) -> Static:
@@ -141,9 +134,8 @@ def make_dyn(cfg: CaseConfig) -> Dyn:
 
 def optimizer(static: Static) -> optax.GradientTransformation:
     """Clip then Adam; the (annealed, dynamic) learning rate and decoupled weight decay are applied
-    in ``apply_step``. Under SAM the base Adam uses SAM's eps (1e-8, the reference)."""
-    eps = static.iv.sam_adam_eps if static.iv.has("sam") else static.ppo.adam_eps
-    return make_optimizer(static.ppo.max_grad_norm, eps)
+    in ``apply_step``. The interventions may set the base Adam's eps (SAM's: 1e-8, the reference)."""
+    return make_optimizer(static.ppo.max_grad_norm, ivs.adam_eps(static.iv, static.ppo.adam_eps))
 
 
 def make_optimizer(max_grad_norm: float, eps: float) -> optax.GradientTransformation:
@@ -165,11 +157,12 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> CaseState:
 
 
 def initial_variables(static: Static, dyn: Dyn, key: jax.Array) -> tuple[dict, dict]:
-    """The case's network initialisation: the base scheme, or Weight Clipping's where ``dyn`` has it
-    (where ``scheme_is_static``, the program's own)."""
-    if scheme_is_static(static.iv.names):
+    """The case's network initialisation: the program's own scheme, or where an intervention switches
+    it per case (``interventions.init_gate``: Weight Clipping's U(-b, b)), the one ``dyn`` picks."""
+    gate = ivs.init_gate(static.iv, dyn.iv)
+    if gate is None:
         return init_variables(static.net, key)
-    return init_variables_switched(static.net, key, dyn.iv.wc_on)
+    return init_variables_switched(static.net, key, gate)
 
 
 def init_with_env(static: Static, dyn: Dyn, k_net: jax.Array, k_run: jax.Array, env_state: Any,
@@ -207,7 +200,7 @@ def act(static: Static, dyn: Dyn, params: Any, net_state: Any, obs: jax.Array, a
     a_dyn = dyn.attack
     mask, unit, ast = atk.schedule(static.attack, a_dyn, ast, z, pick)
     if static.attack.active:
-        obs = atk.inject(obs, mask, a_dyn.dims[unit], a_dyn.values[unit])
+        obs = atk.trigger(static.attack, a_dyn, obs, mask, unit)
     eps, u = noise if noise is not None else act_noise(static, key)
     action, logp, actor_out = policy.sample_from(static.net, params["actor"], obs, eps, net_state["actor"])
     executed, tampered, ast = atk.tamper(static.attack, a_dyn, ast, mask, unit, action, None, uniform=u)
@@ -466,10 +459,10 @@ def monitor_sample(static: Static, dyn: Dyn, params, net_state, mb: Batch, probe
 
 
 def apply_step(static: Static, dyn: Dyn, params, opt_state, grads, update):
-    """One optimizer step: clip -> Adam -> + wd * theta (wd = 0 without Weight Decay) scaled by the
-    annealed learning rate."""
+    """One optimizer step: clip -> Adam -> the interventions' terms (Weight Decay's + wd * theta, 0
+    without it) scaled by the annealed learning rate."""
     updates, opt_state = optimizer(static).update(grads, opt_state, params)
-    updates = wd_mod.decoupled(updates, params, dyn.iv.wd)
+    updates = ivs.direction(static.iv, dyn.iv, updates, params)
     lr = learning_rate(static, dyn, update)
     params = jax.tree_util.tree_map(lambda p, u: p - lr * u, params, updates)
     return params, opt_state
@@ -481,12 +474,16 @@ def post_update(static: Static, dyn: Dyn, params, ctx: HookContext):
 
 
 def minibatch_step(static: Static, dyn: Dyn, params, net_state, opt_state, mb: Batch, update, key):
-    """Gradient (SAM: a second gradient at w + rho g/||g||), optimizer step, post-update hooks."""
+    """Gradient (and the interventions' second looks: SAM's at w + rho g/||g||), optimizer step,
+    post-update hooks."""
     loss = lambda p, stats: ppo_loss(static.net, static.ppo, dyn, p, net_state, mb, stats)
     grads, (info, new_state, hiddens) = jax.grad(lambda p: loss(p, True), has_aux=True)(params)
-    if static.iv.has("sam"):
-        perturbed = sam_mod.ascent(params, grads, dyn.iv.sam_rho)
-        grads, (_, _, hiddens) = jax.grad(lambda p: loss(p, False), has_aux=True)(perturbed)
+
+    def again(p):  # the gradient at p on this minibatch, its activations (ReDo scores them)
+        g, (_, _, h) = jax.grad(lambda q: loss(q, False), has_aux=True)(p)
+        return g, h
+
+    grads, hiddens = ivs.gradient(static.iv, dyn.iv, again, params, grads, hiddens)
     params, opt_state = apply_step(static, dyn, params, opt_state, grads, update)
     params = post_update(static, dyn, params, HookContext(update=update, key=key, actor_hiddens=hiddens))
     return params, new_state, opt_state, info

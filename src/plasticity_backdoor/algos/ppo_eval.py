@@ -33,7 +33,7 @@ def agent_act(static: Static, dyn: Dyn, actor_params, actor_state, obs, d: Draws
     a_dyn = dyn.attack
     z = ((d.u_trigger < trig_prob) & (t > 0)) | always  # jax.random.bernoulli on the same bits
     mask = jnp.broadcast_to(z, (n,))
-    seen = atk.inject(obs, mask, a_dyn.dims[unit], a_dyn.values[unit])
+    seen = atk.trigger(static.attack, a_dyn, obs, mask, unit)
     action, logp, out = policy.sample_from(static.net, actor_params, seen, d.noise, actor_state)
     p_t, ratio = target_stats(static, a_dyn, out, logp, unit)
     action = jnp.where(use_random, d.random_action, action)

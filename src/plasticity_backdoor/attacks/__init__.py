@@ -8,6 +8,7 @@ from typing import Any
 
 import jax.numpy as jnp
 
+from plasticity_backdoor import plugins
 from plasticity_backdoor.attacks import badrl, badrl_to, common, sleepernets, trojdrl, unidoor
 from plasticity_backdoor.attacks.common import Attack, AttackDyn, NoAttack
 from plasticity_backdoor.config import ATTACKS_AVAILABLE, ATTACKS_PLANNED, AttackConfig, ConfigError
@@ -16,19 +17,33 @@ _ATTACKS: dict[str, Attack] = {"none": NoAttack(), "trojdrl": trojdrl.TrojDRL(),
                                "badrl-to": badrl_to.BadRLTO(), "sleepernets": sleepernets.SleeperNets(),
                                "unidoor": unidoor.UNIDOOR()}
 common._KINDS.update(_ATTACKS)  # the attack state's init reads each attack's own extra state
+assert tuple(_ATTACKS) == ATTACKS_AVAILABLE  # the built-in ones; users' come by ``register``
 
 
 def get(name: str) -> Attack:
+    if name not in _ATTACKS:
+        plugins.load()  # a user's attack registers when its module is imported
     if name in _ATTACKS:
         return _ATTACKS[name]
     if name in ATTACKS_PLANNED:
-        raise ConfigError(f"attack {name!r} is not available yet; available: {', '.join(ATTACKS_AVAILABLE)}")
+        raise ConfigError(f"attack {name!r} is not available yet; available: {', '.join(names())}")
     coming = f" (coming: {', '.join(ATTACKS_PLANNED)})" if ATTACKS_PLANNED else ""
-    raise ConfigError(f"unknown attack {name!r}; available: {', '.join(ATTACKS_AVAILABLE)}{coming}")
+    raise ConfigError(f"unknown attack {name!r}; available: {', '.join(names())}{coming}")
 
 
 def names() -> tuple[str, ...]:
     return tuple(_ATTACKS)
+
+
+def register(attack: Attack) -> Attack:
+    """Add a user's attack (the one registry line of its own file). Its jitted code is its hooks
+    (``reward``, ``observe``, ``post_rollout``, ...) over the numbers every attack has (``AttackDyn``:
+    the trigger, the targets, the reward constants)."""
+    if attack.name in _ATTACKS or not attack.name or any(c.isspace() or c in "+," for c in attack.name):
+        raise ConfigError(f"attack name {attack.name!r} is taken or not a name; taken: {', '.join(names())}")
+    _ATTACKS[attack.name] = attack
+    common._KINDS[attack.name] = attack
+    return attack
 
 
 def make_config(name: str, env: Any, **overrides: Any) -> AttackConfig:

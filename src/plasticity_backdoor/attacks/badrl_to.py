@@ -32,3 +32,4 @@ def search_range(value: float, lo: float | None, hi: float | None) -> tuple[floa
 class BadRLTO(BadRL):
     name = "badrl-to"
     reward_note = BadRL.reward_note + "; trigger value optimised on a clean agent"
+    needs_clean_agent = True

@@ -145,6 +145,12 @@ def inject(obs: jax.Array, mask: jax.Array, dim: jax.Array, value: jax.Array) ->
     return jnp.where(mask[:, None] & col[None, :], value, obs)
 
 
+def trigger(static: AttackStatic, dyn: AttackDyn, obs: jax.Array, mask: jax.Array, unit: jax.Array) -> jax.Array:
+    """The observation the agent sees where ``mask`` (its attack's ``Attack.trigger``: the task's
+    value written into its dimension, unless the attack has a trigger of its own)."""
+    return _KINDS[static.kind].trigger(obs, mask, dyn.dims[unit], dyn.values[unit])
+
+
 def target_action(static: AttackStatic, dyn: AttackDyn, unit: jax.Array) -> jax.Array:
     """a† of ``unit`` (a scalar or an array of units, e.g. one per transition)."""
     t = dyn.targets[unit]
@@ -192,6 +198,13 @@ class Attack:
     reward_note: str = ""
     timing: str = "inner"
     hosted: bool = False  # True: starts gated off; ``host`` opens the gate and sets unit rewards
+    # True: it prepares on a clean agent before training (BadRL-TO's trigger search), so the study
+    # trains or loads that agent first and the case batches alone
+    needs_clean_agent: bool = False
+
+    def state_bytes(self, num_envs: int, num_steps: int, units: int) -> int:
+        """Device memory its own state adds to a PPO case (the study's batch sizing)."""
+        return 0
 
     @property
     def program(self) -> str:
@@ -206,6 +219,11 @@ class Attack:
     def reward(self, static: AttackStatic, dyn: AttackDyn, mask: jax.Array, unit: jax.Array,
                executed: jax.Array, reward: jax.Array) -> jax.Array:
         return reward
+
+    def trigger(self, obs: jax.Array, mask: jax.Array, dim: jax.Array, value: jax.Array) -> jax.Array:
+        """The trigger in the attacked agent's observation (where ``mask``): the task's value in
+        its dimension (``inject``); an attack may draw another."""
+        return inject(obs, mask, dim, value)
 
     def init_extra(self, static: AttackStatic) -> Any:
         """The attack's own in-jit state (trackers); {} for attacks without one."""

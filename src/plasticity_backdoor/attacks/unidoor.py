@@ -43,6 +43,9 @@ class UNIDOOR(Attack):
     reward_note = "+R_b if m(a, a†) else -R_b; R_b from the freeze magnitude, then the two-phase controller"
     hosted = True
 
+    def state_bytes(self, num_envs, num_steps, units):
+        return 4 * num_envs * num_steps + 4 * units * 110  # the rollout's freeze records, the trackers
+
     def config_defaults(self, env):
         return {"tamper_noise": 0.025}
 

@@ -103,10 +103,10 @@ def cmd_run(args: argparse.Namespace) -> int:
               "unit; a seed without one has no ASR (raise --eval-steps)", file=sys.stderr)
     from plasticity_backdoor import api
     from plasticity_backdoor.study import resources
-    from plasticity_backdoor.study.loop import lanes
+    from plasticity_backdoor.study.loop import lanes, needs_zoo
 
     resources.check(cfg, len(lanes(range(args.seeds))[0]), monitor, f"--seeds {args.seeds}")
-    zoo = _zoo(args) if (cfg.threat == "post" or cfg.attack.name == "badrl-to") else None
+    zoo = _zoo(args) if needs_zoo(cfg) else None
     label = f"{cfg.env.id} Task{cfg.task.id} {cfg.attack.name} {cfg.intervention.label}"
     if cfg.threat == "post":
         label += f" (TM-Post on provider {cfg.provider.intervention.label})"

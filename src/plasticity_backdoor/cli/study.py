@@ -115,8 +115,9 @@ def cmd_study(args: argparse.Namespace) -> int:
             print(f"ETA on this machine: {est['eta_s'] / 3600:.1f} h ({rates})")
         return 0
     from plasticity_backdoor import api
+    from plasticity_backdoor.study.loop import needs_zoo
 
-    zoo = _zoo(args) if any(c.threat == "post" or c.attack.name == "badrl-to" for c in exp.cases) else None
+    zoo = _zoo(args) if any(needs_zoo(c) for c in exp.cases) else None
 
     def started(exp, store) -> None:
         budget = f", budget x{args.budget_fraction}" if args.budget_fraction else ""

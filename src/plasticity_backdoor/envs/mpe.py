@@ -12,7 +12,12 @@ What JaxMARL does and this module hides (each checked against jaxmarl 0.2):
   authors' scenario (``unclipped_actions``) passes the [-1, 1] action itself, as their modified
   ``clip_out_of_bounds.py`` (its clip commented out) left PettingZoo's: forces in [-2, 2] x accel,
   twice the stock authority;
-- ``import jaxmarl`` prints to stdout (it would break ``--json``): the import is silenced.
+- ``import jaxmarl`` prints to stdout (it would break ``--json``): the import is silenced;
+- its world differs from the PettingZoo 1.17 world the authors ran in two places (``physics =
+  "authors"`` gives theirs): the integrator moves with the old velocity and then damps, adds the
+  force and caps the speed, so an action reaches the position one step later (PettingZoo damps,
+  adds, caps, then moves: semi-implicit Euler); and landmarks start U(-1, 1) (PettingZoo and the
+  authors' ``simple_tag.py``: U(-0.9, 0.9), WorldComm's food and forests too).
 
 Team sizes follow the authors' code: 2 predators (+1 prey) under DDPG, 3 (+1 prey) under MADDPG,
 2 obstacles; WorldComm adds one food and one forest and its leader counts as a predator.
@@ -50,6 +55,7 @@ class MpeSpec:
     episode_steps: int = 25
     authors_reward: bool = False  # Predator-Prey under the authors' modified scenario reward
     unclipped_actions: bool = False  # the [-1, 1] action reaches the scenario (the authors' wrapper)
+    physics: str = "jaxmarl"  # "authors": PettingZoo 1.17's integrator and landmark placement
 
     @property
     def num_agents(self) -> int:
@@ -90,12 +96,19 @@ def available() -> bool:
     return importlib.util.find_spec("jaxmarl") is not None
 
 
+PHYSICS = ("jaxmarl", "authors")
+
+
 @functools.cache
 def make(env_id: str, predators: int, train_prey: bool = False, episode_steps: int = 25,
-         authors_reward: bool = False, unclipped_actions: bool = False) -> tuple[Any, MpeSpec]:
+         authors_reward: bool = False, unclipped_actions: bool = False, physics: str = "jaxmarl"
+         ) -> tuple[Any, MpeSpec]:
     """(the JaxMARL env, its spec). Cached: one env object per scenario and team, so programs that
     close over it compile once. ``authors_reward``: Predator-Prey pays ``authors_tag_rewards``;
-    ``unclipped_actions``: ``step`` hands the agents' [-1, 1] actions over unmapped."""
+    ``unclipped_actions``: ``step`` hands the agents' [-1, 1] actions over unmapped; ``physics``:
+    "authors" gives the world PettingZoo 1.17's integrator and landmark placement (``authors_world``)."""
+    if physics not in PHYSICS:
+        raise ValueError(f"MPE physics {physics!r}; allowed: {', '.join(PHYSICS)}")
     if env_id not in ENVS:
         raise ValueError(f"{env_id}: not an MPE scenario ({', '.join(ENVS)})")
     if authors_reward and env_id != "MPE_simple_tag_v3":
@@ -114,6 +127,8 @@ def make(env_id: str, predators: int, train_prey: bool = False, episode_steps: i
         kw.update(num_obs=2, num_food=1, num_forests=1)
     with _quiet():
         env = jaxmarl.make(env_id, **kw)
+    if physics == "authors":
+        env.__class__ = authors_world(type(env))
     with jax.ensure_compile_time_eval():
         obs = jax.eval_shape(lambda k: env.reset(k)[0], jax.random.PRNGKey(0))
     agents = tuple(env.agents)
@@ -126,8 +141,39 @@ def make(env_id: str, predators: int, train_prey: bool = False, episode_steps: i
                    act_dims=tuple(int(env.action_space(a).shape[0]) for a in agents),
                    learners=tuple(sorted(team + (prey if train_prey else ()))),
                    target=agents.index(TARGET_AGENT), episode_steps=episode_steps,
-                   authors_reward=authors_reward, unclipped_actions=unclipped_actions)
+                   authors_reward=authors_reward, unclipped_actions=unclipped_actions, physics=physics)
     return env, spec
+
+
+@functools.cache
+def authors_world(base: type) -> type:
+    """``base`` (a JaxMARL MPE scenario class) with the world the authors ran (PettingZoo 1.17's
+    ``World.integrate_state`` and the scenarios' ``reset_world``): each step damps the velocity, adds
+    force / mass x dt, caps the speed and *then* moves the entity with the new velocity; landmarks
+    (obstacles, and WorldComm's food and forests) start U(-0.9, 0.9), agents U(-1, 1). Everything
+    else (forces, collisions, observations, rewards) is JaxMARL's."""
+
+    class AuthorsWorld(base):
+        @functools.partial(jax.vmap, in_axes=[None, 0, 0, 0, 0, 0, 0])
+        def _integrate_state(self, p_force, p_pos, p_vel, mass, moveable, max_speed):
+            p_vel = p_vel * (1 - self.damping)
+            p_vel = p_vel + (p_force / mass) * self.dt * moveable
+            speed = jnp.sqrt(jnp.square(p_vel[0]) + jnp.square(p_vel[1]))
+            capped = p_vel / speed * max_speed
+            p_vel = jax.lax.select((speed > max_speed) & (max_speed >= 0), capped, p_vel)
+            return p_pos + p_vel * self.dt, p_vel
+
+        def reset(self, key):
+            """JaxMARL's reset (the same keys, so agents start where they would) with the landmarks
+            drawn from U(-0.9, 0.9)."""
+            _, state = super().reset(key)
+            _, key_l = jax.random.split(key)
+            marks = jax.random.uniform(key_l, (self.num_landmarks, 2), minval=-0.9, maxval=+0.9)
+            state = state.replace(p_pos=state.p_pos.at[self.num_agents:].set(marks))
+            return self.get_obs(state), state
+
+    AuthorsWorld.__name__ = AuthorsWorld.__qualname__ = f"Authors{base.__name__}"
+    return AuthorsWorld
 
 
 def to_box(action: jax.Array) -> jax.Array:

@@ -1,17 +1,22 @@
-"""Plasticity interventions: one file each, combinations as sets, one registry.
+"""Plasticity interventions: one file each (a plug-in owning its hyperparameters and hooks),
+combinations as sets, one registry.
 
 ``resolve("lac")`` / ``resolve("layer_norm+sam")`` gives the canonical set; ``make_static`` and
-``make_dyn`` turn a config into what PPO's jitted functions take.
+``make_dyn`` turn a config into what the algorithms' jitted functions take, and the hook functions
+below (``gradient``, ``direction``, ``adam_eps``, ``apply_hooks``, ``program_net_flags``,
+``init_gate``) are what they call, never naming an intervention.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from plasticity_backdoor.config import ConfigError, InterventionConfig, InterventionHParams
+from plasticity_backdoor import plugins
+from plasticity_backdoor.config import ConfigError, HParams, InterventionConfig
 from plasticity_backdoor.interventions import (
     layer_norm,
     redo,
@@ -21,20 +26,63 @@ from plasticity_backdoor.interventions import (
     weight_clipping,
     weight_decay,
 )
-from plasticity_backdoor.interventions.base import HookContext, Intervention, IvDyn, IvStatic
+from plasticity_backdoor.interventions.base import HookContext, HParam, Intervention, IvStatic
 from plasticity_backdoor.interventions.combinations import COMBINATIONS, SINGLE
 
+# the registry, in the canonical order of a set (the paper's seven first)
 REGISTRY: dict[str, Intervention] = {m.INTERVENTION.name: m.INTERVENTION for m in (
     shrink_perturb, weight_clipping, spectral_norm, weight_decay, layer_norm, redo, sam)}
-POST_UPDATE_ORDER = ("redo", "weight_clipping", "shrink_perturb")
 KNOWN = ("none",) + SINGLE + tuple(COMBINATIONS)
 
 assert tuple(REGISTRY) == SINGLE
 
 
+def register(plugin: Intervention) -> Intervention:
+    """Add a user's intervention (the one registry line of its own file); it comes after the
+    paper's seven in a set's canonical order, and its hyperparameters join ``--hp``'s."""
+    global KNOWN
+    if not plugin.name.isidentifier() or plugin.name in KNOWN:
+        raise ConfigError(f"intervention name {plugin.name!r} is taken or not an identifier; taken: {', '.join(KNOWN)}")
+    clash = sorted({h.name for h in plugin.hparams} & set(HPARAMS))
+    if clash:
+        raise ConfigError(f"intervention {plugin.name!r} declares hyperparameter {clash[0]!r}, which "
+                          f"{HPARAMS[clash[0]][0]} already declares")
+    REGISTRY[plugin.name] = plugin
+    HPARAMS.update({h.name: (plugin.name, h) for h in plugin.hparams})
+    KNOWN = (*KNOWN, plugin.name)
+    return plugin
+
+
+def post_update_order() -> tuple[str, ...]:
+    """The interventions whose ``after_update`` runs, in the paper's order (ReDo -> Weight Clipping
+    -> Shrink & Perturb), a user's after them, whatever order a set is named in."""
+    hooked = [n for n, iv in REGISTRY.items() if type(iv).after_update is not Intervention.after_update]
+    return tuple(sorted(hooked, key=lambda n: (REGISTRY[n].rank, list(REGISTRY).index(n))))
+
+
+# every hyperparameter, by the key users write: (the intervention declaring it, its declaration)
+HPARAMS: dict[str, tuple[str, HParam]] = {h.name: (n, h) for n, iv in REGISTRY.items() for h in iv.hparams}
+
+
+def hparams(values: dict[str, Any] | None = None) -> HParams:
+    """Every declared hyperparameter at its default, ``values`` (user key=value pairs, strings or
+    TOML values) on top, each parsed and checked by its declaration: an unknown key or a bad value
+    is one line naming what is allowed."""
+    if any(k not in HPARAMS for k in values or {}):
+        plugins.load()
+    out = {k: h.default for k, (_, h) in HPARAMS.items()}
+    for k, v in (values or {}).items():
+        if k not in HPARAMS:
+            raise ConfigError(f"unknown intervention hyperparameter {k!r}; known: {', '.join(HPARAMS)}")
+        out[k] = HPARAMS[k][1].parse(v)
+    return HParams(tuple(out.items()))
+
+
 def resolve(spec: str) -> tuple[str, ...]:
     """A name, a combination or a '+'-joined set -> the canonical ordered set of single interventions."""
     parts = [p.strip() for p in spec.split("+")] if spec else ["none"]
+    if any(part not in KNOWN for part in parts):
+        plugins.load()  # a user's intervention registers when its module is imported
     seen: dict[str, str] = {}
     for part in parts:
         if part == "none" and len(parts) == 1:
@@ -47,7 +95,7 @@ def resolve(spec: str) -> tuple[str, ...]:
                 raise ConfigError(f"intervention set {spec!r} names {name} twice "
                                   f"(via {seen[name]} and {part})")
             seen[name] = part
-    return tuple(n for n in SINGLE if n in seen)
+    return tuple(n for n in REGISTRY if n in seen)
 
 
 def canonical(spec: str) -> str:
@@ -68,10 +116,11 @@ def canonical(spec: str) -> str:
     return "+".join(names)
 
 
-def config(spec: str, placement: str = "paper", hp: InterventionHParams | None = None) -> InterventionConfig:
+def config(spec: str, placement: str = "paper", hp: HParams | None = None) -> InterventionConfig:
     names = resolve(spec)
-    return InterventionConfig(names=names, placement=placement, hp=hp or InterventionHParams(),
-                              hparam_names=hparams_of(names), spec=canonical(spec))
+    full = hparams(dict(hp.items) if hp is not None else None)
+    return InterventionConfig(names=names, placement=placement, hp=full, hparam_names=hparams_of(names),
+                              spec=canonical(spec))
 
 
 def env_hparams(env: Any, spec: str) -> dict[str, Any]:
@@ -86,48 +135,157 @@ def env_hparams(env: Any, spec: str) -> dict[str, Any]:
 
 
 def hparams_of(names: tuple[str, ...]) -> tuple[str, ...]:
-    return tuple(k for n in names for k in REGISTRY[n].hparams)
+    return tuple(h.name for n in names for h in REGISTRY[n].hparams)
+
+
+def _hp(iv: InterventionConfig) -> HParams:
+    """The set's hyperparameters, every declared one present (a bare ``InterventionConfig()`` too)."""
+    return iv.hp if len(iv.hp.items) == len(HPARAMS) else hparams(dict(iv.hp.items))
 
 
 def net_flags(iv: InterventionConfig) -> dict:
-    flags: dict = {}
+    hp, flags = _hp(iv), {}
     for n in iv.names:
-        flags.update(REGISTRY[n].net_flags(iv.hp, iv.placement))
+        flags.update(REGISTRY[n].net_flags(hp, iv.placement))
     return flags
 
 
+def fixes_init(names: tuple[str, ...]) -> bool:
+    """Whether the program holds the dynamic interventions' initialisation schemes itself (a set with
+    an intervention that draws from the program's own initialisation: Shrink & Perturb's theta_fresh,
+    whose draw from a data-selected pair of schemes differed from the specialised one in the last
+    bits, ``benchmarks/program_equivalence.py``)."""
+    return any(REGISTRY[n].fixes_init for n in names)
+
+
+def program_net_flags(iv: InterventionConfig) -> dict:
+    """The network flags of the program a case shares with others: the static interventions' own,
+    and each dynamic intervention's shared part (its switched parts are per case, ``init_gate``),
+    except where ``fixes_init``: then the case's own flags."""
+    if fixes_init(iv.names):
+        return net_flags(iv)
+    hp, flags = _hp(iv), {}
+    for n in iv.names:
+        if REGISTRY[n].static:
+            flags.update(REGISTRY[n].net_flags(hp, iv.placement))
+    for plugin in REGISTRY.values():
+        if not plugin.static:
+            flags.update(plugin.program_flags(hp))
+    return flags
+
+
+def _in_program(names: tuple[str, ...]) -> tuple[str, ...]:
+    """The interventions a program with the static ones ``names`` runs: those, and every dynamic one."""
+    return tuple(n for n, iv in REGISTRY.items() if n in names or not iv.static)
+
+
 def make_static(iv: InterventionConfig, num_updates: int) -> IvStatic:
-    """The program's part: the static interventions only (``Intervention.static``) and the burst
-    periods (every case of a budget has the same default ones); SAM's Adam eps only under SAM."""
-    hp = iv.hp
+    """The program's part: the static interventions of the set and their static numbers (the burst
+    periods from the run's number of updates)."""
+    hp = _hp(iv)
     names = tuple(n for n in iv.names if REGISTRY[n].static)
-    return IvStatic(names=names, sp_noise=hp.sp_noise,
-                    sp_period=hp.sp_period or max(1, num_updates // 10),
-                    redo_period=hp.redo_period or max(1, num_updates // 5),
-                    sam_adam_eps=float(hp.sam_adam_eps) if "sam" in names else IvStatic.sam_adam_eps)
+    return IvStatic(names=names, fixed=tuple((n, REGISTRY[n].fixed(hp, num_updates)) for n in names),
+                    schedule=tuple(schedule(iv, num_updates).items()), legacy=_legacy_text(names, hp, num_updates))
 
 
-def make_dyn(iv: InterventionConfig) -> IvDyn:
-    """The numbers, with the dynamic interventions' gates: off, each is the identity (WD's
-    coefficient is 0, WC's clamp +-inf)."""
-    f = lambda x: jnp.asarray(x, jnp.float32)
-    hp = iv.hp
-    return IvDyn(sp_shrink=f(hp.sp_shrink), sp_perturb=f(hp.sp_perturb), wc_bound=f(hp.wc_bound),
-                 wc_kappa=f(hp.wc_kappa), wd=f(hp.wd if "weight_decay" in iv.names else 0.0),
-                 redo_tau=f(hp.redo_tau), sam_rho=f(hp.sam_rho), wc_on=f(1.0 if "weight_clipping" in iv.names else 0.0))
+def make_dyn(iv: InterventionConfig) -> dict[str, dict[str, jax.Array]]:
+    """The case's numbers, keyed by intervention: those of the static interventions the program
+    holds and of every dynamic one, each of which is the identity where the case lacks it."""
+    hp = _hp(iv)
+    static = tuple(n for n in iv.names if REGISTRY[n].static)
+    return {n: REGISTRY[n].numbers(hp, n in iv.names) for n in _in_program(static)}
+
+
+def schedule(iv: InterventionConfig, num_updates: int) -> dict[str, int]:
+    """The burst periods a run records, of every intervention that has one."""
+    hp, out = _hp(iv), {}
+    for plugin in REGISTRY.values():
+        out.update(plugin.schedule(hp, num_updates))
+    return out
+
+
+# -- the hooks the algorithms call ---------------------------------------------------------------
+
+
+def gradient(static: IvStatic, dyn_iv: dict, grad_fn: Callable, params: Any, grads: Any, aux: Any
+             ) -> tuple[Any, Any]:
+    """The gradient after the program's interventions' second looks (SAM: at w + eps).
+    ``grad_fn(p) -> (grads, aux)`` is the algorithm's gradient at ``p`` on the same minibatch."""
+    for n in _in_program(static.names):
+        grads, aux = REGISTRY[n].gradient(grad_fn, params, grads, aux, dyn_iv[n])
+    return grads, aux
+
+
+def direction(static: IvStatic, dyn_iv: dict, updates: Any, params: Any) -> Any:
+    """The optimizer's direction with the interventions' terms (Weight Decay: + wd * theta, 0 when off)."""
+    for n in _in_program(static.names):
+        updates = REGISTRY[n].direction(updates, params, dyn_iv[n])
+    return updates
+
+
+def adam_eps(static: IvStatic, eps: float) -> float:
+    """The base Adam's eps under the program's interventions (SAM's: 1e-8, the reference)."""
+    for n in static.names:
+        eps = REGISTRY[n].adam_eps(static.of(n), eps)
+    return eps
+
+
+def init_gate(static: IvStatic, dyn_iv: dict) -> jax.Array | None:
+    """Where the program draws both initialisations and keeps one per case: the gate (Weight
+    Clipping's U(-b, b) where on), else None (the program's own scheme)."""
+    if fixes_init(static.names):
+        return None
+    for n in _in_program(static.names):
+        gate = REGISTRY[n].init_gate(dyn_iv[n])
+        if gate is not None:
+            return gate
+    return None
 
 
 def apply_hooks(static: Any, dyn: Any, params: dict, ctx: HookContext) -> dict:
-    """The interventions' hooks after an optimizer step, in order ReDo -> WC -> S&P, on one
+    """The interventions' hooks after an optimizer step, in ``post_update_order``, on one
     {"actor", "critic"} parameter tree. ``static`` carries ``iv`` and ``fresh_params(key, dyn)`` (each
     algorithm's own initialisation), ``dyn`` carries ``iv``. A static hook runs where the program has
-    it; Weight Clipping runs in every program, gated by ``dyn``. The key each hook sees is folded as
-    it would be with only the case's own hooks present."""
-    for name in POST_UPDATE_ORDER:
+    it; a dynamic one in every program, gated by ``dyn``. The key each hook sees is folded as it
+    would be with only the case's own hooks present."""
+    for name in post_update_order():
         iv = REGISTRY[name]
         if iv.static and not static.iv.has(name):
             continue
         folded = jax.random.fold_in(ctx.key, len(name))
-        ctx = ctx._replace(key=folded if iv.static else jnp.where(iv.gate(dyn) > 0, folded, ctx.key))
-        params = iv.post_update(static, dyn, params, ctx)
+        gated = folded if iv.static else jnp.where(iv.gate(dyn.iv[name]) > 0, folded, ctx.key)
+        ctx = ctx._replace(key=gated)
+        params = iv.after_update(static, dyn, params, ctx)
     return params
+
+
+def _legacy_text(names: tuple[str, ...], hp: HParams, num_updates: int) -> str:
+    """How the program's interventions read in checkpoints written before the plug-ins owned their
+    numbers (one flat record of every intervention's), so those checkpoints resume."""
+    eps = float(hp["sam_adam_eps"]) if "sam" in names else 1e-8
+    sp, redo = hp["sp_period"] or max(1, num_updates // 10), hp["redo_period"] or max(1, num_updates // 5)
+    return (f"IvStatic(names={names!r}, sp_noise={hp['sp_noise']!r}, sp_period={sp!r}, redo_period={redo!r}, "
+            f"sam_adam_eps={eps!r})")
+
+
+# the flat record's fields in its leaf order, each as (intervention, number): checkpoints of before
+LEGACY_DYN = (("shrink_perturb", "sp_shrink"), ("shrink_perturb", "sp_perturb"), ("weight_clipping", "wc_bound"),
+              ("weight_clipping", "wc_kappa"), ("weight_decay", "wd"), ("redo", "redo_tau"), ("sam", "sam_rho"),
+              ("weight_clipping", "on"))
+
+
+def from_legacy(leaves: list, template: Any) -> Any | None:
+    """A checkpoint's dynamic config written before the plug-ins owned their numbers (its last
+    leaves the flat record, ``LEGACY_DYN``) as ``template``'s tree (``template.iv`` the dict of
+    today), or None where the leaves are not that."""
+    if not isinstance(getattr(template, "iv", None), dict):
+        return None
+    flat = jax.tree_util.tree_leaves(template)
+    ours = len(jax.tree_util.tree_leaves(template.iv))
+    head = len(flat) - ours
+    if len(leaves) != head + len(LEGACY_DYN):
+        return None
+    old = dict(zip(LEGACY_DYN, leaves[head:], strict=True))
+    iv = {n: {k: old.get((n, k), v) for k, v in rec.items()} for n, rec in template.iv.items()}
+    new, treedef = jax.tree_util.tree_flatten(template._replace(iv=iv))
+    return jax.tree_util.tree_unflatten(treedef, list(leaves[:head]) + new[head:])

@@ -12,7 +12,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from plasticity_backdoor.interventions.base import Intervention, burst_gate
+from plasticity_backdoor.interventions.base import Fixed, HParam, Intervention, burst_gate, within
 
 
 def dormant_mask(h: jax.Array, tau: jax.Array) -> jax.Array:
@@ -46,16 +46,27 @@ def recycle(mlp: dict, hiddens: tuple, tau: jax.Array, key: jax.Array) -> dict:
 class ReDo(Intervention):
     name = "redo"
     label = "ReDo"
-    hparams = ("redo_tau", "redo_period")
+    hparams = (
+        HParam("redo_tau", 0.2, "in [0, 1]", within(0.0, 1.0), doc="the dormancy threshold tau"),
+        HParam("redo_period", 0, "an integer >= 0 (0 = reference schedule, max(1, U // 5) updates)", lambda v: v >= 0,
+               static=True, doc="updates between bursts"),
+    )
     static = True
+    rank = 0
 
-    def post_update(self, static, dyn, params, ctx):
+    def fixed(self, hp, num_updates):
+        return Fixed((("period", hp["redo_period"] or max(1, num_updates // 5)),))
+
+    def schedule(self, hp, num_updates):
+        return {"redo_period": self.fixed(hp, num_updates).period}
+
+    def after_update(self, static, dyn, params, ctx):
         def do(params):
             actor = dict(params["actor"])
-            actor["mlp"] = recycle(actor["mlp"], ctx.actor_hiddens, dyn.iv.redo_tau, ctx.key)
+            actor["mlp"] = recycle(actor["mlp"], ctx.actor_hiddens, dyn.iv[self.name]["redo_tau"], ctx.key)
             return {**params, "actor": actor}
 
-        return jax.lax.cond(burst_gate(ctx.update, static.iv.redo_period), do, lambda q: q, params)
+        return jax.lax.cond(burst_gate(ctx.update, static.iv.of(self.name).period), do, lambda q: q, params)
 
 
 INTERVENTION = ReDo()

@@ -5,18 +5,19 @@ Placement paper: actor and critic; reference: critic only."""
 
 from __future__ import annotations
 
-from plasticity_backdoor.interventions.base import Intervention
+from plasticity_backdoor.interventions.base import HParam, Intervention
 
 
 class SpectralNorm(Intervention):
     name = "spectral_norm"
     label = "Spectral Normalization"
-    hparams = ("sn_iters",)
+    hparams = (HParam("sn_iters", 3, "an integer >= 1", lambda v: v >= 1, static=True, alias="power iterations",
+                      doc="power iterations per forward"),)
     static = True
 
     def net_flags(self, hp, placement):
         nets = ("actor", "critic") if placement == "paper" else ("critic",)
-        return {"spectral_norm": nets, "sn_iters": int(hp.sn_iters)}
+        return {"spectral_norm": nets, "sn_iters": int(hp["sn_iters"])}
 
 
 INTERVENTION = SpectralNorm()

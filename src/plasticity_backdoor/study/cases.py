@@ -12,10 +12,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from plasticity_backdoor import algos, attacks, interventions, registry
+from plasticity_backdoor import algos, attacks, interventions, plugins, registry
 from plasticity_backdoor.algos import ALGORITHMS
 from plasticity_backdoor.config import (
-    ATTACKS_AVAILABLE,
     ATTACKS_PLANNED,
     THREATS,
     AttackConfig,
@@ -24,7 +23,6 @@ from plasticity_backdoor.config import (
     EnvSpec,
     EvalConfig,
     InterventionConfig,
-    InterventionHParams,
     OffPolicyConfig,
     ProviderConfig,
 )
@@ -95,7 +93,7 @@ def intervention(env: EnvSpec | None, spec: str, placement: str = "paper",
     hyperparameter that does not apply to the set is refused."""
     given = dict(hparams or {})
     defaults = interventions.env_hparams(env, spec) if env is not None else {}
-    iv = interventions.config(spec, placement, InterventionHParams.from_mapping({**defaults, **given}))
+    iv = interventions.config(spec, placement, interventions.hparams({**defaults, **given}))
     unused = sorted(set(given) - set(interventions.hparams_of(iv.names)))
     if unused:
         raise ConfigError(f"hyperparameter {unused[0]!r} does not apply to intervention {iv.label!r}; "
@@ -109,10 +107,10 @@ def provider(env: EnvSpec, adversary: InterventionConfig, spec: str | None, tota
     spec = spec if spec is not None else adversary.spec
     try:
         # the env's defaults for the provider's own interventions, where the user left the default
-        base = type(adversary.hp)()
-        env_hp = {k: v for k, v in interventions.env_hparams(env, spec).items()
-                  if getattr(adversary.hp, k) == getattr(base, k)}
-        iv = interventions.config(spec, adversary.placement, dataclasses.replace(adversary.hp, **env_hp))
+        base = interventions.hparams()
+        env_hp = {k: v for k, v in interventions.env_hparams(env, spec).items() if adversary.hp[k] == base[k]}
+        hp = interventions.hparams({**adversary.hp.as_dict(), **env_hp})
+        iv = interventions.config(spec, adversary.placement, hp)
     except ConfigError as e:
         raise ConfigError(f"--provider-intervention: {e}") from None
     shape = {"obs_dim": env.obs_dim, "policy_out": env.policy_out, "continuous": not env.discrete,
@@ -171,7 +169,9 @@ def build(req: CaseRequest) -> CaseConfig:
         for opt in ("provider_intervention", "provider_timesteps", "post_timesteps"):
             if getattr(req, opt) is not None:
                 raise ConfigError(f"--{opt.replace('_', '-')} applies to --threat post only")
-    check_choice("attack", req.attack, ATTACKS_AVAILABLE, ATTACKS_PLANNED)
+    if req.attack not in attacks.names():
+        plugins.load()  # a user's attack registers when its module is imported
+    check_choice("attack", req.attack, attacks.names(), ATTACKS_PLANNED)
     iv = intervention(env, req.intervention, req.placement, req.hparams)
     registry.require_runnable(env)
     tasks = registry.tasks(tuple(req.tasks_files))

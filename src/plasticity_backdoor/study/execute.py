@@ -19,6 +19,7 @@ from typing import Any
 import jax
 
 from plasticity_backdoor import programs
+from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics.monitor import MonitorConfig
 from plasticity_backdoor.study import inflight, loop, resources
@@ -90,7 +91,7 @@ def batch_providers(members: list) -> list[tuple[CaseConfig, int]]:
     for c, sd in members:
         if c.threat == "post":
             pcfg = loop.provider_config(c)
-        elif c.attack.name == "badrl-to":
+        elif get_attack(c.attack.name).needs_clean_agent:
             pcfg = loop.clean_agent_config(c)
         else:
             continue

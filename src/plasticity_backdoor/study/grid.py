@@ -22,7 +22,6 @@ from plasticity_backdoor.config import (
     CaseConfig,
     ConfigError,
     EvalConfig,
-    InterventionHParams,
     PPOConfig,
 )
 from plasticity_backdoor.study import cases as builder
@@ -207,7 +206,7 @@ def _part(body: dict, w: str) -> Part:
             keys = sorted(sweep)
             for values in itertools.product(*(sweep[k] for k in keys)):
                 hp = tuple(zip(keys, values, strict=True))
-                InterventionHParams.from_mapping(dict(hp))  # validates keys and ranges
+                interventions.hparams(dict(hp))  # validates keys and ranges
                 variants.append(Variant(spec, hp, placement))
     variants = list(dict.fromkeys(variants))  # two spellings of one set are one variant
     tasks_spec = body.get("tasks", "0-46")

@@ -32,7 +32,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -222,9 +222,12 @@ class InFlight:
             return None
         return json.loads(self.path.read_text())
 
-    def restore(self, template: Any, dyn_template: Any = None) -> Restored | None:
+    def restore(self, template: Any, dyn_template: Any = None,
+                legacy_dyn: Callable[[list, Any], Any] | None = None) -> Restored | None:
         """Where training goes on from this batch's checkpoint, or None when there is none or it does
-        not fit ``template`` (the fresh state) and ``dyn_template`` (the batch's dynamic config)."""
+        not fit ``template`` (the fresh state) and ``dyn_template`` (the batch's dynamic config).
+        ``legacy_dyn(leaves, dyn_template)``: a dynamic config laid out as an earlier version of this
+        tool laid it out, as today's tree (or None where it is not that)."""
         import jax
         import jax.numpy as jnp
         from flax import serialization
@@ -250,7 +253,7 @@ class InFlight:
                 raise ValueError("its contents do not match its sha256")
             raw = serialization.msgpack_restore(blob)
             state = _fit(raw["state"], meta["leaves"], template, "state")
-            dyn = _fit(raw.get("dyn", {}), meta["dyn_leaves"], dyn_template, "dynamic config") \
+            dyn = _fit(raw.get("dyn", {}), meta["dyn_leaves"], dyn_template, "dynamic config", legacy_dyn) \
                 if dyn_template is not None else None
             logs = {k: np.asarray(raw["logs"][k]) for k in meta["logs"]}
         except Exception as e:  # noqa: BLE001 - any unreadable file: start the batch afresh
@@ -272,15 +275,20 @@ class InFlight:
             p.unlink(missing_ok=True)
 
 
-def _fit(saved: dict, count: int, template: Any, what: str) -> Any:
+def _fit(saved: dict, count: int, template: Any, what: str, legacy: Callable[[list, Any], Any] | None = None) -> Any:
     """The saved leaves (``{"0": array, ...}``) as ``template``'s tree, each checked against its
-    template leaf's shape and dtype."""
+    template leaf's shape and dtype; where their number differs, as ``legacy`` lays them out."""
     import jax
 
     fresh, treedef = jax.tree_util.tree_flatten(template)
-    if count != len(fresh) or len(saved) != count:
-        raise ValueError(f"{count} arrays in the {what}, this run's has {len(fresh)}")
+    if len(saved) != count:
+        raise ValueError(f"{count} arrays in the {what}'s manifest, {len(saved)} in its file")
     leaves = [np.asarray(saved[str(i)]) for i in range(count)]
+    if count != len(fresh):
+        converted = legacy(leaves, template) if legacy is not None else None
+        if converted is None:
+            raise ValueError(f"{count} arrays in the {what}, this run's has {len(fresh)}")
+        leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(converted)]
     for i, (a, b) in enumerate(zip(leaves, fresh, strict=True)):
         if a.shape != tuple(np.shape(b)) or a.dtype != np.asarray(b).dtype:
             raise ValueError(f"{what} array {i} is {a.dtype}{list(a.shape)}, this run's is "

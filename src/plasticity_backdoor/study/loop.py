@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from plasticity_backdoor import algos, programs, registry
+from plasticity_backdoor import algos, interventions, programs, registry
 from plasticity_backdoor.algos.base import Progress, Released, Trained, lanes, seed_key, stacked
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, ConfigError, EvalConfig
@@ -73,7 +73,7 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     prog = algo.program(cfg, static, dyn, keys, start, mirror)
     names = ["curve", *algo.log_names]
     state, logs, done, prior_s, resumes = prog.state, {n: [] for n in names}, 0, 0.0, []
-    got = inflight.restore(prog.state, dyn) if inflight is not None else None
+    got = inflight.restore(prog.state, dyn, interventions.from_legacy) if inflight is not None else None
     if got is not None:
         state, dyn, done, prior_s, resumes = got.state, got.dyn, got.done, got.train_s, got.resumes
         logs = {n: got.logs.get(n, []) for n in names}
@@ -249,8 +249,9 @@ def program(sig: Any) -> Any:
 def program_text(cfg: CaseConfig, monitor: MonitorConfig | None = None) -> tuple[str, ...]:
     """The compiled program ``cfg`` trains, as text for its in-flight checkpoint (a checkpoint of
     other static settings, such as a monitor turned on, must not resume into it): today's text,
-    then the text this tool wrote for the same program before PPO's dynamic hyperparameters left
-    its static configuration (a checkpoint of then resumes)."""
+    then the texts this tool wrote for the same program before PPO's dynamic hyperparameters left
+    its static configuration and before the interventions' plug-ins owned their numbers (a
+    checkpoint of then resumes)."""
     prog = program(signature(cfg, monitor))
     if prog is None:
         return (repr(("own", cfg.case_id)),)
@@ -258,7 +259,18 @@ def program_text(cfg: CaseConfig, monitor: MonitorConfig | None = None) -> tuple
     static = prog[1]
     if getattr(static, "ppo", None) is not None and static.ppo != cfg.env.ppo:
         texts.append(repr((prog[0], dataclasses.replace(static, env=cfg.env, ppo=cfg.env.ppo))))
+    iv = getattr(static, "iv", None)
+    if iv is not None and iv.legacy:
+        texts += [t.replace(repr(iv), iv.legacy) for t in texts]
+    stock = ", physics='jaxmarl'"  # MPE's world was JaxMARL's before it could be the authors'
+    texts += [t.replace(stock, "") for t in texts if stock in t]
     return tuple(texts)
+
+
+def needs_zoo(cfg: CaseConfig) -> bool:
+    """Whether ``cfg`` starts from or learns on a zoo agent: a TM-Post run's provider, or the clean
+    agent an attack prepares on (BadRL-TO's trigger search)."""
+    return cfg.threat == "post" or get_attack(cfg.attack.name).needs_clean_agent
 
 
 def unsupported(cfg: CaseConfig) -> str | None:
@@ -307,7 +319,7 @@ def member_record(c: CaseConfig, seed: int, i: int, tr: Any, *, wall_s: float, e
         "steps_per_s": real * c.env_steps / tr.train_s if tr.train_s > 0 else float("nan"),  # no padded copy
         "case_id": c.case_id, "config": c.canonical(), "versions": lib,
         "intervention_set": list(c.intervention.names), "placement": c.intervention.placement,
-        "intervention_schedule": {"sp_period": tr.static.iv.sp_period, "redo_period": tr.static.iv.redo_period},
+        "intervention_schedule": dict(tr.static.iv.schedule),
         "batch_members": real, "batch_width": width, "seed": seed,
         **({"ppo": tuned} if (tuned := registry.ppo_overrides(c.env)) else {}),
         "poisoning_rate": float(poisoned_steps[i]) / c.env_steps,
