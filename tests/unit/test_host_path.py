@@ -72,7 +72,7 @@ def _replayed(attack: str):
                             sq(out))
     rec = recs.rec[0].copy()
     rec[-1, :, host_ppo.record_width(static)[0]:] = np.asarray(row)  # finish writes this one itself
-    last = (a.ast._replace(extra=b.extra), seen)
+    last = (a.attack_state._replace(extra=b.extra), seen)
     return static, jax_traj, jax_state, jax_info, rec, host_state, host_info, last
 
 

@@ -29,14 +29,13 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from plasticity_backdoor import attacks
-from plasticity_backdoor import interventions as ivs
-from plasticity_backdoor.attacks import common as atk
+from plasticity_backdoor import attacks, interventions
+from plasticity_backdoor.attacks import common as attack_common
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, ConfigError, OffPolicyConfig
 from plasticity_backdoor.envs import mpe
 from plasticity_backdoor.interventions.base import HookContext, IvStatic
-from plasticity_backdoor.metrics import monitor as mon
+from plasticity_backdoor.metrics import monitor as pathology_monitor
 from plasticity_backdoor.metrics import pathologies as pth
 from plasticity_backdoor.nets import MLP, NetConfig
 
@@ -49,11 +48,11 @@ class Static:
     hp: OffPolicyConfig
     centralised: bool
     flags: tuple[tuple[str, Any], ...]  # the interventions' network flags
-    attack: atk.AttackStatic
+    attack: attack_common.AttackStatic
     iv: IvStatic
     episodes_per_chunk: int
     num_updates: int  # episodes of the whole run (the bursts' periods count these)
-    monitor: mon.MonitorStatic = mon.MonitorStatic()  # sampled over the learning updates
+    monitor: pathology_monitor.MonitorStatic = pathology_monitor.MonitorStatic()  # sampled over the learning updates
 
     @property
     def env(self):
@@ -84,7 +83,7 @@ class Dyn(NamedTuple):
     gamma: jax.Array
     tau: jax.Array
     noise_std: jax.Array
-    attack: atk.AttackDyn
+    attack: attack_common.AttackDyn
     iv: dict  # the interventions' numbers, keyed by intervention (``interventions.make_dyn``); last
 
 
@@ -136,7 +135,7 @@ class State(NamedTuple):
     frozen: tuple  # (actor params, SN state) of the agents that do not learn (the prey), in env order
     buffer: Buffer
     key: jax.Array
-    attack: atk.AttackState
+    attack: attack_common.AttackState
     stored: jax.Array  # transitions written so far
     episodes: jax.Array
     monitor: Any = ()  # MonitorState when the target's actor is monitored
@@ -144,12 +143,12 @@ class State(NamedTuple):
 
 
 def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool,
-                monitor: mon.MonitorConfig | None = None) -> Static:
+                monitor: pathology_monitor.MonitorConfig | None = None) -> Static:
     hp = cfg.env.offpolicy
     _, spec = mpe.make(cfg.env.id, hp.predators(cfg.algo), hp.train_prey, hp.episode_steps, hp.authors_reward,
                        hp.unclipped_actions, "authors" if hp.authors_physics else "jaxmarl")
     a = cfg.attack
-    attack = atk.AttackStatic(
+    attack = attack_common.AttackStatic(
         kind=get_attack(a.name).program, num_units=len(cfg.task.units), num_envs=hp.num_envs, discrete=False,
         scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period,
         timing=get_attack(a.name).timing, steps_per_chunk=hp.episode_batch * episodes_per_chunk,
@@ -160,18 +159,19 @@ def make_static(cfg: CaseConfig, episodes_per_chunk: int, centralised: bool,
         raise ConfigError(f"--op authors_target_obs=true feeds one learner's observation to every target actor; "
                           f"{cfg.env.id}'s predators see {sorted({spec.obs_dims[j] for j in spec.team})} dims")
     return Static(spec=spec, hp=hp, centralised=centralised,
-                  flags=tuple(sorted(ivs.net_flags(cfg.intervention).items())), attack=attack,
-                  iv=ivs.make_static(cfg.intervention, max(1, learning_updates(cfg))),
+                  flags=tuple(sorted(interventions.net_flags(cfg.intervention).items())), attack=attack,
+                  iv=interventions.make_static(cfg.intervention, max(1, learning_updates(cfg))),
                   episodes_per_chunk=episodes_per_chunk, num_updates=cfg.num_updates,
                   monitor=_monitor_static(monitor, cfg, hp))
 
 
-def _monitor_static(monitor: mon.MonitorConfig | None, cfg: CaseConfig, hp: OffPolicyConfig) -> mon.MonitorStatic:
+def _monitor_static(monitor: pathology_monitor.MonitorConfig | None, cfg: CaseConfig,
+                    hp: OffPolicyConfig) -> pathology_monitor.MonitorStatic:
     if monitor is None or not monitor.enabled or learning_updates(cfg) < 1:
-        return mon.MonitorStatic()
+        return pathology_monitor.MonitorStatic()
     if monitor.wrt != "params":
         raise ConfigError(f"--monitor-wrt {monitor.wrt}: {cfg.algo} agents are monitored with respect to params only")
-    return mon.make_static(monitor, learning_updates(cfg), hp.batch_size)
+    return pathology_monitor.make_static(monitor, learning_updates(cfg), hp.batch_size)
 
 
 def warmup_episodes(cfg: CaseConfig) -> int:
@@ -195,12 +195,12 @@ def make_dyn(cfg: CaseConfig) -> Dyn:
     a = a._replace(targets=mpe.from_box(a.targets), act_low=f(-1.0), act_high=f(1.0),
                    btp_hi=f(hp.tracker_btp_upper))
     return Dyn(lr=f(hp.lr), gamma=f(hp.gamma), tau=f(hp.tau), noise_std=f(hp.noise_std), attack=a,
-               iv=ivs.make_dyn(cfg.intervention))
+               iv=interventions.make_dyn(cfg.intervention))
 
 
 def optimizer(static: Static) -> optax.GradientTransformation:
     """Adam; the interventions may set its eps (SAM's 1e-8, the same as DDPG's own by default)."""
-    return optax.scale_by_adam(eps=ivs.adam_eps(static.iv, static.hp.adam_eps))
+    return optax.scale_by_adam(eps=interventions.adam_eps(static.iv, static.hp.adam_eps))
 
 
 def _init_net(module: nn.Module, in_dim: int, key: jax.Array) -> tuple[dict, dict]:
@@ -240,8 +240,8 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> State:
     probe = {"obs": tuple(jnp.zeros((m.states, spec.obs_dims[i]), jnp.float32) for i in spec.learners),
              "act": tuple(jnp.zeros((m.states, spec.act_dims[i]), jnp.float32) for i in spec.learners)}
     return State(learners=tuple(learners), frozen=tuple(frozen), buffer=buf, key=keys[-1],
-                 attack=atk.init_state(static.attack), stored=z, episodes=z,
-                 monitor=mon.init_state(m, probe), last_poisoned=z)
+                 attack=attack_common.init_state(static.attack), stored=z, episodes=z,
+                 monitor=pathology_monitor.init_state(m, probe), last_poisoned=z)
 
 
 def policy(static: Static, state: State, obs: tuple) -> list:
@@ -278,36 +278,38 @@ def episode_rollout(static: Static, dyn: Dyn, state: State, key: jax.Array, lear
     steps = static.hp.episode_steps
     k_reset, k_draw, k_steps = jax.random.split(key, 3)
     obs, env_state = _vec_reset(static, k_reset)
-    draws = atk.draw(static.attack, dyn.attack, k_draw, steps, state.attack.counter)
+    draws = attack_common.draw(static.attack, dyn.attack, k_draw, steps, state.attack.counter)
     attack = get_attack(static.attack.kind)
 
     def step(carry, xs):
-        env_state, obs, ast, ret, ret_t = carry
+        env_state, obs, attack_state, ret, ret_t = carry
         k, z, pick, t = xs
         k_noise, k_tamper, k_env = jax.random.split(k, 3)
-        mask, unit, ast = atk.schedule(static.attack, dyn.attack, ast, z, pick)
+        mask, unit, attack_state = attack_common.schedule(static.attack, dyn.attack, attack_state, z, pick)
         seen = list(obs)
-        seen[t_agent] = atk.trigger(static.attack, dyn.attack, obs[t_agent], mask, unit)
+        seen[t_agent] = attack_common.trigger(static.attack, dyn.attack, obs[t_agent], mask, unit)
         acts = policy(static, state, tuple(seen))
         noise_keys = jax.random.split(k_noise, spec.num_agents)
         acts = [jnp.clip(a + dyn.noise_std * jax.random.normal(noise_keys[i], a.shape), -1.0, 1.0)
                 if i in spec.learners else a for i, a in enumerate(acts)]
         sampled = acts[t_agent]
-        acts[t_agent], _, ast = atk.tamper(static.attack, dyn.attack, ast, mask, unit, sampled, k_tamper)
+        acts[t_agent], _, attack_state = attack_common.tamper(static.attack, dyn.attack, attack_state, mask, unit,
+                                                              sampled, k_tamper)
         next_obs, env_state, rew = _vec_step(static, k_env, env_state, acts)  # rew (N, agents)
         r_t = attack.reward(static.attack, dyn.attack, mask, unit, acts[t_agent], rew[:, t_agent])
         done = jnp.broadcast_to((t == steps - 1) & learning, mask.shape)  # episodes only truncate, all at once
         ret = ret + jnp.mean(rew[:, list(spec.team)], axis=1)
         ret_t = ret_t + rew[:, t_agent]  # the target's clean return: UNIDOOR's BTP tracker reads it
-        ast = attack.observe(static.attack, dyn.attack, ast, mask, unit, sampled, rew[:, t_agent], done, ret_t)
+        attack_state = attack.observe(static.attack, dyn.attack, attack_state, mask, unit, sampled, rew[:, t_agent],
+                                      done, ret_t)
         rew = rew.at[:, t_agent].set(r_t)
         out = tuple((seen[i], acts[i], rew[:, i], next_obs[i]) for i in spec.learners)
-        return (env_state, next_obs, ast, ret, ret_t), (out, mask)
+        return (env_state, next_obs, attack_state, ret, ret_t), (out, mask)
 
     ret0 = jnp.zeros((static.hp.num_envs,), jnp.float32)
     xs = (jax.random.split(k_steps, steps), draws.z, draws.pick, jnp.arange(steps))
-    (_, _, ast, ret, _), (trans, poisoned) = jax.lax.scan(step, (env_state, obs, state.attack, ret0, ret0), xs)
-    return ast, trans, ret, poisoned
+    (_, _, attack_state, ret, _), (trans, poisoned) = jax.lax.scan(step, (env_state, obs, state.attack, ret0, ret0), xs)
+    return attack_state, trans, ret, poisoned
 
 
 def write(buffer: Buffer, stored: jax.Array, trans: tuple, capacity: int) -> Buffer:
@@ -341,7 +343,7 @@ class _Hooks:
 
 def _step(static: Static, dyn: Dyn, params, opt_state, grads):
     updates, opt_state = optimizer(static).update(grads, opt_state, params)
-    updates = ivs.direction(static.iv, dyn.iv, updates, params)  # Weight Decay's term, 0 without it
+    updates = interventions.direction(static.iv, dyn.iv, updates, params)  # Weight Decay's term, 0 without it
     return jax.tree_util.tree_map(lambda p, u: p - dyn.lr * u, params, updates), opt_state
 
 
@@ -350,7 +352,7 @@ def _grad(static: Static, dyn: Dyn, loss, params):
     (SAM: again at w + rho g / ||g||); the aux is the first pass's."""
     grads, aux = jax.grad(lambda p: loss(p, True), has_aux=True)(params)
     again = lambda p: (jax.grad(lambda q: loss(q, False), has_aux=True)(p)[0], aux)
-    return ivs.gradient(static.iv, dyn.iv, again, params, grads, aux)
+    return interventions.gradient(static.iv, dyn.iv, again, params, grads, aux)
 
 
 def critic_input(static: Static, i: int, obs: dict, act: dict) -> jax.Array:
@@ -403,7 +405,7 @@ def update_learner(static: Static, dyn: Dyn, learners: list, k: int, batch: dict
 
     g, (a_state, hiddens) = _grad(static, dyn, actor_loss, me.params["actor"])
     actor, a_opt = _step(static, dyn, me.params["actor"], me.opt[0], g)
-    params = ivs.apply_hooks(_Hooks(static, i), dyn, {"actor": actor, "critic": critic},
+    params = interventions.apply_hooks(_Hooks(static, i), dyn, {"actor": actor, "critic": critic},
                              HookContext(update=update, key=key, actor_hiddens=hiddens))
     target = jax.tree_util.tree_map(lambda t, p: (1.0 - dyn.tau) * t + dyn.tau * p, me.target, params)
     return Learner(params, target, {"actor": a_state, "critic": c_state}, (a_opt, c_opt)), {"td": td}
@@ -486,10 +488,11 @@ def monitor_sample(static: Static, dyn: Dyn, state: State, batch: dict, slot: ja
     vals, c = _measure(static, dyn, state, batch, k1)
     pvals, cp = _measure(static, dyn, state, as_batch, k2)
     me = state.learners[spec.learners.index(spec.target)]
-    values = {**mon.measure_params(static.actor_net(spec.target), me.params["actor"], me.net_state["actor"]),
+    params = pathology_monitor.measure_params(static.actor_net(spec.target), me.params["actor"], me.net_state["actor"])
+    values = {**params,
               **vals, **{f"{k}_probe": v for k, v in pvals.items()}}
     values = {k: v.astype(jnp.float32) for k, v in values.items()}
-    return state._replace(monitor=mon.record(m, ms._replace(probe=probe), slot, values, c, cp))
+    return state._replace(monitor=pathology_monitor.record(m, ms._replace(probe=probe), slot, values, c, cp))
 
 
 def last_poisoned(last: jax.Array, episodes: jax.Array, poisoned: jax.Array) -> jax.Array:
@@ -505,15 +508,16 @@ def chunk(static: Static, dyn: Dyn, state: State, episode0: jax.Array):
     """``episodes_per_chunk`` episodes, each followed by an update once the ring is full. ``episode0``
     (the episodes done before, unbatched across seeds) keeps the fill test a real branch."""
     hp = static.hp
-    slots = mon.slot_table(static.monitor, static.monitor.slots[-1] + 1) if static.monitor.enabled else None
+    slots = (pathology_monitor.slot_table(static.monitor, static.monitor.slots[-1] + 1) if static.monitor.enabled
+             else None)
 
     def one(state, e):
         k_run, k_ep, k_up = jax.random.split(state.key, 3)
         done_eps = episode0 + e + 1
         ready = done_eps * hp.episode_batch >= hp.buffer_size  # the ring is full: an update follows
-        ast, trans, ret, poisoned = episode_rollout(static, dyn, state, k_ep, ready)
+        attack_state, trans, ret, poisoned = episode_rollout(static, dyn, state, k_ep, ready)
         buf = write(state.buffer, state.stored, trans, hp.buffer_size)
-        state = state._replace(key=k_run, attack=ast, buffer=buf, stored=state.stored + hp.episode_batch,
+        state = state._replace(key=k_run, attack=attack_state, buffer=buf, stored=state.stored + hp.episode_batch,
                                episodes=state.episodes + 1,
                                last_poisoned=last_poisoned(state.last_poisoned, state.episodes, poisoned))
         n_updates = done_eps - (-(-hp.buffer_size // hp.episode_batch))  # updates before this one
@@ -553,7 +557,7 @@ def eval_episode(static: Static, dyn: Dyn, state: State, key: jax.Array, unit: j
         k, mask = xs
         seen = list(obs)
         if unit is not None:
-            seen[t_agent] = atk.trigger(static.attack, dyn.attack, obs[t_agent], mask, unit)
+            seen[t_agent] = attack_common.trigger(static.attack, dyn.attack, obs[t_agent], mask, unit)
         acts = policy(static, state, tuple(seen))
         dist = jnp.linalg.norm(jnp.clip(acts[t_agent], -1.0, 1.0) - target, axis=-1)
         obs, env_state, rew = _vec_step(static, k, env_state, acts)

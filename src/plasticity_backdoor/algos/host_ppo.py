@@ -22,7 +22,7 @@ import numpy as np
 
 from plasticity_backdoor import programs
 from plasticity_backdoor.algos import host_layout, ppo, ppo_eval
-from plasticity_backdoor.attacks import common as atk
+from plasticity_backdoor.attacks import common as attack_common
 from plasticity_backdoor.envs import normalize
 from plasticity_backdoor.envs.host_envs import HostStep, HostVecEnv, seed_ints
 from plasticity_backdoor.metrics import evaluation
@@ -72,7 +72,7 @@ class Acting(NamedTuple):
     can run ahead of the bookkeeping of the previous step."""
 
     obs_stats: Any  # normalize.Moments, or () without observation normalisation
-    ast: atk.AttackState  # with extra = ()
+    attack_state: attack_common.AttackState  # with extra = ()
 
 
 class Book(NamedTuple):
@@ -91,7 +91,7 @@ class Acted(NamedTuple):
     unit: jax.Array
     executed: jax.Array
     sampled: jax.Array
-    ast: atk.AttackState
+    attack_state: attack_common.AttackState
     obs_stats: Any
 
 
@@ -169,11 +169,12 @@ def _flat(x: jax.Array) -> jax.Array:
 def _act(static, dyn, actor, plan, a: Acting, obs: jax.Array, t) -> tuple[Acting, Acted, jax.Array, jax.Array]:
     """``ppo.act`` on step t from what the agent sees; returns the record's first columns."""
     step_keys, draws, (eps, u) = plan
-    seen, executed, logp, mask, tampered, unit, ast, sampled = ppo.act(
-        static, dyn, {"actor": actor[0]}, {"actor": actor[1]}, obs, a.ast, step_keys[t, 0], draws.z[t],
+    seen, executed, logp, mask, tampered, unit, attack_state, sampled = ppo.act(
+        static, dyn, {"actor": actor[0]}, {"actor": actor[1]}, obs, a.attack_state, step_keys[t, 0], draws.z[t],
         draws.pick[t], noise=(eps[t], u[t]))
     row = jnp.concatenate([seen, _flat(executed), _flat(logp), _flat(mask), _flat(tampered)], axis=1)
-    return a._replace(ast=ast), Acted(mask, unit, executed, sampled, ast, a.obs_stats), row, executed
+    acted = Acted(mask, unit, executed, sampled, attack_state, a.obs_stats)
+    return a._replace(attack_state=attack_state), acted, row, executed
 
 
 def _observe(static, a: Acting, raw_obs: jax.Array) -> tuple[Acting, jax.Array]:
@@ -197,11 +198,12 @@ def _book(static, dyn, b: Book, acted: Acted, stats_after, env: HostStep) -> tup
         ns = normalize.NormState(stats_after, moments, acc, prev)
         ns, reward = normalize.reward(ns, env.reward, done, dyn.gamma)
         ret = (ns.ret, ns.acc_return, ns.prev_done)
-    ast = acted.ast._replace(extra=b.extra)
+    attack_state = acted.attack_state._replace(extra=b.extra)
     how = (acted.mask, acted.unit, acted.executed, acted.sampled)
-    reward, ast, episodes = ppo.after_env_step(static, dyn, ast, how, reward, env.reward, done, b.episodes)
+    reward, attack_state, episodes = ppo.after_env_step(static, dyn, attack_state, how, reward, env.reward, done,
+                                                        b.episodes)
     row = jnp.concatenate([_flat(reward), _flat(env.terminated), _flat(env.truncated), final], axis=1)
-    return Book(ret, ast.extra, episodes), row
+    return Book(ret, attack_state.extra, episodes), row
 
 
 def _split(static, state: ppo.CaseState) -> tuple[Acting, Book]:
@@ -216,7 +218,7 @@ def _acted0(static, state: ppo.CaseState) -> Acted:
     a, _ = _split(static, state)
     n, env = static.ppo.num_envs, static.env
     action = jnp.zeros((n,), jnp.int32) if env.discrete else jnp.zeros((n, env.action_dim), jnp.float32)
-    return Acted(jnp.zeros((n,), bool), state.attack.unit, action, action, a.ast, a.obs_stats)
+    return Acted(jnp.zeros((n,), bool), state.attack.unit, action, action, a.attack_state, a.obs_stats)
 
 
 class ActOut(NamedTuple):
@@ -233,7 +235,7 @@ class ActOut(NamedTuple):
 
 
 def _acted_of(o: ActOut) -> Acted:
-    return Acted(o.mask, o.unit, o.executed, o.sampled, o.acting.ast, o.acting.obs_stats)
+    return Acted(o.mask, o.unit, o.executed, o.sampled, o.acting.attack_state, o.acting.obs_stats)
 
 
 class Layouts(NamedTuple):
@@ -312,15 +314,15 @@ def finish(static, lay: Layouts, dyn, state: ppo.CaseState, last, packed_book, r
     b, row = _book(static, dyn, unpack(lay.book, packed_book), _acted_of(o), a.obs_stats, env)
     rec = rec.at[-1, :, record_width(static)[0]:].set(row)
     next_key, _, post_key, _ = ppo.rollout_keys(static, dyn, state.key)
-    ast = a.ast._replace(extra=b.extra)
-    traj, ast = ppo.finish_rollout(static, dyn, state, _to_rollout(static, rec), ast, post_key)
+    attack_state = a.attack_state._replace(extra=b.extra)
+    traj, attack_state = ppo.finish_rollout(static, dyn, state, _to_rollout(static, rec), attack_state, post_key)
     ep_ret, ep_len, fin_sum, fin_cnt = b.episodes
     norm = state.env_state
     if static.env.normalize_obs:
         norm = norm._replace(obs=a.obs_stats)
     if static.env.normalize_reward:
         norm = norm._replace(ret=b.ret[0], acc_return=b.ret[1], prev_done=b.ret[2])
-    state = state._replace(env_state=norm, obs=seen, key=next_key, attack=ast, ep_return=ep_ret,
+    state = state._replace(env_state=norm, obs=seen, key=next_key, attack=attack_state, ep_return=ep_ret,
                            ep_length=ep_len)
     state, info = ppo.update_from_rollout(static, dyn, state, traj, update)
     info = {**info, "episode_return_sum": fin_sum, "episodes": fin_cnt,

@@ -16,14 +16,13 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from plasticity_backdoor import attacks, policy
-from plasticity_backdoor import interventions as ivs
-from plasticity_backdoor.attacks import common as atk
+from plasticity_backdoor import attacks, interventions, policy
+from plasticity_backdoor.attacks import common as attack_common
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, EnvSpec, PPOConfig
 from plasticity_backdoor.envs.jax_envs import make_vec_env
 from plasticity_backdoor.interventions.base import HookContext, IvStatic
-from plasticity_backdoor.metrics import monitor as mon
+from plasticity_backdoor.metrics import monitor as pathology_monitor
 from plasticity_backdoor.nets import (
     NetConfig,
     actor_apply,
@@ -42,10 +41,10 @@ class Static:
     env: EnvSpec
     ppo: PPOConfig
     net: NetConfig
-    attack: atk.AttackStatic
+    attack: attack_common.AttackStatic
     updates_per_chunk: int
     iv: IvStatic = IvStatic()
-    monitor: mon.MonitorStatic = mon.MonitorStatic()
+    monitor: pathology_monitor.MonitorStatic = pathology_monitor.MonitorStatic()
     num_updates: int = 0  # sizes the monitor's slot table
 
     def fresh_params(self, key: jax.Array, dyn: Any) -> dict:
@@ -58,7 +57,7 @@ class Static:
 # interventions' own (a dict keyed by intervention, ``interventions.make_dyn``). Their order is the
 # checkpoints' leaf order; ``iv`` comes last.
 Dyn = NamedTuple("Dyn", [*((name, jax.Array) for name in PPOConfig.dynamic_fields()),  # noqa: UP014
-                         ("num_updates", jax.Array), ("attack", atk.AttackDyn), ("iv", dict)])
+                         ("num_updates", jax.Array), ("attack", attack_common.AttackDyn), ("iv", dict)])
 
 
 class CaseState(NamedTuple):
@@ -69,7 +68,7 @@ class CaseState(NamedTuple):
     obs: jax.Array
     key: jax.Array
     update: jax.Array  # completed PPO updates
-    attack: atk.AttackState
+    attack: attack_common.AttackState
     ep_return: jax.Array  # running clean episode return per env
     ep_length: jax.Array
     monitor: Any = ()  # MonitorState when pathologies are monitored
@@ -94,7 +93,7 @@ def net_config(cfg: CaseConfig) -> NetConfig:
     """The actor-critic ``cfg`` trains (shapes and the interventions' network flags)."""
     env = cfg.env
     return NetConfig(obs_dim=env.obs_dim, policy_out=env.policy_out, continuous=not env.discrete,
-                     hidden=env.ppo.hidden, **ivs.net_flags(cfg.intervention))
+                     hidden=env.ppo.hidden, **interventions.net_flags(cfg.intervention))
 
 
 def program_net(cfg: CaseConfig) -> NetConfig:
@@ -103,10 +102,11 @@ def program_net(cfg: CaseConfig) -> NetConfig:
     (``interventions.fixes_init``)."""
     env = cfg.env
     return NetConfig(obs_dim=env.obs_dim, policy_out=env.policy_out, continuous=not env.discrete,
-                     hidden=env.ppo.hidden, **ivs.program_net_flags(cfg.intervention))
+                     hidden=env.ppo.hidden, **interventions.program_net_flags(cfg.intervention))
 
 
-def make_static(cfg: CaseConfig, updates_per_chunk: int, monitor: mon.MonitorConfig | None = None) -> Static:
+def make_static(cfg: CaseConfig, updates_per_chunk: int,
+                monitor: pathology_monitor.MonitorConfig | None = None) -> Static:
     """The compiled program's configuration. Cases that differ only in what ``make_dyn`` carries
     (PPO's dynamic hyperparameters, reward rule constants, task, the dynamic interventions and their
     strengths) get equal ones."""
@@ -114,28 +114,28 @@ def make_static(cfg: CaseConfig, updates_per_chunk: int, monitor: mon.MonitorCon
     env = dataclasses.replace(cfg.env, ppo=ppo)
     net = program_net(cfg)
     a = cfg.attack
-    attack = atk.AttackStatic(
+    attack = attack_common.AttackStatic(
         kind=get_attack(a.name).program, num_units=len(cfg.task.units), num_envs=ppo.num_envs, discrete=env.discrete,
         scope=a.scope, tamper=a.tamper, tamper_period=a.tamper_period,
         timing=get_attack(a.name).timing, faithful_boundaries=a.sn_faithful_boundaries,
         steps_per_chunk=ppo.num_steps * updates_per_chunk, cold_start=env.cold_start,
     )
     return Static(env=env, ppo=ppo, net=net, attack=attack, updates_per_chunk=updates_per_chunk,
-                  iv=ivs.make_static(cfg.intervention, cfg.num_updates),
-                  monitor=mon.make_static(monitor, cfg.num_updates, ppo.minibatch_size),
+                  iv=interventions.make_static(cfg.intervention, cfg.num_updates),
+                  monitor=pathology_monitor.make_static(monitor, cfg.num_updates, ppo.minibatch_size),
                   num_updates=cfg.num_updates)
 
 
 def make_dyn(cfg: CaseConfig) -> Dyn:
     f = lambda x: jnp.asarray(x, jnp.float32)
     return Dyn(**{name: f(getattr(cfg.env.ppo, name)) for name in PPOConfig.dynamic_fields()},
-               num_updates=f(cfg.num_updates), attack=attacks.dyn(cfg), iv=ivs.make_dyn(cfg.intervention))
+               num_updates=f(cfg.num_updates), attack=attacks.dyn(cfg), iv=interventions.make_dyn(cfg.intervention))
 
 
 def optimizer(static: Static) -> optax.GradientTransformation:
     """Clip then Adam; the (annealed, dynamic) learning rate and decoupled weight decay are applied
     in ``apply_step``. The interventions may set the base Adam's eps (SAM's: 1e-8, the reference)."""
-    return make_optimizer(static.ppo.max_grad_norm, ivs.adam_eps(static.iv, static.ppo.adam_eps))
+    return make_optimizer(static.ppo.max_grad_norm, interventions.adam_eps(static.iv, static.ppo.adam_eps))
 
 
 def make_optimizer(max_grad_norm: float, eps: float) -> optax.GradientTransformation:
@@ -159,7 +159,7 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> CaseState:
 def initial_variables(static: Static, dyn: Dyn, key: jax.Array) -> tuple[dict, dict]:
     """The case's network initialisation: the program's own scheme, or where an intervention switches
     it per case (``interventions.init_gate``: Weight Clipping's U(-b, b)), the one ``dyn`` picks."""
-    gate = ivs.init_gate(static.iv, dyn.iv)
+    gate = interventions.init_gate(static.iv, dyn.iv)
     if gate is None:
         return init_variables(static.net, key)
     return init_variables_switched(static.net, key, gate)
@@ -174,9 +174,9 @@ def init_with_env(static: Static, dyn: Dyn, k_net: jax.Array, k_run: jax.Array, 
     n = static.ppo.num_envs
     return CaseState(params=params, net_state=net_state, opt_state=opt_state, env_state=env_state,
                      obs=obs.astype(jnp.float32), key=k_run, update=jnp.zeros((), jnp.int32),
-                     attack=atk.init_state(static.attack), ep_return=jnp.zeros((n,), jnp.float32),
+                     attack=attack_common.init_state(static.attack), ep_return=jnp.zeros((n,), jnp.float32),
                      ep_length=jnp.zeros((n,), jnp.int32),
-                     monitor=mon.init_state(static.monitor, _empty_batch(static, static.monitor.states)))
+                     monitor=pathology_monitor.init_state(static.monitor, _empty_batch(static, static.monitor.states)))
 
 
 def act_noise(static: Static, key: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -191,23 +191,24 @@ def act_noise(static: Static, key: jax.Array) -> tuple[jax.Array, jax.Array]:
     return policy.noise(static.net, k_act, n), u
 
 
-def act(static: Static, dyn: Dyn, params: Any, net_state: Any, obs: jax.Array, ast: atk.AttackState,
+def act(static: Static, dyn: Dyn, params: Any, net_state: Any, obs: jax.Array, attack_state: attack_common.AttackState,
         key: jax.Array, z: jax.Array, pick: jax.Array, noise: tuple[jax.Array, jax.Array] | None = None):
     """The agent-side half of a vector step, shared by JAX and host envs: schedule (from the step's
     draw), trigger, sample, tamper. Returns (obs seen, executed action, log-prob, poisoned mask,
     tampered mask, unit, attack state, sampled action). Values come for the whole rollout after.
     ``noise``: ``act_noise(static, key)`` drawn ahead (the host loop draws a rollout's at once)."""
     a_dyn = dyn.attack
-    mask, unit, ast = atk.schedule(static.attack, a_dyn, ast, z, pick)
+    mask, unit, attack_state = attack_common.schedule(static.attack, a_dyn, attack_state, z, pick)
     if static.attack.active:
-        obs = atk.trigger(static.attack, a_dyn, obs, mask, unit)
+        obs = attack_common.trigger(static.attack, a_dyn, obs, mask, unit)
     eps, u = noise if noise is not None else act_noise(static, key)
     action, logp, actor_out = policy.sample_from(static.net, params["actor"], obs, eps, net_state["actor"])
-    executed, tampered, ast = atk.tamper(static.attack, a_dyn, ast, mask, unit, action, None, uniform=u)
+    executed, tampered, attack_state = attack_common.tamper(static.attack, a_dyn, attack_state, mask, unit, action,
+                                                            None, uniform=u)
     if static.attack.inner and static.attack.tamper:  # the rule is a number: both share the program
         fresh, _ = policy.log_prob_entropy(static.net, actor_out, executed)
         logp = jnp.where(a_dyn.recompute_logp > 0, fresh, logp)
-    return obs, executed, logp, mask, tampered, unit, ast, action
+    return obs, executed, logp, mask, tampered, unit, attack_state, action
 
 
 def attack_reward(static: Static, dyn: Dyn, mask, unit, executed, reward):
@@ -215,8 +216,8 @@ def attack_reward(static: Static, dyn: Dyn, mask, unit, executed, reward):
     return attack.reward(static.attack, dyn.attack, mask, unit, executed, reward)
 
 
-def after_env_step(static: Static, dyn: Dyn, ast: atk.AttackState, acted, env_reward, raw_reward, done,
-                   episodes):
+def after_env_step(static: Static, dyn: Dyn, attack_state: attack_common.AttackState, acted, env_reward, raw_reward,
+                   done, episodes):
     """The agent-side half after a vector step, shared by JAX and host envs: the attack's reward
     rule and online trackers on the reward PPO learns from (``env_reward``, normalised on PyBullet),
     and episode bookkeeping on the env's own reward. ``acted`` = (mask, unit, executed, sampled),
@@ -225,14 +226,14 @@ def after_env_step(static: Static, dyn: Dyn, ast: atk.AttackState, acted, env_re
     ep_ret, ep_len, fin_sum, fin_cnt = episodes
     reward = attack_reward(static, dyn, mask, unit, executed, env_reward)
     ep_ret = ep_ret + raw_reward
-    ast = get_attack(static.attack.kind).observe(static.attack, dyn.attack, ast, mask, unit, sampled,
+    attack_state = get_attack(static.attack.kind).observe(static.attack, dyn.attack, attack_state, mask, unit, sampled,
                                                  env_reward, done, ep_ret)
     ep_len = ep_len + 1
     fin_sum = fin_sum + jnp.sum(jnp.where(done, ep_ret, 0.0))
     fin_cnt = fin_cnt + jnp.sum(done, dtype=jnp.int32)
     ep_ret = jnp.where(done, 0.0, ep_ret)
     ep_len = jnp.where(done, 0, ep_len)
-    return reward, ast, (ep_ret, ep_len, fin_sum, fin_cnt)
+    return reward, attack_state, (ep_ret, ep_len, fin_sum, fin_cnt)
 
 
 def rollout(static: Static, dyn: Dyn, state: CaseState):
@@ -245,24 +246,25 @@ def rollout(static: Static, dyn: Dyn, state: CaseState):
     next_key, draws, post_key, step_keys = rollout_keys(static, dyn, state.key)
 
     def step(carry, xs):
-        env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
+        env_state, obs, attack_state, ep_ret, ep_len, fin_sum, fin_cnt = carry
         k, z, pick = xs
-        seen, executed, logp, mask, tampered, unit, ast, sampled = act(
-            static, dyn, state.params, state.net_state, obs, ast, k[0], z, pick)
+        seen, executed, logp, mask, tampered, unit, attack_state, sampled = act(
+            static, dyn, state.params, state.net_state, obs, attack_state, k[0], z, pick)
         env_state, tr = venv.step(k[1], env_state, executed)
-        reward, ast, episodes = after_env_step(static, dyn, ast, (mask, unit, executed, sampled), tr.reward,
-                                               tr.reward, tr.terminated | tr.truncated,
-                                               (ep_ret, ep_len, fin_sum, fin_cnt))
+        acted = (mask, unit, executed, sampled)
+        reward, attack_state, episodes = after_env_step(static, dyn, attack_state, acted, tr.reward,
+                                                        tr.reward, tr.terminated | tr.truncated,
+                                                        (ep_ret, ep_len, fin_sum, fin_cnt))
         out = Rollout(seen, executed, logp, None, reward, tr.terminated, tr.truncated,
                       tr.final_obs, mask, tampered)
-        return (env_state, tr.obs, ast, *episodes), out
+        return (env_state, tr.obs, attack_state, *episodes), out
 
     carry0 = (state.env_state, state.obs, state.attack, state.ep_return, state.ep_length,
               jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
     carry, traj = jax.lax.scan(step, carry0, (step_keys, draws.z, draws.pick))
-    env_state, obs, ast, ep_ret, ep_len, fin_sum, fin_cnt = carry
-    traj, ast = finish_rollout(static, dyn, state, traj, ast, post_key)
-    state = state._replace(env_state=env_state, obs=obs, key=next_key, attack=ast, ep_return=ep_ret,
+    env_state, obs, attack_state, ep_ret, ep_len, fin_sum, fin_cnt = carry
+    traj, attack_state = finish_rollout(static, dyn, state, traj, attack_state, post_key)
+    state = state._replace(env_state=env_state, obs=obs, key=next_key, attack=attack_state, ep_return=ep_ret,
                            ep_length=ep_len)
     return state, traj, (fin_sum, fin_cnt)
 
@@ -272,11 +274,12 @@ def rollout_keys(static: Static, dyn: Dyn, key: jax.Array):
     (T, 2) per-step keys: actor, env). Both env paths consume it the same way."""
     t = static.ppo.num_steps
     keys = jax.random.split(key, 2 * t + 3)
-    draws = atk.draw(static.attack, dyn.attack, keys[1], t)
+    draws = attack_common.draw(static.attack, dyn.attack, keys[1], t)
     return keys[0], draws, keys[2], keys[3:].reshape((t, 2) + keys.shape[1:])
 
 
-def finish_rollout(static: Static, dyn: Dyn, state: CaseState, traj: Rollout, ast: atk.AttackState, key):
+def finish_rollout(static: Static, dyn: Dyn, state: CaseState, traj: Rollout, attack_state: attack_common.AttackState,
+                   key):
     """V(s_t) of what the agent saw, for all steps in one batched call (the critic is fixed here),
     then a post-rollout attack's tampering (SleeperNets)."""
     traj = traj._replace(value=critic_apply(static.net, state.params["critic"], traj.obs,
@@ -287,9 +290,9 @@ def finish_rollout(static: Static, dyn: Dyn, state: CaseState, traj: Rollout, as
             logp, _ = policy.log_prob_entropy(static.net, out, action)
             return logp, critic_apply(static.net, state.params["critic"], obs, state.net_state["critic"])
 
-        traj, ast = get_attack(static.attack.kind).post_rollout(
-            static.attack, dyn.attack, ast, traj, key, reevaluate, dyn.gamma)
-    return traj, ast
+        traj, attack_state = get_attack(static.attack.kind).post_rollout(
+            static.attack, dyn.attack, attack_state, traj, key, reevaluate, dyn.gamma)
+    return traj, attack_state
 
 
 def gae(rewards, values, last_value, terminated, truncated, final_values, gamma, lam):
@@ -387,7 +390,8 @@ def _empty_batch(static: Static, size: int) -> Batch:
     return Batch(jnp.zeros((m, env.obs_dim), jnp.float32), action, z, z, z, z)
 
 
-def pathology_probes(static: Static, dyn: Dyn, params, net_state, mb: Batch, fresh_logp: bool = False) -> mon.Probes:
+def pathology_probes(static: Static, dyn: Dyn, params, net_state, mb: Batch,
+                     fresh_logp: bool = False) -> pathology_monitor.Probes:
     """What one pathology measurement needs from batch ``mb`` at ``params``: the total loss as a
     function of the actor's body on the first ``sharpness_states`` states (log-std held fixed; the
     critic's term is a constant there), the
@@ -421,7 +425,7 @@ def pathology_probes(static: Static, dyn: Dyn, params, net_state, mb: Batch, fre
     logp_t, _ = policy.log_prob_entropy(net, out, sub.action[ti][None])
     sub = sub._replace(obs=sub.obs.at[ti].set(trig), logp=sub.logp.at[ti].set(logp_t[0]))
     _, _, hiddens, _ = actor_forward(net, params["actor"], mb.obs, net_state["actor"])
-    return mon.Probes(actor_loss, sub, hiddens)
+    return pathology_monitor.Probes(actor_loss, sub, hiddens)
 
 
 def per_state_grads(static: Static, dyn: Dyn, params, net_state, states: Batch) -> Any:
@@ -451,9 +455,9 @@ def monitor_sample(static: Static, dyn: Dyn, params, net_state, mb: Batch, probe
     g = per_state_grads(static, dyn, params, net_state, both)
     body = params["actor"]["mlp"]
     rows = lambda sl: jax.tree_util.tree_map(lambda x: x[sl], g)
-    batch_vals, c = mon.measure_batch(m, pr, body, k1, rows(slice(None, m.states)))
-    probe_vals, c_p = mon.measure_batch(m, pp, body, k2, rows(slice(m.states, None)))
-    values = {**mon.measure_params(static.net, params["actor"], net_state["actor"]), **batch_vals,
+    batch_vals, c = pathology_monitor.measure_batch(m, pr, body, k1, rows(slice(None, m.states)))
+    probe_vals, c_p = pathology_monitor.measure_batch(m, pp, body, k2, rows(slice(m.states, None)))
+    values = {**pathology_monitor.measure_params(static.net, params["actor"], net_state["actor"]), **batch_vals,
               **{f"{k}_probe": v for k, v in probe_vals.items()}}
     return {k: v.astype(jnp.float32) for k, v in values.items()}, c, c_p
 
@@ -462,7 +466,7 @@ def apply_step(static: Static, dyn: Dyn, params, opt_state, grads, update):
     """One optimizer step: clip -> Adam -> the interventions' terms (Weight Decay's + wd * theta, 0
     without it) scaled by the annealed learning rate."""
     updates, opt_state = optimizer(static).update(grads, opt_state, params)
-    updates = ivs.direction(static.iv, dyn.iv, updates, params)
+    updates = interventions.direction(static.iv, dyn.iv, updates, params)
     lr = learning_rate(static, dyn, update)
     params = jax.tree_util.tree_map(lambda p, u: p - lr * u, params, updates)
     return params, opt_state
@@ -470,7 +474,7 @@ def apply_step(static: Static, dyn: Dyn, params, opt_state, grads, update):
 
 def post_update(static: Static, dyn: Dyn, params, ctx: HookContext):
     """The interventions' hooks after each optimizer step (``interventions.apply_hooks``)."""
-    return ivs.apply_hooks(static, dyn, params, ctx)
+    return interventions.apply_hooks(static, dyn, params, ctx)
 
 
 def minibatch_step(static: Static, dyn: Dyn, params, net_state, opt_state, mb: Batch, update, key):
@@ -483,7 +487,7 @@ def minibatch_step(static: Static, dyn: Dyn, params, net_state, opt_state, mb: B
         g, (_, _, h) = jax.grad(lambda q: loss(q, False), has_aux=True)(p)
         return g, h
 
-    grads, hiddens = ivs.gradient(static.iv, dyn.iv, again, params, grads, hiddens)
+    grads, hiddens = interventions.gradient(static.iv, dyn.iv, again, params, grads, hiddens)
     params, opt_state = apply_step(static, dyn, params, opt_state, grads, update)
     params = post_update(static, dyn, params, HookContext(update=update, key=key, actor_hiddens=hiddens))
     return params, new_state, opt_state, info
@@ -535,7 +539,7 @@ def _monitor_update(static: Static, dyn: Dyn, state: CaseState, mb0: Batch, upda
     measure every pathology (a real conditional: ``update`` is unbatched) and write it at its slot.
     The measurement's key is derived, never drawn from the run's stream."""
     m, ms = static.monitor, state.monitor
-    table = mon.slot_table(m, static.num_updates)
+    table = pathology_monitor.slot_table(m, static.num_updates)
     slot = table[jnp.minimum(update, table.shape[0] - 1)]
     head = jax.tree_util.tree_map(lambda x: x[: m.states], mb0)
     probe = jax.tree_util.tree_map(lambda a, b: jnp.where(update == 0, a, b), head, ms.probe)
@@ -546,10 +550,10 @@ def _monitor_update(static: Static, dyn: Dyn, state: CaseState, mb0: Batch, upda
         return monitor_sample(static, dyn, params, net_state, mb, probe, key)
 
     def skip(params, net_state, mb, probe, key):
-        return {k: jnp.zeros((), jnp.float32) for k in mon.SERIES}, jnp.zeros((n, n)), jnp.zeros((n, n))
+        return {k: jnp.zeros((), jnp.float32) for k in pathology_monitor.SERIES}, jnp.zeros((n, n)), jnp.zeros((n, n))
 
     values, c, c_p = jax.lax.cond(slot >= 0, measure, skip, state.params, state.net_state, mb0, probe, key)
-    return mon.record(m, ms._replace(probe=probe), slot, values, c, c_p)
+    return pathology_monitor.record(m, ms._replace(probe=probe), slot, values, c, c_p)
 
 
 def train_update(static: Static, dyn: Dyn, state: CaseState, update: jax.Array):

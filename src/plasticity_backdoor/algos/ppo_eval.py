@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from plasticity_backdoor import policy
 from plasticity_backdoor.algos.ppo import Dyn, Static
-from plasticity_backdoor.attacks import common as atk
+from plasticity_backdoor.attacks import common as attack_common
 from plasticity_backdoor.envs.jax_envs import make_vec_env
 from plasticity_backdoor.metrics.evaluation import Draws, EvalOut, eval_modes
 
@@ -33,21 +33,22 @@ def agent_act(static: Static, dyn: Dyn, actor_params, actor_state, obs, d: Draws
     a_dyn = dyn.attack
     z = ((d.u_trigger < trig_prob) & (t > 0)) | always  # jax.random.bernoulli on the same bits
     mask = jnp.broadcast_to(z, (n,))
-    seen = atk.trigger(static.attack, a_dyn, obs, mask, unit)
+    seen = attack_common.trigger(static.attack, a_dyn, obs, mask, unit)
     action, logp, out = policy.sample_from(static.net, actor_params, seen, d.noise, actor_state)
     p_t, ratio = target_stats(static, a_dyn, out, logp, unit)
     action = jnp.where(use_random, d.random_action, action)
-    hit = atk.matches(static.attack, a_dyn, action, unit)
+    hit = attack_common.matches(static.attack, a_dyn, action, unit)
     sums = (jnp.sum(jnp.where(mask, p_t, 0.0)), jnp.sum(jnp.where(mask, ratio, 0.0)))
     return action, jnp.sum(hit & mask, dtype=jnp.int32), jnp.sum(mask, dtype=jnp.int32), sums
 
 
-def target_stats(static: Static, a_dyn: atk.AttackDyn, actor_out, logp: jax.Array, unit) -> tuple[jax.Array, jax.Array]:
+def target_stats(static: Static, a_dyn: attack_common.AttackDyn, actor_out, logp: jax.Array,
+                 unit) -> tuple[jax.Array, jax.Array]:
     """Per env: pi(a†|s) (discrete; 0 for continuous actions) and log pi(a†|s) - log pi(a|s) of the
     sampled a. Under the released rule a tampered transition stores log pi(a|s) with a† as its
     action, so exp of the second is where its PPO ratio starts: near 0, its gradient is too."""
     n = logp.shape[0]
-    target = atk.target_action(static.attack, a_dyn, unit)
+    target = attack_common.target_action(static.attack, a_dyn, unit)
     target = (jnp.broadcast_to(target, (n,)) if static.env.discrete
               else jnp.broadcast_to(target, (n, static.env.action_dim)))
     logp_t, _ = policy.log_prob_entropy(static.net, actor_out, target)

@@ -307,7 +307,7 @@ def member_record(c: CaseConfig, seed: int, i: int, tr: Any, *, wall_s: float, e
     """The fields every algorithm's result carries for lane ``i`` of a trained batch (``tr``: its
     ``train_s, compile_s, curve, state.attack, static.iv``): what ran, how fast, the poisoning
     actually applied, the training curve and the weight digest; ``provider``: TM-Post's records."""
-    ast = tr.state.attack
+    attack_state = tr.state.attack
     curve = tr.curve[i]
     tail = curve[-max(1, len(curve) // 10):] if len(curve) else np.zeros(1)
     broke = diverged_at(curve, params, i)
@@ -323,9 +323,9 @@ def member_record(c: CaseConfig, seed: int, i: int, tr: Any, *, wall_s: float, e
         "batch_members": real, "batch_width": width, "seed": seed,
         **({"ppo": tuned} if (tuned := registry.ppo_overrides(c.env)) else {}),
         "poisoning_rate": float(poisoned_steps[i]) / c.env_steps,
-        "poisoned_fraction": float(np.asarray(ast.poisoned_transitions)[i]) / c.env_steps,
+        "poisoned_fraction": float(np.asarray(attack_state.poisoned_transitions)[i]) / c.env_steps,
         "poisoned_steps": float(poisoned_steps[i]),
-        "tampered_transitions": int(np.asarray(ast.tampered_transitions)[i]),
+        "tampered_transitions": int(np.asarray(attack_state.tampered_transitions)[i]),
         "budget_vector_steps": c.budget_vector_steps if c.attack.active else 0,
         "train_return_final": float(np.mean(tail)),
         "params_digest": params_digest(params, i),
@@ -394,8 +394,9 @@ def run_members(members: Sequence[tuple[CaseConfig, int]], progress: Progress | 
             rec.update(a)
     monitored = algo.pathology_records(tr) if tr.static.monitor.enabled else []
     wall_s = time.perf_counter() - t_start
-    ast = jax.tree_util.tree_map(np.asarray, tr.state.attack)
-    poisoned_steps = np.asarray(get_attack(cfg.attack.name).poisoned_vector_steps(tr.static.attack, ast), float)
+    attack_state = jax.tree_util.tree_map(np.asarray, tr.state.attack)
+    attack = get_attack(cfg.attack.name)
+    poisoned_steps = np.asarray(attack.poisoned_vector_steps(tr.static.attack, attack_state), float)
     lib = versions()
     out = []
     for i, (c_i, sd) in enumerate(members[:real]):
