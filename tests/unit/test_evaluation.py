@@ -99,7 +99,7 @@ def test_drawn_ahead_numbers_are_what_the_step_would_draw(env_id):
     """The host evaluation draws EVAL_BLOCK steps' numbers at once; they must be the JAX path's:
     the trigger's Bernoulli, the policy's sample and the random action on the same key chain."""
     from plasticity_backdoor import policy
-    from plasticity_backdoor.algos import host_ppo
+    from plasticity_backdoor.algos import host_eval
 
     env = registry.env_spec(env_id)
     task = min(t.id for t in registry.tasks().values() if t.env == env_id)
@@ -107,11 +107,11 @@ def test_drawn_ahead_numbers_are_what_the_step_would_draw(env_id):
     actor = init_params(static.net, jax.random.PRNGKey(0))["actor"]
     n = static.ppo.num_envs
     obs = jax.random.normal(jax.random.PRNGKey(1), (n, env.obs_dim))
-    plan = host_ppo._eval_refill(static, host_ppo.EvalCarry(obs, jax.random.PRNGKey(3), None, (), None)).plan
+    plan = host_eval._eval_refill(static, host_eval.EvalCarry(obs, jax.random.PRNGKey(3), None, (), None)).plan
     key = jax.random.PRNGKey(3)
-    for t in range(host_ppo.EVAL_BLOCK):
+    for t in range(host_eval.EVAL_BLOCK):
         key, k_z, k_act, k_rand, _ = jax.random.split(key, 5)
-        if t not in (0, 1, 57, host_ppo.EVAL_BLOCK - 1):
+        if t not in (0, 1, 57, host_eval.EVAL_BLOCK - 1):
             continue
         d = jax.tree_util.tree_map(lambda x, t=t: x[t], plan)
         for p in (0.0, 0.3, 0.9):

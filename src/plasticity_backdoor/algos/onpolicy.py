@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from plasticity_backdoor import programs
-from plasticity_backdoor.algos import host_ppo, ppo, ppo_eval
+from plasticity_backdoor.algos import host_eval, host_ppo, ppo, ppo_eval
 from plasticity_backdoor.algos.base import (
     HEADROOM,
     JitProgram,
@@ -140,7 +140,7 @@ class PPO:
         t = time.perf_counter()
         keys = jnp.stack([eval_key(cfg, sd) for sd in seeds])
         if host_envs.is_host(cfg.env):
-            out = host_ppo.evaluate(tr.static, tr.dyn, tr.state, keys, cfg.eval_steps, host_envs.seed_ints(keys),
+            out = host_eval.evaluate(tr.static, tr.dyn, tr.state, keys, cfg.eval_steps, host_envs.seed_ints(keys),
                                     mirror)
         else:
             _, _, ev = compiled(tr.static, len(seeds), cfg.eval_steps)
@@ -173,7 +173,7 @@ class PPO:
         n = len(clean.records)
         if host_envs.is_host(cfg.env):
             keys = jnp.stack([seed_key(r["provider_id"], r["seed"]) for r in clean.records])
-            states = host_ppo.collect_states(c_static, c_dyn, c_state, keys, mirror)
+            states = host_eval.collect_states(c_static, c_dyn, c_state, keys, mirror)
         else:
             _, traj, _ = jax.jit(jax.vmap(lambda d, st: ppo.rollout(c_static, d, st)))(c_dyn, c_state)
             states = np.asarray(traj.obs).reshape(n, -1, cfg.env.obs_dim)
@@ -283,4 +283,5 @@ class PPO:
     def release(self) -> None:
         compiled.cache_clear()
         host_ppo.clear_compiled()
+        host_eval.clear_compiled()
 
