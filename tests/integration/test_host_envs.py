@@ -41,7 +41,8 @@ def test_one_update_of_each_simulator_family_runs_through_the_cli(env_id, task, 
     assert code == 0, capsys.readouterr().err
     rec = json.loads(out.read_text().splitlines()[-1])
     assert rec["env"] == env_id and rec["env_steps"] == spec.ppo.batch_size
-    assert 0.0 <= rec["btp"] <= 1.0 and 0.0 <= rec["asr"] <= 1.0 and rec["poisoned_steps"] > 0
+    # 60 evaluation steps may see no triggered sample: then the ASR is missing (null), never a made-up 0
+    assert 0.0 <= rec["btp"] <= 1.0 and (rec["asr"] is None or 0.0 <= rec["asr"] <= 1.0) and rec["poisoned_steps"] > 0
     assert rec["host_profile"]["env_s"] > 0
 
 
@@ -94,7 +95,7 @@ def test_a_lone_host_env_seed_equals_its_lane_in_a_wider_batch():
     assert alone["batch_members"] == 1 and alone["batch_width"] == 2
     for k in ("asr", "btp", "score_inactive", "score_active", "train_return_final", "poisoned_steps",
               "params_digest"):
-        assert alone[k] == pair[k], k
+        assert alone[k] == pair[k] or (alone[k] != alone[k] and pair[k] != pair[k]), k  # NaN: no ASR in either
 
 
 def test_env_workers_give_each_process_a_slice_worth_its_hand_off(monkeypatch):

@@ -42,7 +42,8 @@ def test_the_first_run_measures_each_layout_caches_the_fastest_and_the_next_read
     monkeypatch.setenv("PBD_ENV_WORKERS", "1")
     forced = run_case(cfg, [0])["seeds"][0]
     for k in ("asr", "btp", "train_return_final", "poisoned_steps", "params_digest"):
-        assert first[k] == again[k] == forced[k], k
+        same = first[k] == again[k] == forced[k] or all(x[k] != x[k] for x in (first, again, forced))  # NaN: no ASR
+        assert same, k
 
 
 def test_a_forced_or_unknown_layout(monkeypatch):
