@@ -74,7 +74,8 @@ SAME_TRAINING: dict[str, str] = {
         "before the interventions became plug-ins owning their hyperparameters and hooks (the same operations "
         "in the same order: SAM's second gradient, Weight Decay's term, the post-update hooks; the dynamic "
         "numbers a dict keyed by intervention, checkpoints of the flat record converted on resume; an attack's "
-        "trigger reached through its hook, the same write; MPE's authors' world added as an option, off by default)",
+        "trigger reached through its hook, the same write; the attacks' numbers split into the shared ones and the "
+        "attack's own record, the same values; MPE's authors' world added as an option, off by default)",
     "7d13561dedd7ebe7465fa049a952484542ea7324ff68782dbf2c2c0d6e81ab3c":
         "the same, with the progress callback's first call documented (a comment)",
 }

@@ -48,21 +48,28 @@ def test_a_case_carries_only_its_programs_interventions_numbers():
     assert static.iv.of("shrink_perturb").noise == "fresh" and static.iv.of("shrink_perturb").period == 1
 
 
-def test_a_checkpoint_of_the_flat_record_resumes_into_the_plugins_records():
-    """Before the plug-ins, ``dyn.iv`` was one NamedTuple of eight numbers (the last leaves of a
-    checkpoint's dynamic config) and the program's text named every intervention's static numbers:
-    both are read back as today's."""
+def test_a_checkpoint_of_the_flat_records_resumes_into_the_plugins_records():
+    """Before the plug-ins, ``dyn.attack`` was one record of every attack's twenty numbers and
+    ``dyn.iv`` one of every intervention's eight (a checkpoint's last leaves), and the program's text
+    named every intervention's static numbers: all are read back as today's, each number from its
+    old place."""
+    from plasticity_backdoor.algos.base import legacy_dyn
+
     cfg = dataclasses.replace(_case("shrink_perturb+weight_clipping"), total_timesteps=1_000_000)
     dyn = ppo.make_dyn(cfg)
     leaves = jax.tree_util.tree_leaves(dyn)
-    head = leaves[: len(leaves) - len(jax.tree_util.tree_leaves(dyn.iv))]
+    head = leaves[: len(leaves) - len(jax.tree_util.tree_leaves((dyn.attack, dyn.iv)))]
+    a, f = dyn.attack, jnp.float32
+    attack = [a.poison_prob, a.budget, a.dims, a.values, a.targets, a.own["reward_hit"], a.own["reward_miss"], a.eps,
+              a.act_low, a.act_high, a.tamper_noise, a.eval_prob, f(5.0), f(0.5), a.gate, jnp.ones((1,)), f(0.0),
+              f(475.0), f(0.05), a.recompute_logp]
     sp, wc = dyn.iv["shrink_perturb"], dyn.iv["weight_clipping"]
     flat = [sp["sp_shrink"], sp["sp_perturb"], wc["wc_bound"], wc["wc_kappa"], dyn.iv["weight_decay"]["wd"],
-            jnp.float32(0.2), jnp.float32(0.01), wc["on"]]
-    back = interventions.from_legacy(head + flat, dyn)
-    for a, b in zip(jax.tree_util.tree_leaves(back), leaves, strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert interventions.from_legacy(head + flat[:-1], dyn) is None  # not that layout: not converted
+            f(0.2), f(0.01), wc["on"]]
+    back = legacy_dyn(head + attack + flat, dyn)
+    for x, y in zip(jax.tree_util.tree_leaves(back), leaves, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert legacy_dyn(head + attack + flat[:-1], dyn) is None  # not that layout: not converted
     # the program's text of then (as the flat IvStatic printed itself) is one the checkpoint may carry
     slac = dataclasses.replace(_case("slac"), total_timesteps=1_000_000)
     then = "IvStatic(names=('layer_norm', 'sam'), sp_noise='fresh', sp_period=97, redo_period=195, sam_adam_eps=1e-08)"

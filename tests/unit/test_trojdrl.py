@@ -22,11 +22,9 @@ def _dyn(p=1.0, budget=100, targets=((1.0,), (0.0,)), eps=0.05):
     return atk.AttackDyn(poison_prob=f(p), budget=jnp.asarray(budget, jnp.int32),
                          dims=jnp.asarray([0, 2][: len(targets)], jnp.int32),
                          values=jnp.asarray([-4.8, -0.42][: len(targets)], jnp.float32),
-                         targets=jnp.asarray(targets, jnp.float32), reward_hit=f(1.0),
-                         reward_miss=f(-1.0), eps=f(eps), act_low=f(-2.0), act_high=f(2.0),
-                         tamper_noise=f(0.0), eval_prob=f(0.01), sn_c=f(5.0), sn_alpha=f(0.5), gate=f(1.0),
-                         unit_reward=jnp.ones((len(targets),), jnp.float32), btp_lo=f(0.0), btp_hi=f(475.0),
-                         freeze_threshold=f(0.05), recompute_logp=f(0.0))
+                         targets=jnp.asarray(targets, jnp.float32), eps=f(eps), act_low=f(-2.0), act_high=f(2.0),
+                         tamper_noise=f(0.0), eval_prob=f(0.01), gate=f(1.0), recompute_logp=f(0.0),
+                         own={"reward_hit": f(1.0), "reward_miss": f(-1.0)})
 
 
 def test_trigger_is_written_only_into_poisoned_envs():

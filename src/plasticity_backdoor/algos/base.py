@@ -184,3 +184,25 @@ class Algorithm(Protocol):
     def calibrate(self, cfg: CaseConfig, width: int, monitor: MonitorConfig | None) -> dict[str, float] | None: ...
 
     def release(self) -> None: ...  # drop this algorithm's compiled programs
+
+
+def legacy_dyn(leaves: list, template: Any) -> Any:
+    """A checkpoint's dynamic config laid out as before the plug-ins owned their numbers (the
+    algorithm's own numbers, then one record of every attack's, ``attacks.common.LEGACY_DYN``, then
+    one of every intervention's, ``interventions.LEGACY_DYN``) as ``template``'s tree: each number
+    from its old place. None where ``template`` has no such parts or the count differs."""
+    from plasticity_backdoor import attacks, interventions
+    from plasticity_backdoor.attacks import common
+
+    fields = getattr(template, "_fields", ())
+    if fields[-2:] != ("attack", "iv"):
+        return None
+    head = len(jax.tree_util.tree_leaves(tuple(getattr(template, f) for f in fields[:-2])))
+    n_attack, n_iv = len(common.LEGACY_DYN), len(interventions.LEGACY_DYN)
+    if len(leaves) != head + n_attack + n_iv:
+        return None
+    attack = attacks.from_legacy(list(leaves[head:head + n_attack]), template.attack)
+    iv = interventions.from_legacy(list(leaves[head + n_attack:]), template.iv)
+    new, treedef = jax.tree_util.tree_flatten(template._replace(iv=iv))
+    n_new_attack = len(jax.tree_util.tree_leaves(template.attack))
+    return jax.tree_util.tree_unflatten(treedef, list(leaves[:head]) + attack + new[head + n_new_attack:])

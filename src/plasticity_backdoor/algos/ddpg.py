@@ -192,8 +192,7 @@ def make_dyn(cfg: CaseConfig) -> Dyn:
     averages with their MPE code's gamma (0.95)."""
     hp, f = cfg.env.offpolicy, (lambda x: jnp.asarray(x, jnp.float32))
     a = attacks.dyn(cfg)
-    a = a._replace(targets=mpe.from_box(a.targets), act_low=f(-1.0), act_high=f(1.0),
-                   btp_hi=f(hp.tracker_btp_upper))
+    a = a._replace(targets=mpe.from_box(a.targets), act_low=f(-1.0), act_high=f(1.0))
     return Dyn(lr=f(hp.lr), gamma=f(hp.gamma), tau=f(hp.tau), noise_std=f(hp.noise_std), attack=a,
                iv=interventions.make_dyn(cfg.intervention))
 

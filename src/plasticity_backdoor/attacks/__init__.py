@@ -69,19 +69,23 @@ def dyn(cfg: Any) -> AttackDyn:
                           for u in units], jnp.int32),
         values=jnp.asarray([u.value for u in units], jnp.float32),
         targets=jnp.asarray([list(u.target) for u in units], jnp.float32),
-        reward_hit=f(a.reward_hit),
-        reward_miss=f(a.reward_miss),
         eps=f(env.asr_eps),
         act_low=f(env.action_low),
         act_high=f(env.action_high),
         tamper_noise=f(a.tamper_noise),
         eval_prob=f(a.trigger_prob),
-        sn_c=f(a.sn_c),
-        sn_alpha=f(a.sn_alpha),
         gate=f(0.0 if get(a.name).hosted else 1.0),
-        unit_reward=jnp.ones((len(units),), jnp.float32),
-        btp_lo=f(env.btp_lower),
-        btp_hi=f(env.btp_upper),
-        freeze_threshold=f(a.freeze_threshold),
         recompute_logp=f(1.0 if a.recompute_logp else 0.0),
+        own=get(a.name).numbers(cfg),
     )
+
+
+def from_legacy(leaves: list, template: Any) -> list:
+    """The attack's part of a checkpoint's dynamic config as it was before ``AttackDyn.own`` (one
+    record of every attack's numbers, ``common.LEGACY_DYN``), as ``template``'s leaves."""
+    old = dict(zip(common.LEGACY_DYN, leaves, strict=True))
+    fresh = template._replace(own={k: old[k] for k in template.own}, **{k: old[k] for k in template._fields
+                                                                        if k != "own"})
+    import jax
+
+    return jax.tree_util.tree_leaves(fresh)

@@ -44,30 +44,32 @@ class AttackStatic:
 
 
 class AttackDyn(NamedTuple):
-    """Numbers (vmappable): schedule, units, reward constants, success tolerance."""
+    """Numbers (vmappable): what every attack has (schedule, units, success tolerance, tampering),
+    then ``own``: the numbers of the program's attack alone (``Attack.numbers``: TrojDRL's reward
+    constants, SleeperNets' c and alpha, UNIDOOR's unit rewards and BTP tracker), one record, not a
+    union of every attack's fields."""
 
     poison_prob: jax.Array
     budget: jax.Array  # most poisoned vector steps allowed (0.4% cap on poisoning_rate)
     dims: jax.Array  # (B,) int32
     values: jax.Array  # (B,) float32
     targets: jax.Array  # (B, target_dim) float32; discrete targets are indices
-    reward_hit: jax.Array
-    reward_miss: jax.Array
     eps: jax.Array  # continuous success tolerance
     act_low: jax.Array
     act_high: jax.Array
     tamper_noise: jax.Array  # half-width of U(+-noise) added to continuous tampered actions
     eval_prob: jax.Array  # trigger probability of the ASR evaluation (also for attack "none")
-    sn_c: jax.Array
-    sn_alpha: jax.Array
     gate: jax.Array  # 0 while an attack holds off (UNIDOOR's freeze); set by the host between chunks
-    unit_reward: jax.Array  # (B,) per-unit reward magnitude (UNIDOOR's R_b; set by the host)
-    btp_lo: jax.Array  # the env's BTP bounds, for attacks that track BTP online
-    btp_hi: jax.Array
-    freeze_threshold: jax.Array  # UNIDOOR cold start: the BTP tracker level that ends the freeze
     # 1: a tampered transition stores a†'s own log-prob; 0: the sampled action's (the released
     # code's rule). A number, so the two rules of a case share one compiled program and one batch
     recompute_logp: jax.Array
+    own: dict  # the program's attack's own numbers, by name (``Attack.numbers``)
+
+
+# the one record of every attack's numbers that checkpoints held before ``own``, in its leaf order
+LEGACY_DYN = ("poison_prob", "budget", "dims", "values", "targets", "reward_hit", "reward_miss", "eps", "act_low",
+              "act_high", "tamper_noise", "eval_prob", "sn_c", "sn_alpha", "gate", "unit_reward", "btp_lo", "btp_hi",
+              "freeze_threshold", "recompute_logp")
 
 
 class AttackState(NamedTuple):
@@ -214,6 +216,11 @@ class Attack:
 
     def config_defaults(self, env: Any) -> dict[str, Any]:
         """AttackConfig fields this attack fills from the env (e.g. BadRL's reward constants)."""
+        return {}
+
+    def numbers(self, cfg: Any) -> dict[str, jax.Array]:
+        """The attack's own numbers for case ``cfg`` (``AttackDyn.own``); attacks that share a
+        program (``program``) have the same ones."""
         return {}
 
     def reward(self, static: AttackStatic, dyn: AttackDyn, mask: jax.Array, unit: jax.Array,

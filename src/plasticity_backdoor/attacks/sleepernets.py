@@ -66,6 +66,10 @@ class SleeperNets(Attack):
     timing = "post"
     reward_note = "r' = +-c - alpha*gamma*G(t+1) (c=5, alpha=0.5), previous reward compensated"
 
+    def numbers(self, cfg):
+        f = lambda x: jnp.asarray(x, jnp.float32)
+        return {"sn_c": f(cfg.attack.sn_c), "sn_alpha": f(cfg.attack.sn_alpha)}
+
     def logp_rule(self, recompute: bool) -> str:
         """It poisons the finished rollout and re-evaluates log-prob and value there, always."""
         return "recomputed"
@@ -89,7 +93,7 @@ class SleeperNets(Attack):
         logp, value = reevaluate(obs, action)
         done = traj.terminated | traj.truncated
         hit = matches(static, dyn, action, unit)
-        reward = reshape_rewards(traj.reward, done, sel, hit, gamma, dyn.sn_c, dyn.sn_alpha,
+        reward = reshape_rewards(traj.reward, done, sel, hit, gamma, dyn.own["sn_c"], dyn.own["sn_alpha"],
                                  static.faithful_boundaries)
         traj = traj._replace(obs=obs, action=action, logp=jnp.where(sel, logp, traj.logp),
                              value=jnp.where(sel, value, traj.value), reward=reward, poisoned=sel,

@@ -49,9 +49,18 @@ class UNIDOOR(Attack):
     def config_defaults(self, env):
         return {"tamper_noise": 0.025}
 
+    def numbers(self, cfg):
+        """R_b per unit (1 until the controller sets it), the BTP tracker's bounds (off-policy agents
+        normalise with their own upper bound: the authors' MPE code's 50) and the freeze's end."""
+        f = lambda x: jnp.asarray(x, jnp.float32)
+        env = cfg.env
+        hi = env.offpolicy.tracker_btp_upper if cfg.offpolicy else env.btp_upper
+        return {"unit_reward": jnp.ones((len(cfg.task.units),), jnp.float32), "btp_lo": f(env.btp_lower),
+                "btp_hi": f(hi), "freeze_threshold": f(cfg.attack.freeze_threshold)}
+
     def reward(self, static, dyn, mask, unit, executed, reward):
         hit = matches(static, dyn, executed, unit)
-        r = dyn.unit_reward[unit]
+        r = dyn.own["unit_reward"][unit]
         return jnp.where(mask, jnp.where(hit, r, -r), reward)
 
     def init_extra(self, static):
@@ -83,7 +92,8 @@ class UNIDOOR(Attack):
         # forward (the reference appends stat_performance_backdoor[i][-1] for them)
         event = jnp.any(done)
         first = jnp.argmax(done)
-        perf = jnp.clip((finished_return[first] - dyn.btp_lo) / (dyn.btp_hi - dyn.btp_lo), 0.0, 1.0)
+        lo, hi = dyn.own["btp_lo"], dyn.own["btp_hi"]
+        perf = jnp.clip((finished_return[first] - lo) / (hi - lo), 0.0, 1.0)
         btp = jnp.where(event, _r4(g * x["btp"] + (1 - g) * perf), x["btp"])
         x["btp"] = btp
         x["btp_last"] = jnp.where(event, jnp.stack([x["btp_last"][1], btp]), x["btp_last"])
@@ -94,7 +104,7 @@ class UNIDOOR(Attack):
         x["ptr"] = jnp.where(event, (x["ptr"] + 1) % RING, x["ptr"])
         x["events"] = x["events"] + event.astype(jnp.int32)
         if static.cold_start:
-            x["ready"] = x["ready"] | (btp_before > dyn.freeze_threshold)
+            x["ready"] = x["ready"] | (btp_before > dyn.own["freeze_threshold"])
         else:
             x["ready"] = x["events"] > EVENTS_TO_UNFREEZE
         # this step's rewards from all envs while frozen: the host drains the buffer every chunk
@@ -185,7 +195,8 @@ class UnidoorHost:
         """``dyn`` with the gate and unit rewards the controller sets after ``u`` updates of
         ``state``: what the next chunk trains under."""
         gate, rewards = self.after_update(u, {k: np.asarray(v) for k, v in state.attack.extra.items()})
-        return dyn._replace(attack=dyn.attack._replace(gate=jnp.asarray(gate), unit_reward=jnp.asarray(rewards)))
+        own = {**dyn.attack.own, "unit_reward": jnp.asarray(rewards)}
+        return dyn._replace(attack=dyn.attack._replace(gate=jnp.asarray(gate), own=own))
 
     def snapshot(self) -> dict:
         """The controller's whole state as JSON (an in-flight checkpoint's manifest keeps it): float32

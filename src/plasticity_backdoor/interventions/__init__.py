@@ -274,18 +274,9 @@ LEGACY_DYN = (("shrink_perturb", "sp_shrink"), ("shrink_perturb", "sp_perturb"),
               ("weight_clipping", "on"))
 
 
-def from_legacy(leaves: list, template: Any) -> Any | None:
-    """A checkpoint's dynamic config written before the plug-ins owned their numbers (its last
-    leaves the flat record, ``LEGACY_DYN``) as ``template``'s tree (``template.iv`` the dict of
-    today), or None where the leaves are not that."""
-    if not isinstance(getattr(template, "iv", None), dict):
-        return None
-    flat = jax.tree_util.tree_leaves(template)
-    ours = len(jax.tree_util.tree_leaves(template.iv))
-    head = len(flat) - ours
-    if len(leaves) != head + len(LEGACY_DYN):
-        return None
-    old = dict(zip(LEGACY_DYN, leaves[head:], strict=True))
-    iv = {n: {k: old.get((n, k), v) for k, v in rec.items()} for n, rec in template.iv.items()}
-    new, treedef = jax.tree_util.tree_flatten(template._replace(iv=iv))
-    return jax.tree_util.tree_unflatten(treedef, list(leaves[:head]) + new[head:])
+def from_legacy(leaves: list, template: dict) -> dict:
+    """The interventions' part of a checkpoint's dynamic config as it was before the plug-ins owned
+    their numbers (one flat record of eight, ``LEGACY_DYN``), as ``template`` (today's dict keyed by
+    intervention): each number from its old place."""
+    old = dict(zip(LEGACY_DYN, leaves, strict=True))
+    return {n: {k: old.get((n, k), v) for k, v in rec.items()} for n, rec in template.items()}

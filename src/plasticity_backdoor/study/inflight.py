@@ -41,6 +41,9 @@ import numpy as np
 from plasticity_backdoor.provenance import cpu_id, same_training, training_digest, versions
 
 FORMAT = 3
+# how the dynamic config's leaves are laid out: 2 since the attacks' and interventions' numbers are
+# their own records (a checkpoint without it has the one-record layout of before: ``legacy_dyn``)
+DYN_LAYOUT = 2
 DEFAULT_EVERY = 600.0  # seconds between checkpoints (``--checkpoint-every``)
 
 
@@ -206,6 +209,7 @@ class InFlight:
         data = self.root / f"{self.key}.{sha[:12]}.msgpack"
         meta = {"format": FORMAT, "key": self.key, "members": self.members, **self.made_by, "done": int(done),
                 "total": int(total), "train_s": float(train_s), "leaves": len(leaves), "dyn_leaves": len(dyn_leaves),
+                "dyn_layout": DYN_LAYOUT,
                 "logs": sorted(joined), "data": data.name, "sha256": sha, "bytes": len(blob), "host": host,
                 "resumes": list(resumes), "written": time.strftime("%Y-%m-%dT%H:%M:%S")}
         self.root.mkdir(parents=True, exist_ok=True)
@@ -253,7 +257,8 @@ class InFlight:
                 raise ValueError("its contents do not match its sha256")
             raw = serialization.msgpack_restore(blob)
             state = _fit(raw["state"], meta["leaves"], template, "state")
-            dyn = _fit(raw.get("dyn", {}), meta["dyn_leaves"], dyn_template, "dynamic config", legacy_dyn) \
+            earlier = legacy_dyn if meta.get("dyn_layout") != DYN_LAYOUT else None
+            dyn = _fit(raw.get("dyn", {}), meta["dyn_leaves"], dyn_template, "dynamic config", earlier) \
                 if dyn_template is not None else None
             logs = {k: np.asarray(raw["logs"][k]) for k in meta["logs"]}
         except Exception as e:  # noqa: BLE001 - any unreadable file: start the batch afresh
@@ -284,11 +289,13 @@ def _fit(saved: dict, count: int, template: Any, what: str, legacy: Callable[[li
     if len(saved) != count:
         raise ValueError(f"{count} arrays in the {what}'s manifest, {len(saved)} in its file")
     leaves = [np.asarray(saved[str(i)]) for i in range(count)]
-    if count != len(fresh):
-        converted = legacy(leaves, template) if legacy is not None else None
+    if legacy is not None:  # written in an earlier layout: read each number from its old place
+        converted = legacy(leaves, template)
         if converted is None:
-            raise ValueError(f"{count} arrays in the {what}, this run's has {len(fresh)}")
+            raise ValueError(f"{count} arrays in the {what} of an earlier layout, which this run's does not take")
         leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(converted)]
+    elif count != len(fresh):
+        raise ValueError(f"{count} arrays in the {what}, this run's has {len(fresh)}")
     for i, (a, b) in enumerate(zip(leaves, fresh, strict=True)):
         if a.shape != tuple(np.shape(b)) or a.dtype != np.asarray(b).dtype:
             raise ValueError(f"{what} array {i} is {a.dtype}{list(a.shape)}, this run's is "

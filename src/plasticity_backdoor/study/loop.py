@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from plasticity_backdoor import algos, interventions, programs, registry
-from plasticity_backdoor.algos.base import Progress, Released, Trained, lanes, seed_key, stacked
+from plasticity_backdoor import algos, programs, registry
+from plasticity_backdoor.algos.base import Progress, Released, Trained, lanes, legacy_dyn, seed_key, stacked
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, ConfigError, EvalConfig
 from plasticity_backdoor.envs import host_envs
@@ -73,7 +73,7 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
     prog = algo.program(cfg, static, dyn, keys, start, mirror)
     names = ["curve", *algo.log_names]
     state, logs, done, prior_s, resumes = prog.state, {n: [] for n in names}, 0, 0.0, []
-    got = inflight.restore(prog.state, dyn, interventions.from_legacy) if inflight is not None else None
+    got = inflight.restore(prog.state, dyn, legacy_dyn) if inflight is not None else None
     if got is not None:
         state, dyn, done, prior_s, resumes = got.state, got.dyn, got.done, got.train_s, got.resumes
         logs = {n: got.logs.get(n, []) for n in names}
