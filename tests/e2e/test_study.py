@@ -556,3 +556,36 @@ def test_a_two_node_ray_cluster_with_a_worker_killed_gives_the_local_store(tmp_p
     ckpts = [c for (c,) in sqlite3.connect(tmp_path / "ray.sqlite").execute(
         "SELECT json_extract(extra, '$.provider_checkpoint') FROM metrics") if c is not None]
     assert len(ckpts) == 2 and all(c.startswith(str(tmp_path / "zoo-ray")) and os.path.exists(c) for c in ckpts)
+
+
+def test_list_names_only_the_checkpoints_of_its_own_selection(tmp_path, monkeypatch, capsys):
+    """A ledger or store shared by several steps holds other selections' checkpoints: `--list` of
+    one selection shows its own batch in flight and not another's."""
+    from plasticity_backdoor.study import inflight
+    from plasticity_backdoor.study.execute import run_study
+    from plasticity_backdoor.study.store import Store
+
+    grid = _grid_file(tmp_path)
+    exp = grids.expand(grids.load(grid), "smoke", grids.Filters(tasks=(1,)), seeds=2, budget_fraction=0.003)
+    store = Store(str(tmp_path / "s.sqlite"))
+    save = inflight.InFlight.save
+
+    class Killed(Exception):
+        pass
+
+    def save_then_die(self, *a, **k):
+        save(self, *a, **k)
+        raise Killed
+
+    monkeypatch.setattr(inflight.InFlight, "save", save_then_die)
+    with pytest.raises(Killed), inflight.interval(1e-9):
+        run_study(exp, store, progress=False)
+    monkeypatch.undo()
+    store.close()
+    capsys.readouterr()
+    common = ["study", "--grid", grid, "--scale", "smoke", "--seeds", "2", "--budget-fraction", "0.003",
+              "--db", str(tmp_path / "s.sqlite"), "--list", "--no-eta", "--no-monitor"]
+    assert main([*common, "--tasks", "1"]) == 0
+    assert "in flight: 2 run(s) at update 1/" in capsys.readouterr().out
+    assert main([*common, "--tasks", "2"]) == 0
+    assert "in flight:" not in capsys.readouterr().out

@@ -98,10 +98,14 @@ def cmd_study(args: argparse.Namespace) -> int:
               f"steps; {programs_needed(batches, providers, monitor)} programs to compile")
         from plasticity_backdoor.provenance import same_training
 
+        needed = {(p.case_id, sd) for p, sd in providers}
         for m in {m["key"]: m for m in flying.values()}.values():
+            members = {tuple(x) for x in m["members"]}
+            if not members & (mine | needed):  # another selection's (a ledger shared by several steps)
+                continue
             stale = "; written by other training code: it would start from update 0" \
                 if not same_training(m.get("code")) else ""
-            what = "run(s)" if any(tuple(x) in mine for x in m["members"]) else "provider seed(s)"
+            what = "run(s)" if members & mine else "provider seed(s)"
             print(f"  in flight: {len(m['members'])} {what} at update {m['done']}/{m['total']}, checkpoint of "
                   f"{m['written'].replace('T', ' ')}{stale}")
         if args.eta and batches:
