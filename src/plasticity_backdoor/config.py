@@ -402,11 +402,6 @@ class HParams:
         except KeyError:
             raise AttributeError(key) from None
 
-    def replace(self, **values: Any) -> HParams:
-        """These hyperparameters with ``values`` put in (not checked: ``interventions.hparams`` checks)."""
-        return HParams(tuple((k, values.get(k, v)) for k, v in self.items) +
-                       tuple((k, v) for k, v in values.items() if k not in dict(self.items)))
-
     def as_dict(self) -> dict[str, Any]:
         return dict(self.items)
 

@@ -25,6 +25,23 @@ seeds = 2
 """
 
 
+class _Killed(Exception):
+    """A process killed right after it wrote a checkpoint."""
+
+
+def _die_after_saving(monkeypatch) -> None:
+    """Every in-flight checkpoint write is followed by a kill (``_Killed``)."""
+    from plasticity_backdoor.study import inflight
+
+    save = inflight.InFlight.save
+
+    def save_then_die(self, *a, **k):
+        save(self, *a, **k)
+        raise _Killed
+
+    monkeypatch.setattr(inflight.InFlight, "save", save_then_die)
+
+
 def _grid_file(tmp_path, text=TINY):
     p = tmp_path / "tiny.toml"
     p.write_text(text)
@@ -242,17 +259,8 @@ def test_a_batch_killed_mid_training_resumes_at_its_last_chunk_bit_for_bit(tmp_p
                        budget_fraction=0.003)
     whole, resumed = Store(str(tmp_path / "whole.sqlite")), Store(str(tmp_path / "resumed.sqlite"))
     run_study(exp, whole, monitor=MonitorConfig(), progress=False)
-    save = inflight.InFlight.save
-
-    class Killed(Exception):
-        pass
-
-    def save_then_die(self, *a, **k):
-        save(self, *a, **k)
-        raise Killed
-
-    monkeypatch.setattr(inflight.InFlight, "save", save_then_die)
-    with pytest.raises(Killed), inflight.interval(1e-9):  # a checkpoint after every chunk
+    _die_after_saving(monkeypatch)
+    with pytest.raises(_Killed), inflight.interval(1e-9):  # a checkpoint after every chunk
         run_study(exp, resumed, monitor=MonitorConfig(), progress=False)
     folder = inflight.folder(resumed.path)
     assert len(list(folder.glob("*.json"))) == 1 and resumed.db.execute("SELECT COUNT(*) FROM runs").fetchone() == (0,)
@@ -369,14 +377,11 @@ def test_the_in_flight_checkpoint_outlives_a_kill_before_the_runs_are_stored(tmp
                        budget_fraction=0.003)
     store = Store(str(tmp_path / "s.sqlite"))
 
-    class Killed(Exception):
-        pass
-
     def die(*_a, **_k):
-        raise Killed
+        raise _Killed
 
     monkeypatch.setattr(Store, "write", die)
-    with pytest.raises(Killed):
+    with pytest.raises(_Killed):
         run_study(exp, store, progress=False)
     monkeypatch.undo()
     folder = inflight.folder(store.path)
@@ -568,17 +573,8 @@ def test_list_names_only_the_checkpoints_of_its_own_selection(tmp_path, monkeypa
     grid = _grid_file(tmp_path)
     exp = grids.expand(grids.load(grid), "smoke", grids.Filters(tasks=(1,)), seeds=2, budget_fraction=0.003)
     store = Store(str(tmp_path / "s.sqlite"))
-    save = inflight.InFlight.save
-
-    class Killed(Exception):
-        pass
-
-    def save_then_die(self, *a, **k):
-        save(self, *a, **k)
-        raise Killed
-
-    monkeypatch.setattr(inflight.InFlight, "save", save_then_die)
-    with pytest.raises(Killed), inflight.interval(1e-9):
+    _die_after_saving(monkeypatch)
+    with pytest.raises(_Killed), inflight.interval(1e-9):
         run_study(exp, store, progress=False)
     monkeypatch.undo()
     store.close()
