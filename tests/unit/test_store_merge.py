@@ -65,19 +65,19 @@ def test_claims_split_runs_between_processes_sharing_a_store(tmp_path):
     import sys
     import time
 
-    from plasticity_backdoor.study import store as st
+    from plasticity_backdoor.study import claimants
 
     s = Store(str(tmp_path / "s.sqlite"))
-    me, live = st.process_owner(), st.process_owner(os.getppid())
+    me, live = claimants.process_owner(), claimants.process_owner(os.getppid())
     gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    dead = st.process_owner(int(gone.stdout))
+    dead = claimants.process_owner(int(gone.stdout))
     keys = [("c", i) for i in range(6)]
     assert s.claim(keys[:2], live) == keys[:2]  # another live process holds 0 and 1
     assert s.claim(keys[2:3], dead) == keys[2:3]  # a process that has exited held 2
     now = time.time()
     with s.db:
         s.db.execute("INSERT INTO claims VALUES ('c', 3, 'elsewhere:7', ?)", (now,))  # another host, recent
-        s.db.execute("INSERT INTO claims VALUES ('c', 4, 'elsewhere:8', ?)", (now - st.CLAIM_STALE_S - 1,))
+        s.db.execute("INSERT INTO claims VALUES ('c', 4, 'elsewhere:8', ?)", (now - claimants.CLAIM_STALE_S - 1,))
         s.db.execute("INSERT INTO runs (case_id, seed, status) VALUES ('c', 5, 'done')")
     assert s.claim(keys, me) == [("c", 2), ("c", 4)]  # the dead and the lapsed claims; 5 is done
     assert s.claim(keys, live) == [("c", 0), ("c", 1)]  # its own again; ours (2, 4) are live
@@ -97,36 +97,36 @@ def test_a_pid_in_another_pid_namespace_is_judged_by_its_heartbeat(tmp_path):
     import sys
     import time
 
-    from plasticity_backdoor.study import store as st
+    from plasticity_backdoor.study import claimants
 
     gone = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                               text=True).stdout)
     import pytest
 
-    if not st.machine_id():
+    if not claimants.machine_id():
         pytest.skip("no boot id or pid namespace to read here")
     here, now = socket.gethostname(), time.time()
-    assert not st.owner_alive(st.process_owner(gone), now, now)  # our namespace, pid gone: dead at once
-    for other in (f"{here}:{st.machine_id()[:-1]}x:{gone}", f"{here}:{gone}", f"{here}:-:{gone}"):
-        assert st.owner_alive(other, now, now), other
-        assert not st.owner_alive(other, now - st.CLAIM_STALE_S, now), other  # its heartbeat stopped
+    assert not claimants.owner_alive(claimants.process_owner(gone), now, now)  # our namespace, pid gone: dead at once
+    for other in (f"{here}:{claimants.machine_id()[:-1]}x:{gone}", f"{here}:{gone}", f"{here}:-:{gone}"):
+        assert claimants.owner_alive(other, now, now), other
+        assert not claimants.owner_alive(other, now - claimants.CLAIM_STALE_S, now), other  # its heartbeat stopped
     s = Store(str(tmp_path / "s.sqlite"))
     with s.db:
-        s.db.execute("INSERT INTO claims VALUES ('c', 0, ?, ?)", (f"{here}:{st.machine_id()[:-1]}x:{gone}", now))
-    assert s.claim([("c", 0), ("c", 1)], st.process_owner()) == [("c", 1)]
+        s.db.execute("INSERT INTO claims VALUES ('c', 0, ?, ?)", (f"{here}:{claimants.machine_id()[:-1]}x:{gone}", now))
+    assert s.claim([("c", 0), ("c", 1)], claimants.process_owner()) == [("c", 1)]
 
 
 def test_a_claim_lapses_unless_its_process_renews_it(tmp_path):
     import os
     import time
 
-    from plasticity_backdoor.study import store as st
+    from plasticity_backdoor.study import claimants
 
     s = Store(str(tmp_path / "s.sqlite"))
-    live = st.process_owner(os.getppid())  # a live pid whose claim is old: its host was reused
+    live = claimants.process_owner(os.getppid())  # a live pid whose claim is old: its host was reused
     with s.db:
-        s.db.execute("INSERT INTO claims VALUES ('c', 0, ?, ?)", (live, time.time() - st.CLAIM_STALE_S - 1))
-    me = st.process_owner()
+        s.db.execute("INSERT INTO claims VALUES ('c', 0, ?, ?)", (live, time.time() - claimants.CLAIM_STALE_S - 1))
+    me = claimants.process_owner()
     assert s.claim([("c", 0), ("c", 1)], me) == [("c", 0), ("c", 1)]
     with s.db:
         s.db.execute("UPDATE claims SET claimed = 0 WHERE owner = ?", (me,))
@@ -225,10 +225,10 @@ def test_a_store_on_a_network_filesystem_is_refused(tmp_path, monkeypatch, capsy
     is refused with one line pointing to a local disk or Ray; reading one (merge, export) is not."""
     import os
 
-    from plasticity_backdoor.study import store as st
+    from plasticity_backdoor.study import store_files
 
-    real = st.mounts()
-    monkeypatch.setattr(st, "mounts", lambda: [*real, (str(tmp_path / "share"), "nfs4")])
+    real = store_files.mounts()
+    monkeypatch.setattr(store_files, "mounts", lambda: [*real, (str(tmp_path / "share"), "nfs4")])
     (tmp_path / "share").mkdir()
     db = tmp_path / "share" / "s.sqlite"
     argv = ["study", "--grid", "fidelity", "--scale", "smoke", "--tasks", "0", "--db", str(db), "--quiet"]
@@ -236,7 +236,7 @@ def test_a_store_on_a_network_filesystem_is_refused(tmp_path, monkeypatch, capsy
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "network filesystem (nfs4)" in err[0] and "--executor ray" in err[0]
     assert not db.exists()
-    assert st.filesystem(str(tmp_path / "local.sqlite")) not in st.NETWORK_FS
+    assert store_files.filesystem(str(tmp_path / "local.sqlite")) not in store_files.NETWORK_FS
     local = _store(tmp_path / "local.sqlite", {("c1", 0): 0.9}, 1)
     os.replace(local, db)
     assert Store(str(db), create=False, readonly=True).db.execute("SELECT COUNT(*) FROM runs").fetchone() == (1,)

@@ -23,8 +23,9 @@ from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics.monitor import MonitorConfig
 from plasticity_backdoor.study import inflight, loop, resources
+from plasticity_backdoor.study.claimants import owner_alive, process_owner
 from plasticity_backdoor.study.grid import Expanded
-from plasticity_backdoor.study.store import Store, owner_alive, process_owner
+from plasticity_backdoor.study.store import Store
 
 
 def split(members: list, width: int) -> list[list]:

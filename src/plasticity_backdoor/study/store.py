@@ -10,21 +10,18 @@ from __future__ import annotations
 
 import csv
 import datetime
-import functools
 import json
 import os
-import socket
 import sqlite3
 import threading
 import time
-import urllib.parse
 from collections.abc import Callable, Iterable
-from pathlib import Path
 from typing import Any
 
 from plasticity_backdoor import attacks, strictjson
 from plasticity_backdoor.config import ConfigError
-from plasticity_backdoor.study import inflight
+from plasticity_backdoor.study import inflight, store_files
+from plasticity_backdoor.study.claimants import HEARTBEAT_S, owner_alive
 
 FORMAT = "plasticity-backdoor study store"
 VERSION = 1
@@ -83,125 +80,6 @@ def _json_null_nan(x: Any) -> Any:
 SUMMARISED = ("weight_magnitude", "effective_rank", "sharpness", "sharpness_residual", "dormant_ratio",
               "grad_dot_offdiag", "grad_dot_trigger", "sharpness_probe")
 
-CLAIM_STALE_S = 600.0  # a claim whose process has not renewed it for this long has lapsed
-HEARTBEAT_S = 60.0  # how often a study renews its claims
-
-
-@functools.lru_cache(maxsize=1)
-def machine_id() -> str:
-    """This kernel's boot and this process's pid namespace ("" where they cannot be read): two
-    processes can see each other's pids only when both agree. Two containers may share a hostname
-    and even a kernel, never a pid namespace."""
-    try:
-        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip().replace("-", "")[:16]
-        ns = os.readlink("/proc/self/ns/pid").rpartition("[")[2].rstrip("]")
-    except OSError:
-        return ""
-    return f"{boot}.{ns}" if boot and ns else ""
-
-
-def process_owner(pid: int | None = None) -> str:
-    """This process (or process ``pid`` beside it) as a claim's owner: host, machine
-    (``machine_id``) and pid."""
-    return f"{socket.gethostname()}:{machine_id() or '-'}:{os.getpid() if pid is None else pid}"
-
-
-def owner_alive(owner: str, claimed: float, now: float) -> bool:
-    """A claim holds while its process renews it (``Store.heartbeat``) and, where this process can
-    see that pid (the same host, boot and pid namespace), while the pid lives: a process killed
-    here frees its runs at once; one on another machine, in another container or named the old way
-    (host:pid, no machine) frees them when its heartbeat stops, within ``CLAIM_STALE_S``."""
-    if now - claimed >= CLAIM_STALE_S:
-        return False
-    rest, _, pid = owner.rpartition(":")
-    host, sep, machine = rest.rpartition(":")
-    if not sep or host != socket.gethostname() or not machine_id() or machine != machine_id():
-        return True  # its pids are not ours to see: the heartbeat decides
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, ValueError):
-        return True
-    return True
-
-
-# filesystems a store must not live on: SQLite's WAL keeps its index in shared memory, which one
-# host's processes share and another host's do not, and these filesystems' locks are not reliable
-NETWORK_FS = ("nfs", "nfs4", "cifs", "smb3", "smbfs", "ncpfs", "afs", "9p", "lustre", "gpfs", "ceph",
-              "glusterfs", "beegfs", "fuse.sshfs", "fuse.glusterfs", "fuse.cephfs", "fuse.s3fs", "fuse.gcsfuse",
-              "fuse.juicefs", "fuse.rclone", "davfs", "fuse.davfs2")
-
-
-def mounts() -> list[tuple[str, str]]:
-    """(mount point, filesystem type) of every mount this process sees (none off Linux)."""
-    try:
-        with open("/proc/self/mounts", encoding="utf-8") as f:
-            rows = [line.split() for line in f]
-    except OSError:
-        return []
-    unescape = lambda p: p.replace("\\040", " ").replace("\\011", "\t").replace("\\134", "\\")
-    return [(unescape(r[1]), r[2]) for r in rows if len(r) >= 3]
-
-
-def filesystem(path: str) -> str | None:
-    """The type of the filesystem that holds ``path`` (its deepest mount point), or None."""
-    real = os.path.realpath(path)
-    best, kind = "", None
-    for point, fstype in mounts():
-        inside = real == point or real.startswith(point.rstrip("/") + "/")
-        if inside and len(point) >= len(best):
-            best, kind = point, fstype
-    return kind
-
-
-def _uri(path: str, mode: str) -> str:
-    """``path`` as an SQLite URI opened in ``mode`` (``ro``: nothing is ever written to it)."""
-    return f"file:{urllib.parse.quote(path)}?mode={mode}"
-
-
-def _writable(folder: str) -> bool:
-    return os.access(folder, os.W_OK | os.X_OK)
-
-
-def _tidy(path: str) -> None:
-    """Remove the empty -wal and the -shm a read-only reader left beside the store at ``path``: a
-    connection that may write opens and closes it, and SQLite removes them only if it is the last
-    connection (another process reading or writing the store keeps them). The store's bytes are not
-    touched: an empty WAL has nothing to copy back."""
-    wal = path + "-wal"
-    if os.path.isfile(wal) and os.path.getsize(wal) == 0 and os.access(path, os.W_OK):
-        db = sqlite3.connect(path, timeout=1)
-        try:
-            db.execute("PRAGMA query_only=ON")
-            db.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
-        except sqlite3.Error:
-            pass  # busy: the other connection's close removes them
-        finally:
-            db.close()
-
-
-def source_uri(path: str) -> tuple[str, str | None]:
-    """(URI, temporary folder or None) to read the store at ``path`` without writing anything
-    beside it. SQLite reads a WAL store through a ``-shm`` file it creates in the store's folder;
-    where that folder may not be written (a read-only mount, an archive, ``chattr +i``) the store is
-    opened ``immutable=1`` when it has no WAL to replay, else read through a temporary copy of the
-    file and its WAL (the caller removes the folder)."""
-    if _writable(os.path.dirname(path)):
-        return _uri(path, "ro"), None
-    wal = path + "-wal"
-    if not (os.path.isfile(wal) and os.path.getsize(wal) > 0):
-        return _uri(path, "ro") + "&immutable=1", None
-    import shutil
-    import tempfile
-
-    tmp = tempfile.mkdtemp(prefix="pbd-store-")
-    copy = os.path.join(tmp, os.path.basename(path))
-    shutil.copyfile(path, copy)
-    shutil.copyfile(wal, copy + "-wal")
-    return _uri(copy, "ro"), tmp
-
-
 # what `merge` compares of a run both stores hold: the metrics, and of the extra JSON the exported
 # measures and the trained weights' digest
 _COMPARED = ("asr", "btp", "asr_units", "asr_samples", *_METRIC_COLS[2:])
@@ -229,8 +107,8 @@ class Store:
             if head and head != b"SQLite format 3\x00":
                 raise ConfigError(f"--db {self.path} is not a study store (not an SQLite file)")
         if not readonly:
-            fs = filesystem(os.path.dirname(self.path) if not exists else self.path)
-            if fs in NETWORK_FS:
+            fs = store_files.filesystem(os.path.dirname(self.path) if not exists else self.path)
+            if fs in store_files.NETWORK_FS:
                 raise ConfigError(
                     f"--db {self.path} is on a network filesystem ({fs}): a store is one SQLite file that only "
                     "one host's processes may share; keep it on a local disk (merge stores later with pbd merge), "
@@ -239,7 +117,7 @@ class Store:
             os.makedirs(os.path.dirname(self.path) or ".", exist_ok=True)
         # URIs on: a read-only store is opened (and attached, ``merge_from``) as one, where its folder
         # may not be written without writing there (``source_uri``)
-        self.uri, self._tmp = source_uri(self.path) if readonly else (self.path, None)
+        self.uri, self._tmp = store_files.source_uri(self.path) if readonly else (self.path, None)
         # a read-only connection cannot remove the -wal / -shm it makes beside a closed store: tidied on close
         self._tidy = readonly and self._tmp is None and "immutable=1" not in self.uri and not any(
             os.path.exists(self.path + x) for x in ("-wal", "-shm"))
@@ -255,7 +133,7 @@ class Store:
         except sqlite3.DatabaseError as e:
             self.close()
             if isinstance(e, sqlite3.OperationalError) and "unable to open" in str(e):
-                where = "" if _writable(os.path.dirname(self.path)) else \
+                where = "" if store_files.writable(os.path.dirname(self.path)) else \
                     " (its folder may not be written: it was opened read-only and immutable)"
                 raise ConfigError(f"--db {self.path} cannot be read: SQLite could not open it{where}; "
                                   f"check its permissions, or copy it somewhere readable ({e})") from None
@@ -277,7 +155,7 @@ class Store:
     def close(self) -> None:
         self.db.close()
         if getattr(self, "_tidy", False):
-            _tidy(self.path)
+            store_files.tidy(self.path)
             self._tidy = False
         if getattr(self, "_tmp", None):
             import shutil
