@@ -39,7 +39,7 @@ def versions() -> dict[str, str]:
 # what a training chunk computes: the algorithms, attacks, interventions, envs, metrics, networks,
 # the config and its data; not the study's bookkeeping, the CLI or the analyses
 TRAINING_CODE = ("algos", "attacks", "interventions", "envs", "metrics", "data", "nets.py", "dists.py", "policy.py",
-                 "config.py", "registry.py")
+                 "config", "registry.py")
 NOT_TRAINING = ("grids.toml",)  # the studies' definitions: which cases run, not what a case computes
 
 
@@ -78,6 +78,9 @@ SAME_TRAINING: dict[str, str] = {
         "attack's own record, the same values; MPE's authors' world added as an option, off by default)",
     "7d13561dedd7ebe7465fa049a952484542ea7324ff68782dbf2c2c0d6e81ab3c":
         "the same, with the progress callback's first call documented (a comment)",
+    "31da3a459074c70244b0aa1f35f13b2221d6732498a19810ea30be34efdd3817":
+        "before config.py became the package config/ (errors, learners, tasks, case): a pure move, every case "
+        "id and program the same",
 }
 
 
