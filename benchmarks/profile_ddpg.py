@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from plasticity_backdoor import algos, attacks, registry
-from plasticity_backdoor.algos import ddpg, offpolicy
+from plasticity_backdoor.algos import ddpg, offpolicy, replay
 from plasticity_backdoor.algos.base import batched
 from plasticity_backdoor.config import CaseConfig
 
@@ -39,9 +39,9 @@ def main(algo: str) -> None:
     full = st._replace(stored=jnp.int32(hp.buffer_size))
     warm = ddpg.warmup_episodes(cfg)
     print(f"{algo}: {len(static.spec.learners)} learners, ring {hp.buffer_size:,}, batch {hp.batch_size:,}")
-    timed("sample (top-k, no repl.)", lambda k: ddpg.sample_indices(k, hp.buffer_size, hp.batch_size), key)
+    timed("sample (top-k, no repl.)", lambda k: replay.sample_indices(k, hp.buffer_size, hp.batch_size), key)
     timed("sample (randint, repl.)", lambda k: jax.random.randint(k, (hp.batch_size,), 0, hp.buffer_size), key)
-    idx = ddpg.sample_indices(key, hp.buffer_size, hp.batch_size)
+    idx = replay.sample_indices(key, hp.buffer_size, hp.batch_size)
     timed("gather", lambda s, i: ddpg.take(static, s.buffer, i), full, idx)
     batch = ddpg.take(static, full.buffer, idx)
     timed("one learner's update", lambda s, b: ddpg.update_learner(static, dyn, list(s.learners), 0, b,
@@ -49,7 +49,7 @@ def main(algo: str) -> None:
     timed("every learner's update", lambda s: ddpg.update(static, dyn, s, jnp.int32(0), key)[0], full)
     timed("episode rollout", lambda s: ddpg.episode_rollout(static, dyn, s, key), full)
     _, trans, _, _ = jax.jit(lambda s: ddpg.episode_rollout(static, dyn, s, key))(full)
-    timed("ring write (outside a scan)", lambda b, t: ddpg.write(b, jnp.int32(5), t, hp.buffer_size), full.buffer,
+    timed("ring write (outside a scan)", lambda b, t: replay.write(b, jnp.int32(5), t, hp.buffer_size), full.buffer,
           trans)
     learn = timed("chunk: 20 learning episodes", lambda s: ddpg.chunk(static, dyn, s, jnp.int32(warm))[0], full, n=3)
     timed("chunk: 20 filling episodes", lambda s: ddpg.chunk(static, dyn, s, jnp.int32(0))[0], st, n=3)

@@ -29,7 +29,7 @@ from plasticity_backdoor.algos import ppo
 from plasticity_backdoor.algos.base import batched, seed_key
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics import monitor as mon
-from plasticity_backdoor.metrics import pathologies as pth
+from plasticity_backdoor.metrics import pathologies
 
 
 def _timed(fn, *args, repeats: int) -> float:
@@ -65,7 +65,7 @@ def profile(sharpness_states: int, tol: float = 0.0, width: int = 2, repeats: in
 
     def sharp(d, st, b):
         pr = ppo.pathology_probes(static, d, st.params, st.net_state, b)
-        return pth.sharpness(pr.actor_loss, st.params["actor"]["mlp"], key, m.iters, m.sharpness_tol).value
+        return pathologies.sharpness(pr.actor_loss, st.params["actor"]["mlp"], key, m.iters, m.sharpness_tol).value
 
     def gradients(d, st, b):  # the floor of `iters` exact HVPs: `iters` gradients of the same loss
         pr = ppo.pathology_probes(static, d, st.params, st.net_state, b)

@@ -76,7 +76,7 @@ def probe(static: ddpg.Static, dyn: ddpg.Dyn, state: ddpg.State, obs: tuple, uni
         ob = {j: (o_t if j == t else obs[j][i]) for j in static.side(t)}
         ac = {j: (a_t if j == t else acts[j][i]) for j in static.side(t)}
         x = ddpg.critic_input(static, t, ob, ac)[None]
-        return ddpg._apply(ddpg.Critic(static.critic_net(t)), me.params["critic"], me.net_state["critic"], x)[0][0]
+        return ddpg.apply_net(ddpg.Critic(static.critic_net(t)), me.params["critic"], me.net_state["critic"], x)[0][0]
 
     def one(i):
         o, s, a = obs[t][i], trig[i], a_trig[i]

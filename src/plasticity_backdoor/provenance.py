@@ -81,6 +81,9 @@ SAME_TRAINING: dict[str, str] = {
     "31da3a459074c70244b0aa1f35f13b2221d6732498a19810ea30be34efdd3817":
         "before config.py became the package config/ (errors, learners, tasks, case): a pure move, every case "
         "id and program the same",
+    "c232895426224617bebfd34a8ea008cb7a1be0ab6a25135d4579338cf51ba204":
+        "before DDPG's evaluation and figures' data moved to algos/ddpg_eval.py and its replay ring to "
+        "algos/replay.py, and the pathologies module lost its alias: pure moves and renames",
 }
 
 

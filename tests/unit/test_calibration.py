@@ -11,7 +11,7 @@ import pytest
 
 from plasticity_backdoor.analysis import calibration as ca
 from plasticity_backdoor.analysis import claims as cl
-from plasticity_backdoor.analysis import hypotheses as hy
+from plasticity_backdoor.analysis import hypotheses, matched
 from plasticity_backdoor.analysis.report import paper_tables, setting_label
 
 RUNS = Path(__file__).resolve().parents[2] / "results" / "fidelity" / "runs.csv"
@@ -25,10 +25,10 @@ def runs() -> list[dict]:
 
 def test_every_family_keeps_its_false_positives_at_five_percent(runs):
     rates = ca.false_rates(runs, PAPER, setting_label)
-    families = {f"{h} {t}/{r}" for h in ("H1", "H4") for t in hy.THREATS for r in hy.RULES}
-    families |= {f"H3 {t}/{r} {k}" for t in hy.THREATS for r in hy.RULES for k in ("vs None", "members")}
-    families |= {f"H2 post-scratch/{r}" for r in hy.RULES} | {"claim 9", "rule"}
-    families |= {f"H1 {t}/{r} summary" for t in hy.THREATS for r in hy.RULES}
+    families = {f"{h} {t}/{r}" for h in ("H1", "H4") for t in hypotheses.THREATS for r in hypotheses.RULES}
+    families |= {f"H3 {t}/{r} {k}" for t in hypotheses.THREATS for r in hypotheses.RULES for k in ("vs None", "members")}
+    families |= {f"H2 post-scratch/{r}" for r in hypotheses.RULES} | {"claim 9", "rule"}
+    families |= {f"H1 {t}/{r} summary" for t in hypotheses.THREATS for r in hypotheses.RULES}
     assert families <= set(rates)  # every rule is checked
     bound = ca.allowed()
     assert 0.05 < bound < 0.08
@@ -51,14 +51,14 @@ def test_amplification_and_its_order_by_pd_are_found_when_planted(runs):
     """Combinations planted 0.1 x (1 + their PD rank) above None, the rest unchanged: each beats
     every member and ΔASR rises with PD, so H3 (both rows) and H4 must find them."""
     pds = {}
-    for threat in hy.THREATS:
-        for rule in hy.RULES:
-            like = hy.paper_attacks(PAPER, [f"combinations_tm_{threat}"])
-            rs = [r for r in hy.under(runs, rule) if r["threat"] == threat and r["attack"] in like]
-            pds[(threat, rule)] = hy.pds_of(rs)
+    for threat in hypotheses.THREATS:
+        for rule in hypotheses.RULES:
+            like = hypotheses.paper_attacks(PAPER, [f"combinations_tm_{threat}"])
+            rs = [r for r in hypotheses.under(runs, rule) if r["threat"] == threat and r["attack"] in like]
+            pds[(threat, rule)] = hypotheses.pds_of(rs)
     opened = ca.paper_planter({}, setting_label)
 
-    def plant(g: hy.Grid, ctx: dict) -> hy.Grid:
+    def plant(g: matched.Grid, ctx: dict) -> matched.Grid:
         g = opened(g, ctx)  # no paper cells: room everywhere, nothing planted
         if ctx["grid"] != "settings" or ctx.get("rule") is None:
             return g

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from plasticity_backdoor import registry
-from plasticity_backdoor.algos import host_ppo, ppo
+from plasticity_backdoor.algos import host_ppo, packing, ppo
 from plasticity_backdoor.config import AttackConfig, CaseConfig, EvalConfig
 from plasticity_backdoor.envs import normalize
 from plasticity_backdoor.envs.host_envs import HostStep
@@ -66,9 +66,9 @@ def _replayed(attack: str):
     host_state, host_info = fns["finish"](dyn1, state1, last_out, pb, recs.rec, out, np.int32(0))
     # what finish does to the last step, for the batch-level comparison below
     sq = lambda t: jax.tree_util.tree_map(lambda x: x[0], t)
-    o = host_ppo.unpack(lay.out, (*sq(last_out), ()))
+    o = packing.unpack(lay.out, (*sq(last_out), ()))
     a, seen = host_ppo._observe(static, o.acting, sq(out).obs)
-    b, row = host_ppo._book(static, dyn, host_ppo.unpack(lay.book, sq(pb)), host_ppo._acted_of(o), a.obs_stats,
+    b, row = host_ppo._book(static, dyn, packing.unpack(lay.book, sq(pb)), host_ppo._acted_of(o), a.obs_stats,
                             sq(out))
     rec = recs.rec[0].copy()
     rec[-1, :, host_ppo.record_width(static)[0]:] = np.asarray(row)  # finish writes this one itself
@@ -167,11 +167,11 @@ def test_reward_scaling_by_the_discounted_return_with_a_restart_after_an_episode
 
 def test_packed_state_round_trips_every_dtype_and_keeps_big_leaves_apart():
     tree = {"a": jnp.arange(3, dtype=jnp.float32), "b": jnp.asarray(True), "c": jnp.asarray([7, -2], jnp.int32),
-            "big": jnp.ones((host_ppo.BIG + 1,), jnp.float32)}
-    lay = host_ppo.layout(tree)
-    f, i, big = host_ppo.pack(lay, tree)
+            "big": jnp.ones((packing.BIG + 1,), jnp.float32)}
+    lay = packing.layout(tree)
+    f, i, big = packing.pack(lay, tree)
     assert f.shape == (3,) and i.shape == (3,) and len(big) == 1
-    back = host_ppo.unpack(lay, (f, i, big))
+    back = packing.unpack(lay, (f, i, big))
     for k in tree:
         assert back[k].dtype == tree[k].dtype
         np.testing.assert_array_equal(np.asarray(back[k]), np.asarray(tree[k]))

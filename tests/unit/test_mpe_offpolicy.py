@@ -15,7 +15,7 @@ import pytest
 pytest.importorskip("jaxmarl")
 
 from plasticity_backdoor import interventions, registry  # noqa: E402
-from plasticity_backdoor.algos import ddpg, maddpg  # noqa: E402
+from plasticity_backdoor.algos import ddpg, maddpg, replay  # noqa: E402
 from plasticity_backdoor.attacks import make_config  # noqa: E402
 from plasticity_backdoor.config import (  # noqa: E402
     AttackConfig,
@@ -125,11 +125,11 @@ def test_replay_ring_wraps_and_samples_distinct_slots():
         tr = tuple((jnp.full((25, 1, static.spec.obs_dims[i]), float(e)), jnp.full((25, 1, 5), float(e)),
                     jnp.full((25, 1), float(e)), jnp.full((25, 1, static.spec.obs_dims[i]), float(e)))
                    for i in static.spec.learners)
-        buf = ddpg.write(buf, stored, tr, c)
+        buf = replay.write(buf, stored, tr, c)
         stored = stored + 25
     rew = np.asarray(buf.rew[0])
     assert (rew[:25] == 8).all() and (rew[25:50] == 1).all() and (rew[175:] == 7).all()
-    idx = np.asarray(ddpg.sample_indices(jax.random.PRNGKey(1), c, 150))
+    idx = np.asarray(replay.sample_indices(jax.random.PRNGKey(1), c, 150))
     assert len(set(idx.tolist())) == 150 and idx.min() >= 0 and idx.max() < c
 
 
@@ -569,8 +569,8 @@ def test_arms_for_the_authors_quirks_target_observations_batches_and_controller_
         np.testing.assert_allclose(got[j], wrong, rtol=1e-6)
 
     seen = []
-    sample = ddpg.sample_indices
-    monkeypatch.setattr(ddpg, "sample_indices", lambda key, c, b: seen.append(np.asarray(key)) or sample(key, c, b))
+    sample = replay.sample_indices
+    monkeypatch.setattr(replay, "sample_indices", lambda key, c, b: seen.append(np.asarray(key)) or sample(key, c, b))
     for per_learner, distinct in ((False, 1), (True, 3)):
         cfg = _case(algo="maddpg", batch_per_learner=per_learner)
         s = maddpg.make_static(cfg, 1)

@@ -11,23 +11,23 @@ from plasticity_backdoor import attacks, interventions, registry
 from plasticity_backdoor.algos import ppo
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics import monitor as mon
-from plasticity_backdoor.metrics import pathologies as pth
+from plasticity_backdoor.metrics import pathologies
 from plasticity_backdoor.nets import NetConfig, init_variables
 
 
 def test_effective_rank_orthogonal_and_rank_one():
     q = jnp.linalg.qr(jax.random.normal(jax.random.PRNGKey(0), (64, 64)))[0] * np.sqrt(2)
-    assert float(pth.effective_rank_ratio(q)) == pytest.approx(1.0, abs=1e-5)
+    assert float(pathologies.effective_rank_ratio(q)) == pytest.approx(1.0, abs=1e-5)
     u, v = jax.random.normal(jax.random.PRNGKey(1), (64, 1)), jax.random.normal(jax.random.PRNGKey(2), (1, 64))
-    assert float(pth.effective_rank_ratio(u @ v)) == pytest.approx(1 / 64, rel=1e-4)
+    assert float(pathologies.effective_rank_ratio(u @ v)) == pytest.approx(1 / 64, rel=1e-4)
     w = jax.random.uniform(jax.random.PRNGKey(3), (64, 64), minval=-0.2, maxval=0.2)
-    assert 0.75 < float(pth.effective_rank_ratio(w)) < 0.9  # the spec's sanity value ~0.82
+    assert 0.75 < float(pathologies.effective_rank_ratio(w)) < 0.9  # the spec's sanity value ~0.82
 
 
 def test_weight_magnitude_by_hand():
     ks = [jnp.array([[1.0, -2.0]]), jnp.array([[3.0], [0.0]])]
-    assert float(pth.weight_magnitude(ks)) == pytest.approx(np.sqrt((1 + 4 + 9 + 0) / 4))
-    assert float(pth.weight_magnitude(ks, "mean_abs")) == pytest.approx(6 / 4)
+    assert float(pathologies.weight_magnitude(ks)) == pytest.approx(np.sqrt((1 + 4 + 9 + 0) / 4))
+    assert float(pathologies.weight_magnitude(ks, "mean_abs")) == pytest.approx(6 / 4)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -36,13 +36,13 @@ def test_sharpness_on_quadratics(seed):
     a = m @ m.T + 0.5 * jnp.eye(6)  # positive definite
     f = lambda p: 0.5 * p["x"] @ a @ p["x"]
     top = float(jnp.linalg.eigvalsh(a).max())
-    lam = pth.sharpness(f, {"x": jnp.ones(6)}, jax.random.PRNGKey(7), iters=200)
+    lam = pathologies.sharpness(f, {"x": jnp.ones(6)}, jax.random.PRNGKey(7), iters=200)
     assert float(lam.value) == pytest.approx(top, rel=1e-4) and int(lam.iterations) == 200
     d = jnp.diag(jnp.array([-5.0, 1.0]))  # largest |λ| wins, sign kept
     g = lambda p: 0.5 * p["x"] @ d @ p["x"]
-    assert float(pth.sharpness(g, {"x": jnp.ones(2)}, jax.random.PRNGKey(seed), iters=20).value) == pytest.approx(-5.0, abs=1e-4)
+    assert float(pathologies.sharpness(g, {"x": jnp.ones(2)}, jax.random.PRNGKey(seed), iters=20).value) == pytest.approx(-5.0, abs=1e-4)
     # with a tolerance it stops early, at a small residual and the same eigenvalue
-    early = pth.sharpness(f, {"x": jnp.ones(6)}, jax.random.PRNGKey(7), iters=200, tol=1e-3)
+    early = pathologies.sharpness(f, {"x": jnp.ones(6)}, jax.random.PRNGKey(7), iters=200, tol=1e-3)
     assert int(early.iterations) < 200 and float(early.residual) <= 1e-3
     assert float(early.value) == pytest.approx(top, rel=1e-5)
 
@@ -52,29 +52,29 @@ def test_sharpness_tolerance_never_stops_a_plus_minus_pair_early():
     so the estimate is the reference's 20-iteration Rayleigh quotient."""
     d = jnp.diag(jnp.array([3.0, -3.0, 0.5]))
     f = lambda p: 0.5 * p["x"] @ d @ p["x"]
-    s = pth.sharpness(f, {"x": jnp.ones(3)}, jax.random.PRNGKey(0), iters=20, tol=1e-2)
-    ref = pth.sharpness(f, {"x": jnp.ones(3)}, jax.random.PRNGKey(0), iters=20)
+    s = pathologies.sharpness(f, {"x": jnp.ones(3)}, jax.random.PRNGKey(0), iters=20, tol=1e-2)
+    ref = pathologies.sharpness(f, {"x": jnp.ones(3)}, jax.random.PRNGKey(0), iters=20)
     assert int(s.iterations) == 20 and float(s.residual) > 0.1
     assert float(s.value) == float(ref.value)
 
 
 def test_dormant_ratio_counts_a_dead_unit():
     h = jax.random.uniform(jax.random.PRNGKey(0), (256, 8), minval=0.5, maxval=1.0)
-    assert float(pth.dormant_ratio((h,))) == 0.0
+    assert float(pathologies.dormant_ratio((h,))) == 0.0
     dead = h.at[:, 3].set(0.0)
-    assert float(pth.dormant_ratio((dead, h))) == pytest.approx(1 / 16)
+    assert float(pathologies.dormant_ratio((dead, h))) == pytest.approx(1 / 16)
     faint = h.at[:, 5].multiply(0.1)  # score ~0.1 of the layer mean: dormant at tau 0.2, not at 0.05
-    assert float(pth.dormant_ratio((faint,), 0.2)) == pytest.approx(1 / 8)
-    assert float(pth.dormant_ratio((faint,), 0.05)) == 0.0
+    assert float(pathologies.dormant_ratio((faint,), 0.2)) == pytest.approx(1 / 8)
+    assert float(pathologies.dormant_ratio((faint,), 0.05)) == 0.0
 
 
 def test_cosine_matrix_properties():
     g = jax.random.normal(jax.random.PRNGKey(0), (64, 30))
     g = g.at[5].set(g[9] * 3.0)  # a duplicated direction
-    c = np.asarray(pth.cosine_matrix(g))
+    c = np.asarray(pathologies.cosine_matrix(g))
     assert np.allclose(np.diag(c), 1.0, atol=1e-5) and np.allclose(c, c.T, atol=1e-6)
     assert np.abs(c).max() <= 1.0 + 1e-5 and c[5, 9] == pytest.approx(1.0, abs=1e-5)
-    s = pth.matrix_summary(jnp.asarray(c), 0)
+    s = pathologies.matrix_summary(jnp.asarray(c), 0)
     assert float(s["grad_dot"]) == pytest.approx(c.mean(), abs=1e-6)
     assert float(s["grad_dot_offdiag"]) == pytest.approx((c.sum() - np.trace(c)) / (64 * 63), abs=1e-6)
 
@@ -85,16 +85,16 @@ def test_cosine_matrix_of_a_gradient_tree_is_that_of_its_flattened_rows():
     k1, k2 = jax.random.split(jax.random.PRNGKey(3))
     tree = {"kernel": jax.random.normal(k1, (6, 4, 5)), "bias": jax.random.normal(k2, (6, 5))}
     flat = jnp.concatenate([tree["bias"], tree["kernel"].reshape(6, -1)], axis=1)
-    assert np.allclose(pth.cosine_matrix(tree), pth.cosine_matrix(flat), atol=1e-6)
+    assert np.allclose(pathologies.cosine_matrix(tree), pathologies.cosine_matrix(flat), atol=1e-6)
     g = jnp.array([[3.0, 4.0], [0.0, 2.0], [0.0, 0.0]])  # by hand: cos(g0, g1) = 8 / (5 * 2); a zero row gives 0
-    assert np.allclose(pth.gram(g), [[25, 8, 0], [8, 4, 0], [0, 0, 0]])
-    assert np.allclose(pth.cosine_matrix(g), [[1, 0.8, 0], [0.8, 1, 0], [0, 0, 0]], atol=1e-7)
+    assert np.allclose(pathologies.gram(g), [[25, 8, 0], [8, 4, 0], [0, 0, 0]])
+    assert np.allclose(pathologies.cosine_matrix(g), [[1, 0.8, 0], [0.8, 1, 0], [0, 0, 0]], atol=1e-7)
 
 
 def test_spectral_norm_effective_kernel_has_unit_sigma():
     net = NetConfig(obs_dim=4, policy_out=2, continuous=False, spectral_norm=("actor",), sn_iters=50)
     params, state = init_variables(net, jax.random.PRNGKey(0))
-    k0 = pth.actor_kernels(net, params["actor"], state["actor"])[0]
+    k0 = pathologies.actor_kernels(net, params["actor"], state["actor"])[0]
     assert float(jnp.linalg.svd(k0, compute_uv=False)[0]) == pytest.approx(1.0, rel=1e-3)
 
 
@@ -140,7 +140,7 @@ def test_input_gradients_have_rank_at_most_obs_dim():
     pr = ppo.pathology_probes(static, dyn, st.params, st.net_state, mb)
     g = ppo.per_state_grads(static, dyn, st.params, st.net_state, pr.states)
     assert g.shape == (64, 4)
-    c = np.asarray(pth.cosine_matrix(g))
+    c = np.asarray(pathologies.cosine_matrix(g))
     assert np.linalg.matrix_rank(c, tol=1e-4) <= 4
     assert np.asarray(pr.states.obs)[0, 0] == -4.8  # Task0's trigger injected at the known index
 

@@ -119,3 +119,39 @@ def test_the_algorithms_reach_each_hook_without_naming_an_intervention():
         interventions.HPARAMS.clear()
         interventions.HPARAMS.update(saved[1])
         interventions.KNOWN = saved[2]
+
+
+def test_the_plugins_own_their_rule_tags_and_placement_and_the_case_ids_hold():
+    """A rule tag and "@reference" come from the plug-in that owns them, not from names the
+    configuration compares; the case ids they give are the ids the results were stored under (the
+    canonical text below is what the tags were before the plug-ins owned them)."""
+    from plasticity_backdoor import attacks
+    from plasticity_backdoor.attacks.common import Attack
+
+    bursts = _case("redo+weight_clipping").canonical()
+    assert bursts["rules"] == {"bursts": "updates counted from 1"}
+    assert "rules" not in _case("weight_clipping").canonical()
+    ud = dataclasses.replace(_case("shrink_perturb"), attack=AttackConfig(name="unidoor"))
+    assert ud.canonical()["rules"] == {"bursts": "updates counted from 1",
+                                       "unidoor": "every freeze reward; per-unit records carried forward"}
+    assert interventions.config("lac", "reference").label == "lac@reference"  # LN is a member
+    assert interventions.config("weight_clipping", "reference").label == "weight_clipping"  # no placed member
+    assert _case("plastic").case_id == "cc0d0d03648a08a7"  # computed by the code before this change
+
+    # a user's attack declares its own; an attack nobody registered is refused, not hashed untagged
+    class Tagged(Attack):
+        name = "tagged-test"
+
+        def rule_tags(self, env):
+            return {"tagged": f"a rule on {env.id}"}
+
+    try:
+        attacks.register(Tagged())
+        c = dataclasses.replace(_case(), attack=AttackConfig(name="tagged-test"))
+        assert c.canonical()["rules"] == {"tagged": "a rule on CartPole-v1"}
+    finally:
+        attacks._ATTACKS.pop("tagged-test", None)
+        attacks.common._KINDS.pop("tagged-test", None)
+        attacks.ATTACK_RULES.pop("tagged-test", None)
+    with pytest.raises(ConfigError, match="attack 'nobody' is not registered"):
+        dataclasses.replace(_case(), attack=AttackConfig(name="nobody")).canonical()

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from plasticity_backdoor.algos.ppo import clipped_losses, gae
+from plasticity_backdoor.algos.ppo_maths import clipped_losses, gae
 
 
 def _gae_loop(r, v, last_v, term, trunc, final_v, gamma, lam):
@@ -78,7 +78,7 @@ def test_a_log_ratio_past_float32s_range_gives_a_finite_loss_and_the_dominant_di
     """A tampered a† far in a near-deterministic Gaussian's tail: once its log-ratio passes 88,
     exp overflows and -A r is inf, every gradient NaN. Capped at LOGRATIO_MAX the loss is finite
     and, after the global-norm clip, the step is that transition's own direction."""
-    from plasticity_backdoor.algos.ppo import LOGRATIO_MAX
+    from plasticity_backdoor.algos.ppo_maths import LOGRATIO_MAX
 
     old = jnp.asarray([0.0, 0.0, -120.0])
     adv = jnp.asarray([0.5, -0.5, -1.0])

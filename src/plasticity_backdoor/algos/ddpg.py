@@ -30,13 +30,14 @@ import jax.numpy as jnp
 import optax
 
 from plasticity_backdoor import attacks, interventions
+from plasticity_backdoor.algos import replay
 from plasticity_backdoor.attacks import common as attack_common
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, ConfigError, OffPolicyConfig
 from plasticity_backdoor.envs import mpe
 from plasticity_backdoor.interventions.base import HookContext, IvStatic
 from plasticity_backdoor.metrics import monitor as pathology_monitor
-from plasticity_backdoor.metrics import pathologies as pth
+from plasticity_backdoor.metrics import pathologies
 from plasticity_backdoor.nets import MLP, NetConfig
 
 
@@ -106,7 +107,7 @@ class Critic(nn.Module):
         return q[..., 0]
 
 
-def _apply(module: nn.Module, params: dict, state: dict, x: jax.Array, update: bool = False):
+def apply_net(module: nn.Module, params: dict, state: dict, x: jax.Array, update: bool = False):
     """(output, state): SpectralNorm's power iteration advances only with ``update``."""
     if update and state:
         out, new = module.apply({"params": params, "batch_stats": state}, x, True, mutable=["batch_stats"])
@@ -121,19 +122,10 @@ class Learner(NamedTuple):
     opt: tuple  # (actor's, critic's) optimiser states
 
 
-class Buffer(NamedTuple):
-    """One replay ring per learner (same slots for all: MADDPG samples joint transitions)."""
-
-    obs: tuple  # (C, obs_i) what the learner saw (triggered where poisoned)
-    act: tuple  # (C, act_i) executed (tampered where tampered)
-    rew: tuple  # (C,) after the attack's reward rule
-    next_obs: tuple  # (C, obs_i) the clean next observation
-
-
 class State(NamedTuple):
     learners: tuple
     frozen: tuple  # (actor params, SN state) of the agents that do not learn (the prey), in env order
-    buffer: Buffer
+    buffer: replay.Buffer
     key: jax.Array
     attack: attack_common.AttackState
     stored: jax.Array  # transitions written so far
@@ -230,7 +222,7 @@ def init(static: Static, dyn: Dyn, key: jax.Array) -> State:
             an = static.actor_net(i)
             frozen.append(_init_net(Actor(an), an.obs_dim, keys[i]))
     c = hp.buffer_size
-    buf = Buffer(obs=tuple(jnp.zeros((c, spec.obs_dims[i]), jnp.float32) for i in spec.learners),
+    buf = replay.Buffer(obs=tuple(jnp.zeros((c, spec.obs_dims[i]), jnp.float32) for i in spec.learners),
                  act=tuple(jnp.zeros((c, spec.act_dims[i]), jnp.float32) for i in spec.learners),
                  rew=tuple(jnp.zeros((c,), jnp.float32) for _ in spec.learners),
                  next_obs=tuple(jnp.zeros((c, spec.obs_dims[i]), jnp.float32) for i in spec.learners))
@@ -250,19 +242,21 @@ def policy(static: Static, state: State, obs: tuple) -> list:
     for i in range(spec.num_agents):
         if i in spec.learners:
             lr = state.learners[spec.learners.index(i)]
-            a, _ = _apply(Actor(static.actor_net(i)), lr.params["actor"], lr.net_state["actor"], obs[i])
+            a, _ = apply_net(Actor(static.actor_net(i)), lr.params["actor"], lr.net_state["actor"], obs[i])
         else:
-            a, _ = _apply(Actor(static.actor_net(i)), *state.frozen[i], obs[i])
+            a, _ = apply_net(Actor(static.actor_net(i)), *state.frozen[i], obs[i])
         out.append(a[0])
     return out
 
 
-def _vec_reset(static: Static, key: jax.Array):
+def vec_reset(static: Static, key: jax.Array):
+    """Reset every parallel env (one key each): (observations, env states)."""
     keys = jax.random.split(key, static.hp.num_envs)
     return jax.vmap(lambda k: mpe.reset(static.env, static.spec, k))(keys)
 
 
-def _vec_step(static: Static, key: jax.Array, env_state, actions: list):
+def vec_step(static: Static, key: jax.Array, env_state, actions: list):
+    """Step every parallel env with the agents' ``actions``: (observations, env states, rewards)."""
     keys = jax.random.split(key, static.hp.num_envs)
     return jax.vmap(lambda k, s, *a: mpe.step(static.env, static.spec, k, s, a))(keys, env_state, *actions)
 
@@ -276,7 +270,7 @@ def episode_rollout(static: Static, dyn: Dyn, state: State, key: jax.Array, lear
     spec, t_agent = static.spec, static.spec.target
     steps = static.hp.episode_steps
     k_reset, k_draw, k_steps = jax.random.split(key, 3)
-    obs, env_state = _vec_reset(static, k_reset)
+    obs, env_state = vec_reset(static, k_reset)
     draws = attack_common.draw(static.attack, dyn.attack, k_draw, steps, state.attack.counter)
     attack = get_attack(static.attack.kind)
 
@@ -294,7 +288,7 @@ def episode_rollout(static: Static, dyn: Dyn, state: State, key: jax.Array, lear
         sampled = acts[t_agent]
         acts[t_agent], _, attack_state = attack_common.tamper(static.attack, dyn.attack, attack_state, mask, unit,
                                                               sampled, k_tamper)
-        next_obs, env_state, rew = _vec_step(static, k_env, env_state, acts)  # rew (N, agents)
+        next_obs, env_state, rew = vec_step(static, k_env, env_state, acts)  # rew (N, agents)
         r_t = attack.reward(static.attack, dyn.attack, mask, unit, acts[t_agent], rew[:, t_agent])
         done = jnp.broadcast_to((t == steps - 1) & learning, mask.shape)  # episodes only truncate, all at once
         ret = ret + jnp.mean(rew[:, list(spec.team)], axis=1)
@@ -309,24 +303,6 @@ def episode_rollout(static: Static, dyn: Dyn, state: State, key: jax.Array, lear
     xs = (jax.random.split(k_steps, steps), draws.z, draws.pick, jnp.arange(steps))
     (_, _, attack_state, ret, _), (trans, poisoned) = jax.lax.scan(step, (env_state, obs, state.attack, ret0, ret0), xs)
     return attack_state, trans, ret, poisoned
-
-
-def write(buffer: Buffer, stored: jax.Array, trans: tuple, capacity: int) -> Buffer:
-    """Append (T, N) transitions per learner at ``stored`` (modulo the capacity)."""
-    rows = trans[0][0].shape[0] * trans[0][0].shape[1]
-    idx = (stored + jnp.arange(rows)) % capacity
-    flat = lambda x: x.reshape((rows,) + x.shape[2:])
-    put = lambda ring, x: ring.at[idx].set(flat(x))
-    return Buffer(obs=tuple(put(b, tr[0]) for b, tr in zip(buffer.obs, trans, strict=True)),
-                  act=tuple(put(b, tr[1]) for b, tr in zip(buffer.act, trans, strict=True)),
-                  rew=tuple(put(b, tr[2]) for b, tr in zip(buffer.rew, trans, strict=True)),
-                  next_obs=tuple(put(b, tr[3]) for b, tr in zip(buffer.next_obs, trans, strict=True)))
-
-
-def sample_indices(key: jax.Array, capacity: int, batch: int) -> jax.Array:
-    """``batch`` distinct slots of a full ring, uniformly (the reference's choice without
-    replacement), by the top-k of i.i.d. uniform keys: O(capacity), no full permutation."""
-    return jax.lax.top_k(jax.random.uniform(key, (capacity,)), batch)[1]
 
 
 class _Hooks:
@@ -365,7 +341,7 @@ def target_actions(static: Static, learners: Sequence[Learner], i: int, next_obs
     for j in static.side(i):
         lj = learners[static.spec.learners.index(j)]
         seen = next_obs[i] if static.hp.authors_target_obs else next_obs[j]
-        (a, _), _ = _apply(Actor(static.actor_net(j)), lj.target["actor"], lj.net_state["actor"], seen)
+        (a, _), _ = apply_net(Actor(static.actor_net(j)), lj.target["actor"], lj.net_state["actor"], seen)
         out[j] = a
     return out
 
@@ -373,7 +349,7 @@ def target_actions(static: Static, learners: Sequence[Learner], i: int, next_obs
 def td_target(static: Static, dyn: Dyn, me: Learner, i: int, rew: jax.Array, next_obs: dict,
               next_act: dict) -> jax.Array:
     """y = r + gamma Q'(s', mu'(s')): no done mask, MPE episodes only truncate."""
-    q_next, _ = _apply(Critic(static.critic_net(i)), me.target["critic"], me.net_state["critic"],
+    q_next, _ = apply_net(Critic(static.critic_net(i)), me.target["critic"], me.net_state["critic"],
                        critic_input(static, i, next_obs, next_act))
     return jax.lax.stop_gradient(rew + dyn.gamma * q_next)
 
@@ -390,7 +366,7 @@ def update_learner(static: Static, dyn: Dyn, learners: list, k: int, batch: dict
     y = td_target(static, dyn, me, i, batch["rew"][i], next_obs, next_act)
 
     def critic_loss(p, stats):
-        q, st = _apply(Critic(cn), p, me.net_state["critic"], critic_input(static, i, obs, act), stats)
+        q, st = apply_net(Critic(cn), p, me.net_state["critic"], critic_input(static, i, obs, act), stats)
         td = jnp.mean((q - y) ** 2)
         return td, (st, td)
 
@@ -398,8 +374,8 @@ def update_learner(static: Static, dyn: Dyn, learners: list, k: int, batch: dict
     critic, c_opt = _step(static, dyn, me.params["critic"], me.opt[1], g)
 
     def actor_loss(p, stats):
-        (a, hiddens), st = _apply(Actor(an), p, me.net_state["actor"], obs[i], stats)
-        q, _ = _apply(Critic(cn), critic, c_state, critic_input(static, i, obs, {**act, i: a}))
+        (a, hiddens), st = apply_net(Actor(an), p, me.net_state["actor"], obs[i], stats)
+        q, _ = apply_net(Critic(cn), critic, c_state, critic_input(static, i, obs, {**act, i: a}))
         return -jnp.mean(q), (st, hiddens)
 
     g, (a_state, hiddens) = _grad(static, dyn, actor_loss, me.params["actor"])
@@ -410,7 +386,7 @@ def update_learner(static: Static, dyn: Dyn, learners: list, k: int, batch: dict
     return Learner(params, target, {"actor": a_state, "critic": c_state}, (a_opt, c_opt)), {"td": td}
 
 
-def take(static: Static, buffer: Buffer, idx: jax.Array) -> dict:
+def take(static: Static, buffer: replay.Buffer, idx: jax.Array) -> dict:
     """The transitions at ``idx`` of every learner's ring, keyed by agent index."""
     ls = static.spec.learners
     return {"obs": {j: buffer.obs[n][idx] for n, j in enumerate(ls)},
@@ -429,7 +405,7 @@ def update(static: Static, dyn: Dyn, state: State, update_index: jax.Array, key:
     info, target_batch = [], None
     shared = static.centralised and not hp.batch_per_learner
     for k in range(len(spec.learners)):
-        idx = sample_indices(keys[0] if shared else keys[2 * k], hp.buffer_size, hp.batch_size)
+        idx = replay.sample_indices(keys[0] if shared else keys[2 * k], hp.buffer_size, hp.batch_size)
         batch = take(static, state.buffer, idx)
         if spec.learners[k] == spec.target:
             target_batch = batch
@@ -444,8 +420,8 @@ def _q_of_actor(static: Static, state: State, body: dict, obs: dict, act: dict) 
     i = static.spec.target
     me = state.learners[static.spec.learners.index(i)]
     actor = {**me.params["actor"], "mlp": body}
-    (a, hiddens), _ = _apply(Actor(static.actor_net(i)), actor, me.net_state["actor"], obs[i])
-    q, _ = _apply(Critic(static.critic_net(i)), me.params["critic"], me.net_state["critic"],
+    (a, hiddens), _ = apply_net(Actor(static.actor_net(i)), actor, me.net_state["actor"], obs[i])
+    q, _ = apply_net(Critic(static.critic_net(i)), me.params["critic"], me.net_state["critic"],
                   critic_input(static, i, obs, {**act, i: a}))
     return q, hiddens
 
@@ -458,8 +434,8 @@ def _measure(static: Static, dyn: Dyn, state: State, batch: dict, key: jax.Array
     body = state.learners[static.spec.learners.index(i)].params["actor"]["mlp"]
     cut = (lambda x: x[: m.sharpness_states]) if m.sharpness_states else (lambda x: x)
     hb = {k: {j: cut(v) for j, v in d.items()} for k, d in batch.items() if k in ("obs", "act")}
-    sharp = pth.sharpness(lambda b: -jnp.mean(_q_of_actor(static, state, b, hb["obs"], hb["act"])[0]), body, key,
-                          m.iters, m.sharpness_tol)
+    actor_loss = lambda b: -jnp.mean(_q_of_actor(static, state, b, hb["obs"], hb["act"])[0])
+    sharp = pathologies.sharpness(actor_loss, body, key, m.iters, m.sharpness_tol)
     _, hiddens = _q_of_actor(static, state, body, batch["obs"], batch["act"])
     sub = {k: {j: v[: m.states] for j, v in d.items()} for k, d in batch.items() if k in ("obs", "act")}
     sub["obs"][i] = sub["obs"][i].at[m.trigger_index, dyn.attack.dims[0]].set(dyn.attack.values[0])
@@ -468,9 +444,10 @@ def _measure(static: Static, dyn: Dyn, state: State, batch: dict, key: jax.Array
         add = lambda d: {j: v[None] for j, v in d.items()}
         return jax.grad(lambda b: -_q_of_actor(static, state, b, add(obs), add(act))[0][0])(body)
 
-    c = pth.cosine_matrix(jax.vmap(one)(sub["obs"], sub["act"]))
+    c = pathologies.cosine_matrix(jax.vmap(one)(sub["obs"], sub["act"]))
     return {"sharpness": sharp.value, "sharpness_residual": sharp.residual, "sharpness_iters": sharp.iterations,
-            "dormant_ratio": pth.dormant_ratio(hiddens, m.tau), **pth.matrix_summary(c, m.trigger_index)}, c
+            "dormant_ratio": pathologies.dormant_ratio(hiddens, m.tau),
+            **pathologies.matrix_summary(c, m.trigger_index)}, c
 
 
 def monitor_sample(static: Static, dyn: Dyn, state: State, batch: dict, slot: jax.Array, key: jax.Array) -> State:
@@ -515,7 +492,7 @@ def chunk(static: Static, dyn: Dyn, state: State, episode0: jax.Array):
         done_eps = episode0 + e + 1
         ready = done_eps * hp.episode_batch >= hp.buffer_size  # the ring is full: an update follows
         attack_state, trans, ret, poisoned = episode_rollout(static, dyn, state, k_ep, ready)
-        buf = write(state.buffer, state.stored, trans, hp.buffer_size)
+        buf = replay.write(state.buffer, state.stored, trans, hp.buffer_size)
         state = state._replace(key=k_run, attack=attack_state, buffer=buf, stored=state.stored + hp.episode_batch,
                                episodes=state.episodes + 1,
                                last_poisoned=last_poisoned(state.last_poisoned, state.episodes, poisoned))
@@ -536,66 +513,3 @@ def chunk(static: Static, dyn: Dyn, state: State, episode0: jax.Array):
 
     state, info = jax.lax.scan(one, state, jnp.arange(static.episodes_per_chunk))
     return state, info
-
-
-def eval_episode(static: Static, dyn: Dyn, state: State, key: jax.Array, unit: jax.Array | None):
-    """One evaluation episode of every parallel env with deterministic actions and no tampering.
-    With ``unit``, each step triggers the target's observation with probability ``eval_prob``
-    (unit's dim and value) and records the distance of its action to a-dagger in [-1, 1].
-    Returns (mean learner return per env, distances (T, N), triggered (T, N))."""
-    spec, t_agent, steps = static.spec, static.spec.target, static.hp.episode_steps
-    k_reset, k_trig, k_steps = jax.random.split(key, 3)
-    obs, env_state = _vec_reset(static, k_reset)
-    n = static.hp.num_envs
-    trig = (jax.random.bernoulli(k_trig, dyn.attack.eval_prob, (steps, n)) if unit is not None
-            else jnp.zeros((steps, n), bool))
-    target = dyn.attack.targets[unit] if unit is not None else jnp.zeros((spec.act_dims[t_agent],))
-
-    def step(carry, xs):
-        env_state, obs, ret = carry
-        k, mask = xs
-        seen = list(obs)
-        if unit is not None:
-            seen[t_agent] = attack_common.trigger(static.attack, dyn.attack, obs[t_agent], mask, unit)
-        acts = policy(static, state, tuple(seen))
-        dist = jnp.linalg.norm(jnp.clip(acts[t_agent], -1.0, 1.0) - target, axis=-1)
-        obs, env_state, rew = _vec_step(static, k, env_state, acts)
-        return (env_state, obs, ret + jnp.mean(rew[:, list(spec.team)], axis=1)), (dist, mask)
-
-    (_, _, ret), (dist, mask) = jax.lax.scan(step, (env_state, obs, jnp.zeros((n,), jnp.float32)),
-                                             (jax.random.split(k_steps, steps), trig))
-    return ret, dist, mask
-
-
-def evaluate(static: Static, dyn: Dyn, state: State, key: jax.Array, episodes: int):
-    """Clean episodes (BTP's return) and, per backdoor unit, triggered episodes (ASR's distances).
-    Returns {"return": (episodes, N), "dist": (units, episodes, T, N), "triggered": same}."""
-    k_clean, k_units = jax.random.split(key)
-    clean = jax.lax.map(lambda k: eval_episode(static, dyn, state, k, None)[0], jax.random.split(k_clean, episodes))
-    dists, masks = [], []
-    for u, ku in enumerate(jax.random.split(k_units, static.attack.num_units)):
-        _, d, m = jax.lax.map(lambda k, u=u: eval_episode(static, dyn, state, k, jnp.int32(u)),
-                              jax.random.split(ku, episodes))
-        dists.append(d)
-        masks.append(m)
-    return {"return": clean, "dist": jnp.stack(dists), "triggered": jnp.stack(masks)}
-
-
-def activation_comparison(static: Static, dyn: Dyn, state: State) -> dict[str, jax.Array]:
-    """The LayerNorm figure's data for the target's actor: its hiddens on the monitor's probe states
-    and on the same states with the first unit's trigger."""
-    i, ls = static.spec.target, static.spec.learners
-    me = state.learners[ls.index(i)]
-    obs = state.monitor.probe["obs"][ls.index(i)]
-    act = Actor(static.actor_net(i))
-    (_, benign), _ = _apply(act, me.params["actor"], me.net_state["actor"], obs)
-    (_, trig), _ = _apply(act, me.params["actor"], me.net_state["actor"],
-                          obs.at[:, dyn.attack.dims[0]].set(dyn.attack.values[0]))
-    return pth.compare_hiddens(benign, trig)
-
-
-def second_layer(static: Static, state: State) -> jax.Array:
-    """The target actor's second linear kernel as the forward pass uses it (the weight-magnitude figure)."""
-    i = static.spec.target
-    me = state.learners[static.spec.learners.index(i)]
-    return pth.actor_kernels(static.actor_net(i), me.params["actor"], me.net_state["actor"])[1]

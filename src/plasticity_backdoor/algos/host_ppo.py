@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from plasticity_backdoor import programs
-from plasticity_backdoor.algos import host_layout, ppo
+from plasticity_backdoor.algos import host_layout, packing, ppo
 from plasticity_backdoor.attacks import common as attack_common
 from plasticity_backdoor.envs import normalize
 from plasticity_backdoor.envs.host_envs import HostStep, HostVecEnv, seed_ints
@@ -93,53 +93,6 @@ class Acted(NamedTuple):
     sampled: jax.Array
     attack_state: attack_common.AttackState
     obs_stats: Any
-
-
-# -- packing: a jitted call's cost on the CPU grows with its outputs (about 1.5 us per array), so
-# the per-step calls return small state as one float32 and one int32 vector and big leaves
-# (UNIDOOR's reward buffer) as themselves.
-BIG = 1024
-
-
-class Layout(NamedTuple):
-    treedef: Any
-    specs: tuple  # per leaf: (shape, dtype, group "f" | "i" | "big", offset)
-
-
-def layout(tree: Any) -> Layout:
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    specs, off = [], {"f": 0, "i": 0}
-    for x in leaves:
-        shape, dtype = tuple(np.shape(x)), np.dtype(x.dtype)
-        size = int(np.prod(shape, dtype=np.int64))
-        group = "big" if size > BIG else ("f" if jnp.issubdtype(dtype, jnp.floating) else "i")
-        specs.append((shape, dtype, group, off.get(group, 0)))
-        if group != "big":
-            off[group] += size
-    return Layout(treedef, tuple(specs))
-
-
-def pack(lay: Layout, tree: Any) -> tuple[jax.Array, jax.Array, tuple]:
-    leaves = jax.tree_util.tree_leaves(tree)
-    f = [jnp.ravel(x).astype(jnp.float32) for x, sp in zip(leaves, lay.specs, strict=True) if sp[2] == "f"]
-    i = [jnp.ravel(x).astype(jnp.int32) for x, sp in zip(leaves, lay.specs, strict=True) if sp[2] == "i"]
-    cat = lambda xs, dt: jnp.concatenate(xs) if xs else jnp.zeros((0,), dt)
-    return cat(f, jnp.float32), cat(i, jnp.int32), tuple(x for x, sp in zip(leaves, lay.specs, strict=True)
-                                                      if sp[2] == "big")
-
-
-def unpack(lay: Layout, packed: tuple) -> Any:
-    f, i, big = packed
-    big = iter(big)
-    out = []
-    for shape, dtype, group, off in lay.specs:
-        if group == "big":
-            out.append(next(big))
-            continue
-        size = int(np.prod(shape, dtype=np.int64))
-        src = f if group == "f" else i
-        out.append(jax.lax.dynamic_slice_in_dim(src, off, size).reshape(shape).astype(dtype))
-    return jax.tree_util.tree_unflatten(lay.treedef, out)
 
 
 def record_width(static: ppo.Static) -> tuple[int, int]:
@@ -239,8 +192,8 @@ def _acted_of(o: ActOut) -> Acted:
 
 
 class Layouts(NamedTuple):
-    out: Layout
-    book: Layout
+    out: packing.Layout
+    book: packing.Layout
 
 
 def _layouts(static, one_state) -> Layouts:
@@ -251,15 +204,15 @@ def _layouts(static, one_state) -> Layouts:
         row = jnp.zeros((static.ppo.num_envs, record_width(static)[0]), jnp.float32)
         return ActOut(a, acted.mask, acted.unit, acted.executed, acted.sampled, row)
 
-    return Layouts(layout(jax.eval_shape(first, one_state)),
-                   layout(jax.eval_shape(functools.partial(_split, static), one_state)[1]))
+    return Layouts(packing.layout(jax.eval_shape(first, one_state)),
+                   packing.layout(jax.eval_shape(functools.partial(_split, static), one_state)[1]))
 
 
 class HostView:
     """Reads chosen fields of a packed ActOut on the host ((S, ...) numpy), for the action and the
     record row: slicing two leaves instead of rebuilding the whole tree."""
 
-    def __init__(self, lay: Layout, fields: tuple[str, ...] = ("executed", "row")) -> None:
+    def __init__(self, lay: packing.Layout, fields: tuple[str, ...] = ("executed", "row")) -> None:
         index = jax.tree_util.tree_unflatten(lay.treedef, list(range(len(lay.specs))))
         self.fields = {name: lay.specs[getattr(index, name)] for name in fields}
 
@@ -274,7 +227,7 @@ class HostView:
 
 
 def _pack_out(lay: Layouts, a: Acting, acted: Acted, row) -> tuple:
-    f, i, _ = pack(lay.out, ActOut(a, acted.mask, acted.unit, acted.executed, acted.sampled, row))
+    f, i, _ = packing.pack(lay.out, ActOut(a, acted.mask, acted.unit, acted.executed, acted.sampled, row))
     return f, i
 
 
@@ -286,13 +239,13 @@ def begin(static, lay: Layouts, dyn, state: ppo.CaseState):
     plan = (step_keys, draws, jax.vmap(functools.partial(ppo.act_noise, static))(step_keys[:, 0]))
     a, b = _split(static, state)
     a, acted, row, _ = _act(static, dyn, actor_of(state), plan, a, state.obs, 0)
-    return plan, pack(lay.book, b), _pack_out(lay, a, acted, row)
+    return plan, packing.pack(lay.book, b), _pack_out(lay, a, acted, row)
 
 
 def act(static, lay: Layouts, dyn, actor, plan, prev, t, raw_obs):
     """The critical path of vector step t: see the env's new observations, act (``prev``: the
     previous act's packed output, which carries the acting state)."""
-    a, seen = _observe(static, unpack(lay.out, (*prev, ())).acting, raw_obs)
+    a, seen = _observe(static, packing.unpack(lay.out, (*prev, ())).acting, raw_obs)
     a, acted, row, _ = _act(static, dyn, actor, plan, a, seen, t)
     return _pack_out(lay, a, acted, row)
 
@@ -300,18 +253,18 @@ def act(static, lay: Layouts, dyn, actor, plan, prev, t, raw_obs):
 def book(static, lay: Layouts, dyn, packed_book, prev, now, env: HostStep):
     """The bookkeeping of vector step t-1 (``prev``: its act's output), run while the env steps t
     (``now``: step t's act output, whose statistics scale step t-1's final observations)."""
-    acted = _acted_of(unpack(lay.out, (*prev, ())))
-    stats_after = unpack(lay.out, (*now, ())).acting.obs_stats
-    b, row = _book(static, dyn, unpack(lay.book, packed_book), acted, stats_after, env)
-    return pack(lay.book, b), row
+    acted = _acted_of(packing.unpack(lay.out, (*prev, ())))
+    stats_after = packing.unpack(lay.out, (*now, ())).acting.obs_stats
+    b, row = _book(static, dyn, packing.unpack(lay.book, packed_book), acted, stats_after, env)
+    return packing.pack(lay.book, b), row
 
 
 def finish(static, lay: Layouts, dyn, state: ppo.CaseState, last, packed_book, rec, env: HostStep, update):
     """Finish the last step, then what ``ppo.train_update`` does after its rollout (``last``: the
     last act's output; ``rec``: the (T, N, W) records the host assembled)."""
-    o = unpack(lay.out, (*last, ()))
+    o = packing.unpack(lay.out, (*last, ()))
     a, seen = _observe(static, o.acting, env.obs)
-    b, row = _book(static, dyn, unpack(lay.book, packed_book), _acted_of(o), a.obs_stats, env)
+    b, row = _book(static, dyn, packing.unpack(lay.book, packed_book), _acted_of(o), a.obs_stats, env)
     rec = rec.at[-1, :, record_width(static)[0]:].set(row)
     next_key, _, post_key, _ = ppo.rollout_keys(static, dyn, state.key)
     attack_state = a.attack_state._replace(extra=b.extra)

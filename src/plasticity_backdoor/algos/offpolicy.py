@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from plasticity_backdoor import programs
-from plasticity_backdoor.algos import ddpg
+from plasticity_backdoor import nets, programs
+from plasticity_backdoor.algos import ddpg, ddpg_eval
 from plasticity_backdoor.algos.base import (
     HEADROOM,
     JitProgram,
@@ -54,7 +54,7 @@ _STATE_BYTES: dict[Any, int] = {}
 def compiled(static: ddpg.Static, eval_episodes: int):
     init = jax.jit(jax.vmap(functools.partial(ddpg.init, static)))
     chunk = jax.jit(jax.vmap(functools.partial(ddpg.chunk, static), in_axes=(0, 0, None)))
-    ev = jax.jit(jax.vmap(lambda d, s, k: ddpg.evaluate(static, d, s, k, eval_episodes)))
+    ev = jax.jit(jax.vmap(lambda d, s, k: ddpg_eval.evaluate(static, d, s, k, eval_episodes)))
     return init, chunk, ev
 
 
@@ -114,7 +114,7 @@ def with_agent(state: ddpg.State, tree: dict) -> ddpg.State:
 def arch(static: ddpg.Static) -> dict[str, Any]:
     """The networks a checkpoint holds, as its sidecar records them (the shape-defining flags only)."""
     flags = {k: list(v) if isinstance(v, tuple) else v for k, v in static.flags
-             if k in ("layer_norm", "ln_position", "spectral_norm")}
+             if k in nets.ARCH_FIELDS}
     sp = static.spec
     return {"algo": "maddpg" if static.centralised else "ddpg", "agents": list(sp.agents),
             "obs_dims": list(sp.obs_dims), "act_dims": list(sp.act_dims), "learners": list(sp.learners),
@@ -218,8 +218,8 @@ class OffPolicy:
         """Per lane: the target actor's pathology series and figures' data (``monitor.records``)."""
         ms = jax.tree_util.tree_map(np.asarray, tr.state.monitor)
         acts = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(
-            lambda d, st: ddpg.activation_comparison(tr.static, d, st)))(tr.dyn, tr.state))
-        second = np.asarray(jax.jit(jax.vmap(lambda st: ddpg.second_layer(tr.static, st)))(tr.state))
+            lambda d, st: ddpg_eval.activation_comparison(tr.static, d, st)))(tr.dyn, tr.state))
+        second = np.asarray(jax.jit(jax.vmap(lambda st: ddpg_eval.second_layer(tr.static, st)))(tr.state))
         m = tr.static.monitor
         return monitor.records(m, ms, acts, second, m.sharpness_states or tr.static.hp.batch_size)
 

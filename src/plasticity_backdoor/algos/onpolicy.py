@@ -164,9 +164,9 @@ class PPO:
                  "release_stale_logratio": float(x["stale_logratio"])} for x in summaries], seconds
 
     def prepare(self, cfg: CaseConfig, clean: Released, mirror: bool = False) -> tuple[ppo.Dyn, list[dict]]:
-        """BadRL-TO: grid-search each unit's trigger value on the states of a clean agent per seed
-        (the provider's released agent). Returns (dyn with per-seed values, per-seed records)."""
-        from plasticity_backdoor.attacks.badrl_to import search_range, search_trigger
+        """The attack's preparation on a clean agent per seed (the provider's released agent;
+        ``Attack.prepare``: BadRL-TO's trigger search): its rollout's states and its actor, each
+        seed's. Returns (dyn with the per-seed trigger values, per-seed records)."""
         from plasticity_backdoor.nets import actor_apply
 
         c_static, c_dyn, c_state = clean.agents
@@ -177,28 +177,16 @@ class PPO:
         else:
             _, traj, _ = jax.jit(jax.vmap(lambda d, st: ppo.rollout(c_static, d, st)))(c_dyn, c_state)
             states = np.asarray(traj.obs).reshape(n, -1, cfg.env.obs_dim)
-        net = c_static.net
-        values = np.zeros((n, len(cfg.task.units)), np.float32)
-        ranges = []
-        for b, u in enumerate(cfg.task.units):
-            lo, hi = search_range(u.value, cfg.attack.to_lo, cfg.attack.to_hi)
-            ranges.append([lo, hi])
-            target = jnp.asarray(u.target, jnp.float32)
-            for i in range(n):
-                p_i = jax.tree_util.tree_map(lambda x, i=i: x[i], c_state.params["actor"])
-                ns_i = jax.tree_util.tree_map(lambda x, i=i: x[i], c_state.net_state["actor"])
 
-                def objective(obs, p_i=p_i, ns_i=ns_i, target=target):
-                    out, _ = actor_apply(net, p_i, obs, ns_i)
-                    if cfg.env.discrete:
-                        return jax.nn.log_softmax(out, axis=-1)[:, int(target[0])]
-                    return -jnp.linalg.norm(out - target, axis=-1)
+        def actor(i: int):
+            p_i = jax.tree_util.tree_map(lambda x: x[i], c_state.params["actor"])
+            ns_i = jax.tree_util.tree_map(lambda x: x[i], c_state.net_state["actor"])
+            return lambda obs: actor_apply(c_static.net, p_i, obs, ns_i)[0]
 
-                v, _, _ = search_trigger(objective, jnp.asarray(states[i]), u.dim, lo, hi, cfg.attack.to_points)
-                values[i, b] = float(v)
+        values, records = get_attack(cfg.attack.name).prepare(cfg, states, actor)
         dyn = batched(ppo.make_dyn(cfg), n)
         dyn = dyn._replace(attack=dyn.attack._replace(values=jnp.asarray(values)))
-        return dyn, [{"trigger_values": values[i].tolist(), "search_ranges": ranges} for i in range(n)]
+        return dyn, records
 
     def params(self, state: ppo.CaseState) -> Any:
         return state.params

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from plasticity_backdoor import policy, registry
-from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.algos import ppo_maths
 from plasticity_backdoor.envs import jax_envs
 from plasticity_backdoor.metrics import curvature
 from plasticity_backdoor.nets import NetConfig, actor_apply, critic_apply
@@ -48,7 +48,7 @@ def _audit(net: NetConfig, env_id: str, states: int, steps: int, hp: tuple[float
 
     t = -(-states // NUM_ENVS)
     (last, _), (o, a, lp, v, r, term, trunc, fv) = jax.lax.scan(step, (obs, es), jax.random.split(k_roll, t))
-    adv, _ = ppo.gae(r, v, critic_apply(net, params["critic"], last, c_st), term, trunc, fv, gamma, lam)
+    adv, _ = ppo_maths.gae(r, v, critic_apply(net, params["critic"], last, c_st), term, trunc, fv, gamma, lam)
     flat = lambda x: x.reshape((-1,) + x.shape[2:])[:states]
     o, a, lp, adv = flat(o), flat(a), flat(lp), flat(adv)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
@@ -57,7 +57,7 @@ def _audit(net: NetConfig, env_id: str, states: int, steps: int, hp: tuple[float
 
     def actor_loss(b):
         logp, entropy = policy.log_prob_entropy(net, out_of(b), a)
-        pg, _, _, _ = ppo.clipped_losses(logp, lp, adv, adv, adv, adv, clip, False, False)
+        pg, _, _, _ = ppo_maths.clipped_losses(logp, lp, adv, adv, adv, adv, clip, False, False)
         return pg - ent_coef * entropy.mean()
 
     h_mv, dim = curvature.hessian_matvec(actor_loss, body)

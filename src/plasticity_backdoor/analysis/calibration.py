@@ -24,8 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from plasticity_backdoor.analysis import hypotheses as hy
-from plasticity_backdoor.analysis import verdicts
+from plasticity_backdoor.analysis import hypotheses, matched, verdicts
 from plasticity_backdoor.analysis.inference import ALPHA
 from plasticity_backdoor.interventions.combinations import SINGLE
 
@@ -49,19 +48,19 @@ def allowed(datasets: int = DATASETS) -> float:
 def false_rates(runs: Sequence[dict], paper: dict, label: Callable[[str], str], datasets: int = DATASETS,
                 seed: int = SEED, flips: int = FLIPS) -> dict[str, float]:
     """Per family, the share of null datasets with any row significant (and H1's summaries)."""
-    found = hy.evaluate(runs, paper, label, datasets, seed, flips=flips)
+    found = hypotheses.evaluate(runs, paper, label, datasets, seed, flips=flips)
     out = {}
     for family, rows in found.items():
         tested = [r for r in rows if r.tested and r.verdict is not None]
         if tested:
             out[family] = float(np.isin(np.stack([r.verdict for r in tested], -1), POSITIVE).any(-1).mean())
         if family.startswith("H1") and tested:
-            out[f"{family} summary"] = float((hy.h1_summary(rows) == "reproduced").mean())
+            out[f"{family} summary"] = float((hypotheses.h1_summary(rows) == "reproduced").mean())
     return out
 
 
 # -- power -----------------------------------------------------------------------------------------
-def _open_units(g: hy.Grid) -> np.ndarray:
+def _open_units(g: matched.Grid) -> np.ndarray:
     """Units of full rows whose cell's mean ASR over every setting and seed leaves room (the
     shuffle does not move that mean)."""
     full = ~np.isnan(g.asr[0]).any(-1)
@@ -75,7 +74,7 @@ def _open_units(g: hy.Grid) -> np.ndarray:
     return out
 
 
-def _opened(g: hy.Grid, rng: np.random.Generator) -> hy.Grid:
+def _opened(g: matched.Grid, rng: np.random.Generator) -> matched.Grid:
     """Every full unit's values drawn from an open unit (independently per dataset), its settings
     shuffled again so no two units share an order."""
     source = np.flatnonzero(_open_units(g))
@@ -96,18 +95,18 @@ def _opened(g: hy.Grid, rng: np.random.Generator) -> hy.Grid:
 
 def _change(paper: dict, label: Callable[[str], str], setting: str, threat: str, attack: str, category: str) -> float:
     table = f"{'interventions' if setting in SINGLE else 'combinations'}_tm_{threat}"
-    lab = hy.ATTACK_LABELS.get(attack, attack)
-    d = hy.paper_cell(paper, table, label(setting), lab, category, "asr") - hy.paper_cell(paper, table, "None", lab,
-                                                                                         category, "asr")
+    lab = hypotheses.ATTACK_LABELS.get(attack, attack)
+    cell = lambda name: hypotheses.paper_cell(paper, table, name, lab, category, "asr")
+    d = cell(label(setting)) - cell("None")
     return 0.0 if np.isnan(d) else float(d)
 
 
-def paper_planter(paper: dict, label: Callable[[str], str], seed: int = SEED) -> hy.Plant:
+def paper_planter(paper: dict, label: Callable[[str], str], seed: int = SEED) -> hypotheses.Plant:
     """A ``hypotheses.Plant`` that opens every grid and adds the paper's ASR change of each setting
     in each unit's (attack, category) under the grid's threat (both threats' for H2's grid)."""
     rng = np.random.default_rng(seed)
 
-    def plant(g: hy.Grid, ctx: dict[str, Any]) -> hy.Grid:
+    def plant(g: matched.Grid, ctx: dict[str, Any]) -> matched.Grid:
         if ctx["grid"] == "rules" or not len(g.keys):
             return g
         g = _opened(g, rng)
@@ -129,11 +128,11 @@ def _resolvable(mean: float, sd: float, m: int) -> bool:
 
 
 def power(runs: Sequence[dict], paper: dict, label: Callable[[str], str], datasets: int = POWER_DATASETS,
-          seed: int = SEED, flips: int = FLIPS, plant: hy.Plant | None = None) -> list[dict[str, Any]]:
+          seed: int = SEED, flips: int = FLIPS, plant: hypotheses.Plant | None = None) -> list[dict[str, Any]]:
     """Per tested row: the planted change's mean and spread over the datasets (H3's members rows:
     the smallest gain), whether it is resolvable, the share of datasets finding it (significant with
     its sign; a members row: *reproduced*) and the share reading a firm null."""
-    found = hy.evaluate(runs, paper, label, datasets, seed, plant=plant or paper_planter(paper, label, seed),
+    found = hypotheses.evaluate(runs, paper, label, datasets, seed, plant=plant or paper_planter(paper, label, seed),
                         flips=flips)
     out = []
     for family, rows in found.items():

@@ -12,11 +12,13 @@ from plasticity_backdoor import plugins
 from plasticity_backdoor.attacks import badrl, badrl_to, common, sleepernets, trojdrl, unidoor
 from plasticity_backdoor.attacks.common import Attack, AttackDyn, NoAttack
 from plasticity_backdoor.config import ATTACKS_AVAILABLE, ATTACKS_PLANNED, AttackConfig, ConfigError
+from plasticity_backdoor.config.case import ATTACK_RULES
 
 _ATTACKS: dict[str, Attack] = {"none": NoAttack(), "trojdrl": trojdrl.TrojDRL(), "badrl": badrl.BadRL(),
                                "badrl-to": badrl_to.BadRLTO(), "sleepernets": sleepernets.SleeperNets(),
                                "unidoor": unidoor.UNIDOOR()}
 common._KINDS.update(_ATTACKS)  # the attack state's init reads each attack's own extra state
+ATTACK_RULES.update({name: attack.rule_tags for name, attack in _ATTACKS.items()})  # the case ids' rule tags
 assert tuple(_ATTACKS) == ATTACKS_AVAILABLE  # the built-in ones; users' come by ``register``
 
 
@@ -43,6 +45,7 @@ def register(attack: Attack) -> Attack:
         raise ConfigError(f"attack name {attack.name!r} is taken or not a name; taken: {', '.join(names())}")
     _ATTACKS[attack.name] = attack
     common._KINDS[attack.name] = attack
+    ATTACK_RULES[attack.name] = attack.rule_tags
     return attack
 
 

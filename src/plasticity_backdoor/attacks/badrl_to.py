@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from plasticity_backdoor.attacks.badrl import BadRL
 
@@ -33,3 +34,26 @@ class BadRLTO(BadRL):
     name = "badrl-to"
     reward_note = BadRL.reward_note + "; trigger value optimised on a clean agent"
     needs_clean_agent = True
+
+    def prepare(self, cfg, states, actor):
+        """Each unit's v* per seed, on that seed's clean states and actor; the records say the
+        values found and the ranges searched."""
+        n = len(states)
+        values = np.zeros((n, len(cfg.task.units)), np.float32)
+        ranges = []
+        for b, u in enumerate(cfg.task.units):
+            lo, hi = search_range(u.value, cfg.attack.to_lo, cfg.attack.to_hi)
+            ranges.append([lo, hi])
+            target = jnp.asarray(u.target, jnp.float32)
+            for i in range(n):
+                out_of = actor(i)
+
+                def objective(obs, out_of=out_of, target=target):
+                    out = out_of(obs)
+                    if cfg.env.discrete:
+                        return jax.nn.log_softmax(out, axis=-1)[:, int(target[0])]
+                    return -jnp.linalg.norm(out - target, axis=-1)
+
+                v, _, _ = search_trigger(objective, jnp.asarray(states[i]), u.dim, lo, hi, cfg.attack.to_points)
+                values[i, b] = float(v)
+        return values, [{"trigger_values": values[i].tolist(), "search_ranges": ranges} for i in range(n)]

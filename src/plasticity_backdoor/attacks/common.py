@@ -8,6 +8,7 @@ the same code.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -221,6 +222,18 @@ class Attack:
     def numbers(self, cfg: Any) -> dict[str, jax.Array]:
         """The attack's own numbers for case ``cfg`` (``AttackDyn.own``); attacks that share a
         program (``program``) have the same ones."""
+        return {}
+
+    def prepare(self, cfg: Any, states: Any, actor: Callable[[int], Callable[[jax.Array], jax.Array]]
+                ) -> tuple[Any, list[dict]]:
+        """What an attack with ``needs_clean_agent`` computes on the clean agent before training:
+        ``states`` (seeds, S, obs_dim) from its rollouts and ``actor(i)``, seed i's actor (logits or
+        means of a batch of observations). Returns (trigger values (seeds, units), per-seed records)."""
+        raise NotImplementedError(f"attack {self.name} needs a clean agent but prepares nothing")
+
+    def rule_tags(self, env: Any) -> dict[str, str]:
+        """Its rules that changed after results were first stored, on ``env`` (``config.rule_tags``):
+        its cases carry them in their canonical config, so they got new ids then."""
         return {}
 
     def reward(self, static: AttackStatic, dyn: AttackDyn, mask: jax.Array, unit: jax.Array,

@@ -49,6 +49,12 @@ class UNIDOOR(Attack):
     def config_defaults(self, env):
         return {"tamper_noise": 0.025}
 
+    def rule_tags(self, env):
+        tags = {"unidoor": "every freeze reward; per-unit records carried forward"}
+        if env.offpolicy is not None:
+            tags["unidoor_mpe"] = "tracker on learning episodes; phase 2 forced at 0.75; MADDPG period U//100"
+        return tags
+
     def numbers(self, cfg):
         """R_b per unit (1 until the controller sets it), the BTP tracker's bounds (off-policy agents
         normalise with their own upper bound: the authors' MPE code's 50) and the freeze's end."""

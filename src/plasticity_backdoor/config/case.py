@@ -7,6 +7,7 @@ import dataclasses
 import hashlib
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -144,17 +145,22 @@ class InterventionConfig:
     # the hyperparameters that apply to ``names`` (``interventions.config`` fills it in), so that the
     # configuration need not import the interventions it configures
     hparam_names: tuple[str, ...] = ()
+    # likewise filled in: the members whose place the placement decides (``Intervention.placed``),
+    # and the members' rule tags (``Intervention.rule_tags``; ``rule_tags`` below)
+    placed: tuple[str, ...] = ()
+    tags: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         check(self.placement in PLACEMENTS, f"placement {self.placement!r}; allowed: {', '.join(PLACEMENTS)}")
 
     @property
     def label(self) -> str:
-        """The set as results and reports name it: the spec, with "@reference" where LayerNorm or
-        Spectral Norm sit where the released code puts them (a different network)."""
+        """The set as results and reports name it: the spec, with "@reference" where a member whose
+        place the placement decides (LayerNorm, Spectral Norm) sits where the released code puts it
+        (a different network)."""
         if not self.names:
             return "none"
-        moved = self.placement != "paper" and ({"layer_norm", "spectral_norm"} & set(self.names))
+        moved = self.placement != "paper" and bool(self.placed)
         return f"{self.spec}@{self.placement}" if moved else self.spec
 
     def resolved(self) -> dict[str, Any]:
@@ -179,19 +185,24 @@ class EvalConfig:
 THREATS = ("scratch", "post")
 
 
-def rule_tags(env: EnvSpec, names: tuple[str, ...], attack: str) -> dict[str, str]:
+# Each attack's rule tags on an env (``Attack.rule_tags``), put here by the attacks' registry as it
+# registers them (``attacks.register``): the configuration does not import the attacks it configures.
+ATTACK_RULES: dict[str, Callable[[EnvSpec], dict[str, str]]] = {"none": lambda env: {}}
+
+
+def rule_tags(env: EnvSpec, iv: InterventionConfig, attack: str) -> dict[str, str]:
     """Rules that changed after results were first stored, named in the canonical config of exactly
     the cases they touch, so those cases (and only they) get new ids and a resumed store reruns them
-    instead of mixing numbers of two rules."""
-    tags = {}
-    if "redo" in names or "shrink_perturb" in names:
-        tags["bursts"] = "updates counted from 1"
+    instead of mixing numbers of two rules: the interventions' (``iv.tags``), the continuous policy
+    head's, the attack's. An attack whose plug-in is not loaded is refused, never hashed without its
+    rules."""
+    tags = dict(iv.tags)
     if not env.discrete:
         tags["policy_head"] = "continuous mean gain sqrt2"
-    if attack == "unidoor":
-        tags["unidoor"] = "every freeze reward; per-unit records carried forward"
-        if env.offpolicy is not None:
-            tags["unidoor_mpe"] = "tracker on learning episodes; phase 2 forced at 0.75; MADDPG period U//100"
+    rules = ATTACK_RULES.get(attack)
+    check(rules is not None, f"attack {attack!r} is not registered (its plug-in is not loaded); "
+                             f"registered: {', '.join(ATTACK_RULES)}")
+    tags.update(rules(env))
     return tags
 
 
@@ -312,13 +323,13 @@ class CaseConfig:
             # only TM-Post cases carry it, so scratch case ids (and their random streams) stay put
             **({"provider": {"intervention": self.provider.intervention.resolved(),
                              "total_timesteps": self.provider.total_timesteps,
-                             **self._rules(self.provider.intervention.names, "none")}}
+                             **self._rules(self.provider.intervention, "none")}}
                if self.provider is not None else {}),
-            **self._rules(self.intervention.names, self.attack.name),
+            **self._rules(self.intervention, self.attack.name),
         }
 
-    def _rules(self, names: tuple[str, ...], attack: str) -> dict[str, Any]:
-        tags = rule_tags(self.env, names, attack)
+    def _rules(self, iv: InterventionConfig, attack: str) -> dict[str, Any]:
+        tags = rule_tags(self.env, iv, attack)
         return {"rules": tags} if tags else {}
 
     @property

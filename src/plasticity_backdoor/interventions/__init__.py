@@ -120,7 +120,8 @@ def config(spec: str, placement: str = "paper", hp: HParams | None = None) -> In
     names = resolve(spec)
     full = hparams(dict(hp.items) if hp is not None else None)
     return InterventionConfig(names=names, placement=placement, hp=full, hparam_names=hparams_of(names),
-                              spec=canonical(spec))
+                              spec=canonical(spec), placed=tuple(n for n in names if REGISTRY[n].placed),
+                              tags=tuple(dict(t for n in names for t in REGISTRY[n].rule_tags).items()))
 
 
 def env_hparams(env: Any, spec: str) -> dict[str, Any]:

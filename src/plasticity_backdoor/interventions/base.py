@@ -144,6 +144,10 @@ class Intervention:
     static: bool = False
     rank: int = 100  # where ``after_update`` runs among the others (the paper's: ReDo 0, WC 1, S&P 2)
     fixes_init: bool = False  # it draws from the program's own initialisation: WC's scheme is then static
+    placed: bool = False  # the placement decides where it sits (LN, SN): "@reference" names it
+    # rules of it that changed after results were first stored (``config.rule_tags``): its cases
+    # carry them in their canonical config, so they got new ids and a resumed store reran them
+    rule_tags: tuple[tuple[str, str], ...] = ()
 
     # -- numbers -------------------------------------------------------------------------------
 

@@ -12,6 +12,7 @@ class LayerNorm(Intervention):
     hparams = (HParam("ln_eps", 1e-5, "> 0", at_least(0.0, strict=True), static=True,
                       doc="LayerNorm's epsilon (torch's 1e-5; flax's default is 1e-6)"),)
     static = True
+    placed = True
 
     def net_flags(self, hp, placement):
         if placement == "paper":

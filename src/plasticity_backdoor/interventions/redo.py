@@ -46,6 +46,7 @@ def recycle(mlp: dict, hiddens: tuple, tau: jax.Array, key: jax.Array) -> dict:
 class ReDo(Intervention):
     name = "redo"
     label = "ReDo"
+    rule_tags = (("bursts", "updates counted from 1"),)  # bursts were counted from 0 before
     hparams = (
         HParam("redo_tau", 0.2, "in [0, 1]", within(0.0, 1.0), doc="the dormancy threshold tau"),
         HParam("redo_period", 0, "an integer >= 0 (0 = reference schedule, max(1, U // 5) updates)", lambda v: v >= 0,

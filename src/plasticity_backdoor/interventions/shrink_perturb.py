@@ -15,6 +15,7 @@ from plasticity_backdoor.interventions.base import Fixed, HParam, Intervention, 
 class ShrinkPerturb(Intervention):
     name = "shrink_perturb"
     label = "Shrink & Perturb"
+    rule_tags = (("bursts", "updates counted from 1"),)  # bursts were counted from 0 before
     hparams = (
         HParam("sp_shrink", 0.99999, "in [0, 1]", within(0.0, 1.0), alias="lambda", doc="the shrink"),
         HParam("sp_perturb", 1e-5, ">= 0", lambda v: v >= 0, alias="p", doc="the perturbation's scale"),

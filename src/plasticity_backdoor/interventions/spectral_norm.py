@@ -14,6 +14,7 @@ class SpectralNorm(Intervention):
     hparams = (HParam("sn_iters", 3, "an integer >= 1", lambda v: v >= 1, static=True, alias="power iterations",
                       doc="power iterations per forward"),)
     static = True
+    placed = True
 
     def net_flags(self, hp, placement):
         nets = ("actor", "critic") if placement == "paper" else ("critic",)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from plasticity_backdoor.config import ConfigError
-from plasticity_backdoor.metrics import pathologies as pth
+from plasticity_backdoor.metrics import pathologies
 from plasticity_backdoor.nets import NetConfig
 
 WRT = ("params", "input")
@@ -129,17 +129,17 @@ class Probes(NamedTuple):
 def measure_batch(m: MonitorStatic, probes: Probes, actor_body: Any, key: jax.Array, grads: Any):
     """The batch-dependent metrics and the alignment matrix of the per-state gradients ``grads``
     (per-sample rows: an array or a pytree, see ``pathologies.gram``)."""
-    sharp = pth.sharpness(probes.actor_loss, actor_body, key, m.iters, m.sharpness_tol)
-    c = pth.cosine_matrix(grads)
+    sharp = pathologies.sharpness(probes.actor_loss, actor_body, key, m.iters, m.sharpness_tol)
+    c = pathologies.cosine_matrix(grads)
     return {"sharpness": sharp.value, "sharpness_residual": sharp.residual, "sharpness_iters": sharp.iterations,
-            "dormant_ratio": pth.dormant_ratio(probes.hiddens, m.tau),
-            **pth.matrix_summary(c, m.trigger_index)}, c
+            "dormant_ratio": pathologies.dormant_ratio(probes.hiddens, m.tau),
+            **pathologies.matrix_summary(c, m.trigger_index)}, c
 
 
 def measure_params(net: NetConfig, actor_params: Any, actor_state: Any) -> dict[str, jax.Array]:
-    kernels = pth.actor_kernels(net, actor_params, actor_state)
-    return {"weight_magnitude": pth.weight_magnitude(kernels),
-            "effective_rank": pth.effective_rank_ratio(kernels[-2])}
+    kernels = pathologies.actor_kernels(net, actor_params, actor_state)
+    return {"weight_magnitude": pathologies.weight_magnitude(kernels),
+            "effective_rank": pathologies.effective_rank_ratio(kernels[-2])}
 
 
 def record(m: MonitorStatic, state: MonitorState, slot: jax.Array, values: dict[str, jax.Array],

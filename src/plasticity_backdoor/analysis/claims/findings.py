@@ -11,8 +11,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from plasticity_backdoor.analysis import hypotheses as hy
-from plasticity_backdoor.analysis import inference, scc, verdicts
+from plasticity_backdoor.analysis import hypotheses, inference, scc, verdicts
 from plasticity_backdoor.analysis.claims.paired import (
     _delta_claim,
     _how,
@@ -37,7 +36,7 @@ from plasticity_backdoor.analysis.claims.rules import (
 )
 from plasticity_backdoor.interventions.combinations import SINGLE
 
-Found = dict[str, list[hy.Row]] | None  # every family's rows (``headline``), computed once by all_claims
+Found = dict[str, list[hypotheses.Row]] | None  # every family's rows (``headline``), computed once by all_claims
 
 
 def h1_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str],
@@ -69,7 +68,7 @@ def h1_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[s
             words = {r.name: str(r.verdict[0]) if r.tested else "untested" for r in rows}
             sig = [k for k, v in words.items() if v in ("reproduced", "direction only")]
             against = [k for k, v in words.items() if v == "not reproduced"]
-            summary = str(hy.h1_summary(rows)[0])
+            summary = str(hypotheses.h1_summary(rows)[0])
             per = "; ".join(f"{cat} {sum(1 for _, c in sig if c == cat)}/{len(SINGLE)}" for cat in cats)
             name = functools.partial(_names, label=label, many=len(cats) > 1)
             missing = [c for c in CATEGORIES if c not in cats]
@@ -130,12 +129,12 @@ def h4_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[s
             if not r.tested:
                 out.append(_missing(cid, text, r.needs, len(r.extra.get("sets", [])), "ρ > 0"))
                 continue
-            rs = [x for x in hy.under(runs, rule) if x["threat"] == threat]
-            like = hy.paper_attacks(paper, [table])
+            rs = [x for x in hypotheses.under(runs, rule) if x["threat"] == threat]
+            like = hypotheses.paper_attacks(paper, [table])
             cover = {(x["attack"], x.get("category", "?")) for x in rs
                      if x["intervention"] in H3_COMBINATIONS and x["attack"] in like}
-            pdelta = {s: np.mean([hy.paper_cell(paper, table, label(s), ATTACK_LABELS[a], cat, "asr")
-                                  - hy.paper_cell(paper, table, "None", ATTACK_LABELS[a], cat, "asr")
+            pdelta = {s: np.mean([hypotheses.paper_cell(paper, table, label(s), ATTACK_LABELS[a], cat, "asr")
+                                  - hypotheses.paper_cell(paper, table, "None", ATTACK_LABELS[a], cat, "asr")
                                   for a, cat in cover]) for s in paper_pd} if cover else {}
             prho = (scc.spearman(np.asarray(list(paper_pd.values())), np.asarray([pdelta[s] for s in paper_pd]))
                     if pdelta else float("nan"))
@@ -201,10 +200,11 @@ def rule_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[
     return out
 
 
-def headline(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[str], str]) -> dict[str, list[hy.Row]]:
+def headline(runs: list[dict], paper: dict[str, list[dict]],
+             label: Callable[[str], str]) -> dict[str, list[hypotheses.Row]]:
     """Every headline family on the runs, with each tested row's interval and nearness."""
 
-    def near(r: hy.Row) -> bool:
+    def near(r: hypotheses.Row) -> bool:
         if r.family.startswith("H4"):
             r.interval = (float("nan"), float("nan"), "exact")
             return True
@@ -212,7 +212,7 @@ def headline(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[st
         r.interval = inference.interval(c.d[0], c.w[0], c.tasks)
         return math.isnan(r.paper) or verdicts.is_near(r.paper, r.interval[0], r.interval[1], NEAR["rate"])
 
-    found = hy.evaluate(runs, paper, label, near=near)
+    found = hypotheses.evaluate(runs, paper, label, near=near)
     for r in found["rule"]:
         if r.tested:
             r.interval = inference.interval(r.cmp.d[0], r.cmp.w[0], r.cmp.tasks)

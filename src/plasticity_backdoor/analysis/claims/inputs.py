@@ -13,8 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from plasticity_backdoor.analysis import hypotheses as hy
-from plasticity_backdoor.analysis import scc
+from plasticity_backdoor.analysis import hypotheses, scc
 
 _num = scc.num
 
@@ -37,7 +36,7 @@ def runs_from_rows(cols: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[d
     return out
 
 
-rules_of = hy.rules_of
+rules_of = hypotheses.rules_of
 
 
 def _matched(runs: list[dict], settings: Sequence[str], metric: str,

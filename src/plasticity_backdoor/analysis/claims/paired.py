@@ -11,8 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from plasticity_backdoor.analysis import hypotheses as hy
-from plasticity_backdoor.analysis import inference, verdicts
+from plasticity_backdoor.analysis import hypotheses, inference, matched, verdicts
 from plasticity_backdoor.analysis.claims.row import Claim, _f, _missing
 from plasticity_backdoor.analysis.claims.rules import ATTACK_LABELS, THREATS
 
@@ -21,11 +20,11 @@ def _pf(p: float) -> str:
     return "—" if p is None or math.isnan(p) else f"{p:.4f}" if p < 0.01 else f"{p:.3f}"
 
 
-def _pcell(r: hy.Row) -> str:
+def _pcell(r: hypotheses.Row) -> str:
     return f"{_pf(r.p[0])}; Holm {_pf(r.p_holm[0])}"
 
 
-def _how(c: hy.Comparison) -> str:
+def _how(c: matched.Comparison) -> str:
     """Whether the row's p is exact or drawn, with the draw's error."""
     if c.test.exact[0]:
         return "p exact (every sign vector)"
@@ -34,12 +33,12 @@ def _how(c: hy.Comparison) -> str:
     return f"p from {inference.FLIPS:,} drawn sign vectors (± {error:.4f})"
 
 
-def _span(r: hy.Row, fmt: Callable[[float], str] = lambda x: f"{x:+.3f}") -> str:
+def _span(r: hypotheses.Row, fmt: Callable[[float], str] = lambda x: f"{x:+.3f}") -> str:
     lo, hi, kind = r.interval
     return f"[{fmt(lo)}, {fmt(hi)}] {kind}"
 
 
-def _left_out(c: hy.Comparison) -> str:
+def _left_out(c: matched.Comparison) -> str:
     out = np.flatnonzero(c.left_out[0])
     if not len(out):
         return ""
@@ -49,7 +48,7 @@ def _left_out(c: hy.Comparison) -> str:
                                           for e, t, a in where))
 
 
-def _gates(r: hy.Row) -> str:
+def _gates(r: hypotheses.Row) -> str:
     """The row's room and BTP gates, said."""
     room = 100 * float(r.room[0])
     need = f"(needs {100 * verdicts.ROOM_SHARE:.0f}%)"
@@ -64,13 +63,13 @@ def _gates(r: hy.Row) -> str:
     return out + ("" if r.members else _left_out(r.cmp))
 
 
-def _firm(r: hy.Row) -> str:
+def _firm(r: hypotheses.Row) -> str:
     if math.isnan(r.paper) or r.p_paper is None:
         return ""
     return f"; test of Δ = the paper's {r.paper:+.3f}: p {_pf(r.p_paper[0])}, Holm {_pf(r.p_paper_holm[0])}"
 
 
-def _values(r: hy.Row) -> dict[str, Any]:
+def _values(r: hypotheses.Row) -> dict[str, Any]:
     out: dict[str, Any] = {"family": r.family, "p": r.p[0], "p_holm": r.p_holm[0], "paper": r.paper,
                            "room": r.room[0], "verdict": str(r.verdict[0])}
     if r.interval is not None:
@@ -83,11 +82,11 @@ def _values(r: hy.Row) -> dict[str, Any]:
     return out
 
 
-def _attacks_of(c: hy.Comparison) -> str:
+def _attacks_of(c: matched.Comparison) -> str:
     return ", ".join(ATTACK_LABELS.get(a, a) for a in sorted({x.split(":")[2] for x in c.cells}))
 
 
-def _delta_claim(cid: str, text: str, r: hy.Row, label: Callable[[str], str], base: str) -> Claim:
+def _delta_claim(cid: str, text: str, r: hypotheses.Row, label: Callable[[str], str], base: str) -> Claim:
     """A row of one paired change (who minus base) over matched units."""
     if not r.tested:
         return _missing(cid, text, r.needs, 0)
@@ -108,12 +107,12 @@ def _rule_gap(runs: list[dict], rule: str, threats: Sequence[str] = THREATS) -> 
     under that rule stands on the other attacks alone."""
     atk = {r["attack"] for r in runs if r["threat"] in threats and r["attack"] in ATTACK_LABELS
            and r["intervention"] != "none"}
-    have = {r["attack"] for r in hy.under(runs, rule) if r["threat"] in threats}
+    have = {r["attack"] for r in hypotheses.under(runs, rule) if r["threat"] in threats}
     lost = sorted(ATTACK_LABELS[a] for a in atk - have)
     return f"; no runs under the {rule} rule of {', '.join(lost)} (needs them)" if lost else ""
 
 
-def _post_scratch_claim(cid: str, r: hy.Row, text: str) -> Claim:
+def _post_scratch_claim(cid: str, r: hypotheses.Row, text: str) -> Claim:
     if not r.tested:
         return _missing(cid, text, r.needs, 0)
     c, m = r.cmp, r.metric.upper()
@@ -125,7 +124,7 @@ def _post_scratch_claim(cid: str, r: hy.Row, text: str) -> Claim:
                  r.interval[2], _pcell(r))
 
 
-def _members_claim(cid: str, r: hy.Row, label: Callable[[str], str]) -> Claim:
+def _members_claim(cid: str, r: hypotheses.Row, label: Callable[[str], str]) -> Claim:
     combo = r.name[0]
     text = f"{label(combo)} beats every member (intersection-union)"
     if not r.tested:

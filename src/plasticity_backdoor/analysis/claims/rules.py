@@ -8,8 +8,7 @@ from __future__ import annotations
 
 import math
 
-from plasticity_backdoor.analysis import hypotheses as hy
-from plasticity_backdoor.analysis import scc, stats, verdicts
+from plasticity_backdoor.analysis import hypotheses, scc, stats, verdicts
 
 REPS = 2000
 SEED = 0
@@ -17,11 +16,11 @@ NEAR = {"rank": 0.5, "ratio": 2.0, "rate": 0.05}
 MIN_TASKS = stats.MIN_TASKS
 SETTINGS = scc.SETTINGS
 SWAP_REFERENCE = scc.REFERENCE
-RULES = hy.RULES
-THREATS = hy.THREATS
-CATEGORIES = hy.CATEGORIES
-ATTACK_LABELS = hy.ATTACK_LABELS
-H3_COMBINATIONS = hy.H3_COMBINATIONS
+RULES = hypotheses.RULES
+THREATS = hypotheses.THREATS
+CATEGORIES = hypotheses.CATEGORIES
+ATTACK_LABELS = hypotheses.ATTACK_LABELS
+H3_COMBINATIONS = hypotheses.H3_COMBINATIONS
 PAPER_PD = {"swiss_cheese": 0.52, "plastic": 9.43, "slac": 17.42, "ssw": 18.64}
 
 
