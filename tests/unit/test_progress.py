@@ -39,6 +39,9 @@ def test_a_resumed_batch_counts_only_this_process_s_work():
     assert prog.steps_total == 800
     report(8, 10, 110.0)
     assert re.search(r"0/2 runs", out.getvalue())
+    # no run has finished, but training is under way: an ETA from its rate, not "warming up"
+    last = out.getvalue().splitlines()[-1]
+    assert "warming up" not in last and re.search(r"eta [\d,]+s \(the first batch's training rate\)", last)
     prov = ProviderProgress(total=3, steps_total=3_000, out=out)
 
     class Cfg:

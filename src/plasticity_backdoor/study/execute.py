@@ -160,6 +160,7 @@ class StudyProgress:
         self.t0 = time.perf_counter()
         self.tty = out.isatty()
         self.last = -1
+        self.training: tuple[float, int] | None = None  # (time, steps) when the first batch began to train
 
     def advance(self, runs: int, steps: int) -> None:
         self.done += runs
@@ -181,6 +182,8 @@ class StudyProgress:
             if not before:
                 before.append(done_updates)
                 self.steps_total -= steps * done_updates // max(1, total_updates)
+                if self.training is None:  # its program is compiled: from here the rate is training's
+                    self.training = (time.perf_counter(), self.steps)
             part = steps * done_updates // max(1, total_updates) - steps * before[0] // max(1, total_updates)
             if done_updates < total_updates:
                 self._show(self.steps + part)
@@ -193,8 +196,13 @@ class StudyProgress:
         eta = (self.steps_total - steps) / rate if rate > 0 else 0.0
         frac = steps / max(1, self.steps_total)
         bar = "#" * int(30 * frac)
-        # until a batch has finished the rate is mostly its compile: no ETA from it
+        # until a batch has finished the rate is mostly its compile: the first batch's ETA comes from
+        # the rate since it began to train (a long batch, or one resumed, is not "warming up" for hours)
         left = f"eta {eta:,.0f}s" if self.done else "eta: warming up (the first batch compiles)"
+        if not self.done and self.training is not None and steps > self.training[1]:
+            t, s0 = self.training
+            rate_now = (steps - s0) / max(time.perf_counter() - t, 1e-9)
+            left = f"eta {(self.steps_total - steps) / rate_now:,.0f}s (the first batch's training rate)"
         msg = (f"study: [{bar:<30}] {self.done}/{self.total} runs, {rate:,.0f} env steps/s (all runs), "
                f"{el:,.0f}s elapsed, {left}")
         if self.tty:
