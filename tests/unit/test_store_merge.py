@@ -329,3 +329,26 @@ def test_a_store_in_an_immutable_folder_merges_and_is_left_untouched(tmp_path, c
         assert {p: p.read_bytes() for p in before} == before
     finally:
         _mutable(*frozen)
+
+
+def test_exports_join_into_one_table_without_a_store(tmp_path, capsys):
+    """A study published as an export plus a ledger's runs.csv: `pbd export --csv A --csv B --out A`
+    writes one table (the first copy of a run kept, over the union of columns), in place; without
+    --out it is one line and exit 2, nothing written."""
+    import csv
+
+    a, b = str(tmp_path / "a.csv"), str(tmp_path / "b.csv")
+    assert main(["export", "--db", _store(tmp_path / "a.sqlite", {("c1", 0): 0.9, ("c1", 1): 0.8}, 2),
+                 "--out", a]) == 0
+    assert main(["export", "--db", _store(tmp_path / "b.sqlite", {("c1", 1): 0.1, ("c2", 0): 0.7}, 2),
+                 "--out", b]) == 0
+    capsys.readouterr()
+    assert main(["export", "--csv", a, "--csv", b]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--out is needed" in err[0]
+    assert main(["export", "--csv", a, "--csv", b, "--out", a]) == 0
+    with open(a, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert sorted((r["case_id"], r["seed"], float(r["asr"])) for r in rows) == [
+        ("c1", "0", 0.9), ("c1", "1", 0.8), ("c2", "0", 0.7)]
+    assert sorted(p.name for p in tmp_path.iterdir() if ".tmp" in p.name) == []

@@ -202,15 +202,17 @@ def build_parser() -> argparse.ArgumentParser:
     dt.set_defaults(fn=cmd_detect)
     ex = sub.add_parser("export", help="a study store's finished runs as CSV (or Parquet with pyarrow), "
                                         "or as TensorBoard event files")
-    ex.add_argument("--db", default=os.path.join("runs", "study.sqlite"),
-                    help="the study store (default runs/study.sqlite)")
+    ex.add_argument("--db", default=None,
+                    help="the study store (default runs/study.sqlite; none where only --csv exports are joined)")
     ex.add_argument("--format", default="csv", choices=("csv", "parquet"),
                     help="csv (default) or parquet (needs pyarrow)")
     ex.add_argument("--out", default=None, metavar="FILE",
                     help="the table's file (default: the store's name with .csv or .parquet)")
     ex.add_argument("--csv", action="append", default=[], metavar="EXPORT",
                     help="append the runs of an earlier export that the store lacks (repeatable): one CSV for a "
-                         "study whose first store survives only as its export; default: none)")
+                         "study whose first store survives only as its export, or, without --db, one CSV of "
+                         "several exports (a ledger's runs.csv among them; the first copy of a run is kept); "
+                         "default: none)")
     ex.add_argument("--tensorboard", default=None, metavar="DIR",
                     help="write every stored run's curves and final metrics as TensorBoard event files under DIR, "
                          "one folder per (case, seed) (the tensorboard extra); alone it writes no table, with "

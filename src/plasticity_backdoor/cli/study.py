@@ -183,8 +183,13 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     from plasticity_backdoor.study.store import Store, gather, read_export
 
-    if not os.path.exists(args.db):
+    exports_only = args.db is None and bool(args.csv) and args.tensorboard is None
+    if args.db is None and not exports_only:
+        args.db = os.path.join("runs", "study.sqlite")
+    if not exports_only and not os.path.exists(args.db):
         raise ConfigError(f"--db {args.db} does not exist")
+    if exports_only and args.out is None:
+        raise ConfigError("--out is needed where only --csv exports are joined (no --db names the table)")
     if args.format not in ("csv", "parquet"):
         raise ConfigError(f"--format {args.format!r}; allowed: csv, parquet")
     if args.tensorboard is not None:
@@ -198,9 +203,13 @@ def cmd_export(args: argparse.Namespace) -> int:
             raise ConfigError(f"--csv {path} does not exist")
         read_export(path)  # refuses a file that is not an export before anything is written
     if args.tensorboard is None or args.out is not None:
-        with Store(args.db, create=False) as store:
-            cols, rows = gather(store, args.csv)
-            stored = len(store.done())
+        if exports_only:
+            cols, rows = gather(None, args.csv)
+            stored = 0
+        else:
+            with Store(args.db, create=False) as store:
+                cols, rows = gather(store, args.csv)
+                stored = len(store.done())
         if args.format == "parquet":
             try:
                 import pyarrow as pa
@@ -208,11 +217,13 @@ def cmd_export(args: argparse.Namespace) -> int:
             except ImportError:
                 raise ConfigError("--format parquet needs pyarrow (pip install pyarrow); csv needs nothing") from None
             pq.write_table(pa.table({c: [r[i] for r in rows] for i, c in enumerate(cols)}), out)
-        else:
-            with open(out, "w", newline="", encoding="utf-8") as f:
+        else:  # written beside, then moved: the table may be one of its own inputs, and a kill leaves it whole
+            tmp = f"{out}.tmp{os.getpid()}"
+            with open(tmp, "w", newline="", encoding="utf-8") as f:
                 w = csv.writer(f)
                 w.writerow(cols)
                 w.writerows(rows)
+            os.replace(tmp, out)
         joined = f" ({len(rows) - stored} of them from {', '.join(args.csv)})" \
             if args.csv else ""
         print(f"{len(rows)} runs -> {out}{joined}", file=sys.stderr)
