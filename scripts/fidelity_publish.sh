@@ -8,14 +8,20 @@
 # the rest of FINDINGS.md cites (rewrite that rest from them by hand). Run from the repository root with the environment active; it trains nothing, and the
 # stores may still be growing (it publishes what they hold now).
 #
-#   bash scripts/fidelity_publish.sh [runs/headline-a.sqlite runs/headline-b.sqlite ...]
+#   bash scripts/fidelity_publish.sh [results/headline/ledger runs/headline-a.sqlite ...]
+#
+# The sources are study stores or ledgers (`pbd merge` takes both); by default the headline
+# campaign's ledger, which a fresh clone has, and any runs/headline*.sqlite beside it.
 #
 # FIDELITY_OUT=DIR writes into DIR instead of results/fidelity (the first part's export is read
 # from DIR/runs.csv when it exists there, else from results/fidelity/runs.csv).
 set -euo pipefail
 out=${FIDELITY_OUT:-results/fidelity}
 stores=("$@")
-[ ${#stores[@]} -gt 0 ] || stores=(runs/headline*.sqlite)
+if [ ${#stores[@]} -eq 0 ]; then
+  stores=(results/headline/ledger)
+  for db in runs/headline*.sqlite; do [ -f "$db" ] && stores+=("$db"); done
+fi
 first=results/fidelity/runs.csv
 [ -f "$out/runs.csv" ] && first=$out/runs.csv
 mkdir -p "$out"

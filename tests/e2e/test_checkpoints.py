@@ -183,6 +183,13 @@ def test_a_study_continues_from_its_committed_ledger_alone(tmp_path, capsys, mon
     done = clone / "results" / "g" / "ledger"
     assert len((done / "runs.jsonl").read_text().splitlines()) == 4 and _manifests(done / "inflight") == []
     assert len((done / "runs.csv").read_text().splitlines()) == 5  # a header and the four runs
+    # the ledger alone publishes: `pbd merge LEDGER --into DB` gives a store of the same runs (what a
+    # report is written from on a fresh clone)
+    assert main(["merge", str(done), "--into", str(tmp_path / "published.sqlite")]) == 0
+    assert "4 runs added, 0 already in" in capsys.readouterr().err
+    assert sqlite3.connect(tmp_path / "published.sqlite").execute(q).fetchall() == sqlite3.connect(
+        run_db).execute(q).fetchall()
+    assert main(["merge", str(tmp_path / "zoo_or_nothing"), "--into", str(tmp_path / "x.sqlite")]) == 2
 
 
 def _manifests(root) -> list[dict]:

@@ -220,7 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
     ex.set_defaults(fn=cmd_export)
     mg = sub.add_parser("merge", help="copy the finished runs of study stores into one (runs it lacks only)")
     mg.add_argument("stores", nargs="+", metavar="STORE",
-                    help="the study stores to copy from (one or more; only read, never written)")
+                    help="the study stores to copy from, or ledger folders (`pbd study --ledger`; their finished "
+                         "runs); one or more, only read, never written")
     mg.add_argument("--into", required=True, metavar="DB",
                     help="required: the store to merge into (created if missing)")
     mg.set_defaults(fn=cmd_merge)

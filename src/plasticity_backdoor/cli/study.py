@@ -154,19 +154,34 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_merge(args: argparse.Namespace) -> int:
-    """Stores of one study run in pieces (one process per env, several machines) into one."""
+    """Stores of one study run in pieces (one process per env, several machines) into one; a ledger
+    folder is a source too (its finished runs, as ``pbd study --ledger`` imports them)."""
+    from plasticity_backdoor.study import ledger
     from plasticity_backdoor.study.store import Store
 
     into = os.path.abspath(args.into)
+    is_ledger = lambda src: os.path.isfile(os.path.join(src, ledger.MARKER))
     for src in args.stores:  # every source checked before anything is written
-        if not os.path.isfile(src):
-            raise ConfigError(f"{src} does not exist (pbd merge STORE [STORE ...] --into DB)")
+        if os.path.isdir(src) and not is_ledger(src):
+            raise ConfigError(f"{src} is a folder but not a ledger (no {ledger.MARKER}); give study stores or ledgers")
+        if not os.path.isfile(src) and not is_ledger(src):
+            raise ConfigError(f"{src} does not exist (pbd merge STORE|LEDGER [...] --into DB)")
         if os.path.abspath(src) == into:
             raise ConfigError(f"{src} is --into itself: name the stores to merge and a different --into")
-        Store(src, create=False, readonly=True).close()
+        if is_ledger(src):
+            ledger.Ledger(src)  # its marker is read and checked
+        else:
+            Store(src, create=False, readonly=True).close()
     total = 0
     with Store(args.into) as dest:
         for src in args.stores:
+            if is_ledger(src):
+                book = ledger.Ledger(src)
+                added = book.import_into(dest)
+                total += added
+                print(f"{src}: {added} runs added, {len(book.keys()) - added} already in {args.into} (a ledger)",
+                      file=sys.stderr)
+                continue
             r = dest.merge_from(src)
             total += r["added"]
             note = f", {r['differing']} of them with other metrics (another version or CPU)" if r["differing"] else ""
