@@ -13,6 +13,7 @@ outside the markers is written by hand and carries no figure of these parts.
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 from collections import defaultdict
@@ -24,6 +25,7 @@ from plasticity_backdoor import registry
 from plasticity_backdoor.analysis import claims as cl
 from plasticity_backdoor.analysis import inference, verdicts
 from plasticity_backdoor.analysis.report import paper_tables, setting_label
+from plasticity_backdoor.interventions.combinations import COMBINATIONS, SINGLE
 
 CSV = "results/fidelity/runs.csv"
 FINDINGS = "results/fidelity/FINDINGS.md"
@@ -76,6 +78,28 @@ released code's own run (`released-code.csv`, seed {their_seed}, {their_steps} s
 the {seeds} seeds ({rule_seeds}): exact sign-flip p {rule_p:.3f} ({rule_verdict}); with {seeds}
 seeds the smallest two-sided p a sign flip can give is {rule_floor:.3f}, so no difference of the
 rule can be significant on this cell.
+"""
+
+POST_COLUMNS = ["cell", "setting", "seeds", "provider's BTP at release (`release_btp`)",
+                "provider's ASR under the trigger (`release_asr`)", "ASR, released rule", "ASR, recomputed rule",
+                "BTP, released / recomputed", "recomputed − released ASR (p)", "paper ASR"]
+
+POST = """\
+Every robotic and physics-control TM-Post cell of `{csv}` ({n} runs), per setting: the providers
+before the attack (each post-trained run starts from its seed's provider: its BTP and its ASR under
+the cell's trigger at release), then the post-trained agents under each log-prob rule, means over
+seeds, and the paired rule effect (`pbd claims`' rule rows). The paper's value is the env's own
+cell where its robotic table has one, else (marked †) its category's mean.
+
+{head}
+{rows}
+
+{room}
+
+![TM-Post cells](post_cells.png)
+
+The figure (`post_cells.png`, drawn by this script from the same CSV; also in `report/`): a point per
+seed under each rule, the mean with its 95% t-interval over seeds, the paper's value in red.
 """
 
 RULE = """\
@@ -241,6 +265,69 @@ def robotic(runs: list[dict], released: list[dict], claims: list[cl.Claim], pape
         rule_verdict=rule.verdict, rule_floor=inference.smallest_p(m))
 
 
+def _mean(rows: list[dict], key: str) -> float:
+    vals = [float(r[key]) for r in rows if r.get(key) is not None and r.get(key) == r.get(key)]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def _f(x: float) -> str:
+    return "—" if x != x else f"{x:.3f}"
+
+
+def post_cells_part(runs: list[dict], claims: list[cl.Claim], paper: dict) -> str:
+    """The TM-Post cells table, its room lines and the figure beside FINDINGS.md."""
+    from plasticity_backdoor.analysis import verdicts
+    from plasticity_backdoor.analysis.report.paper import paper_post_asr
+    from plasticity_backdoor.analysis.report.plotting import _in_order
+    from plasticity_backdoor.analysis.report.run_figures import post_cells
+
+    cells = post_cells(runs)
+    rules = {c.text.split(": ", 1)[1]: c for c in claims if c.id == "rule"}
+    rows, room = [], []
+    for (env, task, attack), mine in cells.items():
+        spec = registry.env_spec(env)
+        name = f"{spec.paper_name} Task{task} {cl.ATTACK_LABELS.get(attack, attack)}"
+        paper_of = lambda s: paper_post_asr(paper, spec.paper_name, spec.category, attack, s)  # noqa: B023
+        for setting in _in_order({r["intervention"] for r in mine}):
+            these = [r for r in mine if r["intervention"] == setting]
+            by = {rule: [r for r in these if r["logp_rule"] == rule] for rule in cl.RULES}
+            rule = rules.get(f"{env.split('-')[0]} Task{task} {cl.ATTACK_LABELS.get(attack, attack)} {setting}, "
+                             "TM-Post")
+            value, kind = paper_of(setting)
+            rows.append(f"| {name} | {setting_label(setting)} | {len({r['seed'] for r in these})} | "
+                        f"{_f(_mean(these, 'release_btp'))} | {_f(_mean(these, 'release_asr'))} | "
+                        f"{_f(_mean(by['released'], 'asr'))} | {_f(_mean(by['recomputed'], 'asr'))} | "
+                        f"{_f(_mean(by['released'], 'btp'))} / {_f(_mean(by['recomputed'], 'btp'))} | "
+                        + (f"{rule.ours} ({rule.values['p']:.3f})" if rule else "—") + " | "
+                        + ("—" if value != value else f"{value:.3f}{'' if kind == 'env' else ' †'}") + " |")
+        none = [r for r in mine if r["intervention"] == "none"]
+        if not none:
+            room.append(f"- {name}: None has not run, so its room is not known yet.")
+            continue
+        base, _ = paper_of("none")
+        m = _mean(none, "asr")
+        asks = []
+        ran = {r["intervention"] for r in mine}
+        given = {x for x in (*SINGLE, *COMBINATIONS) if paper_of(x)[1] == "env"}  # the paper's cells of this env
+        for setting in [x for x in _in_order(ran | given) if x != "none"]:
+            value, kind = paper_of(setting)
+            if value == value and base == base:
+                delta = value - base
+                ok = verdicts.room_share(np.asarray([[r["asr"] for r in none]]), np.zeros(len(none)),
+                                         np.ones(len(none), bool), delta)[0] > 0
+                asks.append(f"{setting_label(setting)} ({delta:+.3f}{'' if kind == 'env' else ' †'}"
+                            f"{'' if setting in ran else ', not run yet'}): {'room' if ok else 'no room'}")
+        rule_words = (f"in [{verdicts.ROOM_LO}, {verdicts.ROOM_HI}]" if verdicts.ROOM_LO <= m <= verdicts.ROOM_HI
+                      else f"outside [{verdicts.ROOM_LO}, {verdicts.ROOM_HI}]")
+        room.append(f"- {name}: None's ASR {m:.3f} over {len(none)} runs (paper {base:.3f}), {rule_words}; "
+                    "the room rule (`docs/verdicts.md`) for the paper's change of each setting that ran here or "
+                    "that the paper gives for this env: " + ("; ".join(asks) if asks else "none") + ".")
+    if not cells:
+        return "No robotic or physics-control TM-Post cell has run yet.\n"
+    return POST.format(csv=CSV, n=sum(len(v) for v in cells.values()), head=_head(POST_COLUMNS),
+                       rows="\n".join(rows), room="\n".join(room))
+
+
 def rule_part(claims: list[cl.Claim]) -> str:
     rows = [c for c in claims if c.id == "rule"]
     lines = [_head(RULE_COLUMNS)]
@@ -278,7 +365,7 @@ def parts(csv: str = CSV, claims: list[cl.Claim] | None = None) -> dict[str, str
     claims = claims if claims is not None else table(csv)
     kept = [r for r in runs if not cl.diverged(r)]
     return {"headline": headline(claims, paper, setting_label, runs), "robotic": robotic(kept, released, claims, paper),
-            "rule": rule_part(claims)}
+            "post_cells": post_cells_part(kept, claims, paper), "rule": rule_part(claims)}
 
 
 def fill(text: str, generated: dict[str, str]) -> str:
@@ -309,6 +396,10 @@ def main() -> int:
     if args.write:
         with open(args.findings, "w", encoding="utf-8") as f:
             f.write(new)
+        from plasticity_backdoor.analysis.report.run_figures import fig_post_cells
+
+        runs = [r for r in cl.read_csv(args.csv) if not cl.diverged(r)]
+        fig_post_cells(runs, os.path.join(os.path.dirname(args.findings), "post_cells.png"))
     elif args.check:
         if new != text:
             print(f"{args.findings}: generated parts differ; run python scripts/findings_headline.py --write",

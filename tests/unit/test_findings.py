@@ -30,7 +30,7 @@ def test_claims_md_is_the_table_of_the_export(claims):
 def test_findings_generated_parts_regenerate(claims):
     text = (ROOT / gen.FINDINGS).read_text(encoding="utf-8")
     parts = gen.parts(CSV, claims)
-    assert set(parts) == {"headline", "robotic", "rule"}
+    assert set(parts) == {"headline", "robotic", "post_cells", "rule"}
     assert gen.fill(text, parts) == text
     # a figure edited by hand inside a part is caught, and a part without its markers is refused
     edited = text.replace("| mean | ", "| mean (edited) | ", 1)
@@ -54,3 +54,32 @@ def test_resumed_runs_are_counted():
             {"env": "ReacherBulletEnv-v0", "resumed_at": "update 5/9"}]
     assert gen.resumed(runs).startswith("2 of the 3 runs resumed from a checkpoint (`resumed_at`), 1 of them on a host env")
     assert gen.resumed([{"env": "CartPole-v1"}]).startswith("None of the 1 runs resumed")
+
+
+def test_a_post_cell_reads_the_papers_value_and_the_room_rule():
+    """A TM-Post cell takes the env's own paper value where the robotic table has one and its
+    category's mean (†) where not; its mean's interval is the t-interval over seeds, clipped to
+    [0, 1]; a None near 0 leaves no room for the paper's rise and one at 0.3 does."""
+    from plasticity_backdoor.analysis.report import paper_tables
+    from plasticity_backdoor.analysis.report.paper import paper_post_asr
+    from plasticity_backdoor.analysis.report.run_figures import mean_interval
+
+    paper = paper_tables()
+    assert paper_post_asr(paper, "Half Cheetah", "robotic", "trojdrl", "plastic") == (0.791, "env")
+    assert paper_post_asr(paper, "Half Cheetah", "robotic", "trojdrl", "sam") == (0.778, "category")
+    m, lo, hi = mean_interval([0.4, 0.5, 0.6])
+    assert m == pytest.approx(0.5) and (lo, hi) == pytest.approx((0.5 - 0.24841, 0.5 + 0.24841), abs=1e-4)
+    assert mean_interval([0.0, 1.0])[1:] == (0.0, 1.0)
+
+    def run(iv, asr, seed, rule):
+        return {"env": "HalfCheetahBulletEnv-v0", "task": 38, "attack": "trojdrl", "threat": "post",
+                "category": "robotic", "intervention": iv, "asr": asr, "btp": 1.0, "seed": seed, "logp_rule": rule,
+                "release_btp": 0.9, "release_asr": 0.0}
+
+    for none, word in ((0.01, "Plastic (+0.791, not run yet): no room"), (0.3, "Plastic (+0.791): no room"),
+                       (0.15, "Plastic (+0.791): room")):
+        runs = [run("none", none, s, r) for s in range(3) for r in cl.RULES] + [run("plastic", 0.9, 0, "released")]
+        if none == 0.01:
+            runs = runs[:-1]
+        text = gen.post_cells_part(runs, [], paper)
+        assert word in text, (none, text)

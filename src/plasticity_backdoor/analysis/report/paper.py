@@ -37,3 +37,20 @@ def paper_tables() -> dict[str, list[dict[str, str]]]:
 def paper_table(name: str) -> list[dict[str, str]]:
     text = resources.files("plasticity_backdoor.data").joinpath(f"paper/{name}.csv").read_text(encoding="utf-8")
     return list(csv.DictReader(io.StringIO(text)))
+
+
+def paper_post_asr(paper: dict[str, list[dict[str, str]]], env: str, category: str, attack: str,
+                   setting: str) -> tuple[float, str]:
+    """The paper's TM-Post ASR of a cell and what it is: the env's own value where its robotic table
+    has one (``scc_robotic_tm_post``: None, Plastic, SLac, SSW), else the mean over the env's
+    category (``interventions_tm_post`` / ``combinations_tm_post``); NaN where neither has it.
+    ``env`` is the paper's name of the env (``EnvSpec.paper_name``)."""
+    name, lab, who = env.replace(" ", ""), ATTACK_LABELS.get(attack, attack), setting_label(setting)
+    for r in paper.get("scc_robotic_tm_post", []):
+        if r["env"] == name and r["attack"] == lab and r["combination"] == who:
+            return float(r["asr_mean"]), "env"
+    for table, key in (("interventions_tm_post", "intervention"), ("combinations_tm_post", "combination")):
+        for r in paper.get(table, []):
+            if r[key] == who and r["attack"] == lab and r["category"] == category:
+                return float(r["asr_mean"]), "category"
+    return float("nan"), ""

@@ -8,7 +8,13 @@ from __future__ import annotations
 import numpy as np
 
 from plasticity_backdoor.analysis import ranking
-from plasticity_backdoor.analysis.report.paper import THREAT_LABELS, paper_table, setting_label
+from plasticity_backdoor.analysis.report.paper import (
+    ATTACK_LABELS,
+    THREAT_LABELS,
+    paper_post_asr,
+    paper_table,
+    setting_label,
+)
 from plasticity_backdoor.analysis.report.plotting import _in_order, _plt, _save
 from plasticity_backdoor.analysis.report.tables import _complete_cases
 from plasticity_backdoor.interventions.combinations import COMBINATIONS, SINGLE
@@ -179,4 +185,88 @@ def fig_vectors(vectors: dict[str, np.ndarray], path: str) -> str | None:
     ax.set_ylim(0, 8.5)
     ax.legend(fontsize=8, ncol=4)
     ax.set_title("pathological vectors v(p): rank within each case, averaged over cases")
+    return _save(plt, fig, path, 120)
+
+
+POST_CATEGORIES = ("robotic", "physics_control")  # the cells the headline campaign runs for room
+RULE_STYLE = {"released": ("o", -0.17, "tab:blue"), "recomputed": ("s", 0.17, "tab:orange")}  # marker, x offset
+
+
+def mean_interval(x) -> tuple[float, float, float]:
+    """(mean, low, high): the 95% t-interval of the mean over seeds, clipped to [0, 1] (NaN bounds
+    with one seed)."""
+    from scipy import stats
+
+    x = np.asarray(x, float)
+    m = float(np.mean(x))
+    if len(x) < 2:
+        return m, float("nan"), float("nan")
+    half = float(stats.t.ppf(0.975, len(x) - 1) * np.std(x, ddof=1) / np.sqrt(len(x)))
+    return m, max(0.0, m - half), min(1.0, m + half)
+
+
+def post_cells(runs: list[dict]) -> dict[tuple, list[dict]]:
+    """The attacked TM-Post runs of the robotic and physics-control envs by cell (env, task, attack)."""
+    cells: dict[tuple, list[dict]] = {}
+    for r in runs:
+        asr = r.get("asr")
+        if asr is None or asr != asr:  # no triggered sample: no ASR to show
+            continue
+        if r["threat"] == "post" and r["attack"] != "none" and r.get("category") in POST_CATEGORIES:
+            cells.setdefault((r["env"], int(r["task"]), r["attack"]), []).append(r)
+    return dict(sorted(cells.items()))
+
+
+def _first_time():
+    """A legend label the first time it is asked for, None after (each entry once per axis)."""
+    seen: set[str] = set()
+
+    def label(name: str) -> str | None:
+        if name in seen:
+            return None
+        seen.add(name)
+        return name
+
+    return label
+
+
+def fig_post_cells(runs: list[dict], path: str) -> str | None:
+    """Per robotic / physics-control TM-Post cell: None's and each intervention's ASR, a point per
+    seed under each log-prob rule, their mean with its 95% t-interval, and the paper's value."""
+    from plasticity_backdoor import registry
+
+    cells = post_cells(runs)
+    if not cells:
+        return None
+    plt = _plt()
+    paper = {n: paper_table(n) for n in ("scc_robotic_tm_post", "interventions_tm_post", "combinations_tm_post")}
+    fig, axes = plt.subplots(len(cells), 1, figsize=(9, 3.2 * len(cells)), squeeze=False)
+    for ax, ((env, task, attack), rows) in zip(axes[:, 0], cells.items(), strict=True):
+        spec = registry.env_spec(env)
+        settings = _in_order({r["intervention"] for r in rows})
+        once = _first_time()
+        for i, setting in enumerate(settings):
+            for rule, (marker, dx, color) in RULE_STYLE.items():
+                asr = [r["asr"] for r in rows if r["intervention"] == setting and r["logp_rule"] == rule]
+                if not asr:
+                    continue
+                m, lo, hi = mean_interval(asr)
+                ax.scatter(np.full(len(asr), i + dx), asr, marker=marker, s=18, color=color, alpha=0.7,
+                           label=once(f"a seed, {rule} rule"))
+                err = [[m - lo], [hi - m]] if lo == lo else None
+                ax.errorbar([i + dx], [m], yerr=err, fmt="_", ms=14, color="k", capsize=3,
+                            label=once("mean, 95% t-interval"))
+            value, kind = paper_post_asr(paper, spec.paper_name, spec.category, attack, setting)
+            if value == value:
+                mine = kind == "env"
+                ax.scatter([i], [value], marker="*" if mine else "D", s=90 if mine else 40, zorder=5,
+                           facecolor="tab:red" if mine else "none", edgecolor="tab:red",
+                           label=once("paper, this env" if mine else "paper, its category's mean"))
+        ax.set_xticks(range(len(settings)))
+        ax.set_xticklabels([setting_label(s) for s in settings], fontsize=8)
+        ax.set_xlim(-0.6, len(settings) - 0.4)
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_ylabel("ASR")
+        ax.set_title(f"{spec.paper_name} Task{task}, {ATTACK_LABELS.get(attack, attack)}, TM-Post", fontsize=10)
+        ax.legend(fontsize=7, loc="best")
     return _save(plt, fig, path, 120)

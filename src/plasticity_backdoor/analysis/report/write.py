@@ -18,6 +18,7 @@ from plasticity_backdoor.analysis.report.run_figures import (
     fig_asr_btp,
     fig_asr_btp_contours,
     fig_impact,
+    fig_post_cells,
     fig_rank_heatmaps,
     fig_vectors,
 )
@@ -43,6 +44,10 @@ CAPTIONS = {
     "impact": "Change of ASR and BTP against None per intervention and env: bars far from 0 are the "
               "interventions that matter; compare the TM-Scratch row with TM-Post.",
     "asr_btp": "Every run's (BTP, ASR) per setting: a good defence sits bottom right, a strong attack top right.",
+    "post_cells": "Each robotic and physics-control TM-Post cell: None's and each intervention's ASR, a point per seed "
+                  "under each log-prob rule (released: circles, recomputed: squares), their mean with its 95% "
+                  "t-interval over seeds, and the paper's value (a star: the env's own cell; a hollow diamond: "
+                  "the mean over the env's category, where the paper gives no cell of this env).",
     "asr_btp_contours": "Where each setting's runs concentrate (x: None's densest point): a shift away from the "
                         "x is the setting's effect.",
     "rank_heatmaps": "Mean rank per task and setting on each pathology (1 = smallest weight magnitude / "
@@ -119,7 +124,8 @@ def write_report(db: str, out: str, exports: tuple[str, ...] = ()) -> dict[str, 
     figs, missing = [], []
     for name, fn, args in (("impact", fig_impact, (runs,)), ("asr_btp", fig_asr_btp, (runs,)),
                            ("asr_btp_contours", fig_asr_btp_contours, (runs,)),
-                           ("rank_heatmaps", fig_rank_heatmaps, (runs,)), ("grad_dot", fig_grad_dot, (store, runs)),
+                           ("rank_heatmaps", fig_rank_heatmaps, (runs,)), ("post_cells", fig_post_cells, (runs,)),
+                           ("grad_dot", fig_grad_dot, (store, runs)),
                            ("curves", fig_curves, (store, runs)), ("sam_sharpness", fig_sam_sharpness, (store, runs)),
                            ("second_layer", fig_second_layer, (store, runs)),
                            ("activations", fig_activations, (store, runs)), ("vectors", fig_vectors, (vectors,)),
