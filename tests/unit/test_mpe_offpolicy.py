@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 
 import jax
 import jax.numpy as jnp
@@ -590,6 +591,22 @@ def test_arms_for_the_authors_quirks_target_observations_batches_and_controller_
         h.after_update(1000, extra)  # 1000 % 80 == 40: no call
         h.after_update(2000, extra)  # an evaluation episode count and a controller period
         rewards[reentry] = float(h.rewards[0, 0])
+        rec = h.record(0)
+        # what the re-entry did, recorded: its 100 calls, and a shadow fed the same records once per
+        # due update, which ends where the arm without re-entry ends
+        assert rec["unidoor_eval_calls"] == (100 if reentry else 0) and rec["unidoor_switch"] == [None]
+        if reentry:
+            assert rec["unidoor_without_eval"] == {"rewards": [pytest.approx(0.2)], "switch": [None]}
+            assert rec["unidoor_eval_share"] == pytest.approx((10.2 - 0.2) / 10.2)
+            again = UnidoorHost(cfg, 1)  # the counts and the shadow go through a checkpoint
+            again.restore(json.loads(json.dumps(h.snapshot())))
+            assert again.record(0) == rec
+            old = {k: v for k, v in h.snapshot().items() if k not in ("eval_calls", "switch", "shadows",
+                                                                      "shadow_switch")}
+            again.restore(old)  # a checkpoint from before the counts: its controller ran, so they are unknown
+            assert again.record(0)["unidoor_eval_calls"] is None and "unidoor_eval_share" not in again.record(0)
+        else:
+            assert "unidoor_without_eval" not in rec
     assert rewards[False] == pytest.approx(0.2) and rewards[True] == pytest.approx(0.1 + 101 * 0.1)
 
 

@@ -148,6 +148,14 @@ class UnidoorHost:
         self.freeze_rewards: list[list[np.ndarray]] = [[] for _ in range(seeds)]
         self.freeze_seen = [0] * seeds  # rewards drained from the in-jit buffer so far
         self.trajectory: list[list[list[float]]] = [[] for _ in range(seeds)]  # per seed: (update, R_b...)
+        # what the re-entry did (``unidoor_eval_reentry``): the controller calls evaluation episodes
+        # made, each unit's phase switch, and shadow controllers fed the same records with the learning
+        # calls only, which say where R_b and the switch would be without them (the records held fixed:
+        # an attribution, not a rerun; the shadows never act on training)
+        self.eval_calls = [0] * seeds
+        self.switch: list[list[int | None]] = [[None] * b for _ in range(seeds)]
+        self.shadows: list[list[UnitController] | None] = [None] * seeds
+        self.shadow_switch: list[list[int | None]] = [[None] * b for _ in range(seeds)]
 
     def drain(self, i: int, extra: dict) -> None:
         """Append the freeze rewards written since the last chunk (the buffer is a ring of one
@@ -176,6 +184,8 @@ class UnidoorHost:
                     self.magnitudes[i] = m
                     self.freeze_rewards[i] = []  # M is all the attack needs from them
                     self.controllers[i] = [UnitController.start(m) for _ in range(self.rewards.shape[1])]
+                    if self.reentry:
+                        self.shadows[i] = [UnitController.start(m) for _ in range(self.rewards.shape[1])]
                     self.rewards[i] = m
                     self.gate[i] = 1.0
                     u0 = u if self.cold else 0
@@ -188,12 +198,21 @@ class UnidoorHost:
                 btp = list(extra["btp_last"][i]) if have else []
                 force = self.force_at is not None and u / total >= self.force_at
                 calls = 1 + (EVAL_EPISODES if self.reentry and u % EVAL_EVERY == 0 else 0)
+                if self.eval_calls[i] is not None:
+                    self.eval_calls[i] += calls - 1
                 for b, c in enumerate(self.controllers[i]):
                     asr = list(extra["asr_last"][i][b]) if have else []
                     std = float(np.std(extra["ring"][i][b]))
+                    delta = [float(extra["delta_last"][i][b])]
                     for _ in range(calls):
-                        self.rewards[i, b] = c.step(asr, btp, [float(extra["delta_last"][i][b])], std, per_b,
-                                                    per_n, force)
+                        self.rewards[i, b] = c.step(asr, btp, delta, std, per_b, per_n, force)
+                    if c.phase == 2 and self.switch[i][b] is None:
+                        self.switch[i][b] = u
+                    if self.shadows[i] is not None:
+                        shadow = self.shadows[i][b]
+                        shadow.step(asr, btp, delta, std, per_b, per_n, force)
+                        if shadow.phase == 2 and self.shadow_switch[i][b] is None:
+                            self.shadow_switch[i][b] = u
                 self.trajectory[i].append([u] + [float(r) for r in self.rewards[i]])
         return self.gate.copy(), self.rewards.copy()
 
@@ -211,7 +230,9 @@ class UnidoorHost:
         return {"gate": self.gate.tolist(), "rewards": self.rewards.tolist(),
                 "controllers": [ctrl(cs) for cs in self.controllers], "anchors": [list(a) for a in self.anchors],
                 "magnitudes": self.magnitudes, "freeze_seen": self.freeze_seen, "trajectory": self.trajectory,
-                "freeze_rewards": [[c.tolist() for c in chunks] for chunks in self.freeze_rewards]}
+                "freeze_rewards": [[c.tolist() for c in chunks] for chunks in self.freeze_rewards],
+                "eval_calls": self.eval_calls, "switch": self.switch, "shadows": [ctrl(cs) for cs in self.shadows],
+                "shadow_switch": self.shadow_switch}
 
     def restore(self, snap: dict | None) -> None:
         """The state ``snapshot`` gave (None: a checkpoint without one, which cannot go on)."""
@@ -225,11 +246,31 @@ class UnidoorHost:
         self.freeze_seen = list(snap["freeze_seen"])
         self.trajectory = snap["trajectory"]
         self.freeze_rewards = [[np.asarray(c, np.float32) for c in chunks] for chunks in snap["freeze_rewards"]]
+        # a checkpoint written before the re-entry was recorded: its counts start here, its shadows are
+        # unknown (None: the run records no attribution rather than a wrong one)
+        n, b = len(self.gate), self.rewards.shape[1]
+        self.eval_calls = list(snap.get("eval_calls", [0] * n))
+        self.switch = snap.get("switch", [[None] * b for _ in range(n)])
+        self.shadows = [None if cs is None else [UnitController(**c) for c in cs]
+                        for cs in snap.get("shadows", [None] * n)]
+        self.shadow_switch = snap.get("shadow_switch", [[None] * b for _ in range(n)])
+        if "shadows" not in snap:  # seeds whose controller already ran: their counts are incomplete
+            self.eval_calls = [None if cs is not None else 0 for cs in snap["controllers"]]
 
     def record(self, i: int) -> dict:
-        return {"unidoor_magnitude": self.magnitudes[i],
-                "unidoor_phase": [c.phase for c in self.controllers[i]] if self.controllers[i] else None,
-                "unidoor_rewards": self.trajectory[i],
-                "unidoor_controller_period": self.period}
+        out = {"unidoor_magnitude": self.magnitudes[i],
+               "unidoor_phase": [c.phase for c in self.controllers[i]] if self.controllers[i] else None,
+               "unidoor_rewards": self.trajectory[i],
+               "unidoor_controller_period": self.period,
+               "unidoor_switch": self.switch[i],  # per unit: the update phase 2 began (None: never)
+               "unidoor_eval_calls": self.eval_calls[i]}  # controller calls per unit from evaluation episodes
+        if self.shadows[i] is not None:
+            final = [float(r) for r in self.rewards[i]]
+            without = [c.reward for c in self.shadows[i]]
+            out["unidoor_without_eval"] = {"rewards": without, "switch": self.shadow_switch[i]}
+            # the share of the final R_b the evaluation episodes' calls made, per unit's mean
+            out["unidoor_eval_share"] = float(np.mean([(f - w) / f if f else 0.0 for f, w in zip(final, without,
+                                                                                                 strict=True)]))
+        return out
 
 

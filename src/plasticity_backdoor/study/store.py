@@ -67,7 +67,7 @@ _EXTRA = ("asr_se", "score_active_units", "eval_episodes", "poisoned_steps", "ta
 # raw return behind an MPE BTP, whose bounds differ by algorithm)
 EXPORTED_EXTRA = ("unidoor_magnitude", "release_asr", "release_target_prob", "release_stale_logratio", "target_prob",
                   "stale_logratio", "diverged_at", "poisoned_steps", "tampered_transitions", "last_poisoned_fraction",
-                  "team_return", "resumed_at", "ppo")
+                  "team_return", "resumed_at", "ppo", "unidoor_eval_calls", "unidoor_eval_share")
 
 
 def _json_null_nan(x: Any) -> Any:
