@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
 from plasticity_backdoor import attacks, registry
-from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.algos import ppo, ppo_monitor
 from plasticity_backdoor.algos.base import batched, seed_key
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics import monitor as mon
@@ -64,22 +64,22 @@ def profile(sharpness_states: int, tol: float = 0.0, width: int = 2, repeats: in
     v = lambda f: jax.jit(jax.vmap(f))
 
     def sharp(d, st, b):
-        pr = ppo.pathology_probes(static, d, st.params, st.net_state, b)
+        pr = ppo_monitor.pathology_probes(static, d, st.params, st.net_state, b)
         return pathologies.sharpness(pr.actor_loss, st.params["actor"]["mlp"], key, m.iters, m.sharpness_tol).value
 
     def gradients(d, st, b):  # the floor of `iters` exact HVPs: `iters` gradients of the same loss
-        pr = ppo.pathology_probes(static, d, st.params, st.net_state, b)
+        pr = ppo_monitor.pathology_probes(static, d, st.params, st.net_state, b)
         flat, unravel = ravel_pytree(st.params["actor"]["mlp"])
         g = jax.grad(lambda x: pr.actor_loss(unravel(x)))
         return jax.lax.fori_loop(0, m.iters, lambda i, acc: acc + g(flat + 1e-9 * acc), jnp.zeros_like(flat))
 
     def grads(d, st, b, p):
-        pr, pp = (ppo.pathology_probes(static, d, st.params, st.net_state, x) for x in (b, p))
+        pr, pp = (ppo_monitor.pathology_probes(static, d, st.params, st.net_state, x) for x in (b, p))
         both = jax.tree_util.tree_map(lambda a, c: jnp.concatenate([a, c]), pr.states, pp.states)
-        return ppo.per_state_grads(static, d, st.params, st.net_state, both)
+        return ppo_monitor.per_state_grads(static, d, st.params, st.net_state, both)
 
     def sample(d, st, b, p):
-        return ppo.monitor_sample(static, d, st.params, st.net_state, b, p, key)
+        return ppo_monitor.monitor_sample(static, d, st.params, st.net_state, b, p, key)
 
     return {
         "rollout": _timed(jax.jit(jax.vmap(lambda d, s: ppo.rollout(plain, d, s))), dyn, state, repeats=repeats),

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from plasticity_backdoor import interventions, registry
-from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.algos import ppo, ppo_maths
 from plasticity_backdoor.config import AttackConfig, CaseConfig, ConfigError, EvalConfig
 from plasticity_backdoor.interventions import redo, sam
 from plasticity_backdoor.interventions.base import HookContext, burst_gate
@@ -120,7 +120,7 @@ def test_sam_steps_with_the_clipped_second_gradient():
     static, dyn, st = _setup("sam", sam_rho=0.05)
     mb = _minibatch(static, st)
     params, _, _, _ = _step(static, dyn, st, mb)
-    loss = lambda p: ppo.ppo_loss(static.net, static.ppo, dyn, p, st.net_state, mb, False)[0]
+    loss = lambda p: ppo_maths.ppo_loss(static.net, static.ppo, dyn, p, st.net_state, mb, False)[0]
     g1 = jax.grad(loss)(st.params)
     g2 = jax.grad(loss)(sam.ascent(st.params, g1, dyn.iv["sam"]["sam_rho"]))
     expect, _ = ppo.apply_step(static, dyn, st.params, st.opt_state, g2, jnp.int32(0))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from plasticity_backdoor import attacks, interventions, registry
-from plasticity_backdoor.algos import ppo
+from plasticity_backdoor.algos import ppo, ppo_monitor
 from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics import monitor as mon
 from plasticity_backdoor.metrics import pathologies
@@ -137,8 +137,8 @@ def test_input_gradients_have_rank_at_most_obs_dim():
     key = jax.random.PRNGKey(1)
     mb = ppo.Batch(jax.random.normal(key, (256, 4)), jax.random.randint(key, (256,), 0, 2),
                    jnp.full((256,), -0.69), jnp.zeros(256), jax.random.normal(key, (256,)), jnp.ones(256))
-    pr = ppo.pathology_probes(static, dyn, st.params, st.net_state, mb)
-    g = ppo.per_state_grads(static, dyn, st.params, st.net_state, pr.states)
+    pr = ppo_monitor.pathology_probes(static, dyn, st.params, st.net_state, mb)
+    g = ppo_monitor.per_state_grads(static, dyn, st.params, st.net_state, pr.states)
     assert g.shape == (64, 4)
     c = np.asarray(pathologies.cosine_matrix(g))
     assert np.linalg.matrix_rank(c, tol=1e-4) <= 4
@@ -172,8 +172,8 @@ def test_the_probe_batch_is_measured_at_ratio_one():
                       jnp.full((64,), -4.0), jnp.zeros(64), jax.random.normal(jax.random.fold_in(key, 1), (64,)),
                       jnp.ones(64))
     body = st.params["actor"]["mlp"]
-    fresh = ppo.pathology_probes(static, dyn, st.params, st.net_state, stale, fresh_logp=True)
-    old = ppo.pathology_probes(static, dyn, st.params, st.net_state, stale)
+    fresh = ppo_monitor.pathology_probes(static, dyn, st.params, st.net_state, stale, fresh_logp=True)
+    old = ppo_monitor.pathology_probes(static, dyn, st.params, st.net_state, stale)
     out = actor_apply(static.net, st.params["actor"], stale.obs, st.net_state["actor"])
     logp, ent = policy.log_prob_entropy(static.net, out, stale.action)
     np.testing.assert_allclose(np.asarray(fresh.states.logp)[1:], np.asarray(logp)[1:64], rtol=1e-6)

@@ -17,7 +17,8 @@ import jax.numpy as jnp
 import optax
 
 from plasticity_backdoor import attacks, interventions, policy
-from plasticity_backdoor.algos.ppo_maths import Batch, clipped_losses, gae
+from plasticity_backdoor.algos import ppo_monitor
+from plasticity_backdoor.algos.ppo_maths import Batch, gae, ppo_loss
 from plasticity_backdoor.attacks import common as attack_common
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, EnvSpec, PPOConfig
@@ -27,9 +28,7 @@ from plasticity_backdoor.metrics import monitor as pathology_monitor
 from plasticity_backdoor.nets import (
     NetConfig,
     actor_apply,
-    actor_forward,
     critic_apply,
-    critic_forward,
     init_variables,
     init_variables_switched,
 )
@@ -177,7 +176,8 @@ def init_with_env(static: Static, dyn: Dyn, k_net: jax.Array, k_run: jax.Array, 
                      obs=obs.astype(jnp.float32), key=k_run, update=jnp.zeros((), jnp.int32),
                      attack=attack_common.init_state(static.attack), ep_return=jnp.zeros((n,), jnp.float32),
                      ep_length=jnp.zeros((n,), jnp.int32),
-                     monitor=pathology_monitor.init_state(static.monitor, _empty_batch(static, static.monitor.states)))
+                     monitor=pathology_monitor.init_state(static.monitor,
+                                                          ppo_monitor.empty_batch(static, static.monitor.states)))
 
 
 def act_noise(static: Static, key: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -296,105 +296,6 @@ def finish_rollout(static: Static, dyn: Dyn, state: CaseState, traj: Rollout, at
     return traj, attack_state
 
 
-def ppo_loss(net: NetConfig, ppo: PPOConfig, dyn: Dyn, params: Any, net_state: Any, mb: Batch,
-             update_stats: bool = True):
-    """Total loss = pg - ent_coef * entropy + vf_coef * v. Returns (loss, (info, new net_state,
-    actor hiddens)). Only this forward advances SpectralNorm's power iteration (``update_stats``);
-    SAM's perturbed pass runs with it off."""
-    out, log_std, hiddens, a_state = actor_forward(net, params["actor"], mb.obs, net_state["actor"],
-                                                    update_stats=update_stats)
-    value, c_state = critic_forward(net, params["critic"], mb.obs, net_state["critic"],
-                                    update_stats=update_stats)
-    logp, entropy = policy.log_prob_entropy(net, (out, log_std), mb.action)
-    pg_loss, v_loss, approx_kl, clipfrac = clipped_losses(
-        logp, mb.logp, mb.advantage, value, mb.value, mb.ret, dyn.clip_coef, ppo.norm_adv,
-        ppo.clip_vloss)
-    ent = entropy.mean()
-    loss = pg_loss - dyn.ent_coef * ent + dyn.vf_coef * v_loss
-    info = {"pg_loss": pg_loss, "v_loss": v_loss, "entropy": ent, "approx_kl": approx_kl,
-            "clipfrac": clipfrac}
-    return loss, (info, {"actor": a_state, "critic": c_state}, hiddens)
-
-
-def _empty_batch(static: Static, size: int) -> Batch:
-    m, env = size, static.env
-    action = (jnp.zeros((m,), jnp.int32) if env.discrete else jnp.zeros((m, env.action_dim), jnp.float32))
-    z = jnp.zeros((m,), jnp.float32)
-    return Batch(jnp.zeros((m, env.obs_dim), jnp.float32), action, z, z, z, z)
-
-
-def pathology_probes(static: Static, dyn: Dyn, params, net_state, mb: Batch,
-                     fresh_logp: bool = False) -> pathology_monitor.Probes:
-    """What one pathology measurement needs from batch ``mb`` at ``params``: the total loss as a
-    function of the actor's body on the first ``sharpness_states`` states (log-std held fixed; the
-    critic's term is a constant there), the
-    first ``states`` transitions with a triggered copy of one state at ``trigger_index`` (its stored
-    log-prob recomputed there, so its ratio is 1 as for the others at epoch 0), and the actor's
-    hiddens. Advantages are normalised over ``mb`` once, so per-state losses see the same A.
-    ``fresh_logp``: the stored log-probs are replaced by the current policy's (the fixed probe
-    batch: its log-probs date from the first update, so later ratios would leave the clip range and
-    flatten the loss the sharpness and gradient cosines are measured on)."""
-    net, m = static.net, static.monitor
-    if fresh_logp:
-        out = actor_apply(net, params["actor"], mb.obs, net_state["actor"])
-        mb = mb._replace(logp=policy.log_prob_entropy(net, out, mb.action)[0])
-    if static.ppo.norm_adv:
-        a = mb.advantage
-        mb = mb._replace(advantage=(a - a.mean()) / (a.std() + 1e-8))
-
-    hb = jax.tree_util.tree_map(lambda x: x[: m.sharpness_states], mb) if m.sharpness_states else mb
-
-    def actor_loss(body):
-        out = actor_apply(net, {**params["actor"], "mlp": body}, hb.obs, net_state["actor"])
-        logp, entropy = policy.log_prob_entropy(net, out, hb.action)
-        pg, _, _, _ = clipped_losses(logp, hb.logp, hb.advantage, hb.value, hb.value, hb.ret, dyn.clip_coef,
-                                     False, False)
-        return pg - dyn.ent_coef * entropy.mean()
-
-    sub = jax.tree_util.tree_map(lambda x: x[: m.states], mb)
-    ti = m.trigger_index
-    trig = sub.obs[ti].at[dyn.attack.dims[0]].set(dyn.attack.values[0])
-    out = actor_apply(net, params["actor"], trig[None], net_state["actor"])
-    logp_t, _ = policy.log_prob_entropy(net, out, sub.action[ti][None])
-    sub = sub._replace(obs=sub.obs.at[ti].set(trig), logp=sub.logp.at[ti].set(logp_t[0]))
-    _, _, hiddens, _ = actor_forward(net, params["actor"], mb.obs, net_state["actor"])
-    return pathology_monitor.Probes(actor_loss, sub, hiddens)
-
-
-def per_state_grads(static: Static, dyn: Dyn, params, net_state, states: Batch) -> Any:
-    """The gradients of each transition's own total loss (advantages already normalised), leading
-    axis n: w.r.t. the actor's body (default; a pytree like the body) or w.r.t. its observation
-    (``wrt="input"``, the reference code; (n, obs_dim))."""
-    plain = dataclasses.replace(static.ppo, norm_adv=False)
-    one = lambda s: jax.tree_util.tree_map(lambda x: x[None], s)
-
-    def loss(p, s):
-        return ppo_loss(static.net, plain, dyn, p, net_state, one(s), update_stats=False)[0]
-
-    if static.monitor.wrt == "input":
-        return jax.vmap(jax.grad(lambda o, s: loss(params, s._replace(obs=o))))(states.obs, states)
-    with_body = lambda b: {**params, "actor": {**params["actor"], "mlp": b}}
-    return jax.vmap(jax.grad(lambda b, s: loss(with_body(b), s)), in_axes=(None, 0))(params["actor"]["mlp"], states)
-
-
-def monitor_sample(static: Static, dyn: Dyn, params, net_state, mb: Batch, probe: Batch, key):
-    """Every pathology on the minibatch and on the probe batch: (values, matrix, probe matrix). The
-    per-state gradients of both sets come from one vmapped pass."""
-    m = static.monitor
-    k1, k2 = jax.random.split(key)
-    pr = pathology_probes(static, dyn, params, net_state, mb)
-    pp = pathology_probes(static, dyn, params, net_state, probe, fresh_logp=True)
-    both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), pr.states, pp.states)
-    g = per_state_grads(static, dyn, params, net_state, both)
-    body = params["actor"]["mlp"]
-    rows = lambda sl: jax.tree_util.tree_map(lambda x: x[sl], g)
-    batch_vals, c = pathology_monitor.measure_batch(m, pr, body, k1, rows(slice(None, m.states)))
-    probe_vals, c_p = pathology_monitor.measure_batch(m, pp, body, k2, rows(slice(m.states, None)))
-    values = {**pathology_monitor.measure_params(static.net, params["actor"], net_state["actor"]), **batch_vals,
-              **{f"{k}_probe": v for k, v in probe_vals.items()}}
-    return {k: v.astype(jnp.float32) for k, v in values.items()}, c, c_p
-
-
 def apply_step(static: Static, dyn: Dyn, params, opt_state, grads, update):
     """One optimizer step: clip -> Adam -> the interventions' terms (Weight Decay's + wd * theta, 0
     without it) scaled by the annealed learning rate."""
@@ -458,35 +359,13 @@ def update_from_rollout(static: Static, dyn: Dyn, state: CaseState, traj: Rollou
     ms = state.monitor
     if static.monitor.enabled:  # epoch 0's first minibatch, before its step
         mb0 = jax.tree_util.tree_map(lambda x: x[perms[0, : ppo.minibatch_size]], batch)
-        ms = _monitor_update(static, dyn, state, mb0, update)
+        ms = ppo_monitor.monitor_update(static, dyn, state, mb0, update)
     (params, net_state, opt_state), info = jax.lax.scan(
         epoch, (state.params, state.net_state, state.opt_state), (perms, k_hooks))
     info = jax.tree_util.tree_map(jnp.mean, info)
     state = state._replace(params=params, net_state=net_state, opt_state=opt_state, key=key,
                            update=state.update + 1, monitor=ms)
     return state, info
-
-
-def _monitor_update(static: Static, dyn: Dyn, state: CaseState, mb0: Batch, update):
-    """Keep the first ``states`` states of update 0's first minibatch as the probe; on sampled updates
-    measure every pathology (a real conditional: ``update`` is unbatched) and write it at its slot.
-    The measurement's key is derived, never drawn from the run's stream."""
-    m, ms = static.monitor, state.monitor
-    table = pathology_monitor.slot_table(m, static.num_updates)
-    slot = table[jnp.minimum(update, table.shape[0] - 1)]
-    head = jax.tree_util.tree_map(lambda x: x[: m.states], mb0)
-    probe = jax.tree_util.tree_map(lambda a, b: jnp.where(update == 0, a, b), head, ms.probe)
-    key = jax.random.fold_in(jax.random.fold_in(state.key, 0x9A7), update)
-    n = m.states
-
-    def measure(params, net_state, mb, probe, key):
-        return monitor_sample(static, dyn, params, net_state, mb, probe, key)
-
-    def skip(params, net_state, mb, probe, key):
-        return {k: jnp.zeros((), jnp.float32) for k in pathology_monitor.SERIES}, jnp.zeros((n, n)), jnp.zeros((n, n))
-
-    values, c, c_p = jax.lax.cond(slot >= 0, measure, skip, state.params, state.net_state, mb0, probe, key)
-    return pathology_monitor.record(m, ms._replace(probe=probe), slot, values, c, c_p)
 
 
 def train_update(static: Static, dyn: Dyn, state: CaseState, update: jax.Array):

@@ -1,13 +1,18 @@
-"""PPO's maths on arrays, apart from any network or env: generalised advantage estimation and the
-clipped surrogate and value losses (with the log-ratio cap that keeps a near-deterministic provider
-finite under TM-Post). ``ppo.py`` calls them; tests pin them against plain loops."""
+"""PPO's objective, apart from any env: generalised advantage estimation, the clipped surrogate and
+value losses (with the log-ratio cap that keeps a near-deterministic provider finite under TM-Post)
+and a minibatch's total loss under the networks. ``ppo.py`` and the monitor call them; tests pin
+them against plain loops."""
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from plasticity_backdoor import policy
+from plasticity_backdoor.config import PPOConfig
+from plasticity_backdoor.nets import NetConfig, actor_forward, critic_forward
 
 
 def gae(rewards, values, last_value, terminated, truncated, final_values, gamma, lam):
@@ -78,3 +83,23 @@ def clipped_losses(logp, old_logp, advantage, value, old_value, ret, clip_coef, 
     approx_kl = ((ratio - 1.0) - logratio).mean()
     clipfrac = (jnp.abs(ratio - 1.0) > clip_coef).astype(jnp.float32).mean()
     return pg_loss, v_loss, approx_kl, clipfrac
+
+
+def ppo_loss(net: NetConfig, ppo: PPOConfig, dyn: Any, params: Any, net_state: Any, mb: Batch,
+             update_stats: bool = True):
+    """Total loss = pg - ent_coef * entropy + vf_coef * v. Returns (loss, (info, new net_state,
+    actor hiddens)). Only this forward advances SpectralNorm's power iteration (``update_stats``);
+    SAM's perturbed pass runs with it off."""
+    out, log_std, hiddens, a_state = actor_forward(net, params["actor"], mb.obs, net_state["actor"],
+                                                    update_stats=update_stats)
+    value, c_state = critic_forward(net, params["critic"], mb.obs, net_state["critic"],
+                                    update_stats=update_stats)
+    logp, entropy = policy.log_prob_entropy(net, (out, log_std), mb.action)
+    pg_loss, v_loss, approx_kl, clipfrac = clipped_losses(
+        logp, mb.logp, mb.advantage, value, mb.value, mb.ret, dyn.clip_coef, ppo.norm_adv,
+        ppo.clip_vloss)
+    ent = entropy.mean()
+    loss = pg_loss - dyn.ent_coef * ent + dyn.vf_coef * v_loss
+    info = {"pg_loss": pg_loss, "v_loss": v_loss, "entropy": ent, "approx_kl": approx_kl,
+            "clipfrac": clipfrac}
+    return loss, (info, {"actor": a_state, "critic": c_state}, hiddens)
