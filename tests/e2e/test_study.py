@@ -166,9 +166,10 @@ def test_batches_are_even_and_no_wider_than_memory_allows(tmp_path, monkeypatch)
 
 
 def test_batched_study_equals_cases_run_alone(tmp_path, capsys):
+    from plasticity_backdoor.study.claimants import process_owner
     from plasticity_backdoor.study.execute import run_study
     from plasticity_backdoor.study.loop import run_case
-    from plasticity_backdoor.study.store import Store, process_owner
+    from plasticity_backdoor.study.store import Store
 
     exp = grids.expand(grids.load(_grid_file(tmp_path)), "smoke", grids.Filters(tasks=(0, 2)), seeds=2,
                        budget_fraction=0.003)
@@ -331,8 +332,9 @@ def test_a_survivor_trains_the_runs_whose_claims_lapsed_and_reports_those_still_
     """Another process holds the first batch, so this one skips it; that process then dies (here,
     after this one's first batch): before stopping, this one plans the lapsed runs again and
     finishes the grid. While the holder lives, the runs it holds are counted and the CLI exits 3."""
+    from plasticity_backdoor.study.claimants import process_owner
     from plasticity_backdoor.study.execute import run_study
-    from plasticity_backdoor.study.store import Store, process_owner
+    from plasticity_backdoor.study.store import Store
 
     exp = grids.expand(grids.load(_grid_file(tmp_path)), "smoke", grids.Filters(tasks=(0, 2)), seeds=2,
                        budget_fraction=0.003)
