@@ -17,7 +17,7 @@ step() {  # step NAME -- pbd study filters...
   local name=$1; shift
   echo "== headline campaign, step ${name}: pbd study --grid headline $*" >&2
   if [ "${#extra[@]}" -eq 0 ]; then  # the step's ETA before it starts (the ledger's README keeps it)
-    pbd study --grid headline "$@" --db "$DB" --ledger "$LEDGER" --list | tail -n 1 | sed 's/^/   ETA: /' >&2
+    pbd study --grid headline "$@" --db "$DB" --ledger "$LEDGER" --list | grep -E "^(total|ETA|  in flight)" >&2 || true
   fi
   pbd study --grid headline "$@" --db "$DB" --ledger "$LEDGER" "${extra[@]}"
 }
