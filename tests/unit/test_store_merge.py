@@ -255,6 +255,7 @@ def test_a_full_disk_is_one_line_and_exit_4(tmp_path, capsys):
     assert main(["export", "--db", db, "--out", "/dev/full"]) == 4
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "the disk is full" in err[0] and "run the same command again" in err[0]
+    assert not os.path.isfile("/dev/full")  # the device is written, never replaced by a file
 
 
 def test_an_export_carries_the_poisoning_counts_and_the_team_return(tmp_path):

@@ -232,13 +232,17 @@ def cmd_export(args: argparse.Namespace) -> int:
             except ImportError:
                 raise ConfigError("--format parquet needs pyarrow (pip install pyarrow); csv needs nothing") from None
             pq.write_table(pa.table({c: [r[i] for r in rows] for i, c in enumerate(cols)}), out)
-        else:  # written beside, then moved: the table may be one of its own inputs, and a kill leaves it whole
-            tmp = f"{out}.tmp{os.getpid()}"
+        else:
+            # a file is written beside, then moved: the table may be one of its own inputs, and a kill
+            # leaves it whole; anything else (a pipe, a device) is written in place, never replaced
+            regular = not os.path.exists(out) or os.path.isfile(out)
+            tmp = f"{out}.tmp{os.getpid()}" if regular else out
             with open(tmp, "w", newline="", encoding="utf-8") as f:
                 w = csv.writer(f)
                 w.writerow(cols)
                 w.writerows(rows)
-            os.replace(tmp, out)
+            if regular:
+                os.replace(tmp, out)
         joined = f" ({len(rows) - stored} of them from {', '.join(args.csv)})" \
             if args.csv else ""
         print(f"{len(rows)} runs -> {out}{joined}", file=sys.stderr)
