@@ -353,3 +353,20 @@ def test_exports_join_into_one_table_without_a_store(tmp_path, capsys):
     assert sorted((r["case_id"], r["seed"], float(r["asr"])) for r in rows) == [
         ("c1", "0", 0.9), ("c1", "1", 0.8), ("c2", "0", 0.7)]
     assert sorted(p.name for p in tmp_path.iterdir() if ".tmp" in p.name) == []
+
+
+def test_a_shared_ledgers_export_holds_every_processes_runs(tmp_path):
+    """A campaign's steps share one ledger, each with its own store: a step appending its runs
+    rewrites runs.csv with the runs the others appended too (it dropped them before)."""
+    import csv
+
+    from plasticity_backdoor.study.ledger import Ledger
+
+    book = Ledger(tmp_path / "ledger")
+    a = Store(_store(tmp_path / "a.sqlite", {("c1", 0): 0.9}, 1))
+    b = Store(_store(tmp_path / "b.sqlite", {("c2", 0): 0.7, ("c2", 1): 0.6}, 2))
+    book.append(a, [("c1", 0)])
+    book.append(b, [("c2", 0), ("c2", 1)])  # b never imported c1
+    with open(book.csv_path, newline="") as f:
+        assert sorted((r["case_id"], r["seed"]) for r in csv.DictReader(f)) == [("c1", "0"), ("c2", "0"), ("c2", "1")]
+    assert len(book.entries()) == 3

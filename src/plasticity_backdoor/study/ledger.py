@@ -107,15 +107,9 @@ class Ledger:
 
     def import_into(self, store: Store) -> int:
         """Every ledger run the store lacks, written into it; returns how many."""
-        have = store.done()
-        n = 0
         with self.locked():
             entries = self.entries()
-        for e in entries:
-            if (e["case_id"], int(e["seed"])) not in have:
-                store.load_run(e)
-                n += 1
-        return n
+        return _load_missing(store, entries)
 
     def append(self, store: Store, keys: Iterable[tuple[str, int]]) -> None:
         """These finished runs, read back from the store, appended (in one write, then synced), and
@@ -139,6 +133,9 @@ class Ledger:
             self._write_csv(store)
 
     def _write_csv(self, store: Store) -> None:
+        # first the runs other processes appended since this store imported the ledger (a campaign's
+        # steps share one ledger, each with its own store): the export holds every line of runs.jsonl
+        _load_missing(store, self.entries())
         mine = self.keys()
         cols, rows = store.results()
         rows = [r for r in rows if (r[0], r[1]) in mine]
@@ -172,6 +169,15 @@ class Ledger:
         part = lambda p: sum(f.stat().st_size for f in Path(p).rglob("*") if f.is_file()) if Path(p).exists() else 0
         return {"runs": part(self.runs_path) + part(self.csv_path), "providers": part(self.providers),
                 "inflight": part(self.checkpoints)}
+
+
+def _load_missing(store: Store, entries: list[dict[str, Any]]) -> int:
+    """The entries ``store`` lacks, written into it; returns how many."""
+    have = store.done()
+    fresh = [e for e in entries if (e["case_id"], int(e["seed"])) not in have]
+    for e in fresh:
+        store.load_run(e)
+    return len(fresh)
 
 
 def _compact(run: dict[str, Any]) -> dict[str, Any]:
