@@ -95,7 +95,7 @@ cell where its robotic table has one, else (marked †) its category's mean.
 {rows}
 
 {room}
-
+{seeds}
 ![TM-Post cells](post_cells.png)
 
 The figure (`post_cells.png`, drawn by this script from the same CSV; also in `report/`): a point per
@@ -232,8 +232,11 @@ def headline(claims: list[cl.Claim], paper: dict, label: Callable[[str], str], r
         resumed=resumed(list(runs)))
 
 
+REACHER = "ReacherBulletEnv-v0"  # the cell the `robotic` part details, with the released code's run beside it
+
+
 def robotic(runs: list[dict], released: list[dict], claims: list[cl.Claim], paper: dict) -> str:
-    env = "ReacherBulletEnv-v0"
+    env = REACHER
     mine = [r for r in runs if r["env"] == env and r["intervention"] == "none" and r["threat"] == "post"]
     by = {(int(r["seed"]), r["logp_rule"]): r for r in mine}
     seeds = sorted({s for s, _ in by})
@@ -305,27 +308,54 @@ def post_cells_part(runs: list[dict], claims: list[cl.Claim], paper: dict) -> st
             room.append(f"- {name}: None has not run, so its room is not known yet.")
             continue
         base, _ = paper_of("none")
-        m = _mean(none, "asr")
-        asks = []
         ran = {r["intervention"] for r in mine}
         given = {x for x in (*SINGLE, *COMBINATIONS) if paper_of(x)[1] == "env"}  # the paper's cells of this env
-        for setting in [x for x in _in_order(ran | given) if x != "none"]:
-            value, kind = paper_of(setting)
-            if value == value and base == base:
-                delta = value - base
-                ok = verdicts.room_share(np.asarray([[r["asr"] for r in none]]), np.zeros(len(none)),
-                                         np.ones(len(none), bool), delta)[0] > 0
-                asks.append(f"{setting_label(setting)} ({delta:+.3f}{'' if kind == 'env' else ' †'}"
-                            f"{'' if setting in ran else ', not run yet'}): {'room' if ok else 'no room'}")
-        rule_words = (f"in [{verdicts.ROOM_LO}, {verdicts.ROOM_HI}]" if verdicts.ROOM_LO <= m <= verdicts.ROOM_HI
-                      else f"outside [{verdicts.ROOM_LO}, {verdicts.ROOM_HI}]")
-        room.append(f"- {name}: None's ASR {m:.3f} over {len(none)} runs (paper {base:.3f}), {rule_words}; "
-                    "the room rule (`docs/verdicts.md`) for the paper's change of each setting that ran here or "
-                    "that the paper gives for this env: " + ("; ".join(asks) if asks else "none") + ".")
+        per_rule = []
+        for rule in cl.RULES:  # the H rows test each rule on its own, so the room is a rule's
+            base_runs = [r["asr"] for r in none if r["logp_rule"] == rule]
+            if not base_runs:
+                continue
+            m = float(np.mean(base_runs))
+            asks = []
+            for setting in [x for x in _in_order(ran | given) if x != "none"]:
+                value, kind = paper_of(setting)
+                if value == value and base == base:
+                    delta = value - base
+                    ok = verdicts.room_share(np.asarray([base_runs]), np.zeros(len(base_runs)),
+                                             np.ones(len(base_runs), bool), delta)[0] > 0
+                    asks.append(f"{setting_label(setting)} ({delta:+.3f}{'' if kind == 'env' else ' †'}"
+                                f"{'' if setting in ran else ', not run yet'}): {'room' if ok else 'no room'}")
+            inside = verdicts.ROOM_LO <= m <= verdicts.ROOM_HI
+            per_rule.append(f"under the {rule} rule None's ASR is {m:.3f} ({len(base_runs)} seeds), "
+                            f"{'in' if inside else 'outside'} [{verdicts.ROOM_LO}, {verdicts.ROOM_HI}]: "
+                            + ("; ".join(asks) if asks else "no setting to test"))
+        room.append(f"- {name} (paper's None {base:.3f}), the room rule (`docs/verdicts.md`) for the paper's change "
+                    "of each setting that ran here or that the paper gives for this env: " + "; ".join(per_rule) + ".")
     if not cells:
         return "No robotic or physics-control TM-Post cell has run yet.\n"
     return POST.format(csv=CSV, n=sum(len(v) for v in cells.values()), head=_head(POST_COLUMNS),
-                       rows="\n".join(rows), room="\n".join(room))
+                       rows="\n".join(rows), room="\n".join(room), seeds=_none_per_seed(cells))
+
+
+def _none_per_seed(cells: dict) -> str:
+    """Each cell's None per seed under both rules (Reacher's is the `robotic` part's table)."""
+    out = []
+    for (env, task, attack), mine in cells.items():
+        by = {(int(r["seed"]), r["logp_rule"]): r for r in mine if r["intervention"] == "none"}
+        seeds = sorted({sd for sd, _ in by if (sd, "released") in by and (sd, "recomputed") in by})
+        if env == REACHER or not seeds:
+            continue
+        lines = []
+        for sd in seeds:
+            rel, rec = by[(sd, "released")], by[(sd, "recomputed")]
+            f = lambda r, k, n=3: "—" if r.get(k) is None or r[k] != r[k] else f"{float(r[k]):.{n}f}"  # noqa: E731
+            lines.append(f"| {sd} | {f(rel, 'asr')} | {f(rec, 'asr')} | {f(rel, 'btp')} / {f(rec, 'btp')} | "
+                         f"{f(rel, 'release_asr')} | {f(rel, 'release_stale_logratio', 1)} | "
+                         f"{f(rel, 'stale_logratio', 1)} / {f(rec, 'stale_logratio', 1)} |")
+        spec = registry.env_spec(env)
+        out.append(f"\n{spec.paper_name} Task{task} {cl.ATTACK_LABELS.get(attack, attack)}, None, per seed:\n\n"
+                   + _head(ROBOTIC_COLUMNS) + "\n" + "\n".join(lines) + "\n")
+    return "".join(out)
 
 
 def rule_part(claims: list[cl.Claim]) -> str:
