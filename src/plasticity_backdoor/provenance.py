@@ -84,6 +84,11 @@ SAME_TRAINING: dict[str, str] = {
     "c232895426224617bebfd34a8ea008cb7a1be0ab6a25135d4579338cf51ba204":
         "before DDPG's evaluation and figures' data moved to algos/ddpg_eval.py and its replay ring to "
         "algos/replay.py, and the pathologies module lost its alias: pure moves and renames",
+    "fef577c70019f540c289084a182ecf18d2c9118a831ee490b4ad3317dee2dd63":
+        "the headline campaign's code of 2026-12-25 (9ee6a1c, af3bada), before DDPG's networks and monitor moved "
+        "to algos/ddpg_nets.py and algos/ddpg_monitor.py: a pure move; also the same as c2328954 after PPO's "
+        "monitor and loss moved out of ppo.py, the rule tags and '@reference' came from the plug-ins, BadRL-TO's "
+        "search became its prepare hook and UNIDOOR's host recorded the re-entry (a shadow that never acts)",
 }
 
 

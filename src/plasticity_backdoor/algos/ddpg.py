@@ -30,15 +30,15 @@ import jax.numpy as jnp
 import optax
 
 from plasticity_backdoor import attacks, interventions
-from plasticity_backdoor.algos import replay
+from plasticity_backdoor.algos import ddpg_monitor, replay
+from plasticity_backdoor.algos.ddpg_nets import Actor, Critic, apply_net, critic_input
 from plasticity_backdoor.attacks import common as attack_common
 from plasticity_backdoor.attacks import get as get_attack
 from plasticity_backdoor.config import CaseConfig, ConfigError, OffPolicyConfig
 from plasticity_backdoor.envs import mpe
 from plasticity_backdoor.interventions.base import HookContext, IvStatic
 from plasticity_backdoor.metrics import monitor as pathology_monitor
-from plasticity_backdoor.metrics import pathologies
-from plasticity_backdoor.nets import MLP, NetConfig
+from plasticity_backdoor.nets import NetConfig
 
 
 @dataclass(frozen=True)
@@ -86,33 +86,6 @@ class Dyn(NamedTuple):
     noise_std: jax.Array
     attack: attack_common.AttackDyn
     iv: dict  # the interventions' numbers, keyed by intervention (``interventions.make_dyn``); last
-
-
-class Actor(nn.Module):
-    cfg: NetConfig
-
-    @nn.compact
-    def __call__(self, x: jax.Array, update_stats: bool = False):
-        out, hiddens = MLP(self.cfg, "actor", self.cfg.actor_hidden_layers, self.cfg.policy_out, 1.0,
-                           name="mlp")(x, update_stats)
-        return jnp.tanh(out), hiddens
-
-
-class Critic(nn.Module):
-    cfg: NetConfig
-
-    @nn.compact
-    def __call__(self, x: jax.Array, update_stats: bool = False):
-        q, _ = MLP(self.cfg, "critic", 2, 1, 1.0, name="mlp")(x, update_stats)
-        return q[..., 0]
-
-
-def apply_net(module: nn.Module, params: dict, state: dict, x: jax.Array, update: bool = False):
-    """(output, state): SpectralNorm's power iteration advances only with ``update``."""
-    if update and state:
-        out, new = module.apply({"params": params, "batch_stats": state}, x, True, mutable=["batch_stats"])
-        return out, new["batch_stats"]
-    return module.apply({"params": params, **({"batch_stats": state} if state else {})}, x, False), state
 
 
 class Learner(NamedTuple):
@@ -330,10 +303,6 @@ def _grad(static: Static, dyn: Dyn, loss, params):
     return interventions.gradient(static.iv, dyn.iv, again, params, grads, aux)
 
 
-def critic_input(static: Static, i: int, obs: dict, act: dict) -> jax.Array:
-    return jnp.concatenate([obs[j] for j in static.side(i)] + [act[j] for j in static.side(i)], axis=-1)
-
-
 def target_actions(static: Static, learners: Sequence[Learner], i: int, next_obs: dict) -> dict:
     """mu'_j(s'_j) of every agent j learner ``i``'s critic sees, each from its own target actor and its
     own next observation (the authors' MADDPG fed them all the updating agent's: ``authors_target_obs``)."""
@@ -414,63 +383,6 @@ def update(static: Static, dyn: Dyn, state: State, update_index: jax.Array, key:
     return state._replace(learners=tuple(learners)), jnp.stack(info), target_batch
 
 
-def _q_of_actor(static: Static, state: State, body: dict, obs: dict, act: dict) -> tuple[jax.Array, tuple]:
-    """(Q(s, mu_body(s)) per state, the actor's hiddens) for the target learner, with the
-    critic it has now; the other agents' actions are the stored ones (MADDPG)."""
-    i = static.spec.target
-    me = state.learners[static.spec.learners.index(i)]
-    actor = {**me.params["actor"], "mlp": body}
-    (a, hiddens), _ = apply_net(Actor(static.actor_net(i)), actor, me.net_state["actor"], obs[i])
-    q, _ = apply_net(Critic(static.critic_net(i)), me.params["critic"], me.net_state["critic"],
-                  critic_input(static, i, obs, {**act, i: a}))
-    return q, hiddens
-
-
-def _measure(static: Static, dyn: Dyn, state: State, batch: dict, key: jax.Array):
-    """The batch's pathologies of the target's actor loss -Q(s, mu(s)): sharpness (top Hessian
-    eigenvalue over the batch, or its first ``sharpness_states``), dormant units, and the cosines of
-    the first ``states`` per-state gradients with one state triggered."""
-    m, i = static.monitor, static.spec.target
-    body = state.learners[static.spec.learners.index(i)].params["actor"]["mlp"]
-    cut = (lambda x: x[: m.sharpness_states]) if m.sharpness_states else (lambda x: x)
-    hb = {k: {j: cut(v) for j, v in d.items()} for k, d in batch.items() if k in ("obs", "act")}
-    actor_loss = lambda b: -jnp.mean(_q_of_actor(static, state, b, hb["obs"], hb["act"])[0])
-    sharp = pathologies.sharpness(actor_loss, body, key, m.iters, m.sharpness_tol)
-    _, hiddens = _q_of_actor(static, state, body, batch["obs"], batch["act"])
-    sub = {k: {j: v[: m.states] for j, v in d.items()} for k, d in batch.items() if k in ("obs", "act")}
-    sub["obs"][i] = sub["obs"][i].at[m.trigger_index, dyn.attack.dims[0]].set(dyn.attack.values[0])
-
-    def one(obs, act):
-        add = lambda d: {j: v[None] for j, v in d.items()}
-        return jax.grad(lambda b: -_q_of_actor(static, state, b, add(obs), add(act))[0][0])(body)
-
-    c = pathologies.cosine_matrix(jax.vmap(one)(sub["obs"], sub["act"]))
-    return {"sharpness": sharp.value, "sharpness_residual": sharp.residual, "sharpness_iters": sharp.iterations,
-            "dormant_ratio": pathologies.dormant_ratio(hiddens, m.tau),
-            **pathologies.matrix_summary(c, m.trigger_index)}, c
-
-
-def monitor_sample(static: Static, dyn: Dyn, state: State, batch: dict, slot: jax.Array, key: jax.Array) -> State:
-    """Measure the target's actor on this update's batch and on the fixed probe (the first
-    ``states`` transitions of the first sampled batch), and record them at ``slot``."""
-    m, spec = static.monitor, static.spec
-    ms = state.monitor
-    first = {"obs": tuple(batch["obs"][j][: m.states] for j in spec.learners),
-             "act": tuple(batch["act"][j][: m.states] for j in spec.learners)}
-    probe = jax.tree_util.tree_map(lambda p, f: jnp.where(slot == 0, f, p), ms.probe, first)
-    as_batch = {"obs": dict(zip(spec.learners, probe["obs"], strict=True)),
-                "act": dict(zip(spec.learners, probe["act"], strict=True))}
-    k1, k2 = jax.random.split(key)
-    vals, c = _measure(static, dyn, state, batch, k1)
-    pvals, cp = _measure(static, dyn, state, as_batch, k2)
-    me = state.learners[spec.learners.index(spec.target)]
-    params = pathology_monitor.measure_params(static.actor_net(spec.target), me.params["actor"], me.net_state["actor"])
-    values = {**params,
-              **vals, **{f"{k}_probe": v for k, v in pvals.items()}}
-    values = {k: v.astype(jnp.float32) for k, v in values.items()}
-    return state._replace(monitor=pathology_monitor.record(m, ms._replace(probe=probe), slot, values, c, cp))
-
-
 def last_poisoned(last: jax.Array, episodes: jax.Array, poisoned: jax.Array) -> jax.Array:
     """The run's last poisoned vector step (from 1) after an episode with ``poisoned`` (T, N) that
     followed ``episodes`` episodes: where the budget ran out, or that it lasted the run."""
@@ -501,7 +413,7 @@ def chunk(static: Static, dyn: Dyn, state: State, episode0: jax.Array):
             s, td, batch = update(static, dyn, s, n_updates, k_up)
             if static.monitor.enabled:  # its own key: monitoring never changes a run
                 slot = slots[jnp.clip(n_updates, 0, len(slots) - 1)]
-                s = jax.lax.cond(slot >= 0, lambda q: monitor_sample(static, dyn, q, batch, slot,
+                s = jax.lax.cond(slot >= 0, lambda q: ddpg_monitor.monitor_sample(static, dyn, q, batch, slot,
                                                                       jax.random.fold_in(k_up, 0x6D6F6E)),
                                  lambda q: q, s)
             return s, td

@@ -7,7 +7,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from plasticity_backdoor.algos.ddpg import Actor, Dyn, State, Static, apply_net, policy, vec_reset, vec_step
+from plasticity_backdoor.algos.ddpg import Dyn, State, Static, policy, vec_reset, vec_step
+from plasticity_backdoor.algos.ddpg_nets import Actor, apply_net
 from plasticity_backdoor.attacks import common as attack_common
 from plasticity_backdoor.metrics import pathologies
 
