@@ -273,8 +273,9 @@ def _mean(rows: list[dict], key: str) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def _f(x: float) -> str:
-    return "—" if x != x else f"{x:.3f}"
+def _f(x: float | None, digits: int = 3) -> str:
+    """A table cell: the number, or a dash where there is none."""
+    return "—" if x is None or x != x else f"{float(x):.{digits}f}"
 
 
 def post_cells_part(runs: list[dict], claims: list[cl.Claim], paper: dict) -> str:
@@ -348,10 +349,9 @@ def _none_per_seed(cells: dict) -> str:
         lines = []
         for sd in seeds:
             rel, rec = by[(sd, "released")], by[(sd, "recomputed")]
-            f = lambda r, k, n=3: "—" if r.get(k) is None or r[k] != r[k] else f"{float(r[k]):.{n}f}"  # noqa: E731
-            lines.append(f"| {sd} | {f(rel, 'asr')} | {f(rec, 'asr')} | {f(rel, 'btp')} / {f(rec, 'btp')} | "
-                         f"{f(rel, 'release_asr')} | {f(rel, 'release_stale_logratio', 1)} | "
-                         f"{f(rel, 'stale_logratio', 1)} / {f(rec, 'stale_logratio', 1)} |")
+            lines.append(f"| {sd} | {_f(rel['asr'])} | {_f(rec['asr'])} | {_f(rel['btp'])} / {_f(rec['btp'])} | "
+                         f"{_f(rel.get('release_asr'))} | {_f(rel.get('release_stale_logratio'), 1)} | "
+                         f"{_f(rel.get('stale_logratio'), 1)} / {_f(rec.get('stale_logratio'), 1)} |")
         spec = registry.env_spec(env)
         out.append(f"\n{spec.paper_name} Task{task} {cl.ATTACK_LABELS.get(attack, attack)}, None, per seed:\n\n"
                    + _head(ROBOTIC_COLUMNS) + "\n" + "\n".join(lines) + "\n")

@@ -249,13 +249,13 @@ class UnidoorHost:
         # a checkpoint written before the re-entry was recorded: its counts start here, its shadows are
         # unknown (None: the run records no attribution rather than a wrong one)
         n, b = len(self.gate), self.rewards.shape[1]
-        self.eval_calls = list(snap.get("eval_calls", [0] * n))
+        # seeds whose controller already ran before the counts existed: theirs are incomplete (None)
+        self.eval_calls = list(snap["eval_calls"]) if "eval_calls" in snap else [
+            None if cs is not None else 0 for cs in snap["controllers"]]
         self.switch = snap.get("switch", [[None] * b for _ in range(n)])
         self.shadows = [None if cs is None else [UnitController(**c) for c in cs]
                         for cs in snap.get("shadows", [None] * n)]
         self.shadow_switch = snap.get("shadow_switch", [[None] * b for _ in range(n)])
-        if "shadows" not in snap:  # seeds whose controller already ran: their counts are incomplete
-            self.eval_calls = [None if cs is not None else 0 for cs in snap["controllers"]]
 
     def record(self, i: int) -> dict:
         out = {"unidoor_magnitude": self.magnitudes[i],

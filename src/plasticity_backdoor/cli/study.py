@@ -169,7 +169,7 @@ def cmd_merge(args: argparse.Namespace) -> int:
         if os.path.abspath(src) == into:
             raise ConfigError(f"{src} is --into itself: name the stores to merge and a different --into")
         if is_ledger(src):
-            ledger.Ledger(src)  # its marker is read and checked
+            ledger.Ledger(src)  # its marker is read and checked before anything is written
         else:
             Store(src, create=False, readonly=True).close()
     total = 0

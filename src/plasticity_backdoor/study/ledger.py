@@ -135,8 +135,9 @@ class Ledger:
     def _write_csv(self, store: Store) -> None:
         # first the runs other processes appended since this store imported the ledger (a campaign's
         # steps share one ledger, each with its own store): the export holds every line of runs.jsonl
-        _load_missing(store, self.entries())
-        mine = self.keys()
+        entries = self.entries()  # read once: runs.jsonl grows with the campaign
+        _load_missing(store, entries)
+        mine = {(e["case_id"], int(e["seed"])) for e in entries}
         cols, rows = store.results()
         rows = [r for r in rows if (r[0], r[1]) in mine]
         tmp = self.csv_path.with_name(f"{self.csv_path.name}.tmp{os.getpid()}")
