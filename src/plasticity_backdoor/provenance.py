@@ -89,6 +89,10 @@ SAME_TRAINING: dict[str, str] = {
         "to algos/ddpg_nets.py and algos/ddpg_monitor.py: a pure move; also the same as c2328954 after PPO's "
         "monitor and loss moved out of ppo.py, the rule tags and '@reference' came from the plug-ins, BadRL-TO's "
         "search became its prepare hook and UNIDOOR's host recorded the re-entry (a shadow that never acts)",
+    "9b0fb03a399592040eb6d4299e7e1adb1feb615b776bd46f6f39e227e10f0aa8":
+        "before the off-policy chunks donated their state and UNIDOOR's loop ran chunks of 50 episodes between "
+        "its controller's calls (the same bits as one-episode chunks: the test of the longer chunks and the "
+        "golden digests; 3 seeds of 400k steps gave the same weights' digests)",
 }
 
 

@@ -326,6 +326,62 @@ def test_an_offpolicy_batch_killed_mid_training_resumes_bit_for_bit(tmp_path, mo
 
 
 
+@pytest.mark.parametrize("algo, episodes", [("ddpg", 200), ("maddpg", 400)])
+def test_unidoor_runs_longer_chunks_where_its_controller_has_nothing_to_do_with_the_same_bits(monkeypatch, algo,
+                                                                                               episodes):
+    """While a seed collects its freeze phase the controller acts after every episode; then only
+    every period (a 50th of the run under DDPG, a 100th under MADDPG). ``next_call`` says when; the
+    loop runs the episodes before it in chunks of ``FREE_EPISODES`` (here 3, periods of 4 episodes)
+    whose chunks donate their state: weights, curves, TD losses, ASR, BTP and the controller's
+    trajectory equal one-episode chunks'."""
+    import collections
+
+    from plasticity_backdoor import programs
+    from plasticity_backdoor.algos import offpolicy
+    from plasticity_backdoor.attacks.unidoor import UnidoorHost
+    from plasticity_backdoor.study import loop
+
+    cfg = dataclasses.replace(_case(algo=algo, attack="unidoor", authors_reward=True), total_timesteps=25 * episodes)
+    host = UnidoorHost(cfg, 2)
+    assert host.period == 4 and host.next_call(9) == 10  # a seed collects: after every episode
+    host.gate[:] = 1.0
+    assert host.next_call(9) == 12 and host.next_call(12) == 16
+    host.p = 0.0
+    assert host.next_call(9) == cfg.num_updates  # no poisoning: the controller never acts
+    members = [(cfg, 0), (cfg, 1)]
+    monkeypatch.setattr(offpolicy, "FREE_EPISODES", 10**6)  # longer than the run: one-episode chunks only
+    plain = loop.run_members(members)
+    calls: collections.Counter = collections.Counter()
+    get = programs.get
+
+    def counted(key, build):
+        prog, seconds = get(key, build)
+
+        def call(*args):
+            calls[key[1].episodes_per_chunk] += 1
+            return prog(*args)
+        return call, seconds
+
+    monkeypatch.setattr(offpolicy, "FREE_EPISODES", 3)
+    monkeypatch.setattr(programs, "get", counted)
+    longer = loop.run_members(members)
+    assert calls[3] >= episodes // 8 and calls[1] + 3 * calls[3] == cfg.num_updates
+    for a, b in zip(plain, longer, strict=True):
+        assert a["unidoor_magnitude"] is not None  # the controller ran
+        for key in ("params_digest", "train_curve", "td_final", "asr", "btp", "unidoor_rewards", "unidoor_magnitude",
+                    "unidoor_switch"):
+            assert a.get(key) == b.get(key) or (a.get(key) != a.get(key) and b.get(key) != b.get(key)), key
+
+
+def test_the_offpolicy_calibration_times_donating_chunks_on_the_state_each_returned():
+    """``calibrate`` times the chunk as a run calls it (donating its state): every phase's figure
+    is a positive rate, and no donated state is passed twice (that would raise)."""
+    from plasticity_backdoor.algos import offpolicy
+
+    got = offpolicy.DDPG.calibrate(_case(attack="unidoor"), 2, episodes=4, repeats=2)
+    assert got["lanes"] == 2 and all(got[k] > 0 for k in ("collect_steps_per_s", "learn_steps_per_s", "steps_per_s"))
+
+
 def test_an_mpe_post_case_evaluates_the_released_agents_for_its_release_asr(tmp_path, monkeypatch):
     """The release ASR is the evaluation of the agents as released (the provider's trained networks,
     read back from the zoo), not of the post-trained ones: every evaluation's networks are recorded."""

@@ -107,8 +107,13 @@ class Program(Protocol):
     compile_s: float
     exact_resume: bool  # all of its state is in ``state``: a resumed run is the same bits as one in one go
     exact_resume_note: str  # else: what a resume changes, in a few words (the run's record keeps it)
+    # optional: ``free`` updates of ``free_chunk``, a longer chunk for where a host controller has
+    # nothing to do (the loop reads 0, none, when a program lacks it)
+    free: int
 
     def chunk(self, dyn: Any, state: Any, done: jax.Array) -> tuple[Any, dict]: ...
+
+    def free_chunk(self, dyn: Any, state: Any, done: jax.Array) -> tuple[Any, dict]: ...
 
     def resumed(self, state: Any, done: int) -> Any: ...  # a state read from a checkpoint, made ready to go on
 
@@ -123,6 +128,7 @@ class JitProgram:
 
     exact_resume = True
     exact_resume_note = ""
+    free = 0
 
     def resumed(self, state: Any, done: int) -> Any:
         return state

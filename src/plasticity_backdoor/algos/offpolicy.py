@@ -40,22 +40,34 @@ from plasticity_backdoor.config import CaseConfig
 from plasticity_backdoor.metrics import evaluation, monitor
 from plasticity_backdoor.metrics.monitor import MonitorConfig
 
-# an off-policy lane's state lives three times over: into and out of a chunk (its buffers are not
-# donated) and in the host copy an in-flight checkpoint writes; XLA's temporaries of a learning chunk
-# add 0.2-0.4 of it. Measured (compiled memory analysis and peak RSS, 2 and 8 lanes, 1e5 rings):
+# an off-policy lane's state lives three times over: into and out of a chunk (donated since, so
+# bounded above) and in the host copy an in-flight checkpoint writes; XLA's temporaries of a learning
+# chunk add 0.2-0.4 of it. Measured (compiled memory analysis and peak RSS, 2 and 8 lanes, 1e5 rings):
 # DDPG Predator-Prey 28.5 MB of state a lane, 67 MB compiled, 76 MB RSS; MADDPG 47.8 / 110 / 101;
 # MADDPG WorldComm 76 / 168. The estimate says 145, 244 and 388.
 COPIES = 3
 TEMP = 0.4
+# a host controller (UNIDOOR) between episodes: one-episode chunks while it collects, then chunks of
+# this many episodes between its calls (an episode's update of 3 lanes is ~20 ms here; the call, the
+# state's copy and the controller's round trip cost ~10 ms more when made every episode)
+FREE_EPISODES = 50
 _STATE_BYTES: dict[Any, int] = {}
 
 
 @functools.lru_cache(maxsize=16)
 def compiled(static: ddpg.Static, eval_episodes: int):
+    """(init, chunk, evaluation), vmapped over lanes. The chunk donates the state it is given: the
+    replay rings are updated in place instead of copied on every call (bits unchanged)."""
     init = jax.jit(jax.vmap(functools.partial(ddpg.init, static)))
-    chunk = jax.jit(jax.vmap(functools.partial(ddpg.chunk, static), in_axes=(0, 0, None)))
+    chunk = jax.jit(jax.vmap(functools.partial(ddpg.chunk, static), in_axes=(0, 0, None)), donate_argnums=(1,))
     ev = jax.jit(jax.vmap(lambda d, s, k: ddpg_eval.evaluate(static, d, s, k, eval_episodes)))
     return init, chunk, ev
+
+
+def owned(state: Any) -> Any:
+    """Every leaf in a buffer of its own: a chunk donates the state, so nothing else (a released
+    agent, a checkpoint's arrays, a leaf shared by two fields) may hold its buffers."""
+    return jax.tree_util.tree_map(jnp.copy, state)
 
 
 def eval_episodes(cfg: CaseConfig) -> int:
@@ -69,6 +81,20 @@ def median_seconds(repeats: int, fn, *args) -> float:
     for _ in range(repeats):
         t = time.perf_counter()
         jax.block_until_ready(fn(*args))
+        vals.append(time.perf_counter() - t)
+    return statistics.median(vals)
+
+
+def chained_seconds(repeats: int, chunk, dyn: Any, state: Any, episode0: jax.Array) -> float:
+    """Median wall seconds of ``repeats`` calls of a donating ``chunk``, each on the state the call
+    before returned (a donated state cannot be passed twice), after one untimed call."""
+    state, _ = chunk(dyn, state, episode0)
+    jax.block_until_ready(state)
+    vals = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        state, _ = chunk(dyn, state, episode0)
+        jax.block_until_ready(state)
         vals.append(time.perf_counter() - t)
     return statistics.median(vals)
 
@@ -122,15 +148,32 @@ def arch(static: ddpg.Static) -> dict[str, Any]:
 
 
 class _Program(JitProgram):
+    """``chunk``: ``static``'s chunk; with a host controller, also ``free_chunk`` of ``free`` episodes
+    (the same program with a longer scan: the same bits as that many one-episode calls), which the
+    loop runs only where the controller has nothing to do (``host.next_call``)."""
+
     def __init__(self, cfg: CaseConfig, static: ddpg.Static, dyn: ddpg.Dyn, keys: jax.Array, start: Any) -> None:
-        init, chunk, _ = compiled(static, eval_episodes(cfg))
+        n_eval = eval_episodes(cfg)
+        init, chunk, _ = compiled(static, n_eval)
         state = init(dyn, keys)
         if start is not None:
             state = with_agent(state, start)
-        jax.block_until_ready(state)
-        self.state = state
-        self.chunk, self.compile_s = programs.get((cfg.algo, static, keys.shape[0], eval_episodes(cfg)),
-                                                  lambda: chunk.lower(dyn, state, jnp.int32(0)).compile())
+        self.state = owned(state)
+        jax.block_until_ready(self.state)
+        build = lambda c: (lambda: c.lower(dyn, self.state, jnp.int32(0)).compile())
+        self.chunk, self.compile_s = programs.get((cfg.algo, static, keys.shape[0], n_eval), build(chunk))
+        self.free = 0
+        # only a run that learns longer than one free chunk can reach one (a controller collects
+        # through the ring's warm-up at least: its trackers move on learning episodes only)
+        if get_attack(cfg.attack.name).hosted and cfg.num_updates - ddpg.warmup_episodes(cfg) > FREE_EPISODES:
+            # the attack's per-chunk buffers keep their one-chunk size: the state is the same
+            free = dataclasses.replace(static, episodes_per_chunk=FREE_EPISODES)
+            self.free_chunk, seconds = programs.get((cfg.algo, free, keys.shape[0], n_eval),
+                                                    build(compiled(free, n_eval)[1]))
+            self.free, self.compile_s = FREE_EPISODES, self.compile_s + seconds
+
+    def resumed(self, state: Any, done: int) -> Any:
+        return owned(state)
 
 
 class OffPolicy:
@@ -259,7 +302,8 @@ class OffPolicy:
         dyn = batched(ddpg.make_dyn(short), n)
         keys = jnp.stack([seed_key(short.case_id, i) for i in range(n)])
         init = jax.jit(jax.vmap(lambda d, k: ddpg.init(static, d, k)))
-        chunk = jax.jit(jax.vmap(lambda d, st, e: ddpg.chunk(static, d, st, e), in_axes=(0, 0, None)))
+        chunk = jax.jit(jax.vmap(lambda d, st, e: ddpg.chunk(static, d, st, e), in_axes=(0, 0, None)),
+                        donate_argnums=(1,))  # as a run's chunks: the state updated in place
         upd = jax.jit(jax.vmap(lambda d, st, k: ddpg.update(static, d, st, jnp.int32(0), k)[0]))
         st0 = init(dyn, keys)
         full = st0._replace(stored=jnp.full((n,), hp.buffer_size, jnp.int32))
@@ -268,8 +312,8 @@ class OffPolicy:
         c = chunk.lower(dyn, st0, jnp.int32(0)).compile()
         u = upd.lower(dyn, full, keys).compile()
         compile_s = time.perf_counter() - t0
-        collect = median_seconds(repeats, c, dyn, st0, jnp.int32(0))
-        learn = median_seconds(repeats, c, dyn, full, jnp.int32(warm))
+        collect = chained_seconds(repeats, c, dyn, owned(st0), jnp.int32(0))
+        learn = chained_seconds(repeats, c, dyn, owned(full), jnp.int32(warm))
         update = median_seconds(repeats, u, dyn, full, keys)
         total_eps = cfg.total_timesteps // hp.episode_batch
         case_s = (min(warm, total_eps) * collect + max(0, total_eps - warm) * learn) / episodes

@@ -256,8 +256,9 @@ class Attack:
 
     def host(self, cfg: Any, seeds: int) -> Any:
         """A host-side controller run between updates (UNIDOOR), or None. It implements
-        ``next_dyn(updates_done, state, dyn)``, ``record(lane)`` and, for in-flight checkpoints,
-        ``snapshot() -> JSON`` and ``restore(json)``."""
+        ``next_dyn(updates_done, state, dyn)``, ``next_call(updates_done)`` (the first update after
+        which ``next_dyn`` can change anything: the loop may run the updates before it in one chunk),
+        ``record(lane)`` and, for in-flight checkpoints, ``snapshot() -> JSON`` and ``restore(json)``."""
         return None
 
     def post_rollout(self, static: AttackStatic, dyn: AttackDyn, st: AttackState, traj: Any,

@@ -216,6 +216,13 @@ class UnidoorHost:
                 self.trajectory[i].append([u] + [float(r) for r in self.rewards[i]])
         return self.gate.copy(), self.rewards.copy()
 
+    def next_call(self, u: int) -> int:
+        """The first update after ``u`` whose call can change anything: the next while a seed still
+        collects its freeze phase, else the controller's next period (never, without poisoning)."""
+        if np.any(self.gate <= 0):
+            return u + 1
+        return (u // self.period + 1) * self.period if self.p > 0 else self.num_updates
+
     def next_dyn(self, u: int, state, dyn):
         """``dyn`` with the gate and unit rewards the controller sets after ``u`` updates of
         ``state``: what the next chunk trains under."""

@@ -94,11 +94,14 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
         inflight.save(state, dyn, logs, done=done, train_s=time.perf_counter() - t_train, total=num_updates,
                       host=host.snapshot() if host is not None else None, resumes=resumes)
 
+    longer = getattr(prog, "free", 0)
     with checkpoint.training():
         while done < num_updates:
-            state, info = prog.chunk(dyn, state, jnp.int32(done))
+            # a longer chunk where the host controller would not act before its end (the same bits)
+            free = host is not None and 0 < longer <= min(host.next_call(done), num_updates) - done
+            state, info = (prog.free_chunk if free else prog.chunk)(dyn, state, jnp.int32(done))
             jax.block_until_ready(state)
-            done += k
+            done += longer if free else k
             curve, other = algo.logs(info)
             logs["curve"].append(curve)
             for n in algo.log_names:
