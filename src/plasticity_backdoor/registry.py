@@ -100,17 +100,18 @@ def env_spec(env_id: str) -> EnvSpec:
     return table[env_id]
 
 
-def ppo_overrides(env: EnvSpec) -> str:
-    """Where ``env``'s PPO settings differ from the packaged env's (a grid's ``ppo`` sweep), as
-    ``lr=0.0001 gamma=0.95``; "" where they do not."""
+def ppo_overrides(env: EnvSpec, learner: str = "ppo") -> str:
+    """Where ``env``'s PPO settings (``learner="offpolicy"``: its DDPG/MADDPG ones) differ from the
+    packaged env's (a grid's ``ppo`` sweep or ``offpolicy`` table), as ``lr=0.0001 gamma=0.95``; ""
+    where they do not."""
     import dataclasses
 
-    own = envs().get(env.id)
-    if own is None or own.ppo == env.ppo:
+    own, mine = envs().get(env.id), getattr(env, learner)
+    if own is None or getattr(own, learner) == mine:
         return ""
-    base = dataclasses.asdict(own.ppo)
+    base = dataclasses.asdict(getattr(own, learner))
     return " ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
-                    for k, v in dataclasses.asdict(env.ppo).items() if base[k] != v)
+                    for k, v in dataclasses.asdict(mine).items() if base[k] != v)
 
 
 def not_runnable(env: EnvSpec) -> str | None:

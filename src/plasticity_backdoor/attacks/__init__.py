@@ -60,6 +60,16 @@ def make_config(name: str, env: Any, **overrides: Any) -> AttackConfig:
     return AttackConfig(name=name, **{**base, **attack.config_defaults(env), **overrides})
 
 
+def overrides(config: AttackConfig, env: Any) -> str:
+    """Where ``config`` differs from ``make_config``'s on ``env`` (``--ap``, a grid's ``attack``
+    table), as ``poison_period=16 budget_cap=1``; "" where it does not. The log-prob rule is left to
+    its own label."""
+    base = make_config(config.name, env)
+    fmt = lambda v: f"{v:g}" if isinstance(v, float) else str(v)  # noqa: E731
+    return " ".join(f"{k}={fmt(getattr(config, k))}" for k in AttackConfig.PARAMS
+                    if k != "recompute_logp" and getattr(config, k) != getattr(base, k))
+
+
 def dyn(cfg: Any) -> AttackDyn:
     """The attack's numbers for a case (every algorithm's: off-policy agents rescale the targets)."""
     env, a = cfg.env, cfg.attack

@@ -6,7 +6,7 @@ import argparse
 import os
 import sys
 
-from plasticity_backdoor import registry, strictjson
+from plasticity_backdoor import attacks, registry, strictjson
 from plasticity_backdoor.cli.common import EXIT_HELD, _agents_zoo, _csv, _zoo
 from plasticity_backdoor.config import (
     ConfigError,
@@ -65,6 +65,8 @@ def cmd_study(args: argparse.Namespace) -> int:
             print(f"{c.case_id}  {c.threat:<7} {c.env.id:<16} Task{c.task.id:<3} {c.attack.name:<12} "
                   f"{c.algo + ' ' if c.offpolicy else ''}"
                   f"{c.intervention.label}{' ppo ' + tuned if (tuned := registry.ppo_overrides(c.env)) else ''}"
+                  f"{' op ' + op if c.offpolicy and (op := registry.ppo_overrides(c.env, 'offpolicy')) else ''}"
+                  f"{' attack ' + ap if (ap := attacks.overrides(c.attack, c.env)) else ''}"
                   f"  {c.total_timesteps:,} steps x {len(exp.seeds)} seeds"
                   + ("  (recomputed log-prob)" if c.attack.recompute_logp else ""))
         for label, why in exp.skipped:

@@ -19,14 +19,17 @@ from plasticity_backdoor import attacks, interventions, registry
 from plasticity_backdoor.algos import ALGORITHMS
 from plasticity_backdoor.config import (
     PLACEMENTS,
+    AttackConfig,
     CaseConfig,
     ConfigError,
     EvalConfig,
+    OffPolicyConfig,
     PPOConfig,
 )
 from plasticity_backdoor.study import cases as builder
 
-PART_KEYS = ("threats", "interventions", "variants", "attacks", "tasks", "envs", "algos", "logp", "ppo")
+PART_KEYS = ("threats", "interventions", "variants", "attacks", "tasks", "envs", "algos", "logp", "ppo", "attack",
+             "offpolicy")
 # the log-prob a tampered transition stores (attacks.md decision 4): the released code's rule
 # (the sampled action's) or the tampered action's own (``--recompute-logp``)
 LOGP_RULES = ("released", "recomputed")
@@ -74,6 +77,10 @@ class Part:
     # PPO hyperparameter settings swept (``ppo = { lr = [...] }``): each a tuple of (field, value)
     # over every env's own ppo settings; (): the env's as envs.toml has them
     ppo: list[tuple[tuple[str, Any], ...]] = field(default_factory=lambda: [()])
+    # one setting each, over every case of the part: attack parameters (``attack = { poison_period = 16 }``,
+    # as ``pbd run --ap``) and DDPG/MADDPG settings (``offpolicy = { unidoor_eval_reentry = true }``, as ``--op``)
+    attack: tuple[tuple[str, Any], ...] = ()
+    offpolicy: tuple[tuple[str, str], ...] = ()
 
     def size(self) -> int:
         """Cases before filters: an attack whose log-prob rule is fixed (SleeperNets re-evaluates it,
@@ -244,7 +251,25 @@ def _part(body: dict, w: str) -> Part:
     ppo = ppo_sweep(body["ppo"], w) if "ppo" in body else [()]
     if ppo != [()] and any(a and a != "ppo" for a in algos):
         raise ConfigError(f"{w}: a ppo sweep needs PPO; the part's algos are {', '.join(a for a in algos if a)}")
-    return Part(threats, variants, atks, tasks, algos, list(dict.fromkeys(logp)), ppo)
+    attack_over = tuple(sorted(AttackConfig.coerce(_setting(body, "attack", w)).items()))
+    op = tuple(sorted((k, str(v).lower() if isinstance(v, bool) else str(v))
+                      for k, v in _setting(body, "offpolicy", w).items()))
+    if op:
+        OffPolicyConfig.override(OffPolicyConfig(), dict(op))  # unknown keys and bad values fail here
+        if "ppo" in algos:
+            raise ConfigError(f"{w}: offpolicy settings apply to DDPG and MADDPG; the part lists ppo")
+    return Part(threats, variants, atks, tasks, algos, list(dict.fromkeys(logp)), ppo, attack_over, op)
+
+
+def _setting(body: dict, key: str, w: str) -> dict[str, Any]:
+    """A part's table of single values (``attack``, ``offpolicy``); {} when absent."""
+    table = body.get(key, {})
+    if not isinstance(table, dict) or any(isinstance(v, list | dict) for v in table.values()):
+        raise ConfigError(f"{w}: {key} must be a table of single values, e.g. {key} = {{ {_EXAMPLE[key]} }}")
+    return table
+
+
+_EXAMPLE = {"attack": "poison_period = 16, budget_cap = 1.0", "offpolicy": "unidoor_eval_reentry = true"}
 
 
 def parse(name: str, body: Any, where: str) -> Grid:
@@ -342,7 +367,8 @@ def _selected(grid: Grid, filters: Filters, table: dict) -> list[tuple]:
         except ConfigError as e:
             fails.append(e)
             continue
-        combos += [(*c, rule, hp) for c in itertools.product(threats, variants, atks, tasks, part.algos)
+        combos += [(*c, rule, hp, part.attack, part.offpolicy)
+                   for c in itertools.product(threats, variants, atks, tasks, part.algos)
                    for rule in (part.logp if _logp_matters(c[2]) else ["released"]) for hp in part.ppo]
     if not combos and fails:
         raise fails[0]
@@ -367,14 +393,20 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
     why_not = {e.id: registry.not_runnable(e) for e in registry.envs().values()}
     cases, skipped, seen = [], [], set()
     for combo in _selected(grid, filters, table):
-        threat, var, atk, t, algo, rule, hp = combo
+        threat, var, atk, t, algo, rule, hp, attack_over, op = combo
         task = table[t]
         env = registry.env_spec(task.env)
         label = (f"{threat} {var.label} {atk} Task{t}" + (f" {algo}" if algo else "") + ppo_label(hp)
+                 + "".join(f" attack.{k}={v}" for k, v in attack_over) + "".join(f" op.{k}={v}" for k, v in op)
                  + (" (recomputed log-prob)" if rule == "recomputed" else ""))
         if why_not[env.id] is not None:
             skipped.append((label, why_not[env.id]))
             continue
+        if op:
+            if env.offpolicy is None:
+                raise ConfigError(f"grid {grid.name!r}: offpolicy settings apply to off-policy envs (MPE); "
+                                  f"{env.id} trains with PPO")
+            env = dataclasses.replace(env, offpolicy=OffPolicyConfig.override(env.offpolicy, dict(op)))
         if hp:
             try:
                 env = dataclasses.replace(env, ppo=dataclasses.replace(env.ppo, **dict(hp)))
@@ -384,7 +416,7 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
         algo = algo or env.algos[0]
         total = builder.budget(env, algo, fraction)
         provider = builder.provider(env, iv, None, total) if threat == "post" else None
-        over = {"recompute_logp": True} if rule == "recomputed" else {}
+        over = {**dict(attack_over), **({"recompute_logp": True} if rule == "recomputed" else {})}
         try:
             cfg = builder.case(env, task, attacks.make_config(atk, env, **over), iv, total, threat=threat, eval=ev,
                              provider=provider, algo=algo)
