@@ -123,6 +123,11 @@ def _short(text: str) -> str:
     return re.split(r" (raises|lowers|beats|moves) ", text)[0]
 
 
+def _claimed(text: str) -> str:
+    """A row's setting and, for H3's second row of a combination, what it claims (two rows, one setting)."""
+    return _short(text) + (" beating every member" if " beats " in text else "")
+
+
 def _family_rows(claims: list[cl.Claim]) -> dict[str, list[cl.Claim]]:
     out: dict[str, list[cl.Claim]] = defaultdict(list)
     for c in claims:
@@ -371,7 +376,7 @@ def rule_part(claims: list[cl.Claim]) -> str:
     differ = [v for v in both if v["released"].verdict != v["recomputed"].verdict]
     like = [v for v in differ if v["released"].values["attacks"] == v["recomputed"].values["attacks"]]
     names = lambda c: ", ".join(cl.ATTACK_LABELS.get(a, a) for a in c.values["attacks"])
-    which = "; ".join(f"{v['released'].id.rsplit('/', 1)[0]} {_short(v['released'].text)}: released "
+    which = "; ".join(f"{v['released'].id.rsplit('/', 1)[0]} {_claimed(v['released'].text)}: released "
                       f"{v['released'].verdict} on {names(v['released'])}, recomputed {v['recomputed'].verdict} on "
                       f"{names(v['recomputed'])}" for v in differ) or "none"
     said = ("In none of them do the two rules stand on the same attacks, so no verdict change here can be laid to "
