@@ -370,3 +370,25 @@ def test_a_shared_ledgers_export_holds_every_processes_runs(tmp_path):
     with open(book.csv_path, newline="") as f:
         assert sorted((r["case_id"], r["seed"]) for r in csv.DictReader(f)) == [("c1", "0"), ("c2", "0"), ("c2", "1")]
     assert len(book.entries()) == 3
+
+
+def test_a_ledger_writes_the_paths_inside_it_relative_to_it(tmp_path):
+    """A run's provider checkpoint inside the ledger is written ``providers/...``: a committed ledger
+    names no machine's folders. Lines an older version wrote with the absolute path are rewritten
+    on the next append; a path outside the ledger is left as it is."""
+    from plasticity_backdoor.study.ledger import Ledger
+
+    book = Ledger(tmp_path / "ledger")
+    inside = f"{book.root}/providers/CartPole-v1/abc/seed0.msgpack"
+    path = _store(tmp_path / "a.sqlite", {("c1", 0): 0.9, ("c2", 0): 0.8}, 1)
+    s = Store(path)
+    with s.db:
+        s.db.execute("UPDATE metrics SET extra = ? WHERE case_id = 'c1'",
+                     (json.dumps({"provider_checkpoint": inside, "agent_checkpoint": "/elsewhere/seed0.msgpack"}),))
+    book.append(s, [("c1", 0)])
+    text = book.runs_path.read_text()
+    assert str(book.root) not in text and "providers/CartPole-v1/abc/seed0.msgpack" in text
+    assert "/elsewhere/seed0.msgpack" in text
+    book.runs_path.write_text(text.replace("providers/CartPole-v1", f"{book.root}/providers/CartPole-v1"))
+    book.append(s, [("c2", 0)])  # an older line with the absolute path: rewritten
+    assert str(book.root) not in book.runs_path.read_text() and len(book.entries()) == 2

@@ -111,12 +111,23 @@ class Ledger:
             entries = self.entries()
         return _load_missing(store, entries)
 
+    @property
+    def _here(self) -> str:
+        """This ledger's folder with a separator, as JSON spells it: the prefix the runs' paths
+        inside it lose (a provider's checkpoint is written ``providers/...``), so no line names the
+        machine it was made on."""
+        return json.dumps(str(self.root) + os.sep)[1:-1]
+
     def append(self, store: Store, keys: Iterable[tuple[str, int]]) -> None:
         """These finished runs, read back from the store, appended (in one write, then synced), and
-        the compact export rewritten."""
+        the compact export rewritten. Paths inside the ledger are written relative to it; lines an
+        older version wrote with this folder's absolute path are rewritten so first."""
         with self.locked():
+            here = self._here
+            if self.runs_path.is_file() and here in (text := self.runs_path.read_text(encoding="utf-8")):
+                atomic_write(self.runs_path, text.replace(here, "").encode())
             have = self.keys()
-            lines = [json.dumps(_compact(store.dump_run(c, sd)), sort_keys=True) for c, sd in keys
+            lines = [json.dumps(_compact(store.dump_run(c, sd)), sort_keys=True).replace(here, "") for c, sd in keys
                      if (c, sd) not in have]
             if lines:
                 fd = os.open(self.runs_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
