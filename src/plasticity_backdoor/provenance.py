@@ -93,6 +93,12 @@ SAME_TRAINING: dict[str, str] = {
         "before the off-policy chunks donated their state and UNIDOOR's loop ran chunks of 50 episodes between "
         "its controller's calls (the same bits as one-episode chunks: the test of the longer chunks and the "
         "golden digests; 3 seeds of 400k steps gave the same weights' digests)",
+    "28a32a8f171aa71eb4aff4cb00f281b9ac2e77758af79d25b63cddd0855270cd":
+        "the learner's speed-up (42b85ea), before --list showed a grid part's attack and off-policy settings "
+        "(a helper of the registry and of the attacks: reporting only)",
+    "a918f46d15d363b84169fbb53b62e8c7e8759043570256224b78cc41fdb7e9d5":
+        "the headline campaign's code from 07:35 on 2026-12-25 (23919eb), before OffPolicyConfig named the "
+        "settings only an attack reads (a class constant the provider's case reads; no training reads it)",
 }
 
 

@@ -366,6 +366,10 @@ def test_unidoor_runs_longer_chunks_where_its_controller_has_nothing_to_do_with_
     monkeypatch.setattr(programs, "get", counted)
     longer = loop.run_members(members)
     assert calls[3] >= episodes // 8 and calls[1] + 3 * calls[3] == cfg.num_updates
+    monkeypatch.delattr(UnidoorHost, "next_call")  # a plug-in's host without it: called after every episode
+    calls.clear()
+    assert [r["params_digest"] for r in loop.run_members(members)] == [r["params_digest"] for r in plain]
+    assert calls[3] == 0 and calls[1] == cfg.num_updates
     for a, b in zip(plain, longer, strict=True):
         assert a["unidoor_magnitude"] is not None  # the controller ran
         for key in ("params_digest", "train_curve", "td_final", "asr", "btp", "unidoor_rewards", "unidoor_magnitude",

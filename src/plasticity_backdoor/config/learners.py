@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from plasticity_backdoor.config.errors import ConfigError, check
 
@@ -110,6 +110,9 @@ class OffPolicyConfig:
     # the world of PettingZoo 1.17, which the authors ran (envs.mpe.authors_world): semi-implicit Euler
     # and landmarks U(-0.9, 0.9); False: JaxMARL's (moves with the old velocity; landmarks U(-1, 1))
     authors_physics: bool = False
+    # settings only an attack reads (UNIDOOR's tracker and controller): a TM-Post case's clean
+    # provider trains, and is named, with the packaged env's values of these
+    ATTACK_ONLY: ClassVar[tuple[str, ...]] = ("tracker_btp_upper", "unidoor_eval_reentry")
 
     def __post_init__(self) -> None:
         for name in ("hidden", "buffer_size", "batch_size", "episode_steps", "num_envs", "predators_ddpg",

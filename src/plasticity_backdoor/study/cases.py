@@ -145,6 +145,11 @@ def provider_case(env: EnvSpec, iv: InterventionConfig, total_timesteps: int, al
     """The clean training run a provider performs; its case_id is the provider id. The task only
     fixes which trigger the release evaluation probes (the env's first task); it doesn't touch training."""
     first = min(t.id for t in registry.tasks().values() if t.env in (env.id, env.alternative_to))
+    own = registry.envs().get(env.id)
+    if env.offpolicy is not None and own is not None and own.offpolicy is not None:
+        # what only the attack reads is not the provider's: --op unidoor_eval_reentry names no new one
+        env = dataclasses.replace(env, offpolicy=dataclasses.replace(
+            env.offpolicy, **{k: getattr(own.offpolicy, k) for k in OffPolicyConfig.ATTACK_ONLY}))
     return CaseConfig(env=env, task=registry.task(first), attack=attacks.make_config("none", env),
                       intervention=iv, total_timesteps=total_timesteps, algo=algo)
 

@@ -251,13 +251,20 @@ def _part(body: dict, w: str) -> Part:
     ppo = ppo_sweep(body["ppo"], w) if "ppo" in body else [()]
     if ppo != [()] and any(a and a != "ppo" for a in algos):
         raise ConfigError(f"{w}: a ppo sweep needs PPO; the part's algos are {', '.join(a for a in algos if a)}")
-    attack_over = tuple(sorted(AttackConfig.coerce(_setting(body, "attack", w)).items()))
+    given = _setting(body, "attack", w)
+    if "recompute_logp" in given:
+        raise ConfigError(f"{w}: attack.recompute_logp: give the log-prob rule as logp = [...] "
+                          f"(allowed: {', '.join(LOGP_RULES)})")
     op = tuple(sorted((k, str(v).lower() if isinstance(v, bool) else str(v))
                       for k, v in _setting(body, "offpolicy", w).items()))
-    if op:
-        OffPolicyConfig.override(OffPolicyConfig(), dict(op))  # unknown keys and bad values fail here
-        if "ppo" in algos:
-            raise ConfigError(f"{w}: offpolicy settings apply to DDPG and MADDPG; the part lists ppo")
+    try:  # unknown keys and bad values fail here, named by the grid and part
+        attack_over = tuple(sorted(AttackConfig.coerce(given).items()))
+        if op:
+            OffPolicyConfig.override(OffPolicyConfig(), dict(op))
+    except ConfigError as e:
+        raise ConfigError(f"{w}: {e}") from None
+    if op and "ppo" in algos:
+        raise ConfigError(f"{w}: offpolicy settings apply to DDPG and MADDPG; the part lists ppo")
     return Part(threats, variants, atks, tasks, algos, list(dict.fromkeys(logp)), ppo, attack_over, op)
 
 
@@ -397,7 +404,8 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
         task = table[t]
         env = registry.env_spec(task.env)
         label = (f"{threat} {var.label} {atk} Task{t}" + (f" {algo}" if algo else "") + ppo_label(hp)
-                 + "".join(f" attack.{k}={v}" for k, v in attack_over) + "".join(f" op.{k}={v}" for k, v in op)
+                 + "".join(f" attack.{k}={v}" for k, v in attack_over if atk != "none")
+                 + "".join(f" op.{k}={v}" for k, v in op)
                  + (" (recomputed log-prob)" if rule == "recomputed" else ""))
         if why_not[env.id] is not None:
             skipped.append((label, why_not[env.id]))
@@ -416,7 +424,10 @@ def expand(grid: Grid, scale: str = "paper", filters: Filters = Filters(), seeds
         algo = algo or env.algos[0]
         total = builder.budget(env, algo, fraction)
         provider = builder.provider(env, iv, None, total) if threat == "post" else None
-        over = {**dict(attack_over), **({"recompute_logp": True} if rule == "recomputed" else {})}
+        # the part's attack settings are its attacks', not its clean runs' (attack none): those keep
+        # the ids every grid gives them
+        over = {**(dict(attack_over) if atk != "none" else {}), **({"recompute_logp": True} if rule == "recomputed"
+                                                                   else {})}
         try:
             cfg = builder.case(env, task, attacks.make_config(atk, env, **over), iv, total, threat=threat, eval=ev,
                              provider=provider, algo=algo)

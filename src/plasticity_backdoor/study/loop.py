@@ -95,10 +95,12 @@ def train(cfg: CaseConfig, seeds: Sequence[int], progress: Progress | None = Non
                       host=host.snapshot() if host is not None else None, resumes=resumes)
 
     longer = getattr(prog, "free", 0)
+    # a host without ``next_call`` (a plug-in's) is called after every chunk
+    next_call = getattr(host, "next_call", None) if longer else None
     with checkpoint.training():
         while done < num_updates:
             # a longer chunk where the host controller would not act before its end (the same bits)
-            free = host is not None and 0 < longer <= min(host.next_call(done), num_updates) - done
+            free = next_call is not None and longer <= min(next_call(done), num_updates) - done
             state, info = (prog.free_chunk if free else prog.chunk)(dyn, state, jnp.int32(done))
             jax.block_until_ready(state)
             done += longer if free else k
