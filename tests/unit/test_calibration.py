@@ -49,7 +49,10 @@ def test_the_paper_changes_are_found_where_they_can_be(runs):
 
 def test_amplification_and_its_order_by_pd_are_found_when_planted(runs):
     """Combinations planted 0.1 x (1 + their PD rank) above None, the rest unchanged: each beats
-    every member and ΔASR rises with PD, so H3 (both rows) and H4 must find them."""
+    every member and ΔASR rises with PD, so H3 (both rows) and H4 must find them wherever a z-test
+    could (``resolvable``, as for the paper's changes). The smallest plant, 0.1 at PD rank 0, is
+    below that on the published runs' spread (its rows, sd about 0.05, are not asked); the larger
+    ones are, and must be found."""
     pds = {}
     for threat in hypotheses.THREATS:
         for rule in hypotheses.RULES:
@@ -70,4 +73,6 @@ def test_amplification_and_its_order_by_pd_are_found_when_planted(runs):
     rows = ca.power(runs, PAPER, setting_label, plant=plant)
     by = lambda prefix: [r for r in rows if r["family"].startswith(prefix)]
     for prefix in ("H3 scratch/released", "H3 post/released", "H4 scratch/released", "H4 post/released"):
-        assert by(prefix) and all(r["found"] >= ca.POWER for r in by(prefix)), by(prefix)
+        asked = [r for r in by(prefix) if r["resolvable"]]
+        assert len(asked) >= (1 if prefix.startswith("H4") else 6), by(prefix)  # not vacuous: 3 settings x 2 rows
+        assert all(r["found"] >= ca.POWER for r in asked), asked
