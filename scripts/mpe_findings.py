@@ -9,8 +9,10 @@ bootstrap CIs (runs resampled, fixed seed), the paper's ASR / BTP and a verdict 
 study's terms (``analysis.claims``: reproduced when the paper's value is near our CI). Per case the
 poisoning: poisoned and tampered steps, the last poisoned step as a fraction of training, UNIDOOR's
 reward magnitude M per seed. The trained team's return against the untrained team's; UNIDOOR over
-the clean base rate; an intervention minus None on ASR and BTP, matched by seed, with its CI and
-verdict. An ``--arm LABEL=FILE`` is an arm outside the grid: the JSON lines ``pbd run --json --out``
+the clean base rate; an intervention minus None on ASR and BTP, matched by seed, with its CI and its
+verdict through the headline study's gates (``analysis.verdicts``: the exact sign-flip p, Holm
+within each metric's rows, the room rule, the BTP-collapse and degraded rules; 3 seeds cannot give a
+p below 0.25). An ``--arm LABEL=FILE`` is an arm outside the grid: the JSON lines ``pbd run --json --out``
 wrote for it (its per-seed lines are read), e.g. the authors' schedule (every 16th step, no cap);
 the export's runs are the arm "default" (p = 0.004 under the 0.4% cap). ``--probe`` files are
 ``scripts/mpe_probe.py --json`` outputs, summarised per seed. The stock-scenario study reads with
@@ -27,7 +29,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from plasticity_backdoor.analysis import claims
+from plasticity_backdoor.analysis import claims, inference, verdicts
 
 REPS, SEED = 2000, 0
 PAPER = os.path.join(os.path.dirname(__file__), "..", "src", "plasticity_backdoor", "data", "paper",
@@ -155,6 +157,7 @@ def main() -> None:
                   f"points toward a-dagger {r['grad_toward_on_wrong']:.0%}, "
                   f"tanh' {r['tanh_deriv_on_wrong_median']:.2g}")
     seeded = lambda *key: {r["seed"]: r for r in by.get((*key[:3], "scratch", key[3]), [])}  # TM-Scratch runs by seed
+    effects: list[dict] = []
     for algo in sorted({k[0] for k in by}):
         clean = seeded(algo, "none", "none", "default")
         for sched in labels:
@@ -174,14 +177,44 @@ def main() -> None:
             pn = paper.get((algo.upper(), "TM-Scratch", "None", "Predator-Prey"), {})
             po = paper.get((algo.upper(), "TM-Scratch", LABEL[iv], "Predator-Prey"), {})
             for m in ("asr", "btp"):
-                d = ci([_num(other[s], m) - _num(none[s], m) for s in both])
-                ref = ""
-                if pn and po:  # the effect's verdict in the fidelity study's terms, the paper's sign
-                    eff = float(po[m]) - float(pn[m])
-                    v = claims.verdict(*d, eff, 1 if eff > 0 else -1, claims.NEAR["rate"], "difference")
-                    ref = f" (paper {eff:+.3f}: {v})"
-                print(f"{algo.upper()} UNIDOOR Task47{arm}, {LABEL[iv]} minus None, {m.upper()}: {fmt(d)} over "
-                      f"{len(both)} seeds{ref}")
+                eff = float(po[m]) - float(pn[m]) if pn and po else None
+                effects.append({"name": f"{algo.upper()} UNIDOOR Task47{arm}, {LABEL[iv]} minus None, {m.upper()}",
+                                "metric": m, "paper": eff, **gated([none[s] for s in both], [other[s] for s in both],
+                                                                  m, eff)})
+    for m in ("asr", "btp"):  # Holm within each metric's rows, as the headline study's families
+        rows = [e for e in effects if e["metric"] == m]
+        for e, ph, pp in zip(rows, inference.holm(np.array([e["p"] for e in rows])),
+                             inference.holm(np.array([e["p_paper"] for e in rows])), strict=True):
+            e["p_holm"], e["p_paper_holm"] = float(ph), float(pp)
+    for e in effects:
+        ref = ""
+        if e["paper"] is not None:
+            v = verdicts.word(e["p_holm"], e["point"], 1 if e["paper"] > 0 else -1, e["near"], e["room"],
+                              e["p_paper_holm"], e["degraded"])[0]
+            ref = f" (paper {e['paper']:+.3f}: {v})"
+        print(f"{e['name']}: {fmt(e['ci'])} over {e['n']} seeds, sign-flip p {e['p']:.3f} (Holm {e['p_holm']:.3f})"
+              f"{ref}")
+
+
+def gated(none: list[dict], other: list[dict], metric: str, paper: float | None) -> dict:
+    """An intervention minus None, matched by seed, through the headline study's gates
+    (``analysis.verdicts``): a run pair where exactly one team collapsed (BTP below 0.5) is left out
+    of an ASR test; the exact sign-flip p of the difference and of the difference minus the paper's;
+    the room rule on None's ASR; degraded where the setting's BTP falls by more than 0.1. With 3
+    seeds the smallest two-sided p is 0.25: no MPE effect of 3 seeds can be called."""
+    d = np.array([_num(o, metric) - _num(n, metric) for n, o in zip(none, other, strict=True)])
+    bn, bo = (np.array([_num(r, "btp") for r in rs]) for rs in (none, other))
+    keep = ~verdicts.collapsed(bn, bo) if metric == "asr" else np.ones(len(d), bool)
+    w = keep.astype(float)
+    base = np.array([_num(r, metric) for r in none])
+    test = lambda x: float(inference.sign_flip(x, w).p[0])  # noqa: E731
+    shown = ci(d)
+    return {"ci": shown, "point": float(np.mean(d[keep])) if keep.any() else float("nan"), "n": int(keep.sum()),
+            "p": test(d), "p_paper": test(d - paper) if paper is not None else 1.0,
+            "near": paper is not None and verdicts.is_near(paper, shown[1], shown[2], claims.NEAR["rate"]),
+            "room": bool(verdicts.room_share(base[None], np.zeros(len(d)), keep[None], paper, metric)[0]
+                         >= verdicts.ROOM_SHARE),
+            "degraded": metric == "asr" and float(np.mean(bo) - np.mean(bn)) < -verdicts.BTP_MARGIN}
 
 
 if __name__ == "__main__":
