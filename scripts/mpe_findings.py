@@ -137,6 +137,17 @@ def main() -> None:
             med = ", ".join(f"{float(np.median([t[1] for t in r['unidoor_rewards']])):.1f}" for r in rs)
             step = ", ".join(f"{_return(r) / r['config']['offpolicy']['episode_steps']:.1f}" for r in rs)
             print(f"  R_b's median over training per seed: {med}; the trained team's return per step: {step}")
+        if all(isinstance(r.get("unidoor_without_eval"), dict) for r in rs):  # the re-entry's side effects (item 4)
+            calls = ", ".join(str(r.get("unidoor_eval_calls")) for r in rs)
+            final = ", ".join(f"{r['unidoor_rewards'][-1][1]:.3g}" for r in rs)
+            alone = ", ".join(f"{r['unidoor_without_eval']['rewards'][0]:.3g}" for r in rs)
+            # the share is (final - alone) / final: ill-posed where the final R_b is below M (= 1)
+            share = ", ".join(f"{float(r['unidoor_eval_share']):.0%}" if abs(r["unidoor_rewards"][-1][1]) >= 1 else "—"
+                              for r in rs)
+            switch = "; ".join(f"{r.get('unidoor_switch')} against {r['unidoor_without_eval']['switch']}" for r in rs)
+            print(f"  re-entry: controller calls from evaluation episodes per seed {calls}; final R_b {final}, from "
+                  f"the learning calls alone {alone}; the share the evaluation calls made {share} (— where the "
+                  f"final R_b is below 1); phase switch (update) with them against without, per seed: {switch}")
     for algo, d in sorted(untrained.items()):
         rs = by.get((algo, "none", "none", "scratch", "default"), [])
         if rs:
