@@ -100,6 +100,10 @@ cell where its robotic table has one, else (marked †) its category's mean.
 
 The figure (`post_cells.png`, drawn by this script from the same CSV; also in `report/`): a point per
 seed under each rule, the mean with its 95% t-interval over seeds, the paper's value in red.
+
+Every TM-Post cell of every category, classic control included ({all_rows} rows of cell and setting,
+{all_runs} runs), is in `post_cells.csv` with the table's columns (written by this script from the
+same CSV).
 """
 
 RULE = """\
@@ -274,7 +278,7 @@ def robotic(runs: list[dict], released: list[dict], claims: list[cl.Claim], pape
 
 
 def _mean(rows: list[dict], key: str) -> float:
-    vals = [float(r[key]) for r in rows if r.get(key) is not None and r.get(key) == r.get(key)]
+    vals = [float(r[key]) for r in rows if r.get(key) not in (None, "") and r.get(key) == r.get(key)]
     return float(np.mean(vals)) if vals else float("nan")
 
 
@@ -291,24 +295,12 @@ def post_cells_part(runs: list[dict], claims: list[cl.Claim], paper: dict) -> st
     from plasticity_backdoor.analysis.report.run_figures import post_cells
 
     cells = post_cells(runs)
-    rules = {c.text.split(": ", 1)[1]: c for c in claims if c.id == "rule"}
     rows, room = [], []
     for (env, task, attack), mine in cells.items():
         spec = registry.env_spec(env)
         name = f"{spec.paper_name} Task{task} {cl.ATTACK_LABELS.get(attack, attack)}"
         paper_of = lambda s: paper_post_asr(paper, spec.paper_name, spec.category, attack, s)  # noqa: B023
-        for setting in _in_order({r["intervention"] for r in mine}):
-            these = [r for r in mine if r["intervention"] == setting]
-            by = {rule: [r for r in these if r["logp_rule"] == rule] for rule in cl.RULES}
-            rule = rules.get(f"{env.split('-')[0]} Task{task} {cl.ATTACK_LABELS.get(attack, attack)} {setting}, "
-                             "TM-Post")
-            value, kind = paper_of(setting)
-            rows.append(f"| {name} | {setting_label(setting)} | {len({r['seed'] for r in these})} | "
-                        f"{_f(_mean(these, 'release_btp'))} | {_f(_mean(these, 'release_asr'))} | "
-                        f"{_f(_mean(by['released'], 'asr'))} | {_f(_mean(by['recomputed'], 'asr'))} | "
-                        f"{_f(_mean(by['released'], 'btp'))} / {_f(_mean(by['recomputed'], 'btp'))} | "
-                        + (f"{rule.ours} ({rule.values['p']:.3f})" if rule else "—") + " | "
-                        + ("—" if value != value else f"{value:.3f}{'' if kind == 'env' else ' †'}") + " |")
+        rows += ["| " + " | ".join(r) + " |" for r in _post_rows((env, task, attack), mine, claims, paper)]
         none = [r for r in mine if r["intervention"] == "none"]
         if not none:
             room.append(f"- {name}: None has not run, so its room is not known yet.")
@@ -339,8 +331,53 @@ def post_cells_part(runs: list[dict], claims: list[cl.Claim], paper: dict) -> st
                     "of each setting that ran here or that the paper gives for this env: " + "; ".join(per_rule) + ".")
     if not cells:
         return "No robotic or physics-control TM-Post cell has run yet.\n"
+    every = post_cells(runs, None)
     return POST.format(csv=CSV, n=sum(len(v) for v in cells.values()), head=_head(POST_COLUMNS),
-                       rows="\n".join(rows), room="\n".join(room), seeds=_none_per_seed(cells))
+                       rows="\n".join(rows), room="\n".join(room), seeds=_none_per_seed(cells),
+                       all_rows=sum(len({r["intervention"] for r in v}) for v in every.values()),
+                       all_runs=sum(len(v) for v in every.values()))
+
+
+def _post_rows(cell: tuple, mine: list[dict], claims: list[cl.Claim], paper: dict) -> list[list[str]]:
+    """One TM-Post cell's rows, a setting each, in POST_COLUMNS' order."""
+    from plasticity_backdoor.analysis.report.paper import paper_post_asr
+    from plasticity_backdoor.analysis.report.plotting import _in_order
+
+    env, task, attack = cell
+    spec = registry.env_spec(env)
+    name = f"{spec.paper_name} Task{task} {cl.ATTACK_LABELS.get(attack, attack)}"
+    rules = {c.text.split(": ", 1)[1]: c for c in claims if c.id == "rule"}
+    out = []
+    for setting in _in_order({r["intervention"] for r in mine}):
+        these = [r for r in mine if r["intervention"] == setting]
+        by = {rule: [r for r in these if r["logp_rule"] == rule] for rule in cl.RULES}
+        rule = rules.get(f"{env.split('-')[0]} Task{task} {cl.ATTACK_LABELS.get(attack, attack)} {setting}, TM-Post")
+        value, kind = paper_post_asr(paper, spec.paper_name, spec.category, attack, setting)
+        out.append([name, setting_label(setting), str(len({r["seed"] for r in these})),
+                    _f(_mean(these, "release_btp")), _f(_mean(these, "release_asr")),
+                    _f(_mean(by["released"], "asr")), _f(_mean(by["recomputed"], "asr")),
+                    f"{_f(_mean(by['released'], 'btp'))} / {_f(_mean(by['recomputed'], 'btp'))}",
+                    f"{rule.ours} ({rule.values['p']:.3f})" if rule else "—",
+                    "—" if value != value else f"{value:.3f}{'' if kind == 'env' else ' †'}"])
+    return out
+
+
+def post_csv(csv_path: str) -> str:
+    """``post_cells.csv``: every TM-Post cell of every category (classic control included), a row per
+    setting, in POST_COLUMNS (plain names), from the export at ``csv_path``."""
+    import csv
+    import io
+
+    from plasticity_backdoor.analysis.report.run_figures import post_cells
+
+    runs = [r for r in cl.read_csv(csv_path) if not cl.diverged(r)]
+    claims = table(csv_path)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([re.sub(r" \(`.*`\)", "", c) for c in POST_COLUMNS])
+    for cell, mine in post_cells(runs, None).items():
+        w.writerows(_post_rows(cell, mine, claims, paper_tables()))
+    return buf.getvalue()
 
 
 def _none_per_seed(cells: dict) -> str:
@@ -435,10 +472,14 @@ def main() -> int:
 
         runs = [r for r in cl.read_csv(args.csv) if not cl.diverged(r)]
         fig_post_cells(runs, os.path.join(os.path.dirname(args.findings), "post_cells.png"))
+        with open(os.path.join(os.path.dirname(args.findings), "post_cells.csv"), "w", encoding="utf-8") as f:
+            f.write(post_csv(args.csv))
     elif args.check:
-        if new != text:
-            print(f"{args.findings}: generated parts differ; run python scripts/findings_headline.py --write",
-                  file=sys.stderr)
+        table_path = os.path.join(os.path.dirname(args.findings), "post_cells.csv")
+        have = open(table_path, encoding="utf-8").read() if os.path.exists(table_path) else None
+        if new != text or have != post_csv(args.csv):
+            print(f"{args.findings} or post_cells.csv beside it differs; run python scripts/findings_headline.py "
+                  "--write", file=sys.stderr)
             return 1
     else:
         print(new, end="")

@@ -205,14 +205,15 @@ def mean_interval(x) -> tuple[float, float, float]:
     return m, max(0.0, m - half), min(1.0, m + half)
 
 
-def post_cells(runs: list[dict]) -> dict[tuple, list[dict]]:
-    """The attacked TM-Post runs of the robotic and physics-control envs by cell (env, task, attack)."""
+def post_cells(runs: list[dict], categories: tuple[str, ...] | None = POST_CATEGORIES) -> dict[tuple, list[dict]]:
+    """The attacked TM-Post runs of the robotic and physics-control envs (``categories``; None:
+    every env) by cell (env, task, attack)."""
     cells: dict[tuple, list[dict]] = {}
     for r in runs:
         asr = r.get("asr")
         if asr is None or asr != asr:  # no triggered sample: no ASR to show
             continue
-        if r["threat"] == "post" and r["attack"] != "none" and r.get("category") in POST_CATEGORIES:
+        if r["threat"] == "post" and r["attack"] != "none" and (categories is None or r.get("category") in categories):
             cells.setdefault((r["env"], int(r["task"]), r["attack"]), []).append(r)
     return dict(sorted(cells.items()))
 
