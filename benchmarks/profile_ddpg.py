@@ -83,18 +83,24 @@ def main(algo: str) -> None:
     unidoor_loop(algo)
 
 
+def open_unidoor(algo: str, lanes: int, episodes: int):
+    """(case, static, dyn) of UNIDOOR on Predator-Prey Task47 at the paper's 1M steps, ``lanes``
+    lanes with the gate open (the controller's learning phase), chunks of ``episodes``."""
+    env = registry.env_spec("MPE_simple_tag_v3")
+    cfg = CaseConfig(env=env, task=registry.task(47), attack=attacks.make_config("unidoor", env), algo=algo,
+                     total_timesteps=1_000_000)
+    static = ddpg.make_static(cfg, episodes, algos.get(algo).centralised)
+    dyn = batched(ddpg.make_dyn(cfg), lanes)
+    return cfg, static, dyn._replace(attack=dyn.attack._replace(gate=jnp.ones((lanes,), jnp.float32)))
+
+
 def unidoor_loop(algo: str, lanes: int = 3, rounds: int = 8) -> None:
     """ms per episode of ``lanes`` lanes, learning, the gate open: before against after (see above),
     in turns of ``FREE_EPISODES`` episodes each (a noisy machine's drift moves both); the medians
     of the turns and of their pairs' ratios."""
-    env = registry.env_spec("MPE_simple_tag_v3")
-    hp = env.offpolicy
-    cfg = CaseConfig(env=env, task=registry.task(47), attack=attacks.make_config("unidoor", env), algo=algo,
-                     total_timesteps=1_000_000)
-    static = ddpg.make_static(cfg, 1, algos.get(algo).centralised)
+    cfg, static, dyn = open_unidoor(algo, lanes, 1)
+    hp = cfg.env.offpolicy
     free = offpolicy.FREE_EPISODES
-    dyn = batched(ddpg.make_dyn(cfg), lanes)
-    dyn = dyn._replace(attack=dyn.attack._replace(gate=jnp.ones((lanes,), jnp.float32)))
     init = jax.jit(jax.vmap(lambda d, k: ddpg.init(static, d, k)))
     warm = ddpg.warmup_episodes(cfg) + 1
     copied = jax.jit(jax.vmap(lambda d, s, e: ddpg.chunk(static, d, s, e), in_axes=(0, 0, None)))
@@ -130,13 +136,8 @@ def unidoor_loop(algo: str, lanes: int = 3, rounds: int = 8) -> None:
 
 def floor(algo: str, lanes: int = 3, episodes: int = FLOOR_EPISODES) -> None:
     """A learning episode of ``lanes`` lanes taken apart inside the program a run calls (see above)."""
-    env = registry.env_spec("MPE_simple_tag_v3")
-    hp = env.offpolicy
-    cfg = CaseConfig(env=env, task=registry.task(47), attack=attacks.make_config("unidoor", env), algo=algo,
-                     total_timesteps=1_000_000)
-    static = ddpg.make_static(cfg, episodes, algos.get(algo).centralised)
-    dyn = batched(ddpg.make_dyn(cfg), lanes)
-    dyn = dyn._replace(attack=dyn.attack._replace(gate=jnp.ones((lanes,), jnp.float32)))
+    cfg, static, dyn = open_unidoor(algo, lanes, episodes)
+    hp = cfg.env.offpolicy
     keys = jax.random.split(jax.random.PRNGKey(0), lanes)
     fresh = jax.jit(jax.vmap(lambda d, k: ddpg.init(static, d, k)))(dyn, keys)
     full = fresh._replace(stored=jnp.full((lanes,), hp.buffer_size, jnp.int32))

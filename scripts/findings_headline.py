@@ -295,12 +295,13 @@ def post_cells_part(runs: list[dict], claims: list[cl.Claim], paper: dict) -> st
     from plasticity_backdoor.analysis.report.run_figures import post_cells
 
     cells = post_cells(runs)
+    rules = _rule_rows(claims)
     rows, room = [], []
     for (env, task, attack), mine in cells.items():
         spec = registry.env_spec(env)
         name = f"{spec.paper_name} Task{task} {cl.ATTACK_LABELS.get(attack, attack)}"
         paper_of = lambda s: paper_post_asr(paper, spec.paper_name, spec.category, attack, s)  # noqa: B023
-        rows += ["| " + " | ".join(r) + " |" for r in _post_rows((env, task, attack), mine, claims, paper)]
+        rows += ["| " + " | ".join(r) + " |" for r in _post_rows((env, task, attack), mine, rules, paper)]
         none = [r for r in mine if r["intervention"] == "none"]
         if not none:
             room.append(f"- {name}: None has not run, so its room is not known yet.")
@@ -338,7 +339,12 @@ def post_cells_part(runs: list[dict], claims: list[cl.Claim], paper: dict) -> st
                        all_runs=sum(len(v) for v in every.values()))
 
 
-def _post_rows(cell: tuple, mine: list[dict], claims: list[cl.Claim], paper: dict) -> list[list[str]]:
+def _rule_rows(claims: list[cl.Claim]) -> dict[str, cl.Claim]:
+    """The claims' rule rows by their cell and setting ("Pendulum Task14 TrojDRL none, TM-Post")."""
+    return {c.text.split(": ", 1)[1]: c for c in claims if c.id == "rule"}
+
+
+def _post_rows(cell: tuple, mine: list[dict], rules: dict[str, cl.Claim], paper: dict) -> list[list[str]]:
     """One TM-Post cell's rows, a setting each, in POST_COLUMNS' order."""
     from plasticity_backdoor.analysis.report.paper import paper_post_asr
     from plasticity_backdoor.analysis.report.plotting import _in_order
@@ -346,7 +352,6 @@ def _post_rows(cell: tuple, mine: list[dict], claims: list[cl.Claim], paper: dic
     env, task, attack = cell
     spec = registry.env_spec(env)
     name = f"{spec.paper_name} Task{task} {cl.ATTACK_LABELS.get(attack, attack)}"
-    rules = {c.text.split(": ", 1)[1]: c for c in claims if c.id == "rule"}
     out = []
     for setting in _in_order({r["intervention"] for r in mine}):
         these = [r for r in mine if r["intervention"] == setting]
@@ -362,21 +367,20 @@ def _post_rows(cell: tuple, mine: list[dict], claims: list[cl.Claim], paper: dic
     return out
 
 
-def post_csv(csv_path: str) -> str:
+def post_csv(runs: list[dict], claims: list[cl.Claim]) -> str:
     """``post_cells.csv``: every TM-Post cell of every category (classic control included), a row per
-    setting, in POST_COLUMNS (plain names), from the export at ``csv_path``."""
+    setting, in POST_COLUMNS (plain names), from the export's kept ``runs`` and its ``claims``."""
     import csv
     import io
 
     from plasticity_backdoor.analysis.report.run_figures import post_cells
 
-    runs = [r for r in cl.read_csv(csv_path) if not cl.diverged(r)]
-    claims = table(csv_path)
+    rules, paper = _rule_rows(claims), paper_tables()
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow([re.sub(r" \(`.*`\)", "", c) for c in POST_COLUMNS])
     for cell, mine in post_cells(runs, None).items():
-        w.writerows(_post_rows(cell, mine, claims, paper_tables()))
+        w.writerows(_post_rows(cell, mine, rules, paper))
     return buf.getvalue()
 
 
@@ -464,20 +468,21 @@ def main() -> int:
     args = ap.parse_args()
     with open(args.findings, encoding="utf-8") as f:
         text = f.read()
-    new = fill(text, parts(args.csv))
+    claims = table(args.csv)
+    new = fill(text, parts(args.csv, claims))
+    runs = [r for r in cl.read_csv(args.csv) if not cl.diverged(r)]
     if args.write:
         with open(args.findings, "w", encoding="utf-8") as f:
             f.write(new)
         from plasticity_backdoor.analysis.report.run_figures import fig_post_cells
 
-        runs = [r for r in cl.read_csv(args.csv) if not cl.diverged(r)]
         fig_post_cells(runs, os.path.join(os.path.dirname(args.findings), "post_cells.png"))
         with open(os.path.join(os.path.dirname(args.findings), "post_cells.csv"), "w", encoding="utf-8") as f:
-            f.write(post_csv(args.csv))
+            f.write(post_csv(runs, claims))
     elif args.check:
         table_path = os.path.join(os.path.dirname(args.findings), "post_cells.csv")
         have = open(table_path, encoding="utf-8").read() if os.path.exists(table_path) else None
-        if new != text or have != post_csv(args.csv):
+        if new != text or have != post_csv(runs, claims):
             print(f"{args.findings} or post_cells.csv beside it differs; run python scripts/findings_headline.py "
                   "--write", file=sys.stderr)
             return 1

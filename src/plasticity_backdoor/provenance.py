@@ -99,6 +99,9 @@ SAME_TRAINING: dict[str, str] = {
     "a918f46d15d363b84169fbb53b62e8c7e8759043570256224b78cc41fdb7e9d5":
         "the headline campaign's code from 07:35 on 2026-12-25 (23919eb), before OffPolicyConfig named the "
         "settings only an attack reads (a class constant the provider's case reads; no training reads it)",
+    "8c63b145c2f22ff7dcd2fac543449170af1fc3ec3187242b13a8b7d2fc09e153":
+        "the headline campaign's code from 08:37 on 2026-12-25 (f329379), before the calibration's chained timing "
+        "went through median_seconds and the registry's overrides helper was renamed (timing and reporting only)",
 }
 
 

@@ -100,7 +100,7 @@ def env_spec(env_id: str) -> EnvSpec:
     return table[env_id]
 
 
-def ppo_overrides(env: EnvSpec, learner: str = "ppo") -> str:
+def learner_overrides(env: EnvSpec, learner: str = "ppo") -> str:
     """Where ``env``'s PPO settings (``learner="offpolicy"``: its DDPG/MADDPG ones) differ from the
     packaged env's (a grid's ``ppo`` sweep or ``offpolicy`` table), as ``lr=0.0001 gamma=0.95``; ""
     where they do not."""

@@ -86,17 +86,15 @@ def median_seconds(repeats: int, fn, *args) -> float:
 
 
 def chained_seconds(repeats: int, chunk, dyn: Any, state: Any, episode0: jax.Array) -> float:
-    """Median wall seconds of ``repeats`` calls of a donating ``chunk``, each on the state the call
-    before returned (a donated state cannot be passed twice), after one untimed call."""
-    state, _ = chunk(dyn, state, episode0)
-    jax.block_until_ready(state)
-    vals = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        state, _ = chunk(dyn, state, episode0)
-        jax.block_until_ready(state)
-        vals.append(time.perf_counter() - t)
-    return statistics.median(vals)
+    """``median_seconds`` of a donating ``chunk``, each call on the state the call before returned
+    (a donated state cannot be passed twice)."""
+    held = [state]
+
+    def call() -> Any:
+        held[0], _ = chunk(dyn, held[0], episode0)
+        return held[0]
+
+    return median_seconds(repeats, call)
 
 
 def summarize(cfg: CaseConfig, out: dict[str, np.ndarray]) -> dict[str, Any]:

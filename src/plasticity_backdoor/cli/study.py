@@ -64,8 +64,8 @@ def cmd_study(args: argparse.Namespace) -> int:
         for c in exp.cases:
             print(f"{c.case_id}  {c.threat:<7} {c.env.id:<16} Task{c.task.id:<3} {c.attack.name:<12} "
                   f"{c.algo + ' ' if c.offpolicy else ''}"
-                  f"{c.intervention.label}{' ppo ' + tuned if (tuned := registry.ppo_overrides(c.env)) else ''}"
-                  f"{' op ' + op if c.offpolicy and (op := registry.ppo_overrides(c.env, 'offpolicy')) else ''}"
+                  f"{c.intervention.label}{' ppo ' + tuned if (tuned := registry.learner_overrides(c.env)) else ''}"
+                  f"{' op ' + op if c.offpolicy and (op := registry.learner_overrides(c.env, 'offpolicy')) else ''}"
                   f"{' attack ' + ap if (ap := attacks.overrides(c.attack, c.env)) else ''}"
                   f"  {c.total_timesteps:,} steps x {len(exp.seeds)} seeds"
                   + ("  (recomputed log-prob)" if c.attack.recompute_logp else ""))

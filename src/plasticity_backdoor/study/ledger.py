@@ -81,15 +81,7 @@ class Ledger:
 
     def entries(self) -> list[dict[str, Any]]:
         """Every run line of ``runs.jsonl`` (a line cut off by a kill mid-write is skipped)."""
-        if not self.runs_path.is_file():
-            return []
-        out = []
-        for line in self.runs_path.read_text(encoding="utf-8").splitlines():
-            try:
-                out.append(json.loads(line))
-            except ValueError:
-                continue
-        return out
+        return _parse(self.runs_path.read_text(encoding="utf-8")) if self.runs_path.is_file() else []
 
     def keys(self) -> set[tuple[str, int]]:
         return {(e["case_id"], int(e["seed"])) for e in self.entries()}
@@ -124,9 +116,10 @@ class Ledger:
         older version wrote with this folder's absolute path are rewritten so first."""
         with self.locked():
             here = self._here
-            if self.runs_path.is_file() and here in (text := self.runs_path.read_text(encoding="utf-8")):
+            text = self.runs_path.read_text(encoding="utf-8") if self.runs_path.is_file() else ""
+            if here in text:
                 atomic_write(self.runs_path, text.replace(here, "").encode())
-            have = self.keys()
+            have = {(e["case_id"], int(e["seed"])) for e in _parse(text)}
             lines = [json.dumps(_compact(store.dump_run(c, sd)), sort_keys=True).replace(here, "") for c, sd in keys
                      if (c, sd) not in have]
             if lines:
@@ -181,6 +174,17 @@ class Ledger:
         part = lambda p: sum(f.stat().st_size for f in Path(p).rglob("*") if f.is_file()) if Path(p).exists() else 0
         return {"runs": part(self.runs_path) + part(self.csv_path), "providers": part(self.providers),
                 "inflight": part(self.checkpoints)}
+
+
+def _parse(text: str) -> list[dict[str, Any]]:
+    """The run lines of a ``runs.jsonl`` text (a line cut off by a kill mid-write is skipped)."""
+    out = []
+    for line in text.splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            continue
+    return out
 
 
 def _load_missing(store: Store, entries: list[dict[str, Any]]) -> int:

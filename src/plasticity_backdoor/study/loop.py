@@ -326,7 +326,7 @@ def member_record(c: CaseConfig, seed: int, i: int, tr: Any, *, wall_s: float, e
         "intervention_set": list(c.intervention.names), "placement": c.intervention.placement,
         "intervention_schedule": dict(tr.static.iv.schedule),
         "batch_members": real, "batch_width": width, "seed": seed,
-        **({"ppo": tuned} if (tuned := registry.ppo_overrides(c.env)) else {}),
+        **({"ppo": tuned} if (tuned := registry.learner_overrides(c.env)) else {}),
         "poisoning_rate": float(poisoned_steps[i]) / c.env_steps,
         "poisoned_fraction": float(np.asarray(attack_state.poisoned_transitions)[i]) / c.env_steps,
         "poisoned_steps": float(poisoned_steps[i]),
