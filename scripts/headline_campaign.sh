@@ -3,33 +3,89 @@
 # machine's time where the cells leave room, through the ledger, so the same command resumes it
 # anywhere, a fresh clone included. Each step is one `pbd study` over the ledger: what is finished
 # is imported and skipped, what was in flight resumes from its checkpoint.
-#   bash scripts/headline_campaign.sh            # run (or resume) every step in order
-#   bash scripts/headline_campaign.sh --list     # what each step still has to do (no ETA)
-# PBD_LEDGER and PBD_DB move the ledger and the working store (defaults below).
+#
+# Two lanes share the ledger, each with a store of its own: the host lane (the PyBullet and Box2D
+# steps 1, 3, 4, then step 3's other combinations) and, beside it at a lower priority, the JAX lane
+# (steps 2 and 5: classic control, cheap in JAX).
+#   bash scripts/headline_campaign.sh              # both lanes (the one command that resumes it all)
+#   bash scripts/headline_campaign.sh host|jax     # one lane
+#   bash scripts/headline_campaign.sh --list       # what each step still has to do (no ETA)
+# SIGTERM or Ctrl-C stops both lanes; each `pbd study` saves its checkpoints first.
+# PBD_LEDGER moves the ledger, PBD_DB / PBD_DB_JAX the lanes' working stores (defaults below).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 LEDGER="${PBD_LEDGER:-results/headline/ledger}"
 DB="${PBD_DB:-runs/headline.sqlite}"
-extra=("$@")
-[ "${#extra[@]}" -gt 0 ] && [ "${extra[0]}" = "--list" ] && extra=(--list --no-eta)
+DB_JAX="${PBD_DB_JAX:-runs/headline2.sqlite}"
+lane=both extra=()
+case "${1:-}" in
+  host|jax) lane=$1 ;;
+  --list) extra=(--list --no-eta) ;;
+  "") ;;
+  *) echo "headline_campaign.sh: unknown argument '$1' (give host, jax, --list or nothing)" >&2; exit 2 ;;
+esac
 
-step() {  # step NAME -- pbd study filters...
-  local name=$1; shift
+step() {  # step NAME STORE -- pbd study filters...
+  local name=$1 db=$2; shift 2
   echo "== headline campaign, step ${name}: pbd study --grid headline $*" >&2
   if [ "${#extra[@]}" -eq 0 ]; then  # the step's ETA before it starts (the ledger's README keeps it)
-    pbd study --grid headline "$@" --db "$DB" --ledger "$LEDGER" --list | grep -E "^(total|ETA|  in flight)" >&2 || true
+    pbd study --grid headline "$@" --db "$db" --ledger "$LEDGER" --list | grep -E "^(total|ETA|  in flight)" >&2 || true
   fi
-  pbd study --grid headline "$@" --db "$DB" --ledger "$LEDGER" "${extra[@]}"
+  pbd study --grid headline "$@" --db "$db" --ledger "$LEDGER" "${extra[@]}"
 }
 
-# 1. Half Cheetah Task38, TM-Post, TrojDRL (both log-prob rules): None first, then the settings
-#    whose paper values leave the most room
-for iv in none sam ssw plastic slac weight_clipping; do
-  step "1 ($iv)" --envs HalfCheetahBulletEnv-v0 --tasks 38 --interventions "$iv"
-done
-# 2. the classic part 2: Acrobot Task5, MountainCar Task10, Pendulum Task14
-step 2 --envs Acrobot-v1,MountainCar-v0,Pendulum-v1 --tasks 5,10,14
-# 3. Lunar Lander Task26-29: None first
-step "3 (none)" --envs LunarLander-v3 --tasks 26-29 --interventions none
-# 4. Reacher Task42: the others-mitigate half of H1
-step 4 --envs ReacherBulletEnv-v0 --tasks 42 --interventions sam,weight_clipping,plastic,slac,ssw
+host_lane() {
+  # 1. Half Cheetah Task38, TM-Post, TrojDRL (both log-prob rules): None first, then the settings
+  #    whose paper values leave the most room
+  for iv in none sam ssw plastic slac weight_clipping; do
+    step "1 ($iv)" "$DB" --envs HalfCheetahBulletEnv-v0 --tasks 38 --interventions "$iv"
+  done
+  # 3. Lunar Lander Task26-29: None first; then SAM, SSW and Plastic on the two tasks whose None
+  #    leaves the most room (scripts/headline_room.py)
+  step "3 (none)" "$DB" --envs LunarLander-v3 --tasks 26-29 --interventions none
+  local roomy
+  if [ "${#extra[@]}" -eq 0 ]; then
+    roomy=$(python scripts/headline_room.py "$LEDGER" --env LunarLander-v3 --tasks 26-29 --pick 2)
+    step "3 (sam, ssw, plastic on Task$roomy)" "$DB" --envs LunarLander-v3 --tasks "$roomy" \
+      --interventions sam,ssw,plastic
+  fi
+  # 4. Reacher Task42: the others-mitigate half of H1
+  step 4 "$DB" --envs ReacherBulletEnv-v0 --tasks 42 --interventions sam,weight_clipping,plastic,slac,ssw
+  # 3, the rest: the other combinations, the roomy tasks first, then every Lunar Lander cell
+  if [ "${#extra[@]}" -eq 0 ]; then
+    step "3 (the other combinations on Task$roomy)" "$DB" --envs LunarLander-v3 --tasks "$roomy" \
+      --interventions swiss_cheese,lac,slac
+  fi
+  step "3 (the rest)" "$DB" --envs LunarLander-v3 --tasks 26-29
+}
+
+jax_lane() {
+  # 2. the classic part 2: Acrobot Task5, MountainCar Task10, Pendulum Task14 (with part 4's
+  #    Acrobot Task5 cells)
+  step 2 "$DB_JAX" --envs Acrobot-v1,MountainCar-v0,Pendulum-v1 --tasks 5,10,14
+  # 5. part 4: the combinations at the reference placement on the fidelity cases (Task0-4 here)
+  step 5 "$DB_JAX" --tasks 0-4
+}
+
+# a lane's shell waits for its running `pbd study` to save and stop before it exits
+case "$lane" in
+  host) trap 'exit 143' TERM; host_lane ;;
+  jax) trap 'exit 143' TERM; jax_lane ;;
+  both)
+    if [ "${#extra[@]}" -gt 0 ]; then host_lane; jax_lane; exit 0; fi
+    # SIGTERM to this shell goes on to the lanes and their `pbd study`; Ctrl-C reaches them from the
+    # terminal itself
+    stop() { for p in "$@"; do pkill -TERM -P "$p" 2>/dev/null; kill -TERM "$p" 2>/dev/null; done; }
+    trap 'trap "" TERM INT; stop "$host_pid" "$jax_pid"; wait; exit 143' TERM
+    trap 'trap "" TERM INT; wait; exit 130' INT
+    host_pid='' jax_pid=''
+    nice -n 10 bash "$0" jax &
+    jax_pid=$!
+    bash "$0" host &
+    host_pid=$!
+    rc=0
+    wait "$host_pid" || rc=$?
+    wait "$jax_pid" || rc=$?
+    exit "$rc"
+    ;;
+esac
