@@ -15,8 +15,11 @@ within each metric's rows, the room rule, the BTP-collapse and degraded rules; 3
 p below 0.25). An ``--arm LABEL=FILE`` is an arm outside the grid: the JSON lines ``pbd run --json --out``
 wrote for it (its per-seed lines are read), e.g. the authors' schedule (every 16th step, no cap);
 the export's runs are the arm "default" (p = 0.004 under the 0.4% cap). ``--probe`` files are
-``scripts/mpe_probe.py --json`` outputs, summarised per seed. The stock-scenario study reads with
-only ``--csv`` and ``--untrained`` (results/mpe/stock-scenario/).
+``scripts/mpe_probe.py --json`` outputs, summarised per seed. ``--compare LABEL:BASE`` prints arm
+LABEL minus arm BASE on ASR and BTP per shared (algorithm, attack, setting), matched by seed, with
+the exact sign-flip p (e.g. the authors' physics against JaxMARL's under one protocol: no paper
+value, so no verdict beyond the p). The stock-scenario study reads with only ``--csv`` and
+``--untrained`` (results/mpe/stock-scenario/).
 """
 
 from __future__ import annotations
@@ -87,6 +90,8 @@ def main() -> None:
     p.add_argument("--probe", action="append", default=[], metavar="FILE",
                    help="scripts/mpe_probe.py --json output (repeatable)")
     p.add_argument("--untrained", default="results/mpe/untrained.json")
+    p.add_argument("--compare", action="append", default=[], metavar="LABEL:BASE",
+                   help="arm LABEL minus arm BASE, matched by seed (repeatable)")
     a = p.parse_args()
     arms = [kv.split("=", 1) for kv in a.arm]
     runs = _read(a.csv, "default") + [r for label, path in arms for r in _read(path, label)]
@@ -205,6 +210,32 @@ def main() -> None:
             ref = f" (paper {e['paper']:+.3f}: {v})"
         print(f"{e['name']}: {fmt(e['ci'])} over {e['n']} seeds, sign-flip p {e['p']:.3f} (Holm {e['p_holm']:.3f})"
               f"{ref}")
+    for pair in a.compare:
+        label, _, base = pair.partition(":")
+        for line in compared(by, label, base):
+            print(line)
+
+
+def compared(by: dict[tuple, list[dict]], label: str, base: str) -> list[str]:
+    """Arm ``label`` minus arm ``base`` on ASR and BTP for every (algorithm, attack, setting, threat)
+    both hold, matched by seed: the mean difference with its bootstrap CI and exact sign-flip p."""
+    if not any(k[4] == label for k in by) or not any(k[4] == base for k in by):
+        arms = ", ".join(sorted({k[4] for k in by}))
+        raise SystemExit(f"--compare {label}:{base}: give two arms of this call ({arms})")
+    out = []
+    for key in sorted(k for k in by if k[4] == label):
+        mine = {r["seed"]: r for r in by[key]}
+        theirs = {r["seed"]: r for r in by.get((*key[:4], base), [])}
+        both = sorted(set(mine) & set(theirs))
+        if not both:
+            continue
+        for m in ("asr", "btp"):
+            d = np.array([_num(mine[s], m) - _num(theirs[s], m) for s in both])
+            p = float(inference.sign_flip(d, np.ones(len(d))).p[0])
+            per = ", ".join(f"{_num(theirs[s], m):.3f} -> {_num(mine[s], m):.3f}" for s in both)
+            out.append(f"{key[0].upper()} {key[1]} {LABEL.get(key[2], key[2])}, {label} minus {base}, {m.upper()}: "
+                       f"{fmt(ci(d))} over {len(d)} seeds, sign-flip p {p:.3f} (per seed {per})")
+    return out
 
 
 def gated(none: list[dict], other: list[dict], metric: str, paper: float | None) -> dict:

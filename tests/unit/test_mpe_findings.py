@@ -47,3 +47,16 @@ def test_a_btp_fall_beyond_a_tenth_is_degraded_and_a_collapsed_pair_is_left_out(
     assert word == "degraded"
     e, _ = _word(_runs([0.5, 0.5, 0.5], [1, 1, 1]), _runs([0.1, 0.2, 0.1], [1, 0.3, 1]))
     assert e["n"] == 2  # the pair where only one team fell below BTP 0.5
+
+
+def test_compare_matches_two_arms_by_seed_and_refuses_an_arm_not_given():
+    by = {("ddpg", "unidoor", "none", "scratch", "jaxmarl"): [{"seed": str(s), "asr": a, "btp": 1.0}
+                                                             for s, a in enumerate([0.1, 0.2, 0.3])],
+          ("ddpg", "unidoor", "none", "scratch", "authors"): [{"seed": str(s), "asr": a, "btp": 0.9}
+                                                             for s, a in ((2, 0.5), (0, 0.4), (1, 0.6))]}
+    asr, btp = mpe.compared(by, "authors", "jaxmarl")
+    assert asr.startswith("DDPG unidoor None, authors minus jaxmarl, ASR: 0.300 [0.200, 0.400] over 3 seeds, sign-flip p 0.250")
+    assert "per seed 0.100 -> 0.400, 0.200 -> 0.600, 0.300 -> 0.500" in asr
+    assert "BTP: -0.100 [-0.100, -0.100] over 3 seeds" in btp
+    with pytest.raises(SystemExit, match="give two arms of this call"):
+        mpe.compared(by, "authors", "faithful")
