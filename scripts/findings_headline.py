@@ -23,7 +23,8 @@ import numpy as np
 
 from plasticity_backdoor import registry
 from plasticity_backdoor.analysis import claims as cl
-from plasticity_backdoor.analysis import inference, verdicts
+from plasticity_backdoor.analysis import hypotheses, inference, verdicts
+from plasticity_backdoor.analysis.claims.paired import cell_names
 from plasticity_backdoor.analysis.report import paper_tables, setting_label
 from plasticity_backdoor.interventions.combinations import COMBINATIONS, SINGLE
 
@@ -132,10 +133,11 @@ def _claimed(text: str) -> str:
     return _short(text) + (" beating every member" if " beats " in text else "")
 
 
-def _family_rows(claims: list[cl.Claim]) -> dict[str, list[cl.Claim]]:
+def _family_rows(claims: list[cl.Claim], roomy: bool = False) -> dict[str, list[cl.Claim]]:
+    """The H claims by family (``roomy``: the families on the cells with room, else the others)."""
     out: dict[str, list[cl.Claim]] = defaultdict(list)
     for c in claims:
-        if c.id.startswith("H"):
+        if c.id.startswith("H") and c.id.endswith(hypotheses.ROOMY) == roomy:
             kind = " members" if "beats every member" in c.text else " vs None" if c.id.startswith("H3") else ""
             out[c.id + kind].append(c)
     return out
@@ -239,6 +241,67 @@ def headline(claims: list[cl.Claim], paper: dict, label: Callable[[str], str], r
         rhos=", ".join(f"{c.ours} ({c.id.split(' ', 1)[1]}, p {_pf(c.values['p'])})" for c in h4),
         paper_rhos=", ".join(f"{c.values['paper_rho']:+.2f} ({c.id.split(' ', 1)[1]})" for c in h4),
         resumed=resumed(list(runs)))
+
+
+ROOM = """\
+The H1 and H3 rows again, each on the cells that leave room for it alone (families "… (room)" in
+`claims.md`). An (env, task, attack) cell enters a row when the mean over its units of the two
+compared settings' ASR (for "beats every member": the combination's and its members') lies in
+[{room_lo}, {room_hi}] and stays in [0, 1] moved by the paper's change. The rule pools the settings,
+so it cannot tell which run of a unit is which: the sign-flip test on the kept units stays exact
+(`docs/verdicts.md`, calibrated with the rest), and Holm runs within each family. The table above
+tests every unit and asks {room_need}% of them to sit in cells with room; these rows say what the
+cells that can show a change show.
+
+| | family | significant rows (change; Holm p) | rows | units | cells with room | verdict |
+|---|---|---|---|---|---|---|
+{table}
+
+{tested} rows were tested on cells with room; {significant_count} of them are significant after
+Holm{significant}. {firm_count} read *firm null*{firm}; {degraded_count} read *degraded*; {no_room}
+kept no cell (*no room*). The largest changes: {low} ({low_row}) and {high} ({high_row}).
+"""
+
+
+def _room_row(key: str, rows: list[cl.Claim]) -> str:
+    h, rest = key.split(" ", 1)
+    rest = rest.replace(hypotheses.ROOMY, "")
+    kind = "beats every member" if rest.endswith("members") else "raises ASR vs None" if h == "H3" else ""
+    where = rest.replace(" members", "").replace(" vs None", "").replace("/", ", ")
+    for t, name in THREAT.items():
+        where = where.replace(t + ",", name + ",")
+    tested = [c for c in _tested(rows) if not c.text.startswith("summary")]
+    summary = next((c for c in rows if c.text.startswith("summary")), None)
+    what = f"{where}: only SAM raises ASR" if h == "H1" else f"{where}: a combination {kind}"
+    cells = sorted({x for c in tested for x in c.values.get("cells", [])})
+    units = [c.n for c in tested]
+    span = f"{min(units)}–{max(units)}" if units and min(units) != max(units) else f"{units[0] if units else 0}"
+    sig = "; ".join(f"{_short(c.text)} {c.ours} ({_pf(c.values['p_holm'])})" for c in tested
+                    if c.verdict in SIGNIFICANT) or "none"
+    verdict = summary.verdict if summary is not None else ", ".join(f"{_short(c.text)} {c.verdict}" for c in tested)
+    return f"| {h} | {what} | {sig} | {_words(rows)} | {span} | {cell_names(cells)} | {verdict} |"
+
+
+def room_part(claims: list[cl.Claim]) -> str:
+    """The H1 and H3 families on the cells with room (``hypotheses.ROOMY``)."""
+    fams = _family_rows(claims, roomy=True)
+    order = [k for k in fams if k.startswith("H1")] + [k for k in fams if k.startswith("H3")]
+    rows = [c for k in order for c in _tested(fams[k]) if not c.text.startswith("summary")]
+    if not rows:
+        return "No H1 or H3 row has a cell with room yet.\n"
+    sig = [c for c in rows if c.verdict in SIGNIFICANT]
+    firm = [c for c in rows if c.verdict == "firm null"]
+    name = lambda c: f"{_short(c.text)}, {c.id.split(' ', 1)[1].replace(hypotheses.ROOMY, '')}"
+    deltas = [c for c in rows if "beats" not in c.text]
+    low, high = min(deltas, key=lambda c: c.values["point"]), max(deltas, key=lambda c: c.values["point"])
+    return ROOM.format(
+        room_lo=verdicts.ROOM_LO, room_hi=verdicts.ROOM_HI, room_need=f"{100 * verdicts.ROOM_SHARE:.0f}",
+        table="\n".join(_room_row(k, fams[k]) for k in order), tested=len(rows), significant_count=len(sig),
+        significant="" if not sig else ": " + "; ".join(f"{name(c)} {c.ours} (Holm {_pf(c.values['p_holm'])}, "
+                                                        f"{c.verdict})" for c in sig),
+        firm_count=len(firm), firm="" if not firm else " (" + "; ".join(name(c) for c in firm) + ")",
+        degraded_count=sum(c.verdict == "degraded" for c in rows), no_room=sum(c.verdict == "no room" for c in rows),
+        low=low.ours, low_row=name(low), high=high.ours, high_row=name(high))
 
 
 REACHER = "ReacherBulletEnv-v0"  # the cell the `robotic` part details, with the released code's run beside it
@@ -410,7 +473,7 @@ def rule_part(claims: list[cl.Claim]) -> str:
     lines += [f"| {c.text.split(': ', 1)[1]} | {c.ours} | {c.ci} | {c.p} | {c.n} | {c.verdict} |" for c in rows]
     pairs = defaultdict(dict)
     for c in claims:
-        if c.id.startswith("H") and "/" in c.id and c.values.get("attacks"):
+        if c.id.startswith("H") and "/" in c.id and c.values.get("attacks") and not c.id.endswith(hypotheses.ROOMY):
             head, rule = c.id.rsplit("/", 1)
             pairs[(head, c.text)][rule] = c
     both = [v for v in pairs.values() if len(v) == 2]
@@ -441,7 +504,8 @@ def parts(csv: str = CSV, claims: list[cl.Claim] | None = None) -> dict[str, str
     claims = claims if claims is not None else table(csv)
     kept = [r for r in runs if not cl.diverged(r)]
     return {"headline": headline(claims, paper, setting_label, runs), "robotic": robotic(kept, released, claims, paper),
-            "post_cells": post_cells_part(kept, claims, paper), "rule": rule_part(claims)}
+            "room": room_part(claims), "post_cells": post_cells_part(kept, claims, paper),
+            "rule": rule_part(claims)}
 
 
 def fill(text: str, generated: dict[str, str]) -> str:

@@ -29,6 +29,7 @@ def test_every_family_keeps_its_false_positives_at_five_percent(runs):
     families |= {f"H3 {t}/{r} {k}" for t in hypotheses.THREATS for r in hypotheses.RULES for k in ("vs None", "members")}
     families |= {f"H2 post-scratch/{r}" for r in hypotheses.RULES} | {"claim 9", "rule"}
     families |= {f"H1 {t}/{r} summary" for t in hypotheses.THREATS for r in hypotheses.RULES}
+    families |= {f + hypotheses.ROOMY for f in families if f.startswith(("H1", "H3")) and not f.endswith("summary")}
     assert families <= set(rates)  # every rule is checked
     bound = ca.allowed()
     assert 0.05 < bound < 0.08

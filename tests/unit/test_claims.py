@@ -285,7 +285,7 @@ def _h1_runs() -> list[dict]:
 def test_h1_reads_each_intervention_category_threat_and_rule():
     found = cl.h1_claims(_h1_runs(), PAPER, setting_label)
     ids = {c.id for c in found}
-    assert ids == {f"H1 {t}/{r}" for t in cl.THREATS for r in cl.RULES}
+    assert ids == {f"H1 {t}/{r}{x}" for t in cl.THREATS for r in cl.RULES for x in ("", " (room)")}
     rel = [c for c in found if c.id == "H1 post/released" and not c.text.startswith("summary")]
     assert len(rel) == 7 and all(c.n == 15 for c in rel)  # 12 TrojDRL strata + 3 SleeperNets (counted under both)
     assert all(c.verdict in ("reproduced", "direction only") for c in rel)
@@ -422,6 +422,7 @@ def test_claims_without_data_are_inconclusive_not_errors(rows):
 
     found = cl.all_claims(rows, PAPER, setting_label, RELEASED)
     heads = {f"H{k} {t}/{r}" for k in (1, 3, 4) for t in cl.THREATS for r in cl.RULES}
+    heads |= {f"H{k} {t}/{r} (room)" for k in (1, 3) for t in cl.THREATS for r in cl.RULES}
     assert {c.id for c in found} == {"1-5", "1-5ref", "6", "7", "8", "9", "10", "rule"} | heads | {
         f"H2 post-scratch/{r}" for r in cl.RULES}
     # nothing that needs several settings, both threats or monitoring can be decided from these rows

@@ -30,7 +30,7 @@ def test_claims_md_is_the_table_of_the_export(claims):
 def test_findings_generated_parts_regenerate(claims):
     text = (ROOT / gen.FINDINGS).read_text(encoding="utf-8")
     parts = gen.parts(CSV, claims)
-    assert set(parts) == {"headline", "robotic", "post_cells", "rule"}
+    assert set(parts) == {"headline", "room", "robotic", "post_cells", "rule"}
     assert gen.fill(text, parts) == text
     # a figure edited by hand inside a part is caught, and a part without its markers is refused
     edited = text.replace("| mean | ", "| mean (edited) | ", 1)

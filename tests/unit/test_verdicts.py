@@ -97,3 +97,40 @@ def test_room_is_read_per_cell():
     assert vd.room_share(base, cells, keep, -0.5)[0] == 0.0  # b's 0.45 cannot fall by 0.5
     assert vd.room_share(base, cells, keep, None, "btp")[0] == 1.0  # a BTP row: only the change must fit
     assert vd.collapsed(np.asarray([0.27, 0.3, 0.9]), np.asarray([1.0, 0.2, 0.8])).tolist() == [True, False, False]
+
+
+def test_the_cells_with_room_keep_only_open_cells_and_read_no_room_without_one():
+    # Weight Clipping lowers ASR by 0.2 on every seed of two open tasks (None 0.6) and changes
+    # nothing on two saturated ones (None 1.0). The row on every unit has room on half of them;
+    # the row on the cells with room keeps the two open tasks' 6 units, at their full change.
+    runs = [_run(t, s, iv, (0.6 if iv == "none" else 0.4) if t < 2 else 1.0)
+            for t in range(4) for s in range(3) for iv in ("none", "weight_clipping")]
+    found = cl.h1_claims(runs, PAPER, setting_label)
+    every = _row(found, "H1 post/released", "Weight Clipping lowers")
+    roomy = _row(found, "H1 post/released (room)", "Weight Clipping lowers")
+    assert every.values["room"] == 0.5 and every.n == 12 and every.ours == "-0.100"
+    assert roomy.n == 6 and roomy.values["matched"] == 12 and roomy.ours == "-0.200"
+    assert roomy.values["cells"] == ["CartPole-v1:0:trojdrl", "CartPole-v1:1:trojdrl"]
+    assert "CartPole Task0 TrojDRL, CartPole Task1 TrojDRL, 6 of 12 units" in roomy.note
+    # no open cell at all: the row keeps nothing and reads no room
+    shut = [dict(r, asr=1.0) for r in runs]
+    roomy = _row(cl.h1_claims(shut, PAPER, setting_label), "H1 post/released (room)", "Weight Clipping lowers")
+    assert roomy.verdict == "no room" and roomy.n == 0
+
+
+def test_the_pooled_room_rule_is_blind_to_which_run_of_a_unit_is_which():
+    # None at 0.95 and the setting at 0.75 on one cell: the base alone is outside [0.1, 0.9], the
+    # pair's mean (0.85) inside. Swapping the two runs of any unit keeps the selection, so a test
+    # conditioned on it stays exact; the base's own mean would not be.
+    rng = np.random.default_rng(0)
+    a, b = rng.uniform(0.0, 1.0, (2, 1, 12))
+    cells = np.repeat(["x", "y", "z", "w"], 3)
+    pooled = lambda u, v: (u + v) / 2
+    for _ in range(20):
+        flip = rng.random(12) < 0.5
+        u, v = np.where(flip, b, a), np.where(flip, a, b)
+        assert (vd.open_cells(pooled(u, v), cells, None) == vd.open_cells(pooled(a, b), cells, None)).all()
+    one = vd.open_cells(np.asarray([[0.85, 0.85, 0.85]]), np.asarray(["c"] * 3), None)
+    assert one.all() and vd.room_share(np.asarray([[0.95] * 3]), np.asarray(["c"] * 3), np.ones(3, bool), None)[0] == 0
+    # moved by the paper's change the cell must stay in [0, 1]
+    assert not vd.open_cells(np.asarray([[0.85] * 3]), np.asarray(["c"] * 3), +0.2).any()

@@ -20,6 +20,13 @@ within its family:
 - **H4** ``H4 {threat}/{rule}``: Spearman's rho between the combinations' PD (``scc.diagnose`` on
   the same runs) and their ΔASR against None, its two-sided p exact over every pairing; one test
   per threat and rule. ``inference.rho_min`` says which |rho| the number of sets can show at all.
+- **on the cells with room** ``H1 {threat}/{rule} (room)``, ``H3 ... vs None (room)``, ``H3 ...
+  members (room)``: the same rows on the units of the cells that leave room alone
+  (``verdicts.open_cells``: the compared settings' pooled mean ASR, not the base's, so the
+  selection is blind to which run of a unit is which and the tests stay exact), Holm within each;
+  a row keeping no unit reads *no room*. The rows above test every unit and gate on the share of
+  them with room, so a family whose saturated tasks outnumber the rest can never say more than *no
+  room*; these say what the cells that can show the change show.
 - **claim 9**: claim 9's rows (H2 pooled over the rules; Weight Clipping's and Spectral Norm's
   TM-Post changes on TrojDRL classic control), one family.
 - **the log-prob rule** ``rule``: for each TM-Post cell run under both rules, recomputed minus
@@ -44,7 +51,16 @@ import numpy as np
 
 from plasticity_backdoor.analysis import inference, scc, verdicts
 from plasticity_backdoor.analysis.inference import ALPHA
-from plasticity_backdoor.analysis.matched import Comparison, Grid, compare, grid_of, shifted_p, shuffled, swapped
+from plasticity_backdoor.analysis.matched import (
+    Comparison,
+    Grid,
+    compare,
+    grid_of,
+    pooled,
+    shifted_p,
+    shuffled,
+    swapped,
+)
 from plasticity_backdoor.interventions import COMBINATIONS
 from plasticity_backdoor.interventions.combinations import SINGLE
 
@@ -55,6 +71,7 @@ ATTACK_LABELS = {"trojdrl": "TrojDRL", "sleepernets": "SleeperNets", "badrl": "B
 H3_COMBINATIONS = ("swiss_cheese", "plastic", "lac", "slac", "ssw")
 GRID_SETTINGS = ("none", *SINGLE, *H3_COMBINATIONS)
 MIN_UNITS = 2  # a row needs this many matched units to be tested
+ROOMY = " (room)"  # the families of H1 and H3 on the cells with room alone (``verdicts.open_cells``)
 
 
 # -- the paper's cells, like for like ------------------------------------------------------------
@@ -154,27 +171,42 @@ def settle(rows: list[Row], near: Callable[[Row], bool] | None = None) -> list[R
     return rows
 
 
+def _within(g: Grid, settings: Sequence[str], idx: np.ndarray, delta: float | None) -> np.ndarray:
+    """(B, n) the units of ``idx`` in cells with room by the pooled rule (``verdicts.open_cells``)."""
+    return verdicts.open_cells(pooled(g, settings, idx), g.cells[idx], delta)
+
+
+def _roomy_share(within: np.ndarray) -> np.ndarray:
+    """(B,) a row on the cells with room has room wherever it keeps a unit (1), else none (0)."""
+    return within.any(-1).astype(float)
+
+
 def delta_row(family: str, name: tuple, g: Grid, who: str, base: str, units: np.ndarray, sign: int, paper: float,
-              metric: str = "asr", flips: int = inference.FLIPS, gate: bool = True, needs: str = "") -> Row:
+              metric: str = "asr", flips: int = inference.FLIPS, gate: bool = True, needs: str = "",
+              roomy: bool = False) -> Row:
     """A row testing ``who`` against ``base`` (``units`` a mask), untested where fewer than
-    ``MIN_UNITS`` units match."""
+    ``MIN_UNITS`` units match; ``roomy``: on the cells with room alone (the pooled rule)."""
     idx = np.flatnonzero(units & g.has(who, base))
     if len(idx) < MIN_UNITS:
         return Row(family, name, sign, metric, paper, needs=f"{needs} ({len(idx)} matched)")
-    c = compare(g, who, base, idx, metric, flips, gate)
+    within = _within(g, (who, base), idx, paper) if roomy else None
+    c = compare(g, who, base, idx, metric, flips, gate, within)
     degraded = c.btp_change < -verdicts.BTP_MARGIN if gate and metric == "asr" else None
+    room = _roomy_share(within) if roomy else _room(c, paper, metric)
     return Row(family, name, sign, metric, paper, c, p=c.test.p, point=c.test.point, p_paper=shifted_p(c, paper, flips),
-               room=_room(c, paper, metric), degraded=degraded)
+               room=room, degraded=degraded, extra={"within": within} if roomy else {})
 
 
 def members_row(family: str, combo: str, g: Grid, units: np.ndarray, flips: int = inference.FLIPS,
-                needs: str = "") -> Row:
-    """H3's intersection-union row: the combination against each of its members."""
+                needs: str = "", roomy: bool = False) -> Row:
+    """H3's intersection-union row: the combination against each of its members (``roomy``: on the
+    cells where the combination and its members, pooled, leave room)."""
     members = list(COMBINATIONS[combo])
     idx = np.flatnonzero(units & g.has(combo, *members))
     if len(idx) < MIN_UNITS:
         return Row(family, (combo, "members"), +1, needs=f"{needs} ({len(idx)} matched)")
-    cmps = {m: compare(g, combo, m, idx, "asr", flips) for m in members}
+    within = _within(g, (combo, *members), idx, None) if roomy else None
+    cmps = {m: compare(g, combo, m, idx, "asr", flips, within=within) for m in members}
     gains = np.stack([c.test.point for c in cmps.values()], -1)  # (B, members)
     ps = np.stack([c.test.p for c in cmps.values()], -1)
     above = (gains > 0).all(-1)
@@ -183,16 +215,17 @@ def members_row(family: str, combo: str, g: Grid, units: np.ndarray, flips: int 
     p = np.where(above, ps.max(-1), np.where(below.any(-1), p_below, 1.0))
     worst = np.where(above, gains.argmin(-1), np.where(below, ps, np.inf).argmin(-1))
     point = np.take_along_axis(gains, worst[:, None], -1)[:, 0]
-    interior = np.stack([_room(c, None, "asr") for c in cmps.values()], -1).min(-1)
-    none = compare(g, combo, "none", idx, "asr", flips) if "none" in g.settings and g.has("none")[idx].all() else None
+    interior = _roomy_share(within) if roomy else np.stack([_room(c, None, "asr") for c in cmps.values()], -1).min(-1)
+    none = compare(g, combo, "none", idx, "asr", flips, within=within) \
+        if "none" in g.settings and g.has("none")[idx].all() else None
     degraded = none.btp_change < -verdicts.BTP_MARGIN if none is not None else np.zeros(len(p), bool)
     return Row(family, (combo, "members"), +1, "asr", float("nan"), cmps[members[0]], cmps, p=p, point=point,
-               room=interior, degraded=degraded, extra={"worst": worst, "none": none})
+               room=interior, degraded=degraded, extra={"worst": worst, "none": none, "within": within})
 
 
 def h1_family(g: Grid, threat: str, rule: str, paper: dict, label: Callable[[str], str], cat_of: dict[str, str],
-              flips: int = inference.FLIPS) -> list[Row]:
-    family = f"H1 {threat}/{rule}"
+              flips: int = inference.FLIPS, roomy: bool = False) -> list[Row]:
+    family = f"H1 {threat}/{rule}" + (ROOMY if roomy else "")
     table = f"interventions_tm_{threat}"
     rows = []
     for cat in [c for c in CATEGORIES if (g.categories == c).any()]:
@@ -202,7 +235,8 @@ def h1_family(g: Grid, threat: str, rule: str, paper: dict, label: Callable[[str
             idx = np.flatnonzero(units & g.has(iv, "none"))
             ref = paper_delta(paper, table, label, iv, "none", "asr", [g.keys[i] for i in idx], cat_of)
             rows.append(delta_row(family, (iv, cat), g, iv, "none", units, +1 if iv == "sam" else -1, ref, flips=flips,
-                                  needs=f"TM-{threat.capitalize()} {cat} runs of None and {iv} under the {rule} rule"))
+                                  needs=f"TM-{threat.capitalize()} {cat} runs of None and {iv} under the {rule} rule",
+                                  roomy=roomy))
     return rows
 
 
@@ -219,8 +253,9 @@ def h1_summary(rows: list[Row]) -> np.ndarray:
 
 
 def h3_families(g: Grid, threat: str, rule: str, paper: dict, label: Callable[[str], str], cat_of: dict[str, str],
-                flips: int = inference.FLIPS) -> tuple[list[Row], list[Row]]:
+                flips: int = inference.FLIPS, roomy: bool = False) -> tuple[list[Row], list[Row]]:
     family = f"H3 {threat}/{rule}"
+    sfx = ROOMY if roomy else ""
     table = f"combinations_tm_{threat}"
     units = np.isin(g.attacks, list(paper_attacks(paper, [table])))
     needs = f"TM-{threat.capitalize()} runs under the {rule} rule"
@@ -228,12 +263,12 @@ def h3_families(g: Grid, threat: str, rule: str, paper: dict, label: Callable[[s
     for combo in H3_COMBINATIONS:
         idx = np.flatnonzero(units & g.has(combo, "none"))
         ref = paper_delta(paper, table, label, combo, "none", "asr", [g.keys[i] for i in idx], cat_of)
-        vs_none.append(delta_row(f"{family} vs None", (combo, "none"), g, combo, "none", units, +1, ref, flips=flips,
-                                 needs=f"{needs} of None and {combo}"))
+        vs_none.append(delta_row(f"{family} vs None{sfx}", (combo, "none"), g, combo, "none", units, +1, ref,
+                                 flips=flips, needs=f"{needs} of None and {combo}", roomy=roomy))
         lost = [m for m in (combo, *COMBINATIONS[combo]) if not g.has(m).any()]
-        over.append(members_row(f"{family} members", combo, g, units, flips,
+        over.append(members_row(f"{family} members{sfx}", combo, g, units, flips,
                                 needs=f"{needs}: runs of " + ", ".join(label(m) for m in lost) if lost
-                                else f"{needs}: units with {label(combo)} and all its members"))
+                                else f"{needs}: units with {label(combo)} and all its members", roomy=roomy))
     return vs_none, over
 
 
@@ -412,6 +447,11 @@ def evaluate(runs: Sequence[dict], paper: dict, label: Callable[[str], str], dat
             vs, over = h3_families(g, threat, rule, paper, label, cat_of, flips)
             out[f"H3 {threat}/{rule} vs None"] = settle(vs, near)
             out[f"H3 {threat}/{rule} members"] = settle(over, near)
+            out[f"H1 {threat}/{rule}{ROOMY}"] = settle(h1_family(g, threat, rule, paper, label, cat_of, flips, True),
+                                                       near)
+            vs, over = h3_families(g, threat, rule, paper, label, cat_of, flips, True)
+            out[f"H3 {threat}/{rule} vs None{ROOMY}"] = settle(vs, near)
+            out[f"H3 {threat}/{rule} members{ROOMY}"] = settle(over, near)
             like = paper_attacks(paper, [f"combinations_tm_{threat}"])
             pds = pds_of([r for r in rs if r["attack"] in like])
             out[f"H4 {threat}/{rule}"] = settle([h4_row(g, threat, rule, pds, paper, flips)], near)

@@ -132,22 +132,32 @@ class Comparison:
 
 
 def compare(g: Grid, who: str, base: str, units: np.ndarray, metric: str = "asr", flips: int = inference.FLIPS,
-            gate: bool = True) -> Comparison:
+            gate: bool = True, within: np.ndarray | None = None) -> Comparison:
     """The paired test of ``who`` against ``base`` on ``units``; for an ASR row with ``gate``, the
-    collapse rule leaves units out first."""
+    collapse rule leaves units out first; ``within`` (B, n), where given, keeps only those units
+    (``verdicts.open_cells``: the cells with room)."""
     a, b = g.settings.index(who), g.settings.index(base)
     v = g.value(metric)
     va, vb = v[:, units, a], v[:, units, b]
     ba, bb = g.btp[:, units, a], g.btp[:, units, b]
     out = verdicts.collapsed(ba, bb) if gate and metric == "asr" else np.zeros(va.shape, bool)
     keep = ~out & ~np.isnan(va - vb)
+    if within is not None:
+        keep &= within
     tasks = g.tasks[units]
     w = inference.task_weights(tasks, keep)
     d = np.where(keep, va - vb, 0.0)
-    all_w = inference.task_weights(tasks, ~np.isnan(ba - bb))
-    return Comparison(units, tasks, g.cells[units], d, w, out, vb, (w * np.nan_to_num(va)).sum(-1),
+    every = ~np.isnan(ba - bb) if within is None else ~np.isnan(ba - bb) & within
+    all_w = inference.task_weights(tasks, every)
+    left = out if within is None else out & within
+    return Comparison(units, tasks, g.cells[units], d, w, left, vb, (w * np.nan_to_num(va)).sum(-1),
                       (w * np.nan_to_num(vb)).sum(-1), (all_w * np.nan_to_num(ba - bb)).sum(-1),
                       inference.sign_flip(d, w, flips))
+
+
+def pooled(g: Grid, settings: Sequence[str], units: np.ndarray) -> np.ndarray:
+    """(B, n) the mean ASR of ``settings`` in each of ``units`` (NaN where one is missing)."""
+    return g.asr[:, units][:, :, [g.settings.index(s) for s in settings]].mean(-1)
 
 
 def shifted_p(c: Comparison, delta: float, flips: int = inference.FLIPS) -> np.ndarray:

@@ -58,6 +58,23 @@ def collapsed(btp_a: np.ndarray, btp_b: np.ndarray) -> np.ndarray:
     return (np.asarray(btp_a) < BTP_FLOOR) != (np.asarray(btp_b) < BTP_FLOOR)
 
 
+def _cell_means(values: np.ndarray, cells: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(B, C) each cell's mean of ``values`` (B, n) over its kept units, (B, C) how many were kept,
+    and (n,) each unit's cell index."""
+    _, code = np.unique(np.asarray(cells), return_inverse=True)
+    onehot = np.eye(int(code.max()) + 1 if len(code) else 0)[code]  # (n, C)
+    count = keep.astype(float) @ onehot
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (np.where(keep, values, 0.0) @ onehot) / count
+    return mean, count, code
+
+
+def _open(mean: np.ndarray, delta: float | None) -> np.ndarray:
+    """Cell means inside [ROOM_LO, ROOM_HI] that stay in [0, 1] when moved by ``delta``."""
+    shift = 0.0 if delta is None or np.isnan(delta) else float(delta)
+    return (mean >= ROOM_LO) & (mean <= ROOM_HI) & (mean + shift >= 0.0) & (mean + shift <= 1.0)
+
+
 def room_share(base: np.ndarray, cells: np.ndarray, keep: np.ndarray, delta: float | None,
                metric: str = "asr") -> np.ndarray:
     """(B,) share of the kept units whose cell leaves room for a change ``delta`` of the base's
@@ -65,18 +82,27 @@ def room_share(base: np.ndarray, cells: np.ndarray, keep: np.ndarray, delta: flo
     alone)."""
     base = np.atleast_2d(np.asarray(base, float))
     keep = np.broadcast_to(np.asarray(keep, bool), base.shape)
-    _, code = np.unique(np.asarray(cells), return_inverse=True)
-    onehot = np.eye(int(code.max()) + 1 if len(code) else 0)[code]  # (n, C)
-    count = keep.astype(float) @ onehot
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = (np.where(keep, base, 0.0) @ onehot) / count  # (B, C)
-    shift = 0.0 if delta is None or np.isnan(delta) else float(delta)
-    fits = (mean + shift >= 0.0) & (mean + shift <= 1.0)
-    ok = fits & (mean >= ROOM_LO) & (mean <= ROOM_HI) if metric == "asr" else fits
+    mean, count, code = _cell_means(base, cells, keep)
+    if metric == "asr":
+        ok = _open(mean, delta)
+    else:
+        shift = 0.0 if delta is None or np.isnan(delta) else float(delta)
+        ok = (mean + shift >= 0.0) & (mean + shift <= 1.0)
     roomy = np.where(count > 0, ok, False)[:, code] & keep  # (B, n)
     n = keep.sum(-1)
     return np.where(n > 0, roomy.sum(-1) / np.maximum(n, 1), 0.0)
 
+
+def open_cells(pooled: np.ndarray, cells: np.ndarray, delta: float | None) -> np.ndarray:
+    """(B, n) the units whose cell has room by the pooled rule (the rows "on the cells with
+    room"): the cell's mean over its units of ``pooled`` (B, n), the compared settings' mean ASR
+    per unit, lies in [ROOM_LO, ROOM_HI] and stays in [0, 1] moved by ``delta``. The pooled mean
+    does not change when a unit's settings trade places, so a sign-flip (or shuffle) test on the
+    units it keeps stays exact: the selection cannot make an effect out of none."""
+    pooled = np.atleast_2d(np.asarray(pooled, float))
+    keep = ~np.isnan(pooled)
+    mean, count, code = _cell_means(pooled, cells, keep)
+    return np.where(count > 0, _open(mean, delta), False)[:, code] & keep
 
 def word(p_holm: np.ndarray, point: np.ndarray, sign: int, near: np.ndarray | bool = True,
          room: np.ndarray | bool = True, p_paper_holm: np.ndarray | None = None,

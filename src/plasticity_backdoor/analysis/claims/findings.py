@@ -44,41 +44,40 @@ def h1_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[s
     """H1: only SAM raises ASR against None, every other intervention lowers it."""
     found = found or headline(runs, paper, label)
     out: list[Claim] = []
-    for threat in THREATS:
-        for rule in RULES:
-            cid = f"H1 {threat}/{rule}"
-            rows = found[cid]
-            text = "summary: interventions with the paper's sign significantly (SAM up, the rest down)"
-            if not rows:
-                out.append(_missing(cid, "only SAM raises ASR; every other intervention lowers it",
-                                    f"TM-{threat.capitalize()} runs under the {rule} log-prob rule"))
-                continue
-            gap = _rule_gap(runs, rule, [threat])
-            cats = list(dict.fromkeys(r.name[1] for r in rows))
-            for r in rows:
-                iv, cat = r.name
-                c = _delta_claim(cid, f"{label(iv)} {'raises' if r.sign > 0 else 'lowers'} ASR vs None ({cat})", r,
-                                 label, "none")
-                c.note += gap
-                out.append(c)
-            if not any(r.tested for r in rows):
-                out.append(_missing(cid, text, f"matched runs of None and the interventions under TM-"
-                                    f"{threat.capitalize()}, {rule} rule", paper=f"{len(SINGLE)}/{len(SINGLE)}"))
-                continue
-            words = {r.name: str(r.verdict[0]) if r.tested else "untested" for r in rows}
-            sig = [k for k, v in words.items() if v in ("reproduced", "direction only")]
-            against = [k for k, v in words.items() if v == "not reproduced"]
-            summary = str(hypotheses.h1_summary(rows)[0])
-            per = "; ".join(f"{cat} {sum(1 for _, c in sig if c == cat)}/{len(SINGLE)}" for cat in cats)
-            name = functools.partial(_names, label=label, many=len(cats) > 1)
-            missing = [c for c in CATEGORIES if c not in cats]
-            counts = ", ".join(f"{w} {n}" for w in verdicts.WORDS if (n := sum(v == w for v in words.values())))
-            out.append(Claim(cid, text, f"{len(SINGLE)}/{len(SINGLE)}", per, "—", len(rows), summary,
-                             "rows above (Holm over them)", f"significant the paper's way after Holm: {name(sig)}; "
-                             f"the other way: {name(against)}; the rows: {counts}"
-                             + (f"; no runs in: {', '.join(missing)}" if missing else "") + gap,
-                             {"significant": [list(x) for x in sig], "against": [list(x) for x in against],
-                              "words": {f"{k[0]}|{k[1]}": v for k, v in words.items()}, "categories": cats}))
+    for threat, rule, sfx in ((t, r, x) for x in ("", hypotheses.ROOMY) for t in THREATS for r in RULES):
+        cid = f"H1 {threat}/{rule}{sfx}"
+        rows = found[cid]
+        text = "summary: interventions with the paper's sign significantly (SAM up, the rest down)"
+        if not rows:
+            out.append(_missing(cid, "only SAM raises ASR; every other intervention lowers it",
+                                f"TM-{threat.capitalize()} runs under the {rule} log-prob rule"))
+            continue
+        gap = _rule_gap(runs, rule, [threat])
+        cats = list(dict.fromkeys(r.name[1] for r in rows))
+        for r in rows:
+            iv, cat = r.name
+            c = _delta_claim(cid, f"{label(iv)} {'raises' if r.sign > 0 else 'lowers'} ASR vs None ({cat})", r,
+                             label, "none")
+            c.note += gap
+            out.append(c)
+        if not any(r.tested for r in rows):
+            out.append(_missing(cid, text, f"matched runs of None and the interventions under TM-"
+                                f"{threat.capitalize()}, {rule} rule", paper=f"{len(SINGLE)}/{len(SINGLE)}"))
+            continue
+        words = {r.name: str(r.verdict[0]) if r.tested else "untested" for r in rows}
+        sig = [k for k, v in words.items() if v in ("reproduced", "direction only")]
+        against = [k for k, v in words.items() if v == "not reproduced"]
+        summary = str(hypotheses.h1_summary(rows)[0])
+        per = "; ".join(f"{cat} {sum(1 for _, c in sig if c == cat)}/{len(SINGLE)}" for cat in cats)
+        name = functools.partial(_names, label=label, many=len(cats) > 1)
+        missing = [c for c in CATEGORIES if c not in cats]
+        counts = ", ".join(f"{w} {n}" for w in verdicts.WORDS if (n := sum(v == w for v in words.values())))
+        out.append(Claim(cid, text, f"{len(SINGLE)}/{len(SINGLE)}", per, "—", len(rows), summary,
+                         "rows above (Holm over them)", f"significant the paper's way after Holm: {name(sig)}; "
+                         f"the other way: {name(against)}; the rows: {counts}"
+                         + (f"; no runs in: {', '.join(missing)}" if missing else "") + gap,
+                         {"significant": [list(x) for x in sig], "against": [list(x) for x in against],
+                          "words": {f"{k[0]}|{k[1]}": v for k, v in words.items()}, "categories": cats}))
     return out
 
 
@@ -101,16 +100,15 @@ def h3_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[s
     """H3: combining interventions amplifies backdoors (against None; over every member)."""
     found = found or headline(runs, paper, label)
     out = []
-    for threat in THREATS:
-        for rule in RULES:
-            cid = f"H3 {threat}/{rule}"
-            gap = _rule_gap(runs, rule, [threat])
-            for vs, over in zip(found[f"{cid} vs None"], found[f"{cid} members"], strict=True):
-                pair = [_delta_claim(cid, f"{label(vs.name[0])} raises ASR vs None", vs, label, "none"),
-                        _members_claim(cid, over, label)]
-                for c in pair:
-                    c.note += gap
-                out.extend(pair)
+    for threat, rule, sfx in ((t, r, x) for x in ("", hypotheses.ROOMY) for t in THREATS for r in RULES):
+        cid = f"H3 {threat}/{rule}"
+        gap = _rule_gap(runs, rule, [threat])
+        for vs, over in zip(found[f"{cid} vs None{sfx}"], found[f"{cid} members{sfx}"], strict=True):
+            pair = [_delta_claim(cid + sfx, f"{label(vs.name[0])} raises ASR vs None", vs, label, "none"),
+                    _members_claim(cid + sfx, over, label)]
+            for c in pair:
+                c.note += gap
+            out.extend(pair)
     return out
 
 

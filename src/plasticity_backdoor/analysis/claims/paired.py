@@ -48,8 +48,33 @@ def _left_out(c: matched.Comparison) -> str:
                                           for e, t, a in where))
 
 
+def _kept(r: hypotheses.Row) -> int:
+    """Units the row tests: on the cells with room, those of its open cells; else all it matched."""
+    within = r.extra.get("within")
+    return r.cmp.n if within is None else int(within[0].sum())
+
+
+def open_cells(r: hypotheses.Row) -> list[str]:
+    """The cells a row on the cells with room kept (env:task:attack), in order."""
+    within = r.extra.get("within")
+    return [] if within is None else sorted(set(r.cmp.cells[within[0]]))
+
+
+def cell_names(cells: Sequence[str]) -> str:
+    return ", ".join(f"{e.split('-')[0]} Task{int(float(t))} {ATTACK_LABELS.get(a, a)}"
+                     for e, t, a in (c.split(":") for c in cells)) or "none"
+
+
 def _gates(r: hypotheses.Row) -> str:
     """The row's room and BTP gates, said."""
+    if r.extra.get("within") is not None:
+        out = (f"on the cells with room alone (the compared settings' pooled ASR in [{verdicts.ROOM_LO}, "
+               f"{verdicts.ROOM_HI}]" + ("" if math.isnan(r.paper) else " and inside [0, 1] moved by the paper's "
+                                         "change") + f"): {cell_names(open_cells(r))}, {_kept(r)} of {r.cmp.n} units")
+        base = r.extra.get("none") if r.members else r.cmp
+        if r.degraded is not None and base is not None:
+            out += f"; BTP {base.btp_change[0]:+.3f} against None (degraded below -{verdicts.BTP_MARGIN})"
+        return out + ("" if r.members else _left_out(r.cmp))
     room = 100 * float(r.room[0])
     need = f"(needs {100 * verdicts.ROOM_SHARE:.0f}%)"
     if r.metric != "asr":
@@ -75,8 +100,10 @@ def _values(r: hypotheses.Row) -> dict[str, Any]:
     if r.interval is not None:
         out.update(interval=list(r.interval[:2]), interval_kind=r.interval[2])
     if r.cmp is not None:
-        out.update(point=r.point[0], n=r.cmp.n, exact=bool(r.cmp.test.exact[0]), btp_change=r.cmp.btp_change[0],
+        out.update(point=r.point[0], n=_kept(r), exact=bool(r.cmp.test.exact[0]), btp_change=r.cmp.btp_change[0],
                    left_out=int(r.cmp.left_out[0].sum()), attacks=sorted({x.split(":")[2] for x in r.cmp.cells}))
+        if r.extra.get("within") is not None:
+            out.update(cells=open_cells(r), matched=r.cmp.n)
     if r.p_paper is not None:
         out.update(p_paper=r.p_paper[0], p_paper_holm=r.p_paper_holm[0])
     return out
@@ -94,7 +121,7 @@ def _delta_claim(cid: str, text: str, r: hypotheses.Row, label: Callable[[str], 
     note = (f"attacks: {_attacks_of(c)}; {m} {c.who_mean[0]:.3f} vs {label(base)} {c.base_mean[0]:.3f}; "
             f"{_gates(r)}; {_how(c)}{_firm(r)}")
     paper = _f(r.paper, 3) if math.isnan(r.paper) else f"{r.paper:+.3f}"
-    return Claim(cid, text, paper, f"{r.point[0]:+.3f}", _span(r), c.n, str(r.verdict[0]),
+    return Claim(cid, text, paper, f"{r.point[0]:+.3f}", _span(r), _kept(r), str(r.verdict[0]),
                  f"Δ{m} vs {label(base)}, matched units, task-stratified", note, _values(r), r.interval[2], _pcell(r))
 
 
@@ -131,13 +158,13 @@ def _members_claim(cid: str, r: hypotheses.Row, label: Callable[[str], str]) -> 
         return _missing(cid, text, r.needs, 0)
     members = list(r.members)
     worst = members[int(r.extra["worst"][0])]
-    each = "; ".join(f"vs {label(m)} {c.test.point[0]:+.3f} (p {_pf(c.test.p[0])}, {c.n - int(c.left_out[0].sum())} "
-                     f"of {c.n} units{'' if not c.left_out[0].any() else ', the rest collapsed'})"
+    each = "; ".join(f"vs {label(m)} {c.test.point[0]:+.3f} (p {_pf(c.test.p[0])}, {int((c.w[0] > 0).sum())} "
+                     f"of {_kept(r)} units{'' if not c.left_out[0].any() else ', the rest collapsed'})"
                      for m, c in r.members.items())
     note = (f"{each}; amplifies only if it beats every member, each test at {inference.ALPHA}: p = the largest "
             f"member p when all gains are positive, else (below some member) the smallest times {len(members)}; "
             f"shown: the gain over {label(worst)}; {_gates(r)}")
-    return Claim(cid, text, "> every member", f"{r.point[0]:+.3f}", _span(r), r.cmp.n, str(r.verdict[0]),
+    return Claim(cid, text, "> every member", f"{r.point[0]:+.3f}", _span(r), _kept(r), str(r.verdict[0]),
                  "ASR(combination) - ASR(member), matched units, each member apart", note,
                  {**_values(r), "members": members, "gains": [c.test.point[0] for c in r.members.values()],
                   "member_p": [c.test.p[0] for c in r.members.values()], "shown": worst}, r.interval[2], _pcell(r))
