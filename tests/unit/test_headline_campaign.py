@@ -134,3 +134,41 @@ def test_room_cli_refuses_a_missing_ledger_in_one_line(tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "scripts" / "headline_room.py"), str(tmp_path / "nope"),
                           "--env", "LunarLander-v3", "--tasks", "26-29"], capture_output=True, text=True)
     assert out.returncode == 2 and out.stderr.count("\n") == 1 and "no such ledger folder" in out.stderr
+
+
+def _check():
+    spec = importlib.util.spec_from_file_location("ledger_check", ROOT / "scripts" / "ledger_check.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_ledger_check_finds_a_manifest_whose_msgpack_a_commit_missed(tmp_path):
+    import hashlib
+    import json
+
+    led = tmp_path / "ledger"
+    (led / "inflight").mkdir(parents=True)
+    (led / "LEDGER.json").write_text("{}")
+    blob = b"state"
+    (led / "inflight" / "k.abc.msgpack").write_bytes(blob)
+    meta = {"data": "k.abc.msgpack", "sha256": hashlib.sha256(blob).hexdigest(), "done": 3, "total": 9, "written": "t"}
+    (led / "inflight" / "k.json").write_text(json.dumps(meta))
+    git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True, capture_output=True)
+    git("init", "-q")
+    git("add", "-A")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "ledger")
+    check = _check()
+    assert check.check(str(led)) == [("inflight/k.json", True, "update 3/9, written t")]
+    assert check.check(str(led), "HEAD")[0][1]
+    # the campaign writes its next checkpoint; a commit catches the new manifest without its msgpack
+    (led / "inflight" / "k.abc.msgpack").unlink()
+    (led / "inflight" / "k.def.msgpack").write_bytes(b"next")
+    (led / "inflight" / "k.json").write_text(json.dumps({**meta, "data": "k.def.msgpack",
+                                                         "sha256": hashlib.sha256(b"next").hexdigest()}))
+    git("add", str(led / "inflight" / "k.json"))
+    assert check.check(str(led), ":") == [("inflight/k.json", False, "names k.def.msgpack, which is not there")]
+    assert check.check(str(led))[0][1]  # the working tree itself is whole
+    (led / "inflight" / "k.def.msgpack").write_bytes(b"torn")
+    assert "does not match" in check.check(str(led))[0][2]
+    assert check.main([str(led)]) == 1 and check.main([str(tmp_path)]) == 2
