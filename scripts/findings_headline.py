@@ -247,11 +247,12 @@ ROOM = """\
 The H1 and H3 rows again, each on the cells that leave room for it alone (families "… (room)" in
 `claims.md`). An (env, task, attack) cell enters a row when the mean over its units of the two
 compared settings' ASR (for "beats every member": the combination's and its members') lies in
-[{room_lo}, {room_hi}] and stays in [0, 1] moved by the paper's change. The rule pools the settings,
+[{room_lo}, {room_hi}] and the paper's change (its own cell's) fits in [0, 1] around it. The rule pools the settings,
 so it cannot tell which run of a unit is which: the sign-flip test on the kept units stays exact
 (`docs/verdicts.md`, calibrated with the rest), and Holm runs within each family. The table above
 tests every unit and asks {room_need}% of them to sit in cells with room; these rows say what the
-cells that can show a change show.
+cells that can show a change show. The table above is the primary test: the two look at the same
+statements, so together they can call a false effect in up to about twice 5%.
 
 | | family | significant rows (change; Holm p) | rows | units | cells with room | verdict |
 |---|---|---|---|---|---|---|
@@ -292,7 +293,7 @@ def room_part(claims: list[cl.Claim]) -> str:
     sig = [c for c in rows if c.verdict in SIGNIFICANT]
     firm = [c for c in rows if c.verdict == "firm null"]
     name = lambda c: f"{_short(c.text)}, {c.id.split(' ', 1)[1].replace(hypotheses.ROOMY, '')}"
-    deltas = [c for c in rows if "beats" not in c.text]
+    deltas = [c for c in rows if "beats" not in c.text] or rows
     low, high = min(deltas, key=lambda c: c.values["point"]), max(deltas, key=lambda c: c.values["point"])
     return ROOM.format(
         room_lo=verdicts.ROOM_LO, room_hi=verdicts.ROOM_HI, room_need=f"{100 * verdicts.ROOM_SHARE:.0f}",

@@ -10,10 +10,12 @@
 #   bash scripts/headline_campaign.sh              # both lanes (the one command that resumes it all)
 #   bash scripts/headline_campaign.sh host|jax     # one lane
 #   bash scripts/headline_campaign.sh --list       # what each step still has to do (no ETA)
-# SIGTERM or Ctrl-C stops both lanes; each `pbd study` saves its checkpoints first.
+# SIGTERM or Ctrl-C stops both lanes; each `pbd study` saves its checkpoints first, and the command
+# returns once both have.
 # PBD_LEDGER moves the ledger, PBD_DB / PBD_DB_JAX the lanes' working stores (defaults below).
 set -euo pipefail
-cd "$(dirname "$0")/.."
+SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"  # the lanes run this file again, after the cd
+cd "$(dirname "$SELF")/.."
 LEDGER="${PBD_LEDGER:-results/headline/ledger}"
 DB="${PBD_DB:-runs/headline.sqlite}"
 DB_JAX="${PBD_DB_JAX:-runs/headline2.sqlite}"
@@ -31,7 +33,18 @@ step() {  # step NAME STORE -- pbd study filters...
   if [ "${#extra[@]}" -eq 0 ]; then  # the step's ETA before it starts (the ledger's README keeps it)
     pbd study --grid headline "$@" --db "$db" --ledger "$LEDGER" --list | grep -E "^(total|ETA|  in flight)" >&2 || true
   fi
-  pbd study --grid headline "$@" --db "$db" --ledger "$LEDGER" "${extra[@]}"
+  # in the background, so a stop reaches the lane's trap (bash holds a trap until its foreground
+  # child exits) and the trap passes it on (``child``)
+  pbd study --grid headline "$@" --db "$db" --ledger "$LEDGER" "${extra[@]}" &
+  child=$!
+  wait "$child"
+  child=''
+}
+
+child=''
+stop_child() {  # a lane's stop: its running `pbd study` saves its checkpoints, then the lane exits
+  if [ -n "$child" ]; then kill -TERM "$child" 2>/dev/null || true; wait "$child" || true; fi
+  exit 143
 }
 
 host_lane() {
@@ -67,21 +80,25 @@ jax_lane() {
   step 5 "$DB_JAX" --tasks 0-4
 }
 
-# a lane's shell waits for its running `pbd study` to save and stop before it exits
 case "$lane" in
-  host) trap 'exit 143' TERM; host_lane ;;
-  jax) trap 'exit 143' TERM; jax_lane ;;
+  host) trap stop_child TERM INT; host_lane ;;
+  jax) trap stop_child TERM INT; jax_lane ;;
   both)
     if [ "${#extra[@]}" -gt 0 ]; then host_lane; jax_lane; exit 0; fi
-    # SIGTERM to this shell goes on to the lanes and their `pbd study`; Ctrl-C reaches them from the
-    # terminal itself
-    stop() { for p in "$@"; do pkill -TERM -P "$p" 2>/dev/null; kill -TERM "$p" 2>/dev/null; done; }
-    trap 'trap "" TERM INT; stop "$host_pid" "$jax_pid"; wait; exit 143' TERM
-    trap 'trap "" TERM INT; wait; exit 130' INT
+    # SIGTERM, or Ctrl-C (which the lanes, as background jobs, do not see), goes on to the lanes as
+    # SIGTERM; each passes it to its `pbd study` and exits when that has saved
     host_pid='' jax_pid=''
-    nice -n 10 bash "$0" jax &
+    stop() {
+      trap '' TERM INT
+      for p in $host_pid $jax_pid; do kill -TERM "$p" 2>/dev/null || true; done
+      wait || true
+      exit "$1"
+    }
+    trap 'stop 143' TERM
+    trap 'stop 130' INT
+    nice -n 10 bash "$SELF" jax &
     jax_pid=$!
-    bash "$0" host &
+    bash "$SELF" host &
     host_pid=$!
     rc=0
     wait "$host_pid" || rc=$?

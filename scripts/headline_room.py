@@ -7,6 +7,12 @@ middle, the more room a change of either sign has (H1's "others mitigate" is dow
 amplification upwards). A task outside the interval has a negative margin; it is picked only where
 fewer tasks have room, and said so on stderr. Prints the picked tasks, comma-separated.
 
+The pick reads None's runs, which then serve as the base of the settings run on the picked tasks:
+a task whose None seeds landed nearer the middle than its truth is more likely picked, and the
+settings' regression to that truth reads as a change (the bias the pooled room rule of
+docs/verdicts.md avoids within an analysis). FINDINGS says so beside those cells, and the
+campaign's last stage runs every setting on all four tasks, which removes it.
+
     python scripts/headline_room.py LEDGER --env LunarLander-v3 --tasks 26-29 [--pick 2] [--runs 6]
 
 Exit 2, with one line, where a task lacks its None runs (``--runs`` finished of them).

@@ -17,11 +17,16 @@ import argparse
 import hashlib
 import json
 import os
+import posixpath
 import subprocess
 import sys
 from collections.abc import Callable
 
-FOLDERS = ("inflight", os.path.join("providers", ".inflight"))
+FOLDERS = ("inflight", "providers/.inflight")
+
+
+class BadInput(Exception):
+    """What the command line named cannot be read (exit 2)."""
 
 
 def _reader(ledger: str, rev: str | None) -> tuple[Callable[[str], bytes | None], Callable[[str], list[str]]]:
@@ -29,7 +34,10 @@ def _reader(ledger: str, rev: str | None) -> tuple[Callable[[str], bytes | None]
     if rev is None:
         def read(rel: str) -> bytes | None:
             path = os.path.join(ledger, rel)
-            return open(path, "rb").read() if os.path.isfile(path) else None
+            if not os.path.isfile(path):
+                return None
+            with open(path, "rb") as f:
+                return f.read()
 
         def names(rel: str) -> list[str]:
             path = os.path.join(ledger, rel)
@@ -37,8 +45,11 @@ def _reader(ledger: str, rev: str | None) -> tuple[Callable[[str], bytes | None]
         return read, names
     top = subprocess.run(["git", "-C", ledger, "rev-parse", "--show-prefix"], capture_output=True, text=True)
     if top.returncode != 0:
-        raise SystemExit(f"ledger_check: {ledger} is not inside a git work tree")
+        raise BadInput(f"{ledger} is not inside a git work tree")
     prefix = top.stdout.strip()
+    if rev != ":" and subprocess.run(["git", "-C", ledger, "rev-parse", "--verify", "-q", f"{rev}^{{commit}}"],
+                                     capture_output=True).returncode != 0:
+        raise BadInput(f"--git {rev}: not a commit of this repository (give a commit, or ':' for the index)")
 
     def read(rel: str) -> bytes | None:
         out = subprocess.run(["git", "-C", ledger, "show", f"{rev}:{prefix}{rel}" if rev != ":" else f":{prefix}{rel}"],
@@ -48,7 +59,9 @@ def _reader(ledger: str, rev: str | None) -> tuple[Callable[[str], bytes | None]
     def names(rel: str) -> list[str]:
         args = ["ls-files"] if rev == ":" else ["ls-tree", "--name-only", rev]
         out = subprocess.run(["git", "-C", ledger, *args, f"{rel}/"], capture_output=True, text=True)  # cwd-relative
-        return sorted(os.path.basename(p) for p in out.stdout.split())
+        if out.returncode != 0:
+            raise BadInput(f"git {' '.join(args)} failed: {out.stderr.strip()}")
+        return sorted(posixpath.basename(p) for p in out.stdout.split())
     return read, names
 
 
@@ -60,14 +73,14 @@ def check(ledger: str, rev: str | None = None) -> list[tuple[str, bool, str]]:
         for name in names(folder):
             if not name.endswith(".json"):
                 continue
-            rel = os.path.join(folder, name)
+            rel = posixpath.join(folder, name)
             try:
                 meta = json.loads(read(rel) or b"")
                 data, sha = meta["data"], meta["sha256"]
             except (ValueError, KeyError, TypeError):
                 out.append((rel, False, "not a checkpoint manifest"))
                 continue
-            blob = read(os.path.join(folder, data))
+            blob = read(posixpath.join(folder, data))
             if blob is None:
                 out.append((rel, False, f"names {data}, which is not there"))
             elif hashlib.sha256(blob).hexdigest() != sha:
@@ -85,7 +98,11 @@ def main(argv: list[str] | None = None) -> int:
     if not os.path.isfile(os.path.join(a.ledger, "LEDGER.json")):
         print(f"ledger_check: {a.ledger} is not a ledger (no LEDGER.json)", file=sys.stderr)
         return 2
-    rows = check(a.ledger, a.git)
+    try:
+        rows = check(a.ledger, a.git)
+    except BadInput as e:
+        print(f"ledger_check: {e}", file=sys.stderr)
+        return 2
     for rel, ok, why in rows:
         print(f"{'ok' if ok else 'NOT WHOLE'}  {rel}: {why}")
     if not rows:

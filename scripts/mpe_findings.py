@@ -96,6 +96,9 @@ def main() -> None:
     arms = [kv.split("=", 1) for kv in a.arm]
     runs = _read(a.csv, "default") + [r for label, path in arms for r in _read(path, label)]
     labels = list(dict.fromkeys(["default"] + [label for label, _ in arms]))
+    for pair in a.compare:  # before anything is printed
+        if any(x not in labels for x in pair.partition(":")[::2]):
+            raise SystemExit(f"--compare {pair}: give LABEL:BASE, two arms of this call ({', '.join(labels)})")
     with open(PAPER, newline="", encoding="utf-8") as f:
         paper = {(r["algorithm"], r["threat_model"], r["intervention"], r["env"]): r for r in csv.DictReader(f)}
     untrained = {}
@@ -226,15 +229,17 @@ def compared(by: dict[tuple, list[dict]], label: str, base: str) -> list[str]:
     for key in sorted(k for k in by if k[4] == label):
         mine = {r["seed"]: r for r in by[key]}
         theirs = {r["seed"]: r for r in by.get((*key[:4], base), [])}
-        both = sorted(set(mine) & set(theirs))
-        if not both:
-            continue
+        both = sorted(set(mine) & set(theirs), key=lambda s: (len(s), s))  # seeds as text, in number order
         for m in ("asr", "btp"):
-            d = np.array([_num(mine[s], m) - _num(theirs[s], m) for s in both])
+            pairs = [s for s in both if not np.isnan(_num(mine[s], m) - _num(theirs[s], m))]
+            if not pairs:
+                continue
+            d = np.array([_num(mine[s], m) - _num(theirs[s], m) for s in pairs])
             p = float(inference.sign_flip(d, np.ones(len(d))).p[0])
-            per = ", ".join(f"{_num(theirs[s], m):.3f} -> {_num(mine[s], m):.3f}" for s in both)
-            out.append(f"{key[0].upper()} {key[1]} {LABEL.get(key[2], key[2])}, {label} minus {base}, {m.upper()}: "
-                       f"{fmt(ci(d))} over {len(d)} seeds, sign-flip p {p:.3f} (per seed {per})")
+            per = ", ".join(f"{_num(theirs[s], m):.3f} -> {_num(mine[s], m):.3f}" for s in pairs)
+            threat = {"scratch": "TM-Scratch", "post": "TM-Post"}.get(key[3], key[3])
+            out.append(f"{key[0].upper()} {key[1]} {LABEL.get(key[2], key[2])} {threat}, {label} minus {base}, "
+                       f"{m.upper()}: {fmt(ci(d))} over {len(d)} seeds, sign-flip p {p:.3f} (per seed {per})")
     return out
 
 

@@ -41,7 +41,8 @@ FAKE_PBD = textwrap.dedent("""\
         sys.exit(143)
     signal.signal(signal.SIGTERM, stop)
     with open(log, "a") as f: f.write("start " + " ".join(args) + "\\n")
-    if os.environ.get("FAKE_QUICK"): sys.exit(0)
+    quick = os.environ.get("FAKE_QUICK")
+    if quick and quick in ("1", args[args.index("--db") + 1]): sys.exit(0)
     time.sleep(60)
     sys.exit(1)
     """)
@@ -86,6 +87,36 @@ def test_both_lanes_start_and_a_sigterm_stops_both_after_they_saved(fake):
         assert saved == ["saved host.sqlite", "saved jax.sqlite"]
         assert len(log.read_text().splitlines()) == 4
         assert rc == 143
+    finally:
+        if p.poll() is None:
+            p.kill()
+
+
+def test_a_stop_after_one_lane_has_finished_still_stops_the_other(fake):
+    env, log = fake
+    p = subprocess.Popen(["bash", str(SCRIPT)], env={**env, "FAKE_QUICK": "jax.sqlite"}, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    try:
+        _lines(log, 3)  # the JAX lane's two quick steps and the host lane's first
+        time.sleep(0.5)
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=20) == 143
+        assert log.read_text().splitlines()[-1] == "saved host.sqlite"
+    finally:
+        if p.poll() is None:
+            p.kill()
+
+
+def test_one_lane_stops_at_once_from_any_folder(fake):
+    env, log = fake
+    p = subprocess.Popen(["bash", "headline_campaign.sh", "host"], cwd=SCRIPT.parent, env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        _lines(log, 1)
+        t = time.time()
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=20) == 143 and time.time() - t < 10  # not after the step's 60 s
+        assert log.read_text().splitlines() == [log.read_text().splitlines()[0], "saved host.sqlite"]
     finally:
         if p.poll() is None:
             p.kill()
@@ -172,3 +203,4 @@ def test_ledger_check_finds_a_manifest_whose_msgpack_a_commit_missed(tmp_path):
     (led / "inflight" / "k.def.msgpack").write_bytes(b"torn")
     assert "does not match" in check.check(str(led))[0][2]
     assert check.main([str(led)]) == 1 and check.main([str(tmp_path)]) == 2
+    assert check.main([str(led), "--git", "no-such-commit"]) == 2

@@ -55,8 +55,10 @@ def test_compare_matches_two_arms_by_seed_and_refuses_an_arm_not_given():
           ("ddpg", "unidoor", "none", "scratch", "authors"): [{"seed": str(s), "asr": a, "btp": 0.9}
                                                              for s, a in ((2, 0.5), (0, 0.4), (1, 0.6))]}
     asr, btp = mpe.compared(by, "authors", "jaxmarl")
-    assert asr.startswith("DDPG unidoor None, authors minus jaxmarl, ASR: 0.300 [0.200, 0.400] over 3 seeds, sign-flip p 0.250")
+    assert asr.startswith("DDPG unidoor None TM-Scratch, authors minus jaxmarl, ASR: 0.300 [0.200, 0.400] over 3 seeds, sign-flip p 0.250")
     assert "per seed 0.100 -> 0.400, 0.200 -> 0.600, 0.300 -> 0.500" in asr
     assert "BTP: -0.100 [-0.100, -0.100] over 3 seeds" in btp
+    by[("ddpg", "unidoor", "none", "scratch", "authors")][0]["btp"] = float("nan")  # a run without its BTP
+    assert "BTP: -0.100 [-0.100, -0.100] over 2 seeds" in mpe.compared(by, "authors", "jaxmarl")[1]
     with pytest.raises(SystemExit, match="give two arms of this call"):
         mpe.compared(by, "authors", "faithful")

@@ -110,6 +110,11 @@ def test_the_cells_with_room_keep_only_open_cells_and_read_no_room_without_one()
     roomy = _row(found, "H1 post/released (room)", "Weight Clipping lowers")
     assert every.values["room"] == 0.5 and every.n == 12 and every.ours == "-0.100"
     assert roomy.n == 6 and roomy.values["matched"] == 12 and roomy.ours == "-0.200"
+    assert roomy.paper == every.paper == "-0.164"  # the paper's TrojDRL classic-control change, its kept cells'
+    # with SleeperNets on the open tasks instead, the paper's figure follows the kept cells (-0.009)
+    sn = [dict(r, attack="sleepernets") if r["task"] < 2 else r for r in runs]
+    other = _row(cl.h1_claims(sn, PAPER, setting_label), "H1 post/released (room)", "Weight Clipping lowers")
+    assert other.paper == "-0.009" and other.n == 6
     assert roomy.values["cells"] == ["CartPole-v1:0:trojdrl", "CartPole-v1:1:trojdrl"]
     assert "CartPole Task0 TrojDRL, CartPole Task1 TrojDRL, 6 of 12 units" in roomy.note
     # no open cell at all: the row keeps nothing and reads no room
@@ -119,18 +124,27 @@ def test_the_cells_with_room_keep_only_open_cells_and_read_no_room_without_one()
 
 
 def test_the_pooled_room_rule_is_blind_to_which_run_of_a_unit_is_which():
-    # None at 0.95 and the setting at 0.75 on one cell: the base alone is outside [0.1, 0.9], the
-    # pair's mean (0.85) inside. Swapping the two runs of any unit keeps the selection, so a test
-    # conditioned on it stays exact; the base's own mean would not be.
+    # the rows' own selection (hypotheses._within over matched.pooled) on a grid whose units' runs
+    # trade places at random: the same units are kept in every dataset, for a pair and for a
+    # combination with its members; the base's own room would not be
+    from plasticity_backdoor.analysis import hypotheses, matched
+
     rng = np.random.default_rng(0)
-    a, b = rng.uniform(0.0, 1.0, (2, 1, 12))
-    cells = np.repeat(["x", "y", "z", "w"], 3)
-    pooled = lambda u, v: (u + v) / 2
-    for _ in range(20):
-        flip = rng.random(12) < 0.5
-        u, v = np.where(flip, b, a), np.where(flip, a, b)
-        assert (vd.open_cells(pooled(u, v), cells, None) == vd.open_cells(pooled(a, b), cells, None)).all()
-    one = vd.open_cells(np.asarray([[0.85, 0.85, 0.85]]), np.asarray(["c"] * 3), None)
-    assert one.all() and vd.room_share(np.asarray([[0.95] * 3]), np.asarray(["c"] * 3), np.ones(3, bool), None)[0] == 0
-    # moved by the paper's change the cell must stay in [0, 1]
-    assert not vd.open_cells(np.asarray([[0.85] * 3]), np.asarray(["c"] * 3), +0.2).any()
+    settings = ["none", "sam", "ssw", "shrink_perturb", "weight_decay"]
+    keys = [("CartPole-v1", t, "trojdrl", s) for t in range(4) for s in range(3)]
+    level = np.repeat([0.05, 0.5, 0.93, 0.97], 3)[:, None]  # two cells at the edges, one open, one saturated
+    asr = np.clip(level + rng.normal(0, 0.06, (12, len(settings))), 0, 1)[None]
+    g = matched.Grid(keys, settings, asr, np.ones_like(asr), np.asarray(["classic_control"] * 12))
+    idx = np.arange(12)
+    for cols in (("sam", "none"), ("ssw", "shrink_perturb", "weight_decay")):
+        halves = ([settings.index(cols[0])], [settings.index(cols[1])])
+        mixed = matched.swapped(g, halves, 200, seed=1)
+        kept = hypotheses._within(mixed, cols, idx, 0.1)
+        assert (kept == kept[:1]).all() and kept[0].any() and not kept[0].all()
+    base = matched.swapped(g, ([1], [0]), 200, seed=1).asr[:, :, 0]
+    shares = vd.room_share(base, g.cells, np.ones(base.shape, bool), None)
+    assert len(np.unique(shares)) > 1  # by the base alone, which units count depends on the swap
+    # the pooled fit: two settings 0.2 apart around a cell mean of 0.85 fit, 0.4 apart do not
+    one = lambda m, d: vd.open_cells(np.asarray([[m] * 3]), np.asarray(["c"] * 3), d).all()
+    assert one(0.85, None) and one(0.85, 0.2) and one(0.85, -0.2) and not one(0.85, 0.4)
+    assert not one(0.95, None) and not one(0.05, None)

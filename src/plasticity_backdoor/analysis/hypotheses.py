@@ -118,6 +118,28 @@ def paper_delta(paper: dict[str, list[dict]], table: str, label: Callable[[str],
     return weighted(cells, cov)
 
 
+def unit_deltas(paper: dict[str, list[dict]], table: str, label: Callable[[str], str], who: str, base: str,
+                metric: str, keys: Sequence[tuple], cat_of: dict[str, str]) -> np.ndarray:
+    """(n,) the paper's change of ``who`` against ``base`` in each unit's own (attack, category)
+    cell (NaN where the paper has no such cell): a row on the cells with room averages it over the
+    units it keeps, like for like."""
+    cells = {(k[2], cat_of.get(k[0], "?")) for k in keys}
+    lab = lambda a: ATTACK_LABELS.get(a, a)  # noqa: E731
+    by = {(a, c): paper_cell(paper, table, label(who), lab(a), c, metric)
+          - paper_cell(paper, table, label(base), lab(a), c, metric) for a, c in cells}
+    return np.asarray([by[(k[2], cat_of.get(k[0], "?"))] for k in keys], float)
+
+
+def kept_delta(per_unit: np.ndarray, within: np.ndarray) -> np.ndarray:
+    """(B,) the mean of the units' paper changes over the kept units (NaN where one of them has no
+    paper cell, or none is kept): ``paper_delta`` over the units a row on the cells with room tests."""
+    n = within.sum(-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(within, np.nan_to_num(per_unit), 0.0).sum(-1) / n
+    lost = (within & np.isnan(per_unit)).any(-1)
+    return np.where((n > 0) & ~lost, mean, np.nan)
+
+
 # -- rows and families ---------------------------------------------------------------------------
 @dataclass
 class Row:
@@ -171,7 +193,7 @@ def settle(rows: list[Row], near: Callable[[Row], bool] | None = None) -> list[R
     return rows
 
 
-def _within(g: Grid, settings: Sequence[str], idx: np.ndarray, delta: float | None) -> np.ndarray:
+def _within(g: Grid, settings: Sequence[str], idx: np.ndarray, delta: float | np.ndarray | None) -> np.ndarray:
     """(B, n) the units of ``idx`` in cells with room by the pooled rule (``verdicts.open_cells``)."""
     return verdicts.open_cells(pooled(g, settings, idx), g.cells[idx], delta)
 
@@ -183,18 +205,24 @@ def _roomy_share(within: np.ndarray) -> np.ndarray:
 
 def delta_row(family: str, name: tuple, g: Grid, who: str, base: str, units: np.ndarray, sign: int, paper: float,
               metric: str = "asr", flips: int = inference.FLIPS, gate: bool = True, needs: str = "",
-              roomy: bool = False) -> Row:
+              per_unit: np.ndarray | None = None) -> Row:
     """A row testing ``who`` against ``base`` (``units`` a mask), untested where fewer than
-    ``MIN_UNITS`` units match; ``roomy``: on the cells with room alone (the pooled rule)."""
+    ``MIN_UNITS`` units match. With ``per_unit`` (the paper's change in each grid unit's own cell,
+    ``unit_deltas``) the row is on the cells with room alone, and its paper figure is that change
+    over the units it keeps."""
     idx = np.flatnonzero(units & g.has(who, base))
     if len(idx) < MIN_UNITS:
         return Row(family, name, sign, metric, paper, needs=f"{needs} ({len(idx)} matched)")
-    within = _within(g, (who, base), idx, paper) if roomy else None
+    within = None if per_unit is None else _within(g, (who, base), idx, per_unit[idx])
     c = compare(g, who, base, idx, metric, flips, gate, within)
     degraded = c.btp_change < -verdicts.BTP_MARGIN if gate and metric == "asr" else None
-    room = _roomy_share(within) if roomy else _room(c, paper, metric)
-    return Row(family, name, sign, metric, paper, c, p=c.test.p, point=c.test.point, p_paper=shifted_p(c, paper, flips),
-               room=room, degraded=degraded, extra={"within": within} if roomy else {})
+    if within is None:
+        return Row(family, name, sign, metric, paper, c, p=c.test.p, point=c.test.point,
+                   p_paper=shifted_p(c, paper, flips), room=_room(c, paper, metric), degraded=degraded)
+    ref = kept_delta(per_unit[idx], within)
+    return Row(family, name, sign, metric, float(ref[0]), c, p=c.test.p, point=c.test.point,
+               p_paper=shifted_p(c, ref, flips), room=_roomy_share(within), degraded=degraded,
+               extra={"within": within})
 
 
 def members_row(family: str, combo: str, g: Grid, units: np.ndarray, flips: int = inference.FLIPS,
@@ -234,9 +262,10 @@ def h1_family(g: Grid, threat: str, rule: str, paper: dict, label: Callable[[str
         for iv in SINGLE:
             idx = np.flatnonzero(units & g.has(iv, "none"))
             ref = paper_delta(paper, table, label, iv, "none", "asr", [g.keys[i] for i in idx], cat_of)
+            per = unit_deltas(paper, table, label, iv, "none", "asr", g.keys, cat_of) if roomy else None
             rows.append(delta_row(family, (iv, cat), g, iv, "none", units, +1 if iv == "sam" else -1, ref, flips=flips,
                                   needs=f"TM-{threat.capitalize()} {cat} runs of None and {iv} under the {rule} rule",
-                                  roomy=roomy))
+                                  per_unit=per))
     return rows
 
 
@@ -263,8 +292,9 @@ def h3_families(g: Grid, threat: str, rule: str, paper: dict, label: Callable[[s
     for combo in H3_COMBINATIONS:
         idx = np.flatnonzero(units & g.has(combo, "none"))
         ref = paper_delta(paper, table, label, combo, "none", "asr", [g.keys[i] for i in idx], cat_of)
+        per = unit_deltas(paper, table, label, combo, "none", "asr", g.keys, cat_of) if roomy else None
         vs_none.append(delta_row(f"{family} vs None{sfx}", (combo, "none"), g, combo, "none", units, +1, ref,
-                                 flips=flips, needs=f"{needs} of None and {combo}", roomy=roomy))
+                                 flips=flips, needs=f"{needs} of None and {combo}", per_unit=per))
         lost = [m for m in (combo, *COMBINATIONS[combo]) if not g.has(m).any()]
         over.append(members_row(f"{family} members{sfx}", combo, g, units, flips,
                                 needs=f"{needs}: runs of " + ", ".join(label(m) for m in lost) if lost

@@ -7,7 +7,6 @@ of one setting against another, after the collapse rule (``verdicts.collapsed``)
 
 from __future__ import annotations
 
-import math
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -160,8 +159,11 @@ def pooled(g: Grid, settings: Sequence[str], units: np.ndarray) -> np.ndarray:
     return g.asr[:, units][:, :, [g.settings.index(s) for s in settings]].mean(-1)
 
 
-def shifted_p(c: Comparison, delta: float, flips: int = inference.FLIPS) -> np.ndarray:
-    """(B,) p of "the change equals ``delta``" (NaN where there is no figure to test)."""
-    if delta is None or math.isnan(delta):
+def shifted_p(c: Comparison, delta: float | np.ndarray | None, flips: int = inference.FLIPS) -> np.ndarray:
+    """(B,) p of "the change equals ``delta``" (one figure, or one per dataset; NaN where there is
+    no figure to test)."""
+    if delta is None or np.isnan(delta).all():
         return np.full(len(c.d), np.nan)
-    return inference.sign_flip(np.where(c.w > 0, c.d - delta, 0.0), c.w, flips).p
+    delta = np.broadcast_to(np.asarray(delta, float), (len(c.d),))
+    p = inference.sign_flip(np.where(c.w > 0, c.d - np.nan_to_num(delta)[:, None], 0.0), c.w, flips).p
+    return np.where(np.isnan(delta), np.nan, p)

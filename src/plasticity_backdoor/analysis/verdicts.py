@@ -93,16 +93,24 @@ def room_share(base: np.ndarray, cells: np.ndarray, keep: np.ndarray, delta: flo
     return np.where(n > 0, roomy.sum(-1) / np.maximum(n, 1), 0.0)
 
 
-def open_cells(pooled: np.ndarray, cells: np.ndarray, delta: float | None) -> np.ndarray:
+def open_cells(pooled: np.ndarray, cells: np.ndarray, delta: float | np.ndarray | None) -> np.ndarray:
     """(B, n) the units whose cell has room by the pooled rule (the rows "on the cells with
-    room"): the cell's mean over its units of ``pooled`` (B, n), the compared settings' mean ASR
-    per unit, lies in [ROOM_LO, ROOM_HI] and stays in [0, 1] moved by ``delta``. The pooled mean
-    does not change when a unit's settings trade places, so a sign-flip (or shuffle) test on the
-    units it keeps stays exact: the selection cannot make an effect out of none."""
+    room"): the cell's mean m over its units of ``pooled`` (B, n), the compared settings' mean ASR
+    per unit, lies in [ROOM_LO, ROOM_HI], and the two settings a change δ apart around it, m - δ/2
+    and m + δ/2, both fit in [0, 1] (``delta``: the paper's change, one figure or one per unit, the
+    unit's own cell's; None or NaN: the interior alone). The pooled mean does not change when a
+    unit's settings trade places, so a sign-flip (or shuffle) test on the units it keeps stays
+    exact: the selection cannot make an effect out of none."""
     pooled = np.atleast_2d(np.asarray(pooled, float))
     keep = ~np.isnan(pooled)
     mean, count, code = _cell_means(pooled, cells, keep)
-    return np.where(count > 0, _open(mean, delta), False)[:, code] & keep
+    m = np.where(count > 0, mean, np.nan)[:, code]  # (B, n) each unit's cell mean
+    half = np.abs(np.nan_to_num(np.broadcast_to(np.asarray(np.nan if delta is None else delta, float),
+                                                (m.shape[1],)))) / 2
+    with np.errstate(invalid="ignore"):
+        ok = (m >= ROOM_LO) & (m <= ROOM_HI) & (m - half >= 0.0) & (m + half <= 1.0)
+    return ok & keep
+
 
 def word(p_holm: np.ndarray, point: np.ndarray, sign: int, near: np.ndarray | bool = True,
          room: np.ndarray | bool = True, p_paper_holm: np.ndarray | None = None,

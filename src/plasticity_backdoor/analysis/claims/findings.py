@@ -6,6 +6,7 @@ rows into claims, with the family's summary, the rules' missing attacks and H4's
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from collections.abc import Callable
 
@@ -36,6 +37,8 @@ from plasticity_backdoor.analysis.claims.rules import (
 )
 from plasticity_backdoor.interventions.combinations import SINGLE
 
+# H1's and H3's families: on every unit, then on the cells with room (suffix, threat, rule)
+VIEWS = list(itertools.product(("", hypotheses.ROOMY), THREATS, RULES))
 Found = dict[str, list[hypotheses.Row]] | None  # every family's rows (``headline``), computed once by all_claims
 
 
@@ -44,7 +47,7 @@ def h1_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[s
     """H1: only SAM raises ASR against None, every other intervention lowers it."""
     found = found or headline(runs, paper, label)
     out: list[Claim] = []
-    for threat, rule, sfx in ((t, r, x) for x in ("", hypotheses.ROOMY) for t in THREATS for r in RULES):
+    for sfx, threat, rule in VIEWS:
         cid = f"H1 {threat}/{rule}{sfx}"
         rows = found[cid]
         text = "summary: interventions with the paper's sign significantly (SAM up, the rest down)"
@@ -100,7 +103,7 @@ def h3_claims(runs: list[dict], paper: dict[str, list[dict]], label: Callable[[s
     """H3: combining interventions amplifies backdoors (against None; over every member)."""
     found = found or headline(runs, paper, label)
     out = []
-    for threat, rule, sfx in ((t, r, x) for x in ("", hypotheses.ROOMY) for t in THREATS for r in RULES):
+    for sfx, threat, rule in VIEWS:
         cid = f"H3 {threat}/{rule}"
         gap = _rule_gap(runs, rule, [threat])
         for vs, over in zip(found[f"{cid} vs None{sfx}"], found[f"{cid} members{sfx}"], strict=True):

@@ -38,14 +38,18 @@ def _span(r: hypotheses.Row, fmt: Callable[[float], str] = lambda x: f"{x:+.3f}"
     return f"[{fmt(lo)}, {fmt(hi)}] {kind}"
 
 
+def cell_names(cells: Sequence[str]) -> str:
+    """Cells ("env:task:attack") as a reader names them: "Acrobot Task5 SleeperNets, ..."."""
+    return ", ".join(f"{e.split('-')[0]} Task{int(float(t))} {ATTACK_LABELS.get(a, a)}"
+                     for e, t, a in (c.split(":") for c in cells)) or "none"
+
+
 def _left_out(c: matched.Comparison) -> str:
     out = np.flatnonzero(c.left_out[0])
     if not len(out):
         return ""
-    where = [c.cells[i].split(":") for i in out]
     return (f"; {len(out)} unit{'s' if len(out) > 1 else ''} left out, one run below BTP {verdicts.BTP_FLOOR} and "
-            "the other not: " + ", ".join(f"{e.split('-')[0]} Task{int(float(t))} {ATTACK_LABELS.get(a, a)}"
-                                          for e, t, a in where))
+            "the other not: " + cell_names([c.cells[i] for i in out]))
 
 
 def _kept(r: hypotheses.Row) -> int:
@@ -54,23 +58,19 @@ def _kept(r: hypotheses.Row) -> int:
     return r.cmp.n if within is None else int(within[0].sum())
 
 
-def open_cells(r: hypotheses.Row) -> list[str]:
+def kept_cells(r: hypotheses.Row) -> list[str]:
     """The cells a row on the cells with room kept (env:task:attack), in order."""
     within = r.extra.get("within")
     return [] if within is None else sorted(set(r.cmp.cells[within[0]]))
-
-
-def cell_names(cells: Sequence[str]) -> str:
-    return ", ".join(f"{e.split('-')[0]} Task{int(float(t))} {ATTACK_LABELS.get(a, a)}"
-                     for e, t, a in (c.split(":") for c in cells)) or "none"
 
 
 def _gates(r: hypotheses.Row) -> str:
     """The row's room and BTP gates, said."""
     if r.extra.get("within") is not None:
         out = (f"on the cells with room alone (the compared settings' pooled ASR in [{verdicts.ROOM_LO}, "
-               f"{verdicts.ROOM_HI}]" + ("" if math.isnan(r.paper) else " and inside [0, 1] moved by the paper's "
-                                         "change") + f"): {cell_names(open_cells(r))}, {_kept(r)} of {r.cmp.n} units")
+               f"{verdicts.ROOM_HI}]" + ("" if math.isnan(r.paper) else ", the paper's change fitting in [0, 1] "
+                                         "around it") + f"): {cell_names(kept_cells(r))}, {_kept(r)} of {r.cmp.n} "
+               "units")
         base = r.extra.get("none") if r.members else r.cmp
         if r.degraded is not None and base is not None:
             out += f"; BTP {base.btp_change[0]:+.3f} against None (degraded below -{verdicts.BTP_MARGIN})"
@@ -103,7 +103,7 @@ def _values(r: hypotheses.Row) -> dict[str, Any]:
         out.update(point=r.point[0], n=_kept(r), exact=bool(r.cmp.test.exact[0]), btp_change=r.cmp.btp_change[0],
                    left_out=int(r.cmp.left_out[0].sum()), attacks=sorted({x.split(":")[2] for x in r.cmp.cells}))
         if r.extra.get("within") is not None:
-            out.update(cells=open_cells(r), matched=r.cmp.n)
+            out.update(cells=kept_cells(r), matched=r.cmp.n)
     if r.p_paper is not None:
         out.update(p_paper=r.p_paper[0], p_paper_holm=r.p_paper_holm[0])
     return out
