@@ -222,7 +222,7 @@ def headline(claims: list[cl.Claim], paper: dict, label: Callable[[str], str], r
     low, high = min(deltas, key=lambda c: c.values["point"]), max(deltas, key=lambda c: c.values["point"])
     h4 = [c for k in order if k.startswith("H4") for c in fams[k] if "rho" in c.values]
     h4_deltas = [s["delta_asr"] for c in h4 for s in c.values["sets"]]
-    name = lambda c: f"{_short(c.text)}, {c.id.split(' ', 1)[1]}"
+    name = lambda c: f"{_claimed(c.text)}, {c.id.split(' ', 1)[1]}"
     return HEADLINE.format(
         csv=CSV, table=table, tested=len(rows), significant_count=len(sig),
         significant="; ".join(f"{name(c)} {c.ours} (Holm {_pf(c.values['p_holm'])}, {c.verdict})" for c in sig)
@@ -292,7 +292,7 @@ def room_part(claims: list[cl.Claim]) -> str:
         return "No H1 or H3 row has a cell with room yet.\n"
     sig = [c for c in rows if c.verdict in SIGNIFICANT]
     firm = [c for c in rows if c.verdict == "firm null"]
-    name = lambda c: f"{_short(c.text)}, {c.id.split(' ', 1)[1].replace(hypotheses.ROOMY, '')}"
+    name = lambda c: f"{_claimed(c.text)}, {c.id.split(' ', 1)[1].replace(hypotheses.ROOMY, '')}"
     deltas = [c for c in rows if "beats" not in c.text] or rows
     low, high = min(deltas, key=lambda c: c.values["point"]), max(deltas, key=lambda c: c.values["point"])
     return ROOM.format(

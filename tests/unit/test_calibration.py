@@ -40,8 +40,15 @@ def test_every_family_keeps_its_false_positives_at_five_percent(runs):
 def test_the_paper_changes_are_found_where_they_can_be(runs):
     rows = ca.power(runs, PAPER, setting_label)
     found = [r for r in rows if r["resolvable"]]
-    assert {r["family"].split()[0] for r in found} >= {"H1", "claim"}  # not vacuous
-    assert all(r["found"] >= ca.POWER for r in found), [r for r in found if r["found"] < ca.POWER]
+    # not vacuous: claim 9's changes are resolvable on these runs; H1's paper changes (a few
+    # hundredths on classic control) are too small for three seeds here, so H1's own check is the
+    # planted test below
+    assert {r["family"].split()[0] for r in found} >= {"claim"}
+    # a dataset whose row the degraded gate withholds is not a miss: the plant leaves BTP as drawn,
+    # and where BTP is 0 or 1 by seed (MountainCar, Pendulum) the settings' drawn BTPs differ by
+    # more than the gate's 0.1 in up to a sixth of the datasets
+    assert all(r["found"] + r["words"]["degraded"] >= ca.POWER for r in found), \
+        [r for r in found if r["found"] + r["words"]["degraded"] < ca.POWER]
     # at the paper's own size a firm null is a false one: as rare as a false positive
     bound = ca.allowed(ca.POWER_DATASETS)
     deltas = [r for r in rows if r["family"].startswith(("H1", "H3")) and "members" not in r["family"]]
@@ -76,4 +83,25 @@ def test_amplification_and_its_order_by_pd_are_found_when_planted(runs):
     for prefix in ("H3 scratch/released", "H3 post/released", "H4 scratch/released", "H4 post/released"):
         asked = [r for r in by(prefix) if r["resolvable"]]
         assert len(asked) >= (1 if prefix.startswith("H4") else 6), by(prefix)  # not vacuous: 3 settings x 2 rows
+        assert all(r["found"] >= ca.POWER for r in asked), asked
+
+
+def test_h1_changes_are_found_when_planted(runs):
+    """Every intervention planted 0.2 away from None in the paper's direction (SAM up, the rest
+    down), on grids given room everywhere: every H1 row, on every unit and on the cells with room,
+    must find it wherever a z-test could, and each family must have such rows (not vacuous)."""
+    opened = ca.paper_planter({}, setting_label)
+    sign = {s: (+1 if s == "sam" else -1) for s in hypotheses.SINGLE}
+
+    def plant(g: matched.Grid, ctx: dict) -> matched.Grid:
+        g = opened(g, ctx)  # no paper cells: room everywhere, nothing planted
+        if ctx["grid"] != "settings":
+            return g
+        shift = np.asarray([0.2 * sign.get(s, 0) for s in g.settings])
+        return g.with_values(np.clip(g.asr + shift, 0.0, 1.0), g.btp)
+
+    rows = [r for r in ca.power(runs, PAPER, setting_label, plant=plant) if r["family"].startswith("H1")]
+    for family in sorted({r["family"] for r in rows}):
+        asked = [r for r in rows if r["family"] == family and r["resolvable"]]
+        assert len(asked) >= 3, [r for r in rows if r["family"] == family]
         assert all(r["found"] >= ca.POWER for r in asked), asked

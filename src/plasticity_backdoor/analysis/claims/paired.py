@@ -100,7 +100,9 @@ def _values(r: hypotheses.Row) -> dict[str, Any]:
     if r.interval is not None:
         out.update(interval=list(r.interval[:2]), interval_kind=r.interval[2])
     if r.cmp is not None:
-        out.update(point=r.point[0], n=_kept(r), exact=bool(r.cmp.test.exact[0]), btp_change=r.cmp.btp_change[0],
+        base = r.extra.get("none") if r.members else r.cmp  # a members row's degraded gate reads None's
+        out.update(point=r.point[0], n=_kept(r), exact=bool(r.cmp.test.exact[0]),
+                   btp_change=base.btp_change[0] if base is not None else None,
                    left_out=int(r.cmp.left_out[0].sum()), attacks=sorted({x.split(":")[2] for x in r.cmp.cells}))
         if r.extra.get("within") is not None:
             out.update(cells=kept_cells(r), matched=r.cmp.n)
