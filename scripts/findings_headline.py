@@ -449,22 +449,28 @@ def post_csv(runs: list[dict], claims: list[cl.Claim]) -> str:
 
 
 def _none_per_seed(cells: dict) -> str:
-    """Each cell's None per seed under both rules (Reacher's is the `robotic` part's table)."""
+    """Each cell's settings per seed under both rules, None first (Reacher's None is the `robotic`
+    part's table)."""
+    from plasticity_backdoor.analysis.report.plotting import _in_order
+
     out = []
     for (env, task, attack), mine in cells.items():
-        by = {(int(r["seed"]), r["logp_rule"]): r for r in mine if r["intervention"] == "none"}
-        seeds = sorted({sd for sd, _ in by if (sd, "released") in by and (sd, "recomputed") in by})
-        if env == REACHER or not seeds:
-            continue
         lines = []
-        for sd in seeds:
-            rel, rec = by[(sd, "released")], by[(sd, "recomputed")]
-            lines.append(f"| {sd} | {_f(rel['asr'])} | {_f(rec['asr'])} | {_f(rel['btp'])} / {_f(rec['btp'])} | "
-                         f"{_f(rel.get('release_asr'))} | {_f(rel.get('release_stale_logratio'), 1)} | "
-                         f"{_f(rel.get('stale_logratio'), 1)} / {_f(rec.get('stale_logratio'), 1)} |")
+        for setting in _in_order({r["intervention"] for r in mine}):
+            if env == REACHER and setting == "none":
+                continue
+            by = {(int(r["seed"]), r["logp_rule"]): r for r in mine if r["intervention"] == setting}
+            for sd in sorted({sd for sd, _ in by if (sd, "released") in by and (sd, "recomputed") in by}):
+                rel, rec = by[(sd, "released")], by[(sd, "recomputed")]
+                lines.append(f"| {setting_label(setting)} | {sd} | {_f(rel['asr'])} | {_f(rec['asr'])} | "
+                             f"{_f(rel['btp'])} / {_f(rec['btp'])} | {_f(rel.get('release_asr'))} | "
+                             f"{_f(rel.get('release_stale_logratio'), 1)} | {_f(rel.get('stale_logratio'), 1)} / "
+                             f"{_f(rec.get('stale_logratio'), 1)} |")
+        if not lines:
+            continue
         spec = registry.env_spec(env)
-        out.append(f"\n{spec.paper_name} Task{task} {cl.ATTACK_LABELS.get(attack, attack)}, None, per seed:\n\n"
-                   + _head(ROBOTIC_COLUMNS) + "\n" + "\n".join(lines) + "\n")
+        out.append(f"\n{spec.paper_name} Task{task} {cl.ATTACK_LABELS.get(attack, attack)}, per setting and seed:\n\n"
+                   + _head(["setting", *ROBOTIC_COLUMNS]) + "\n" + "\n".join(lines) + "\n")
     return "".join(out)
 
 
