@@ -27,16 +27,9 @@ import tempfile
 
 from plasticity_backdoor.analysis import verdicts
 from plasticity_backdoor.config import ConfigError
+from plasticity_backdoor.study.grid import task_ranges
 from plasticity_backdoor.study.ledger import Ledger
 from plasticity_backdoor.study.store import Store
-
-
-def _tasks(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out += list(range(int(lo), int(hi or lo) + 1))
-    return out
 
 
 def none_asr(rows: list[dict], env: str, attack: str = "trojdrl") -> dict[int, list[float]]:
@@ -82,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="None's finished runs a task needs (default 6: 3 seeds x 2 rules)")
     a = ap.parse_args(argv)
     try:
-        tasks = _tasks(a.tasks)
+        tasks = task_ranges(a.tasks, "--tasks")
         if not 1 <= a.pick <= len(tasks):
             raise ConfigError(f"--pick {a.pick}: give 1..{len(tasks)} (the tasks given)")
         if not os.path.isdir(a.ledger):

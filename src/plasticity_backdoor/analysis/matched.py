@@ -146,7 +146,7 @@ def compare(g: Grid, who: str, base: str, units: np.ndarray, metric: str = "asr"
     tasks = g.tasks[units]
     w = inference.task_weights(tasks, keep)
     d = np.where(keep, va - vb, 0.0)
-    every = ~np.isnan(ba - bb) if within is None else ~np.isnan(ba - bb) & within
+    every = ~np.isnan(ba - bb) & (True if within is None else within)
     all_w = inference.task_weights(tasks, every)
     left = out if within is None else out & within
     return Comparison(units, tasks, g.cells[units], d, w, left, vb, (w * np.nan_to_num(va)).sum(-1),
