@@ -4,7 +4,7 @@
 # survives only as results/fidelity/runs.csv; the merged CSV keeps those runs), write the report
 # (tables and claims over every run, figures from the stores' series), the claims table and the SCC
 # diagnosis, regenerate FINDINGS.md's generated parts (the headline table and its prose, the robotic
-# TM-Post table, the log-prob rule: scripts/findings_headline.py) and print the supporting figures
+# TM-Post table, the log-prob rule, the status table: scripts/findings_headline.py) and print the supporting figures
 # the rest of FINDINGS.md cites (rewrite that rest from them by hand). Run from the repository root with the environment active; it trains nothing, and the
 # stores may still be growing (it publishes what they hold now).
 #

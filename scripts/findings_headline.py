@@ -1,7 +1,7 @@
 """The generated parts of results/fidelity/FINDINGS.md: the headline table with its prose, the
-robotic TM-Post table and the log-prob rule, every number from the computation `pbd claims` makes
-(analysis/claims.py over analysis/hypotheses.py) on the committed export and the released code's
-runs beside it:
+robotic TM-Post table, the log-prob rule and what the export holds of the grid (the status
+table), every number from the computation `pbd claims` makes (analysis/claims.py over
+analysis/hypotheses.py) on the committed export and the released code's runs beside it:
 
     python scripts/findings_headline.py --write   # rewrite the parts between the markers
     python scripts/findings_headline.py --check   # exit 1 where FINDINGS.md differs (the test runs this)
@@ -474,6 +474,74 @@ def _none_per_seed(cells: dict) -> str:
     return "".join(out)
 
 
+STATUS = """\
+Per part of the `headline` grid and env, how many of its runs (case × seed) the export holds
+(`{csv}`, counted against the grid's own cases); a setting is *in* when every one of its runs is,
+*partly* with its runs in brackets. The campaign's steps, their ETAs and what is running are in
+the ledger's README (`results/headline/ledger/README.md`).
+
+| part | env, tasks | threats, attacks | runs in / in the grid | settings in | partly | not yet |
+|---|---|---|---|---|---|---|
+{rows}
+
+In all, {done:,} of the grid's {total:,} runs are in.
+"""
+
+
+def _spans(ids: list[int]) -> str:
+    """``[0, 1, 2, 5]`` as ``0–2, 5``."""
+    out, start = [], 0
+    for k in range(1, len(ids) + 1):
+        if k == len(ids) or ids[k] != ids[k - 1] + 1:
+            out.append(str(ids[start]) if k - 1 == start else f"{ids[start]}–{ids[k - 1]}")
+            start = k
+    return ", ".join(out)
+
+
+def status_part(runs: list[dict]) -> str:
+    """What the export holds of each part of the headline grid, counted against the grid itself
+    (``pbd study --grid headline``), so the table cannot claim a run the CSV lacks."""
+    import dataclasses
+
+    from plasticity_backdoor.study import grid as study_grid
+
+    have: dict[str, int] = defaultdict(int)
+    for r in runs:
+        have[r["case_id"]] += 1
+    grid = study_grid.load("headline")
+    seen: set[str] = set()  # a case two parts share counts in the first
+    rows, done, total = [], 0, 0
+    for i, part in enumerate(grid.parts, 1):
+        per_env: dict[str, dict[str, list[int]]] = defaultdict(dict)  # env -> setting -> [in, of]
+        tasks: dict[str, set[int]] = defaultdict(set)
+        for v in part.variants:
+            one = study_grid.Grid(grid.name, "", [dataclasses.replace(part, variants=[v])], grid.seeds)
+            exp = study_grid.expand(one)
+            for c in exp.cases:
+                if c.case_id in seen:
+                    continue
+                seen.add(c.case_id)
+                tasks[c.env.id].add(c.task.id)
+                got = per_env[c.env.id].setdefault(setting_label(v.spec), [0, 0])
+                got[0] += min(have.get(c.case_id, 0), len(exp.seeds))
+                got[1] += len(exp.seeds)
+        for env, settings in per_env.items():
+            n_in = sum(a for a, _ in settings.values())
+            n_of = sum(b for _, b in settings.values())
+            done, total = done + n_in, total + n_of
+            full = [s for s, (a, b) in settings.items() if a == b]
+            partly = [f"{s} ({a}/{b})" for s, (a, b) in settings.items() if 0 < a < b]
+            none = [s for s, (a, _) in settings.items() if a == 0]
+            threats = ", ".join(THREAT[t] for t in part.threats)
+            attacks = ", ".join(cl.ATTACK_LABELS.get(a, a) for a in part.attacks)
+            plural = "s" if len(part.logp) > 1 else ""
+            rules = f"; {', '.join(part.logp)} rule{plural}" if "post" in part.threats else ""
+            rows.append(f"| {i} | {registry.env_spec(env).paper_name} Task{_spans(sorted(tasks[env]))} | "
+                        f"{threats}; {attacks}{rules} | {n_in} / {n_of} | {', '.join(full) or '—'} | "
+                        f"{', '.join(partly) or '—'} | {', '.join(none) or '—'} |")
+    return STATUS.format(csv=CSV, rows="\n".join(rows), done=done, total=total)
+
+
 def rule_part(claims: list[cl.Claim]) -> str:
     rows = [c for c in claims if c.id == "rule"]
     lines = [_head(RULE_COLUMNS)]
@@ -512,7 +580,7 @@ def parts(csv: str = CSV, claims: list[cl.Claim] | None = None) -> dict[str, str
     kept = [r for r in runs if not cl.diverged(r)]
     return {"headline": headline(claims, paper, setting_label, runs), "robotic": robotic(kept, released, claims, paper),
             "room": room_part(claims), "post_cells": post_cells_part(kept, claims, paper),
-            "rule": rule_part(claims)}
+            "rule": rule_part(claims), "status": status_part(runs)}
 
 
 def fill(text: str, generated: dict[str, str]) -> str:

@@ -30,7 +30,7 @@ def test_claims_md_is_the_table_of_the_export(claims):
 def test_findings_generated_parts_regenerate(claims):
     text = (ROOT / gen.FINDINGS).read_text(encoding="utf-8")
     parts = gen.parts(CSV, claims)
-    assert set(parts) == {"headline", "room", "robotic", "post_cells", "rule"}
+    assert set(parts) == {"headline", "room", "robotic", "post_cells", "rule", "status"}
     assert gen.fill(text, parts) == text
     # a figure edited by hand inside a part is caught, and a part without its markers is refused
     edited = text.replace("| mean | ", "| mean (edited) | ", 1)
@@ -46,6 +46,26 @@ def test_every_headline_figure_is_generated():
     hand = gen.MARK.sub("", text[start:end])
     for figure in ("0.890", "0.913", "0.889", "−94.2", "-94.2", "±0.07", "±0.04"):
         assert figure not in hand, figure
+
+
+def test_the_status_counts_the_grids_runs_in_the_export():
+    """The status table counts a setting's runs against the grid's own cases: a case's runs past its
+    seeds and runs of cases outside the grid do not count; a setting is in, partly or not yet."""
+    from plasticity_backdoor.study import grid as study_grid
+
+    grid = study_grid.load("headline")
+    cheetah = study_grid.expand(grid, filters=study_grid.Filters(envs=("HalfCheetahBulletEnv-v0",)))
+    by = {}
+    for c in cheetah.cases:
+        by.setdefault(c.intervention.spec, []).append(c.case_id)
+    assert len(by["none"]) == 2  # both log-prob rules
+    runs = [{"case_id": cid} for cid in by["none"] for _ in range(5)]  # 5 runs of a 3-seed case: 3 count
+    runs += [{"case_id": by["sam"][0]}, {"case_id": "not-in-the-grid"}]
+    text = gen.status_part(runs)
+    row = next(line for line in text.splitlines() if line.startswith("| 1 | Half Cheetah Task38 |"))
+    assert "| 7 / 36 | None | SAM (1/6) | Weight Clipping, Plastic, SLac, SSW |" in row
+    assert f"In all, 7 of the grid's {study_grid.expand(grid).runs:,} runs are in." in text  # overlaps once
+    assert gen._spans([0, 1, 2, 5, 7, 8]) == "0–2, 5, 7–8"
 
 
 def test_resumed_runs_are_counted():
