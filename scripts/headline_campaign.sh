@@ -6,19 +6,25 @@
 #
 # Two lanes share the ledger, each with a store of its own: the host lane (the PyBullet and Box2D
 # steps 1, 3, 4, then step 3's other combinations) and, beside it at a lower priority, the JAX lane
-# (steps 2 and 5: classic control, cheap in JAX).
+# (steps 2 and 5: classic control, cheap in JAX). When step 5 is done the JAX lane gives the core
+# it leaves free to the multi-agent study's remaining cells (results/mpe/authors-protocol.toml,
+# through their own ledger, results/mpe/ledger).
 #   bash scripts/headline_campaign.sh              # both lanes (the one command that resumes it all)
 #   bash scripts/headline_campaign.sh host|jax     # one lane
 #   bash scripts/headline_campaign.sh --list       # what each step still has to do (no ETA)
 # SIGTERM or Ctrl-C stops both lanes; each `pbd study` saves its checkpoints first, and the command
 # returns once both have.
-# PBD_LEDGER moves the ledger, PBD_DB / PBD_DB_JAX the lanes' working stores (defaults below).
+# PBD_LEDGER moves the ledger, PBD_DB / PBD_DB_JAX the lanes' working stores, PBD_MPE_LEDGER and
+# PBD_DB_MPE the multi-agent study's (defaults below).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"  # the lanes run this file again, after the cd
 cd "$(dirname "$SELF")/.."
 LEDGER="${PBD_LEDGER:-results/headline/ledger}"
 DB="${PBD_DB:-runs/headline.sqlite}"
 DB_JAX="${PBD_DB_JAX:-runs/headline2.sqlite}"
+MPE_LEDGER="${PBD_MPE_LEDGER:-results/mpe/ledger}"
+DB_MPE="${PBD_DB_MPE:-runs/mpe-authors.sqlite}"
+GRID=headline STUDY_LEDGER=$LEDGER  # a step's grid and ledger (the MPE step sets its own)
 lane=both extra=()
 case "${1:-}" in
   host|jax) lane=$1 ;;
@@ -29,13 +35,13 @@ esac
 
 step() {  # step NAME STORE -- pbd study filters...
   local name=$1 db=$2; shift 2
-  echo "== headline campaign, step ${name}: pbd study --grid headline $*" >&2
+  echo "== headline campaign, step ${name}: pbd study --grid $GRID $*" >&2
   if [ "${#extra[@]}" -eq 0 ]; then  # the step's ETA before it starts (the ledger's README keeps it)
-    pbd study --grid headline "$@" --db "$db" --ledger "$LEDGER" --list | grep -E "^(total|ETA|  in flight)" >&2 || true
+    pbd study --grid "$GRID" "$@" --db "$db" --ledger "$STUDY_LEDGER" --list | grep -E "^(total|ETA|  in flight)" >&2 || true
   fi
   # in the background, so a stop reaches the lane's trap (bash holds a trap until its foreground
   # child exits) and the trap passes it on (``child``)
-  pbd study --grid headline "$@" --db "$db" --ledger "$LEDGER" "${extra[@]}" &
+  pbd study --grid "$GRID" "$@" --db "$db" --ledger "$STUDY_LEDGER" "${extra[@]}" &
   child=$!
   wait "$child"
   child=''
@@ -78,6 +84,8 @@ jax_lane() {
   step 2 "$DB_JAX" --envs Acrobot-v1,MountainCar-v0,Pendulum-v1 --tasks 5,10,14
   # 5. part 4: the combinations at the reference placement on the fidelity cases (Task0-4 here)
   step 5 "$DB_JAX" --tasks 0-4
+  # then the multi-agent study's remaining cells, on the core the headline steps leave free
+  GRID=results/mpe/authors-protocol.toml STUDY_LEDGER=$MPE_LEDGER step "MPE (the authors' protocol)" "$DB_MPE"
 }
 
 case "$lane" in

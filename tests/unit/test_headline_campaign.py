@@ -42,7 +42,7 @@ FAKE_PBD = textwrap.dedent("""\
     signal.signal(signal.SIGTERM, stop)
     with open(log, "a") as f: f.write("start " + " ".join(args) + "\\n")
     quick = os.environ.get("FAKE_QUICK")
-    if quick and quick in ("1", args[args.index("--db") + 1]): sys.exit(0)
+    if quick and (quick == "1" or args[args.index("--db") + 1] in quick.split(",")): sys.exit(0)
     time.sleep(60)
     sys.exit(1)
     """)
@@ -56,7 +56,8 @@ def fake(tmp_path):
     (bin_ / "pbd").chmod(0o755)
     log = tmp_path / "log"
     env = {**os.environ, "PATH": f"{bin_}{os.pathsep}{os.environ['PATH']}", "FAKE_LOG": str(log),
-           "PBD_LEDGER": str(tmp_path / "ledger"), "PBD_DB": "host.sqlite", "PBD_DB_JAX": "jax.sqlite"}
+           "PBD_LEDGER": str(tmp_path / "ledger"), "PBD_DB": "host.sqlite", "PBD_DB_JAX": "jax.sqlite",
+           "PBD_DB_MPE": "mpe.sqlite", "PBD_MPE_LEDGER": str(tmp_path / "mpe-ledger")}
     return env, log
 
 
@@ -94,10 +95,10 @@ def test_both_lanes_start_and_a_sigterm_stops_both_after_they_saved(fake):
 
 def test_a_stop_after_one_lane_has_finished_still_stops_the_other(fake):
     env, log = fake
-    p = subprocess.Popen(["bash", str(SCRIPT)], env={**env, "FAKE_QUICK": "jax.sqlite"}, stdout=subprocess.DEVNULL,
+    p = subprocess.Popen(["bash", str(SCRIPT)], env={**env, "FAKE_QUICK": "jax.sqlite,mpe.sqlite"}, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
     try:
-        _lines(log, 3)  # the JAX lane's two quick steps and the host lane's first
+        _lines(log, 4)  # the JAX lane's three quick steps and the host lane's first
         time.sleep(0.5)
         p.send_signal(signal.SIGTERM)
         assert p.wait(timeout=20) == 143
@@ -128,7 +129,11 @@ def test_a_lane_runs_its_steps_in_order(fake):
                          text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     studies = log.read_text().splitlines()
-    assert [("--tasks 5,10,14" in s, "--tasks 0-4" in s) for s in studies] == [(True, False), (False, True)]
+    assert [("--tasks 5,10,14" in s, "--tasks 0-4" in s) for s in studies[:2]] == [(True, False), (False, True)]
+    assert all("--grid headline" in s and "--db jax.sqlite" in s for s in studies[:2])
+    # then the multi-agent study's remaining cells, with their own store and ledger
+    mpe = env["PBD_MPE_LEDGER"]
+    assert studies[2:] == [f"start study --grid results/mpe/authors-protocol.toml --db mpe.sqlite --ledger {mpe}"]
     assert "ETA" not in out.stderr and "total: 1 runs to do" in out.stderr  # each step's --list first
 
 
