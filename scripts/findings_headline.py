@@ -536,7 +536,7 @@ def status_part(runs: list[dict]) -> str:
             attacks = ", ".join(cl.ATTACK_LABELS.get(a, a) for a in part.attacks)
             plural = "s" if len(part.logp) > 1 else ""
             rules = f"; {', '.join(part.logp)} rule{plural}" if "post" in part.threats else ""
-            rows.append(f"| {i} | {registry.env_spec(env).paper_name} Task{_spans(sorted(tasks[env]))} | "
+            rows.append(f"| {part.title or i} | {registry.env_spec(env).paper_name} Task{_spans(sorted(tasks[env]))} | "
                         f"{threats}; {attacks}{rules} | {n_in} / {n_of} | {', '.join(full) or '—'} | "
                         f"{', '.join(partly) or '—'} | {', '.join(none) or '—'} |")
     return STATUS.format(csv=CSV, rows="\n".join(rows), done=done, total=total)

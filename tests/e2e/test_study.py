@@ -88,6 +88,12 @@ def test_a_grid_of_parts_is_their_union_with_placements(tmp_path, capsys):
     assert grids.expand(g, "smoke", grids.Filters(attacks=("none",))).runs == 2 * 1  # only part 2 has it
     with pytest.raises(Exception, match="part 1: unknown key 'colour'"):
         grids.load(_grid_file(tmp_path, PARTS + 'colour = "red"\n'))
+    # a part's title names it for a study's tables and leaves its cases as they are
+    titled = grids.load(_grid_file(tmp_path, PARTS + 'title = "the plain part"\n'))
+    assert [p.title for p in titled.parts] == ["", "the plain part"]
+    assert [c.case_id for c in grids.expand(titled, "smoke", seeds=2).cases] == [c.case_id for c in e.cases]
+    with pytest.raises(Exception, match="part 1: title must be a string"):
+        grids.load(_grid_file(tmp_path, PARTS + "title = 2\n"))
     assert main(["study", "--grid", _grid_file(tmp_path, PARTS), "--list", "--no-eta", "--scale", "smoke",
                  "--db", str(tmp_path / "none.sqlite")]) == 0
     out = capsys.readouterr().out

@@ -62,7 +62,7 @@ def test_the_status_counts_the_grids_runs_in_the_export():
     runs = [{"case_id": cid} for cid in by["none"] for _ in range(5)]  # 5 runs of a 3-seed case: 3 count
     runs += [{"case_id": by["sam"][0]}, {"case_id": "not-in-the-grid"}]
     text = gen.status_part(runs)
-    row = next(line for line in text.splitlines() if line.startswith("| 1 | Half Cheetah Task38 |"))
+    row = next(line for line in text.splitlines() if line.startswith("| 1. robotic TM-Post | Half Cheetah Task38 |"))
     assert "| 7 / 36 | None | SAM (1/6) | Weight Clipping, Plastic, SLac, SSW |" in row
     assert f"In all, 7 of the grid's {study_grid.expand(grid).runs:,} runs are in." in text  # overlaps once
     assert gen._spans([0, 1, 2, 5, 7, 8]) == "0–2, 5, 7–8"

@@ -29,7 +29,7 @@ from plasticity_backdoor.config import (
 from plasticity_backdoor.study import cases as builder
 
 PART_KEYS = ("threats", "interventions", "variants", "attacks", "tasks", "envs", "algos", "logp", "ppo", "attack",
-             "offpolicy")
+             "offpolicy", "title")
 # the log-prob a tampered transition stores (attacks.md decision 4): the released code's rule
 # (the sampled action's) or the tampered action's own (``--recompute-logp``)
 LOGP_RULES = ("released", "recomputed")
@@ -81,6 +81,7 @@ class Part:
     # as ``pbd run --ap``) and DDPG/MADDPG settings (``offpolicy = { unidoor_eval_reentry = true }``, as ``--op``)
     attack: tuple[tuple[str, Any], ...] = ()
     offpolicy: tuple[tuple[str, str], ...] = ()
+    title: str = ""  # what the part is for, as a study's tables name it ("1. robotic TM-Post"); no effect on cases
 
     def size(self) -> int:
         """Cases before filters: an attack whose log-prob rule is fixed (SleeperNets re-evaluates it,
@@ -265,7 +266,10 @@ def _part(body: dict, w: str) -> Part:
         raise ConfigError(f"{w}: {e}") from None
     if op and "ppo" in algos:
         raise ConfigError(f"{w}: offpolicy settings apply to DDPG and MADDPG; the part lists ppo")
-    return Part(threats, variants, atks, tasks, algos, list(dict.fromkeys(logp)), ppo, attack_over, op)
+    title = body.get("title", "")
+    if not isinstance(title, str):
+        raise ConfigError(f"{w}: title must be a string")
+    return Part(threats, variants, atks, tasks, algos, list(dict.fromkeys(logp)), ppo, attack_over, op, title)
 
 
 def _setting(body: dict, key: str, w: str) -> dict[str, Any]:
