@@ -261,3 +261,30 @@ def test_the_published_zoo_matches_the_committed_manifest(tmp_path, capsys):
     capsys.readouterr()
     assert main(["zoo", "verify", "--zoo", str(copy)]) == 2
     assert "is not the published provider" in capsys.readouterr().out
+
+
+def test_a_provider_trained_into_a_published_zoo_loads_and_an_unlisted_one_without_identity_does_not(
+        tmp_path, cartpole):
+    """A campaign trains its next setting's providers into its published zoo (the ledger's): they are
+    not in the manifest yet, but each carries its own identity, so it loads as in any zoo. A file the
+    manifest does not list that records no identity has nothing to vouch for it, and is refused."""
+    import shutil
+
+    root = os.path.join(os.path.dirname(__file__), "..", "..", "results", "fidelity", "zoo")
+    copy = tmp_path / "results" / "fidelity" / "zoo"
+    shutil.copytree(root, copy)
+    zoo = Zoo(str(copy))
+    pcfg = provider_case(cartpole, interventions.config("none"), 2048)
+    net = NetConfig(obs_dim=4, policy_out=2, continuous=False)
+    params, state = init_variables(net, jax.random.PRNGKey(3))
+    zoo.save(pcfg, 0, net, params, state, make_optimizer(0.5, 1e-5).init(params), {"btp": 0.5, "score": 1.0},
+             {"jax": jax.__version__})
+    assert zoo.load(pcfg, 0, net)[2]["identity"]["provider_id"] == pcfg.case_id
+    old = sorted(str(p) for p in copy.rglob("Acrobot-v1/*/seed0.msgpack"))[0]  # published before identities
+    assert "identity" not in json.load(open(old[: -len(".msgpack")] + ".json"))
+    unlisted = old.replace("seed0.msgpack", "seed7.msgpack")
+    shutil.copy(old, unlisted)
+    meta = json.load(open(old[: -len(".msgpack")] + ".json"))
+    json.dump({**meta, "seed": 7}, open(unlisted[: -len(".msgpack")] + ".json", "w"))
+    with pytest.raises(ZooError, match="lists no such checkpoint, and it records no identity"):
+        zoo.verify(unlisted)

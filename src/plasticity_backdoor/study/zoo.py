@@ -345,11 +345,14 @@ class Zoo:
             got = raw.get(IDENTITY) or "no identity (a checkpoint older than the sidecar)"
             raise ZooError(f"checkpoint {ckpt} holds {got}, but its sidecar describes {own}: another provider's "
                            "checkpoint in its place; refusing it")
+        # a published zoo: the manifest is the word on every file it lists, and on any file without an
+        # identity of its own; a provider trained into the zoo since (a campaign's next setting) carries
+        # its identity, checked above, and loads as in any zoo
         files = published(self.root)
         if files is not None:
             rel = os.path.relpath(ckpt, self.root).replace(os.sep, "/")
-            if files.get(rel) != meta["sha256"]:
-                listed = "another sha256" if rel in files else "no such checkpoint"
+            if (rel in files or own is None) and files.get(rel) != meta["sha256"]:
+                listed = "another sha256" if rel in files else "no such checkpoint, and it records no identity"
                 raise ZooError(f"checkpoint {ckpt} is not the published provider: the repository's manifest "
                                f"(study/{os.path.basename(MANIFEST)}) lists {listed} there; refusing it")
 
