@@ -43,8 +43,14 @@ step() {  # step NAME STORE -- pbd study filters...
   # child exits) and the trap passes it on (``child``)
   pbd study --grid "$GRID" "$@" --db "$db" --ledger "$STUDY_LEDGER" "${extra[@]}" &
   child=$!
-  wait "$child"
+  local rc=0
+  wait "$child" || rc=$?  # a stop runs the trap instead, which exits 143
   child=''
+  if [ "$rc" -ne 0 ]; then
+    echo "== headline campaign: step ${name} failed (exit $rc), so this lane stops here (the other goes on);" \
+         "mend what the error above says and run the same command again" >&2
+    exit "$rc"
+  fi
 }
 
 child=''

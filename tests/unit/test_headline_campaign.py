@@ -41,6 +41,8 @@ FAKE_PBD = textwrap.dedent("""\
         sys.exit(143)
     signal.signal(signal.SIGTERM, stop)
     with open(log, "a") as f: f.write("start " + " ".join(args) + "\\n")
+    if args[args.index("--db") + 1] == os.environ.get("FAKE_FAIL"):
+        print("pbd: error: a refused checkpoint", file=sys.stderr); sys.exit(2)
     quick = os.environ.get("FAKE_QUICK")
     if quick and (quick == "1" or args[args.index("--db") + 1] in quick.split(",")): sys.exit(0)
     time.sleep(60)
@@ -135,6 +137,18 @@ def test_a_lane_runs_its_steps_in_order(fake):
     mpe = env["PBD_MPE_LEDGER"]
     assert studies[2:] == [f"start study --grid results/mpe/authors-protocol.toml --db mpe.sqlite --ledger {mpe}"]
     assert "ETA" not in out.stderr and "total: 1 runs to do" in out.stderr  # each step's --list first
+
+
+def test_a_failed_step_stops_its_lane_and_says_so_while_the_other_goes_on(fake):
+    env, log = fake
+    out = subprocess.run(["bash", str(SCRIPT)], env={**env, "FAKE_QUICK": "1", "FAKE_FAIL": "host.sqlite"},
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "step 1 (none) failed (exit 2), so this lane stops here" in out.stderr
+    studies = log.read_text().splitlines()
+    host = [s for s in studies if "host.sqlite" in s]
+    assert len(host) == 1 and "--interventions none" in host[0]  # not the next setting
+    assert sum("jax.sqlite" in s or "mpe.sqlite" in s for s in studies) == 3  # the JAX lane ran to its end
 
 
 def test_an_unknown_lane_is_refused(fake):
