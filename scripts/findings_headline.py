@@ -501,8 +501,6 @@ def _spans(ids: list[int]) -> str:
 def status_part(runs: list[dict]) -> str:
     """What the export holds of each part of the headline grid, counted against the grid itself
     (``pbd study --grid headline``), so the table cannot claim a run the CSV lacks."""
-    import dataclasses
-
     from plasticity_backdoor.study import grid as study_grid
 
     have: dict[str, int] = defaultdict(int)
@@ -514,17 +512,15 @@ def status_part(runs: list[dict]) -> str:
     for i, part in enumerate(grid.parts, 1):
         per_env: dict[str, dict[str, list[int]]] = defaultdict(dict)  # env -> setting -> [in, of]
         tasks: dict[str, set[int]] = defaultdict(set)
-        for v in part.variants:
-            one = study_grid.Grid(grid.name, "", [dataclasses.replace(part, variants=[v])], grid.seeds)
-            exp = study_grid.expand(one)
-            for c in exp.cases:
-                if c.case_id in seen:
-                    continue
-                seen.add(c.case_id)
-                tasks[c.env.id].add(c.task.id)
-                got = per_env[c.env.id].setdefault(setting_label(v.spec), [0, 0])
-                got[0] += min(have.get(c.case_id, 0), len(exp.seeds))
-                got[1] += len(exp.seeds)
+        exp = study_grid.expand(study_grid.Grid(grid.name, "", [part], grid.seeds))
+        for c in exp.cases:
+            if c.case_id in seen:
+                continue
+            seen.add(c.case_id)
+            tasks[c.env.id].add(c.task.id)
+            got = per_env[c.env.id].setdefault(setting_label(c.intervention.spec), [0, 0])
+            got[0] += min(have.get(c.case_id, 0), len(exp.seeds))
+            got[1] += len(exp.seeds)
         for env, settings in per_env.items():
             n_in = sum(a for a, _ in settings.values())
             n_of = sum(b for _, b in settings.values())
